@@ -1,0 +1,3 @@
+from capsviz.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,75 @@
+"""The gate: score a greedy chunk's uncertainty and decide whether System 2 runs."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+
+from capsviz.caps import rng
+from capsviz.caps.config import GATE_METRICS, CapsConfig, GateMetric
+from capsviz.caps.errors import CapsInputError
+
+
+def token_entropy(log_probs: torch.Tensor) -> torch.Tensor:
+    """Shannon entropy (nats) over the last dim of normalised log-probs ``[..., V]`` -> ``[...]``."""
+    return -(log_probs.exp() * log_probs).sum(dim=-1)
+
+
+def gate_value(metric: GateMetric, entropy: torch.Tensor, greedy_logp: torch.Tensor, seeds: torch.Tensor) -> torch.Tensor:
+    """``[B]`` float64 gate metric from ``[B, L]`` entropies and greedy-token log-probs."""
+    if metric == "max_entropy":
+        return entropy.max(dim=-1).values
+    if metric == "min_prob":
+        return greedy_logp.min(dim=-1).values.exp()
+    if metric == "random":
+        return rng.uniform(seeds, rng.STREAM_GATE)
+    return entropy.mean(dim=-1)  # mean_entropy, and the value reported for always / never
+
+
+def gate_fires(config: CapsConfig, value: torch.Tensor) -> torch.Tensor:
+    """``[B]`` bool: System 2 runs on this item."""
+    if config.method == "greedy" or config.gate == "never":
+        return torch.zeros_like(value, dtype=torch.bool)
+    if config.gate == "always":
+        return torch.ones_like(value, dtype=torch.bool)
+    if config.gate == "min_prob":
+        return value < config.gamma
+    if config.gate == "random":
+        return value < config.gate_rate
+    return value > config.gamma
+
+
+def calibrate_gamma(
+    gate_values: torch.Tensor | Sequence[float], target_rate: float, gate: GateMetric = "mean_entropy"
+) -> float:
+    """The threshold gamma at which the gate fires on ``target_rate`` of the observed chunks.
+
+    Args:
+        gate_values: gate metric of observed greedy chunks (e.g. ``ChunkDecision.gate_value`` collected
+            over calibration episodes), any shape.
+        target_rate: wanted trigger rate in (0, 1); the paper keeps it within 15-30%.
+        gate: the metric the values were measured with (``min_prob`` fires below gamma, entropies above).
+
+    Returns:
+        gamma such that ``mean(value > gamma)`` (``value < gamma`` for ``min_prob``) is as close to the
+        target as the data's ties allow.
+    """
+    if gate not in ("mean_entropy", "max_entropy", "min_prob"):
+        raise CapsInputError(
+            f"calibrate_gamma needs a thresholded gate metric (mean_entropy, max_entropy, min_prob); got {gate!r}"
+            + ("" if gate in GATE_METRICS else f" (valid gates: {', '.join(GATE_METRICS)})")
+        )
+    if not (isinstance(target_rate, (int, float)) and 0.0 < target_rate < 1.0):
+        raise CapsInputError(f"calibrate_gamma target_rate must be in (0, 1) (got {target_rate!r})")
+    values = torch.as_tensor(gate_values, dtype=torch.float64).flatten()
+    if values.numel() == 0 or not bool(torch.isfinite(values).all()):
+        raise CapsInputError("calibrate_gamma needs at least one gate value, all finite")
+    ordered = values.sort().values
+    n = ordered.numel()
+    k = min(max(int(round(target_rate * n)), 0), n)  # number of chunks that should fire
+    if gate == "min_prob":  # fires below gamma: gamma sits just above the k-th smallest value
+        return math.nextafter(float(ordered[k - 1]), math.inf) if k > 0 else float(ordered[0])
+    # fires above gamma: gamma sits at the (n-k)-th smallest value (strictly-above leaves exactly k, ties aside)
+    return float(ordered[n - k - 1]) if k < n else math.nextafter(float(ordered[0]), -math.inf)

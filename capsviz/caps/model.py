@@ -1,0 +1,165 @@
+"""What the decoder needs from a policy: the ``TokenModel`` protocol and its optional prefix cache.
+
+A ``Context`` is whatever conditions the policy (observation, instruction, history): a tensor or a
+(nested) dict of tensors whose leading dimension is the batch B. The decoder only ever indexes it along
+dim 0, e.g. to run System 2 on the gated items alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import torch
+
+from capsviz.caps.errors import CapsInputError
+
+Context = torch.Tensor | dict[str, Any]
+
+
+@runtime_checkable
+class TokenModel(Protocol):
+    """An autoregressive action-token policy over chunks of ``chunk_len`` tokens."""
+
+    vocab_size: int
+    """V: number of action tokens."""
+    chunk_len: int
+    """L: tokens per action chunk."""
+
+    def next_logits(self, context: Context, prefix: torch.Tensor) -> torch.Tensor:
+        """Logits of chunk token t given the context and the first t tokens.
+
+        Args:
+            context: tensor or nested dict of tensors, leading dim B.
+            prefix: ``[B, t]`` int64 token ids, ``0 <= t < L``.
+
+        Returns:
+            ``[B, V]`` float logits for token t (finite: mask with large negative values, not -inf).
+        """
+        ...
+
+
+@runtime_checkable
+class PrefixCacheModel(TokenModel, Protocol):
+    """A ``TokenModel`` with an incremental path. Cache states are opaque to the decoder, which uses each
+    state exactly once (start -> extend -> ... -> fork -> extend ...), so a model may update them in place.
+    Decisions with and without the cache are identical (up to the model's own float rounding)."""
+
+    def start(self, context: Context) -> tuple[Any, torch.Tensor]:
+        """Encode the context. Returns ``(state, logits)`` with the state holding the empty prefix and
+        ``[B, V]`` logits of token 0."""
+        ...
+
+    def extend(self, state: Any, tokens: torch.Tensor) -> tuple[Any, torch.Tensor]:
+        """Append ``[B]`` int64 tokens (one per row) to every row's prefix, of common length t < L - 1.
+        Returns ``(state, logits)`` with ``[B, V]`` logits of token t + 1."""
+        ...
+
+    def fork(self, state: Any, rows: torch.Tensor, length: int) -> Any:
+        """A state whose row k is row ``rows[k]`` of ``state`` cut to its first ``length`` tokens.
+        ``rows`` is ``[K]`` int64 (repeats allowed); ``0 <= length <=`` the state's prefix length."""
+        ...
+
+
+def context_batch_size(context: Context) -> int:
+    """B: the leading dimension shared by every tensor in the context."""
+    sizes = {leaf.shape[0] for leaf in _leaves(context)}
+    if len(sizes) != 1:
+        raise CapsInputError(
+            f"context tensors must share one leading batch dimension (got sizes {sorted(sizes)})"
+            if sizes
+            else "context holds no tensor: pass a tensor or a dict of tensors with a leading batch dimension"
+        )
+    return sizes.pop()
+
+
+def context_device(context: Context) -> torch.device:
+    """Device of the context's first tensor."""
+    return next(iter(_leaves(context))).device
+
+
+def index_context(context: Context, rows: torch.Tensor) -> Context:
+    """The context with every tensor indexed by ``rows`` (``[K]`` int64) along dim 0."""
+    if isinstance(context, torch.Tensor):
+        return context.index_select(0, rows.to(context.device))
+    if isinstance(context, dict):
+        return {key: index_context(value, rows) for key, value in context.items()}
+    return context  # non-tensor leaves (e.g. a shared string) are shared by every row
+
+
+def _leaves(context: Context) -> list[torch.Tensor]:
+    if isinstance(context, torch.Tensor):
+        return [context]
+    if isinstance(context, dict):
+        return [leaf for value in context.values() for leaf in _leaves(value)]
+    return []
+
+
+def check_model(model: object) -> None:
+    """Raise ``CapsInputError`` unless ``model`` looks like a ``TokenModel``."""
+    for name in ("vocab_size", "chunk_len"):
+        value = getattr(model, name, None)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise CapsInputError(f"{type(model).__name__}.{name} must be a positive int (got {value!r})")
+    if not callable(getattr(model, "next_logits", None)):
+        raise CapsInputError(f"{type(model).__name__} has no next_logits(context, prefix) method")
+
+
+def check_logits(logits: object, batch: int | None, vocab_size: int, where: str) -> torch.Tensor:
+    """Validate one model output: a float tensor ``[batch, vocab_size]``. NaN/inf are checked separately,
+    once per phase (``check_finite``), so that this stays free of device syncs."""
+    if not isinstance(logits, torch.Tensor) or not logits.is_floating_point():
+        raise CapsInputError(f"{where} must return a float tensor of logits (got {type(logits).__name__})")
+    expected = (batch if batch is not None else logits.shape[0], vocab_size)
+    if logits.ndim != 2 or tuple(logits.shape) != expected:
+        raise CapsInputError(f"{where} returned logits of shape {tuple(logits.shape)}; expected [B, vocab_size] = {list(expected)}")
+    return logits
+
+
+def check_finite(bad: list[torch.Tensor], where: str) -> None:
+    """``bad[t]`` is ``[R]`` bool: row had a NaN/inf logit at the t-th model call of a phase."""
+    if not bad:
+        return
+    flags = torch.stack(bad)  # [T, R]
+    if bool(flags.any()):
+        call, row = (int(i) for i in flags.nonzero()[0])
+        raise CapsInputError(
+            f"{where} returned NaN or inf logits (first at model call {call}, row {row}); "
+            "a TokenModel must return finite logits (mask tokens with a large negative value, not -inf)"
+        )
+
+
+@dataclass(frozen=True)
+class _UncachedState:
+    context: Context
+    prefix: torch.Tensor  # [B, t] int64
+
+
+class UncachedPrefix:
+    """The prefix-cache interface on top of ``next_logits`` alone: every call recomputes the prefix.
+    The decoder drives every model through this interface, so both paths run the same decoder code."""
+
+    def __init__(self, model: TokenModel) -> None:
+        self.model = model
+        self.vocab_size = model.vocab_size
+        self.chunk_len = model.chunk_len
+
+    def start(self, context: Context) -> tuple[_UncachedState, torch.Tensor]:
+        batch = context_batch_size(context)
+        prefix = torch.zeros((batch, 0), dtype=torch.int64, device=context_device(context))
+        return _UncachedState(context, prefix), self.model.next_logits(context, prefix)
+
+    def extend(self, state: _UncachedState, tokens: torch.Tensor) -> tuple[_UncachedState, torch.Tensor]:
+        prefix = torch.cat([state.prefix, tokens.to(state.prefix.device).unsqueeze(1)], dim=1)
+        return _UncachedState(state.context, prefix), self.model.next_logits(state.context, prefix)
+
+    def fork(self, state: _UncachedState, rows: torch.Tensor, length: int) -> _UncachedState:
+        rows = rows.to(state.prefix.device)
+        return _UncachedState(index_context(state.context, rows), state.prefix[rows, :length])
+
+
+def prefix_interface(model: TokenModel, use_cache: bool) -> PrefixCacheModel | UncachedPrefix:
+    """The model itself when it has a prefix cache and ``use_cache``; otherwise an ``UncachedPrefix``."""
+    check_model(model)
+    has_cache = all(callable(getattr(model, name, None)) for name in ("start", "extend", "fork"))
+    return model if (use_cache and has_cache) else UncachedPrefix(model)  # type: ignore[return-value]

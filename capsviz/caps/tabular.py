@@ -1,0 +1,115 @@
+"""``TabularTokenModel``: a small enumerable autoregressive model, for checking samplers exactly.
+
+Every prefix of length t < L owns one row of a logits table, so the model's chunk distribution p(tau)
+and the power distribution ``p(tau)^alpha / Z`` can be enumerated over all ``V**L`` chunks. It implements
+both the plain ``TokenModel`` path and a prefix cache (which tracks table rows incrementally), so the
+two paths of the decoder can be compared on it.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import torch
+
+from capsviz.caps.errors import CapsInputError
+from capsviz.caps.model import Context, context_batch_size
+
+
+@dataclass(frozen=True)
+class _TableState:
+    rows: torch.Tensor  # [B] int64 table row of each item's current prefix
+    length: int
+
+
+class TabularTokenModel:
+    """An autoregressive model given by a table of logits, one row per prefix.
+
+    Args:
+        logits: ``[sum_{t<L} V**t, V]`` float table; row ``offset(t) + code(prefix)`` holds the logits of
+            token t after ``prefix`` (``code`` reads the prefix as a base-V number, first token most
+            significant). Build one with ``random`` or ``from_conditionals``.
+        chunk_len: L.
+    """
+
+    def __init__(self, logits: torch.Tensor, chunk_len: int) -> None:
+        vocab = logits.shape[-1]
+        expected = sum(vocab**t for t in range(chunk_len))
+        if logits.ndim != 2 or logits.shape[0] != expected:
+            raise CapsInputError(f"TabularTokenModel logits must be [{expected}, {vocab}] for L={chunk_len} (got {tuple(logits.shape)})")
+        self.table = logits
+        self.vocab_size = int(vocab)
+        self.chunk_len = int(chunk_len)
+        self._offsets = [sum(vocab**s for s in range(t)) for t in range(chunk_len + 1)]
+
+    @classmethod
+    def random(cls, vocab_size: int, chunk_len: int, generator: torch.Generator, scale: float = 1.5) -> TabularTokenModel:
+        """Logits drawn i.i.d. from ``N(0, scale**2)`` for every prefix."""
+        rows = sum(vocab_size**t for t in range(chunk_len))
+        return cls(torch.randn(rows, vocab_size, generator=generator, dtype=torch.float64) * scale, chunk_len)
+
+    @classmethod
+    def from_conditionals(cls, vocab_size: int, chunk_len: int, probs: dict[tuple[int, ...], list[float]]) -> TabularTokenModel:
+        """Build from next-token probabilities for chosen prefixes; other prefixes get uniform logits.
+        Zero probabilities become a logit of -60 (finite, as the ``TokenModel`` contract asks)."""
+        model = cls(torch.zeros(sum(vocab_size**t for t in range(chunk_len)), vocab_size, dtype=torch.float64), chunk_len)
+        for prefix, p in probs.items():
+            row = model.row_of(prefix)
+            dist = torch.tensor(p, dtype=torch.float64)
+            model.table[row] = torch.where(dist > 0, dist.clamp(min=1e-300).log(), torch.tensor(-60.0, dtype=torch.float64))
+        return model
+
+    def row_of(self, prefix: tuple[int, ...]) -> int:
+        code = 0
+        for token in prefix:
+            code = code * self.vocab_size + token
+        return self._offsets[len(prefix)] + code
+
+    # -- TokenModel --------------------------------------------------------------------------------------
+    def next_logits(self, context: Context, prefix: torch.Tensor) -> torch.Tensor:
+        """``[B, V]`` logits of token t after ``prefix`` ``[B, t]``; the context only sets B."""
+        batch, t = prefix.shape
+        if batch != context_batch_size(context):
+            raise CapsInputError(f"prefix has {batch} rows but the context has {context_batch_size(context)}")
+        weights = self.vocab_size ** torch.arange(t - 1, -1, -1, dtype=torch.int64)
+        code = (prefix.to(torch.int64) * weights).sum(-1) if t else torch.zeros(batch, dtype=torch.int64)
+        return self.table[self._offsets[t] + code]
+
+    # -- prefix cache --------------------------------------------------------------------------------------
+    def start(self, context: Context) -> tuple[_TableState, torch.Tensor]:
+        rows = torch.zeros(context_batch_size(context), dtype=torch.int64)
+        return _TableState(rows, 0), self.table[rows]
+
+    def extend(self, state: _TableState, tokens: torch.Tensor) -> tuple[_TableState, torch.Tensor]:
+        t = state.length
+        code = state.rows - self._offsets[t]
+        rows = self._offsets[t + 1] + code * self.vocab_size + tokens.to(torch.int64)
+        return _TableState(rows, t + 1), self.table[rows]
+
+    def fork(self, state: _TableState, rows: torch.Tensor, length: int) -> _TableState:
+        code = state.rows[rows] - self._offsets[state.length]
+        code = code // self.vocab_size ** (state.length - length)  # drop the last tokens
+        return _TableState(self._offsets[length] + code, length)
+
+    # -- exact distributions -----------------------------------------------------------------------------
+    def all_chunks(self) -> torch.Tensor:
+        """``[V**L, L]`` int64: every chunk, in base-V order."""
+        return torch.tensor(list(itertools.product(range(self.vocab_size), repeat=self.chunk_len)), dtype=torch.int64)
+
+    def chunk_log_prob(self, chunks: torch.Tensor) -> torch.Tensor:
+        """``[M, L]`` chunks -> ``[M]`` float64 log p(chunk)."""
+        total = torch.zeros(chunks.shape[0], dtype=torch.float64)
+        for t in range(self.chunk_len):
+            logits = self.next_logits(torch.zeros(chunks.shape[0]), chunks[:, :t]).to(torch.float64)
+            total += torch.log_softmax(logits, -1).gather(-1, chunks[:, t : t + 1]).squeeze(-1)
+        return total
+
+    def power_distribution(self, alpha: float) -> torch.Tensor:
+        """``[V**L]`` float64: ``p(tau)^alpha / Z`` over ``all_chunks()``."""
+        return torch.softmax(alpha * self.chunk_log_prob(self.all_chunks()), dim=0)
+
+    def chunk_index(self, chunks: torch.Tensor) -> torch.Tensor:
+        """``[..., L]`` chunks -> their ``[...]`` index in ``all_chunks()``."""
+        weights = self.vocab_size ** torch.arange(self.chunk_len - 1, -1, -1, dtype=torch.int64)
+        return (chunks.to(torch.int64) * weights).sum(-1)

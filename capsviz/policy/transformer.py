@@ -1,0 +1,198 @@
+"""``ActionTokenTransformer``: a small causal transformer over action tokens, with a KV prefix cache.
+
+The sequence is ``[state token, instruction tokens..., chunk tokens...]``. The state vector is projected to
+one token; instruction words are embedded; chunk token t is embedded with its own position, so the model
+knows which action and which dimension it is decoding (OpenVLA-style per-dimension bins share one vocab).
+It implements ``capsviz.caps.TokenModel`` and ``PrefixCacheModel``: ``next_logits`` recomputes the whole
+sequence, while ``start``/``extend``/``fork`` keep per-layer keys and values.
+
+Context: ``{"state": [B, state_dim] float, "instruction": [B, I] int64 word ids (0 = padding)}``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from capsviz.caps.errors import CapsInputError
+
+
+@dataclass(frozen=True)
+class TransformerConfig:
+    state_dim: int
+    """Size of the observation state vector."""
+    vocab_size: int
+    """Action tokens (bins per dimension)."""
+    chunk_len: int
+    """L: tokens per chunk (actions per chunk x action dims)."""
+    instruction_vocab: int = 64
+    """Instruction word ids, 0 being padding."""
+    max_instruction_len: int = 16
+    d_model: int = 96
+    n_heads: int = 4
+    n_layers: int = 3
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.d_model % self.n_heads:
+            raise CapsInputError(f"TransformerConfig.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
+
+
+@dataclass(frozen=True)
+class KVCache:
+    """Keys and values of every layer for a batch of prefixes of one common length.
+
+    ``keys[i]``/``values[i]``: ``[B, heads, context_len + length, head_dim]``; ``mask``: ``[B, context_len]``
+    bool, True where the context position is padding (never attended)."""
+
+    keys: tuple[torch.Tensor, ...]
+    values: tuple[torch.Tensor, ...]
+    mask: torch.Tensor
+    context_len: int
+    length: int
+
+
+class _Block(nn.Module):
+    def __init__(self, cfg: TransformerConfig) -> None:
+        super().__init__()
+        self.n_heads = cfg.n_heads
+        self.ln1 = nn.LayerNorm(cfg.d_model)
+        self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model)
+        self.proj = nn.Linear(cfg.d_model, cfg.d_model)
+        self.ln2 = nn.LayerNorm(cfg.d_model)
+        self.mlp = nn.Sequential(nn.Linear(cfg.d_model, 4 * cfg.d_model), nn.GELU(), nn.Linear(4 * cfg.d_model, cfg.d_model))
+        self.dropout = cfg.dropout
+
+    def _split(self, x: torch.Tensor) -> torch.Tensor:  # [B, T, D] -> [B, H, T, D/H]
+        b, t, d = x.shape
+        return x.view(b, t, self.n_heads, d // self.n_heads).transpose(1, 2)
+
+    def forward(
+        self, x: torch.Tensor, past: tuple[torch.Tensor, torch.Tensor] | None, attn_mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """x: ``[B, T, D]`` new positions; past: cached ``(k, v)``; attn_mask: ``[B, 1, T, past + T]`` bool
+        (True = may attend). Returns the output and the full keys and values."""
+        q, k, v = self.qkv(self.ln1(x)).chunk(3, dim=-1)
+        q, k, v = self._split(q), self._split(k), self._split(v)
+        if past is not None:
+            k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)
+        attn = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0)
+        b, _, t, _ = attn.shape
+        x = x + self.proj(attn.transpose(1, 2).reshape(b, t, -1))
+        x = x + self.mlp(self.ln2(x))
+        return x, k, v
+
+
+class ActionTokenTransformer(nn.Module):
+    """Causal transformer over ``[state, instruction, chunk]`` tokens; see the module docstring."""
+
+    def __init__(self, cfg: TransformerConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.vocab_size = cfg.vocab_size
+        self.chunk_len = cfg.chunk_len
+        d = cfg.d_model
+        self.state_proj = nn.Sequential(nn.Linear(cfg.state_dim, d), nn.GELU(), nn.Linear(d, d))
+        self.word_emb = nn.Embedding(cfg.instruction_vocab, d, padding_idx=0)
+        self.context_pos = nn.Parameter(torch.zeros(1 + cfg.max_instruction_len, d))
+        self.token_emb = nn.Embedding(cfg.vocab_size, d)
+        self.chunk_pos = nn.Parameter(torch.zeros(cfg.chunk_len, d))
+        self.bos = nn.Parameter(torch.zeros(d))  # input at the first chunk position
+        self.blocks = nn.ModuleList(_Block(cfg) for _ in range(cfg.n_layers))
+        self.ln_f = nn.LayerNorm(d)
+        self.head = nn.Linear(d, cfg.vocab_size)
+        nn.init.normal_(self.context_pos, std=0.02)
+        nn.init.normal_(self.chunk_pos, std=0.02)
+        nn.init.normal_(self.bos, std=0.02)
+
+    # -- embeddings -----------------------------------------------------------------------------------
+    def _context(self, context: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """``[B, C, D]`` context embeddings and ``[B, C]`` padding mask (True = padding)."""
+        state, words = context["state"], context["instruction"]
+        if words.shape[1] > self.cfg.max_instruction_len:
+            raise CapsInputError(f"instruction has {words.shape[1]} words; the model takes at most {self.cfg.max_instruction_len}")
+        param = self.head.weight
+        x = torch.cat([self.state_proj(state.to(param)).unsqueeze(1), self.word_emb(words)], dim=1)
+        x = x + self.context_pos[: x.shape[1]]
+        pad = torch.cat([torch.zeros_like(words[:, :1], dtype=torch.bool), words == 0], dim=1)
+        return x, pad
+
+    def _chunk_inputs(self, tokens: torch.Tensor, start: int) -> torch.Tensor:
+        """Inputs for chunk positions ``start .. start + T - 1`` given the previous tokens ``[B, T]``
+        (position 0's input is the learned BOS; position t's is token t - 1)."""
+        b, t = tokens.shape
+        if start == 0:
+            prev = torch.cat([self.bos.expand(b, 1, -1), self.token_emb(tokens[:, :-1])], dim=1)
+        else:
+            prev = self.token_emb(tokens)
+        return prev + self.chunk_pos[start : start + t]
+
+    def _run(
+        self, x: torch.Tensor, pad: torch.Tensor, past: KVCache | None
+    ) -> tuple[torch.Tensor, list[torch.Tensor], list[torch.Tensor]]:
+        """Run new positions ``x`` ``[B, T, D]`` after ``past`` (or from scratch); causal, padding masked."""
+        b, t, _ = x.shape
+        past_len = 0 if past is None else past.keys[0].shape[2]
+        total = past_len + t
+        causal = torch.ones(t, total, dtype=torch.bool, device=x.device).tril(diagonal=past_len)
+        key_ok = torch.ones(b, total, dtype=torch.bool, device=x.device)
+        key_ok[:, : pad.shape[1]] = ~pad
+        mask = (causal.unsqueeze(0) & key_ok.unsqueeze(1)).unsqueeze(1)  # [B, 1, T, total]
+        keys, values = [], []
+        for i, block in enumerate(self.blocks):
+            x, k, v = block(x, None if past is None else (past.keys[i], past.values[i]), mask)
+            keys.append(k)
+            values.append(v)
+        return self.ln_f(x), keys, values
+
+    # -- training --------------------------------------------------------------------------------------
+    def forward(self, context: dict[str, torch.Tensor], tokens: torch.Tensor) -> torch.Tensor:
+        """Teacher-forced logits ``[B, L, V]`` for target chunks ``tokens`` ``[B, L]``."""
+        ctx, pad = self._context(context)
+        x = torch.cat([ctx, self._chunk_inputs(tokens, 0)], dim=1)
+        h, _, _ = self._run(x, pad, None)
+        return self.head(h[:, ctx.shape[1] :])
+
+    # -- capsviz.caps.TokenModel -----------------------------------------------------------------------
+    @torch.no_grad()
+    def next_logits(self, context: dict[str, torch.Tensor], prefix: torch.Tensor) -> torch.Tensor:
+        """``[B, V]`` logits of chunk token t after ``prefix`` ``[B, t]``: the whole sequence recomputed."""
+        ctx, pad = self._context(context)
+        dummy = torch.cat([prefix, prefix.new_zeros(prefix.shape[0], 1)], dim=1)  # input at t needs token t-1 only
+        x = torch.cat([ctx, self._chunk_inputs(dummy, 0)], dim=1)
+        h, _, _ = self._run(x, pad, None)
+        return self.head(h[:, -1])
+
+    # -- capsviz.caps.PrefixCacheModel -----------------------------------------------------------------
+    @torch.no_grad()
+    def start(self, context: dict[str, torch.Tensor]) -> tuple[KVCache, torch.Tensor]:
+        ctx, pad = self._context(context)
+        b = ctx.shape[0]
+        x = torch.cat([ctx, (self.bos + self.chunk_pos[0]).expand(b, 1, -1)], dim=1)
+        h, keys, values = self._run(x, pad, None)
+        # The cache holds the context and the BOS position (chunk position 0): "length 0" is that.
+        return KVCache(tuple(keys), tuple(values), pad, ctx.shape[1], 0), self.head(h[:, -1])
+
+    @torch.no_grad()
+    def extend(self, state: KVCache, tokens: torch.Tensor) -> tuple[KVCache, torch.Tensor]:
+        t = state.length + 1  # the new token is chunk token t - 1, fed as the input of position t
+        x = (self.token_emb(tokens) + self.chunk_pos[t]).unsqueeze(1)
+        h, keys, values = self._run(x, state.mask, state)
+        return KVCache(tuple(keys), tuple(values), state.mask, state.context_len, t), self.head(h[:, -1])
+
+    def fork(self, state: KVCache, rows: torch.Tensor, length: int) -> KVCache:
+        keep = state.context_len + 1 + length  # context, BOS position, then `length` chunk positions
+        rows = rows.to(state.mask.device)
+        return KVCache(
+            tuple(k[rows, :, :keep] for k in state.keys),
+            tuple(v[rows, :, :keep] for v in state.values),
+            state.mask[rows],
+            state.context_len,
+            length,
+        )
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())

@@ -1,0 +1,144 @@
+"""CAPS samples the power distribution p(tau)^alpha exactly: checked by enumeration on small models."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from capsviz.caps import CapsConfig, TabularTokenModel, decode_chunk
+from capsviz.caps import decoder as decoder_module
+
+CHAINS, STEPS, BURN_IN = 4000, 60, 10
+# A sharper target mixes more slowly from the greedy warm start (it must first leave the greedy mode).
+SLOW_MIXING = {4.0: (1500, 300, 100)}
+
+
+def run_length(alpha: float) -> tuple[int, int, int]:
+    """(chains, MH steps, burn-in) long enough for the chain to forget its greedy start."""
+    return SLOW_MIXING.get(alpha, (CHAINS, STEPS, BURN_IN))
+
+
+def chain_histogram(model: TabularTokenModel, config: CapsConfig, seed: int) -> torch.Tensor:
+    """Empirical distribution of the chunks visited by many chains after their burn-in."""
+    chains, steps, burn_in = run_length(config.alpha)
+    decision = decode_chunk(model, torch.zeros(chains), config.with_(n_mcmc=steps), seeds=torch.arange(chains) + seed * chains)
+    visited = decision.system2.chain[burn_in:]  # [steps - burn_in, chains, L]
+    index = model.chunk_index(visited).flatten()
+    return torch.bincount(index, minlength=model.vocab_size**model.chunk_len).to(torch.float64) / index.numel()
+
+
+def tv(p: torch.Tensor, q: torch.Tensor) -> float:
+    return 0.5 * float((p - q).abs().sum())
+
+
+@pytest.mark.parametrize("alpha", [1.0, 2.0, 4.0])
+@pytest.mark.parametrize(("vocab", "length", "table_seed"), [(3, 3, 0), (4, 2, 1), (2, 4, 2)])
+def test_long_chains_match_the_power_distribution(alpha: float, vocab: int, length: int, table_seed: int) -> None:
+    model = TabularTokenModel.random(vocab, length, torch.Generator().manual_seed(table_seed))
+    config = CapsConfig(alpha=alpha, gate="always")
+    empirical = chain_histogram(model, config, seed=table_seed)
+    assert tv(empirical, model.power_distribution(alpha)) < 0.02
+
+
+def test_the_same_check_catches_a_sampler_without_the_hastings_term(monkeypatch: pytest.MonkeyPatch) -> None:
+    model = TabularTokenModel.random(3, 3, torch.Generator().manual_seed(0))
+    alpha = 4.0
+    monkeypatch.setattr(
+        decoder_module,
+        "acceptance_log_ratio",
+        lambda alpha, logp_new, logp_old, logq_fwd, logq_rev: alpha * (logp_new - logp_old),
+    )
+    empirical = chain_histogram(model, CapsConfig(alpha=alpha, gate="always"), seed=0)
+    assert tv(empirical, model.power_distribution(alpha)) > 0.1
+
+
+def test_a_non_uniform_cut_distribution_keeps_the_chain_exact() -> None:
+    model = TabularTokenModel.random(3, 3, torch.Generator().manual_seed(3))
+    config = CapsConfig(alpha=2.0, gate="always", cut_probs=(0.6, 0.3, 0.1))
+    assert tv(chain_histogram(model, config, seed=3), model.power_distribution(2.0)) < 0.02
+
+
+def test_with_alpha_1_and_proposal_temperature_1_every_proposal_is_accepted() -> None:
+    model = TabularTokenModel.random(4, 3, torch.Generator().manual_seed(5))
+    decision = decode_chunk(model, torch.zeros(64), CapsConfig(alpha=1.0, gate="always", n_mcmc=30), seeds=torch.arange(64))
+    assert decision.config.temperature == 1.0
+    assert bool(decision.system2.accepted.all())
+    assert torch.allclose(decision.system2.accept_prob, torch.ones_like(decision.system2.accept_prob))
+    assert int(decision.diagnostics.distinct_chunks.min()) > 1  # the chain really moved
+
+
+def test_the_warm_start_gets_real_proposal_log_probs() -> None:
+    """log q(old | new) of the greedy start is computed from its logits: never 0 for an uncertain model."""
+    model = TabularTokenModel.random(3, 3, torch.Generator().manual_seed(6))
+    decision = decode_chunk(model, torch.zeros(8), CapsConfig(alpha=2.0, gate="always", n_mcmc=1), seeds=torch.arange(8))
+    assert bool((decision.system2.logq_rev[0] < 0).all())
+    # and it equals the greedy suffix under the proposal distribution (temperature 1/alpha)
+    cut = decision.system2.cut[0]
+    table = model.table
+    for b in range(8):
+        greedy = decision.greedy_tokens[b].tolist()
+        expected = 0.0
+        for t in range(int(cut[b]), model.chunk_len):
+            lq = torch.log_softmax(table[model.row_of(tuple(greedy[:t]))] * 2.0, -1)
+            expected += float(lq[greedy[t]])
+        assert math.isclose(float(decision.system2.logq_rev[0, b]), expected, rel_tol=1e-9)
+
+
+# -- the paper's negative pivotal window (appendix on global sharpening) -----------------------------------
+
+GOOD, BAD = 0, 1
+
+
+def pivotal_window(eps: float, eps_bad: float, n_futures: int) -> TabularTokenModel:
+    """First token a_good (prob eps) -> one certain future; a_bad (eps') -> n_futures equally likely futures."""
+    vocab = max(n_futures, 2)
+    probs: dict[tuple[int, ...], list[float]] = {(): [eps, eps_bad] + [0.0] * (vocab - 2)}
+    probs[(GOOD,)] = [1.0] + [0.0] * (vocab - 1)
+    probs[(BAD,)] = [1.0 / n_futures] * n_futures + [0.0] * (vocab - n_futures)
+    for first in range(vocab):
+        for second in range(vocab):
+            probs[(first, second)] = [1.0] + [0.0] * (vocab - 1)
+    return TabularTokenModel.from_conditionals(vocab, 3, probs)
+
+
+def first_token_mass(model: TabularTokenModel, alpha: float, token: int) -> float:
+    power = model.power_distribution(alpha)
+    return float(power[model.all_chunks()[:, 0] == token].sum())
+
+
+def test_greedy_takes_the_locally_likely_but_dispersed_action() -> None:
+    model = pivotal_window(0.4, 0.6, 4)
+    decision = decode_chunk(model, torch.zeros(1), CapsConfig(method="greedy"), seeds=torch.zeros(1, dtype=torch.int64))
+    assert int(decision.tokens[0, 0]) == BAD
+
+
+@pytest.mark.parametrize(("eps", "eps_bad", "n_futures"), [(0.4, 0.6, 4), (0.3, 0.7, 4), (0.45, 0.55, 2)])
+def test_the_power_distribution_prefers_a_good_exactly_above_the_critical_alpha(eps: float, eps_bad: float, n_futures: int) -> None:
+    """eps^a > N^(1-a) eps'^a  <=>  a > log N / (log N - log(eps'/eps)), solved exactly."""
+    model = pivotal_window(eps, eps_bad, n_futures)
+    critical = math.log(n_futures) / (math.log(n_futures) - math.log(eps_bad / eps))
+    assert first_token_mass(model, critical - 0.01, GOOD) < 0.5 < first_token_mass(model, critical + 0.01, GOOD)
+
+
+def test_the_papers_closed_form_threshold_is_only_a_first_order_approximation() -> None:
+    """The paper states the flip at a > log(eps'/eps)/log N + 1. Solving its own inequality gives
+    log N / (log N - log(eps'/eps)), which is larger: between the two, a_bad is still preferred."""
+    eps, eps_bad, n_futures = 0.4, 0.6, 4
+    papers = math.log(eps_bad / eps) / math.log(n_futures) + 1  # 1.29
+    exact = math.log(n_futures) / (math.log(n_futures) - math.log(eps_bad / eps))  # 1.41
+    assert papers < exact
+    assert first_token_mass(pivotal_window(eps, eps_bad, n_futures), (papers + exact) / 2, GOOD) < 0.5
+
+
+@pytest.mark.parametrize("alpha", [1.0, 2.0, 4.0])
+def test_the_sampler_picks_a_good_at_the_predicted_long_run_frequency(alpha: float) -> None:
+    eps, eps_bad, n_futures = 0.4, 0.6, 4
+    model = pivotal_window(eps, eps_bad, n_futures)
+    predicted = eps**alpha / (eps**alpha + n_futures ** (1 - alpha) * eps_bad**alpha)
+    chains, steps, burn_in = run_length(alpha)
+    decision = decode_chunk(model, torch.zeros(chains), CapsConfig(alpha=alpha, gate="always", n_mcmc=steps), seeds=torch.arange(chains))
+    frequency = float((decision.system2.chain[burn_in:, :, 0] == GOOD).to(torch.float64).mean())
+    assert abs(frequency - predicted) < 0.02
+    assert abs(first_token_mass(model, alpha, GOOD) - predicted) < 1e-9
