@@ -15,7 +15,7 @@ from capsviz import __version__
 
 # Subcommand name -> module under capsviz.commands. Order is the order of `capsviz --help`.
 COMMANDS: dict[str, str] = {
-    "demo": "demo",
+    "pivotal": "pivotal",
     "bench": "bench",
     "demos": "demos",
 }

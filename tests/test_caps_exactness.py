@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from capsviz.caps import CapsConfig, TabularTokenModel, decode_chunk
-from capsviz.caps import decoder as decoder_module
+from capsviz.caps import mh as mh_module
+from capsviz.caps.tabular import PIVOT_BAD, PIVOT_GOOD
 
 CHAINS, STEPS, BURN_IN = 4000, 60, 10
 # A sharper target mixes more slowly from the greedy warm start (it must first leave the greedy mode).
@@ -46,7 +47,7 @@ def test_the_same_check_catches_a_sampler_without_the_hastings_term(monkeypatch:
     model = TabularTokenModel.random(3, 3, torch.Generator().manual_seed(0))
     alpha = 4.0
     monkeypatch.setattr(
-        decoder_module,
+        mh_module,
         "acceptance_log_ratio",
         lambda alpha, logp_new, logp_old, logq_fwd, logq_rev: alpha * (logp_new - logp_old),
     )
@@ -88,19 +89,8 @@ def test_the_warm_start_gets_real_proposal_log_probs() -> None:
 
 # -- the paper's negative pivotal window (appendix on global sharpening) -----------------------------------
 
-GOOD, BAD = 0, 1
-
-
-def pivotal_window(eps: float, eps_bad: float, n_futures: int) -> TabularTokenModel:
-    """First token a_good (prob eps) -> one certain future; a_bad (eps') -> n_futures equally likely futures."""
-    vocab = max(n_futures, 2)
-    probs: dict[tuple[int, ...], list[float]] = {(): [eps, eps_bad] + [0.0] * (vocab - 2)}
-    probs[(GOOD,)] = [1.0] + [0.0] * (vocab - 1)
-    probs[(BAD,)] = [1.0 / n_futures] * n_futures + [0.0] * (vocab - n_futures)
-    for first in range(vocab):
-        for second in range(vocab):
-            probs[(first, second)] = [1.0] + [0.0] * (vocab - 1)
-    return TabularTokenModel.from_conditionals(vocab, 3, probs)
+GOOD, BAD = PIVOT_GOOD, PIVOT_BAD
+pivotal_window = TabularTokenModel.pivotal_window
 
 
 def first_token_mass(model: TabularTokenModel, alpha: float, token: int) -> float:
@@ -114,7 +104,7 @@ def test_greedy_takes_the_locally_likely_but_dispersed_action() -> None:
     assert int(decision.tokens[0, 0]) == BAD
 
 
-@pytest.mark.parametrize(("eps", "eps_bad", "n_futures"), [(0.4, 0.6, 4), (0.3, 0.7, 4), (0.45, 0.55, 2)])
+@pytest.mark.parametrize(("eps", "eps_bad", "n_futures"), [(0.4, 0.6, 4), (0.3, 0.7, 4), (0.45, 0.55, 3)])
 def test_the_power_distribution_prefers_a_good_exactly_above_the_critical_alpha(eps: float, eps_bad: float, n_futures: int) -> None:
     """eps^a > N^(1-a) eps'^a  <=>  a > log N / (log N - log(eps'/eps)), solved exactly."""
     model = pivotal_window(eps, eps_bad, n_futures)

@@ -6,7 +6,8 @@ Pure torch: nothing here imports a viewer. Wrap a policy as a ``TokenModel``, pi
 
 from capsviz.caps.config import GATE_METRICS, METHODS, PRESETS, CapsConfig, GateMetric, Method, preset
 from capsviz.caps.decision import ChunkDecision, Diagnostics, System2Trace
-from capsviz.caps.decoder import acceptance_log_ratio, decode_chunk
+from capsviz.caps.decoder import decode_chunk
+from capsviz.caps.mh import acceptance_log_ratio
 from capsviz.caps.errors import CapsInputError
 from capsviz.caps.gate import calibrate_gamma, token_entropy
 from capsviz.caps.model import Context, PrefixCacheModel, TokenModel, index_context

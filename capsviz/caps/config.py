@@ -56,6 +56,10 @@ class CapsConfig:
     prefetch: int | None = None
     """MH proposals drawn per batched pass (pre-fetching MH); ``None`` means ``min(n_mcmc, 16)``. Only
     speed changes: decisions are identical for every value."""
+    prefetch_depth: int | None = None
+    """Moves one pre-fetch pass can follow (depth of its proposal tree); ``None`` picks the deepest tree
+    of at most ``clamp(512 / G, 2, 64)`` rows per chain for G gated chains. Only speed changes: decisions
+    are identical for every value."""
     use_prefix_cache: bool = True
     """Use the model's prefix cache (``start``/``extend``/``fork``) when it has one. Decisions are identical
     either way; ``False`` recomputes every prefix through ``next_logits`` (for benchmarks and checks)."""
@@ -86,6 +90,9 @@ class CapsConfig:
         p = self.prefetch
         if p is not None and (isinstance(p, bool) or not isinstance(p, int) or p < 1):
             raise CapsInputError(f"CapsConfig.prefetch must be an integer >= 1 or None (got {p!r})")
+        d = self.prefetch_depth
+        if d is not None and (isinstance(d, bool) or not isinstance(d, int) or d < 1):
+            raise CapsInputError(f"CapsConfig.prefetch_depth must be an integer >= 1 or None (got {d!r})")
 
     @property
     def temperature(self) -> float:

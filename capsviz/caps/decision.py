@@ -56,14 +56,18 @@ class Diagnostics:
 
     acceptance_rate: torch.Tensor
     """``[B]`` float64: accepted / N over the item's MH iterations (NaN where System 2 did not run)."""
+    moves: torch.Tensor
+    """``[B]`` int64: accepted proposals that changed the chunk (an accepted identical chunk is no move)."""
     distinct_chunks: torch.Tensor
-    """``[B]`` int64: distinct chunks the chain visited, its start included (1 without System 2)."""
+    """``[B]`` int64: distinct chunks the MH chain visited, its greedy start included; for the sampling
+    baselines, distinct chunks sampled; 1 without System 2."""
     distinct_proposals: torch.Tensor
     """``[B]`` int64: distinct chunks proposed (0 without System 2)."""
     hamming_from_greedy: torch.Tensor
     """``[B]`` int64: positions where the final chunk differs from the greedy one."""
     first_token_changed: torch.Tensor
-    """``[B]`` bool: some chunk the chain visited has a first token other than the greedy one."""
+    """``[B]`` bool: some chunk the chain visited (the baselines: sampled) has a first token other than
+    the greedy one."""
     cut_histogram: torch.Tensor
     """``[B, L]`` int64: how often each cut index was drawn."""
 

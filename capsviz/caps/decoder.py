@@ -1,31 +1,21 @@
-"""``decode_chunk``: System 1 (greedy decode + gate) and System 2 (exact power-sampling MH, or a baseline).
+"""``decode_chunk``: System 1 (greedy decode + gate), then System 2 on the gated items: exact
+power-sampling MH (``capsviz.caps.mh``) or a sampling baseline.
 
 The whole batch moves together: System 1 decodes B greedy chunks with one model call per token; System 2
-runs one Metropolis-Hastings chain per gated item, all chains in the same batched model calls.
-
-Pre-fetching MH. MH is sequential, yet a chain's next K proposals can all be drawn from its current chunk
-in one batched pass, as if each were rejected, and consumed in order. The first *move* (an accepted
-proposal that differs from the current chunk) makes the later ones stale: they are discarded and the next
-pass starts from the new chunk. An accepted proposal identical to the current chunk changes nothing, so
-the proposals after it stay valid. Because every draw is keyed by its MH iteration (``capsviz.caps.rng``),
-the chain is not only unchanged in law: it is the same chain for every ``prefetch``.
-
-One pass over rows with different cuts is kept in lock-step: every row starts at the smallest cut and
-replays the current chunk's tokens until its own cut (teacher forcing), then samples. Each gated item also
-keeps one replay-only row, so that the next pass can fork every chain, moved or not, from one state.
+runs for the gated items only, all of them in the same batched model calls.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 
 import torch
 
 from capsviz.caps import rng
+from capsviz.caps._buffers import CallCounter, System2Result, TraceBuffer
 from capsviz.caps.config import CapsConfig
-from capsviz.caps.decision import ChunkDecision, Diagnostics, System2Trace
+from capsviz.caps.decision import ChunkDecision, Diagnostics
 from capsviz.caps.errors import CapsInputError
 from capsviz.caps.gate import gate_fires, gate_value, token_entropy
 from capsviz.caps.model import (
@@ -37,15 +27,7 @@ from capsviz.caps.model import (
     check_logits,
     prefix_interface,
 )
-
-
-def acceptance_log_ratio(
-    alpha: float, logp_new: torch.Tensor, logp_old: torch.Tensor, logq_fwd: torch.Tensor, logq_rev: torch.Tensor
-) -> torch.Tensor:
-    """log of the Metropolis-Hastings ratio for the target ``p(tau)^alpha``:
-    ``alpha * (log p(new suffix) - log p(old suffix)) + log q(old | new) - log q(new | old)``.
-    The shared prefix and the (state-independent) cut probability cancel."""
-    return alpha * (logp_new - logp_old) + logq_rev - logq_fwd
+from capsviz.caps.mh import metropolis_hastings
 
 
 def decode_chunk(
@@ -83,7 +65,7 @@ def decode_chunk(
             f"CapsConfig.cut_probs has {len(config.cut_probs)} entries; the model's chunk_len is {length}"
         )
     where = f"{type(model).__name__}.{'next_logits' if isinstance(iface, UncachedPrefix) else 'start/extend'}"
-    calls = _Calls()
+    calls = CallCounter()
 
     t_start = time.perf_counter()
     state, base_lp, greedy = _system1(iface, context, vocab, length, where, calls)
@@ -98,17 +80,16 @@ def decode_chunk(
 
     gated = fired.nonzero().squeeze(1)  # [G]
     n_iter = 1 if config.method == "sample" else config.n_mcmc
-    trace = _empty_trace(n_iter, batch, length, device)
+    trace = TraceBuffer.empty(n_iter, batch, length, device)
     tokens, tokens_logp = greedy.clone(), greedy_logp.sum(-1)
     if gated.numel() > 0 and n_iter > 0:
         sub_state = iface.fork(state, gated, length - 1)
         if config.method == "caps":
-            result = _metropolis_hastings(iface, sub_state, greedy[gated], base_lp[gated], seeds[gated], config, where, calls)
+            result = metropolis_hastings(iface, sub_state, greedy[gated], base_lp[gated], seeds[gated], config, where, calls)
         else:
             result = _sample_chunks(iface, sub_state, base_lp[gated], seeds[gated], n_iter, where, calls)
         tokens[gated], tokens_logp[gated] = result.tokens, result.tokens_logp
-        for name, column in result.trace.items():
-            getattr(trace, name)[:, gated] = column
+        trace.scatter_items(gated, result.trace)
     _sync(device)
     t_system2 = time.perf_counter()
 
@@ -122,7 +103,7 @@ def decode_chunk(
         gate_fired=fired,
         seeds=seeds,
         system2=trace.freeze(),
-        diagnostics=_diagnostics(trace, greedy, tokens, fired, config.method == "caps", vocab),
+        diagnostics=_diagnostics(trace, greedy, tokens, config.method == "caps"),
         config=config,
         system1_seconds=t_system1 - t_start,
         system2_seconds=t_system2 - t_system1 if gated.numel() > 0 else 0.0,
@@ -130,20 +111,8 @@ def decode_chunk(
     )
 
 
-@dataclass
-class _Calls:
-    count: int = 0
-
-
-@dataclass(frozen=True)
-class _System2Result:
-    tokens: torch.Tensor  # [G, L]
-    tokens_logp: torch.Tensor  # [G]
-    trace: dict[str, torch.Tensor]  # System2Trace field -> [N, G, ...]
-
-
 def _system1(
-    iface: PrefixCacheModel | UncachedPrefix, context: Context, vocab: int, length: int, where: str, calls: _Calls
+    iface: PrefixCacheModel | UncachedPrefix, context: Context, vocab: int, length: int, where: str, calls: CallCounter
 ) -> tuple[object, torch.Tensor, torch.Tensor]:
     """Greedy decode. Returns the cache state (prefix length L - 1), ``[B, L, V]`` float64 base log-probs
     along the greedy chunk and the ``[B, L]`` greedy tokens."""
@@ -166,122 +135,6 @@ def _system1(
     return state, base_lp, greedy
 
 
-def _metropolis_hastings(
-    iface: PrefixCacheModel | UncachedPrefix,
-    state: object,
-    chunk: torch.Tensor,
-    base_lp: torch.Tensor,
-    seeds: torch.Tensor,
-    config: CapsConfig,
-    where: str,
-    calls: _Calls,
-) -> _System2Result:
-    """``config.n_mcmc`` MH steps on ``p(tau)^alpha`` for G chains started at their greedy chunks.
-
-    Args:
-        state: cache state of the G greedy chunks, prefix length L - 1.
-        chunk: ``[G, L]`` int64 current chunks (greedy warm start).
-        base_lp: ``[G, L, V]`` float64 base log-probs of each position given the chunk's prefix.
-        seeds: ``[G]`` int64.
-    """
-    chains, length = chunk.shape
-    device = chunk.device
-    n_iter, alpha, temp = config.n_mcmc, config.alpha, config.temperature
-    span = config.prefetch_size
-    cut_probs = config.cut_probs if config.cut_probs is not None else (1.0 / length,) * length
-    cut_cdf = torch.tensor(cut_probs, dtype=torch.float64, device=device).cumsum(0)
-    positions = torch.arange(length, device=device)
-
-    chunk, base_lp = chunk.clone(), base_lp.clone()
-    # Per-token base and proposal log-probs of the current chunks; the warm start's come from its logits.
-    lp_tok = base_lp.gather(-1, chunk.unsqueeze(-1)).squeeze(-1)  # [G, L]
-    lq_tok = torch.log_softmax(base_lp / temp, dim=-1).gather(-1, chunk.unsqueeze(-1)).squeeze(-1)
-    trace = _empty_trace(n_iter, chains, length, device)
-    done = torch.zeros(chains, dtype=torch.int64, device=device)  # iterations consumed per chain
-    active = torch.arange(chains, device=device)  # chains still running, in the row order of `state`
-    offsets = torch.arange(span, device=device)
-
-    while active.numel() > 0:
-        n_active, width = active.numel(), span + 1
-        iteration = done[active].unsqueeze(1) + offsets  # [A, K]
-        valid = iteration < n_iter
-        u_cut = rng.uniform(seeds[active].unsqueeze(1), rng.STREAM_CUT, iteration)
-        cut = torch.searchsorted(cut_cdf, (u_cut * cut_cdf[-1]).contiguous(), right=True).clamp_(max=length - 1)
-        cut = torch.where(valid, cut, length)
-        # Rows [A, K + 1]: column 0 replays the current chunk (cut L); column k + 1 is iteration done + k.
-        row_cut = torch.cat([torch.full((n_active, 1), length, device=device), cut], dim=1).reshape(-1)
-        row_iter = torch.cat([torch.full((n_active, 1), -1, device=device), iteration], dim=1).reshape(-1)
-        row_chain = active.repeat_interleave(width)
-        row_seed = seeds[row_chain]
-        start = int(row_cut.min())
-        pass_state = iface.fork(state, torch.arange(n_active, device=device).repeat_interleave(width), start)
-        current = chunk[row_chain]  # [R, L]
-        proposal = current.clone()
-        lp_rows = base_lp[row_chain]  # [R, L, V]; positions before a row's cut keep the chain's own values
-        bad = []
-        for p in range(start, length):
-            resample = row_cut <= p
-            u = rng.uniform(row_seed, rng.STREAM_PROPOSAL_TOKEN, row_iter, p)
-            drawn = rng.sample_categorical(lp_rows[:, p] / temp, u)
-            proposal[:, p] = torch.where(resample, drawn, current[:, p])
-            if p < length - 1:
-                pass_state, logits = iface.extend(pass_state, proposal[:, p])
-                calls.count += 1
-                logits = check_logits(logits, proposal.shape[0], base_lp.shape[-1], where)
-                bad.append(~torch.isfinite(logits).all(dim=-1))
-                fresh = torch.log_softmax(logits.to(torch.float64), dim=-1)
-                lp_rows[:, p + 1] = torch.where(resample.unsqueeze(-1), fresh, lp_rows[:, p + 1])
-        check_finite(bad, where)
-
-        new_lp_tok = lp_rows.gather(-1, proposal.unsqueeze(-1)).squeeze(-1)  # [R, L]
-        new_lq_tok = torch.log_softmax(lp_rows / temp, dim=-1).gather(-1, proposal.unsqueeze(-1)).squeeze(-1)
-        suffix = positions.unsqueeze(0) >= row_cut.unsqueeze(1)  # [R, L]
-        zero = torch.zeros((), dtype=torch.float64, device=device)
-        logp_new = torch.where(suffix, new_lp_tok, zero).sum(-1)
-        logq_fwd = torch.where(suffix, new_lq_tok, zero).sum(-1)
-        logp_old = torch.where(suffix, lp_tok[row_chain], zero).sum(-1)
-        logq_rev = torch.where(suffix, lq_tok[row_chain], zero).sum(-1)  # old chunk's own conditionals
-        log_ratio = acceptance_log_ratio(alpha, logp_new, logp_old, logq_fwd, logq_rev)
-        accept_prob = log_ratio.clamp(max=0.0).exp()
-        accepted = rng.uniform(row_seed, rng.STREAM_ACCEPT, row_iter).log() < log_ratio
-
-        def per_chain(x: torch.Tensor) -> torch.Tensor:  # [R, ...] -> [A, K, ...], dropping replay rows
-            return x.reshape(n_active, width, *x.shape[1:])[:, 1:]
-
-        acc = per_chain(accepted) & valid
-        moves = acc & per_chain((proposal != current).any(-1))
-        has_move = moves.any(1)
-        first_move = torch.where(has_move, moves.to(torch.int8).argmax(1), span)  # [A]
-        consumed = valid & (offsets.unsqueeze(0) <= first_move.unsqueeze(1))  # [A, K]
-        sel_row = torch.arange(n_active, device=device) * width + torch.where(has_move, first_move + 1, 0)
-
-        a_idx, k_idx = consumed.nonzero(as_tuple=True)
-        rows = a_idx * width + 1 + k_idx
-        m_idx, g_idx = iteration[a_idx, k_idx], active[a_idx]
-        trace.cut[m_idx, g_idx] = row_cut[rows]
-        trace.proposal[m_idx, g_idx] = proposal[rows]
-        trace.logp_new[m_idx, g_idx] = logp_new[rows]
-        trace.logp_old[m_idx, g_idx] = logp_old[rows]
-        trace.logq_fwd[m_idx, g_idx] = logq_fwd[rows]
-        trace.logq_rev[m_idx, g_idx] = logq_rev[rows]
-        trace.accept_prob[m_idx, g_idx] = accept_prob[rows]
-        trace.accepted[m_idx, g_idx] = acc[a_idx, k_idx]
-        is_move = has_move[a_idx] & (k_idx == first_move[a_idx])
-        trace.chain[m_idx, g_idx] = torch.where(is_move.unsqueeze(1), proposal[rows], current[rows])
-
-        chunk[active] = proposal[sel_row]
-        base_lp[active] = lp_rows[sel_row]
-        lp_tok[active] = new_lp_tok[sel_row]
-        lq_tok[active] = new_lq_tok[sel_row]
-        done[active] += consumed.sum(1)
-        keep = (done[active] < n_iter).nonzero().squeeze(1)
-        if keep.numel() > 0:
-            state = iface.fork(pass_state, sel_row[keep], length - 1)
-        active = active[keep]
-
-    return _System2Result(chunk, lp_tok.sum(-1), trace.as_dict())
-
-
 def _sample_chunks(
     iface: PrefixCacheModel | UncachedPrefix,
     state: object,
@@ -289,8 +142,8 @@ def _sample_chunks(
     seeds: torch.Tensor,
     n_samples: int,
     where: str,
-    calls: _Calls,
-) -> _System2Result:
+    calls: CallCounter,
+) -> System2Result:
     """``n_samples`` temperature-1 chunks per item; the one of highest base log-prob wins (best-of-N).
 
     Args:
@@ -321,7 +174,7 @@ def _sample_chunks(
     score = lp_tok.sum(-1).reshape(chains, n_samples)  # [G, N]
     samples = tokens.reshape(chains, n_samples, length)
     best = score.argmax(1)  # first of equals
-    trace = _empty_trace(n_samples, chains, length, device)
+    trace = TraceBuffer.empty(n_samples, chains, length, device)
     trace.cut.zero_()
     trace.proposal.copy_(samples.transpose(0, 1))
     trace.logp_new.copy_(score.T)
@@ -333,51 +186,17 @@ def _sample_chunks(
         best_so_far = torch.where(better, m, best_so_far)
         trace.chain[m] = samples[torch.arange(chains, device=device), best_so_far]
     chosen = samples[torch.arange(chains, device=device), best]
-    return _System2Result(chosen, score.gather(1, best.unsqueeze(1)).squeeze(1), trace.as_dict())
-
-
-@dataclass
-class _MutableTrace:
-    cut: torch.Tensor
-    proposal: torch.Tensor
-    logp_new: torch.Tensor
-    logp_old: torch.Tensor
-    logq_fwd: torch.Tensor
-    logq_rev: torch.Tensor
-    accept_prob: torch.Tensor
-    accepted: torch.Tensor
-    chain: torch.Tensor
-
-    def as_dict(self) -> dict[str, torch.Tensor]:
-        return dict(self.__dict__)
-
-    def freeze(self) -> System2Trace:
-        return System2Trace(**self.__dict__)
-
-
-def _empty_trace(n_iter: int, batch: int, length: int, device: torch.device) -> _MutableTrace:
-    def floats() -> torch.Tensor:
-        return torch.full((n_iter, batch), math.nan, dtype=torch.float64, device=device)
-
-    return _MutableTrace(
-        cut=torch.full((n_iter, batch), -1, dtype=torch.int64, device=device),
-        proposal=torch.full((n_iter, batch, length), -1, dtype=torch.int64, device=device),
-        logp_new=floats(),
-        logp_old=floats(),
-        logq_fwd=floats(),
-        logq_rev=floats(),
-        accept_prob=floats(),
-        accepted=torch.zeros((n_iter, batch), dtype=torch.bool, device=device),
-        chain=torch.full((n_iter, batch, length), -1, dtype=torch.int64, device=device),
-    )
+    return System2Result(chosen, score.gather(1, best.unsqueeze(1)).squeeze(1), trace)
 
 
 def _chunk_hash(tokens: torch.Tensor) -> torch.Tensor:
-    """``[..., L]`` int64 -> ``[...]`` int64 hash (collisions have probability ~2**-64)."""
-    h = torch.zeros(tokens.shape[:-1], dtype=torch.int64, device=tokens.device)
-    for t in range(tokens.shape[-1]):
-        h = rng._mix64(h ^ rng._mix64(tokens[..., t] + t * 1_000_003))
-    return h
+    """``[..., L]`` int64 -> ``[...]`` int64: a random linear hash modulo 2**64 (int64 arithmetic wraps),
+    so two different chunks collide with probability about 2**-63."""
+    weights = _HASH_WEIGHTS[: tokens.shape[-1]].to(tokens.device)
+    return (tokens * weights).sum(-1)
+
+
+_HASH_WEIGHTS = torch.randint(-(1 << 62), 1 << 62, (4096,), generator=torch.Generator().manual_seed(0x5EED)) * 2 + 1
 
 
 def _count_distinct(hashes: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -389,31 +208,34 @@ def _count_distinct(hashes: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (is_new & (ordered != fill)).sum(0)
 
 
-def _diagnostics(
-    trace: _MutableTrace, greedy: torch.Tensor, tokens: torch.Tensor, fired: torch.Tensor, is_mh: bool, vocab: int
-) -> Diagnostics:
+def _diagnostics(trace: TraceBuffer, greedy: torch.Tensor, tokens: torch.Tensor, is_mh: bool) -> Diagnostics:
     batch, length = greedy.shape
+    device = greedy.device
     ran = trace.cut >= 0  # [N, B]
-    if is_mh:
-        visited = torch.cat([greedy.unsqueeze(0), trace.chain], dim=0)  # [N + 1, B, L]
-        visited_mask = torch.cat([torch.ones_like(ran[:1]), ran], dim=0)
-    else:
-        visited, visited_mask = torch.cat([greedy.unsqueeze(0), tokens.unsqueeze(0)]), torch.ones((2, batch), dtype=torch.bool, device=greedy.device)
     ran_any = ran.any(0)
-    acceptance = torch.where(
-        ran_any & torch.tensor(is_mh, device=greedy.device),
-        trace.accepted.to(torch.float64).sum(0) / ran.sum(0).clamp(min=1),
-        math.nan,
-    )
-    cut_hist = torch.zeros((batch, length), dtype=torch.int64, device=greedy.device)
+    proposals = _count_distinct(_chunk_hash(trace.proposal), ran)
+    if is_mh:
+        previous = torch.cat([greedy.unsqueeze(0), trace.chain[:-1]])  # state each proposal was drawn from
+        moves = (trace.accepted & (trace.proposal != previous).any(-1)).sum(0)
+        visited = torch.cat([greedy.unsqueeze(0), trace.chain])  # [N + 1, B, L]
+        visited_mask = torch.cat([torch.ones_like(ran[:1]), ran])
+        distinct = _count_distinct(_chunk_hash(visited), visited_mask)
+        acceptance = torch.where(ran_any, trace.accepted.to(torch.float64).sum(0) / ran.sum(0).clamp(min=1), math.nan)
+    else:  # sampling baselines: what they "visit" is their samples
+        moves = torch.zeros(batch, dtype=torch.int64, device=device)
+        visited = torch.cat([greedy.unsqueeze(0), trace.proposal.clamp(min=0)])
+        visited_mask = torch.cat([torch.ones_like(ran[:1]), ran])
+        distinct = torch.where(ran_any, proposals, 1)
+        acceptance = torch.full((batch,), math.nan, dtype=torch.float64, device=device)
+    cut_hist = torch.zeros((batch, length), dtype=torch.int64, device=device)
     cut_hist.scatter_add_(1, trace.cut.clamp(min=0).T, ran.T.to(torch.int64))
-    first_changed = ((visited[..., 0] != greedy[:, 0]) & visited_mask).any(0)
     return Diagnostics(
         acceptance_rate=acceptance,
-        distinct_chunks=_count_distinct(_chunk_hash(visited), visited_mask),
-        distinct_proposals=_count_distinct(_chunk_hash(trace.proposal), ran),
+        moves=moves,
+        distinct_chunks=distinct,
+        distinct_proposals=proposals,
         hamming_from_greedy=(tokens != greedy).sum(-1),
-        first_token_changed=first_changed,
+        first_token_changed=((visited[..., 0] != greedy[:, 0]) & visited_mask).any(0),
         cut_histogram=cut_hist,
     )
 

@@ -17,6 +17,10 @@ from capsviz.caps.errors import CapsInputError
 from capsviz.caps.model import Context, context_batch_size
 
 
+PIVOT_GOOD, PIVOT_BAD = 0, 1
+"""First tokens of ``TabularTokenModel.pivotal_window``: a_good and a_bad."""
+
+
 @dataclass(frozen=True)
 class _TableState:
     rows: torch.Tensor  # [B] int64 table row of each item's current prefix
@@ -59,6 +63,29 @@ class TabularTokenModel:
             dist = torch.tensor(p, dtype=torch.float64)
             model.table[row] = torch.where(dist > 0, dist.clamp(min=1e-300).log(), torch.tensor(-60.0, dtype=torch.float64))
         return model
+
+    @classmethod
+    def pivotal_window(cls, eps: float, eps_bad: float, n_futures: int) -> TabularTokenModel:
+        """The paper's negative pivotal window (appendix on global sharpening), as a 3-token chunk model.
+
+        Token 0 of the first action is a_good (probability ``eps``), followed by one certain future; token 1
+        is a_bad (``eps_bad``), followed by ``n_futures`` equally likely futures. Greedy decoding takes
+        a_bad whenever ``eps_bad > eps``; the power distribution puts mass
+        ``eps**a / (eps**a + n_futures**(1 - a) * eps_bad**a)`` on a_good.
+        """
+        if not (0 < eps < 1 and 0 < eps_bad < 1 and abs(eps + eps_bad - 1) < 1e-9 and n_futures >= 2):
+            raise CapsInputError(
+                f"pivotal_window needs eps + eps_bad = 1, both in (0, 1), and n_futures >= 2 (got {eps}, {eps_bad}, {n_futures})"
+            )
+        vocab = n_futures
+        certain = [1.0] + [0.0] * (vocab - 1)
+        probs: dict[tuple[int, ...], list[float]] = {(): [eps, eps_bad] + [0.0] * (vocab - 2)}
+        probs[(PIVOT_GOOD,)] = certain
+        probs[(PIVOT_BAD,)] = [1.0 / n_futures] * n_futures
+        for first in range(vocab):
+            for second in range(vocab):
+                probs[(first, second)] = certain
+        return cls.from_conditionals(vocab, 3, probs)
 
     def row_of(self, prefix: tuple[int, ...]) -> int:
         code = 0

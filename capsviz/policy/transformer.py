@@ -54,6 +54,12 @@ class KVCache:
     context_len: int
     length: int
 
+    def key_mask(self, total: int) -> torch.Tensor:
+        """``[B, 1, 1, total]`` bool: which of the first ``total`` positions a new query may attend."""
+        ok = torch.ones(self.mask.shape[0], total, dtype=torch.bool, device=self.mask.device)
+        ok[:, : self.context_len] = ~self.mask
+        return ok[:, None, None, :]
+
 
 class _Block(nn.Module):
     def __init__(self, cfg: TransformerConfig) -> None:
@@ -135,12 +141,15 @@ class ActionTokenTransformer(nn.Module):
     ) -> tuple[torch.Tensor, list[torch.Tensor], list[torch.Tensor]]:
         """Run new positions ``x`` ``[B, T, D]`` after ``past`` (or from scratch); causal, padding masked."""
         b, t, _ = x.shape
-        past_len = 0 if past is None else past.keys[0].shape[2]
-        total = past_len + t
-        causal = torch.ones(t, total, dtype=torch.bool, device=x.device).tril(diagonal=past_len)
-        key_ok = torch.ones(b, total, dtype=torch.bool, device=x.device)
-        key_ok[:, : pad.shape[1]] = ~pad
-        mask = (causal.unsqueeze(0) & key_ok.unsqueeze(1)).unsqueeze(1)  # [B, 1, T, total]
+        if past is not None and t == 1:  # one new query attends every cached position: padding only
+            mask = past.key_mask(past.keys[0].shape[2] + 1)
+        else:
+            past_len = 0 if past is None else past.keys[0].shape[2]
+            total = past_len + t
+            causal = torch.ones(t, total, dtype=torch.bool, device=x.device).tril(diagonal=past_len)
+            key_ok = torch.ones(b, total, dtype=torch.bool, device=x.device)
+            key_ok[:, : pad.shape[1]] = ~pad
+            mask = (causal.unsqueeze(0) & key_ok.unsqueeze(1)).unsqueeze(1)  # [B, 1, T, total]
         keys, values = [], []
         for i, block in enumerate(self.blocks):
             x, k, v = block(x, None if past is None else (past.keys[i], past.values[i]), mask)

@@ -1,0 +1,7 @@
+"""Benchmarks: scripts that print costs and ratios measured side by side in one run (never unit tests).
+Run them as ``capsviz bench NAME``."""
+
+BENCHMARKS: dict[str, str] = {
+    "decoder": "greedy vs CAPS (always-on, gated), prefix reuse, batch 1 vs 64",
+    "lookahead": "cost of rolling K candidate chunks out from the live MuJoCo state",
+}

@@ -1,0 +1,116 @@
+"""Decoder cost, side by side in one run: greedy vs CAPS (always-on, gated), with and without prefix
+reuse, and batch 1 vs batch 64. Run it as ``capsviz bench decoder``.
+
+Wall times are medians over repeats on whatever machine runs it; only the ratios measured here, in
+this one run, are meant to be compared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable, Sequence
+
+import torch
+
+from capsviz.caps import CapsConfig, calibrate_gamma, decode_chunk
+from capsviz.policy import ActionTokenTransformer, TransformerConfig
+
+
+def random_contexts(model: ActionTokenTransformer, count: int, seed: int) -> list[dict[str, torch.Tensor]]:
+    g = torch.Generator().manual_seed(seed)
+    return [
+        {
+            "state": torch.randn(1, model.cfg.state_dim, generator=g),
+            "instruction": torch.randint(1, model.cfg.instruction_vocab, (1, 10), generator=g),
+        }
+        for _ in range(count)
+    ]
+
+
+def stack(contexts: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    return {key: torch.cat([c[key] for c in contexts]) for key in contexts[0]}
+
+
+def median_seconds(fn: Callable[[], object], repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def per_chunk_seconds(model: ActionTokenTransformer, contexts: list[dict[str, torch.Tensor]], config: CapsConfig, repeats: int) -> tuple[float, float]:
+    """(median seconds per chunk at batch 1 over the given contexts, trigger rate)."""
+    fired = []
+
+    def run() -> None:
+        fired.clear()
+        for i, ctx in enumerate(contexts):
+            fired.append(bool(decode_chunk(model, ctx, config, seeds=torch.tensor([i])).gate_fired[0]))
+
+    return median_seconds(run, repeats) / len(contexts), sum(fired) / len(fired)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="capsviz bench decoder", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--chunk-len", type=int, default=8, help="L, tokens per chunk (default 8)")
+    parser.add_argument("--vocab", type=int, default=33, help="action tokens (default 33 bins)")
+    parser.add_argument("--contexts", type=int, default=40, help="batch-1 contexts timed per setting (default 40)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed repeats per setting; the median is kept (default 3)")
+    parser.add_argument("--trigger-rate", type=float, default=0.2, help="gated CAPS target trigger rate (default 0.2)")
+    parser.add_argument("--logit-scale", type=float, default=6.0,
+                        help="scale of the random model's output layer, so that its token distributions are peaked like a trained policy's (default 6)")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    torch.manual_seed(0)
+    model = ActionTokenTransformer(TransformerConfig(state_dim=16, vocab_size=args.vocab, chunk_len=args.chunk_len)).eval()
+    with torch.no_grad():
+        model.head.weight.mul_(args.logit_scale)
+    contexts = random_contexts(model, args.contexts, seed=1)
+    calibration = stack(random_contexts(model, 400, seed=2))
+    gate_values = decode_chunk(model, calibration, CapsConfig(method="greedy"), seeds=torch.arange(400)).gate_value
+    gamma = calibrate_gamma(gate_values, args.trigger_rate)
+
+    print(f"model: ActionTokenTransformer, {model.num_parameters():,} parameters, L={args.chunk_len}, V={args.vocab}, "
+          f"random weights (logit scale {args.logit_scale}); torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(f"greedy-chunk mean entropy over 400 contexts: median {float(gate_values.median()):.3f} nats; "
+          f"gamma for a {args.trigger_rate:.0%} trigger rate: {gamma:.3f}")
+    print()
+    settings = [
+        ("greedy", CapsConfig(method="greedy")),
+        ("CAPS always-on N=5", CapsConfig(gate="always", n_mcmc=5)),
+        ("CAPS always-on N=10", CapsConfig(gate="always", n_mcmc=10)),
+        (f"CAPS gated N=5 (gamma {gamma:.2f})", CapsConfig(gamma=gamma, n_mcmc=5)),
+        (f"CAPS gated N=10 (gamma {gamma:.2f})", CapsConfig(gamma=gamma, n_mcmc=10)),
+    ]
+    header = f"{'batch 1, per chunk':<34} {'prefix reuse':>14} {'ratio':>7} {'no reuse':>11} {'ratio':>7} {'trigger':>8}"
+    print(header)
+    print("-" * len(header))
+    base: dict[bool, float] = {}
+    for name, config in settings:
+        row = []
+        rate = 0.0
+        for reuse in (True, False):
+            seconds, rate = per_chunk_seconds(model, contexts, config.with_(use_prefix_cache=reuse), args.repeats)
+            base.setdefault(reuse, seconds)
+            row.append((seconds, seconds / base[reuse]))
+        print(f"{name:<34} {row[0][0] * 1e3:>11.2f} ms {row[0][1]:>6.2f}x {row[1][0] * 1e3:>8.2f} ms {row[1][1]:>6.2f}x {rate:>8.0%}")
+    print()
+    print("batch 64 vs batch 1 (prefix reuse), per item:")
+    batch64 = stack(random_contexts(model, 64, seed=3))
+    for name, config in settings[:3]:
+        single, _ = per_chunk_seconds(model, contexts, config, args.repeats)
+        batched = median_seconds(lambda: decode_chunk(model, batch64, config, seeds=torch.arange(64)), args.repeats) / 64
+        print(f"  {name:<32} batch 1 {single * 1e3:8.2f} ms   batch 64 {batched * 1e3:8.3f} ms/item   ({batched / single:.3f} of batch 1)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

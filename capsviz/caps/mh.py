@@ -1,0 +1,244 @@
+"""System 2 of CAPS: exact Metropolis-Hastings on the power distribution ``p(tau)^alpha``.
+
+One MH step from chunk x: draw a cut c (state-independent distribution over [0, L)), keep ``x[:c]``,
+resample the suffix at the proposal temperature T (default 1/alpha) to get x', accept with
+``min(1, exp(alpha * (log p(x'[c:]) - log p(x[c:])) + log q(x[c:] | x[:c]) - log q(x'[c:] | x[:c])))``.
+The reverse proposal probability uses x's own conditionals under the shared prefix.
+
+Pre-fetching. MH is sequential, yet the next K iterations' proposals can be drawn in one batched pass:
+every draw is keyed by its iteration (``capsviz.caps.rng``), so iteration j's proposal from a given chunk
+is the same whenever it is drawn. A pass grows a *proposal tree* per chain: the root is the current chunk;
+a node proposed at iteration j has children for iterations j+1, j+2, ... (the proposals the chain would
+draw if that node were accepted), down to a depth D. A walk through the tree in iteration order then
+replays the exact chain: at each iteration it looks up the child of the current node, accepts or not,
+and moves only when a proposal is accepted *and* differs from the current chunk (an accepted identical
+chunk changes nothing, so later proposals from it stay valid). When the walk reaches a node without the
+needed child, the next pass starts from there. With D = K the first pass covers all K iterations.
+
+All rows of a pass advance in lock-step, one model call per token position from the smallest cut on: a
+row replays its parent's tokens (teacher forcing) until its own cut, then samples, so a pass costs at most
+L - 1 model calls, whatever K and D are. Every row keeps its parent's log-probs before its cut, so the
+chain does not depend on how it was batched.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import torch
+
+from capsviz.caps import rng
+from capsviz.caps._buffers import CallCounter, System2Result, TraceBuffer
+from capsviz.caps.config import CapsConfig
+from capsviz.caps.model import PrefixCacheModel, UncachedPrefix, check_finite, check_logits
+
+
+def acceptance_log_ratio(
+    alpha: float, logp_new: torch.Tensor, logp_old: torch.Tensor, logq_fwd: torch.Tensor, logq_rev: torch.Tensor
+) -> torch.Tensor:
+    """log of the Metropolis-Hastings ratio for the target ``p(tau)^alpha``:
+    ``alpha * (log p(new suffix) - log p(old suffix)) + log q(old | new) - log q(new | old)``.
+    The shared prefix and the (state-independent) cut probability cancel."""
+    return alpha * (logp_new - logp_old) + logq_rev - logq_fwd
+
+
+@dataclass(frozen=True)
+class ProposalTree:
+    """The shape of one chain's pre-fetch tree (the same for every chain). Node 0 is the root."""
+
+    parent: torch.Tensor
+    """``[W]`` int64 parent node (the root is its own parent)."""
+    offset: torch.Tensor
+    """``[W]`` int64 iteration offset k of the node's proposal within the pass (-1 for the root)."""
+    child: torch.Tensor
+    """``[W, K]`` int64: the node proposed at offset k from this node, or -1 (beyond the depth)."""
+    deep_levels: tuple[torch.Tensor, ...]
+    """Node indices at depth 2, 3, ...: rows whose parent is itself a proposal, in dependency order."""
+
+    @property
+    def width(self) -> int:
+        return int(self.parent.numel())
+
+
+@functools.lru_cache(maxsize=64)
+def proposal_tree(span: int, depth: int) -> ProposalTree:
+    """Tree of the proposals for K = ``span`` iterations, down to ``depth`` moves, breadth first."""
+    parent, offset, level = [0], [-1], [0]
+    child = [[-1] * span]
+    frontier = [0]
+    for d in range(1, depth + 1):
+        next_frontier = []
+        for node in frontier:
+            for k in range(offset[node] + 1, span):
+                parent.append(node)
+                offset.append(k)
+                level.append(d)
+                child.append([-1] * span)
+                child[node][k] = len(parent) - 1
+                next_frontier.append(len(parent) - 1)
+        frontier = next_frontier
+    levels = torch.tensor(level)
+    deep = tuple((levels == d).nonzero().squeeze(1) for d in range(2, depth + 1) if bool((levels == d).any()))
+    return ProposalTree(torch.tensor(parent), torch.tensor(offset), torch.tensor(child), deep)
+
+
+def tree_depth(span: int, max_rows: int) -> int:
+    """The deepest tree for ``span`` iterations with at most ``max_rows`` nodes (at least depth 1)."""
+    depth = 1
+    while depth < span and proposal_tree(span, depth + 1).width <= max_rows:
+        depth += 1
+    return depth
+
+
+def _rows_per_chain(chains: int) -> int:
+    """Tree size of the automatic depth: deep trees for a few chains (latency: calls are overhead-bound),
+    shallow ones for many (throughput: the rows of a pass are real compute)."""
+    return max(2, min(64, 512 // max(chains, 1)))
+
+
+def metropolis_hastings(
+    iface: PrefixCacheModel | UncachedPrefix,
+    state: object,
+    chunk: torch.Tensor,
+    base_lp: torch.Tensor,
+    seeds: torch.Tensor,
+    config: CapsConfig,
+    where: str,
+    calls: CallCounter,
+) -> System2Result:
+    """``config.n_mcmc`` MH steps on ``p(tau)^alpha`` for G chains started at their greedy chunks.
+
+    Args:
+        state: cache state of the G current chunks, prefix length L - 1.
+        chunk: ``[G, L]`` int64 current chunks (the greedy warm start).
+        base_lp: ``[G, L, V]`` float64 base log-probs at each position given the chunk's prefix.
+        seeds: ``[G]`` int64 per-chain seeds.
+    """
+    chains, length, vocab = base_lp.shape
+    device = chunk.device
+    n_iter, alpha, temp = config.n_mcmc, config.alpha, config.temperature
+    span = config.prefetch_size
+    depth = config.prefetch_depth if config.prefetch_depth is not None else tree_depth(span, _rows_per_chain(chains))
+    tree = proposal_tree(span, depth)
+    tree_parent, tree_offset, tree_child = (x.to(device) for x in (tree.parent, tree.offset, tree.child))
+    width = tree.width
+    cut_probs = config.cut_probs if config.cut_probs is not None else (1.0 / length,) * length
+    cut_cdf = torch.tensor(cut_probs, dtype=torch.float64, device=device).cumsum(0)
+    positions = torch.arange(length, device=device)
+
+    chunk, base_lp = chunk.clone(), base_lp.clone()
+    # Per-token base and proposal log-probs of the current chunks; the warm start's come from its logits.
+    lp_tok = base_lp.gather(-1, chunk.unsqueeze(-1)).squeeze(-1)  # [G, L]
+    lq_tok = torch.log_softmax(base_lp / temp, dim=-1).gather(-1, chunk.unsqueeze(-1)).squeeze(-1)
+    trace = TraceBuffer.empty(n_iter, chains, length, device)
+    done = torch.zeros(chains, dtype=torch.int64, device=device)  # iterations consumed per chain
+    active = torch.arange(chains, device=device)  # chains still running, in the row order of `state`
+
+    while active.numel() > 0:
+        n_active = active.numel()
+        local = torch.arange(n_active, device=device)
+        base_row = local * width  # row of each chain's root
+        # Rows [A * W]: row a * W + n is node n of active chain a.
+        row_chain = active.repeat_interleave(width)
+        row_node_offset = tree_offset.repeat(n_active)
+        row_iter = done[row_chain] + row_node_offset
+        is_proposal = (row_node_offset >= 0) & (row_iter < n_iter)
+        u_cut = rng.uniform(seeds[row_chain], rng.STREAM_CUT, row_iter)
+        row_cut = torch.searchsorted(cut_cdf, u_cut * cut_cdf[-1], right=True).clamp_(max=length - 1)
+        row_cut = torch.where(is_proposal, row_cut, length)  # the root and unused nodes only replay
+        row_parent = (base_row.unsqueeze(1) + tree_parent.unsqueeze(0)).reshape(-1)
+        row_seed = seeds[row_chain]
+        u_token = rng.uniform(row_seed.unsqueeze(1), rng.STREAM_PROPOSAL_TOKEN, row_iter.unsqueeze(1), positions)  # [R, L]
+        source = _replay_sources(row_cut, row_parent, base_row, tree, length)  # [R, L]
+        from_root = source == base_row.repeat_interleave(width).unsqueeze(1)  # [R, L]
+
+        start = int(row_cut.min())
+        pass_state = iface.fork(state, local.repeat_interleave(width), start)
+        tokens = chunk[row_chain]  # [R, L]; the root rows hold the current chunks and never change
+        lp_rows = base_lp[row_chain]  # [R, L, V]
+        bad = []
+        for p in range(start, length):
+            drawn = rng.sample_categorical(lp_rows[:, p] / temp, u_token[:, p])
+            # Row r's token at p is the one drawn by its nearest ancestor-or-self that resamples at p.
+            tokens[:, p] = torch.where(from_root[:, p], tokens[:, p], drawn[source[:, p]])
+            if p < length - 1:
+                pass_state, logits = iface.extend(pass_state, tokens[:, p])
+                calls.count += 1
+                logits = check_logits(logits, tokens.shape[0], vocab, where)
+                bad.append(~torch.isfinite(logits).all(dim=-1))
+                fresh = torch.log_softmax(logits.to(torch.float64), dim=-1)
+                # ... and its log-probs at p + 1 are that row's (identical prefix), or the current chunk's.
+                lp_rows[:, p + 1] = torch.where(from_root[:, p].unsqueeze(-1), lp_rows[:, p + 1], fresh[source[:, p]])
+        check_finite(bad, where)
+
+        row_lp_tok = lp_rows.gather(-1, tokens.unsqueeze(-1)).squeeze(-1)  # [R, L]
+        row_lq_tok = torch.log_softmax(lp_rows / temp, dim=-1).gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
+        suffix = positions.unsqueeze(0) >= row_cut.unsqueeze(1)  # [R, L]
+        zero = torch.zeros((), dtype=torch.float64, device=device)
+        logp_new = torch.where(suffix, row_lp_tok, zero).sum(-1)
+        logq_fwd = torch.where(suffix, row_lq_tok, zero).sum(-1)
+        logp_old = torch.where(suffix, row_lp_tok[row_parent], zero).sum(-1)
+        logq_rev = torch.where(suffix, row_lq_tok[row_parent], zero).sum(-1)  # the old chunk's own conditionals
+        log_ratio = acceptance_log_ratio(alpha, logp_new, logp_old, logq_fwd, logq_rev)
+        accept_prob = log_ratio.clamp(max=0.0).exp()
+        accepted = (rng.uniform(row_seed, rng.STREAM_ACCEPT, row_iter).log() < log_ratio) & is_proposal
+        moves = accepted & (tokens != tokens[row_parent]).any(-1)
+
+        # Walk each chain's tree in iteration order: this is the MH chain.
+        node = torch.zeros(n_active, dtype=torch.int64, device=device)
+        walking = torch.ones(n_active, dtype=torch.bool, device=device)
+        path_rows, state_rows, path_ok = [], [], []
+        remaining = n_iter - done[active]
+        for k in range(span):
+            nxt = tree_child[node, k]
+            walking = walking & (nxt >= 0) & (k < remaining)
+            row = base_row + nxt.clamp(min=0)
+            node = torch.where(walking & moves[row], nxt, node)
+            path_rows.append(row)
+            state_rows.append(base_row + node)
+            path_ok.append(walking)
+        ok = torch.stack(path_ok)  # [K, A]
+        k_idx, a_idx = ok.nonzero(as_tuple=True)
+        row = torch.stack(path_rows)[k_idx, a_idx]
+        m, g = done[active][a_idx] + k_idx, active[a_idx]
+        trace.cut[m, g] = row_cut[row]
+        trace.proposal[m, g] = tokens[row]
+        trace.logp_new[m, g] = logp_new[row]
+        trace.logp_old[m, g] = logp_old[row]
+        trace.logq_fwd[m, g] = logq_fwd[row]
+        trace.logq_rev[m, g] = logq_rev[row]
+        trace.accept_prob[m, g] = accept_prob[row]
+        trace.accepted[m, g] = accepted[row]
+        trace.chain[m, g] = tokens[torch.stack(state_rows)[k_idx, a_idx]]
+        consumed = ok.sum(0)
+
+        final_row = base_row + node
+        chunk[active] = tokens[final_row]
+        base_lp[active] = lp_rows[final_row]
+        lp_tok[active] = row_lp_tok[final_row]
+        lq_tok[active] = row_lq_tok[final_row]
+        done[active] += consumed
+        keep = (done[active] < n_iter).nonzero().squeeze(1)
+        if keep.numel() > 0:
+            state = iface.fork(pass_state, final_row[keep], length - 1)
+        active = active[keep]
+
+    return System2Result(chunk, lp_tok.sum(-1), trace)
+
+
+def _replay_sources(
+    row_cut: torch.Tensor, row_parent: torch.Tensor, base_row: torch.Tensor, tree: ProposalTree, length: int
+) -> torch.Tensor:
+    """``[R, L]`` int64: for row r and position p, the nearest ancestor-or-self of r that resamples at p
+    (its cut <= p), or r's root when none does. Built level by level, parents first."""
+    positions = torch.arange(length, device=row_cut.device)
+    rows = torch.arange(row_cut.numel(), device=row_cut.device)
+    roots = base_row.repeat_interleave(tree.width)
+    # depth <= 1: a node resamples itself from its cut on and replays the root before it
+    source = torch.where(row_cut.unsqueeze(1) <= positions, rows.unsqueeze(1), roots.unsqueeze(1))
+    for level in tree.deep_levels:
+        level_rows = (base_row.unsqueeze(1) + level.to(row_cut.device).unsqueeze(0)).reshape(-1)
+        own = row_cut[level_rows].unsqueeze(1) <= positions
+        source[level_rows] = torch.where(own, level_rows.unsqueeze(1), source[row_parent[level_rows]])
+    return source

@@ -1,0 +1,94 @@
+"""``capsviz pivotal``: every method on the paper's negative pivotal window, against the exact answer.
+
+A first action a_good (probability eps) leads to one certain future; a_bad (eps' > eps) to N dispersed
+futures. Greedy takes a_bad; the power distribution p^alpha prefers a_good once alpha is large enough.
+This runs greedy, sampling, best-of-N, MH at alpha = 1 and CAPS at several alphas on many independent
+decisions and prints how often each executes a_good, next to the exact probabilities.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from typing import Any
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    parser = subparsers.add_parser(
+        "pivotal",
+        help="CAPS vs the baselines on the paper's negative pivotal window (no download, seconds)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--eps", type=float, default=0.4, help="p(a_good), the first action with one certain future (default 0.4)")
+    parser.add_argument("--futures", type=int, default=4, help="N, futures after a_bad, each 1/N likely (default 4)")
+    parser.add_argument("--alphas", type=float, nargs="+", default=[2.0, 4.0], help="CAPS sharpening exponents (default 2 4)")
+    parser.add_argument("--n-mcmc", type=int, default=10, help="System-2 budget N per decision (default 10)")
+    parser.add_argument("--decisions", type=int, default=4000, help="independent decisions per method (default 4000)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the decisions (default 0)")
+    parser.set_defaults(run=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    import torch
+    from tqdm import tqdm
+
+    from capsviz.caps import CapsInputError, decode_chunk, preset
+    from capsviz.caps.tabular import PIVOT_GOOD, TabularTokenModel
+
+    eps, eps_bad, n_futures = args.eps, 1.0 - args.eps, args.futures
+    try:
+        model = TabularTokenModel.pivotal_window(eps, eps_bad, n_futures)
+        methods = [
+            ("greedy", preset("greedy"), 0.0),
+            ("sample (T = 1)", preset("sample"), eps),
+            (f"best-of-N (N = {args.n_mcmc})", preset("best_of_n", n_mcmc=args.n_mcmc), None),
+            (f"MH alpha = 1 (N = {args.n_mcmc})", preset("mh_alpha1", n_mcmc=args.n_mcmc), eps),
+        ] + [
+            (f"CAPS alpha = {a:g} (N = {args.n_mcmc})", preset("caps_always", alpha=a, n_mcmc=args.n_mcmc), None)
+            for a in args.alphas
+        ]
+    except CapsInputError as exc:
+        print(f"capsviz pivotal: {exc}", file=sys.stderr)
+        return 2
+
+    def stationary(alpha: float) -> float:
+        return eps**alpha / (eps**alpha + n_futures ** (1 - alpha) * eps_bad**alpha)
+
+    chunk_logp = model.chunk_log_prob(model.all_chunks())
+    good_is_top = float(chunk_logp[model.all_chunks()[:, 0] == PIVOT_GOOD].max()) > float(chunk_logp[model.all_chunks()[:, 0] != PIVOT_GOOD].max())
+    critical = math.log(n_futures) / (math.log(n_futures) - math.log(eps_bad / eps)) if math.log(n_futures) > math.log(eps_bad / eps) else math.inf
+    print(f"Negative pivotal window: a_good p={eps:.2f} -> 1 certain future; a_bad p={eps_bad:.2f} -> {n_futures} futures of p={eps_bad / n_futures:.3f}")
+    print(f"p^alpha prefers a_good for alpha > {critical:.3f} (the paper's first-order formula says {math.log(eps_bad / eps) / math.log(n_futures) + 1:.3f})\n")
+
+    rows = []
+    seeds = torch.arange(args.decisions) + args.seed * args.decisions
+    for name, config, exact in tqdm(methods, desc="methods", unit="method", file=sys.stderr, leave=False):
+        start = time.perf_counter()
+        decision = decode_chunk(model, torch.zeros(args.decisions), config, seeds=seeds)
+        seconds = time.perf_counter() - start
+        good = float((decision.tokens[:, 0] == PIVOT_GOOD).double().mean())
+        if config.method == "caps":
+            exact = stationary(config.alpha)
+        elif config.method == "best_of_n" and good_is_top:
+            exact = 1 - (1 - eps) ** config.n_mcmc  # any a_good sample wins
+        diag = decision.diagnostics
+        mh = config.method == "caps"
+        rows.append((name, good, exact, float(diag.acceptance_rate.mean()) if mh else None,
+                     float(diag.moves.double().mean()) if mh else None,
+                     float(diag.distinct_chunks.double().mean()), seconds / args.decisions * 1e6))
+    print(f"{'method':<28} {'executes a_good':>15} {'exact':>7} {'acceptance':>11} {'moves':>6} {'distinct chunks':>16} {'us/decision':>12}")
+    for name, good, exact, accept, moves, distinct, us in rows:
+        exact_s = f"{exact:7.3f}" if exact is not None else f"{'-':>7}"
+        accept_s = f"{accept:11.2f}" if accept is not None else f"{'-':>11}"
+        moves_s = f"{moves:6.2f}" if moves is not None else f"{'-':>6}"
+        print(f"{name:<28} {good:15.3f} {exact_s} {accept_s} {moves_s} {distinct:16.2f} {us:12.1f}")
+    print(f"\n'exact' is the long-run (stationary) probability for MH/CAPS; with N = {args.n_mcmc} steps from the greedy "
+          "warm start the chain may not have forgotten a_bad yet (the paper's finite-N sampling bias). "
+          "Raise --n-mcmc to watch it converge. Acceptance counts accepted re-proposals of the same chunk; "
+          "moves counts only the accepted proposals that changed it.")
+    return 0

@@ -1,0 +1,222 @@
+"""The environment base class shared by every capsviz task, and the scripted-expert protocol.
+
+A task subclasses ``CapsEnv`` and supplies: its scene, its instructions, a ``Physics`` (the pure
+action -> physics map that ``capsviz.sim.lookahead`` reuses on scratch data), a scene reset, the state
+vector, a progress signal and an expert. ``CapsEnv`` owns the Gymnasium plumbing around them.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, Protocol
+
+import gymnasium
+import mujoco
+import numpy as np
+
+from capsviz.sim import Physics, load_mjcf, scene_path
+
+Obs = dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class Progress:
+    """Where an episode stands, reported in ``info`` after every reset and step."""
+
+    subgoal: str
+    """Name of the current subgoal, e.g. ``"grasp red"``."""
+    subgoal_index: int
+    """Index of the current subgoal in the episode's subgoal list (0-based)."""
+    subgoal_distance: float
+    """Distance (m) still to cover for the current subgoal."""
+    progress: float
+    """Fraction of the episode done, in [0, 1]; 1.0 exactly on success."""
+
+    @staticmethod
+    def from_distances(index: int, names: tuple[str, ...], distance: float, reference: float) -> Progress:
+        """Progress at subgoal ``index`` of ``names``, ``distance`` m from it, ``reference`` m counting as 0 %."""
+        within = 1.0 - min(max(distance / reference, 0.0), 1.0)
+        return Progress(names[index], index, float(distance), float((index + within) / len(names)))
+
+
+class Expert(Protocol):
+    """A scripted demonstrator for one environment instance."""
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start a new episode; call right after ``env.reset`` (any seed: it only drives the expert's choices)."""
+        ...
+
+    def act(self, obs: Obs) -> np.ndarray:
+        """``[action_dim]`` float32 action in [-1, 1] for the observation ``obs``."""
+        ...
+
+
+class CapsEnv(gymnasium.Env[Obs, np.ndarray], abc.ABC):
+    """A short-horizon MuJoCo task with a natural-language instruction.
+
+    Observations are ``{"state": [state_dim] float32}`` plus ``"image": [H, W, 3] uint8`` from the
+    ``camera`` when built with ``render_camera=True``. Actions are ``[action_dim]`` float32 in
+    [-1, 1]; the environment scales them to a bounded end-effector motion per control step.
+
+    Args:
+        render_camera: add ``"image"`` to every observation.
+        camera: name of the MJCF camera to render.
+        image_size: ``(height, width)`` in pixels of rendered images.
+        scene: MJCF file to load instead of the bundled one (it must keep the bodies the task uses).
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"]}
+
+    task: ClassVar[str]
+    """Registry name of the task."""
+    scene_name: ClassVar[str]
+    """Stem of the bundled scene file under ``scenes/``."""
+    INSTRUCTIONS: ClassVar[tuple[str, ...]]
+    """Every instruction the task can produce (a policy tokenizer builds its vocabulary from these)."""
+    max_steps: ClassVar[int]
+    """Control steps before an episode is truncated."""
+    action_dim: ClassVar[int]
+    state_dim: ClassVar[int]
+    STATE_NAMES: ClassVar[tuple[str, ...]]
+    """``[state_dim]`` names of the state vector's entries."""
+    ACTION_NAMES: ClassVar[tuple[str, ...]]
+    """``[action_dim]`` names of the action vector's entries."""
+    has_gripper: ClassVar[bool]
+    """Whether the last action dimension is the gripper (> 0 closes)."""
+
+    def __init__(
+        self,
+        *,
+        render_camera: bool = False,
+        camera: str = "top",
+        image_size: tuple[int, int] = (128, 128),
+        scene: str | Path | None = None,
+    ) -> None:
+        self.model: mujoco.MjModel = load_mjcf(scene if scene is not None else scene_path(self.scene_name))
+        self.data: mujoco.MjData = mujoco.MjData(self.model)
+        self.physics: Physics = self._make_physics(self.model)
+        self.control_dt: float = float(self.model.opt.timestep * self.physics.n_substeps)
+        """Seconds of simulated time per control step."""
+        self.render_camera = render_camera
+        self.camera = camera
+        self.image_size = image_size
+        self.instruction: str = self.INSTRUCTIONS[0]
+        self.steps: int = 0
+        """Control steps taken in the current episode."""
+        self._renderer: mujoco.Renderer | None = None
+        spaces: dict[str, gymnasium.spaces.Space[Any]] = {
+            "state": gymnasium.spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32)
+        }
+        if render_camera:
+            spaces["image"] = gymnasium.spaces.Box(0, 255, (*image_size, 3), np.uint8)
+        self.observation_space = gymnasium.spaces.Dict(spaces)
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (self.action_dim,), np.float32)
+
+    # ---- what a task provides -------------------------------------------------------------------
+
+    @abc.abstractmethod
+    def _make_physics(self, model: mujoco.MjModel) -> Physics:
+        """The task's action -> physics map, built once per model."""
+
+    @abc.abstractmethod
+    def _reset_scene(self, rng: np.random.Generator) -> None:
+        """Place the scene for a new episode in ``self.data`` (already ``mj_resetData``-ed)."""
+
+    @abc.abstractmethod
+    def state(self) -> np.ndarray:
+        """``[state_dim]`` float32 state vector of the live data."""
+
+    @abc.abstractmethod
+    def progress(self) -> Progress:
+        """Progress signal of the live data (may advance the task's own subgoal bookkeeping)."""
+
+    @abc.abstractmethod
+    def is_success(self) -> bool:
+        """Whether the instruction is fulfilled in the live data."""
+
+    def is_failure(self) -> bool:
+        """Whether the episode has failed irrecoverably (ends it with ``terminated=True``)."""
+        return False
+
+    @abc.abstractmethod
+    def expert(self, noise: float = 0.0) -> Expert:
+        """A scripted expert for this instance; ``noise`` is the std of Gaussian noise added to its actions."""
+
+    def _extra_info(self) -> dict[str, Any]:
+        return {}
+
+    # ---- Gymnasium API --------------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Obs, dict[str, Any]]:
+        """Start an episode. ``options={"instruction": text}`` picks the instruction instead of sampling it.
+
+        The same ``seed`` gives the same scene and instruction. The scene and the instruction come from
+        separate random streams, so a forced instruction leaves the scene of a seed unchanged.
+        """
+        super().reset(seed=seed)
+        entropy = seed if seed is not None else int(self.np_random.integers(2**63))
+        scene_seq, instruction_seq = np.random.SeedSequence(entropy).spawn(2)
+        forced = (options or {}).get("instruction")
+        if forced is not None:
+            if forced not in self.INSTRUCTIONS:
+                raise ValueError(f"unknown instruction for task {self.task!r}: {forced!r}")
+            self.instruction = forced
+        else:
+            choice = np.random.default_rng(instruction_seq).integers(len(self.INSTRUCTIONS))
+            self.instruction = self.INSTRUCTIONS[int(choice)]
+        mujoco.mj_resetData(self.model, self.data)
+        self.steps = 0
+        self._reset_scene(np.random.default_rng(scene_seq))
+        mujoco.mj_forward(self.model, self.data)
+        return self._observe(), self._info()
+
+    def step(self, action: np.ndarray) -> tuple[Obs, float, bool, bool, dict[str, Any]]:
+        action = np.asarray(action, dtype=np.float32).reshape(-1)
+        if action.shape != (self.action_dim,):
+            raise ValueError(f"{self.task}: action must have shape ({self.action_dim},), got {action.shape}")
+        self.physics.step(self.data, action)
+        self.steps += 1
+        info = self._info()
+        success = bool(info["success"])
+        terminated = success or bool(info["failure"])
+        truncated = not terminated and self.steps >= self.max_steps
+        return self._observe(), float(success), terminated, truncated, info
+
+    def render(self) -> np.ndarray:
+        """``[H, W, 3]`` uint8 image of the live data from ``self.camera``."""
+        if self._renderer is None:
+            height, width = self.image_size
+            self._renderer = mujoco.Renderer(self.model, height=height, width=width)
+        self._renderer.update_scene(self.data, camera=self.camera)
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ---- helpers --------------------------------------------------------------------------------
+
+    def _observe(self) -> Obs:
+        obs: Obs = {"state": self.state()}
+        if self.render_camera:
+            obs["image"] = self.render()
+        return obs
+
+    def _info(self) -> dict[str, Any]:
+        success = self.is_success()
+        progress = self.progress()
+        if success:
+            progress = Progress(progress.subgoal, progress.subgoal_index, 0.0, 1.0)
+        return {
+            "subgoal": progress.subgoal,
+            "subgoal_index": progress.subgoal_index,
+            "subgoal_distance": progress.subgoal_distance,
+            "progress": progress.progress,
+            "success": success,
+            "failure": (not success) and self.is_failure(),
+            "instruction": self.instruction,
+            **self._extra_info(),
+        }

@@ -1,0 +1,34 @@
+"""Task name -> environment class, imported lazily so listing tasks stays cheap."""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from capsviz.envs.base import CapsEnv
+
+# name -> "module:Class" under capsviz.envs
+_REGISTRY: dict[str, str] = {
+    "fork": "fork:ForkEnv",
+    "sequential": "sequential:SequentialEnv",
+    "stack": "stack:StackEnv",
+}
+TASKS: tuple[str, ...] = tuple(_REGISTRY)
+
+
+class UnknownTaskError(ValueError):
+    """A task name that is not in ``TASKS``; the message lists the valid ones."""
+
+
+def env_class(task: str) -> type[CapsEnv]:
+    """The environment class registered as ``task``."""
+    if task not in _REGISTRY:
+        raise UnknownTaskError(f"unknown task {task!r}; valid tasks: {', '.join(TASKS)}")
+    module_name, class_name = _REGISTRY[task].split(":")
+    module = importlib.import_module(f"capsviz.envs.{module_name}")
+    return getattr(module, class_name)
+
+
+def make_env(task: str, **kwargs: Any) -> CapsEnv:
+    """Build the ``task`` environment; ``kwargs`` go to ``CapsEnv.__init__`` (render_camera, camera, image_size, scene)."""
+    return env_class(task)(**kwargs)

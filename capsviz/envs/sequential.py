@@ -1,0 +1,109 @@
+"""``sequential``: instruction drift. "put the red block in the left bin, then the blue block in the right bin".
+
+Three blocks, two bins. The instruction names two different blocks, a bin for each, and the order
+(24 instructions). The third block is a distractor that sometimes (``P_PREPLACED``) starts in a bin,
+so a scene with one block in a bin appears both at the start of some episodes and after stage one of
+others: only the instruction tells what comes next. The state holds positions only, never the stage.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import ClassVar
+
+import numpy as np
+
+from capsviz.envs.base import Progress
+from capsviz.envs.tabletop import BLOCK_HALF, BLOCKS, Move, PickPlaceExpert, TabletopEnv, sample_block_xy
+
+BINS: dict[str, np.ndarray] = {"left": np.array([-0.2, 0.15]), "right": np.array([0.2, 0.15])}
+BIN_FLOOR = 0.005  # m, top of a bin's floor
+BIN_INNER_HALF = 0.06  # m, half width of a bin's inside
+SLOTS = np.array([[-0.03, -0.03], [0.03, -0.03], [-0.03, 0.03], [0.03, 0.03]])  # block spots in a bin (m)
+RELEASE_GAP = 0.005  # m dropped at release
+P_PREPLACED = 0.25
+SPAWN_LOW, SPAWN_HIGH = (-0.18, -0.17), (0.18, 0.0)
+
+
+def _instruction(first: tuple[str, str], second: tuple[str, str]) -> str:
+    return f"put the {first[0]} block in the {first[1]} bin, then the {second[0]} block in the {second[1]} bin"
+
+
+# instruction -> ((block index, bin name), (block index, bin name)), in order
+_SPECS: dict[str, tuple[tuple[int, str], tuple[int, str]]] = {
+    _instruction((BLOCKS[a], bin_a), (BLOCKS[b], bin_b)): ((a, bin_a), (b, bin_b))
+    for a, b in itertools.permutations(range(len(BLOCKS)), 2)
+    for bin_a, bin_b in itertools.product(BINS, repeat=2)
+}
+
+
+def in_bin(xyz: np.ndarray, bin_name: str) -> bool:
+    """Whether a block centre ``xyz`` (m) lies inside ``bin_name``, resting low."""
+    offset = np.abs(xyz[:2] - BINS[bin_name])
+    return bool(offset.max() < BIN_INNER_HALF - 0.005 and xyz[2] < BIN_FLOOR + BLOCK_HALF + 0.015)
+
+
+class SequentialEnv(TabletopEnv):
+    """Two pick-and-places in the order the instruction gives; 120 control steps at most."""
+
+    task: ClassVar[str] = "sequential"
+    scene_name: ClassVar[str] = "sequential"
+    INSTRUCTIONS: ClassVar[tuple[str, ...]] = tuple(_SPECS)
+    max_steps: ClassVar[int] = 120
+
+    @property
+    def spec(self) -> tuple[tuple[int, str], tuple[int, str]]:
+        """The instruction as ``((block index, bin), (block index, bin))``."""
+        return _SPECS[self.instruction]
+
+    @property
+    def subgoals(self) -> tuple[str, ...]:
+        return tuple(
+            name
+            for block, bin_name in self.spec
+            for name in (f"grasp {BLOCKS[block]}", f"put {BLOCKS[block]} in {bin_name} bin")
+        )
+
+    def _reset_scene(self, rng: np.random.Generator) -> None:
+        self._place_gripper(rng)
+        xy = sample_block_xy(rng, SPAWN_LOW, SPAWN_HIGH, len(BLOCKS), spacing=0.07)
+        for i, p in enumerate(xy):
+            self._place_block(i, np.array([*p, BLOCK_HALF]))
+        preplace, bin_index, slot = rng.random() < P_PREPLACED, rng.integers(len(BINS)), rng.integers(len(SLOTS))
+        if preplace:
+            distractor = ({0, 1, 2} - {b for b, _ in self.spec}).pop()
+            centre = list(BINS.values())[int(bin_index)] + SLOTS[int(slot)]
+            self._place_block(distractor, np.array([*centre, BIN_FLOOR + BLOCK_HALF]))
+        self._stage = 0
+
+    def plan(self, blocks: np.ndarray) -> list[Move]:
+        moves = []
+        for block, bin_name in self.spec:
+            others = np.delete(blocks, block, axis=0)
+            spots = BINS[bin_name] + SLOTS
+            free = [s for s in spots if np.linalg.norm(others[:, :2] - s, axis=1).min() > 0.03]
+            spot = free[0] if free else spots[0]
+            moves.append(Move(block, np.array([*spot, BIN_FLOOR + BLOCK_HALF + RELEASE_GAP])))
+        return moves
+
+    def _placed(self, stage: int) -> bool:
+        block, bin_name = self.spec[stage]
+        return self.held() != block and in_bin(self.blocks()[block], bin_name)
+
+    def is_success(self) -> bool:
+        return all(self._placed(stage) for stage in range(2)) and bool(self.block_speeds().max() < 0.05)
+
+    def progress(self) -> Progress:
+        if self._stage == 0 and self._placed(0):
+            self._stage = 1
+        block, bin_name = self.spec[self._stage]
+        blocks = self.blocks()
+        if self.held() == block or self._placed(self._stage):  # carrying it, or it already lies in its bin
+            target = np.array([*BINS[bin_name], BIN_FLOOR + BLOCK_HALF])
+            distance = float(np.linalg.norm(blocks[block] - target))
+            return Progress.from_distances(2 * self._stage + 1, self.subgoals, distance, reference=0.4)
+        distance = float(np.linalg.norm(self.ee() - blocks[block]))
+        return Progress.from_distances(2 * self._stage, self.subgoals, distance, reference=0.3)
+
+    def expert(self, noise: float = 0.0) -> PickPlaceExpert:
+        return PickPlaceExpert(self, noise=noise)

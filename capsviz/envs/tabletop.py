@@ -1,0 +1,246 @@
+"""Shared parts of the tabletop tasks (``sequential``, ``stack``): the mocap gripper's physics, the
+state layout, and a pick-and-place expert.
+
+The gripper is a mocap body; an action ``[dx, dy, dz, grip]`` in [-1, 1] moves it by up to
+``MAX_STEP`` m per axis per control step (interpolated over the substeps so a held block follows
+smoothly). Grasping is magnetic: when ``grip`` goes from open (<= 0) to closed (> 0) with a block's
+centre within ``CAPTURE_RADIUS`` of the end effector, that block's weld switches on; opening switches
+every weld off. The previous grip command lives in ``data.ctrl`` (the visual fingers' target), so the
+whole map is a pure function of (model, data, action).
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import mujoco
+import numpy as np
+
+from capsviz.envs.base import CapsEnv, Expert, Obs
+
+BLOCKS: tuple[str, ...] = ("red", "green", "blue")
+BLOCK_HALF = 0.02  # m, half edge of every block
+MAX_STEP = 0.03  # m per axis per control step at |action| = 1
+CAPTURE_RADIUS = 0.025  # m from the end effector to a block centre for the magnet to catch it
+FINGER_TRAVEL = 0.007  # m, finger ctrl when closed
+WORKSPACE_LOW = np.array([-0.35, -0.25, BLOCK_HALF])
+WORKSPACE_HIGH = np.array([0.35, 0.25, 0.25])
+HOME = np.array([0.0, -0.05, 0.15])
+HOME_JITTER = 0.01  # m, uniform per axis
+CARRY_HEIGHT = 0.12  # m, expert's travel height for the end effector
+
+
+@dataclass(frozen=True, eq=False)
+class GripperPhysics:
+    """Mocap gripper with magnetic weld grasping (see module docstring)."""
+
+    model: mujoco.MjModel
+    n_substeps: int = 10
+    ee_site: int = field(init=False)
+    mocap: int = field(init=False)
+    fingers: np.ndarray = field(init=False)
+    """``[2]`` actuator ids of the visual fingers."""
+    welds: np.ndarray = field(init=False)
+    """``[n_blocks]`` equality ids, ``welds[i]`` holds ``BLOCKS[i]``."""
+    block_qpos: np.ndarray = field(init=False)
+    """``[n_blocks]`` qpos address of each block's free joint."""
+    block_dof: np.ndarray = field(init=False)
+    """``[n_blocks]`` qvel address of each block's free joint."""
+
+    def __post_init__(self) -> None:
+        m = self.model
+        obj = mujoco.mjtObj
+        gripper = mujoco.mj_name2id(m, obj.mjOBJ_BODY, "gripper")
+        sets = {
+            "ee_site": mujoco.mj_name2id(m, obj.mjOBJ_SITE, "ee"),
+            "mocap": int(m.body_mocapid[gripper]),
+            "fingers": np.array([mujoco.mj_name2id(m, obj.mjOBJ_ACTUATOR, f"finger_{s}") for s in ("left", "right")]),
+            "welds": np.array([mujoco.mj_name2id(m, obj.mjOBJ_EQUALITY, f"grasp_{b}") for b in BLOCKS]),
+            "block_qpos": np.array([m.jnt_qposadr[mujoco.mj_name2id(m, obj.mjOBJ_JOINT, b)] for b in BLOCKS]),
+            "block_dof": np.array([m.jnt_dofadr[mujoco.mj_name2id(m, obj.mjOBJ_JOINT, b)] for b in BLOCKS]),
+        }
+        for name, value in sets.items():
+            object.__setattr__(self, name, value)
+        if gripper < 0 or sets["mocap"] < 0 or (sets["welds"] < 0).any() or (sets["block_qpos"] < 0).any():
+            raise ValueError("tabletop scene needs a mocap body 'gripper', site 'ee', blocks and grasp_* welds")
+
+    def step(self, data: mujoco.MjData, action: np.ndarray) -> None:
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        start = data.mocap_pos[self.mocap].copy()
+        target = np.clip(start + action[:3] * MAX_STEP, WORKSPACE_LOW, WORKSPACE_HIGH)
+        close = bool(action[3] > 0.0)
+        was_closed = bool(data.ctrl[self.fingers[0]] > 0.5 * FINGER_TRAVEL)
+        if not close:
+            data.eq_active[self.welds] = 0
+        elif not was_closed:
+            blocks = block_positions(self, data)
+            distances = np.linalg.norm(blocks - start, axis=1)
+            nearest = int(np.argmin(distances))
+            if distances[nearest] < CAPTURE_RADIUS:
+                data.eq_active[self.welds[nearest]] = 1
+        data.ctrl[self.fingers] = FINGER_TRAVEL if close else 0.0
+        for i in range(1, self.n_substeps + 1):
+            data.mocap_pos[self.mocap] = start + (target - start) * (i / self.n_substeps)
+            mujoco.mj_step(self.model, data)
+        mujoco.mj_kinematics(self.model, data)
+
+
+def block_positions(physics: GripperPhysics, data: mujoco.MjData) -> np.ndarray:
+    """``[n_blocks, 3]`` block centres (m), in ``BLOCKS`` order, from the free joints' qpos."""
+    return np.stack([data.qpos[a : a + 3] for a in physics.block_qpos])
+
+
+def held_block(physics: GripperPhysics, data: mujoco.MjData) -> int | None:
+    """Index in ``BLOCKS`` of the block whose weld is on, if any."""
+    active = np.flatnonzero(data.eq_active[physics.welds])
+    return int(active[0]) if active.size else None
+
+
+def sample_block_xy(
+    rng: np.random.Generator, low: tuple[float, float], high: tuple[float, float], count: int, spacing: float
+) -> np.ndarray:
+    """``[count, 2]`` positions (m) uniform in the box ``low..high``, pairwise at least ``spacing`` apart."""
+    while True:
+        xy = rng.uniform(low, high, (count, 2))
+        gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(count)
+        if gaps.min() >= spacing:
+            return xy
+
+
+@dataclass(frozen=True)
+class Move:
+    """One pick-and-place of a block."""
+
+    block: int
+    """Index in ``BLOCKS``."""
+    place: np.ndarray
+    """``[3]`` position (m) of the block's centre at release."""
+
+
+class TabletopEnv(CapsEnv):
+    """Base for mocap-gripper tasks. State ``[ee xyz, grip, red xyz, green xyz, blue xyz]`` (m; grip 0/1).
+
+    The state holds only what a camera could see: no stage counter and nothing from the instruction.
+    """
+
+    action_dim: ClassVar[int] = 4
+    state_dim: ClassVar[int] = 4 + 3 * len(BLOCKS)
+    STATE_NAMES: ClassVar[tuple[str, ...]] = (
+        "ee_x", "ee_y", "ee_z", "grip", *(f"{b}_{axis}" for b in BLOCKS for axis in "xyz")
+    )  # fmt: skip
+    ACTION_NAMES: ClassVar[tuple[str, ...]] = ("dx", "dy", "dz", "grip")
+    has_gripper: ClassVar[bool] = True
+    physics: GripperPhysics
+
+    def _make_physics(self, model: mujoco.MjModel) -> GripperPhysics:
+        return GripperPhysics(model)
+
+    def _place_gripper(self, rng: np.random.Generator) -> None:
+        self.data.mocap_pos[self.physics.mocap] = HOME + rng.uniform(-HOME_JITTER, HOME_JITTER, 3)
+
+    def _place_block(self, index: int, xyz: np.ndarray) -> None:
+        adr = self.physics.block_qpos[index]
+        self.data.qpos[adr : adr + 3] = xyz
+        self.data.qpos[adr + 3 : adr + 7] = (1.0, 0.0, 0.0, 0.0)
+
+    def blocks(self) -> np.ndarray:
+        """``[n_blocks, 3]`` block centres (m) in the live data."""
+        return block_positions(self.physics, self.data)
+
+    def block_speeds(self) -> np.ndarray:
+        """``[n_blocks]`` linear speed (m/s) of each block."""
+        return np.array([np.linalg.norm(self.data.qvel[a : a + 3]) for a in self.physics.block_dof])
+
+    def held(self) -> int | None:
+        """Index in ``BLOCKS`` of the block held by the gripper, if any."""
+        return held_block(self.physics, self.data)
+
+    def ee(self) -> np.ndarray:
+        """``[3]`` end-effector position (m): the mocap body, whose origin is the "ee" site."""
+        return self.data.mocap_pos[self.physics.mocap].copy()
+
+    def state(self) -> np.ndarray:
+        grip = float(self.data.ctrl[self.physics.fingers[0]] > 0.5 * FINGER_TRAVEL)
+        return np.concatenate([self.ee(), [grip], self.blocks().reshape(-1)]).astype(np.float32)
+
+    @abc.abstractmethod
+    def plan(self, blocks: np.ndarray) -> list[Move]:
+        """The moves that fulfil the instruction, for block centres ``blocks`` ``[n_blocks, 3]`` (m)."""
+
+    def _extra_info(self) -> dict[str, Any]:
+        held = self.held()
+        return {"held": None if held is None else BLOCKS[held]}
+
+
+class PickPlaceExpert(Expert):
+    """Waypoint-following pick-and-place of ``env.plan(...)``'s moves, closed-loop on the observed state.
+
+    Each move: above the block, down to its centre, close, lift, over the place position, down,
+    open, up. A move's place position is fixed when the move starts (so a block already placed shapes
+    the next target). Gaussian ``noise`` (std, action units) perturbs the xyz part only.
+    """
+
+    TOLERANCE = 0.003  # m to count a precise waypoint as reached
+    HOLD_STEPS = 2  # control steps spent closing or opening in place
+
+    def __init__(self, env: TabletopEnv, noise: float = 0.0) -> None:
+        self.env = env
+        self.noise = noise
+        self.rng = np.random.default_rng()
+        self._legs: list[tuple[str, np.ndarray | None, float]] = []  # (kind, waypoint, tolerance)
+        self._move_index = 0  # next move of env.plan(...) to turn into legs
+        self._hold = 0  # control steps spent in the current close/open leg
+
+    def reset(self, seed: int | None = None) -> None:
+        self.rng = np.random.default_rng(seed)
+        self._legs = []
+        self._move_index = 0
+        self._hold = 0
+
+    def _plan_move(self, state: np.ndarray) -> None:
+        blocks = state[4:].reshape(-1, 3).astype(np.float64)
+        moves = self.env.plan(blocks)
+        if self._move_index >= len(moves):
+            self._legs = [("go", np.array([*state[:2], CARRY_HEIGHT]), 0.0)]
+            return
+        move = moves[self._move_index]
+        pick = blocks[move.block]
+        place = move.place
+        self._legs = [
+            ("go", np.array([*pick[:2], CARRY_HEIGHT]), self.TOLERANCE),
+            ("go", pick.copy(), self.TOLERANCE),
+            ("close", None, 0.0),
+            ("go", np.array([*pick[:2], CARRY_HEIGHT]), 0.01),
+            ("go", np.array([*place[:2], CARRY_HEIGHT]), self.TOLERANCE),
+            ("go", place.copy(), self.TOLERANCE),
+            ("open", None, 0.0),
+            ("go", np.array([*place[:2], CARRY_HEIGHT]), 0.01),
+        ]
+        self._move_index += 1
+
+    def act(self, obs: Obs) -> np.ndarray:
+        state = obs["state"]
+        ee = state[:3].astype(np.float64)
+        if not self._legs:
+            self._plan_move(state)
+        kind, waypoint, tolerance = self._legs[0]
+        if kind == "go" and waypoint is not None and np.max(np.abs(waypoint - ee)) < tolerance:
+            self._legs.pop(0)
+            if not self._legs:
+                self._plan_move(state)
+            kind, waypoint, tolerance = self._legs[0]
+        grip = 1.0 if state[3] > 0.5 else -1.0
+        move = np.zeros(3)
+        if kind == "go" and waypoint is not None:
+            move = np.clip((waypoint - ee) / MAX_STEP, -1.0, 1.0)
+        else:
+            grip = 1.0 if kind == "close" else -1.0
+            self._hold += 1
+            if self._hold >= self.HOLD_STEPS:
+                self._hold = 0
+                self._legs.pop(0)
+        if self.noise > 0:
+            move = move + self.rng.normal(0.0, self.noise, 3)
+        return np.clip(np.array([*move, grip]), -1.0, 1.0).astype(np.float32)

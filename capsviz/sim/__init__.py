@@ -1,0 +1,27 @@
+"""MuJoCo plumbing shared by the environments and the viewers.
+
+- ``load_mjcf`` / ``SceneError`` / ``scene_path``: load a scene file, with one clear error on failure.
+- ``Lookahead`` / ``lookahead`` / ``LookaheadResult`` / ``Physics``: roll K candidate action chunks out
+  from the current state in scratch ``MjData``, leaving the live data untouched.
+"""
+
+from __future__ import annotations
+
+import os
+
+# Headless rendering needs a GL backend chosen before mujoco is first imported (see PLATFORM.md).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from capsviz.sim.lookahead import Lookahead, LookaheadResult, Physics, lookahead  # noqa: E402
+from capsviz.sim.mjcf import SCENES_DIR, SceneError, load_mjcf, scene_path  # noqa: E402
+
+__all__ = [
+    "SCENES_DIR",
+    "Lookahead",
+    "LookaheadResult",
+    "Physics",
+    "SceneError",
+    "load_mjcf",
+    "lookahead",
+    "scene_path",
+]

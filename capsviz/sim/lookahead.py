@@ -1,0 +1,121 @@
+"""Predict where K candidate action chunks would take the robot, without touching the live simulation.
+
+A CAPS decoder proposes K action chunks; a viewer wants to draw the end-effector path each would
+produce. ``Lookahead`` copies the current ``MjData`` into one preallocated scratch ``MjData`` per
+candidate roll-out (``mujoco.mj_copyData``) and steps it with the environment's own action -> physics
+map, so a prediction equals what stepping the chunk for real would do.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import mujoco
+import numpy as np
+
+
+@runtime_checkable
+class Physics(Protocol):
+    """An environment's action -> physics map: a pure function of (model, data, action).
+
+    ``step`` applies one control step (action scaling, grasp switching, disturbance forces and all
+    physics substeps) to ``data`` in place and leaves positions (``site_xpos``, ``xpos``) current.
+    """
+
+    @property
+    def model(self) -> mujoco.MjModel: ...
+
+    @property
+    def ee_site(self) -> int:
+        """Site id of the end effector."""
+        ...
+
+    @property
+    def n_substeps(self) -> int:
+        """MuJoCo timesteps per control step."""
+        ...
+
+    def step(self, data: mujoco.MjData, action: np.ndarray) -> None:
+        """Advance ``data`` by one control step under ``action`` (``[action_dim]`` in [-1, 1])."""
+        ...
+
+
+class _HasPhysics(Protocol):
+    @property
+    def physics(self) -> Physics: ...
+
+
+@dataclass(frozen=True)
+class LookaheadResult:
+    """Predicted outcome of K action chunks rolled out from one state."""
+
+    ee_path: np.ndarray
+    """``[K, steps, 3]`` float64 end-effector site position (world frame, m) after each action."""
+    body_pos: np.ndarray | None
+    """``[K, steps, nbody, 3]`` float64 body positions (``MjData.xpos``, m) after each action, when asked."""
+    final_qpos: np.ndarray
+    """``[K, nq]`` float64 joint positions after the last action of each chunk."""
+    final_mocap_pos: np.ndarray
+    """``[K, nmocap, 3]`` float64 mocap body positions after the last action (``nmocap`` may be 0)."""
+
+
+class Lookahead:
+    """Reusable roll-out of candidate chunks, owning its scratch ``MjData``.
+
+    Args:
+        physics: the environment's action -> physics map, or an object with a ``physics`` attribute
+            (every ``capsviz.envs`` environment).
+    """
+
+    def __init__(self, physics: Physics | _HasPhysics) -> None:
+        self.physics: Physics = _resolve(physics)
+        self._scratch = mujoco.MjData(self.physics.model)
+
+    def __call__(self, data: mujoco.MjData, chunks: np.ndarray, *, bodies: bool = False) -> LookaheadResult:
+        """Roll each chunk out from the state in ``data``; ``data`` itself is only read.
+
+        Args:
+            data: the live simulation state (``MjData`` of ``physics.model``).
+            chunks: ``[K, steps, action_dim]`` actions in [-1, 1] (``[steps, action_dim]`` means K = 1).
+            bodies: also return every body's position after every action.
+        """
+        model = self.physics.model
+        chunks = np.asarray(chunks, dtype=np.float64)
+        if chunks.ndim == 2:
+            chunks = chunks[None]
+        if chunks.ndim != 3:
+            raise ValueError(f"chunks must be [K, steps, action_dim], got shape {chunks.shape}")
+        k_count, steps, _ = chunks.shape
+        ee_site = self.physics.ee_site
+        scratch = self._scratch
+        ee_path = np.empty((k_count, steps, 3))
+        body_pos = np.empty((k_count, steps, model.nbody, 3)) if bodies else None
+        final_qpos = np.empty((k_count, model.nq))
+        final_mocap = np.empty((k_count, model.nmocap, 3))
+        for k in range(k_count):
+            mujoco.mj_copyData(scratch, model, data)
+            for t in range(steps):
+                self.physics.step(scratch, chunks[k, t])
+                ee_path[k, t] = scratch.site_xpos[ee_site]
+                if body_pos is not None:
+                    body_pos[k, t] = scratch.xpos
+            final_qpos[k] = scratch.qpos
+            final_mocap[k] = scratch.mocap_pos
+        return LookaheadResult(ee_path=ee_path, body_pos=body_pos, final_qpos=final_qpos, final_mocap_pos=final_mocap)
+
+
+def lookahead(
+    physics: Physics | _HasPhysics, data: mujoco.MjData, chunks: np.ndarray, *, bodies: bool = False
+) -> LookaheadResult:
+    """One-off ``Lookahead(physics)(data, chunks, bodies=bodies)``; keep a ``Lookahead`` to reuse its scratch."""
+    return Lookahead(physics)(data, chunks, bodies=bodies)
+
+
+def _resolve(physics: Physics | _HasPhysics) -> Physics:
+    inner = getattr(physics, "physics", None)
+    if isinstance(inner, Physics):
+        return inner
+    if isinstance(physics, Physics):
+        return physics
+    raise TypeError(f"expected a Physics or an environment with .physics, got {type(physics).__name__}")

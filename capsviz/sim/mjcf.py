@@ -1,0 +1,36 @@
+"""Load MJCF scene files into ``mujoco.MjModel`` with a single, clear error type."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+
+# The repository's hand-written scenes (``scenes/*.xml``; fragments they include live in scenes/include/).
+SCENES_DIR: Path = Path(__file__).resolve().parents[2] / "scenes"
+
+
+class SceneError(ValueError):
+    """An MJCF file could not be loaded. The message names the file and gives MuJoCo's reason."""
+
+
+def load_mjcf(path: str | Path) -> mujoco.MjModel:
+    """Compile the MJCF file at ``path``.
+
+    Raises:
+        SceneError: the file is missing, is not a file, or MuJoCo rejects it (XML or model error).
+    """
+    path = Path(path).expanduser()
+    if not path.is_file():
+        reason = "no such file" if not path.exists() else "not a file"
+        raise SceneError(f"cannot load MJCF scene {path}: {reason}")
+    try:
+        return mujoco.MjModel.from_xml_path(str(path))
+    except Exception as exc:  # mujoco raises ValueError for XML and compile errors; keep any other too
+        message = str(exc).strip() or type(exc).__name__
+        raise SceneError(f"cannot load MJCF scene {path}: {message}") from exc
+
+
+def scene_path(name: str) -> Path:
+    """Path of a bundled scene by file stem, e.g. ``scene_path("fork")`` -> ``scenes/fork.xml``."""
+    return SCENES_DIR / f"{name}.xml"

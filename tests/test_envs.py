@@ -1,0 +1,191 @@
+"""Environments: deterministic, solvable by their experts, with a sensible progress signal."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from capsviz.envs import TASKS, CapsEnv, UnknownTaskError, make_env
+from capsviz.envs.sequential import SequentialEnv
+
+EXPERT_SEEDS = range(40)
+EXPERT_NOISE = 0.05  # the demo recorder's default
+
+
+def _rollout(env: CapsEnv, seed: int, actions: np.ndarray) -> np.ndarray:
+    """``[steps + 1, state_dim]`` states of replaying ``actions`` from ``reset(seed)``."""
+    obs, _ = env.reset(seed=seed)
+    states = [obs["state"]]
+    for a in actions:
+        obs, *_ = env.step(a)
+        states.append(obs["state"])
+    return np.stack(states)
+
+
+def _expert_episode(env: CapsEnv, seed: int, noise: float = EXPERT_NOISE) -> tuple[list[dict[str, Any]], Any]:
+    obs, info = env.reset(seed=seed)
+    expert = env.expert(noise=noise)
+    expert.reset(seed)
+    infos = [info]
+    while True:
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        infos.append(info)
+        if terminated or truncated:
+            return infos, expert
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_same_seed_same_trajectory_different_seed_different(task: str) -> None:
+    env = make_env(task)
+    actions = np.random.default_rng(0).uniform(-1, 1, (25, env.action_dim)).astype(np.float32)
+    first, again, other = _rollout(env, 11, actions), _rollout(env, 11, actions), _rollout(env, 12, actions)
+    np.testing.assert_array_equal(first, again)
+    assert not np.array_equal(first[0], other[0]), "a different seed should start elsewhere"
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_spaces_and_attributes(task: str) -> None:
+    env = make_env(task)
+    obs, info = env.reset(seed=0)
+    assert set(obs) == {"state"}
+    assert obs["state"].dtype == np.float32 and obs["state"].shape == (env.state_dim,)
+    assert obs in env.observation_space
+    assert env.action_space.shape == (env.action_dim,)
+    assert len(env.STATE_NAMES) == env.state_dim and len(env.ACTION_NAMES) == env.action_dim
+    assert env.instruction in env.INSTRUCTIONS
+    assert 0.0 < env.control_dt <= 0.1 and env.max_steps <= 120
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(env.action_dim + 1))
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_expert_succeeds_on_at_least_95_percent_of_seeds(task: str) -> None:
+    env = make_env(task)
+    outcomes = [_expert_episode(env, seed)[0][-1]["success"] for seed in EXPERT_SEEDS]
+    rate = float(np.mean(outcomes))
+    assert rate >= 0.95, f"{task} expert success {rate:.1%} over {len(outcomes)} seeds"
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_progress_signal_is_present_and_sensible(task: str) -> None:
+    env = make_env(task)
+    infos, _ = _expert_episode(env, seed=3)
+    for info in infos:
+        assert isinstance(info["subgoal"], str) and info["subgoal"]
+        assert isinstance(info["subgoal_index"], int)
+        assert info["subgoal_distance"] >= 0.0
+        assert 0.0 <= info["progress"] <= 1.0
+        assert isinstance(info["success"], bool)
+    assert infos[-1]["success"] and infos[-1]["progress"] == 1.0
+    assert infos[0]["progress"] < 0.5 and infos[0]["subgoal_index"] == 0
+    indices = [i["subgoal_index"] for i in infos]
+    assert indices[-1] > 0, "an expert episode goes through more than one subgoal"
+    # progress trends upwards: the second half of an expert episode is further along than the first
+    progress = np.array([i["progress"] for i in infos])
+    assert progress[len(progress) // 2 :].mean() > progress[: len(progress) // 2].mean()
+
+
+def test_unknown_task_lists_the_valid_ones() -> None:
+    with pytest.raises(UnknownTaskError, match="valid tasks: fork, sequential, stack"):
+        make_env("juggle")
+
+
+def test_camera_observation_is_an_rgb_image() -> None:
+    env = make_env("stack", render_camera=True, image_size=(48, 64))
+    obs, _ = env.reset(seed=0)
+    assert obs["image"].dtype == np.uint8 and obs["image"].shape == (48, 64, 3)
+    assert obs["image"].std() > 1.0, "the image should show something"
+    assert obs in env.observation_space
+    env.close()
+
+
+# ---- fork ------------------------------------------------------------------------------------------
+
+
+def test_fork_expert_takes_both_routes_mostly_the_channel_and_decides_at_once() -> None:
+    env = make_env("fork")
+    routes, first_actions, successes = [], [], {"channel": [], "around": []}
+    for seed in range(100):
+        infos, expert = _expert_episode(env, seed)
+        routes.append(expert.route)
+        assert infos[-1]["route"] == expert.route, "the env sees the route the expert took"
+        successes[expert.route].append(infos[-1]["success"])
+        expert.reset(seed)
+        first_actions.append((expert.route, expert.act(env.reset(seed=seed)[0])))
+    share = routes.count("channel") / len(routes)
+    assert 0.5 <= share <= 0.7, f"channel share {share:.0%}"
+    assert np.mean(successes["channel"]) >= 0.95 and np.mean(successes["around"]) >= 0.95
+    # the first action already tells the routes apart: +x into the channel, -x around
+    assert all((a[0] > 0) == (route == "channel") for route, a in first_actions)
+
+
+def test_fork_channel_is_risky_for_an_imprecise_driver_and_around_is_not() -> None:
+    env = make_env("fork")
+    successes: dict[str, list[bool]] = {"channel": [], "around": []}
+    for seed in range(60):
+        infos, expert = _expert_episode(env, seed, noise=0.3)
+        successes[expert.route].append(infos[-1]["success"])
+    assert np.mean(successes["around"]) >= 0.95
+    assert np.mean(successes["channel"]) <= 0.8
+
+
+def test_fork_touching_a_wall_ends_the_episode_as_a_failure() -> None:
+    env = make_env("fork")
+    env.reset(seed=0)
+    for _ in range(env.max_steps):
+        _, reward, terminated, truncated, info = env.step(np.array([1.0, 0.0], dtype=np.float32))
+        if terminated or truncated:
+            break
+    assert terminated and info["failure"] and not info["success"] and reward == 0.0
+
+
+# ---- sequential ------------------------------------------------------------------------------------
+
+
+def test_sequential_has_24_instructions_naming_two_blocks_each() -> None:
+    assert len(set(SequentialEnv.INSTRUCTIONS)) == 24
+    assert "put the red block in the left bin, then the blue block in the right bin" in SequentialEnv.INSTRUCTIONS
+
+
+def test_sequential_state_does_not_leak_the_instruction() -> None:
+    env = make_env("sequential")
+    one = "put the red block in the left bin, then the blue block in the right bin"
+    two = "put the blue block in the left bin, then the red block in the left bin"
+    actions = np.random.default_rng(3).uniform(-1, 1, (30, 4)).astype(np.float32)
+    for seed in range(20):
+        states = []
+        for instruction in (one, two):
+            obs, _ = env.reset(seed=seed, options={"instruction": instruction})
+            trajectory = [obs["state"]]
+            for a in actions:
+                trajectory.append(env.step(a)[0]["state"])
+            states.append(np.stack(trajectory))
+        np.testing.assert_array_equal(states[0], states[1], err_msg=f"seed {seed}: the state depends on the instruction")
+
+
+def test_sequential_after_stage_one_only_the_instruction_says_what_is_next() -> None:
+    env = make_env("sequential")
+    first_then_blue = "put the red block in the left bin, then the blue block in the right bin"
+    obs, info = env.reset(seed=4, options={"instruction": first_then_blue})
+    expert = env.expert()
+    expert.reset(4)
+    while info["subgoal_index"] < 2:
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        assert not (terminated or truncated)
+    assert info["subgoal"] == "grasp blue"
+    assert env.blocks()[0][0] < -0.13, "red is in the left bin"
+    # the stage is nowhere in the state: it is positions and the grip only
+    layout = env.state()
+    assert layout.shape == (13,)
+    np.testing.assert_allclose(layout[4:], env.blocks().reshape(-1), atol=1e-6)
+
+
+def test_sequential_sometimes_starts_with_the_distractor_in_a_bin() -> None:
+    env = make_env("sequential")
+    in_bin = 0
+    for seed in range(40):
+        env.reset(seed=seed)
+        in_bin += int((env.blocks()[:, 1] > 0.07).any())
+    assert 3 <= in_bin <= 20

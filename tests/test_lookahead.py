@@ -1,0 +1,111 @@
+"""Lookahead: predicts exactly what stepping a chunk for real does, and never touches the live data."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from capsviz.envs import TASKS, CapsEnv, make_env
+from capsviz.sim import Lookahead, lookahead
+
+
+def _expert_actions(task: str, seed: int, count: int) -> list[np.ndarray]:
+    env = make_env(task)
+    obs, _ = env.reset(seed=seed)
+    expert = env.expert(noise=0.05)
+    expert.reset(seed)
+    actions = []
+    for _ in range(count):
+        actions.append(expert.act(obs))
+        obs, _, terminated, truncated, _ = env.step(actions[-1])
+        if terminated or truncated:
+            break
+    return actions
+
+
+def _snapshot(env: CapsEnv) -> dict[str, np.ndarray]:
+    d = env.data
+    return {
+        name: np.array(getattr(d, name), copy=True)
+        for name in ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "eq_active", "userdata", "xfrc_applied", "site_xpos")
+    } | {"time": np.array(d.time)}
+
+
+def _window_start(task: str, actions: list[np.ndarray]) -> int:
+    """A step shortly before the first grasp (tabletop) or mid-way into the episode (fork)."""
+    if make_env(task).has_gripper:
+        first_close = next(i for i, a in enumerate(actions) if a[-1] > 0)
+        return max(first_close - 3, 0)
+    return len(actions) // 2
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_lookahead_matches_stepping_the_chunk_for_real(task: str) -> None:
+    actions = _expert_actions(task, seed=5, count=60)
+    start = _window_start(task, actions)
+    chunk = np.stack(actions[start : start + 8])
+    env = make_env(task)
+    obs, _ = env.reset(seed=5)
+    for a in actions[:start]:
+        env.step(a)
+    noise = np.random.default_rng(1).uniform(-1, 1, (3, len(chunk), env.action_dim))
+    chunks = np.concatenate([chunk[None], noise])
+    result = Lookahead(env)(env.data, chunks, bodies=True)
+    assert result.ee_path.shape == (4, len(chunk), 3)
+    assert result.body_pos is not None and result.body_pos.shape == (4, len(chunk), env.model.nbody, 3)
+
+    real_ee, real_bodies = [], []
+    for a in chunk:
+        env.step(a)
+        real_ee.append(env.data.site_xpos[env.physics.ee_site].copy())
+        real_bodies.append(env.data.xpos.copy())
+    np.testing.assert_array_equal(result.ee_path[0], np.stack(real_ee))
+    np.testing.assert_array_equal(result.body_pos[0], np.stack(real_bodies))
+    np.testing.assert_array_equal(result.final_qpos[0], env.data.qpos)
+    assert not np.allclose(result.ee_path[1], result.ee_path[0]), "different chunks should predict different paths"
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_lookahead_leaves_the_live_data_untouched(task: str) -> None:
+    actions = _expert_actions(task, seed=2, count=40)
+    start = _window_start(task, actions)
+    env = make_env(task)
+    env.reset(seed=2)
+    for a in actions[:start]:
+        env.step(a)
+    before = _snapshot(env)
+    # grip-closing, wall-bound chunks: they switch welds on / touch walls in the scratch copy only
+    chunks = np.ones((6, 10, env.action_dim))
+    chunks[::2, :, :-1] *= -1
+    lookahead(env, env.data, chunks)
+    after = _snapshot(env)
+    for name in before:
+        np.testing.assert_array_equal(before[name], after[name], err_msg=f"lookahead changed live data.{name}")
+
+
+def test_fork_lookahead_sees_the_wall_touch() -> None:
+    env = make_env("fork")
+    env.reset(seed=0)
+    look = Lookahead(env.physics)  # a bare Physics works too
+    result = look(env.data, np.tile([1.0, 0.0], (1, 30, 1)))  # straight into the right wall
+    assert result.ee_path[0, -1, 0] < 0.40, "the wall stops the puck"
+    assert env.data.userdata[0] == 0.0
+
+
+def test_a_single_chunk_may_omit_the_batch_axis_and_bad_shapes_fail() -> None:
+    env = make_env("stack")
+    env.reset(seed=0)
+    look = Lookahead(env)
+    assert look(env.data, np.zeros((5, 4))).ee_path.shape == (1, 5, 3)
+    with pytest.raises(ValueError, match="chunks"):
+        look(env.data, np.zeros(4))
+
+
+def test_zero_action_chunk_holds_the_mocap_gripper_still() -> None:
+    env = make_env("stack")
+    env.reset(seed=3)
+    start = env.data.mocap_pos[0].copy()
+    result = lookahead(env, env.data, np.zeros((1, 3, 4)))
+    np.testing.assert_allclose(result.ee_path[0], np.tile(start, (3, 1)))
+    assert isinstance(env.data, mujoco.MjData)
