@@ -18,6 +18,10 @@ COMMANDS: dict[str, str] = {
     "pivotal": "pivotal",
     "bench": "bench",
     "demos": "demos",
+    "train": "train",
+    "eval": "eval",
+    "record": "record",
+    "live": "live",
 }
 
 

@@ -6,7 +6,7 @@
 <mujoco model="fork">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.005" integrator="implicitfast" gravity="0 0 -9.81"/>
-  <size nuserdata="1"/>  <!-- userdata[0]: 1 once the puck touched a wall (sticky, copied with MjData) -->
+  <size nuserdata="2"/>  <!-- userdata[0]: 1 once the puck touched a wall (sticky); userdata[1]: gust direction (+1/-1); both copied with MjData -->
   <visual>
     <global offwidth="640" offheight="480"/>
     <quality shadowsize="0" offsamples="0"/>

@@ -1,8 +1,21 @@
 from __future__ import annotations
 
-import torch
+from pathlib import Path
+
+import pytest
 
 
-def tv_distance(p: torch.Tensor, q: torch.Tensor) -> float:
-    """Total variation distance between two distributions over the same support."""
-    return 0.5 * float((p.to(torch.float64) - q.to(torch.float64)).abs().sum())
+@pytest.fixture(scope="session")
+def demo_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small LeRobot dataset of 20 fork expert episodes, recorded once per test session."""
+    from capsviz.data import record_demos
+
+    return record_demos("fork", 20, tmp_path_factory.mktemp("demos") / "fork", seed=0, progress=False)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # One torch thread: on a 2-core machine with anything else running, two threads contend badly
+    # (seen here: 20x slower), and the suite's models are small.
+    import torch
+
+    torch.set_num_threads(1)

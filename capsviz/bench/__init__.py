@@ -4,4 +4,5 @@ Run them as ``capsviz bench NAME``."""
 BENCHMARKS: dict[str, str] = {
     "decoder": "greedy vs CAPS (always-on, gated), prefix reuse, batch 1 vs 64",
     "lookahead": "cost of rolling K candidate chunks out from the live MuJoCo state",
+    "recording": "full Rerun instrumentation (RerunSink to .rrd) vs the un-instrumented loop: %, us and bytes per step",
 }

@@ -94,7 +94,9 @@ class CapsEnv(gymnasium.Env[Obs, np.ndarray], abc.ABC):
         image_size: tuple[int, int] = (128, 128),
         scene: str | Path | None = None,
     ) -> None:
-        self.model: mujoco.MjModel = load_mjcf(scene if scene is not None else scene_path(self.scene_name))
+        self.scene_file: Path = Path(scene) if scene is not None else scene_path(self.scene_name)
+        """The MJCF file the model was loaded from (viewers reload it for meshes)."""
+        self.model: mujoco.MjModel = load_mjcf(self.scene_file)
         self.data: mujoco.MjData = mujoco.MjData(self.model)
         self.physics: Physics = self._make_physics(self.model)
         self.control_dt: float = float(self.model.opt.timestep * self.physics.n_substeps)

@@ -3,15 +3,17 @@
 A puck starts below a barrier and must reach the goal above it. Two routes:
 
 - **channel** (the expert's majority, 60 %): straight through a 5 cm channel in the barrier (1 cm
-  clearance a side) where a disturbance force pushes the puck sideways (+x in the lower half, -x in
-  the upper half). Touching any wall fails the episode. The expert commits with the same first
-  actions every time, then wanders: a random via point, a random cruise speed and a random channel
-  speed, so after the first actions its demonstrations are dispersed.
+  clearance a side) where a sideways gust pushes the puck; its direction (+x or -x) is drawn per
+  episode and not observed. Touching any wall fails the episode. The expert commits with the same
+  first actions every time, then wanders: a random via point, a random cruise speed and a random
+  channel speed; in the channel it counters the gust it knows about (a scripted expert may cheat), so
+  its channel actions split by the hidden gust direction: dispersed demonstrations.
 - **around** (the minority, 40 %): around the barrier's left end through a wide passage. Longer, but
   the expert drives it the same way every time, so its demonstrations are consistent.
 
 A policy decoding greedily follows the majority's sharp first action into the dispersed, risky
-route; a sampler scoring whole chunks prefers the consistent one. Actions are ``[vx, vy]`` in
+route, where an open-loop chunk of 4 actions drifts about 2.4 cm before the policy sees the gust; a
+sampler scoring whole chunks prefers the consistent one. Actions are ``[vx, vy]`` in
 [-1, 1], scaled to at most ``MAX_SPEED`` m/s (2 cm per control step).
 """
 
@@ -32,7 +34,8 @@ GOAL = np.array([0.0, 0.2])
 GOAL_RADIUS = 0.02  # m
 CHANNEL_X = 0.12  # channel centre line; walls at 0.095 and 0.145
 CHANNEL_ZONE = (0.08, 0.16, -0.075, 0.075)  # x0, x1, y0, y1 where the disturbance acts (m)
-DISTURBANCE = 0.4  # N sideways (puck 0.1 kg, servo kv 10: 4 cm/s drift, 2 mm per step, if uncorrected)
+DISTURBANCE = 1.2  # N sideways gust (servo kv 10 N s/m: 12 cm/s drift, 6 mm per control step, if uncorrected)
+SERVO_KV = 10.0  # N s/m, the velocity servos' gain in scenes/fork.xml
 BARRIER_TOP = 0.075  # puck centre y above which it has passed the barrier (barrier top + radius)
 AROUND_X = -0.31  # centre line of the wide passage
 SUBGOALS = ("pass barrier", "reach goal")
@@ -41,7 +44,8 @@ EXITS = np.array([[CHANNEL_X, 0.09], [AROUND_X, 0.09]])  # where each route clea
 
 @dataclass(frozen=True, eq=False)
 class PuckPhysics:
-    """Velocity-servoed planar puck; the disturbance force depends on position only (so lookahead sees it).
+    """Velocity-servoed planar puck. The gust depends on position and on the episode's gust direction,
+    kept in ``data.userdata[1]`` (so a lookahead on copied data sees it).
 
     ``data.userdata[0]`` becomes 1 the first substep the puck touches a wall (only puck-wall pairs collide).
     """
@@ -59,19 +63,19 @@ class PuckPhysics:
         action = np.clip(np.asarray(action, dtype=np.float64)[:2], -1.0, 1.0)
         data.ctrl[:2] = action * MAX_SPEED
         for _ in range(self.n_substeps):
-            data.xfrc_applied[self.puck_body, 0] = disturbance(data.qpos[0], data.qpos[1])
+            data.xfrc_applied[self.puck_body, 0] = disturbance(data.qpos[0], data.qpos[1], data.userdata[1])
             mujoco.mj_step(self.model, data)
             if data.ncon:
                 data.userdata[0] = 1.0
         mujoco.mj_kinematics(self.model, data)
 
 
-def disturbance(x: float, y: float) -> float:
-    """Sideways force (N, along x) on the puck at ``(x, y)`` m: it acts only inside the channel."""
+def disturbance(x: float, y: float, direction: float) -> float:
+    """Sideways force (N, along x) on the puck at ``(x, y)`` m: the gust, only inside the channel."""
     x0, x1, y0, y1 = CHANNEL_ZONE
     if not (x0 <= x <= x1 and y0 <= y <= y1):
         return 0.0
-    return DISTURBANCE if y < 0.0 else -DISTURBANCE
+    return DISTURBANCE * float(np.sign(direction))
 
 
 class ForkEnv(CapsEnv):
@@ -97,6 +101,7 @@ class ForkEnv(CapsEnv):
 
     def _reset_scene(self, rng: np.random.Generator) -> None:
         self.data.qpos[:2] = START + rng.uniform(-START_JITTER, START_JITTER, 2)
+        self.data.userdata[1] = 1.0 if rng.random() < 0.5 else -1.0  # the episode's gust direction
         self.route = None
 
     def state(self) -> np.ndarray:
@@ -159,6 +164,7 @@ class ForkExpert(Expert):
     COMMIT_ACTION = {"channel": np.array([0.8, 0.6]), "around": np.array([-0.9, 0.3])}
 
     def __init__(self, env: ForkEnv, noise: float = 0.0, p_channel: float = 0.6) -> None:
+        self.env = env
         self.max_step = MAX_SPEED * env.control_dt  # m per control step at |action| = 1
         self.noise = noise
         self.p_channel = p_channel
@@ -201,7 +207,10 @@ class ForkExpert(Expert):
             self._plan.pop(0)
         leg = self._plan[0]
         if leg.hold_x is not None:
-            action = np.array([(leg.hold_x - pos[0]) / self.max_step, leg.speed])
+            # counter the gust (privileged: the expert reads its direction) on top of the feedback
+            x, y = pos
+            gust = disturbance(x, y, self.env.data.userdata[1]) / SERVO_KV / MAX_SPEED
+            action = np.array([(leg.hold_x - pos[0]) / self.max_step - gust, leg.speed])
         else:
             action = _steer(pos, leg.waypoint, leg.speed, self.max_step)
         if self.noise > 0:

@@ -1,5 +1,5 @@
-"""Action-token policies: the autoregressive transformer that capsviz trains and ships."""
+"""Action-token policies: the autoregressive transformer capsviz trains and ships, as a LeRobot policy."""
 
-from capsviz.policy.transformer import ActionTokenTransformer, TransformerConfig
+from capsviz.policy.transformer import ActionTokenTransformer, KVCache, TransformerConfig
 
-__all__ = ["ActionTokenTransformer", "TransformerConfig"]
+__all__ = ["ActionTokenTransformer", "KVCache", "TransformerConfig"]

@@ -1,0 +1,147 @@
+"""Paired evaluation of decoding methods on a task: success with 95% intervals, trigger rate, time.
+
+Every method runs the same seeds (paired by seed). Gated CAPS takes gamma from greedy rollouts on separate
+calibration seeds, at a target trigger rate over all their chunks (the paper keeps 15-30%).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass
+
+import torch
+
+from capsviz.caps import CapsConfig, calibrate_gamma, preset
+from capsviz.runtime import EpisodeEnded, run_episodes
+from capsviz.runtime.events import ChunkDecided
+
+DEFAULT_METHODS = ("greedy", "sample", "best_of_n", "mh_alpha1", "caps_always", "caps")
+CALIBRATION_SEED_OFFSET = 1_000_000
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+@dataclass(frozen=True)
+class MethodResult:
+    method: str
+    config: dict
+    episodes: int
+    successes: int
+    ci_low: float
+    ci_high: float
+    trigger_rate: float
+    acceptance: float
+    changed_chunk_rate: float
+    seconds_per_episode: float
+    decision_ms_per_chunk: float
+    wins_vs_greedy: int
+    losses_vs_greedy: int
+    first_chunk_trigger_rate: float
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.episodes if self.episodes else math.nan
+
+
+def calibrate(task: str, policy, episodes: int, target_rate: float, gate: str = "mean_entropy") -> tuple[float, list[float]]:
+    """gamma at ``target_rate`` over every chunk of greedy rollouts on calibration seeds; also returns the
+    gate values of the episodes' first chunks."""
+    values: list[float] = []
+    first: list[float] = []
+
+    def collect(event) -> None:
+        if isinstance(event, ChunkDecided):
+            values.append(event.gate_value)
+            if event.chunk == 0:
+                first.append(event.gate_value)
+
+    seeds = [CALIBRATION_SEED_OFFSET + s for s in range(episodes)]
+    run_episodes(task, policy, CapsConfig(method="greedy", gate=gate), seeds, sinks=[collect])
+    return calibrate_gamma(torch.tensor(values), target_rate, gate), first
+
+
+def evaluate(
+    task: str,
+    policy,
+    methods: tuple[str, ...] = DEFAULT_METHODS,
+    episodes: int = 200,
+    *,
+    n_mcmc: int = 10,
+    alpha: float = 2.0,
+    gamma: float | None = None,
+    target_rate: float = 0.25,
+    calibration_episodes: int = 50,
+    seed: int = 0,
+    progress: bool = True,
+) -> tuple[list[MethodResult], float]:
+    from tqdm import tqdm
+
+    if gamma is None:
+        gamma, _ = calibrate(task, policy, calibration_episodes, target_rate)
+    seeds = list(range(seed, seed + episodes))
+    per_method: dict[str, list[EpisodeEnded]] = {}
+    first_fired: dict[str, list[bool]] = {}
+    timings: dict[str, float] = {}
+    bar = tqdm(total=episodes * len(methods), desc=f"eval {task}", unit="ep", file=sys.stderr, disable=not progress)
+    for name in methods:
+        config = preset(name, n_mcmc=n_mcmc, gamma=gamma, **({} if name in ("mh_alpha1", "greedy", "sample", "best_of_n") else {"alpha": alpha}))
+        bar.set_postfix(method=name)
+        fired: list[bool] = []
+
+        def first_chunk(event, fired=fired) -> None:
+            if isinstance(event, ChunkDecided) and event.chunk == 0:
+                fired.append(event.gate_fired)
+
+        start = time.perf_counter()
+        per_method[name] = run_episodes(task, policy, config, seeds, sinks=[first_chunk], method=name, progress=bar.update)
+        timings[name] = (time.perf_counter() - start) / episodes
+        first_fired[name] = fired
+    bar.close()
+    greedy = {r.seed: r.success for r in per_method.get("greedy", [])}
+    results = []
+    for name in methods:
+        runs = per_method[name]
+        config = preset(name, n_mcmc=n_mcmc, gamma=gamma)
+        successes = sum(r.success for r in runs)
+        chunks = sum(r.chunks for r in runs)
+        proposals = sum(r.proposals for r in runs)
+        low, high = wilson_interval(successes, len(runs))
+        results.append(MethodResult(
+            method=name, config=asdict(config), episodes=len(runs), successes=successes, ci_low=low, ci_high=high,
+            trigger_rate=sum(r.gated_chunks for r in runs) / max(chunks, 1),
+            acceptance=(sum(r.accepted for r in runs) / proposals) if proposals and config.method == "caps" else math.nan,
+            changed_chunk_rate=sum(r.changed_chunks for r in runs) / max(chunks, 1),
+            seconds_per_episode=timings[name],
+            decision_ms_per_chunk=sum(r.decision_ms for r in runs) / max(chunks, 1),
+            wins_vs_greedy=sum(1 for r in runs if r.success and not greedy.get(r.seed, True)),
+            losses_vs_greedy=sum(1 for r in runs if not r.success and greedy.get(r.seed, False)),
+            first_chunk_trigger_rate=sum(first_fired[name]) / max(len(first_fired[name]), 1),
+        ))  # fmt: skip
+    return results, gamma
+
+
+def format_table(task: str, results: list[MethodResult], gamma: float, expert_note: str = "") -> str:
+    greedy_time = next((r.seconds_per_episode for r in results if r.method == "greedy"), math.nan)
+    lines = [
+        f"task {task}: {results[0].episodes} paired seeds; gated CAPS gamma = {gamma:.3f} (mean entropy, nats){expert_note}",
+        f"{'method':<12} {'success':>8} {'95% CI':>15} {'vs greedy +/-':>14} {'trigger':>8} {'1st-chunk':>9} "
+        f"{'accept':>7} {'changed':>8} {'time/ep':>9} {'x greedy':>9}",
+    ]
+    for r in results:
+        accept = f"{r.acceptance:7.2f}" if not math.isnan(r.acceptance) else f"{'-':>7}"
+        lines.append(
+            f"{r.method:<12} {r.success_rate:8.1%} {f'[{r.ci_low:.1%}, {r.ci_high:.1%}]':>15} "
+            f"{f'+{r.wins_vs_greedy} / -{r.losses_vs_greedy}':>14} {r.trigger_rate:8.1%} {r.first_chunk_trigger_rate:9.1%} "
+            f"{accept} {r.changed_chunk_rate:8.1%} {r.seconds_per_episode:8.3f}s {r.seconds_per_episode / greedy_time:8.2f}x"
+        )
+    return "\n".join(lines)

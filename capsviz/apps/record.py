@@ -1,0 +1,212 @@
+"""Record episodes of a policy under CAPS: one Rerun ``.rrd`` per episode plus a results table.
+
+A run directory holds ``episode_0000.rrd``, ``episode_0001.rrd``, ... (application id ``capsviz``, one
+recording id each, the run id in their properties) and ``results.json`` (and ``results.parquet``), in the
+spirit of lerobot-eval's ``eval_info.json``: per-episode rows and aggregates such as ``pc_success``.
+
+Crash safety: episodes run one at a time, so each file is complete (footer written) when its episode ends;
+the open file is flushed at least once a second; SIGINT/SIGTERM finalise it and the run reports the signal;
+``results.json`` is rewritten after every episode, so a ``kill -9`` leaves every earlier episode in it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import sys
+import uuid
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from capsviz.caps import CapsConfig
+from capsviz.runtime import run_episodes
+from capsviz.runtime.events import ChunkDecided, EpisodeEnded, EpisodeStarted, Event
+
+RESULTS_JSON = "results.json"
+RESULTS_PARQUET = "results.parquet"
+EPISODE_GLOB = "episode_*.rrd"
+
+
+def episode_file(index: int) -> str:
+    """File name of episode ``index`` in a run directory."""
+    return f"episode_{index:04d}.rrd"
+
+
+class RunExistsError(FileExistsError):
+    """The run directory exists and is not empty (pass ``overwrite=True`` to replace its recordings)."""
+
+
+def prepare_run_dir(out: Path, overwrite: bool) -> Path:
+    """Create ``out``; refuse a non-empty one unless ``overwrite``, which removes only what a run writes."""
+    if out.exists() and not out.is_dir():
+        raise RunExistsError(f"{out} exists and is not a directory")
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise RunExistsError(f"run directory {out} is not empty; pass --overwrite to replace its recordings")
+        for path in [*out.glob(EPISODE_GLOB), out / RESULTS_JSON, out / RESULTS_PARQUET]:
+            path.unlink(missing_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+@dataclass
+class _Latency:
+    """Per-episode chunk decision latencies (ms), collected from the trace."""
+
+    per_episode: dict[int, list[float]] = field(default_factory=dict)
+
+    def __call__(self, event: Event) -> None:
+        if isinstance(event, ChunkDecided):
+            self.per_episode.setdefault(event.episode, []).append(event.system1_ms + event.system2_ms)
+
+
+def _nan_to_none(x: float) -> float | None:
+    return None if isinstance(x, float) and math.isnan(x) else x
+
+
+def episode_row(end: EpisodeEnded, latencies: list[float], file: str, recording_id: str) -> dict[str, Any]:
+    """One ``per_episode`` row of the results table."""
+    lat = np.asarray(latencies or [math.nan])
+    return {
+        "episode_ix": end.episode,
+        "seed": end.seed,
+        "success": bool(end.success),
+        "steps": end.steps,
+        "chunks": end.chunks,
+        "gated_chunks": end.gated_chunks,
+        "trigger_rate": end.trigger_rate,
+        "proposals": end.proposals,
+        "accepted": end.accepted,
+        "acceptance": _nan_to_none(end.acceptance),
+        "changed_chunks": end.changed_chunks,
+        "decision_ms": end.decision_ms,
+        "latency_ms_mean": _nan_to_none(float(np.mean(lat))),
+        "latency_ms_p50": _nan_to_none(float(np.median(lat))),
+        "latency_ms_max": _nan_to_none(float(np.max(lat))),
+        "wall_seconds": end.wall_seconds,
+        "file": file,
+        "recording_id": recording_id,
+    }
+
+
+def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Aggregates over the finished episodes (lerobot-eval names where it has one: ``pc_success``)."""
+    n = len(rows)
+    chunks = sum(r["chunks"] for r in rows)
+    proposals = sum(r["proposals"] for r in rows)
+    return {
+        "n_episodes": n,
+        "pc_success": 100.0 * sum(r["success"] for r in rows) / n if n else None,
+        "avg_steps": sum(r["steps"] for r in rows) / n if n else None,
+        "trigger_rate": sum(r["gated_chunks"] for r in rows) / chunks if chunks else None,
+        "acceptance": sum(r["accepted"] for r in rows) / proposals if proposals else None,
+        "changed_chunk_rate": sum(r["changed_chunks"] for r in rows) / chunks if chunks else None,
+        "decision_ms_per_chunk": sum(r["decision_ms"] for r in rows) / chunks if chunks else None,
+        "eval_s": sum(r["wall_seconds"] for r in rows),
+        "eval_ep_s": sum(r["wall_seconds"] for r in rows) / n if n else None,
+    }
+
+
+def write_results(out: Path, info: dict[str, Any], rows: list[dict[str, Any]], *, parquet: bool = False) -> None:
+    """Write ``results.json`` atomically (a crash leaves the previous complete table), and Parquet if asked."""
+    table = {"info": info, "aggregated": aggregate(rows), "per_episode": rows}
+    tmp = out / f".{RESULTS_JSON}.tmp"
+    tmp.write_text(json.dumps(table, indent=2))
+    os.replace(tmp, out / RESULTS_JSON)
+    if parquet and rows:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        pq.write_table(pa.Table.from_pylist(rows), out / RESULTS_PARQUET)
+
+
+def record(
+    task: str,
+    policy: Any,  # CapsTokenPolicy
+    config: CapsConfig,
+    seeds: list[int],
+    out: Path,
+    *,
+    method: str = "custom",
+    policy_name: str = "",
+    cameras: bool = False,
+    lookahead: bool = True,
+    progress: bool = True,
+    on_event: Callable[[Event], None] | None = None,
+) -> tuple[dict[str, Any], int | None]:
+    """Record one episode per seed into the prepared run directory ``out``.
+
+    Returns:
+        (the results table written to ``results.json``, the number of the signal that stopped the run or
+        None when every episode finished).
+    """
+    import rerun as rr
+    from tqdm import tqdm
+
+    import capsviz
+    from capsviz.sinks import APPLICATION_ID, SCHEMA_VERSION, RerunSink, build_blueprint
+    from capsviz.sinks.provenance import git_commit, new_run_id
+
+    run_id = new_run_id()
+    blueprint = build_blueprint(cameras=cameras)
+    recording_ids: dict[int, str] = {}
+
+    def open_recording(e: EpisodeStarted) -> rr.RecordingStream:
+        recording_ids[e.episode] = str(uuid.uuid4())
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_ids[e.episode])
+        rec.save(out / episode_file(e.episode), default_blueprint=blueprint)
+        return rec
+
+    sink = RerunSink(open_recording, run_id=run_id, flush_seconds=1.0, background_flush=True)
+    latency = _Latency()
+    info = {
+        "task": task, "method": method, "config": asdict(config), "policy": policy_name, "seeds": list(seeds),
+        "run_id": run_id, "schema_version": SCHEMA_VERSION, "package_version": capsviz.__version__,
+        "git_commit": git_commit(), "cameras": cameras, "lookahead": lookahead, "interrupted": None,
+    }  # fmt: skip
+    rows: list[dict[str, Any]] = []
+    write_results(out, info, rows)
+    bar = tqdm(total=len(seeds), desc=f"record {task} {method}", unit="ep", file=sys.stderr, disable=not progress)
+
+    def on_end(event: Event) -> None:
+        if on_event is not None:
+            on_event(event)
+        if isinstance(event, EpisodeEnded):
+            rows.append(episode_row(event, latency.per_episode.pop(event.episode, []), episode_file(event.episode),
+                                    recording_ids.get(event.episode, "")))  # fmt: skip
+            write_results(out, info, rows)
+            bar.update(1)
+            bar.set_postfix(success=f"{sum(r['success'] for r in rows)}/{len(rows)}")
+
+    stopped: list[int] = []
+
+    def on_signal(signum: int, frame: object) -> None:
+        stopped.append(signum)
+        raise KeyboardInterrupt
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        run_episodes(task, policy, config, seeds, sinks=[sink, latency, on_end], method=method, policy_name=policy_name,
+                     batch_size=1, lookahead=lookahead, cameras=cameras)  # fmt: skip
+    except KeyboardInterrupt:
+        signum = stopped[0] if stopped else int(signal.SIGINT)
+        # Finalise the open file, then the table; further signals during clean-up are ignored.
+        for sig in previous:
+            signal.signal(sig, signal.SIG_IGN)
+        sink.close(f"interrupted by {signal.Signals(signum).name}")
+        info["interrupted"] = signal.Signals(signum).name
+        write_results(out, info, rows, parquet=True)
+        return {"info": info, "aggregated": aggregate(rows), "per_episode": rows}, signum
+    finally:
+        bar.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    sink.close("run ended")
+    write_results(out, info, rows, parquet=True)
+    return {"info": info, "aggregated": aggregate(rows), "per_episode": rows}, None

@@ -1,0 +1,78 @@
+"""``capsviz live``: watch a bundled task run under CAPS in the Rerun web viewer, recording it at the same time."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``live``; cheap (no rerun, torch or mujoco import)."""
+    parser = subparsers.add_parser(
+        "live",
+        help="run a task under CAPS and watch it live in the Rerun web viewer (works headless)",
+        description="Run episodes (seeds 0, 1, 2, ...) under a decoding method, serve the Rerun web viewer from "
+        "the rerun-sdk wheel with the recording streamed over gRPC, print the URLs, and record every episode to "
+        "recordings/live-<timestamp>/. Runs until Ctrl-C (or --episodes), then keeps serving until Ctrl-C.",
+    )
+    parser.add_argument("--task", default="fork", help="bundled task (fork, sequential, stack; default fork)")
+    parser.add_argument("--method", default="caps", help="method preset (default caps)")
+    parser.add_argument("--policy", default=None, help="checkpoint folder (default: the task's shipped checkpoint)")
+    parser.add_argument("--episodes", type=int, default=None, help="stop after this many episodes (default: never)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
+    parser.add_argument("--n-mcmc", type=int, default=None, help="System-2 budget N (default: the preset's)")
+    parser.add_argument("--alpha", type=float, default=None, help="sharpening exponent (default: the preset's)")
+    parser.add_argument("--gamma", type=float, default=None, help="gate threshold (default: the preset's)")
+    parser.add_argument("--gate", default=None, help="gate metric (default: the preset's)")
+    parser.add_argument("--connect", default=None, metavar="URL",
+                        help="stream to a viewer you already run (e.g. rerun+http://127.0.0.1:9876/proxy); serve nothing")  # fmt: skip
+    parser.add_argument("--web-port", type=int, default=9090, help="web viewer port (default 9090)")
+    parser.add_argument("--grpc-port", type=int, default=9876, help="gRPC port (default 9876)")
+    parser.add_argument("--no-record", action="store_true", help="do not write .rrd files")
+    parser.add_argument("--record-dir", type=Path, default=Path("recordings"), help="parent of the run directory (default recordings/)")
+    parser.add_argument("--fast", action="store_true", help="do not sleep to real time between control steps")
+    parser.add_argument("--exit-when-done", action="store_true", help="exit after --episodes instead of serving on")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="policy device (default cpu)")
+    parser.set_defaults(run=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    from capsviz.caps import PRESETS, CapsInputError
+    from capsviz.commands.record import build_config
+    from capsviz.envs import TASKS
+
+    def fail(message: str) -> int:
+        print(f"capsviz live: {message}", file=sys.stderr)
+        return 2
+
+    if args.task not in TASKS:
+        return fail(f"unknown task {args.task!r}; valid tasks: {', '.join(TASKS)}")
+    if args.method not in PRESETS:
+        return fail(f"unknown method {args.method!r}; choose from {', '.join(PRESETS)}")
+    if args.episodes is not None and args.episodes < 1:
+        return fail(f"--episodes must be >= 1, got {args.episodes}")
+    try:
+        config = build_config(args.method, args.n_mcmc, args.alpha, args.gamma, args.gate)
+    except CapsInputError as exc:
+        return fail(str(exc))
+    from capsviz.apps.live import live
+    from capsviz.policy.checkpoints import CheckpointError, load_policy
+
+    try:
+        policy = load_policy(args.policy or args.task, device=args.device)
+    except CheckpointError as exc:
+        return fail(str(exc))
+    try:
+        live(args.task, policy, config, method=args.method, policy_name=str(args.policy or args.task),
+             episodes=args.episodes, first_seed=args.seed, connect=args.connect, web_port=args.web_port,
+             grpc_port=args.grpc_port, record_dir=None if args.no_record else args.record_dir, fast=args.fast,
+             exit_when_done=args.exit_when_done)  # fmt: skip
+    except KeyboardInterrupt:
+        print("capsviz live: stopped", file=sys.stderr)
+        return 130
+    except OSError as exc:  # a busy port, an unwritable recordings directory
+        return fail(str(exc))
+    return 0

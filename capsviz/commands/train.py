@@ -1,0 +1,51 @@
+"""``capsviz train``: train the built-in action-token policy on a demonstrations dataset."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    parser = subparsers.add_parser(
+        "train",
+        help="train the built-in action-token policy on a LeRobot dataset (CPU, minutes)",
+        description="Train a CapsTokenPolicy (LeRobot PreTrainedPolicy) on a dataset written by `capsviz demos`, "
+        "from a fixed seed, and save it with save_pretrained (config.json + model.safetensors).",
+    )
+    parser.add_argument("--dataset", type=Path, required=True, help="LeRobot dataset folder (from `capsviz demos`)")
+    parser.add_argument("--out", type=Path, required=True, help="checkpoint folder to write")
+    parser.add_argument("--steps", type=int, default=2000, help="optimisation steps (default 2000)")
+    parser.add_argument("--batch-size", type=int, default=256, help="batch size (default 256)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of initialisation, batches and validation split (default 0)")
+    parser.add_argument("--actions-per-chunk", type=int, default=4, help="actions per chunk (default 4)")
+    parser.add_argument("--bins", type=int, default=33, help="bins per action dimension (default 33)")
+    parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3, cosine to 10%%)")
+    parser.add_argument("--overwrite", action="store_true", help="replace --out if it already holds a checkpoint")
+    parser.set_defaults(run=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.out.exists() and any(args.out.iterdir()) and not args.overwrite:
+        print(f"capsviz train: {args.out} exists and is not empty; pass --overwrite to replace it", file=sys.stderr)
+        return 2
+    if args.steps < 1 or args.batch_size < 1:
+        print("capsviz train: --steps and --batch-size must be >= 1", file=sys.stderr)
+        return 2
+    from capsviz.commands.demos import _quiet_lerobot
+    from capsviz.policy.training import train
+
+    _quiet_lerobot()
+    try:
+        report = train(args.dataset, args.out, steps=args.steps, batch_size=args.batch_size, seed=args.seed,
+                       actions_per_chunk=args.actions_per_chunk, n_bins=args.bins, lr=args.lr)  # fmt: skip
+    except FileNotFoundError as exc:
+        print(f"capsviz train: {exc}", file=sys.stderr)
+        return 2
+    print(f"trained {report.steps} steps in {report.seconds:.0f} s: train loss {report.train_loss:.4f}, "
+          f"validation loss {report.val_loss:.4f}, validation token accuracy {report.val_token_accuracy:.3f}")
+    print(report.path)
+    return 0

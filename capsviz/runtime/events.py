@@ -1,0 +1,136 @@
+"""Typed trace events of the CAPS control loop. The loop emits them; sinks (Rerun, viser) consume them.
+
+Arrays are numpy, one episode per event (the loop splits batched decisions per episode). Shapes: L tokens
+per chunk, A actions per chunk, D action dims, N System-2 iterations, S state dims, K ghost paths.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class EpisodeStarted:
+    episode: int
+    """Index of the episode within the run."""
+    seed: int
+    task: str
+    instruction: str
+    method: str
+    """Name of the decoding method (a ``capsviz.caps.PRESETS`` key or "custom")."""
+    config: dict[str, Any]
+    """The ``CapsConfig`` as a plain dict."""
+    policy: str
+    """Where the policy came from (checkpoint folder)."""
+    scene: str
+    """Path of the MJCF scene (sinks load it once for static meshes)."""
+    control_dt: float
+    """Simulated seconds per control step."""
+    body_names: tuple[str, ...]
+    """MuJoCo body names, in body id order (``StepTaken.body_pos`` rows)."""
+
+
+@dataclass(frozen=True)
+class ChunkDecided:
+    """One CAPS decision: System 1's greedy chunk, the gate, System 2's trace, the executed chunk."""
+
+    episode: int
+    step: int
+    """Control step at which the chunk starts executing."""
+    chunk: int
+    """Chunk index within the episode."""
+    tokens: np.ndarray
+    """``[L]`` int64 executed chunk."""
+    greedy_tokens: np.ndarray
+    """``[L]`` int64 greedy chunk."""
+    actions: np.ndarray
+    """``[A, D]`` float32 executed actions (decoded tokens)."""
+    greedy_actions: np.ndarray
+    """``[A, D]`` float32 greedy actions."""
+    entropy: np.ndarray
+    """``[L]`` float64 per-token entropy (nats) along the greedy chunk."""
+    gate_value: float
+    gate_fired: bool
+    gamma: float
+    proposals: np.ndarray
+    """``[N, L]`` int64 System-2 proposals (empty ``[0, L]`` when the gate did not fire)."""
+    proposal_actions: np.ndarray
+    """``[N, A, D]`` float32 decoded proposals."""
+    cut: np.ndarray
+    """``[N]`` int64."""
+    logp_new: np.ndarray
+    logp_old: np.ndarray
+    logq_fwd: np.ndarray
+    logq_rev: np.ndarray
+    accept_prob: np.ndarray
+    accepted: np.ndarray
+    """``[N]`` bool."""
+    system1_ms: float
+    system2_ms: float
+    """Wall time of this chunk's batched decision, milliseconds (shared by the episodes decided together)."""
+    ghost_paths: np.ndarray | None = None
+    """``[N, A, 3]`` predicted end-effector paths of the proposals (lookahead), when requested."""
+    executed_path: np.ndarray | None = None
+    """``[A, 3]`` predicted end-effector path of the executed chunk, when requested."""
+    greedy_path: np.ndarray | None = None
+    """``[A, 3]`` predicted end-effector path of the greedy chunk, when requested."""
+
+    @property
+    def changed(self) -> bool:
+        return bool((self.tokens != self.greedy_tokens).any())
+
+
+@dataclass(frozen=True)
+class StepTaken:
+    episode: int
+    step: int
+    """Control step index (0 = the first action)."""
+    sim_time: float
+    """Simulated time after the step, seconds."""
+    action: np.ndarray
+    """``[D]`` float32 executed action."""
+    state: np.ndarray
+    """``[S]`` float32 observation state before the action."""
+    ee_pos: np.ndarray
+    """``[3]`` end-effector position after the step, metres."""
+    body_pos: np.ndarray
+    """``[nbody, 3]`` world positions of every body after the step."""
+    body_quat: np.ndarray
+    """``[nbody, 4]`` world orientations (w, x, y, z)."""
+    subgoal: str
+    subgoal_index: int
+    subgoal_distance: float
+    progress: float
+    image: np.ndarray | None = None
+    """``[H, W, 3]`` uint8 camera image, when cameras are on."""
+
+
+@dataclass(frozen=True)
+class EpisodeEnded:
+    episode: int
+    seed: int
+    success: bool
+    steps: int
+    chunks: int
+    gated_chunks: int
+    proposals: int
+    accepted: int
+    changed_chunks: int
+    decision_ms: float
+    """Sum of this episode's decision wall times, milliseconds."""
+    wall_seconds: float
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def trigger_rate(self) -> float:
+        return self.gated_chunks / self.chunks if self.chunks else 0.0
+
+    @property
+    def acceptance(self) -> float:
+        return self.accepted / self.proposals if self.proposals else float("nan")
+
+
+Event = EpisodeStarted | ChunkDecided | StepTaken | EpisodeEnded

@@ -1,0 +1,13 @@
+"""Sinks of the control loop's trace events. ``rerun_sink.RerunSink`` writes Rerun recordings whose layout
+is ``blueprint.build_blueprint`` and whose contract is ``schema`` (``docs/recording-schema.md``).
+
+Only this package (and the apps) import rerun.
+"""
+
+from __future__ import annotations
+
+from capsviz.sinks.blueprint import build_blueprint
+from capsviz.sinks.rerun_sink import RerunSink
+from capsviz.sinks.schema import APPLICATION_ID, SCHEMA_VERSION
+
+__all__ = ["APPLICATION_ID", "SCHEMA_VERSION", "RerunSink", "build_blueprint"]

@@ -1,0 +1,404 @@
+"""``RerunSink``: turns the control loop's trace events into Rerun recordings, one recording per episode.
+
+Per-step and per-chunk data are buffered as rows and sent columnar (``send_columns``) every
+``flush_steps`` steps, at least every ``flush_seconds`` of wall time, and at the end of the episode;
+rare events (the scene, the instruction, properties) use ``rr.log`` once. Paths and timelines are those of
+``capsviz.sinks.schema`` (documented in ``docs/recording-schema.md``).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import rerun as rr
+
+import capsviz
+from capsviz.runtime.events import ChunkDecided, EpisodeEnded, EpisodeStarted, Event, StepTaken
+from capsviz.sinks import schema as s
+from capsviz.sinks.provenance import git_commit, new_run_id
+from capsviz.sinks.scene import log_scene, scene_model
+
+OpenRecording = Callable[[EpisodeStarted], rr.RecordingStream]
+"""Makes the recording stream of one episode, its sinks (file, gRPC) already set."""
+
+ACCEPTED_RGBA = (60, 200, 90, 255)
+REJECTED_RGBA = (230, 60, 60, 160)
+EXECUTED_RGBA = (40, 120, 255, 255)
+GREEDY_RGBA = (170, 170, 170, 255)
+GHOST_RADIUS = 0.005
+"""Line radius of ghost paths, metres."""
+
+_Columns = list[Any]
+_Maker = Callable[[dict[str, list[Any]]], _Columns]
+
+
+class _Rows:
+    """Rows of one entity over one set of timelines, sent in a single ``send_columns`` call."""
+
+    def __init__(self, path: str, timelines: tuple[str, ...], make: _Maker) -> None:
+        self.path, self.timelines, self.make = path, timelines, make
+        self.times: dict[str, list[float | int]] = {t: [] for t in timelines}
+        self.fields: dict[str, list[Any]] = {}
+
+    def add(self, times: dict[str, float | int], **fields: Any) -> None:
+        for name, value in fields.items():
+            self.fields.setdefault(name, []).append(value)
+        for timeline in self.timelines:  # times last: a row interrupted halfway is dropped by ``send``
+            self.times[timeline].append(times[timeline])
+
+    def __len__(self) -> int:
+        return len(self.times[self.timelines[0]])
+
+    def send(self, rec: rr.RecordingStream) -> None:
+        n = min([len(v) for v in self.times.values()] + [len(v) for v in self.fields.values()])
+        if n:
+            indexes = [
+                rr.TimeColumn(t, duration=np.asarray(v[:n], np.float64)) if t == s.SIM_TIME
+                else rr.TimeColumn(t, sequence=np.asarray(v[:n], np.int64))
+                for t, v in self.times.items()
+            ]  # fmt: skip
+            rec.send_columns(self.path, indexes=indexes, columns=self.make({k: v[:n] for k, v in self.fields.items()}))
+        for v in self.times.values():
+            v.clear()
+        for v in self.fields.values():
+            v.clear()
+
+
+def _scalars(f: dict[str, list[Any]]) -> _Columns:
+    """Rows of ``[D]`` (or scalar) values -> a Scalars column of D scalars per row."""
+    values = np.asarray(f["v"], np.float64)
+    return rr.Scalars.columns(scalars=values if values.ndim == 2 else values[:, None])
+
+
+def _transforms(f: dict[str, list[Any]]) -> _Columns:
+    return rr.Transform3D.columns(translation=np.asarray(f["t"], np.float32), quaternion=np.asarray(f["q"], np.float32))
+
+
+def _points(f: dict[str, list[Any]]) -> _Columns:
+    return rr.Points3D.columns(positions=np.asarray(f["p"], np.float32)).partition([1] * len(f["p"]))
+
+
+def _strips(f: dict[str, list[Any]]) -> _Columns:
+    """Rows of a list of ``[A, 3]`` strips each (possibly empty, which clears the entity at that row)."""
+    lengths = [len(row) for row in f["strips"]]
+    flat = [strip for row in f["strips"] for strip in row]
+    # One [S, A, 3] array takes rerun's vectorised path (every strip of an entity has the chunk's length A).
+    strips = np.stack(flat).astype(np.float32) if flat else np.zeros((0, 1, 3), np.float32)
+    colors = np.asarray([c for row in f["colors"] for c in row], np.uint8).reshape(-1, 4)
+    cols = rr.LineStrips3D.columns(strips=strips, colors=colors, radii=np.full(len(flat), GHOST_RADIUS, np.float32))
+    return cols.partition(lengths)
+
+
+def _text_log(f: dict[str, list[Any]]) -> _Columns:
+    return rr.TextLog.columns(text=f["text"], level=f["level"])
+
+
+def _jpeg(f: dict[str, list[Any]]) -> _Columns:
+    return rr.EncodedImage.columns(blob=f["jpeg"], media_type=["image/jpeg"] * len(f["jpeg"]))
+
+
+def _proposal(f: dict[str, list[Any]]) -> _Columns:
+    """One row per System-2 iteration: tokens ``[L]`` and actions ``[A*D]`` as lists, the rest scalars."""
+    n = len(f["cut"])
+    tokens = np.asarray(f["tokens"], np.int64)
+    actions = np.asarray(f["actions"], np.float32)
+    flat = rr.DynamicArchetype.columns(
+        archetype="Proposal",
+        components={"tokens": tokens.reshape(-1), "actions": actions.reshape(-1)},
+    )
+    scalar = rr.DynamicArchetype.columns(
+        archetype="Proposal",
+        components={
+            "iteration": np.asarray(f["iteration"], np.int64),
+            "cut": np.asarray(f["cut"], np.int64),
+            "logp_new": np.asarray(f["logp_new"], np.float64),
+            "logp_old": np.asarray(f["logp_old"], np.float64),
+            "logq_fwd": np.asarray(f["logq_fwd"], np.float64),
+            "logq_rev": np.asarray(f["logq_rev"], np.float64),
+            "accept_prob": np.asarray(f["accept_prob"], np.float64),
+            "accepted": np.asarray(f["accepted"], np.bool_),
+        },
+    )
+    token_col, action_col = list(flat)
+    return [token_col.partition([tokens.shape[1]] * n), action_col.partition([actions.shape[1]] * n), *scalar]
+
+
+STEP_TIMES = (s.STEP, s.CHUNK, s.SIM_TIME)
+CHUNK_TIMES = (s.STEP, s.CHUNK, s.SIM_TIME, s.MCMC_ITER)
+CHAIN_TIMES = (s.MCMC_ITER,)
+
+
+class _Episode:
+    """Buffers of one episode's recording."""
+
+    def __init__(self, rec: rr.RecordingStream, started: EpisodeStarted, body_paths: list[str]) -> None:
+        self.rec, self.started, self.body_paths = rec, started, body_paths
+        self.rows: dict[tuple[str, tuple[str, ...]], _Rows] = {}
+        self.chunk: ChunkDecided | None = None
+        self.chunk_entropy: np.ndarray = np.zeros((1, 1))
+        self.stride = max(int(started.config.get("n_mcmc", 1) or 1), 1)
+        self.last_step: StepTaken | None = None
+        self.pending_chain_start: int | None = None
+        self.subgoal = ""
+        self.steps_buffered = 0
+        self.last_flush = time.monotonic()
+
+    def row(self, path: str, timelines: tuple[str, ...], make: _Maker) -> _Rows:
+        key = (path, timelines)
+        rows = self.rows.get(key)
+        if rows is None:
+            rows = self.rows[key] = _Rows(path, timelines, make)
+        return rows
+
+    def send(self) -> None:
+        for rows in self.rows.values():
+            rows.send(self.rec)
+        self.steps_buffered = 0
+
+
+class RerunSink:
+    """A control-loop sink (``sink(event)``) writing one Rerun recording per episode.
+
+    Args:
+        open_recording: makes each episode's ``RecordingStream`` with its sinks set (and the default
+            blueprint embedded); the sink logs to it and disconnects it when the episode ends.
+        run_id: stored in every recording's properties; one per ``capsviz record``/``live`` run.
+        flush_steps: send the buffered columns every this many control steps.
+        flush_seconds: ... and at least this often (wall seconds), so a crash loses at most that much.
+        jpeg_quality: JPEG quality of camera images (1-100).
+        properties: extra entries for the ``capsviz`` recording property.
+        background_flush: also flush from a daemon thread when no event came for ``flush_seconds`` (a
+            slow decision), so the file on disk is never more than about ``flush_seconds`` behind.
+    """
+
+    def __init__(
+        self,
+        open_recording: OpenRecording,
+        *,
+        run_id: str | None = None,
+        flush_steps: int = 100,
+        flush_seconds: float = 1.0,
+        jpeg_quality: int = 85,
+        properties: dict[str, Any] | None = None,
+        background_flush: bool = False,
+    ) -> None:
+        self.open_recording = open_recording
+        self.run_id = run_id or new_run_id()
+        self.flush_steps = flush_steps
+        self.flush_seconds = flush_seconds
+        self.jpeg_quality = jpeg_quality
+        self.properties = dict(properties or {})
+        self._episodes: dict[int, _Episode] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        if background_flush:
+            threading.Thread(target=self._flush_when_idle, name="capsviz-rerun-flush", daemon=True).start()
+
+    def __call__(self, event: Event) -> None:
+        with self._lock:
+            if isinstance(event, StepTaken):
+                self._step(event)
+            elif isinstance(event, ChunkDecided):
+                self._chunk(event)
+            elif isinstance(event, EpisodeStarted):
+                self._start(event)
+            elif isinstance(event, EpisodeEnded):
+                self._end(event)
+
+    @property
+    def open_episodes(self) -> int:
+        """Episodes whose recording is still open."""
+        return len(self._episodes)
+
+    # -- episode boundaries -------------------------------------------------------------------------
+
+    def _start(self, e: EpisodeStarted) -> None:
+        rec = self.open_recording(e)
+        rec.send_recording_name(f"{e.task} {e.method} episode {e.episode} seed {e.seed}")
+        rec.send_property(s.PROPERTY, rr.AnyValues(**self._properties(e)))
+        body_paths = log_scene(rec, scene_model(e.scene), e.body_names)
+        rec.log(s.INSTRUCTION, rr.TextDocument(e.instruction, media_type=rr.MediaType.MARKDOWN), static=True)
+        rec.log(s.GAMMA, rr.SeriesLines(colors=[(255, 170, 0)], names=["gamma"], widths=[2.0]), static=True)
+        rec.log(s.GATE_VALUE, rr.SeriesLines(colors=[(150, 60, 210)], names=["gate value"], widths=[2.0]), static=True)
+        rec.log(s.GATE_SYSTEM, rr.SeriesLines(names=["system (0 = System 1, 1 = System 2)"]), static=True)
+        rec.log(s.EE, rr.Points3D.from_fields(radii=[0.008], colors=[EXECUTED_RGBA]), static=True)
+        self._episodes[e.episode] = _Episode(rec, e, body_paths)
+
+    def _end(self, e: EpisodeEnded) -> None:
+        ep = self._episodes.pop(e.episode, None)
+        if ep is None:
+            return
+        step, chunk = max(e.steps - 1, 0), max(e.chunks - 1, 0)
+        times = {s.STEP: step, s.CHUNK: chunk, s.SIM_TIME: step * ep.started.control_dt, s.MCMC_ITER: chunk * ep.stride}
+        ep.row(s.SUCCESS, CHUNK_TIMES, _scalars).add(times, v=float(e.success))
+        outcome = "success" if e.success else "failure"
+        ep.row(s.EVENTS, CHUNK_TIMES, _text_log).add(times, level="INFO" if e.success else "WARN",
+            text=f"episode {e.episode} (seed {e.seed}): {outcome} after {e.steps} steps; {e.gated_chunks}/{e.chunks} "
+                 f"chunks gated, {e.accepted}/{e.proposals} proposals accepted, {e.changed_chunks} chunks changed")  # fmt: skip
+        ep.rec.send_property("outcome", rr.AnyValues(success=bool(e.success), steps=e.steps, chunks=e.chunks,
+            gated_chunks=e.gated_chunks, proposals=e.proposals, accepted=e.accepted, changed_chunks=e.changed_chunks,
+            decision_ms=e.decision_ms, wall_seconds=e.wall_seconds))  # fmt: skip
+        self._finish(ep)
+
+    def close(self, reason: str = "interrupted") -> None:
+        """Finalise every open recording (send what is buffered, log ``reason``, flush, disconnect) and stop
+        the background flusher. Safe to call more than once."""
+        self._stop.set()
+        with self._lock:
+            self._close_open(reason)
+
+    def _close_open(self, reason: str) -> None:
+        for ep in list(self._episodes.values()):
+            last = ep.last_step
+            step = last.step if last else 0
+            chunk = ep.chunk.chunk if ep.chunk else 0
+            times = {s.STEP: step, s.CHUNK: chunk, s.SIM_TIME: step * ep.started.control_dt, s.MCMC_ITER: chunk * ep.stride}
+            ep.row(s.EVENTS, CHUNK_TIMES, _text_log).add(times, level="ERROR", text=f"episode {ep.started.episode}: {reason}")
+            ep.rec.send_property("outcome", rr.AnyValues(interrupted=reason))
+            self._finish(ep)
+        self._episodes.clear()
+
+    def _finish(self, ep: _Episode) -> None:
+        ep.send()
+        ep.rec.disconnect()  # flushes, then closes the file (writing its footer) or the gRPC stream
+
+    # -- per chunk ----------------------------------------------------------------------------------
+
+    def _chunk(self, e: ChunkDecided) -> None:
+        ep = self._episodes.get(e.episode)
+        if ep is None:
+            return
+        ep.chunk = e
+        a, d = e.actions.shape
+        ep.chunk_entropy = e.entropy.reshape(a, d) if e.entropy.size == a * d else np.full((a, 1), e.entropy.mean())
+        first_iter = e.chunk * ep.stride
+        times = {s.STEP: e.step, s.CHUNK: e.chunk, s.SIM_TIME: e.step * ep.started.control_dt, s.MCMC_ITER: first_iter}
+        n = len(e.cut)
+        system = "System 2" if e.gate_fired else "System 1"
+        text = f"chunk {e.chunk} at step {e.step}: {system} (gate {e.gate_value:.3f} {'>' if e.gate_fired else '<='} gamma {e.gamma:.3f})"
+        if e.gate_fired:
+            text += f"; {n} proposals, {int(e.accepted.sum())} accepted; {'changed' if e.changed else 'kept'} the greedy chunk"
+        ep.row(s.EVENTS, CHUNK_TIMES, _text_log).add(times, text=text, level="INFO")
+        ep.row(s.LATENCY, CHUNK_TIMES, _scalars).add(times, v=[e.system1_ms, e.system2_ms])
+        if e.executed_path is not None:
+            ep.row(s.GHOST_EXECUTED, CHUNK_TIMES, _strips).add(times, strips=[e.executed_path], colors=[EXECUTED_RGBA])
+            changed = e.changed and e.greedy_path is not None
+            ep.row(s.GHOST_GREEDY, CHUNK_TIMES, _strips).add(times, strips=[e.greedy_path] if changed else [],
+                                                             colors=[GREEDY_RGBA] if changed else [])  # fmt: skip
+        ghosts = e.ghost_paths if e.ghost_paths is not None and len(e.ghost_paths) == n else None
+        colors = [ACCEPTED_RGBA if ok else REJECTED_RGBA for ok in e.accepted]
+        if e.executed_path is not None:
+            ep.row(s.GHOST_PROPOSALS, CHUNK_TIMES, _strips).add(times, strips=list(ghosts) if ghosts is not None else [],
+                                                                colors=colors if ghosts is not None else [])  # fmt: skip
+        if n:
+            proposal = ep.row(s.PROPOSAL, CHUNK_TIMES, _proposal)
+            accept, logp, accepted = (ep.row(p, CHUNK_TIMES, _scalars) for p in (s.ACCEPT_PROB, s.LOGP, s.ACCEPTED))
+            chain = ep.row(s.GHOST_CHAIN, CHUNK_TIMES, _strips) if ghosts is not None else None
+            for k in range(n):
+                t = times | {s.MCMC_ITER: first_iter + k}
+                proposal.add(t, iteration=k, tokens=e.proposals[k], actions=e.proposal_actions[k].reshape(-1),
+                             cut=e.cut[k], logp_new=e.logp_new[k], logp_old=e.logp_old[k], logq_fwd=e.logq_fwd[k],
+                             logq_rev=e.logq_rev[k], accept_prob=e.accept_prob[k], accepted=bool(e.accepted[k]))  # fmt: skip
+                accept.add(t, v=e.accept_prob[k])
+                logp.add(t, v=[e.logp_new[k], e.logp_old[k]])
+                accepted.add(t, v=float(e.accepted[k]))
+                if chain is not None:
+                    chain.add(t, strips=[ghosts[k]], colors=[colors[k]])
+        # The world at the decision, on the mcmc_iter timeline, so scrubbing a chain keeps the scene in place.
+        if ep.last_step is not None:
+            self._chain_world(ep, ep.last_step, first_iter)
+        else:
+            ep.pending_chain_start = first_iter
+        self._maybe_flush(ep)
+
+    def _chain_world(self, ep: _Episode, step: StepTaken, mcmc_iter: int) -> None:
+        t = {s.MCMC_ITER: mcmc_iter}
+        for b, path in enumerate(ep.body_paths[1:], start=1):
+            w, x, y, z = step.body_quat[b]
+            ep.row(path, CHAIN_TIMES, _transforms).add(t, t=step.body_pos[b], q=(x, y, z, w))
+        ep.row(s.EE, CHAIN_TIMES, _points).add(t, p=step.ee_pos)
+
+    # -- per step -----------------------------------------------------------------------------------
+
+    def _step(self, e: StepTaken) -> None:
+        ep = self._episodes.get(e.episode)
+        if ep is None:
+            return
+        c = ep.chunk
+        chunk_index = c.chunk if c else 0
+        times = {s.STEP: e.step, s.CHUNK: chunk_index, s.SIM_TIME: e.step * ep.started.control_dt}
+        pos, quat = e.body_pos, e.body_quat
+        for b, path in enumerate(ep.body_paths[1:], start=1):
+            w, x, y, z = quat[b]
+            ep.row(path, STEP_TIMES, _transforms).add(times, t=pos[b], q=(x, y, z, w))
+        ep.row(s.EE, STEP_TIMES, _points).add(times, p=e.ee_pos)
+        ep.row(s.ACTION, STEP_TIMES, _scalars).add(times, v=e.action)
+        ep.row(s.STATE, STEP_TIMES, _scalars).add(times, v=e.state)
+        ep.row(s.PROGRESS, STEP_TIMES, _scalars).add(times, v=e.progress)
+        ep.row(s.SUBGOAL_DISTANCE, STEP_TIMES, _scalars).add(times, v=e.subgoal_distance)
+        if c is not None:
+            j = min(max(e.step - c.step, 0), len(ep.chunk_entropy) - 1)
+            ep.row(s.ENTROPY, STEP_TIMES, _scalars).add(times, v=ep.chunk_entropy[j])
+            ep.row(s.GATE_VALUE, STEP_TIMES, _scalars).add(times, v=c.gate_value)
+            ep.row(s.GAMMA, STEP_TIMES, _scalars).add(times, v=c.gamma)
+            ep.row(s.GATE_SYSTEM, STEP_TIMES, _scalars).add(times, v=float(c.gate_fired))
+        if e.subgoal != ep.subgoal:
+            ep.subgoal = e.subgoal
+            ep.row(s.EVENTS, CHUNK_TIMES, _text_log).add(times | {s.MCMC_ITER: chunk_index * ep.stride},
+                                                         text=f"step {e.step}: subgoal {e.subgoal_index}: {e.subgoal}", level="INFO")  # fmt: skip
+        if e.image is not None:
+            ep.row(s.CAMERA, STEP_TIMES, _jpeg).add(times, jpeg=self._encode_jpeg(e.image))
+        if ep.pending_chain_start is not None:
+            self._chain_world(ep, e, ep.pending_chain_start)
+            ep.pending_chain_start = None
+        ep.last_step = e
+        ep.steps_buffered += 1
+        self._maybe_flush(ep)
+
+    # -- helpers ------------------------------------------------------------------------------------
+
+    def _flush_when_idle(self) -> None:
+        while not self._stop.wait(self.flush_seconds / 2):
+            with self._lock:
+                for ep in self._episodes.values():
+                    self._maybe_flush(ep, idle_only=True)
+
+    def _maybe_flush(self, ep: _Episode, idle_only: bool = False) -> None:
+        now = time.monotonic()
+        due = now - ep.last_flush >= self.flush_seconds
+        if idle_only:
+            due = due and any(len(rows) for rows in ep.rows.values())
+        if ep.steps_buffered >= self.flush_steps or due:
+            ep.send()
+            ep.rec.flush(timeout_sec=0.0)  # start writing now; do not wait for the file
+            ep.last_flush = now
+
+    def _encode_jpeg(self, image: np.ndarray) -> bytes:
+        import cv2
+
+        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(image[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+        if not ok:
+            raise RuntimeError("JPEG encoding failed")
+        return buf.tobytes()
+
+    def _properties(self, e: EpisodeStarted) -> dict[str, Any]:
+        return {
+            "schema_version": s.SCHEMA_VERSION,
+            "run_id": self.run_id,
+            "episode": e.episode,
+            "seed": e.seed,
+            "task": e.task,
+            "instruction": e.instruction,
+            "method": e.method,
+            "policy": e.policy,
+            "config": json.dumps(e.config, default=str, sort_keys=True),
+            "control_dt": e.control_dt,
+            "package_version": capsviz.__version__,
+            "git_commit": git_commit(),
+            **self.properties,
+        }

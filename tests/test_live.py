@@ -1,0 +1,82 @@
+"""``capsviz live`` smoke test: the gRPC and web servers start on free ports, an episode streams and is
+recorded, and the viewer page renders in headless Chromium (canvas present and not blank)."""
+
+from __future__ import annotations
+
+import io
+import os
+import select
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from test_record import TASK, make_policy
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                 "--disable-background-networking", "--disable-component-update", "--no-first-run", "--disable-sync"]  # fmt: skip
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def read_line_with(proc: subprocess.Popen, needle: str, timeout: float) -> str:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([proc.stdout], [], [], 0.5)
+        if ready:
+            line = proc.stdout.readline()
+            if needle in line:
+                return line
+        assert proc.poll() is None, proc.stderr.read()
+    raise AssertionError(f"no line with {needle!r} within {timeout} s")
+
+
+@pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")
+def test_live_serves_the_viewer_and_records(tmp_path: Path) -> None:
+    from playwright.sync_api import sync_playwright
+    from PIL import Image
+
+    policy_dir = tmp_path / "policy"
+    make_policy().save_pretrained(policy_dir)
+    web, grpc = free_port(), free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "capsviz", "live", "--task", TASK, "--policy", str(policy_dir), "--episodes", "1", "--fast",
+         "--web-port", str(web), "--grpc-port", str(grpc), "--record-dir", str(tmp_path / "recordings"),
+         "--n-mcmc", "3", "--gate", "always"],
+        env=os.environ | {"OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    try:
+        url = read_line_with(proc, "Rerun web viewer:", 60).split(":", 1)[1].strip()
+        assert url.startswith(f"http://127.0.0.1:{web}/") and str(grpc) in url
+        read_line_with(proc, "still serving", 90)  # the episode streamed and its file was finalised
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(url)
+            page.wait_for_selector("canvas", timeout=60_000)
+            time.sleep(8)  # let the viewer load the wasm, connect and draw
+            shot = page.screenshot(path=str(tmp_path / "live.png"))
+            browser.close()
+        pixels = np.asarray(Image.open(io.BytesIO(shot)).convert("L"), np.float32)
+        assert pixels.std() > 10, "viewer page is blank"
+        files = list((tmp_path / "recordings").glob("live-*/episode_0000.rrd"))
+        assert len(files) == 1 and files[0].stat().st_size > 10_000
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    assert proc.returncode == 130

@@ -1,0 +1,98 @@
+"""The built-in policy: a LeRobot PreTrainedPolicy that trains, saves, loads and decodes under CAPS."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from capsviz.caps import CapsConfig, decode_chunk
+from capsviz.envs import TASKS, env_class
+from capsviz.policy.checkpoints import CheckpointError, bundled_checkpoint, load_policy
+from capsviz.policy.configuration_caps_token import CapsTokenConfig
+from capsviz.policy.modeling_caps_token import CapsTokenPolicy
+from capsviz.policy.tokenizer import ActionTokenizer, InstructionTokenizer
+from capsviz.policy.training import load_demonstrations, train
+
+
+def untrained(task: str = "fork") -> CapsTokenPolicy:
+    env = env_class(task)
+    vocabulary = InstructionTokenizer.from_instructions(env.INSTRUCTIONS).vocabulary
+    config = CapsTokenConfig(task=task, state_dim=env.state_dim, action_dim=env.action_dim, vocabulary=vocabulary, device="cpu")
+    return CapsTokenPolicy(config).eval()
+
+
+def test_action_tokens_round_trip_to_bin_centres() -> None:
+    tokenizer = ActionTokenizer(n_bins=33, action_dim=2, actions_per_chunk=4)
+    actions = torch.rand(5, 4, 2) * 2 - 1
+    tokens = tokenizer.encode(actions)
+    assert tokens.shape == (5, 8) and int(tokens.min()) >= 0 and int(tokens.max()) <= 32
+    assert float((tokenizer.decode(tokens) - actions).abs().max()) <= 1 / 32 + 1e-6
+    assert torch.equal(tokenizer.encode(tokenizer.decode(tokens)), tokens)
+
+
+def test_instructions_become_word_ids_and_unknown_words_are_marked() -> None:
+    tokenizer = InstructionTokenizer.from_instructions(["put the red block in the left bin"], max_len=10)
+    ids = tokenizer.encode(["put the red block", "put the purple block"])
+    assert ids.shape == (2, 10) and bool((ids[0, :4] > 1).all()) and int(ids[0, 4]) == 0
+    assert int(ids[1, 2]) == 1  # "purple" is unknown
+
+
+def test_the_policy_is_a_token_model_whose_cache_matches_full_recompute() -> None:
+    policy = untrained("sequential").double()
+    env = env_class("sequential")
+    state = torch.randn(6, env.state_dim, dtype=torch.float64)
+    context = policy.make_context(state, [env.INSTRUCTIONS[i] for i in range(6)])
+    context["state"] = context["state"].double()
+    config = CapsConfig(gate="always", n_mcmc=6)
+    seeds = torch.arange(6)
+    cached = decode_chunk(policy, context, config, seeds=seeds)
+    uncached = decode_chunk(policy, context, config.with_(use_prefix_cache=False), seeds=seeds)
+    assert torch.equal(cached.tokens, uncached.tokens) and torch.equal(cached.system2.chain, uncached.system2.chain)
+    assert cached.tokens.shape == (6, policy.config.chunk_len)
+
+
+def test_a_few_training_steps_lower_the_loss(demo_dataset: Path, tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    demos = load_demonstrations(demo_dataset, 4)
+    policy = untrained("fork")
+    batch = {"observation.state": demos.state[:128], "action": demos.actions[:128], "action_is_pad": demos.pad[:128], "task": demos.instruction[:128]}
+    before, _ = policy.forward(batch)
+    report = train(demo_dataset, tmp_path / "ckpt", steps=40, batch_size=64, progress=False)
+    after, _ = load_policy(report.path).forward(batch)
+    assert float(after.detach()) < float(before.detach()) - 0.5
+
+
+def test_save_pretrained_and_from_pretrained_round_trip(tmp_path: Path) -> None:
+    policy = untrained("stack")
+    policy.save_pretrained(tmp_path / "p")
+    assert json.loads((tmp_path / "p" / "config.json").read_text())["type"] == "capsviz_token"
+    loaded = load_policy(tmp_path / "p")
+    for (name, a), (_, b) in zip(policy.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(a, b), name
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_each_shipped_checkpoint_loads_and_decodes(task: str) -> None:
+    folder = bundled_checkpoint(task)
+    assert (folder / "model.safetensors").stat().st_size <= 5 * 1024 * 1024
+    policy = load_policy(task)
+    env = env_class(task)()
+    obs, _ = env.reset(seed=0)
+    batch = {"observation.state": torch.as_tensor(obs["state"]).unsqueeze(0), "task": [env.instruction]}
+    actions = policy.predict_action_chunk(batch)
+    assert actions.shape == (1, policy.config.actions_per_chunk, env.action_dim)
+    assert bool((actions.abs() <= 1).all())
+    decision = policy.decide(batch, CapsConfig(gate="always", n_mcmc=4), seeds=torch.zeros(1, dtype=torch.int64))
+    assert int(decision.system2.cut[:, 0].ge(0).sum()) == 4
+
+
+def test_a_missing_checkpoint_names_the_folder(tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match=str(tmp_path / "nope")):
+        load_policy(tmp_path / "nope")
+    (tmp_path / "half").mkdir()
+    (tmp_path / "half" / "config.json").write_text("{}")
+    with pytest.raises(CheckpointError, match="has no model.safetensors"):
+        load_policy(tmp_path / "half")

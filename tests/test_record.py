@@ -1,0 +1,237 @@
+"""``capsviz record``: recordings read back with ``rerun.chunk.RrdReader`` match the schema and the results
+table; crash safety under ``kill -9`` and SIGINT; a non-empty run directory is never overwritten."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from capsviz.caps import preset
+from capsviz.sinks import schema as s
+
+TASK = "fork"
+N_MCMC = 3
+CAPSVIZ = [sys.executable, "-m", "capsviz"]
+
+
+def make_policy(task: str = TASK):
+    """The shipped checkpoint when it exists, else an untrained policy of the right shape."""
+    from capsviz.policy.checkpoints import CheckpointError, load_policy
+
+    try:
+        return load_policy(task)
+    except CheckpointError:
+        from capsviz.envs import env_class
+        from capsviz.policy.configuration_caps_token import CapsTokenConfig
+        from capsviz.policy.modeling_caps_token import CapsTokenPolicy
+        from capsviz.policy.tokenizer import InstructionTokenizer
+
+        env = env_class(task)
+        vocabulary = InstructionTokenizer.from_instructions(env.INSTRUCTIONS).vocabulary
+        config = CapsTokenConfig(task=task, state_dim=env.state_dim, action_dim=env.action_dim, vocabulary=vocabulary, device="cpu")
+        return CapsTokenPolicy(config).eval()
+
+
+def record_run(out: Path, seeds: list[int], n_mcmc: int = N_MCMC) -> dict:
+    from capsviz.apps.record import prepare_run_dir, record
+
+    torch.set_num_threads(1)
+    config = preset("caps", gate="always", n_mcmc=n_mcmc)
+    results, signum = record(TASK, make_policy(), config, seeds, prepare_run_dir(out, False), method="caps",
+                             policy_name="test", progress=False)  # fmt: skip
+    assert signum is None
+    return results
+
+
+def read(path: Path):
+    from rerun.chunk import RrdReader
+
+    return RrdReader(str(path)).stream().collect()  # also reads a file without footer (a crash)
+
+
+def table(store, index: str | None, contents: list[str]):
+    return store.reader(index=index, contents=contents).to_arrow_table().to_pandas()
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("run") / "fork_caps"
+    record_run(out, [0, 1])
+    return out
+
+
+@pytest.fixture(scope="module")
+def policy_dir(tmp_path_factory) -> Path:
+    """A checkpoint folder for the CLI (the shipped one may not exist yet)."""
+    from capsviz.policy.checkpoints import bundled_checkpoint
+
+    if bundled_checkpoint(TASK).is_dir():
+        return bundled_checkpoint(TASK)
+    folder = tmp_path_factory.mktemp("policy") / TASK
+    make_policy().save_pretrained(folder)
+    return folder
+
+
+def test_every_step_has_entropy_gate_and_transforms(run_dir: Path) -> None:
+    results = json.loads((run_dir / "results.json").read_text())
+    assert len(results["per_episode"]) == 2
+    for row in results["per_episode"]:
+        store = read(run_dir / row["file"])
+        body = next(p for p in map(str, store.schema().entity_paths()) if p.startswith(s.BODIES + "/") and p.count("/") == 3
+                    and not p.endswith("/world"))  # fmt: skip
+        df = table(store, s.STEP, [s.ENTROPY, s.GATE_VALUE, s.GAMMA, s.GATE_SYSTEM, body, s.ACTION, s.STATE])
+        assert sorted(df[s.STEP].tolist()) == list(range(row["steps"]))
+        for column in (f"{s.ENTROPY}:Scalars:scalars", f"{s.GATE_VALUE}:Scalars:scalars", f"{s.GAMMA}:Scalars:scalars",
+                       f"{s.GATE_SYSTEM}:Scalars:scalars", f"{body}:Transform3D:translation",
+                       f"{body}:Transform3D:quaternion", f"{s.ACTION}:Scalars:scalars"):  # fmt: skip
+            assert df[column].notna().all(), column
+        # gate="always": System 2 on every step, entropies finite and non-negative (nats)
+        assert all(float(v[0]) == 1.0 for v in df[f"{s.GATE_SYSTEM}:Scalars:scalars"])
+        entropy = np.stack(df[f"{s.ENTROPY}:Scalars:scalars"].map(np.asarray))
+        assert np.isfinite(entropy).all() and (entropy >= 0).all()
+
+
+def test_every_gated_chunk_has_exactly_n_proposals_matching_the_table(run_dir: Path) -> None:
+    results = json.loads((run_dir / "results.json").read_text())
+    for row in results["per_episode"]:
+        store = read(run_dir / row["file"])
+        df = table(store, s.MCMC_ITER, [s.PROPOSAL])
+        df = df[df[f"{s.PROPOSAL}:Proposal:cut"].notna()]
+        per_chunk = df.groupby(s.CHUNK).size()
+        assert row["gated_chunks"] == row["chunks"] == len(per_chunk)
+        assert (per_chunk == N_MCMC).all()
+        assert len(df) == row["proposals"]
+        accepted = sum(bool(v[0]) for v in df[f"{s.PROPOSAL}:Proposal:accepted"])
+        assert accepted == row["accepted"]
+        tokens = df[f"{s.PROPOSAL}:Proposal:tokens"].iloc[0]
+        actions = df[f"{s.PROPOSAL}:Proposal:actions"].iloc[0]
+        assert len(tokens) == len(actions) > 0  # L = A * D tokens, one per action dimension
+        # mcmc_iter = chunk * N + k: contiguous per chunk, never shared between chunks
+        k = df[f"{s.PROPOSAL}:Proposal:iteration"].map(lambda v: int(v[0]))
+        assert (df[s.MCMC_ITER] == df[s.CHUNK] * N_MCMC + k).all()
+        ghosts = table(store, s.STEP, [s.GHOST_PROPOSALS, s.GHOST_EXECUTED])
+        strips = ghosts[f"{s.GHOST_PROPOSALS}:LineStrips3D:strips"].dropna()
+        assert len(strips) == row["chunks"] and all(len(v) == N_MCMC for v in strips)
+
+
+def test_properties_blueprint_and_outcome(run_dir: Path) -> None:
+    from rerun.chunk import RrdReader
+
+    results = json.loads((run_dir / "results.json").read_text())
+    ids = set()
+    for row in results["per_episode"]:
+        reader = RrdReader(str(run_dir / row["file"]))
+        (entry,) = reader.recordings()
+        assert entry.application_id == "capsviz"
+        ids.add(entry.recording_id)
+        assert entry.recording_id == row["recording_id"]
+        assert len(reader.blueprints()) == 1  # the default blueprint is embedded
+        props = table(reader.store().stream().collect(), None, ["/__properties/**"])
+        assert props["property:capsviz:schema_version"][0][0] == s.SCHEMA_VERSION
+        assert props["property:capsviz:run_id"][0][0] == results["info"]["run_id"]
+        assert props["property:capsviz:seed"][0][0] == row["seed"]
+        assert props["property:capsviz:task"][0][0] == TASK
+        assert json.loads(props["property:capsviz:config"][0][0])["n_mcmc"] == N_MCMC
+        assert bool(props["property:outcome:success"][0][0]) == row["success"]
+        assert props["property:outcome:steps"][0][0] == row["steps"]
+    assert len(ids) == 2
+    agg = results["aggregated"]
+    assert agg["n_episodes"] == 2
+    assert agg["pc_success"] == 100.0 * sum(r["success"] for r in results["per_episode"]) / 2
+    assert agg["trigger_rate"] == 1.0
+
+
+def test_files_verify(run_dir: Path) -> None:
+    files = sorted(run_dir.glob("episode_*.rrd"))
+    assert len(files) == 2
+    done = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", *map(str, files)],
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+
+
+def _start_record(out: Path, policy_dir: Path, episodes: int, n_mcmc: int) -> subprocess.Popen:
+    env = os.environ | {"OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen(
+        [*CAPSVIZ, "record", "--task", TASK, "--episodes", str(episodes), "--out", str(out), "--policy", str(policy_dir),
+         "--n-mcmc", str(n_mcmc), "--gate", "always", "--quiet"],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+
+def _wait_for_episodes(out: Path, n: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if len(json.loads((out / "results.json").read_text())["per_episode"]) >= n:
+                return
+        except (FileNotFoundError, json.JSONDecodeError):
+            pass
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.1)
+    raise AssertionError(f"no {n} finished episodes in {timeout} s")
+
+
+def test_kill_9_keeps_earlier_episodes_and_the_flushed_part(tmp_path: Path, policy_dir: Path) -> None:
+    out = tmp_path / "killed"
+    proc = _start_record(out, policy_dir, episodes=20, n_mcmc=24)
+    try:
+        _wait_for_episodes(out, 1, proc)
+        time.sleep(2.5)  # well inside the next episode: at least two 1-second flushes
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    rows = json.loads((out / "results.json").read_text())["per_episode"]
+    finished = [out / r["file"] for r in rows]
+    files = sorted(out.glob("episode_*.rrd"))
+    current = [f for f in files if f not in finished]
+    assert finished and len(current) == 1
+    done = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", *map(str, finished)],
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    partial = read(current[0])  # no footer: the flushed chunks still come back
+    steps = table(partial, s.STEP, [s.ACTION])
+    assert len(steps) > 0 and steps[f"{s.ACTION}:Scalars:scalars"].notna().any()
+
+
+def test_sigint_finalises_the_current_file_and_exits_non_zero(tmp_path: Path, policy_dir: Path) -> None:
+    out = tmp_path / "interrupted"
+    proc = _start_record(out, policy_dir, episodes=20, n_mcmc=24)
+    _wait_for_episodes(out, 1, proc)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGINT, err
+    assert "interrupted" in err
+    files = sorted(out.glob("episode_*.rrd"))
+    assert len(files) >= 2
+    done = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", *map(str, files)],
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert done.returncode == 0, done.stderr  # the interrupted episode's file is complete too
+    results = json.loads((out / "results.json").read_text())
+    assert results["info"]["interrupted"] == "SIGINT"
+    assert len(results["per_episode"]) == len(files) - 1
+
+
+def test_refuses_to_overwrite_and_rejects_bad_input(run_dir: Path, policy_dir: Path, tmp_path: Path) -> None:
+    before = {p.name: p.stat().st_mtime_ns for p in run_dir.iterdir()}
+    cases = [
+        (["--task", TASK, "--out", str(run_dir), "--policy", str(policy_dir)], "not empty"),
+        (["--task", "nope", "--out", str(tmp_path / "a")], "unknown task"),
+        (["--task", TASK, "--method", "nope", "--out", str(tmp_path / "b")], "unknown method"),
+        (["--task", TASK, "--out", str(tmp_path / "c"), "--policy", str(tmp_path / "missing")], "does not exist"),
+    ]
+    for args, message in cases:
+        done = subprocess.run([*CAPSVIZ, "record", "--episodes", "1", *args], capture_output=True, text=True, timeout=120)
+        assert done.returncode == 2, (args, done.stderr)
+        assert message in done.stderr and done.stderr.strip().count("\n") == 0, done.stderr
+    assert {p.name: p.stat().st_mtime_ns for p in run_dir.iterdir()} == before
+    assert not (tmp_path / "a").exists() and not (tmp_path / "c").exists()

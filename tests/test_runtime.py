@@ -1,0 +1,48 @@
+"""The control loop: episodes decide the same alone or batched, and the events add up to the results."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from capsviz.apps.evaluate import wilson_interval
+from capsviz.caps import preset
+from capsviz.policy.checkpoints import bundled_checkpoint, load_policy
+from capsviz.runtime import ChunkDecided, EpisodeEnded, EpisodeStarted, StepTaken, run_episodes
+
+
+@pytest.fixture(scope="module")
+def fork_policy():
+    return load_policy(bundled_checkpoint("fork"))
+
+
+def test_an_episode_decides_the_same_alone_or_in_a_batch(fork_policy) -> None:
+    config = preset("caps_always", n_mcmc=3)
+    batched = run_episodes("fork", fork_policy, config, [3, 4, 5], batch_size=3)
+    alone = run_episodes("fork", fork_policy, config, [3, 4, 5], batch_size=1)
+    key = lambda r: (r.seed, r.success, r.steps, r.chunks, r.accepted, r.changed_chunks)  # noqa: E731
+    assert [key(r) for r in batched] == [key(r) for r in alone]
+
+
+def test_events_add_up_to_the_episode_summaries(fork_policy) -> None:
+    events = []
+    config = preset("caps", gamma=0.0, n_mcmc=4)  # gamma 0: every chunk is gated
+    results = run_episodes("fork", fork_policy, config, [0, 1], sinks=[events.append], lookahead=True)
+    for result in results:
+        mine = [e for e in events if getattr(e, "episode", None) == result.episode]
+        assert isinstance(mine[0], EpisodeStarted) and isinstance(mine[-1], EpisodeEnded)
+        chunks = [e for e in mine if isinstance(e, ChunkDecided)]
+        steps = [e for e in mine if isinstance(e, StepTaken)]
+        assert len(chunks) == result.chunks == result.gated_chunks
+        assert len(steps) == result.steps
+        assert [s.step for s in steps] == list(range(result.steps))
+        assert all(c.proposals.shape[0] == 4 and c.ghost_paths.shape == (4, c.actions.shape[0], 3) for c in chunks)
+        assert sum(int(c.accepted.sum()) for c in chunks) == result.accepted
+        assert chunks[0].step == 0 and all(b.step - a.step == a.actions.shape[0] for a, b in zip(chunks, chunks[1:]))
+
+
+def test_wilson_interval_brackets_the_proportion() -> None:
+    low, high = wilson_interval(50, 100)
+    assert low < 0.5 < high and math.isclose(low + high, 1.0, rel_tol=1e-9)
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
