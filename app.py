@@ -1,7 +1,12 @@
-"""The main job of capsviz (`make demo` runs it): CAPS against its baselines, on data you can check.
+"""The main job of capsviz (`make demo` runs it): the live CAPS demo on the bundled `fork` scene.
 
-Today it runs the decoder on the paper's negative pivotal window (`capsviz pivotal`); arguments are passed
-through, e.g. `python app.py --alphas 2 4 8 --n-mcmc 40`.
+It runs the shipped fork policy under always-on CAPS, serves the Rerun web viewer (gRPC stream from this
+process, viewer from the rerun-sdk wheel), prints the URLs and records every episode to `recordings/`.
+Open the printed URL in a browser; Ctrl-C stops. Any `capsviz live` option can be added, e.g.
+`python app.py --method greedy`, `python app.py --task sequential --method caps --gamma 1.2`.
+
+Why always-on on `fork`: on this task the mean-entropy gate at a 25% trigger rate never fires on the
+first chunk, where the route is chosen (see the issue notes and `capsviz eval --task fork`).
 """
 
 from __future__ import annotations
@@ -11,4 +16,4 @@ import sys
 from capsviz.cli import main
 
 if __name__ == "__main__":
-    raise SystemExit(main(["pivotal", *sys.argv[1:]]))
+    raise SystemExit(main(["live", "--task", "fork", "--method", "caps_always", *sys.argv[1:]]))

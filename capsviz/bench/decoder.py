@@ -18,6 +18,26 @@ from capsviz.caps import CapsConfig, calibrate_gamma, decode_chunk
 from capsviz.policy import ActionTokenTransformer, TransformerConfig
 
 
+def policy_contexts(task: str, policy, count: int, seed: int) -> list[dict[str, torch.Tensor]]:
+    """Contexts the shipped policy meets: states of its own greedy rollouts on ``task``."""
+    from capsviz.caps import CapsConfig
+    from capsviz.runtime import ChunkDecided, StepTaken, run_episodes
+    from capsviz.runtime.events import EpisodeStarted
+
+    seen: list[tuple[torch.Tensor, str]] = []
+    instruction: dict[int, str] = {}
+
+    def collect(event) -> None:
+        if isinstance(event, EpisodeStarted):
+            instruction[event.episode] = event.instruction
+        elif isinstance(event, StepTaken):
+            seen.append((torch.as_tensor(event.state), instruction[event.episode]))
+
+    run_episodes(task, policy, CapsConfig(method="greedy"), list(range(seed, seed + 20)), sinks=[collect])
+    picks = torch.randperm(len(seen), generator=torch.Generator().manual_seed(seed))[:count]
+    return [policy.make_context(seen[i][0].unsqueeze(0), [seen[i][1]]) for i in picks.tolist()]
+
+
 def random_contexts(model: ActionTokenTransformer, count: int, seed: int) -> list[dict[str, torch.Tensor]]:
     g = torch.Generator().manual_seed(seed)
     return [
@@ -57,8 +77,11 @@ def per_chunk_seconds(model: ActionTokenTransformer, contexts: list[dict[str, to
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="capsviz bench decoder", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--chunk-len", type=int, default=8, help="L, tokens per chunk (default 8)")
-    parser.add_argument("--vocab", type=int, default=33, help="action tokens (default 33 bins)")
+    parser.add_argument("--model", default="fork",
+                        help="a shipped policy's task (fork: L=8, sequential/stack: L=16; contexts from its own greedy "
+                             "rollouts) or 'random' (random weights, contexts and --chunk-len/--vocab; default fork)")
+    parser.add_argument("--chunk-len", type=int, default=8, help="L of the random model (default 8)")
+    parser.add_argument("--vocab", type=int, default=33, help="action tokens of the random model (default 33 bins)")
     parser.add_argument("--contexts", type=int, default=40, help="batch-1 contexts timed per setting (default 40)")
     parser.add_argument("--repeats", type=int, default=3, help="timed repeats per setting; the median is kept (default 3)")
     parser.add_argument("--trigger-rate", type=float, default=0.2, help="gated CAPS target trigger rate (default 0.2)")
@@ -70,17 +93,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
 
     torch.manual_seed(0)
-    model = ActionTokenTransformer(TransformerConfig(state_dim=16, vocab_size=args.vocab, chunk_len=args.chunk_len)).eval()
-    with torch.no_grad():
-        model.head.weight.mul_(args.logit_scale)
-    contexts = random_contexts(model, args.contexts, seed=1)
-    calibration = stack(random_contexts(model, 400, seed=2))
+    if args.model == "random":
+        model = ActionTokenTransformer(TransformerConfig(state_dim=16, vocab_size=args.vocab, chunk_len=args.chunk_len)).eval()
+        with torch.no_grad():
+            model.head.weight.mul_(args.logit_scale)
+        contexts = random_contexts(model, args.contexts, seed=1)
+        calibration = stack(random_contexts(model, 400, seed=2))
+        batch64 = stack(random_contexts(model, 64, seed=3))
+        described = f"ActionTokenTransformer, {model.num_parameters():,} parameters, random weights (logit scale {args.logit_scale})"
+    else:
+        from capsviz.policy.checkpoints import load_policy
+
+        model = load_policy(args.model)
+        contexts = policy_contexts(args.model, model, args.contexts, seed=1)
+        calibration = stack(policy_contexts(args.model, model, 400, seed=2))
+        batch64 = stack(policy_contexts(args.model, model, 64, seed=3))
+        described = f"shipped {args.model} policy, {sum(p.numel() for p in model.parameters()):,} parameters"
     gate_values = decode_chunk(model, calibration, CapsConfig(method="greedy"), seeds=torch.arange(400)).gate_value
     gamma = calibrate_gamma(gate_values, args.trigger_rate)
 
-    print(f"model: ActionTokenTransformer, {model.num_parameters():,} parameters, L={args.chunk_len}, V={args.vocab}, "
-          f"random weights (logit scale {args.logit_scale}); torch {torch.__version__}, {torch.get_num_threads()} threads")
-    print(f"greedy-chunk mean entropy over 400 contexts: median {float(gate_values.median()):.3f} nats; "
+    print(f"model: {described}, L={model.chunk_len}, V={model.vocab_size}; torch {torch.__version__}, "
+          f"{torch.get_num_threads()} threads")
+    print(f"greedy-chunk mean entropy over {gate_values.numel()} contexts: median {float(gate_values.median()):.3f} nats; "
           f"gamma for a {args.trigger_rate:.0%} trigger rate: {gamma:.3f}")
     print()
     settings = [
@@ -104,7 +138,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{name:<34} {row[0][0] * 1e3:>11.2f} ms {row[0][1]:>6.2f}x {row[1][0] * 1e3:>8.2f} ms {row[1][1]:>6.2f}x {rate:>8.0%}")
     print()
     print("batch 64 vs batch 1 (prefix reuse), per item:")
-    batch64 = stack(random_contexts(model, 64, seed=3))
     for name, config in settings[:3]:
         single, _ = per_chunk_seconds(model, contexts, config, args.repeats)
         batched = median_seconds(lambda: decode_chunk(model, batch64, config, seeds=torch.arange(64)), args.repeats) / 64
