@@ -46,3 +46,23 @@ def test_wilson_interval_brackets_the_proportion() -> None:
     low, high = wilson_interval(50, 100)
     assert low < 0.5 < high and math.isclose(low + high, 1.0, rel_tol=1e-9)
     assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
+
+
+def test_evaluation_pairs_methods_by_seed_and_counts_wins_and_losses(fork_policy) -> None:
+    from capsviz.apps.evaluate import evaluate
+
+    results, gamma = evaluate("fork", fork_policy, ("greedy", "best_of_n"), episodes=6, n_mcmc=4, gamma=1.5, progress=False)
+    greedy, best = results
+    assert gamma == 1.5 and greedy.episodes == best.episodes == 6
+    assert greedy.wins_vs_greedy == greedy.losses_vs_greedy == 0
+    assert best.successes - greedy.successes == best.wins_vs_greedy - best.losses_vs_greedy
+    assert greedy.trigger_rate == 0.0 and best.trigger_rate == 1.0
+
+
+def test_eval_command_names_a_bad_task_or_method(capsys) -> None:
+    from capsviz.cli import main
+
+    assert main(["eval", "--task", "nosuch"]) == 2
+    assert "unknown task 'nosuch'; valid tasks: fork, sequential, stack" in capsys.readouterr().err
+    assert main(["eval", "--task", "fork", "--methods", "beam"]) == 2
+    assert "unknown method 'beam'" in capsys.readouterr().err

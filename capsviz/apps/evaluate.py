@@ -53,6 +53,14 @@ class MethodResult:
         return self.successes / self.episodes if self.episodes else math.nan
 
 
+def method_config(name: str, n_mcmc: int, alpha: float, gamma: float) -> CapsConfig:
+    """The preset ``name`` with the run's N and gamma, and its alpha unless the preset fixes alpha = 1."""
+    overrides: dict[str, object] = {"n_mcmc": n_mcmc, "gamma": gamma}
+    if name in ("caps", "caps_always"):
+        overrides["alpha"] = alpha
+    return preset(name, **overrides)
+
+
 def calibrate(task: str, policy, episodes: int, target_rate: float, gate: str = "mean_entropy") -> tuple[float, list[float]]:
     """gamma at ``target_rate`` over every chunk of greedy rollouts on calibration seeds; also returns the
     gate values of the episodes' first chunks."""
@@ -93,8 +101,8 @@ def evaluate(
     first_fired: dict[str, list[bool]] = {}
     timings: dict[str, float] = {}
     bar = tqdm(total=episodes * len(methods), desc=f"eval {task}", unit="ep", file=sys.stderr, disable=not progress)
-    for name in methods:
-        config = preset(name, n_mcmc=n_mcmc, gamma=gamma, **({} if name in ("mh_alpha1", "greedy", "sample", "best_of_n") else {"alpha": alpha}))
+    configs = {name: method_config(name, n_mcmc, alpha, gamma) for name in methods}
+    for name, config in configs.items():
         bar.set_postfix(method=name)
         fired: list[bool] = []
 
@@ -109,9 +117,8 @@ def evaluate(
     bar.close()
     greedy = {r.seed: r.success for r in per_method.get("greedy", [])}
     results = []
-    for name in methods:
+    for name, config in configs.items():
         runs = per_method[name]
-        config = preset(name, n_mcmc=n_mcmc, gamma=gamma)
         successes = sum(r.success for r in runs)
         chunks = sum(r.chunks for r in runs)
         proposals = sum(r.proposals for r in runs)

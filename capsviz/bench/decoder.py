@@ -21,7 +21,7 @@ from capsviz.policy import ActionTokenTransformer, TransformerConfig
 def policy_contexts(task: str, policy, count: int, seed: int) -> list[dict[str, torch.Tensor]]:
     """Contexts the shipped policy meets: states of its own greedy rollouts on ``task``."""
     from capsviz.caps import CapsConfig
-    from capsviz.runtime import ChunkDecided, StepTaken, run_episodes
+    from capsviz.runtime import StepTaken, run_episodes
     from capsviz.runtime.events import EpisodeStarted
 
     seen: list[tuple[torch.Tensor, str]] = []
