@@ -54,8 +54,9 @@ class CapsConfig:
     """Distribution of the MH cut index over [0, L); ``None`` is uniform. Must have L entries summing to 1.
     Any state-independent choice keeps MH exact, because it cancels in the Hastings ratio."""
     prefetch: int | None = None
-    """MH proposals drawn per batched pass (pre-fetching MH); ``None`` means ``min(n_mcmc, 16)``. Only
-    speed changes: decisions are identical for every value."""
+    """MH iterations K drawn per batched pass (pre-fetching MH); ``None`` picks K from the number of gated
+    chains (see ``capsviz.caps.mh.prefetch_shape``). Only speed changes: decisions are identical for
+    every value."""
     prefetch_depth: int | None = None
     """Moves one pre-fetch pass can follow (depth of its proposal tree); ``None`` picks the deepest tree
     of at most ``clamp(512 / G, 2, 64)`` rows per chain for G gated chains. Only speed changes: decisions
@@ -98,11 +99,6 @@ class CapsConfig:
     def temperature(self) -> float:
         """The MH proposal temperature actually used (``proposal_temperature`` or ``1 / alpha``)."""
         return self.proposal_temperature if self.proposal_temperature is not None else 1.0 / self.alpha
-
-    @property
-    def prefetch_size(self) -> int:
-        """Proposals per batched MH pass (at least 1)."""
-        return self.prefetch if self.prefetch is not None else min(max(self.n_mcmc, 1), 16)
 
     def with_(self, **changes: object) -> CapsConfig:
         """A copy with some fields changed (validated again)."""

@@ -92,9 +92,25 @@ def tree_depth(span: int, max_rows: int) -> int:
 
 
 def _rows_per_chain(chains: int) -> int:
-    """Tree size of the automatic depth: deep trees for a few chains (latency: calls are overhead-bound),
-    shallow ones for many (throughput: the rows of a pass are real compute)."""
+    """Row budget of one chain's tree: big trees for a few chains (latency: small calls cost their
+    overhead, whatever their rows), small ones for many (throughput: rows are real compute)."""
     return max(2, min(64, 512 // max(chains, 1)))
+
+
+def prefetch_shape(config: CapsConfig, chains: int) -> tuple[int, int]:
+    """(span K, depth D) of the pre-fetch tree for ``chains`` gated chains.
+
+    Automatic (``prefetch`` None): the largest K whose full tree (depth K, 2**K rows) fits the row
+    budget, so that one pass always covers K iterations, whatever they accept. A set ``prefetch`` keeps
+    its K, with the deepest tree that fits (or ``prefetch_depth``)."""
+    budget = _rows_per_chain(chains)
+    if config.prefetch is None:
+        span = max(1, min(config.n_mcmc, budget.bit_length() - 1))
+    else:
+        span = config.prefetch
+    if config.prefetch_depth is not None:
+        return span, min(config.prefetch_depth, span)
+    return span, tree_depth(span, budget)
 
 
 def metropolis_hastings(
@@ -118,8 +134,7 @@ def metropolis_hastings(
     chains, length, vocab = base_lp.shape
     device = chunk.device
     n_iter, alpha, temp = config.n_mcmc, config.alpha, config.temperature
-    span = config.prefetch_size
-    depth = config.prefetch_depth if config.prefetch_depth is not None else tree_depth(span, _rows_per_chain(chains))
+    span, depth = prefetch_shape(config, chains)
     tree = proposal_tree(span, depth)
     tree_parent, tree_offset, tree_child = (x.to(device) for x in (tree.parent, tree.offset, tree.child))
     width = tree.width
