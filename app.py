@@ -1,9 +1,10 @@
 """The main job of capsviz (`make demo` runs it): the live CAPS demo on the bundled `fork` scene.
 
-It runs the shipped fork policy under always-on CAPS, serves the Rerun web viewer (gRPC stream from this
-process, viewer from the rerun-sdk wheel), prints the URLs and records every episode to `recordings/`.
-Open the printed URL in a browser; Ctrl-C stops. Any `capsviz live` option can be added, e.g.
-`python app.py --method greedy`, `python app.py --task sequential --method caps --gamma 1.2`.
+It runs 20 episodes of the shipped fork policy under always-on CAPS at real-time pace, serves the Rerun
+web viewer (gRPC stream from this process, viewer from the rerun-sdk wheel), prints the URLs and records
+every episode to `recordings/live-<time>/` (about 0.5 MB each); then it keeps serving until Ctrl-C. Any
+`capsviz live` option can be added and wins, e.g. `python app.py --method greedy`,
+`python app.py --episodes 200 --fast`, `python app.py --task sequential --method caps --gamma 1.2`.
 
 Why always-on on `fork`: on this task the mean-entropy gate at a 25% trigger rate never fires on the
 first chunk, where the route is chosen (see the issue notes and `capsviz eval --task fork`).
@@ -16,4 +17,4 @@ import sys
 from capsviz.cli import main
 
 if __name__ == "__main__":
-    raise SystemExit(main(["live", "--task", "fork", "--method", "caps_always", *sys.argv[1:]]))
+    raise SystemExit(main(["live", "--task", "fork", "--method", "caps_always", "--episodes", "20", *sys.argv[1:]]))

@@ -79,4 +79,4 @@ def test_live_serves_the_viewer_and_records(tmp_path: Path) -> None:
             proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
             proc.kill()
-    assert proc.returncode == 130
+    assert proc.returncode == 0  # Ctrl-C is how a live session ends: recordings finalised, clean exit

@@ -103,6 +103,9 @@ def live(
         target = servers.grpc_url
         print_fn(f"Rerun web viewer: {servers.web_url}")
         print_fn(f"gRPC stream:      {servers.grpc_url}  (native viewer: rerun '{servers.grpc_url}')")
+        print_fn("note: rerun-sdk 0.41's servers listen on every network interface (it has no bind option), "
+                 "so anyone who can reach this machine can watch; use --connect to stream to your own viewer")
+        print_fn("in the viewer, pick an episode under Sources (the 'capsviz live server' entry holds no data)")
     run_dir = None
     if record_dir is not None:
         run_dir = record_dir / f"live-{datetime.now():%Y%m%d-%H%M%S}"

@@ -13,7 +13,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     lines = "\n".join(f"  {name:<10} {what}" for name, what in BENCHMARKS.items())
     parser = subparsers.add_parser(
         "bench",
-        help="run a benchmark (decoder, lookahead)",
+        help=f"run a benchmark ({', '.join(BENCHMARKS)})",
         description=f"Run a benchmark; it prints costs and ratios measured side by side in one run.\n\n{lines}\n\n"
         "Arguments after NAME go to the benchmark: `capsviz bench decoder --help`.",
         formatter_class=argparse.RawDescriptionHelpFormatter,

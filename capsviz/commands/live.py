@@ -65,14 +65,21 @@ def run(args: argparse.Namespace) -> int:
         policy = load_policy(args.policy or args.task, device=args.device)
     except CheckpointError as exc:
         return fail(str(exc))
+    import signal
+
+    def on_sigterm(signum: int, frame: object) -> None:  # finalise the open recording as Ctrl-C does
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_sigterm)
     try:
         live(args.task, policy, config, method=args.method, policy_name=str(args.policy or args.task),
              episodes=args.episodes, first_seed=args.seed, connect=args.connect, web_port=args.web_port,
              grpc_port=args.grpc_port, record_dir=None if args.no_record else args.record_dir, fast=args.fast,
              exit_when_done=args.exit_when_done)  # fmt: skip
     except KeyboardInterrupt:
-        print("capsviz live: stopped", file=sys.stderr)
-        return 130
+        # Stopping a live session is how it normally ends: the open recording is finalised, exit 0.
+        print("capsviz live: stopped; recordings finalised", file=sys.stderr)
+        return 0
     except OSError as exc:  # a busy port, an unwritable recordings directory
         return fail(str(exc))
     return 0
