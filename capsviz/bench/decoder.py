@@ -53,26 +53,29 @@ def stack(contexts: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor
     return {key: torch.cat([c[key] for c in contexts]) for key in contexts[0]}
 
 
-def median_seconds(fn: Callable[[], object], repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+def interleaved_medians(runs: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Median wall seconds of each run, timing them round-robin (one of each per round) so that the
+    machine's drift over the benchmark hits every setting alike. One untimed warm-up round first."""
+    for fn in runs.values():
         fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    times: dict[str, list[float]] = {name: [] for name in runs}
+    for _ in range(repeats):
+        for name, fn in runs.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
-def per_chunk_seconds(model: ActionTokenTransformer, contexts: list[dict[str, torch.Tensor]], config: CapsConfig, repeats: int) -> tuple[float, float]:
-    """(median seconds per chunk at batch 1 over the given contexts, trigger rate)."""
-    fired = []
+def sweep(model, contexts: list[dict[str, torch.Tensor]], config: CapsConfig, fired: list[bool]) -> Callable[[], None]:
+    """One batch-1 decision per context; records which fired."""
 
     def run() -> None:
         fired.clear()
         for i, ctx in enumerate(contexts):
             fired.append(bool(decode_chunk(model, ctx, config, seeds=torch.tensor([i])).gate_fired[0]))
 
-    return median_seconds(run, repeats) / len(contexts), sum(fired) / len(fired)
+    return run
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -124,23 +127,32 @@ def main(argv: Sequence[str] | None = None) -> int:
         (f"CAPS gated N=5 (gamma {gamma:.2f})", CapsConfig(gamma=gamma, n_mcmc=5)),
         (f"CAPS gated N=10 (gamma {gamma:.2f})", CapsConfig(gamma=gamma, n_mcmc=10)),
     ]
+    runs: dict[str, Callable[[], object]] = {}
+    fired: dict[str, list[bool]] = {}
+    for name, config in settings:
+        for reuse in (True, False):
+            key = f"{name}|{reuse}"
+            fired[key] = []
+            runs[key] = sweep(model, contexts, config.with_(use_prefix_cache=reuse), fired[key])
+    for name, config in settings[:3]:
+        runs[f"{name}|batch64"] = lambda config=config: decode_chunk(model, batch64, config, seeds=torch.arange(64))
+    seconds = interleaved_medians(runs, args.repeats)
+
     header = f"{'batch 1, per chunk':<34} {'prefix reuse':>14} {'ratio':>7} {'no reuse':>11} {'ratio':>7} {'trigger':>8}"
     print(header)
     print("-" * len(header))
-    base: dict[bool, float] = {}
-    for name, config in settings:
-        row = []
-        rate = 0.0
+    per_chunk = {key: t / len(contexts) for key, t in seconds.items() if not key.endswith("batch64")}
+    for name, _ in settings:
+        cells = []
         for reuse in (True, False):
-            seconds, rate = per_chunk_seconds(model, contexts, config.with_(use_prefix_cache=reuse), args.repeats)
-            base.setdefault(reuse, seconds)
-            row.append((seconds, seconds / base[reuse]))
-        print(f"{name:<34} {row[0][0] * 1e3:>11.2f} ms {row[0][1]:>6.2f}x {row[1][0] * 1e3:>8.2f} ms {row[1][1]:>6.2f}x {rate:>8.0%}")
+            t = per_chunk[f"{name}|{reuse}"]
+            cells.append(f"{t * 1e3:>{11 if reuse else 8}.2f} ms {t / per_chunk[f'greedy|{reuse}']:>6.2f}x")
+        rate = sum(fired[f"{name}|True"]) / len(contexts)
+        print(f"{name:<34} {cells[0]} {cells[1]} {rate:>8.0%}")
     print()
     print("batch 64 vs batch 1 (prefix reuse), per item:")
-    for name, config in settings[:3]:
-        single, _ = per_chunk_seconds(model, contexts, config, args.repeats)
-        batched = median_seconds(lambda: decode_chunk(model, batch64, config, seeds=torch.arange(64)), args.repeats) / 64
+    for name, _ in settings[:3]:
+        single, batched = per_chunk[f"{name}|True"], seconds[f"{name}|batch64"] / 64
         print(f"  {name:<32} batch 1 {single * 1e3:8.2f} ms   batch 64 {batched * 1e3:8.3f} ms/item   ({batched / single:.3f} of batch 1)")
     return 0
 
