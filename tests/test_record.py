@@ -180,12 +180,29 @@ def _wait_for_episodes(out: Path, n: int, proc: subprocess.Popen, timeout: float
     raise AssertionError(f"no {n} finished episodes in {timeout} s")
 
 
+def _wait_for_flushed_steps_of_the_current_episode(out: Path, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    """Return once the episode being recorded has step data on disk (its flushes reached the file)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        finished = {r["file"] for r in json.loads((out / "results.json").read_text())["per_episode"]}
+        current = [f for f in sorted(out.glob("episode_*.rrd")) if f.name not in finished]
+        if current:
+            try:
+                if len(table(read(current[-1]), s.STEP, [s.ACTION])) > 0:
+                    return
+            except ValueError:  # nothing on the step timeline yet
+                pass
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    raise AssertionError(f"the current episode flushed no step within {timeout} s")
+
+
 def test_kill_9_keeps_earlier_episodes_and_the_flushed_part(tmp_path: Path, policy_dir: Path) -> None:
     out = tmp_path / "killed"
     proc = _start_record(out, policy_dir, episodes=20, n_mcmc=24)
     try:
         _wait_for_episodes(out, 1, proc)
-        time.sleep(2.5)  # well inside the next episode: at least two 1-second flushes
+        _wait_for_flushed_steps_of_the_current_episode(out, proc)
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
