@@ -33,18 +33,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from capsviz.apps.evaluate import DEFAULT_METHODS, evaluate, format_table
-    from capsviz.caps import PRESETS
-    from capsviz.envs import TASKS
+    from capsviz.commands._common import task_method_error
     from capsviz.policy.checkpoints import CheckpointError, load_policy
 
-    if args.task not in TASKS:
-        print(f"capsviz eval: unknown task {args.task!r}; valid tasks: {', '.join(TASKS)}", file=sys.stderr)
-        return 2
     methods = tuple(args.methods or DEFAULT_METHODS)
-    unknown = [m for m in methods if m not in PRESETS]
-    if unknown:
-        print(f"capsviz eval: unknown method {unknown[0]!r}; choose from {', '.join(PRESETS)}", file=sys.stderr)
-        return 2
+    for method in methods:
+        if (error := task_method_error(args.task, method)) is not None:
+            print(f"capsviz eval: {error}", file=sys.stderr)
+            return 2
     try:
         policy = load_policy(args.policy or args.task)
     except CheckpointError as exc:

@@ -40,18 +40,16 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from capsviz.caps import PRESETS, CapsInputError
+    from capsviz.caps import CapsInputError
+    from capsviz.commands._common import task_method_error
     from capsviz.commands.record import build_config
-    from capsviz.envs import TASKS
 
     def fail(message: str) -> int:
         print(f"capsviz live: {message}", file=sys.stderr)
         return 2
 
-    if args.task not in TASKS:
-        return fail(f"unknown task {args.task!r}; valid tasks: {', '.join(TASKS)}")
-    if args.method not in PRESETS:
-        return fail(f"unknown method {args.method!r}; choose from {', '.join(PRESETS)}")
+    if (error := task_method_error(args.task, args.method)) is not None:
+        return fail(error)
     if args.episodes is not None and args.episodes < 1:
         return fail(f"--episodes must be >= 1, got {args.episodes}")
     try:

@@ -44,17 +44,15 @@ def build_config(method: str, n_mcmc: int | None, alpha: float | None, gamma: fl
 
 
 def run(args: argparse.Namespace) -> int:
-    from capsviz.caps import PRESETS, CapsInputError
-    from capsviz.envs import TASKS
+    from capsviz.caps import CapsInputError
+    from capsviz.commands._common import task_method_error
 
     def fail(message: str) -> int:
         print(f"capsviz record: {message}", file=sys.stderr)
         return 2
 
-    if args.task not in TASKS:
-        return fail(f"unknown task {args.task!r}; valid tasks: {', '.join(TASKS)}")
-    if args.method not in PRESETS:
-        return fail(f"unknown method {args.method!r}; choose from {', '.join(PRESETS)}")
+    if (error := task_method_error(args.task, args.method)) is not None:
+        return fail(error)
     if args.episodes < 1:
         return fail(f"--episodes must be >= 1, got {args.episodes}")
     try:
