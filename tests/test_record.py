@@ -158,16 +158,17 @@ def test_files_verify(run_dir: Path) -> None:
     assert done.returncode == 0, done.stderr
 
 
-def _start_record(out: Path, policy_dir: Path, episodes: int, n_mcmc: int) -> subprocess.Popen:
+def _start_record(out: Path, policy_dir: Path | None, episodes: int, n_mcmc: int, task: str = TASK) -> subprocess.Popen:
     env = os.environ | {"OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    policy = ["--policy", str(policy_dir)] if policy_dir is not None else []  # default: the task's shipped one
     return subprocess.Popen(
-        [*CAPSVIZ, "record", "--task", TASK, "--episodes", str(episodes), "--out", str(out), "--policy", str(policy_dir),
+        [*CAPSVIZ, "record", "--task", task, "--episodes", str(episodes), "--out", str(out), *policy,
          "--n-mcmc", str(n_mcmc), "--gate", "always", "--quiet"],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
 
 
-def _wait_for_episodes(out: Path, n: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+def _wait_for_episodes(out: Path, n: int, proc: subprocess.Popen, timeout: float = 120.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:
@@ -199,7 +200,9 @@ def _wait_for_flushed_steps_of_the_current_episode(out: Path, proc: subprocess.P
 
 def test_kill_9_keeps_earlier_episodes_and_the_flushed_part(tmp_path: Path, policy_dir: Path) -> None:
     out = tmp_path / "killed"
-    proc = _start_record(out, policy_dir, episodes=20, n_mcmc=24)
+    # sequential episodes run their full 120 steps with the shipped policy: seconds each, so the kill
+    # lands inside the episode whose flushed steps were just seen
+    proc = _start_record(out, None, episodes=20, n_mcmc=8, task="sequential")
     try:
         _wait_for_episodes(out, 1, proc)
         _wait_for_flushed_steps_of_the_current_episode(out, proc)
