@@ -8,7 +8,8 @@ unless said otherwise; entropies are in nats.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, fields
 
 import torch
 
@@ -48,6 +49,34 @@ class System2Trace:
     @property
     def num_iterations(self) -> int:
         return int(self.cut.shape[0])
+
+    @classmethod
+    def empty(cls, n_iter: int, batch: int, length: int, device: torch.device) -> System2Trace:
+        """A trace filled with the "did not run" values (-1 ints, NaN floats, False flags). The decoder
+        fills its tensors in place (the dataclass is frozen, its tensors are not)."""
+
+        def floats() -> torch.Tensor:
+            return torch.full((n_iter, batch), math.nan, dtype=torch.float64, device=device)
+
+        def chunks() -> torch.Tensor:
+            return torch.full((n_iter, batch, length), -1, dtype=torch.int64, device=device)
+
+        return cls(
+            cut=torch.full((n_iter, batch), -1, dtype=torch.int64, device=device),
+            proposal=chunks(),
+            logp_new=floats(),
+            logp_old=floats(),
+            logq_fwd=floats(),
+            logq_rev=floats(),
+            accept_prob=floats(),
+            accepted=torch.zeros((n_iter, batch), dtype=torch.bool, device=device),
+            chain=chunks(),
+        )
+
+    def scatter_items(self, items: torch.Tensor, other: System2Trace) -> None:
+        """Write ``other`` (whose batch is ``items``) into columns ``items`` of this trace, in place."""
+        for f in fields(self):
+            getattr(self, f.name)[:, items] = getattr(other, f.name)
 
 
 @dataclass(frozen=True)

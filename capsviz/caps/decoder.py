@@ -13,9 +13,9 @@ import time
 import torch
 
 from capsviz.caps import rng
-from capsviz.caps._buffers import CallCounter, System2Result, TraceBuffer
+from capsviz.caps._buffers import CallCounter, System2Result
 from capsviz.caps.config import CapsConfig
-from capsviz.caps.decision import ChunkDecision, Diagnostics
+from capsviz.caps.decision import ChunkDecision, Diagnostics, System2Trace
 from capsviz.caps.errors import CapsInputError
 from capsviz.caps.gate import gate_fires, gate_value, token_entropy
 from capsviz.caps.model import (
@@ -80,7 +80,7 @@ def decode_chunk(
 
     gated = fired.nonzero().squeeze(1)  # [G]
     n_iter = 1 if config.method == "sample" else config.n_mcmc
-    trace = TraceBuffer.empty(n_iter, batch, length, device)
+    trace = System2Trace.empty(n_iter, batch, length, device)
     tokens, tokens_logp = greedy.clone(), greedy_logp.sum(-1)
     if gated.numel() > 0 and n_iter > 0:
         sub_state = iface.fork(state, gated, length - 1)
@@ -102,7 +102,7 @@ def decode_chunk(
         gate_value=value,
         gate_fired=fired,
         seeds=seeds,
-        system2=trace.freeze(),
+        system2=trace,
         diagnostics=_diagnostics(trace, greedy, tokens, config.method == "caps"),
         config=config,
         system1_seconds=t_system1 - t_start,
@@ -174,7 +174,7 @@ def _sample_chunks(
     score = lp_tok.sum(-1).reshape(chains, n_samples)  # [G, N]
     samples = tokens.reshape(chains, n_samples, length)
     best = score.argmax(1)  # first of equals
-    trace = TraceBuffer.empty(n_samples, chains, length, device)
+    trace = System2Trace.empty(n_samples, chains, length, device)
     trace.cut.zero_()
     trace.proposal.copy_(samples.transpose(0, 1))
     trace.logp_new.copy_(score.T)
@@ -208,7 +208,7 @@ def _count_distinct(hashes: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (is_new & (ordered != fill)).sum(0)
 
 
-def _diagnostics(trace: TraceBuffer, greedy: torch.Tensor, tokens: torch.Tensor, is_mh: bool) -> Diagnostics:
+def _diagnostics(trace: System2Trace, greedy: torch.Tensor, tokens: torch.Tensor, is_mh: bool) -> Diagnostics:
     batch, length = greedy.shape
     device = greedy.device
     ran = trace.cut >= 0  # [N, B]

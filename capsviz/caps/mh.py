@@ -29,8 +29,9 @@ from dataclasses import dataclass
 import torch
 
 from capsviz.caps import rng
-from capsviz.caps._buffers import CallCounter, System2Result, TraceBuffer
+from capsviz.caps._buffers import CallCounter, System2Result
 from capsviz.caps.config import CapsConfig
+from capsviz.caps.decision import System2Trace
 from capsviz.caps.model import PrefixCacheModel, UncachedPrefix, check_finite, check_logits
 
 
@@ -146,7 +147,7 @@ def metropolis_hastings(
     # Per-token base and proposal log-probs of the current chunks; the warm start's come from its logits.
     lp_tok = base_lp.gather(-1, chunk.unsqueeze(-1)).squeeze(-1)  # [G, L]
     lq_tok = torch.log_softmax(base_lp / temp, dim=-1).gather(-1, chunk.unsqueeze(-1)).squeeze(-1)
-    trace = TraceBuffer.empty(n_iter, chains, length, device)
+    trace = System2Trace.empty(n_iter, chains, length, device)
     done = torch.zeros(chains, dtype=torch.int64, device=device)  # iterations consumed per chain
     active = torch.arange(chains, device=device)  # chains still running, in the row order of `state`
 
