@@ -17,10 +17,11 @@ from capsviz.policy.tokenizer import ActionTokenizer, InstructionTokenizer
 from capsviz.policy.training import load_demonstrations, train
 
 
-def untrained(task: str = "fork") -> CapsTokenPolicy:
+def untrained(task: str = "fork", objects: list[int] | None = None) -> CapsTokenPolicy:
     env = env_class(task)
     vocabulary = InstructionTokenizer.from_instructions(env.INSTRUCTIONS).vocabulary
-    config = CapsTokenConfig(task=task, state_dim=env.state_dim, action_dim=env.action_dim, vocabulary=vocabulary, device="cpu")
+    config = CapsTokenConfig(task=task, state_dim=env.state_dim, action_dim=env.action_dim, vocabulary=vocabulary,
+                             object_indices=objects or [], device="cpu")  # fmt: skip
     return CapsTokenPolicy(config).eval()
 
 
@@ -40,12 +41,16 @@ def test_instructions_become_word_ids_and_unknown_words_are_marked() -> None:
     assert int(ids[1, 2]) == 1  # "purple" is unknown
 
 
-def test_the_policy_is_a_token_model_whose_cache_matches_full_recompute() -> None:
-    policy = untrained("sequential").double()
+@pytest.mark.parametrize("objects", [None, [4, 7, 10]], ids=["state token", "object tokens"])
+def test_the_policy_is_a_token_model_whose_cache_matches_full_recompute(objects: list[int] | None) -> None:
+    policy = untrained("sequential", objects).double()
     env = env_class("sequential")
     state = torch.randn(6, env.state_dim, dtype=torch.float64)
     context = policy.make_context(state, [env.INSTRUCTIONS[i] for i in range(6)])
-    context["state"] = context["state"].double()
+    context = {k: v.double() if v.is_floating_point() else v for k, v in context.items()}
+    if objects:
+        assert context["objects"].shape == (6, 3, 3)
+        assert torch.allclose(context["objects"][:, 0], (state[:, 4:7] - state[:, 0:3]).float().double() / 0.1, atol=1e-5)
     config = CapsConfig(gate="always", n_mcmc=6)
     seeds = torch.arange(6)
     cached = decode_chunk(policy, context, config, seeds=seeds)

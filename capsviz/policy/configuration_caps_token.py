@@ -30,6 +30,10 @@ class CapsTokenConfig(PreTrainedConfig):
     n_heads: int = 4
     n_layers: int = 3
     dropout: float = 0.0
+    ee_index: int = 0
+    """Index of the end effector's x in the state vector (y and z follow)."""
+    object_indices: list[int] = field(default_factory=list)
+    """Indices of each object's x in the state (y, z follow): one object token each (empty: none)."""
     state_mean: list[float] = field(default_factory=list)
     """Normalisation of the state vector, fitted on the training set."""
     state_std: list[float] = field(default_factory=list)

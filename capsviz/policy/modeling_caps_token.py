@@ -41,6 +41,7 @@ class CapsTokenPolicy(PreTrainedPolicy):
                 chunk_len=config.chunk_len,
                 instruction_vocab=self.instruction_tokenizer.size,
                 max_instruction_len=config.max_instruction_len,
+                n_objects=len(config.object_indices),
                 d_model=config.d_model,
                 n_heads=config.n_heads,
                 n_layers=config.n_layers,
@@ -61,8 +62,16 @@ class CapsTokenPolicy(PreTrainedPolicy):
     def make_context(self, state: Tensor, instructions: Sequence[str]) -> dict[str, Tensor]:
         """The ``TokenModel`` context for ``[B, state_dim]`` states and B instructions."""
         device = self.state_mean.device
-        state = (state.to(device=device, dtype=torch.float32) - self.state_mean) / self.state_std
-        return {"state": state, "instruction": self.instruction_tokenizer.encode(list(instructions)).to(device)}
+        raw = state.to(device=device, dtype=torch.float32)
+        context = {
+            "state": (raw - self.state_mean) / self.state_std,
+            "instruction": self.instruction_tokenizer.encode(list(instructions)).to(device),
+        }
+        if self.config.object_indices:
+            ee = raw[:, self.config.ee_index : self.config.ee_index + 3]
+            objects = torch.stack([raw[:, i : i + 3] - ee for i in self.config.object_indices], dim=1)
+            context["objects"] = objects / 0.1  # [B, n_objects, 3], units of 10 cm
+        return context
 
     def context_from_batch(self, batch: dict[str, Any]) -> dict[str, Tensor]:
         tasks = batch["task"]

@@ -97,9 +97,14 @@ def train(
     n_layers: int = 3,
     lr: float = 1e-3,
     val_fraction: float = 0.05,
+    object_tokens: bool = True,
     progress: bool = True,
 ) -> TrainingReport:
-    """Train from a fixed seed and save the policy with ``save_pretrained`` into ``out``."""
+    """Train from a fixed seed and save the policy with ``save_pretrained`` into ``out``.
+
+    ``object_tokens``: for a bundled task whose state holds objects' positions (``<name>_x/_y/_z``) and the
+    end effector's (``ee_x/_y/_z``), give each object a context token of its position relative to the end
+    effector."""
     from tqdm import tqdm
 
     from capsviz.envs import TASKS, env_class
@@ -123,6 +128,13 @@ def train(
         n_layers=n_layers, state_mean=mean.tolist(), state_std=std.tolist(), lr=lr, device="cpu",
     )  # fmt: skip
     policy = CapsTokenPolicy(config)
+    if object_tokens and demos.task in TASKS:
+        names = list(env_class(demos.task).STATE_NAMES)
+        if "ee_x" in names:
+            objects = [i for i, n in enumerate(names) if n.endswith("_x") and n != "ee_x" and names[i + 1 : i + 3] == [n[:-1] + "y", n[:-1] + "z"]]
+            if objects:
+                config.ee_index, config.object_indices = names.index("ee_x"), objects
+                policy = CapsTokenPolicy(config)
     optimizer = config.get_optimizer_preset().build(policy.get_optim_params())
     schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(s / steps, 1.0))))
     generator = torch.Generator().manual_seed(seed)

@@ -31,6 +31,9 @@ class TransformerConfig:
     instruction_vocab: int = 64
     """Instruction word ids, 0 being padding."""
     max_instruction_len: int = 16
+    n_objects: int = 0
+    """Object tokens: ``context["objects"]`` ``[B, n_objects, 3]`` (object minus end-effector position,
+    in units of 10 cm), one token each, so instruction words can attend the object they name."""
     d_model: int = 96
     n_heads: int = 4
     n_layers: int = 3
@@ -103,7 +106,11 @@ class ActionTokenTransformer(nn.Module):
         d = cfg.d_model
         self.state_proj = nn.Sequential(nn.Linear(cfg.state_dim, d), nn.GELU(), nn.Linear(d, d))
         self.word_emb = nn.Embedding(cfg.instruction_vocab, d, padding_idx=0)
-        self.context_pos = nn.Parameter(torch.zeros(1 + cfg.max_instruction_len, d))
+        self.context_pos = nn.Parameter(torch.zeros(1 + cfg.n_objects + cfg.max_instruction_len, d))
+        if cfg.n_objects:
+            self.object_proj = nn.Sequential(nn.Linear(3, d), nn.GELU(), nn.Linear(d, d))
+            self.object_id = nn.Parameter(torch.zeros(cfg.n_objects, d))
+            nn.init.normal_(self.object_id, std=0.02)
         self.token_emb = nn.Embedding(cfg.vocab_size, d)
         self.chunk_pos = nn.Parameter(torch.zeros(cfg.chunk_len, d))
         self.bos = nn.Parameter(torch.zeros(d))  # input at the first chunk position
@@ -121,9 +128,14 @@ class ActionTokenTransformer(nn.Module):
         if words.shape[1] > self.cfg.max_instruction_len:
             raise CapsInputError(f"instruction has {words.shape[1]} words; the model takes at most {self.cfg.max_instruction_len}")
         param = self.head.weight
-        x = torch.cat([self.state_proj(state.to(param)).unsqueeze(1), self.word_emb(words)], dim=1)
+        parts = [self.state_proj(state.to(param)).unsqueeze(1)]
+        if self.cfg.n_objects:
+            parts.append(self.object_proj(context["objects"].to(param)) + self.object_id)
+        parts.append(self.word_emb(words))
+        x = torch.cat(parts, dim=1)
         x = x + self.context_pos[: x.shape[1]]
-        pad = torch.cat([torch.zeros_like(words[:, :1], dtype=torch.bool), words == 0], dim=1)
+        fixed = torch.zeros((words.shape[0], 1 + self.cfg.n_objects), dtype=torch.bool, device=words.device)
+        pad = torch.cat([fixed, words == 0], dim=1)
         return x, pad
 
     def _chunk_inputs(self, tokens: torch.Tensor, start: int) -> torch.Tensor:
