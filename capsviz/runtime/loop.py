@@ -83,6 +83,7 @@ def _run_group(task, policy, config, seeds, first_index, sinks, method, policy_n
             seeds_t = torch.tensor([chunk_seed(seeds[i], stats[i]["chunks"]) for i in need], dtype=torch.int64)
             decision = policy.decide(batch, config, seeds=seeds_t)
             actions = tokenizer.decode(decision.tokens).numpy()
+            changed = decision.changed.tolist()  # once per decision, not per item
             for j, i in enumerate(need):
                 queue[i] = list(actions[j])
                 s = stats[i]
@@ -91,10 +92,10 @@ def _run_group(task, policy, config, seeds, first_index, sinks, method, policy_n
                 ran = decision.system2.cut[:, j] >= 0
                 s["proposals"] += int(ran.sum())
                 s["accepted"] += int(decision.system2.accepted[:, j].sum())
-                s["changed"] += bool(decision.changed[j])
+                s["changed"] += changed[j]
                 s["decision_ms"] += 1e3 * (decision.system1_seconds + decision.system2_seconds) / len(need)
                 if emit:
-                    _send(sinks, _chunk_event(episode_ids[i], s["steps"], s["chunks"], decision, j, config, tokenizer,
+                    _send(sinks, _chunk_event(episode_ids[i], s["steps"], s["chunks"], decision, j, actions[j], config, tokenizer,
                                               envs[i], looker[i] if looker else None))  # fmt: skip
                 s["chunks"] += 1
         for i in range(n):
@@ -131,12 +132,11 @@ def _run_group(task, policy, config, seeds, first_index, sinks, method, policy_n
     return results
 
 
-def _chunk_event(episode, step, chunk, decision: ChunkDecision, j, config, tokenizer, env, looker) -> ChunkDecided:
+def _chunk_event(episode, step, chunk, decision: ChunkDecision, j, actions, config, tokenizer, env, looker) -> ChunkDecided:
     fired = bool(decision.gate_fired[j])
     trace = decision.system2
     ran = (trace.cut[:, j] >= 0).numpy() if fired else np.zeros(trace.cut.shape[0], bool)
     proposals = trace.proposal[:, j].numpy()[ran]
-    actions = tokenizer.decode(decision.tokens[j : j + 1])[0].numpy()
     greedy_actions = tokenizer.decode(decision.greedy_tokens[j : j + 1])[0].numpy()
     proposal_actions = tokenizer.decode(torch.as_tensor(proposals)).numpy() if len(proposals) else np.zeros((0, *actions.shape), np.float32)
     ghost = executed = greedy = None
