@@ -30,16 +30,19 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def read_line_with(proc: subprocess.Popen, needle: str, timeout: float) -> str:
+def read_line_with(proc: subprocess.Popen, needle: str, timeout: float, seen: list[str], stderr: Path) -> str:
+    """The first stdout line containing ``needle``; every line read is appended to ``seen``, and the error
+    shows them with the tail of the process's ``stderr`` file."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         ready, _, _ = select.select([proc.stdout], [], [], 0.5)
         if ready:
             line = proc.stdout.readline()
+            seen.append(line)
             if needle in line:
                 return line
-        assert proc.poll() is None, proc.stderr.read()
-    raise AssertionError(f"no line with {needle!r} within {timeout} s")
+        assert proc.poll() is None, f"exited {proc.returncode}; stdout:\n{''.join(seen)}\nstderr:\n{stderr.read_text()[-3000:]}"
+    raise AssertionError(f"no line with {needle!r} within {timeout} s; stdout:\n{''.join(seen)}\nstderr:\n{stderr.read_text()[-3000:]}")
 
 
 @pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")
@@ -50,17 +53,20 @@ def test_live_serves_the_viewer_and_records(tmp_path: Path) -> None:
     policy_dir = tmp_path / "policy"
     make_policy().save_pretrained(policy_dir)
     web, grpc = free_port(), free_port()
+    stderr = (tmp_path / "stderr.txt").open("w")  # a file, not a pipe nobody reads: a full pipe would block the app
     proc = subprocess.Popen(
         [sys.executable, "-m", "capsviz", "live", "--task", TASK, "--policy", str(policy_dir), "--episodes", "1", "--fast",
          "--web-port", str(web), "--grpc-port", str(grpc), "--record-dir", str(tmp_path / "recordings"),
          "--n-mcmc", "3", "--gate", "always"],
-        env=os.environ | {"OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        env=os.environ | {"OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}, stdout=subprocess.PIPE, stderr=stderr,
         text=True,
     )  # fmt: skip
+    seen: list[str] = []
     try:
-        url = read_line_with(proc, "Rerun web viewer:", 60).split(":", 1)[1].strip()
+        url = read_line_with(proc, "Rerun web viewer:", 120, seen, tmp_path / "stderr.txt").split(":", 1)[1].strip()
         assert url.startswith(f"http://127.0.0.1:{web}/") and str(grpc) in url
-        read_line_with(proc, "still serving", 90)  # the episode streamed and its file was finalised
+        # The episode streamed and its file was finalised (about 15 s here; CI machines can be much slower).
+        read_line_with(proc, "still serving", 300, seen, tmp_path / "stderr.txt")
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
             page = browser.new_page(viewport={"width": 1280, "height": 800})
@@ -79,4 +85,5 @@ def test_live_serves_the_viewer_and_records(tmp_path: Path) -> None:
             proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
             proc.kill()
-    assert proc.returncode == 0  # Ctrl-C is how a live session ends: recordings finalised, clean exit
+        stderr.close()
+    assert proc.returncode == 0, (tmp_path / "stderr.txt").read_text()[-3000:]  # Ctrl-C is how a live session ends: recordings finalised, clean exit

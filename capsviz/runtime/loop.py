@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 import torch
@@ -49,87 +49,143 @@ def run_episodes(
     """
     results: list[EpisodeEnded] = []
     for start in range(0, len(seeds), batch_size):
-        group = list(seeds[start : start + batch_size])
-        results += _run_group(task, policy, config, group, start, sinks, method, policy_name, lookahead, cameras, progress)
+        loop = ControlLoop(task, policy, config, seeds[start : start + batch_size], first_index=start, sinks=sinks,
+                           method=method, policy_name=policy_name, lookahead=lookahead, cameras=cameras)  # fmt: skip
+        while not loop.done:
+            ended = loop.step()
+            if progress and ended:
+                progress(len(ended))
+        results += sorted(loop.results, key=lambda e: e.episode)  # seed order, whatever order they ended in
     return results
 
 
-def _run_group(task, policy, config, seeds, first_index, sinks, method, policy_name, lookahead, cameras, progress):
-    emit = bool(sinks)
-    envs: list[CapsEnv] = [make_env(task, render_camera=cameras) for _ in seeds]
-    obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]
-    n = len(envs)
-    episode_ids = list(range(first_index, first_index + n))
-    looker = None
-    if lookahead and emit:
-        from capsviz.sim import Lookahead
+class ControlLoop:
+    """B environments (one per seed) advanced together one control step at a time.
 
-        looker = [Lookahead(env) for env in envs]
-    t0 = time.perf_counter()
-    if emit:
-        for i, env in enumerate(envs):
-            names = tuple(env.model.body(b).name for b in range(env.model.nbody))
-            _send(sinks, EpisodeStarted(episode_ids[i], seeds[i], task, env.instruction, method, asdict(config),
-                                        policy_name, str(env.scene_file), env.control_dt, names))  # fmt: skip
-    queue: list[list[np.ndarray]] = [[] for _ in range(n)]
-    done = [False] * n
-    stats = [dict(steps=0, chunks=0, gated=0, proposals=0, accepted=0, changed=0, decision_ms=0.0, success=False) for _ in range(n)]
-    tokenizer = policy.action_tokenizer
-    while not all(done):
-        need = [i for i in range(n) if not done[i] and not queue[i]]
+    Whenever an environment has no queued action left, one batched CAPS decision is made for every such
+    environment, its chunk queued and a ``ChunkDecided`` emitted; then each running environment executes
+    one action (``StepTaken``). ``run_episodes`` drives it to the end; an interactive viewer calls
+    ``step`` at its own pace and may change ``config`` or set ``force_system2`` between steps.
+    """
+
+    def __init__(
+        self,
+        task: str,
+        policy,  # CapsTokenPolicy
+        config: CapsConfig,
+        seeds: Sequence[int],
+        *,
+        first_index: int = 0,
+        sinks: Sequence[Sink] = (),
+        method: str = "custom",
+        policy_name: str = "",
+        lookahead: bool = False,
+        cameras: bool = False,
+    ) -> None:
+        self.task, self.policy, self.seeds = task, policy, list(seeds)
+        self.config = config
+        """Used by every later decision (a viewer may replace it between steps)."""
+        self.force_system2 = False
+        """When set, the next decision runs System 2 whatever the gate says (then it clears itself)."""
+        self.sinks = list(sinks)
+        self.envs: list[CapsEnv] = [make_env(task, render_camera=cameras) for _ in self.seeds]
+        self.obs = [env.reset(seed=seed)[0] for env, seed in zip(self.envs, self.seeds)]
+        n = len(self.envs)
+        self.episode_ids = list(range(first_index, first_index + n))
+        self.looker = None
+        if lookahead and self.sinks:
+            from capsviz.sim import Lookahead
+
+            self.looker = [Lookahead(env) for env in self.envs]
+        self.queue: list[list[np.ndarray]] = [[] for _ in range(n)]
+        self.finished = [False] * n
+        self.stats = [dict(steps=0, chunks=0, gated=0, proposals=0, accepted=0, changed=0, decision_ms=0.0, success=False)
+                      for _ in range(n)]  # fmt: skip
+        self.results: list[EpisodeEnded] = []
+        """Summaries of the finished episodes, in the order they finished."""
+        self._t0 = time.perf_counter()
+        if self.sinks:
+            for i, env in enumerate(self.envs):
+                names = tuple(env.model.body(b).name for b in range(env.model.nbody))
+                _send(self.sinks, EpisodeStarted(self.episode_ids[i], self.seeds[i], task, env.instruction, method,
+                                                 asdict(config), policy_name, str(env.scene_file), env.control_dt, names))  # fmt: skip
+
+    @property
+    def done(self) -> bool:
+        return all(self.finished)
+
+    @property
+    def chunk_boundary(self) -> bool:
+        """True when the next ``step`` starts with a decision for every running environment."""
+        return all(f or not q for f, q in zip(self.finished, self.queue))
+
+    def step(self) -> list[EpisodeEnded]:
+        """Decide where needed, then execute one action in every running environment; returns the
+        episodes that ended in this step."""
+        need = [i for i in range(len(self.envs)) if not self.finished[i] and not self.queue[i]]
         if need:
-            batch = {"observation.state": torch.as_tensor(np.stack([obs[i]["state"] for i in need])),
-                     "task": [envs[i].instruction for i in need]}  # fmt: skip
-            seeds_t = torch.tensor([chunk_seed(seeds[i], stats[i]["chunks"]) for i in need], dtype=torch.int64)
-            decision = policy.decide(batch, config, seeds=seeds_t)
-            actions = tokenizer.decode(decision.tokens).numpy()
-            changed = decision.changed.tolist()  # once per decision, not per item
-            for j, i in enumerate(need):
-                queue[i] = list(actions[j])
-                s = stats[i]
-                fired = bool(decision.gate_fired[j])
-                s["gated"] += fired
-                ran = decision.system2.cut[:, j] >= 0
-                s["proposals"] += int(ran.sum())
-                s["accepted"] += int(decision.system2.accepted[:, j].sum())
-                s["changed"] += changed[j]
-                s["decision_ms"] += 1e3 * (decision.system1_seconds + decision.system2_seconds) / len(need)
-                if emit:
-                    _send(sinks, _chunk_event(episode_ids[i], s["steps"], s["chunks"], decision, j, actions[j], config, tokenizer,
-                                              envs[i], looker[i] if looker else None))  # fmt: skip
-                s["chunks"] += 1
-        for i in range(n):
-            if done[i]:
+            self._decide(need)
+        ended: list[EpisodeEnded] = []
+        for i, env in enumerate(self.envs):
+            if self.finished[i]:
                 continue
-            action = queue[i].pop(0)
-            state_before = obs[i]["state"]
-            obs[i], _, terminated, truncated, info = envs[i].step(action)
-            s = stats[i]
-            if emit:
-                env = envs[i]
-                _send(sinks, StepTaken(
-                    episode_ids[i], s["steps"], float(env.data.time), np.asarray(action, np.float32), state_before,
+            action = self.queue[i].pop(0)
+            state_before = self.obs[i]["state"]
+            self.obs[i], _, terminated, truncated, info = env.step(action)
+            s = self.stats[i]
+            if self.sinks:
+                _send(self.sinks, StepTaken(
+                    self.episode_ids[i], s["steps"], float(env.data.time), np.asarray(action, np.float32), state_before,
                     env.data.site_xpos[env.physics.ee_site].copy(), env.data.xpos.copy(), env.data.xquat.copy(),
                     info["subgoal"], int(info["subgoal_index"]), float(info["subgoal_distance"]), float(info["progress"]),
-                    obs[i].get("image"),
+                    self.obs[i].get("image"),
                 ))  # fmt: skip
             s["steps"] += 1
             if terminated or truncated:
-                done[i] = True
+                self.finished[i] = True
                 s["success"] = bool(info["success"])
-                if progress:
-                    progress(1)
-    wall = time.perf_counter() - t0
-    results = []
-    for i, env in enumerate(envs):
-        s = stats[i]
-        end = EpisodeEnded(episode_ids[i], seeds[i], s["success"], s["steps"], s["chunks"], s["gated"], s["proposals"],
-                           s["accepted"], s["changed"], s["decision_ms"], wall / n)  # fmt: skip
-        if emit:
-            _send(sinks, end)
-        results.append(end)
-        env.close()
-    return results
+                ended.append(self._end(i))
+        return ended
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+    def _decide(self, need: list[int]) -> None:
+        config = self.config
+        if self.force_system2:
+            config, self.force_system2 = replace(config, gate="always"), False
+        envs, obs, stats, tokenizer = self.envs, self.obs, self.stats, self.policy.action_tokenizer
+        batch = {"observation.state": torch.as_tensor(np.stack([obs[i]["state"] for i in need])),
+                 "task": [envs[i].instruction for i in need]}  # fmt: skip
+        seeds_t = torch.tensor([chunk_seed(self.seeds[i], stats[i]["chunks"]) for i in need], dtype=torch.int64)
+        decision = self.policy.decide(batch, config, seeds=seeds_t)
+        actions = tokenizer.decode(decision.tokens).numpy()
+        changed = decision.changed.tolist()  # once per decision, not per item
+        for j, i in enumerate(need):
+            self.queue[i] = list(actions[j])
+            s = stats[i]
+            s["gated"] += bool(decision.gate_fired[j])
+            s["proposals"] += int((decision.system2.cut[:, j] >= 0).sum())
+            s["accepted"] += int(decision.system2.accepted[:, j].sum())
+            s["changed"] += changed[j]
+            s["decision_ms"] += 1e3 * (decision.system1_seconds + decision.system2_seconds) / len(need)
+            if self.sinks:
+                _send(self.sinks, _chunk_event(self.episode_ids[i], s["steps"], s["chunks"], decision, j, actions[j], config,
+                                               tokenizer, envs[i], self.looker[i] if self.looker else None))  # fmt: skip
+            s["chunks"] += 1
+
+    def _end(self, i: int) -> EpisodeEnded:
+        s = self.stats[i]
+        wall = (time.perf_counter() - self._t0) / len(self.envs)
+        end = EpisodeEnded(self.episode_ids[i], self.seeds[i], s["success"], s["steps"], s["chunks"], s["gated"],
+                           s["proposals"], s["accepted"], s["changed"], s["decision_ms"], wall)  # fmt: skip
+        if self.sinks:
+            _send(self.sinks, end)
+        self.results.append(end)
+        if self.done:
+            self.close()
+        return end
 
 
 def _chunk_event(episode, step, chunk, decision: ChunkDecision, j, actions, config, tokenizer, env, looker) -> ChunkDecided:

@@ -128,6 +128,25 @@ def _proposal(f: dict[str, list[Any]]) -> _Columns:
     return [token_col.partition([tokens.shape[1]] * n), action_col.partition([actions.shape[1]] * n), *scalar]
 
 
+def _chunk_decision(f: dict[str, list[Any]]) -> _Columns:
+    """One row per chunk: executed and greedy tokens ``[L]``, actions ``[A*D]``, entropy ``[L]``, the gate."""
+    n = len(f["gate_value"])
+    lists = {name: np.asarray(f[name], dtype) for name, dtype in (("tokens", np.int64), ("greedy_tokens", np.int64),
+             ("actions", np.float32), ("greedy_actions", np.float32), ("entropy", np.float64))}  # fmt: skip
+    flat = rr.DynamicArchetype.columns(archetype="Chunk", components={k: v.reshape(-1) for k, v in lists.items()})
+    scalar = rr.DynamicArchetype.columns(
+        archetype="Chunk",
+        components={
+            "gate_value": np.asarray(f["gate_value"], np.float64),
+            "gamma": np.asarray(f["gamma"], np.float64),
+            "gate_fired": np.asarray(f["gate_fired"], np.bool_),
+            "changed": np.asarray(f["changed"], np.bool_),
+            "n_proposals": np.asarray(f["n_proposals"], np.int64),
+        },
+    )
+    return [col.partition([v.shape[1]] * n) for col, v in zip(flat, lists.values(), strict=True)] + list(scalar)
+
+
 STEP_TIMES = (s.STEP, s.CHUNK, s.SIM_TIME)
 CHUNK_TIMES = (s.STEP, s.CHUNK, s.SIM_TIME, s.MCMC_ITER)
 CHAIN_TIMES = (s.MCMC_ITER,)
@@ -285,6 +304,10 @@ class RerunSink:
             text += f"; {n} proposals, {int(e.accepted.sum())} accepted; {'changed' if e.changed else 'kept'} the greedy chunk"
         ep.row(s.EVENTS, CHUNK_TIMES, _text_log).add(times, text=text, level="INFO")
         ep.row(s.LATENCY, CHUNK_TIMES, _scalars).add(times, v=[e.system1_ms, e.system2_ms])
+        ep.row(s.CHUNK_DECISION, CHUNK_TIMES, _chunk_decision).add(
+            times, tokens=e.tokens, greedy_tokens=e.greedy_tokens, actions=e.actions.reshape(-1),
+            greedy_actions=e.greedy_actions.reshape(-1), entropy=e.entropy, gate_value=e.gate_value, gamma=e.gamma,
+            gate_fired=bool(e.gate_fired), changed=e.changed, n_proposals=n)  # fmt: skip
         if e.executed_path is not None:
             ep.row(s.GHOST_EXECUTED, CHUNK_TIMES, _strips).add(times, strips=[e.executed_path], colors=[EXECUTED_RGBA])
             changed = e.changed and e.greedy_path is not None
@@ -341,6 +364,7 @@ class RerunSink:
         ep.row(s.STATE, STEP_TIMES, _scalars).add(times, v=e.state)
         ep.row(s.PROGRESS, STEP_TIMES, _scalars).add(times, v=e.progress)
         ep.row(s.SUBGOAL_DISTANCE, STEP_TIMES, _scalars).add(times, v=e.subgoal_distance)
+        ep.row(s.SUBGOAL_INDEX, STEP_TIMES, _scalars).add(times, v=float(e.subgoal_index))
         if c is not None:
             j = min(max(e.step - c.step, 0), len(ep.chunk_entropy) - 1)
             ep.row(s.ENTROPY, STEP_TIMES, _scalars).add(times, v=ep.chunk_entropy[j])
@@ -398,6 +422,7 @@ class RerunSink:
             "policy": e.policy,
             "config": json.dumps(e.config, default=str, sort_keys=True),
             "control_dt": e.control_dt,
+            "scene": e.scene,
             "package_version": capsviz.__version__,
             "git_commit": git_commit(),
             **self.properties,

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import re
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 """Bumped whenever a path, timeline, archetype or unit below changes meaning. Stored in the
 ``capsviz`` recording property as ``schema_version``."""
 
@@ -46,6 +46,7 @@ CAMERA = "/camera/top"
 # Task signals.
 PROGRESS = "/task/progress"
 SUBGOAL_DISTANCE = "/task/subgoal_distance"
+SUBGOAL_INDEX = "/task/subgoal_index"
 SUCCESS = "/task/success"
 EVENTS = "/log/events"
 
@@ -54,6 +55,7 @@ ENTROPY = "/caps/entropy"
 GATE_VALUE = "/caps/gate/value"
 GAMMA = "/caps/gate/gamma"
 GATE_SYSTEM = "/caps/gate/system"
+CHUNK_DECISION = "/caps/chunk"
 PROPOSAL = "/caps/system2/proposal"
 ACCEPT_PROB = "/caps/system2/accept_prob"
 LOGP = "/caps/system2/logp"
