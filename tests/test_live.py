@@ -56,7 +56,7 @@ def test_live_serves_the_viewer_and_records(tmp_path: Path) -> None:
     stderr = (tmp_path / "stderr.txt").open("w")  # a file, not a pipe nobody reads: a full pipe would block the app
     proc = subprocess.Popen(
         [sys.executable, "-m", "capsviz", "live", "--task", TASK, "--policy", str(policy_dir), "--episodes", "1", "--fast",
-         "--web-port", str(web), "--grpc-port", str(grpc), "--record-dir", str(tmp_path / "recordings"),
+         "--web-port", str(web), "--grpc-port", str(grpc), "--viser-port", str(free_port()), "--record-dir", str(tmp_path / "recordings"),
          "--n-mcmc", "3", "--gate", "always"],
         env=os.environ | {"OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}, stdout=subprocess.PIPE, stderr=stderr,
         text=True,

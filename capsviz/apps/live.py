@@ -1,44 +1,26 @@
-"""Watch a bundled task run under CAPS, live, in the Rerun web viewer (served from the rerun-sdk wheel).
+"""Watch a bundled task run under CAPS, live: the viser view with its controls and proposal review, and the
+Rerun web viewer (served from the rerun-sdk wheel), both fed by the same trace events.
 
 One gRPC server (a proxy that buffers everything for late viewers) is started once; every episode is its
 own recording (application id ``capsviz``) streamed to it, and to a file in a timestamped run directory
-under ``recordings/`` at the same time. With ``connect`` the episodes stream to a viewer the user already
-runs instead, and nothing is served. Works with no display.
+under ``recordings/`` at the same time. With ``connect`` the episodes stream to a Rerun viewer the user
+already runs instead. The viser view binds to 127.0.0.1 unless asked otherwise. Works with no display.
 """
 
 from __future__ import annotations
 
-import itertools
 import sys
-import time
+import threading
 import uuid
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
 from capsviz.caps import CapsConfig
-from capsviz.runtime import run_episodes
-from capsviz.runtime.events import EpisodeEnded, EpisodeStarted, Event, StepTaken
-
-
-class Pacer:
-    """A sink that sleeps so control steps advance no faster than real time (``control_dt`` each)."""
-
-    def __init__(self) -> None:
-        self._deadline = 0.0
-        self._dt = 0.0
-
-    def __call__(self, event: Event) -> None:
-        if isinstance(event, EpisodeStarted):
-            self._dt, self._deadline = event.control_dt, time.monotonic()
-        elif isinstance(event, StepTaken):
-            now = time.monotonic()
-            self._deadline = max(self._deadline, now - self._dt) + self._dt
-            if self._deadline > now:
-                time.sleep(self._deadline - now)
+from capsviz.runtime.events import EpisodeEnded, EpisodeStarted, Event
 
 
 @dataclass(frozen=True)
@@ -67,7 +49,52 @@ def start_servers(web_port: int, grpc_port: int, blueprint: Any, *, bind_host: s
     return LiveServers(grpc_url, f"http://{bind_host}:{web_port}/?url={quote(grpc_url, safe='')}", host)
 
 
-def live(
+@dataclass
+class LiveApp:
+    """A running live session and everything that shows it (built by ``start_live``, driven by ``run``)."""
+
+    session: Any  # LiveSession
+    view: Any  # TraceView
+    controls: Any  # LiveControls
+    server: Any  # viser.ViserServer
+    sink: Any  # RerunSink
+    rerun: LiveServers | None
+    viser_url: str
+    run_dir: Path | None
+    stopped: threading.Event = field(default_factory=threading.Event)
+    """Set by ``stop`` (from any thread): ``run`` returns after the current step."""
+
+    def stop(self) -> None:
+        self.stopped.set()
+
+    def run(self, *, exit_when_done: bool = False, print_fn: Callable[[str], None] = print) -> int:
+        """Step the session (playing or as the controls ask) until Ctrl-C, or until every episode ran when
+        ``exit_when_done``; returns the number of finished episodes. Finalises the recordings either way."""
+
+        def on_idle() -> None:
+            self.controls.refresh()
+            if exit_when_done:
+                return
+            where = self.viser_url + (f" and {self.rerun.web_url}" if self.rerun is not None else "")
+            print_fn(f"done: {len(self.session.results)} episode(s); still serving {where} (Ctrl-C to stop; "
+                     "'Reset with seed' in the viser view runs another episode)")  # fmt: skip
+            sys.stdout.flush()
+
+        try:
+            self.session.run(should_stop=lambda: self.stopped.is_set() or exit_when_done and self.session.exhausted,
+                             on_idle=on_idle)  # fmt: skip
+        finally:
+            self.close()
+        return len(self.session.results)
+
+    def close(self) -> None:
+        self.sink.close("interrupted")
+        self.server.stop()
+        if self.rerun is not None:
+            self.rerun.host.flush()
+
+
+def start_live(
     task: str,
     policy: Any,  # CapsTokenPolicy
     config: CapsConfig,
@@ -77,35 +104,48 @@ def live(
     episodes: int | None = None,
     first_seed: int = 0,
     connect: str | None = None,
+    rerun_viewer: bool = True,
     web_port: int = 9090,
     grpc_port: int = 9876,
+    viser_port: int = 8080,
+    host: str = "127.0.0.1",
     record_dir: Path | None = Path("recordings"),
     fast: bool = False,
-    exit_when_done: bool = False,
     lookahead: bool = True,
+    paused: bool = False,
     print_fn: Callable[[str], None] = print,
-) -> int:
-    """Run episodes (seeds ``first_seed``, +1, ... until ``episodes`` or Ctrl-C) and stream them live.
-
-    Returns the number of finished episodes. Ctrl-C (KeyboardInterrupt) finalises the open recording and
-    propagates to the caller.
-    """
+) -> LiveApp:
+    """Start the servers (viser; Rerun's gRPC proxy and web viewer unless ``connect`` or not
+    ``rerun_viewer``), print their URLs, and build the session; nothing steps until ``LiveApp.run``."""
     import rerun as rr
+    import viser
 
+    from capsviz.apps.session import LiveSession
     from capsviz.sinks import APPLICATION_ID, RerunSink, build_blueprint
+    from capsviz.viewer import TraceView
+    from capsviz.viewer.controls import LiveControls
 
     blueprint = build_blueprint()
     servers = None
-    if connect:
-        target = connect
-    else:
+    target = connect
+    if connect is None and rerun_viewer:
         servers = start_servers(web_port, grpc_port, blueprint)
         target = servers.grpc_url
+    server = viser.ViserServer(host=host, port=viser_port, verbose=False)
+    loopback = host in ("127.0.0.1", "localhost", "::1")
+    viser_url = f"http://{'127.0.0.1' if loopback else host}:{server.get_port()}"
+    print_fn(f"viser view:       {viser_url}")
+    if not loopback:
+        print_fn(f"warning: the viser view listens on {host} and has no authentication: anyone who can reach this "
+                 "machine can watch and drive the loop")  # fmt: skip
+    if servers is not None:
         print_fn(f"Rerun web viewer: {servers.web_url}")
         print_fn(f"gRPC stream:      {servers.grpc_url}  (native viewer: rerun '{servers.grpc_url}')")
         print_fn("note: rerun-sdk 0.41's servers listen on every network interface (it has no bind option), "
                  "so anyone who can reach this machine can watch; use --connect to stream to your own viewer")
-        print_fn("in the viewer, pick an episode under Sources (the 'capsviz live server' entry holds no data)")
+        print_fn("in the Rerun viewer, pick an episode under Sources (the 'capsviz live server' entry holds no data)")
+    elif connect is not None:
+        print_fn(f"Rerun stream to:  {connect}")
     run_dir = None
     if record_dir is not None:
         run_dir = record_dir / f"live-{datetime.now():%Y%m%d-%H%M%S}"
@@ -117,40 +157,42 @@ def live(
 
     def open_recording(e: EpisodeStarted) -> rr.RecordingStream:
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
-        sinks: list[Any] = [rr.GrpcSink(target)]
+        sinks: list[Any] = [rr.GrpcSink(target)] if target is not None else []
         if run_dir is not None:
-            sinks.append(rr.FileSink(str(run_dir / f"episode_{e.seed:04d}.rrd")))
+            sinks.append(rr.FileSink(str(run_dir / f"episode_{e.episode:04d}.rrd")))
         rec.set_sinks(*sinks, default_blueprint=blueprint)
         return rec
 
     sink = RerunSink(open_recording, flush_steps=20, flush_seconds=0.25, background_flush=True,
                      properties={"mode": "live"})  # fmt: skip
-    finished = 0
+    rerun_sinks = [sink] if target is not None or run_dir is not None else []
 
     def report(event: Event) -> None:
-        nonlocal finished
         if isinstance(event, EpisodeEnded):
-            finished += 1
-            print_fn(f"episode seed {event.seed}: {'success' if event.success else 'failure'} after {event.steps} steps, "
-                     f"{event.gated_chunks}/{event.chunks} chunks gated")  # fmt: skip
+            print_fn(f"episode {event.episode} seed {event.seed}: {'success' if event.success else 'failure'} after "
+                     f"{event.steps} steps, {event.gated_chunks}/{event.chunks} chunks gated")  # fmt: skip
             sys.stdout.flush()
 
-    sinks: list[Callable[[Event], None]] = [sink, report]
-    if not fast:
-        sinks.append(Pacer())
-    seeds: Iterator[int] = iter(range(first_seed, first_seed + episodes)) if episodes else itertools.count(first_seed)
-    try:
-        for seed in seeds:  # one episode per call: the seeds may never end
-            run_episodes(task, policy, config, [seed], sinks=sinks, method=method, policy_name=policy_name,
-                         batch_size=1, lookahead=lookahead)  # fmt: skip
-        sink.close("run ended")
-        if servers is not None and not exit_when_done:
-            print_fn(f"done: {finished} episode(s); still serving {servers.web_url} (Ctrl-C to stop)")
-            sys.stdout.flush()
-            while True:
-                time.sleep(3600)
-    finally:
-        sink.close("interrupted")
-        if servers is not None:
-            servers.host.flush()
-    return finished
+    session = LiveSession(task, policy, config, method=method, policy_name=policy_name, sinks=[*rerun_sinks, report],
+                          first_seed=first_seed, episodes=episodes, lookahead=lookahead, speed=0.0 if fast else 1.0,
+                          interrupt=sink.interrupt)  # fmt: skip
+    session.playing = not paused
+    controls = LiveControls(server, session, task=task)
+    view = TraceView(server)
+    session.on_episode.append(view.set_trace)
+    session.on_episode.append(controls.show_episode)
+
+    def on_step(trace: Any) -> None:
+        view.show(trace.n_steps - 1)
+        controls.refresh()
+
+    session.on_step.append(on_step)
+    return LiveApp(session, view, controls, server, sink, servers, viser_url, run_dir)
+
+
+def live(task: str, policy: Any, config: CapsConfig, *, exit_when_done: bool = False,
+         print_fn: Callable[[str], None] = print, **options: Any) -> int:  # fmt: skip
+    """``start_live(...)`` then ``run``: returns the number of finished episodes. Ctrl-C
+    (KeyboardInterrupt) finalises the open recording and propagates to the caller."""
+    app = start_live(task, policy, config, print_fn=print_fn, **options)
+    return app.run(exit_when_done=exit_when_done, print_fn=print_fn)

@@ -12,10 +12,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``live``; cheap (no rerun, torch or mujoco import)."""
     parser = subparsers.add_parser(
         "live",
-        help="run a task under CAPS and watch it live in the Rerun web viewer (works headless)",
-        description="Run episodes (seeds 0, 1, 2, ...) under a decoding method, serve the Rerun web viewer from "
-        "the rerun-sdk wheel with the recording streamed over gRPC, print the URLs, and record every episode to "
-        "recordings/live-<timestamp>/. Runs until Ctrl-C (or --episodes), then keeps serving until Ctrl-C.",
+        help="run a task under CAPS and watch it live: viser view with controls, and the Rerun web viewer (works headless)",
+        description="Run episodes (seeds 0, 1, 2, ...) under a decoding method and serve two views of them: the viser "
+        "view (MuJoCo scene, ghost paths of every System-2 proposal, play/pause/step controls, alpha/gamma/N "
+        "sliders, proposal review) and the Rerun web viewer from the rerun-sdk wheel with the recording streamed "
+        "over gRPC. Prints both URLs and records every episode to recordings/live-<timestamp>/. Runs until "
+        "Ctrl-C (or --episodes), then keeps serving until Ctrl-C.",
     )
     parser.add_argument("--task", default="fork", help="bundled task (fork, sequential, stack; default fork)")
     parser.add_argument("--method", default="caps", help="method preset (default caps)")
@@ -28,7 +30,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--gate", default=None, help="gate metric (default: the preset's)")
     parser.add_argument("--connect", default=None, metavar="URL",
                         help="stream to a viewer you already run (e.g. rerun+http://127.0.0.1:9876/proxy); serve nothing")  # fmt: skip
-    parser.add_argument("--web-port", type=int, default=9090, help="web viewer port (default 9090)")
+    parser.add_argument("--viser-port", type=int, default=8080, help="viser view port (default 8080; a busy port moves to the next)")
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address the viser view binds to (default 127.0.0.1; 0.0.0.0 exposes it, unauthenticated)")  # fmt: skip
+    parser.add_argument("--paused", action="store_true", help="start paused (press Play or Step in the viser view)")
+    parser.add_argument("--web-port", type=int, default=9090, help="Rerun web viewer port (default 9090)")
     parser.add_argument("--grpc-port", type=int, default=9876, help="gRPC port (default 9876)")
     parser.add_argument("--no-record", action="store_true", help="do not write .rrd files")
     parser.add_argument("--record-dir", type=Path, default=Path("recordings"), help="parent of the run directory (default recordings/)")
@@ -72,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         live(args.task, policy, config, method=args.method, policy_name=str(args.policy or args.task),
              episodes=args.episodes, first_seed=args.seed, connect=args.connect, web_port=args.web_port,
-             grpc_port=args.grpc_port, record_dir=None if args.no_record else args.record_dir, fast=args.fast,
+             grpc_port=args.grpc_port, viser_port=args.viser_port, host=args.host, paused=args.paused,
+             record_dir=None if args.no_record else args.record_dir, fast=args.fast,
              exit_when_done=args.exit_when_done)  # fmt: skip
     except KeyboardInterrupt:
         # Stopping a live session is how it normally ends: the open recording is finalised, exit 0.

@@ -271,8 +271,16 @@ class RerunSink:
         with self._lock:
             self._close_open(reason)
 
-    def _close_open(self, reason: str) -> None:
-        for ep in list(self._episodes.values()):
+    def interrupt(self, episode: int, reason: str) -> None:
+        """Finalise one open episode's recording as interrupted (``reason`` logged and stored in its
+        ``outcome`` property); the others stay open. No-op for an episode that is not open."""
+        with self._lock:
+            self._close_open(reason, only=episode)
+
+    def _close_open(self, reason: str, only: int | None = None) -> None:
+        for index, ep in list(self._episodes.items()):
+            if only is not None and index != only:
+                continue
             last = ep.last_step
             step = last.step if last else 0
             chunk = ep.chunk.chunk if ep.chunk else 0
@@ -280,7 +288,7 @@ class RerunSink:
             ep.row(s.EVENTS, CHUNK_TIMES, _text_log).add(times, level="ERROR", text=f"episode {ep.started.episode}: {reason}")
             ep.rec.send_property("outcome", rr.AnyValues(interrupted=reason))
             self._finish(ep)
-        self._episodes.clear()
+            del self._episodes[index]
 
     def _finish(self, ep: _Episode) -> None:
         ep.send()

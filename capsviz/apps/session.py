@@ -1,0 +1,207 @@
+"""``LiveSession``: the CAPS control loop run at a pace the user controls (play, pause, step, reset).
+
+One ``ControlLoop`` per episode (batch of one). ``run`` steps it from the calling thread while playing,
+or as many steps as were requested while paused; the viser controls call the other methods from their own
+threads, so everything that touches the loop holds ``lock``. Config changes (alpha, gamma, N, gate,
+method) apply from the next chunk decision on; ``force_system2`` makes the next decision run System 2.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from typing import Any
+
+from capsviz.caps import CapsConfig, preset
+from capsviz.runtime import ControlLoop, EpisodeEnded, Event
+from capsviz.trace import EpisodeTrace, TraceCollector
+
+Sink = Callable[[Event], None]
+
+
+class LiveSession:
+    """Episodes of ``task`` under ``config``, seeds ``first_seed``, +1, ..., stepped by ``run``.
+
+    Args:
+        sinks: trace-event sinks (the Rerun sink, say); the session adds its own ``TraceCollector``.
+        episodes: stop starting new episodes after this many (None: never).
+        lookahead: roll out proposals for ghost paths.
+        speed: control steps per wall second, as a multiple of real time (``1 / control_dt``); 0 = as fast
+            as possible.
+        on_step: called (under ``lock``) after every control step with the episode's trace.
+        on_episode: called (under ``lock``) when an episode starts, with its trace.
+    """
+
+    def __init__(
+        self,
+        task: str,
+        policy: Any,  # CapsTokenPolicy
+        config: CapsConfig,
+        *,
+        method: str = "caps",
+        policy_name: str = "",
+        sinks: Sequence[Sink] = (),
+        first_seed: int = 0,
+        episodes: int | None = None,
+        lookahead: bool = True,
+        speed: float = 1.0,
+        interrupt: Callable[[int, str], None] | None = None,
+    ) -> None:
+        self.task, self.policy, self.config, self.method, self.policy_name = task, policy, config, method, policy_name
+        self.collector = TraceCollector()
+        self.sinks: list[Sink] = [*sinks, self.collector]
+        self.next_seed = first_seed
+        self.episodes = episodes
+        self.lookahead = lookahead
+        self.speed = speed
+        self.interrupt = interrupt
+        """Called with (episode index, reason) when a running episode is abandoned (reset); sinks finalise it."""
+        self.lock = threading.RLock()
+        self.playing = True
+        self.loop: ControlLoop | None = None
+        self.trace: EpisodeTrace | None = None
+        self.results: list[EpisodeEnded] = []
+        self.on_step: list[Callable[[EpisodeTrace], None]] = []
+        self.on_episode: list[Callable[[EpisodeTrace], None]] = []
+        self._episode_index = 0
+        self._pending_steps = 0
+        self._pending_chunk = False
+        self._force_next = False
+        self._wake = threading.Event()
+
+    # -- controls (any thread) ----------------------------------------------------------------------
+
+    @property
+    def step_count(self) -> int:
+        """Control steps taken in the current episode."""
+        with self.lock:
+            return 0 if self.trace is None else self.trace.n_steps
+
+    @property
+    def exhausted(self) -> bool:
+        """True when ``episodes`` episodes have run and no reset asked for another."""
+        return self.episodes is not None and len(self.results) >= self.episodes and (self.loop is None or self.loop.done)
+
+    def play(self) -> None:
+        with self.lock:
+            self.playing = True
+        self._wake.set()
+
+    def pause(self) -> None:
+        with self.lock:
+            self.playing = False
+
+    def request_step(self, n: int = 1) -> None:
+        """Pause, then take ``n`` control steps."""
+        with self.lock:
+            self.playing = False
+            self._pending_steps += n
+        self._wake.set()
+
+    def request_chunk(self) -> None:
+        """Pause, then step until the next chunk boundary (the end of the chunk executing now)."""
+        with self.lock:
+            self.playing = False
+            self._pending_chunk = True
+        self._wake.set()
+
+    def set_config(self, **changes: object) -> CapsConfig:
+        """Change config fields from the next decision on; raises ``CapsInputError`` for a bad value."""
+        with self.lock:
+            self.config = replace(self.config, **changes)  # type: ignore[arg-type]
+            if self.loop is not None:
+                self.loop.config = self.config
+            return self.config
+
+    def set_method(self, method: str) -> CapsConfig:
+        """Switch to a method preset, keeping gamma and N."""
+        with self.lock:
+            self.config = preset(method, gamma=self.config.gamma, n_mcmc=self.config.n_mcmc)
+            self.method = method
+            if self.loop is not None:
+                self.loop.config = self.config
+            return self.config
+
+    def force_system2(self) -> None:
+        """Run System 2 on the next chunk decision whatever the gate says."""
+        with self.lock:
+            if self.loop is not None and not self.loop.done:
+                self.loop.force_system2 = True
+            else:
+                self._force_next = True
+
+    def reset(self, seed: int) -> None:
+        """Abandon the running episode (its recording is finalised as interrupted) and start seed ``seed``."""
+        with self.lock:
+            if self.loop is not None and not self.loop.done and self.interrupt is not None:
+                self.interrupt(self._episode_index - 1, f"reset to seed {seed} by the user")
+            self.loop = None
+            self.next_seed = seed
+            if self.episodes is not None:
+                self.episodes = max(self.episodes, len(self.results) + 1)
+            self._start_episode()
+        self._wake.set()
+
+    # -- the loop (one thread) ----------------------------------------------------------------------
+
+    def _start_episode(self) -> None:
+        seed = self.next_seed
+        self.next_seed += 1
+        self.loop = ControlLoop(self.task, self.policy, self.config, [seed], first_index=self._episode_index, sinks=self.sinks,
+                                method=self.method, policy_name=self.policy_name, lookahead=self.lookahead)  # fmt: skip
+        if self._force_next:
+            self.loop.force_system2, self._force_next = True, False
+        self._episode_index += 1
+        self.trace = self.collector.traces[self.loop.episode_ids[0]]
+        for callback in self.on_episode:
+            callback(self.trace)
+
+    def step_once(self) -> bool:
+        """Take one control step (starting the next episode when needed); False when nothing is left to run."""
+        with self.lock:
+            if self.loop is None or self.loop.done:
+                if self.exhausted:
+                    return False
+                self._start_episode()
+            assert self.loop is not None and self.trace is not None
+            for ended in self.loop.step():
+                self.results.append(ended)
+            for callback in self.on_step:
+                callback(self.trace)
+            return True
+
+    def run(self, should_stop: Callable[[], bool] = lambda: False, on_idle: Callable[[], None] | None = None) -> None:
+        """Step while playing (paced by ``speed``) or while steps are requested, until ``should_stop()``.
+
+        ``on_idle`` is called once each time the session runs out of episodes to play (it keeps serving).
+        """
+        deadline = time.monotonic()
+        while not should_stop():
+            with self.lock:
+                chunk_wanted = self._pending_chunk
+                wanted = self.playing or self._pending_steps > 0 or chunk_wanted
+                control_dt = self.trace.started.control_dt if self.trace is not None else 0.05
+                if wanted and self.exhausted:  # every episode ran: stop and wait for a reset
+                    self.playing, self._pending_steps, self._pending_chunk = False, 0, False
+                    if on_idle is not None:
+                        on_idle()
+                    continue
+            if not wanted:
+                self._wake.wait(0.05)
+                self._wake.clear()
+                deadline = time.monotonic()
+                continue
+            self.step_once()
+            with self.lock:
+                if self._pending_steps > 0:
+                    self._pending_steps -= 1
+                elif chunk_wanted and self.loop is not None and (self.loop.done or self.loop.chunk_boundary):
+                    self._pending_chunk = False
+                playing, speed = self.playing, self.speed
+            if playing and speed > 0:
+                deadline = max(deadline + control_dt / speed, time.monotonic() - control_dt)
+                delay = deadline - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)

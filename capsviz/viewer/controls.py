@@ -1,0 +1,128 @@
+"""The live controls panel: play, pause, step, step one chunk, speed; alpha, gamma, N, gate and method;
+"force System 2 on the next chunk"; reset with a seed. It drives anything shaped like ``Controllable``
+(``capsviz.apps.session.LiveSession``)."""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import viser
+
+from capsviz.caps import GATE_METRICS, PRESETS, CapsConfig, CapsInputError
+
+SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x", "max")
+"""Playback speeds, as multiples of real time (max: no pacing)."""
+
+
+class Controllable(Protocol):
+    config: CapsConfig
+    method: str
+    speed: float
+    results: list[Any]
+    next_seed: int
+
+    def play(self) -> None: ...
+    def pause(self) -> None: ...
+    def request_step(self, n: int = 1) -> None: ...
+    def request_chunk(self) -> None: ...
+    def set_config(self, **changes: object) -> CapsConfig: ...
+    def set_method(self, method: str) -> CapsConfig: ...
+    def force_system2(self) -> None: ...
+    def reset(self, seed: int) -> None: ...
+
+
+def speed_label(speed: float) -> str:
+    return "max" if speed <= 0 else f"{speed:g}x"
+
+
+class LiveControls:
+    """GUI folders "Run" and "CAPS" in ``server``, wired to ``session``."""
+
+    def __init__(self, server: viser.ViserServer, session: Controllable, *, task: str) -> None:
+        self.server, self.session = server, session
+        g = server.gui
+        cfg = session.config
+        with g.add_folder("Run"):
+            self.task_name = task
+            self.task = g.add_markdown(f"**task** {task}")
+            self.play = g.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
+            self.pause = g.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE)
+            self.step = g.add_button("Step", icon=viser.Icon.PLAYER_TRACK_NEXT)
+            self.step_chunk = g.add_button("Step chunk", icon=viser.Icon.PLAYER_SKIP_FORWARD)
+            label = speed_label(session.speed)
+            self.speed = g.add_dropdown("Speed", options=SPEEDS if label in SPEEDS else (*SPEEDS, label), initial_value=label)
+            self.seed = g.add_number("Seed", initial_value=session.next_seed, min=0, step=1)
+            self.reset = g.add_button("Reset with seed", icon=viser.Icon.REFRESH)
+            self.summary = g.add_markdown(self.summary_markdown())
+        with g.add_folder("CAPS"):
+            self.method = g.add_dropdown("Method", options=tuple(PRESETS), initial_value=session.method
+                                         if session.method in PRESETS else "caps")  # fmt: skip
+            self.gate = g.add_dropdown("Gate metric", options=GATE_METRICS, initial_value=cfg.gate)
+            self.alpha = g.add_slider("alpha", min=1.0, max=8.0, step=0.25, initial_value=min(max(cfg.alpha, 1.0), 8.0))
+            self.gamma = g.add_slider("gamma", min=0.0, max=5.0, step=0.01, initial_value=min(max(cfg.gamma, 0.0), 5.0))
+            self.n_mcmc = g.add_slider("N (MH steps)", min=0, max=32, step=1, initial_value=min(cfg.n_mcmc, 32))
+            self.force = g.add_button("Force System 2 on the next chunk", icon=viser.Icon.BOLT)
+            self.error = g.add_markdown("")
+
+        self.play.on_click(lambda _: session.play())
+        self.pause.on_click(lambda _: session.pause())
+        self.step.on_click(lambda _: session.request_step())
+        self.step_chunk.on_click(lambda _: session.request_chunk())
+        self.force.on_click(lambda _: session.force_system2())
+        self.reset.on_click(lambda _: session.reset(int(self.seed.value)))
+
+        @self.speed.on_update
+        def _(_: viser.GuiEvent) -> None:
+            value = self.speed.value
+            session.speed = 0.0 if value == "max" else float(value.removesuffix("x"))
+
+        @self.method.on_update
+        def _(_: viser.GuiEvent) -> None:
+            self._apply(lambda: session.set_method(self.method.value))
+
+        @self.gate.on_update
+        def _(_: viser.GuiEvent) -> None:
+            self._apply(lambda: session.set_config(gate=self.gate.value))
+
+        @self.alpha.on_update
+        def _(_: viser.GuiEvent) -> None:
+            self._apply(lambda: session.set_config(alpha=float(self.alpha.value)))
+
+        @self.gamma.on_update
+        def _(_: viser.GuiEvent) -> None:
+            self._apply(lambda: session.set_config(gamma=float(self.gamma.value)))
+
+        @self.n_mcmc.on_update
+        def _(_: viser.GuiEvent) -> None:
+            self._apply(lambda: session.set_config(n_mcmc=int(self.n_mcmc.value)))
+
+    def _apply(self, change: Any) -> None:
+        """Apply a config change; show the validation error instead when it is refused."""
+        try:
+            cfg = change()
+        except CapsInputError as exc:
+            self.error.content = f"**refused:** {exc}"
+            return
+        self.error.content = ""
+        # A method preset may change the other fields: show what is in force now.
+        if self.gate.value != cfg.gate:
+            self.gate.value = cfg.gate
+        if abs(self.alpha.value - cfg.alpha) > 1e-9:
+            self.alpha.value = min(max(cfg.alpha, 1.0), 8.0)
+
+    def summary_markdown(self) -> str:
+        results = self.session.results
+        wins = sum(r.success for r in results)
+        cfg = self.session.config
+        return (f"episodes finished **{len(results)}**, success so far **{wins}/{len(results)}**  \n"
+                f"in force: {self.session.method}, gate {cfg.gate}, alpha {cfg.alpha:g}, gamma {cfg.gamma:g}, N {cfg.n_mcmc}")  # fmt: skip
+
+    def show_episode(self, trace: Any) -> None:
+        """Show the task and instruction of the episode that just started (an ``EpisodeTrace``)."""
+        st = trace.started
+        self.task.content = f"**task** {st.task}, seed {st.seed}: *{st.instruction}*"
+        self.seed.value = st.seed + 1
+        self.refresh()
+
+    def refresh(self) -> None:
+        self.summary.content = self.summary_markdown()
