@@ -1,8 +1,9 @@
 """The main job of capsviz (`make demo` runs it): the live CAPS demo on the bundled `fork` scene.
 
-It runs 20 episodes of the shipped fork policy under always-on CAPS at real-time pace, serves the Rerun
-web viewer (gRPC stream from this process, viewer from the rerun-sdk wheel), prints the URLs and records
-every episode to `recordings/live-<time>/` (about 0.5 MB each); then it keeps serving until Ctrl-C. Any
+It runs 20 episodes of the shipped fork policy under always-on CAPS at real-time pace, serves the viser
+view (scene, ghost paths, controls, proposal review) and the Rerun web viewer (gRPC stream from this
+process, viewer from the rerun-sdk wheel), prints both URLs and records every episode to
+`recordings/live-<time>/` (about 0.3 MB each); then it keeps serving until Ctrl-C. Any
 `capsviz live` option can be added and wins, e.g. `python app.py --method greedy`,
 `python app.py --episodes 200 --fast`, `python app.py --task sequential --method caps --gamma 1.2`.
 

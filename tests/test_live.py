@@ -1,5 +1,5 @@
-"""``capsviz live`` smoke test: the gRPC and web servers start on free ports, an episode streams and is
-recorded, and the viewer page renders in headless Chromium (canvas present and not blank)."""
+"""``capsviz live`` smoke test: the viser view and the Rerun gRPC and web servers start on free ports (both
+URLs printed), an episode streams and is recorded, and both pages render in headless Chromium."""
 
 from __future__ import annotations
 
@@ -52,17 +52,19 @@ def test_live_serves_the_viewer_and_records(tmp_path: Path) -> None:
 
     policy_dir = tmp_path / "policy"
     make_policy().save_pretrained(policy_dir)
-    web, grpc = free_port(), free_port()
+    web, grpc, viser = free_port(), free_port(), free_port()
     stderr = (tmp_path / "stderr.txt").open("w")  # a file, not a pipe nobody reads: a full pipe would block the app
     proc = subprocess.Popen(
         [sys.executable, "-m", "capsviz", "live", "--task", TASK, "--policy", str(policy_dir), "--episodes", "1", "--fast",
-         "--web-port", str(web), "--grpc-port", str(grpc), "--viser-port", str(free_port()), "--record-dir", str(tmp_path / "recordings"),
+         "--web-port", str(web), "--grpc-port", str(grpc), "--viser-port", str(viser), "--record-dir", str(tmp_path / "recordings"),
          "--n-mcmc", "3", "--gate", "always"],
         env=os.environ | {"OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}, stdout=subprocess.PIPE, stderr=stderr,
         text=True,
     )  # fmt: skip
     seen: list[str] = []
     try:
+        viser_url = read_line_with(proc, "viser view:", 120, seen, tmp_path / "stderr.txt").split(":", 1)[1].strip()
+        assert viser_url == f"http://127.0.0.1:{viser}"  # bound to loopback by default
         url = read_line_with(proc, "Rerun web viewer:", 120, seen, tmp_path / "stderr.txt").split(":", 1)[1].strip()
         assert url.startswith(f"http://127.0.0.1:{web}/") and str(grpc) in url
         # The episode streamed and its file was finalised (about 15 s here; CI machines can be much slower).
@@ -74,6 +76,9 @@ def test_live_serves_the_viewer_and_records(tmp_path: Path) -> None:
             page.wait_for_selector("canvas", timeout=60_000)
             time.sleep(8)  # let the viewer load the wasm, connect and draw
             shot = page.screenshot(path=str(tmp_path / "live.png"))
+            page.goto(viser_url)  # the second URL: the viser view of the same session
+            page.get_by_role("button", name="Reset with seed").wait_for(timeout=60_000)
+            page.get_by_text("episodes finished 1").wait_for(timeout=30_000)
             browser.close()
         pixels = np.asarray(Image.open(io.BytesIO(shot)).convert("L"), np.float32)
         assert pixels.std() > 10, "viewer page is blank"

@@ -119,11 +119,14 @@ def test_raising_gamma_above_every_entropy_stops_system2(app, page) -> None:
     wait_for(lambda: session.config.gate == "mean_entropy", what="the gate metric to change")
     set_slider(page, "gamma", 5.0)  # above log(33) = 3.5 nats, the largest entropy a 33-bin token can have
     wait_for(lambda: session.config.gamma == 5.0, what="gamma to change")
+    page.get_by_role("button", name="Step chunk").click()  # finish the chunk executing now
+    wait_for(lambda: session.loop.chunk_boundary and not session._pending_chunk, what="a chunk boundary")
     trace = session.trace
     decided = len(trace.chunks)
     for k in range(1, 4):
         page.get_by_role("button", name="Step chunk").click()
-        wait_for(lambda: session.trace is not trace or len(trace.chunks) >= decided + k, what="the next chunk")
+        wait_for(lambda: (session.trace is not trace or len(trace.chunks) >= decided + k) and not session._pending_chunk,
+                 what="the next chunk to be decided and executed")  # fmt: skip
         if session.trace is not trace:  # the episode ended; the next one runs under the same config
             break
     new = trace.chunks[decided:] + (session.trace.chunks if session.trace is not trace else [])
