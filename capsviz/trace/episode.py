@@ -10,7 +10,13 @@ from __future__ import annotations
 import bisect
 from dataclasses import dataclass, field
 
-from capsviz.runtime.events import ChunkDecided, EpisodeEnded, EpisodeStarted, Event, StepTaken
+from capsviz.runtime.events import (
+    ChunkDecided,
+    EpisodeEnded,
+    EpisodeStarted,
+    Event,
+    StepTaken,
+)
 
 
 @dataclass

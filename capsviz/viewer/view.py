@@ -347,8 +347,8 @@ class TraceView:
     # -- text ---------------------------------------------------------------------------------------
 
     def proposal_markdown(self, c: ChunkDecided) -> str:
-        rows = [f"**chunk {c.chunk}** (step {c.step}): gate {c.gate_value:.3f} vs gamma {c.gamma:.3f}; "
-                f"{int(c.accepted.sum())}/{len(c.cut)} accepted; {'changed' if c.changed else 'kept'} the greedy chunk",
+        rows = [(f"**chunk {c.chunk}** (step {c.step}): gate {c.gate_value:.3f} vs gamma {c.gamma:.3f}; "
+                f"{int(c.accepted.sum())}/{len(c.cut)} accepted; {'changed' if c.changed else 'kept'} the greedy chunk"),
                 "", "| iter | cut | log p new | log p old | p accept | accepted |", "|---:|---:|---:|---:|---:|:---:|"]  # fmt: skip
         for k in range(len(c.cut)):
             rows.append(f"| {k} | {int(c.cut[k])} | {c.logp_new[k]:.2f} | {c.logp_old[k]:.2f} | {c.accept_prob[k]:.2f} | "

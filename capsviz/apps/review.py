@@ -1,0 +1,212 @@
+"""Browse saved recordings in the viser view: scrub steps, jump between gated chunks and drift events, and
+review the System-2 proposals of any gated chunk. Two recordings are shown side by side, driven by one
+slider, with a jump to the step where their executed actions first diverge.
+
+The view code is the live app's ``TraceView``; here it is fed ``EpisodeTrace``s read from ``.rrd`` files
+(``capsviz.trace.rrd``) instead of the running loop.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import viser
+
+from capsviz.trace import EpisodeTrace
+from capsviz.viewer import TraceView
+
+SIDE_BY_SIDE_GAP = 1.25
+"""Second scene's x offset in compare mode, in units of the first scene's extent."""
+
+
+def episode_label(i: int, trace: EpisodeTrace) -> str:
+    st = trace.started
+    outcome = "running/cut short" if trace.ended is None else ("success" if trace.ended.success else "failure")
+    return f"{i}: {st.task} {st.method} seed {st.seed} ({outcome}, {trace.n_steps} steps)"
+
+
+def first_divergence(a: EpisodeTrace, b: EpisodeTrace, atol: float = 1e-6) -> int | None:
+    """First control step at which the executed actions of ``a`` and ``b`` differ (None: never, over the
+    steps both have)."""
+    n = min(a.n_steps, b.n_steps)
+    for step in range(n):
+        if not np.allclose(a.steps[step].action, b.steps[step].action, atol=atol):
+            return step
+    return None
+
+
+def neighbour(points: Sequence[int], current: int, direction: int) -> int | None:
+    """The nearest element of sorted ``points`` strictly after (``direction`` > 0) or before ``current``."""
+    if direction > 0:
+        later = [p for p in points if p > current]
+        return later[0] if later else None
+    earlier = [p for p in points if p < current]
+    return earlier[-1] if earlier else None
+
+
+@dataclass
+class ReviewApp:
+    """The review server; ``show(step)`` is what the slider calls."""
+
+    server: viser.ViserServer
+    traces: list[EpisodeTrace]
+    views: list[TraceView]
+    url: str
+    drift_steps: list[list[int]]
+    """Per trace, the steps where drift events start."""
+    divergence: int | None = None
+    current: int = 0
+    """Index of the trace shown (in single mode)."""
+    step: int = 0
+    """Step on the slider (each view clamps it to its own length)."""
+    gui: dict[str, Any] = field(default_factory=dict)
+    stopped: threading.Event = field(default_factory=threading.Event)
+
+    @property
+    def compare(self) -> bool:
+        return len(self.views) == 2
+
+    def shown(self) -> list[EpisodeTrace]:
+        return self.traces[:2] if self.compare else [self.traces[self.current]]
+
+    def show(self, step: int) -> None:
+        """Every view at control step ``step``; the slider follows."""
+        longest = max(t.n_steps for t in self.shown())
+        step = self.step = min(max(step, 0), max(longest - 1, 0))
+        for view, trace in zip(self.views, self.shown()):
+            view.show(min(step, trace.n_steps - 1))
+        slider = self.gui.get("slider")
+        if slider is not None and int(slider.value) != step:
+            slider.value = step
+        self.gui["where"].content = self.where_markdown()
+
+    def select_episode(self, index: int) -> None:
+        self.current = index
+        trace = self.traces[index]
+        self.views[0].set_trace(trace)
+        slider = self.gui["slider"]
+        slider.max = max(trace.n_steps - 1, 1)
+        self.show(0)
+
+    def gated_steps(self) -> list[int]:
+        trace = self.shown()[0]
+        return sorted({c.step for c in trace.chunks if c.gate_fired})
+
+    def jump(self, points: Sequence[int], direction: int) -> None:
+        target = neighbour(points, self.step, direction)
+        if target is not None:
+            self.show(target)
+
+    def where_markdown(self) -> str:
+        trace = self.shown()[0]
+        drift = self.drift_steps[self.traces.index(trace)] if self.drift_steps else []
+        lines = [(f"step **{self.step}** of {trace.n_steps - 1}; gated chunks start at "
+                 f"{', '.join(map(str, self.gated_steps()[:20])) or 'none'}")]  # fmt: skip
+        lines.append(f"drift events at steps {', '.join(map(str, drift[:20])) or 'none'}")
+        if self.compare:
+            lines.append("executed actions first diverge at step " + (str(self.divergence) if self.divergence is not None
+                                                                        else "none (identical over the common steps)"))  # fmt: skip
+        return "  \n".join(lines)
+
+    def serve_forever(self) -> None:
+        try:
+            while not self.stopped.wait(0.5):
+                pass
+        finally:
+            self.server.stop()
+
+    def stop(self) -> None:
+        self.stopped.set()
+
+
+def serve_traces(
+    traces: Sequence[EpisodeTrace],
+    *,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    drift: Sequence[Sequence[Any]] | None = None,
+    compare: bool = False,
+    print_fn: Callable[[str], None] = print,
+    block: bool = True,
+) -> ReviewApp:
+    """Serve ``traces`` in the viser view; blocks until Ctrl-C when ``block``.
+
+    Args:
+        drift: per trace, its drift events (anything with a ``step`` attribute, or plain step numbers).
+        compare: show the first two traces side by side (one slider) instead of one at a time.
+    """
+    if not traces:
+        raise ValueError("no recordings to show")
+    if compare and len(traces) < 2:
+        raise ValueError("compare mode needs two recordings")
+    server = viser.ViserServer(host=host, port=port, verbose=False)
+    loopback = host in ("127.0.0.1", "localhost", "::1")
+    url = f"http://{'127.0.0.1' if loopback else host}:{server.get_port()}"
+    drift_steps = [sorted(int(getattr(e, "step", e)) for e in events) for events in drift] if drift else [[] for _ in traces]
+    traces = list(traces)
+    if compare:
+        first = traces[0]
+        from capsviz.sinks.scene import scene_model
+
+        gap = SIDE_BY_SIDE_GAP * float(scene_model(first.started.scene).stat.extent)
+        views = [TraceView(server, root="/a", title=f"A: {traces[0].started.method} seed {traces[0].started.seed}"),
+                 TraceView(server, root="/b", offset=(gap, 0.0, 0.0),
+                           title=f"B: {traces[1].started.method} seed {traces[1].started.seed}")]  # fmt: skip
+    else:
+        views = [TraceView(server)]
+    app = ReviewApp(server, traces, views, url, drift_steps, first_divergence(traces[0], traces[1]) if compare else None)
+    g = server.gui
+    longest = max(t.n_steps for t in (traces[:2] if compare else traces[:1]))
+    with g.add_folder("Recording", order=-10):
+        if not compare and len(traces) > 1:
+            labels = tuple(episode_label(i, t) for i, t in enumerate(traces))
+            episode = g.add_dropdown("Episode", options=labels, initial_value=labels[0])
+
+            @episode.on_update
+            def _(_: viser.GuiEvent) -> None:
+                app.select_episode(labels.index(episode.value))
+
+        app.gui["slider"] = slider = g.add_slider("Step", min=0, max=max(longest - 1, 1), step=1, initial_value=0)
+        prev_step, next_step = g.add_button("Previous step"), g.add_button("Next step")
+        prev_gated, next_gated = g.add_button("Previous gated chunk"), g.add_button("Next gated chunk")
+        prev_drift, next_drift = g.add_button("Previous drift event"), g.add_button("Next drift event")
+        if compare:
+            diverge = g.add_button("Jump to first divergence")
+
+            @diverge.on_click
+            def _(_: viser.GuiEvent) -> None:
+                if app.divergence is not None:
+                    app.show(app.divergence)
+
+        app.gui["where"] = g.add_markdown("")
+
+    @slider.on_update
+    def _(_: viser.GuiEvent) -> None:
+        if int(slider.value) != app.step:
+            app.show(int(slider.value))
+
+    prev_step.on_click(lambda _: app.show(max(app.step - 1, 0)))
+    next_step.on_click(lambda _: app.show(app.step + 1))
+    prev_gated.on_click(lambda _: app.jump(app.gated_steps(), -1))
+    next_gated.on_click(lambda _: app.jump(app.gated_steps(), +1))
+    current_drift = lambda: app.drift_steps[app.traces.index(app.shown()[0])]
+    prev_drift.on_click(lambda _: app.jump(current_drift(), -1))
+    next_drift.on_click(lambda _: app.jump(current_drift(), +1))
+
+    for view, trace in zip(views, app.shown()):
+        view.set_trace(trace)
+    app.show(0)
+    print_fn(f"viser view: {url}")
+    if not loopback:
+        print_fn(f"warning: the view listens on {host} and has no authentication")
+    if block:
+        try:
+            app.serve_forever()
+        except KeyboardInterrupt:
+            pass
+    return app
+

@@ -1,0 +1,134 @@
+"""``LiveSession``: the control loop at the user's pace. Steps, chunks, config changes, forcing System 2
+and resets do exactly what the viser controls promise, and a reset finalises the abandoned recording."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from capsviz.apps.session import LiveSession
+from capsviz.caps import CapsInputError, preset
+from test_record import TASK, make_policy
+
+
+def wait_for(condition: Callable[[], bool], timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return
+        time.sleep(0.02)
+    raise AssertionError("timed out")
+
+
+@pytest.fixture(scope="module")
+def policy():
+    return make_policy()
+
+
+@pytest.fixture
+def running(policy) -> Iterator[Callable[..., LiveSession]]:
+    stop = threading.Event()
+    threads: list[threading.Thread] = []
+
+    def start(config=None, sinks=(), **kwargs) -> LiveSession:
+        session = LiveSession(TASK, policy, config or preset("caps_always", n_mcmc=3), speed=0.0, sinks=sinks,
+                              lookahead=False, **kwargs)  # fmt: skip
+        session.playing = False
+        thread = threading.Thread(target=session.run, kwargs={"should_stop": stop.is_set}, daemon=True)
+        thread.start()
+        threads.append(thread)
+        return session
+
+    yield start
+    stop.set()
+    for thread in threads:
+        thread.join(timeout=30)
+
+
+def idle(session: LiveSession) -> bool:
+    return session._pending_steps == 0 and not session._pending_chunk
+
+
+def test_step_takes_exactly_the_steps_asked_for(running) -> None:
+    session = running()
+    session.request_step(3)
+    wait_for(lambda: session.step_count == 3 and idle(session))
+    time.sleep(0.3)
+    assert session.step_count == 3 and not session.playing
+
+
+def test_step_chunk_stops_at_the_end_of_the_chunk(running) -> None:
+    session = running()
+    session.request_step(1)
+    wait_for(lambda: session.step_count == 1 and idle(session))
+    session.request_chunk()
+    wait_for(lambda: idle(session))
+    chunk = session.trace.chunks[-1]
+    assert session.step_count == chunk.step + len(chunk.actions)  # the whole chunk, no more
+    assert session.loop.chunk_boundary
+
+
+def test_config_changes_apply_from_the_next_decision(running) -> None:
+    session = running(preset("caps", gamma=100.0, n_mcmc=3))  # gamma above any entropy: System 1 only
+    session.request_chunk()
+    wait_for(lambda: session.step_count > 0 and idle(session))
+    assert not session.trace.chunks[-1].gate_fired
+    session.set_config(gate="always", n_mcmc=4)
+    session.request_chunk()
+    wait_for(lambda: len(session.trace.chunks) == 2 and idle(session))
+    last = session.trace.chunks[-1]
+    assert last.gate_fired and len(last.cut) == 4
+
+
+def test_a_bad_config_value_is_refused_and_nothing_changes(running) -> None:
+    session = running()
+    before = session.config
+    with pytest.raises(CapsInputError, match="alpha"):
+        session.set_config(alpha=0.5)
+    assert session.config == before
+
+
+def test_force_system2_runs_it_on_the_next_chunk_only(running) -> None:
+    session = running(preset("caps", gate="never", n_mcmc=3))
+    session.force_system2()
+    session.request_chunk()
+    wait_for(lambda: session.step_count > 0 and idle(session))
+    session.request_chunk()
+    wait_for(lambda: len(session.trace.chunks) == 2 and idle(session))
+    first, second = session.trace.chunks
+    assert first.gate_fired and len(first.cut) == 3
+    assert not second.gate_fired
+
+
+def test_method_switch_keeps_gamma_and_n(running) -> None:
+    session = running(preset("caps", gamma=0.7, n_mcmc=6))
+    cfg = session.set_method("best_of_n")
+    assert (cfg.method, cfg.gate, cfg.gamma, cfg.n_mcmc) == ("best_of_n", "always", 0.7, 6)
+
+
+def test_reset_starts_the_seed_and_finalises_the_abandoned_recording(running, tmp_path: Path) -> None:
+    import rerun as rr
+    from rerun.chunk import RrdReader
+
+    from capsviz.sinks import APPLICATION_ID, RerunSink
+
+    def open_recording(e):
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"ep{e.episode}")
+        rec.set_sinks(rr.FileSink(str(tmp_path / f"episode_{e.episode:04d}.rrd")))
+        return rec
+
+    sink = RerunSink(open_recording)
+    session = running(sinks=[sink], interrupt=sink.interrupt)
+    session.request_step(2)
+    wait_for(lambda: session.step_count == 2 and idle(session))
+    session.reset(41)
+    session.request_step(1)
+    wait_for(lambda: session.trace.started.seed == 41 and session.step_count == 1 and idle(session))
+    assert sink.open_episodes == 1  # the abandoned episode's recording is closed, the new one open
+    props = RrdReader(tmp_path / "episode_0000.rrd").stream().collect().reader(index=None, contents=["/__properties/**"]).to_pandas()
+    assert "reset to seed 41" in props["property:outcome:interrupted"][0][0]
+    sink.close()
