@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "eval": "eval",
     "record": "record",
     "live": "live",
+    "inspect": "inspect",
 }
 
 

@@ -13,9 +13,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 import viser
 
+from capsviz.inspect.compare import compare as compare_traces
 from capsviz.trace import EpisodeTrace
 from capsviz.viewer import TraceView
 
@@ -27,16 +27,6 @@ def episode_label(i: int, trace: EpisodeTrace) -> str:
     st = trace.started
     outcome = "running/cut short" if trace.ended is None else ("success" if trace.ended.success else "failure")
     return f"{i}: {st.task} {st.method} seed {st.seed} ({outcome}, {trace.n_steps} steps)"
-
-
-def first_divergence(a: EpisodeTrace, b: EpisodeTrace, atol: float = 1e-6) -> int | None:
-    """First control step at which the executed actions of ``a`` and ``b`` differ (None: never, over the
-    steps both have)."""
-    n = min(a.n_steps, b.n_steps)
-    for step in range(n):
-        if not np.allclose(a.steps[step].action, b.steps[step].action, atol=atol):
-            return step
-    return None
 
 
 def neighbour(points: Sequence[int], current: int, direction: int) -> int | None:
@@ -59,6 +49,7 @@ class ReviewApp:
     drift_steps: list[list[int]]
     """Per trace, the steps where drift events start."""
     divergence: int | None = None
+    """Compare mode: first step where the two recordings' executed actions differ (or one has ended)."""
     current: int = 0
     """Index of the trace shown (in single mode)."""
     step: int = 0
@@ -158,7 +149,8 @@ def serve_traces(
                            title=f"B: {traces[1].started.method} seed {traces[1].started.seed}")]  # fmt: skip
     else:
         views = [TraceView(server)]
-    app = ReviewApp(server, traces, views, url, drift_steps, first_divergence(traces[0], traces[1]) if compare else None)
+    divergence = compare_traces(traces[0], traces[1]).step if compare else None
+    app = ReviewApp(server, traces, views, url, drift_steps, divergence)
     g = server.gui
     longest = max(t.n_steps for t in (traces[:2] if compare else traces[:1]))
     with g.add_folder("Recording", order=-10):

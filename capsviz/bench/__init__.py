@@ -5,4 +5,6 @@ BENCHMARKS: dict[str, str] = {
     "decoder": "greedy vs CAPS (always-on, gated), prefix reuse, batch 1 vs 64",
     "lookahead": "cost of rolling K candidate chunks out from the live MuJoCo state",
     "recording": "full Rerun instrumentation (RerunSink to .rrd) vs the un-instrumented loop: %, us and bytes per step",
+    "viewer": "server-side ms per step update of the viser view (target <= 30 ms), with a websocket client connected",
+    "inspect": "read a 10,000-step .rrd back (index into an EpisodeTrace) and scrub it: seconds and ms per scrub",
 }

@@ -1,0 +1,226 @@
+"""``capsviz inspect PATH [PATH ...]``: read recorded episodes back and report on them.
+
+PATHs are ``.rrd`` files or run directories. ``--summary`` prints the report (gate, System 2, drift events,
+worst episodes first), ``--json FILE`` writes it as JSON, ``--plots DIR`` writes PNG plots. Two ``.rrd``
+files mean compare mode: where their executed actions first diverge, and the decision on each side.
+Without any of those flags the recordings are served in the browser (capsviz's review view, or Rerun's
+web viewer with ``--rerun``) until Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+PROG = "capsviz inspect"
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 8080
+DEFAULT_GRPC_PORT = 9876
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``inspect``; cheap (no rerun, torch or mujoco import)."""
+    parser = subparsers.add_parser(
+        "inspect",
+        help="report on recorded episodes (.rrd files or run directories): summary, drift events, plots, compare",
+        description="Read capsviz recordings back and report on them. Two .rrd files: compare them (first step "
+        "where the executed actions diverge). Without --summary/--json/--plots, serve them in the browser.",
+    )
+    parser.add_argument("paths", nargs="+", type=Path, metavar="PATH", help=".rrd file or run directory (episode_*.rrd)")
+    parser.add_argument("--summary", action="store_true", help="print the report: per-episode table, drift events, worst first")
+    parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the report as JSON ('-' for stdout)")
+    parser.add_argument("--plots", type=Path, default=None, metavar="DIR", help="write PNG plots (entropy/gate/drift per episode, trigger-rate histogram)")
+    parser.add_argument("--worst", type=int, default=5, metavar="N", help="worst episodes detailed in --summary (default 5)")
+    parser.add_argument("--rerun", action="store_true", help="serve the recordings in Rerun's web viewer instead")
+    parser.add_argument("--host", default=DEFAULT_HOST, help=f"address the browser view listens on (default {DEFAULT_HOST})")
+    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"HTTP port of the browser view (default {DEFAULT_PORT})")
+    parser.add_argument("--grpc-port", type=int, default=DEFAULT_GRPC_PORT,
+                        help=f"gRPC port of Rerun's server with --rerun (default {DEFAULT_GRPC_PORT})")  # fmt: skip
+    parser.set_defaults(run=run)
+    return parser
+
+
+def fail(message: str) -> int:
+    """Print one ``capsviz inspect: error: ...`` line and return exit code 2."""
+    print(f"{PROG}: error: {message}", file=sys.stderr)
+    return 2
+
+
+def run(args: argparse.Namespace) -> int:
+    from capsviz.trace.rrd import RecordingError, episode_files, read_run
+
+    if args.worst < 0:
+        return fail(f"--worst must be >= 0, got {args.worst}")
+    try:
+        files = episode_files(args.paths)
+        traces = read_run(files)
+    except RecordingError as exc:
+        return fail(str(exc))
+    for trace in traces:
+        for warning in trace.warnings:
+            print(f"{PROG}: warning: {warning}", file=sys.stderr)
+    divergence = None
+    if len(args.paths) == 2 and all(p.is_file() for p in args.paths):
+        from capsviz.inspect import compare
+
+        try:
+            divergence = compare(traces[0], traces[1])
+        except ValueError as exc:
+            return fail(str(exc))
+        # With `--json -` stdout carries the JSON document alone; the text goes to stderr.
+        print(divergence.describe(), file=sys.stderr if str(args.json) == "-" else sys.stdout)
+    if args.rerun:
+        return serve_rerun(files, args.host, args.port, args.grpc_port)
+    if not (args.summary or args.json is not None or args.plots is not None):
+        return _serve_review(traces, args, divergence)
+    return _report(traces, args, divergence)
+
+
+def _report(traces: list[Any], args: argparse.Namespace, divergence: Any) -> int:
+    import json
+
+    from capsviz.inspect import format_report, report_dict, summarize_run
+
+    run_summary = summarize_run(traces)
+    if args.summary:
+        print(format_report(run_summary, worst=args.worst), file=sys.stderr if str(args.json) == "-" else sys.stdout)
+    if args.json is not None:
+        doc = report_dict(run_summary, divergence.to_dict() if divergence is not None else None)
+        text = json.dumps(doc, indent=2, allow_nan=False)
+        if str(args.json) == "-":
+            print(text)
+        else:
+            try:
+                args.json.parent.mkdir(parents=True, exist_ok=True)
+                args.json.write_text(text + "\n")
+            except OSError as exc:
+                return fail(f"cannot write --json {args.json}: {exc.strerror or exc}")
+            print(f"wrote {args.json}", file=sys.stderr)
+    if args.plots is not None:
+        if args.plots.exists() and not args.plots.is_dir():
+            return fail(f"--plots {args.plots} exists and is not a directory")
+        from capsviz.inspect.plots import write_plots
+
+        written = write_plots(traces, run_summary.episodes, args.plots)
+        print(f"wrote {len(written)} plot(s) to {args.plots}", file=sys.stderr)
+    return 0
+
+
+def _serve_review(traces: list[Any], args: argparse.Namespace, divergence: Any) -> int:
+    """capsviz's browser review view (``capsviz.apps.review``), when it is installed."""
+    try:
+        from capsviz.apps.review import serve_traces
+    except ImportError as exc:
+        missing = getattr(exc, "name", None)
+        if missing not in (None, "capsviz.apps.review", "capsviz.apps"):
+            raise  # the view exists but one of its own imports is broken: show the real error
+        return fail("the browser view is not available; use --summary (or --json FILE, --plots DIR, --rerun)")
+    from capsviz.inspect import find_drift_events
+
+    drift = [find_drift_events(t) for t in traces]
+    # Blocks until Ctrl-C; compare mode shows the two recordings side by side.
+    serve_traces(traces, host=args.host, port=args.port, drift=drift, compare=divergence is not None)
+    return 0
+
+
+def serve_rerun(files: list[Path], host: str, port: int, grpc_port: int) -> int:
+    """Serve ``files`` in Rerun's web viewer until Ctrl-C and print the URL to open.
+
+    The ``rerun`` CLI bundled with rerun-sdk hosts the viewer and a gRPC proxy bound to ``host``
+    (``--serve-web --bind``); each recording's chunks, with capsviz's blueprint, are then sent into the
+    proxy from here. (Given the files itself, rerun 0.41 keeps a core busy polling them.)
+    """
+    import os
+    import signal
+    import subprocess
+    import time
+    from urllib.parse import quote
+
+    for what, p in (("--port", port), ("--grpc-port", grpc_port)):
+        if _listening(host, p):
+            return fail(f"port {p} on {host} is already in use; pass another {what}")
+    exe = _rerun_executable()
+    if exe is None:
+        return fail("the rerun executable was not found (is rerun-sdk installed in this environment?)")
+    cmd = [exe, "--serve-web", "--bind", host, "--port", str(grpc_port), "--web-viewer-port", str(port), "--hide-welcome-screen"]
+    env = os.environ | {"RUST_LOG": os.environ.get("RUST_LOG", "warn")}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        deadline = time.monotonic() + 20.0
+        while not (_listening(host, port) and _listening(host, grpc_port)):
+            if proc.poll() is not None:
+                err = (proc.stderr.read() if proc.stderr else "").strip().splitlines()
+                return fail(f"Rerun's web viewer did not start (ports {port}, {grpc_port}): {err[-1] if err else f'exit code {proc.returncode}'}")
+            if time.monotonic() > deadline:
+                return fail(f"Rerun's web viewer did not answer on {host}:{port} within 20 s")
+            time.sleep(0.1)
+        grpc_url = f"rerun+http://{host}:{grpc_port}/proxy"
+        _send_recordings(files, grpc_url)
+        print(f"Rerun web viewer: http://{host}:{port}/?url={quote(grpc_url, safe='')}")
+        print(f"gRPC server:      {grpc_url}  (native viewer: rerun --connect {grpc_url})")
+        print(f"serving {len(files)} recording(s); Ctrl-C to stop", flush=True)
+        proc.wait()
+        return 0 if proc.returncode in (0, -signal.SIGINT, -signal.SIGTERM) else fail(f"rerun exited with code {proc.returncode}")
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def _send_recordings(files: list[Path], grpc_url: str) -> None:
+    """Send every recording (same application and recording ids) and the capsviz blueprint to ``grpc_url``."""
+    import rerun as rr
+
+    from capsviz.sinks import build_blueprint
+    from capsviz.sinks import schema as s
+    from capsviz.trace.rrd import open_recording
+
+    for path in files:
+        opened = open_recording(path)
+        cameras = s.CAMERA in {str(p) for p in opened.store.schema().entity_paths()}
+        rec = rr.RecordingStream(opened.application_id, recording_id=opened.recording_id)
+        rec.connect_grpc(grpc_url)
+        rec.send_blueprint(build_blueprint(cameras=cameras))
+        rec.send_chunks(opened.store)
+        rec.flush()
+        rec.disconnect()
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def _rerun_executable() -> str | None:
+    """The native ``rerun`` binary inside rerun-sdk's ``rerun_cli`` package (not its Python wrapper, so
+    stopping it stops the server), else ``rerun`` on PATH."""
+    import shutil
+
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).parent / "rerun"
+        if exe.is_file():
+            return str(exe)
+    except ImportError:
+        pass
+    return shutil.which("rerun")
+
+
+def _listening(host: str, port: int) -> bool:
+    import socket
+
+    try:
+        with socket.create_connection((host, port), timeout=0.5):
+            return True
+    except OSError:
+        return False

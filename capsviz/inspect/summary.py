@@ -1,0 +1,248 @@
+"""Per-episode and per-run summaries of recorded CAPS episodes: what the gate did, what System 2 accepted,
+and where the episode drifted; worst episodes first; as a JSON document or printed text."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from capsviz.inspect.drift import DriftEvent, DriftThresholds, find_drift_events
+from capsviz.trace.episode import EpisodeTrace
+
+REPORT_VERSION = 1
+"""Version of the ``--json`` report layout."""
+
+
+@dataclass(frozen=True)
+class EpisodeSummary:
+    """One episode, counted from its trace (the counts equal the run's ``results.json`` row)."""
+
+    source: str
+    """The ``.rrd`` it was read from (or ``live``)."""
+    episode: int
+    seed: int
+    task: str
+    method: str
+    success: bool | None
+    """None when the recording has no outcome (interrupted or cut short)."""
+    steps: int
+    chunks: int
+    gated_chunks: int
+    """Chunks where System 2 ran."""
+    proposals: int
+    accepted: int
+    changed_chunks: int
+    """Chunks whose executed tokens differ from the greedy ones."""
+    mode_switches: int
+    """Times consecutive chunks switch between System 1 and System 2."""
+    final_progress: float
+    max_progress: float
+    drift_events: tuple[DriftEvent, ...]
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def trigger_rate(self) -> float:
+        """Gated chunks / chunks (0 without chunks)."""
+        return self.gated_chunks / self.chunks if self.chunks else 0.0
+
+    @property
+    def acceptance(self) -> float | None:
+        """Accepted / proposals (None without proposals)."""
+        return self.accepted / self.proposals if self.proposals else None
+
+    @property
+    def outcome(self) -> str:
+        return {True: "success", False: "failure", None: "unknown"}[self.success]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: every field, the rates, and the drift events as dicts."""
+        d = asdict(self)
+        d["drift_events"] = [_event_dict(e) for e in self.drift_events]
+        d["warnings"] = list(self.warnings)
+        d |= {"trigger_rate": self.trigger_rate, "acceptance": self.acceptance, "outcome": self.outcome}
+        return d
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """Aggregates over many episodes (pooled rates, like ``results.json``'s ``aggregated``)."""
+
+    episodes: tuple[EpisodeSummary, ...]
+    thresholds: DriftThresholds = field(default_factory=DriftThresholds)
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episodes)
+
+    @property
+    def n_known(self) -> int:
+        """Episodes with an outcome."""
+        return sum(e.success is not None for e in self.episodes)
+
+    @property
+    def n_success(self) -> int:
+        return sum(e.success is True for e in self.episodes)
+
+    @property
+    def success_rate(self) -> float | None:
+        """Successes / episodes with an outcome."""
+        return self.n_success / self.n_known if self.n_known else None
+
+    @property
+    def mean_trigger_rate(self) -> float | None:
+        """Mean over episodes of each episode's trigger rate."""
+        rates = [e.trigger_rate for e in self.episodes if e.chunks]
+        return float(np.mean(rates)) if rates else None
+
+    @property
+    def trigger_rate(self) -> float | None:
+        """Gated chunks / chunks over the whole run."""
+        chunks = sum(e.chunks for e in self.episodes)
+        return sum(e.gated_chunks for e in self.episodes) / chunks if chunks else None
+
+    @property
+    def acceptance(self) -> float | None:
+        """Accepted / proposals over the whole run."""
+        proposals = sum(e.proposals for e in self.episodes)
+        return sum(e.accepted for e in self.episodes) / proposals if proposals else None
+
+    @property
+    def total_drift_events(self) -> int:
+        return sum(len(e.drift_events) for e in self.episodes)
+
+    def worst(self) -> list[EpisodeSummary]:
+        """Episodes worst first: failures, then unknown outcomes, then successes; within each, more drift
+        events first, then lower final progress."""
+        rank = {False: 0, None: 1, True: 2}
+        return sorted(self.episodes, key=lambda e: (rank[e.success], -len(e.drift_events), e.final_progress))
+
+    def aggregates(self) -> dict[str, Any]:
+        return {
+            "n_episodes": self.n_episodes,
+            "n_success": self.n_success,
+            "n_unknown": self.n_episodes - self.n_known,
+            "success_rate": self.success_rate,
+            "mean_trigger_rate": self.mean_trigger_rate,
+            "trigger_rate": self.trigger_rate,
+            "acceptance": self.acceptance,
+            "mode_switches": sum(e.mode_switches for e in self.episodes),
+            "changed_chunks": sum(e.changed_chunks for e in self.episodes),
+            "total_drift_events": self.total_drift_events,
+            "drift_events_by_kind": {k: sum(ev.kind == k for e in self.episodes for ev in e.drift_events) for k in ("stall", "regress")},
+        }  # fmt: skip
+
+
+def mode_switches(trace: EpisodeTrace) -> int:
+    """Times consecutive chunks switch between System 1 (gate closed) and System 2 (gate fired)."""
+    fired = [c.gate_fired for c in trace.chunks]
+    return sum(a != b for a, b in itertools.pairwise(fired))
+
+
+def summarize(trace: EpisodeTrace, thresholds: DriftThresholds | None = None) -> EpisodeSummary:
+    """The ``EpisodeSummary`` of one trace (drift events by ``find_drift_events`` with ``thresholds``)."""
+    chunks = trace.chunks
+    progress = [st.progress for st in trace.steps]
+    gated = sum(bool(c.gate_fired) for c in chunks)
+    proposals = sum(len(c.cut) for c in chunks)
+    accepted = sum(int(np.sum(c.accepted)) for c in chunks)
+    changed = sum(c.changed for c in chunks)
+    warnings = list(trace.warnings)
+    end = trace.ended
+    if end is not None:
+        counted = {"steps": trace.n_steps, "chunks": len(chunks), "gated_chunks": gated, "proposals": proposals,
+                   "accepted": accepted, "changed_chunks": changed}  # fmt: skip
+        off = [f"{k} {v} (outcome says {getattr(end, k)})" for k, v in counted.items() if v != getattr(end, k)]
+        if off:
+            warnings.append(f"{trace.source}: the trace disagrees with its recorded outcome: {', '.join(off)}")
+    s = trace.started
+    return EpisodeSummary(
+        trace.source, s.episode, s.seed, s.task, s.method, trace.success, trace.n_steps, len(chunks), gated, proposals,
+        accepted, changed, mode_switches(trace), float(progress[-1]) if progress else 0.0,
+        float(max(progress)) if progress else 0.0, tuple(find_drift_events(trace, thresholds)), tuple(warnings),
+    )  # fmt: skip
+
+
+def summarize_run(traces: list[EpisodeTrace], thresholds: DriftThresholds | None = None) -> RunSummary:
+    """The ``RunSummary`` of many traces (any mix of tasks and methods)."""
+    th = thresholds or DriftThresholds()
+    return RunSummary(tuple(summarize(t, th) for t in traces), th)
+
+
+# -- reports ----------------------------------------------------------------------------------------------
+
+
+def report_dict(run: RunSummary, comparison: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The ``--json`` document: version, thresholds, aggregates, episodes in file order, worst first (as
+    indices into ``episodes``), and the comparison when two recordings were compared."""
+    order = {id(e): i for i, e in enumerate(run.episodes)}
+    doc: dict[str, Any] = {
+        "report_version": REPORT_VERSION,
+        "thresholds": asdict(run.thresholds),
+        "aggregated": run.aggregates(),
+        "episodes": [e.to_dict() for e in run.episodes],
+        "worst_first": [order[id(e)] for e in run.worst()],
+    }
+    if comparison is not None:
+        doc["compare"] = comparison
+    return _json_safe(doc)
+
+
+def format_report(run: RunSummary, worst: int = 5) -> str:
+    """The printed summary: aggregates, one row per episode, then the ``worst`` worst episodes with their
+    drift events and any warnings."""
+    agg = run.aggregates()
+    tasks = sorted({e.task for e in run.episodes})
+    methods = sorted({e.method for e in run.episodes})
+    head = (f"{run.n_episodes} episode(s) of {', '.join(tasks) or '-'} ({', '.join(methods) or '-'}): success "
+            f"{run.n_success}/{run.n_known} ({_pct(run.success_rate)})"
+            + (f", {agg['n_unknown']} without outcome" if agg["n_unknown"] else "")
+            + f"; trigger rate {_pct(run.trigger_rate)} (mean per episode {_pct(run.mean_trigger_rate)}), "
+            f"acceptance {_pct(run.acceptance)}; {run.total_drift_events} drift event(s) "
+            f"({agg['drift_events_by_kind']['stall']} stall, {agg['drift_events_by_kind']['regress']} regress)")  # fmt: skip
+    cols = f"  {'ep':>4} {'seed':>5} {'outcome':<8} {'steps':>5} {'chunks':>6} {'gated':>5} {'trigger':>7} " \
+           f"{'accept':>7} {'switch':>6} {'changed':>7} {'drift':>5} {'progress':>8}  file"  # fmt: skip
+    lines = [head, "", cols]
+    for e in run.episodes:
+        lines.append(f"  {e.episode:>4} {e.seed:>5} {e.outcome:<8} {e.steps:>5} {e.chunks:>6} {e.gated_chunks:>5} "
+                     f"{_pct(e.trigger_rate):>7} {_pct(e.acceptance):>7} {e.mode_switches:>6} {e.changed_chunks:>7} "
+                     f"{len(e.drift_events):>5} {e.final_progress:>8.3f}  {e.source}")  # fmt: skip
+    shown = [e for e in run.worst() if e.success is not True or e.drift_events][:worst]
+    if shown:
+        lines += ["", "worst episodes first:"]
+    for e in shown:
+        lines.append(f"  episode {e.episode} (seed {e.seed}, {e.source}): {e.outcome} after {e.steps} steps, "
+                     f"final progress {e.final_progress:.3f}, {len(e.drift_events)} drift event(s)")  # fmt: skip
+        lines += [f"    - {ev.describe()}" for ev in e.drift_events]
+    warnings = [w for e in run.episodes for w in e.warnings]
+    if warnings:
+        lines += ["", "warnings:"] + [f"  {w}" for w in warnings]
+    return "\n".join(lines)
+
+
+def _event_dict(e: DriftEvent) -> dict[str, Any]:
+    d = asdict(e)
+    d["steps"] = e.steps
+    d["high_entropy_chunks"] = list(e.high_entropy_chunks)
+    d["chunks_before"] = [asdict(n) for n in e.chunks_before]
+    return d
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.1f}%"
+
+
+def _json_safe(x: Any) -> Any:
+    """NaN/inf -> None, numpy scalars -> Python, tuples -> lists (strict JSON)."""
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
