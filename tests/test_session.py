@@ -132,3 +132,38 @@ def test_reset_starts_the_seed_and_finalises_the_abandoned_recording(running, tm
     props = RrdReader(tmp_path / "episode_0000.rrd").stream().collect().reader(index=None, contents=["/__properties/**"]).to_pandas()
     assert "reset to seed 41" in props["property:outcome:interrupted"][0][0]
     sink.close()
+
+
+@pytest.mark.parametrize("host", ["127.0.0.1", "0.0.0.0"])
+def test_the_viser_view_binds_to_loopback_unless_asked_and_warns_when_exposed(policy, host: str) -> None:
+    import socket
+
+    from capsviz.apps.live import start_live
+    from test_live import free_port
+
+    lines: list[str] = []
+    port = free_port()
+    app = start_live(TASK, policy, preset("caps"), rerun_viewer=False, record_dir=None, viser_port=port, host=host,
+                     paused=True, print_fn=lines.append)  # fmt: skip
+    try:
+        warned = [line for line in lines if "no authentication" in line]
+        assert bool(warned) == (host == "0.0.0.0")
+        with socket.create_connection(("127.0.0.1", app.server.get_port()), timeout=5):
+            pass  # reachable on loopback either way
+        assert _listening_addresses(app.server.get_port()) == ({"127.0.0.1"} if host == "127.0.0.1" else {"0.0.0.0"})
+    finally:
+        app.close()
+
+
+def _listening_addresses(port: int) -> set[str]:
+    """Local addresses of the IPv4 TCP sockets listening on ``port`` (from /proc/net/tcp)."""
+    found = set()
+    with open("/proc/net/tcp") as f:
+        next(f)
+        for line in f:
+            local, state = line.split()[1], line.split()[3]
+            address, port_hex = local.split(":")
+            if state == "0A" and int(port_hex, 16) == port:
+                octets = [str(int(address[i : i + 2], 16)) for i in (6, 4, 2, 0)]
+                found.add(".".join(octets))
+    return found
