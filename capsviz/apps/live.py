@@ -163,7 +163,7 @@ def start_live(
         rec.set_sinks(*sinks, default_blueprint=blueprint)
         return rec
 
-    sink = RerunSink(open_recording, flush_steps=20, flush_seconds=0.25, background_flush=True, worker=True,
+    sink = RerunSink(open_recording, flush_steps=20, flush_seconds=0.25, background_flush=True,
                      properties={"mode": "live"})  # fmt: skip
     rerun_sinks = [sink] if target is not None or run_dir is not None else []
 

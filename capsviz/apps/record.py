@@ -163,7 +163,7 @@ def record(
         rec.save(out / episode_file(e.episode), default_blueprint=blueprint)
         return rec
 
-    sink = RerunSink(open_recording, run_id=run_id, flush_seconds=1.0, background_flush=True, worker=True)
+    sink = RerunSink(open_recording, run_id=run_id, flush_seconds=1.0, background_flush=True)
     latency = _Latency()
     info = {
         "task": task, "method": method, "config": asdict(config), "policy": policy_name, "seeds": list(seeds),
@@ -178,7 +178,6 @@ def record(
         if on_event is not None:
             on_event(event)
         if isinstance(event, EpisodeEnded):
-            sink.drain()  # the episode's file is finalised before the table lists it
             rows.append(episode_row(event, latency.per_episode.pop(event.episode, []), episode_file(event.episode),
                                     recording_ids.get(event.episode, "")))  # fmt: skip
             write_results(out, info, rows)

@@ -43,7 +43,7 @@ def _policy(task: str) -> tuple[Any, str]:
         return CapsTokenPolicy(config).eval(), "untrained policy (no checkpoint shipped yet)"
 
 
-def _file_sink(folder: Path, cameras: bool = False, worker: bool = False) -> Any:
+def _file_sink(folder: Path, cameras: bool = False) -> Callable[[Event], None]:
     import rerun as rr
 
     from capsviz.sinks import APPLICATION_ID, RerunSink, build_blueprint
@@ -55,7 +55,7 @@ def _file_sink(folder: Path, cameras: bool = False, worker: bool = False) -> Any
         rec.save(folder / f"episode_{uuid.uuid4().hex[:8]}.rrd", default_blueprint=blueprint)
         return rec
 
-    return RerunSink(open_recording, worker=worker)
+    return RerunSink(open_recording)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -86,15 +86,14 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         run([])  # warm-up (allocators, first forward passes)
-        base, inst, work, look = [], [], [], []
+        base, inst, look = [], [], []
         steps = 0
         for _ in range(args.repeats):
             seconds, steps = run([])
             base.append(seconds)
             inst.append(run([_file_sink(folder)])[0])
-            work.append(run([_file_sink(folder, worker=True)])[0])
-            look.append(run([_file_sink(folder, worker=True)], lookahead=True)[0])
-        rrd_bytes = sum(p.stat().st_size for p in folder.glob("*.rrd")) / (3 * args.repeats)
+            look.append(run([_file_sink(folder)], lookahead=True)[0])
+        rrd_bytes = sum(p.stat().st_size for p in folder.glob("*.rrd")) / (2 * args.repeats)
         # The sink's own cost, free of decoder noise: replay captured events into a fresh sink.
         events: list[Event] = []
         run([events.append], lookahead=True)
@@ -105,12 +104,11 @@ def main(argv: list[str] | None = None) -> int:
             sink(event)
         replay = time.perf_counter() - start
         n_steps = sum(isinstance(e, StepTaken) for e in events)
-    b, i, w, g = statistics.median(base), statistics.median(inst), statistics.median(work), statistics.median(look)
+    b, i, g = statistics.median(base), statistics.median(inst), statistics.median(look)
     print(f"  {'variant':<34} {'wall s':>8} {'vs none':>9} {'us/step':>9}")
     print(f"  {'no sink (un-instrumented)':<34} {b:8.3f} {'':>9} {1e6 * b / steps:9.1f}")
     print(f"  {'RerunSink to .rrd':<34} {i:8.3f} {100 * (i - b) / b:+8.1f}% {1e6 * (i - b) / steps:+9.1f}")
-    print(f"  {'RerunSink, worker thread':<34} {w:8.3f} {100 * (w - b) / b:+8.1f}% {1e6 * (w - b) / steps:+9.1f}")
-    print(f"  {'worker + ghost paths (lookahead)':<34} {g:8.3f} {100 * (g - b) / b:+8.1f}% {1e6 * (g - b) / steps:+9.1f}")
+    print(f"  {'RerunSink + ghost paths (lookahead)':<34} {g:8.3f} {100 * (g - b) / b:+8.1f}% {1e6 * (g - b) / steps:+9.1f}")
     print(f"  sink alone (replayed events, with ghosts): {1e6 * replay / n_steps:.1f} us/step over {n_steps} steps")
     print(f"  .rrd size: {rrd_bytes / steps:.0f} bytes/step ({rrd_bytes / 1e3:.0f} kB per {args.episodes} episodes, {steps} steps)")
     return 0

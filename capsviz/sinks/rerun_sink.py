@@ -9,7 +9,6 @@ rare events (the scene, the instruction, properties) use ``rr.log`` once. Paths 
 from __future__ import annotations
 
 import json
-import queue
 import threading
 import time
 from collections.abc import Callable
@@ -194,10 +193,6 @@ class RerunSink:
         properties: extra entries for the ``capsviz`` recording property.
         background_flush: also flush from a daemon thread when no event came for ``flush_seconds`` (a
             slow decision), so the file on disk is never more than about ``flush_seconds`` behind.
-        worker: handle events on a worker thread: ``sink(event)`` only enqueues, so building columns,
-            opening and finalising recordings overlap with the control loop (on a second core) instead of
-            adding to it. ``close``, ``interrupt`` and ``drain`` wait for the queue; an error raised on the
-            worker is raised again by the next call.
     """
 
     def __init__(
@@ -210,7 +205,6 @@ class RerunSink:
         jpeg_quality: int = 85,
         properties: dict[str, Any] | None = None,
         background_flush: bool = False,
-        worker: bool = False,
     ) -> None:
         self.open_recording = open_recording
         self.run_id = run_id or new_run_id()
@@ -223,46 +217,8 @@ class RerunSink:
         self._stop = threading.Event()
         if background_flush:
             threading.Thread(target=self._flush_when_idle, name="capsviz-rerun-flush", daemon=True).start()
-        self._queue: queue.Queue[Any] | None = None
-        self._error: BaseException | None = None
-        if worker:
-            self._queue = queue.Queue()
-            self._worker = threading.Thread(target=self._work, name="capsviz-rerun-sink", daemon=True)
-            self._worker.start()
 
     def __call__(self, event: Event) -> None:
-        if self._queue is not None:
-            self._raise_worker_error()
-            self._queue.put(event)
-        else:
-            self._handle(event)
-
-    def drain(self) -> None:
-        """Wait until every event sent so far is handled (no-op without a worker)."""
-        if self._queue is not None:
-            self._queue.join()
-            self._raise_worker_error()
-
-    def _raise_worker_error(self) -> None:
-        if self._error is not None:
-            error, self._error = self._error, None
-            raise RuntimeError(f"the Rerun sink's worker failed: {error}") from error
-
-    def _work(self) -> None:
-        assert self._queue is not None
-        while True:
-            item = self._queue.get()
-            try:
-                if item is None:
-                    return
-                if self._error is None:
-                    self._handle(item)
-            except BaseException as exc:  # noqa: BLE001 - kept for the caller's thread
-                self._error = exc
-            finally:
-                self._queue.task_done()
-
-    def _handle(self, event: Event) -> None:
         with self._lock:
             if isinstance(event, StepTaken):
                 self._step(event)
@@ -312,17 +268,12 @@ class RerunSink:
         """Finalise every open recording (send what is buffered, log ``reason``, flush, disconnect) and stop
         the background flusher. Safe to call more than once."""
         self._stop.set()
-        if self._queue is not None and self._worker.is_alive():
-            self._queue.put(None)
-            self._worker.join()
         with self._lock:
             self._close_open(reason)
-        self._raise_worker_error()
 
     def interrupt(self, episode: int, reason: str) -> None:
         """Finalise one open episode's recording as interrupted (``reason`` logged and stored in its
         ``outcome`` property); the others stay open. No-op for an episode that is not open."""
-        self.drain()
         with self._lock:
             self._close_open(reason, only=episode)
 
