@@ -5,7 +5,6 @@ jump lands on the next gated chunk; two recordings side by side jump to their fi
 from __future__ import annotations
 
 import os
-import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -13,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from test_live import CHROMIUM, CHROMIUM_ARGS, free_port
+from test_live import CHROMIUM, free_port
 from test_record import record_run
-from test_viewer import wait_for
+from test_viewer import browser_page, set_slider, wait_for
 
 pytestmark = pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")
 
@@ -42,24 +41,13 @@ def review(traces) -> Iterator[object]:
 
 @pytest.fixture(scope="module")
 def page(review) -> Iterator[object]:
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-        page = browser.new_page(viewport={"width": 1280, "height": 900})
-        page.goto(review.url)
-        page.wait_for_selector("canvas", timeout=60_000)
-        page.get_by_role("button", name="Next gated chunk").wait_for(timeout=60_000)
+    with browser_page(review.url, "Next gated chunk") as page:
         yield page
-        browser.close()
 
 
 def scrub(page, step: int) -> None:
-    """Move the Step slider by typing into its number box (what dragging it sends)."""
-    row = page.locator("div.mantine-Flex-root", has=page.locator("label", has_text=re.compile("^Step$")))
-    box = row.locator("input").last
-    box.fill(str(step))
-    box.press("Enter")
+    """Move the Step slider (typing into its number box sends what dragging it does)."""
+    set_slider(page, "Step", step)
 
 
 def test_scrubbing_moves_the_scene_and_changes_the_proposal_panel(review, page) -> None:

@@ -7,6 +7,7 @@ server's state directly while the browser clicks."""
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import re
@@ -46,18 +47,25 @@ def app() -> Iterator[object]:
     thread.join(timeout=30)
 
 
-@pytest.fixture(scope="module")
-def page(app) -> Iterator[object]:
+@contextlib.contextmanager
+def browser_page(url: str, ready_button: str) -> Iterator[object]:
+    """A headless Chromium page on ``url``, once the viser GUI shows the button ``ready_button``."""
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
         page = browser.new_page(viewport={"width": 1280, "height": 900})
-        page.goto(app.viser_url)
+        page.goto(url)
         page.wait_for_selector("canvas", timeout=60_000)
-        page.get_by_role("button", name="Step", exact=True).wait_for(timeout=60_000)
+        page.get_by_role("button", name=ready_button, exact=True).wait_for(timeout=60_000)
         yield page
         browser.close()
+
+
+@pytest.fixture(scope="module")
+def page(app) -> Iterator[object]:
+    with browser_page(app.viser_url, "Step") as page:
+        yield page
 
 
 def set_slider(page, label: str, value: float) -> None:
