@@ -9,10 +9,10 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from test_record import TASK, make_policy
 
 from capsviz.apps.session import LiveSession
 from capsviz.caps import CapsInputError, preset
-from test_record import TASK, make_policy
 
 
 def wait_for(condition: Callable[[], bool], timeout: float = 60.0) -> None:
@@ -138,8 +138,9 @@ def test_reset_starts_the_seed_and_finalises_the_abandoned_recording(running, tm
 def test_the_viser_view_binds_to_loopback_unless_asked_and_warns_when_exposed(policy, host: str) -> None:
     import socket
 
-    from capsviz.apps.live import start_live
     from test_live import free_port
+
+    from capsviz.apps.live import start_live
 
     lines: list[str] = []
     port = free_port()

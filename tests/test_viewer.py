@@ -17,7 +17,6 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
-
 from test_live import CHROMIUM, CHROMIUM_ARGS, free_port
 from test_record import make_policy
 
@@ -133,7 +132,7 @@ def test_raising_gamma_above_every_entropy_stops_system2(app, page) -> None:
     decided = len(trace.chunks)
     for k in range(1, 4):
         page.get_by_role("button", name="Step chunk").click()
-        wait_for(lambda: (session.trace is not trace or len(trace.chunks) >= decided + k) and not session._pending_chunk,
+        wait_for(lambda k=k: (session.trace is not trace or len(trace.chunks) >= decided + k) and not session._pending_chunk,
                  what="the next chunk to be decided and executed")  # fmt: skip
         if session.trace is not trace:  # the episode ended; the next one runs under the same config
             break
