@@ -175,7 +175,39 @@ def main(argv: list[str] | None = None) -> int:
           f"{'ok' if scrub_med <= SCRUB_TARGET_MS else 'SLOW'}")  # fmt: skip
     print(f"  {'scrub p95 over ' + str(args.scrubs) + ' random steps':<44} {p95:8.3f}ms")
     print(f"  {'scrub by store query instead (no index), median':<44} {statistics.median(query_ms):8.1f}ms")
+    view_ms = _scrub_in_view(trace, rng.integers(0, trace.n_steps, max(args.scrubs // 4, 10)))
+    view_p95 = float(np.percentile(view_ms, 95))
+    print(f"  {'scrub drawn in the viser view (TraceView.show), median':<44} {statistics.median(view_ms):8.1f}ms "
+          f"{SCRUB_TARGET_MS:8.0f}ms {'ok' if view_p95 <= SCRUB_TARGET_MS else 'SLOW'} (p95 {view_p95:.1f} ms)")  # fmt: skip
     return 0
+
+
+def _scrub_in_view(trace: Any, steps: np.ndarray) -> list[float]:
+    """Milliseconds of server-side work per scrub in the real viser view: ``TraceView.show`` plus flush
+    (scene poses, trail, ghosts and proposal panel of the chunk there)."""
+    import socket
+
+    import viser
+
+    from capsviz.viewer import TraceView
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
+    try:
+        view = TraceView(server)
+        view.set_trace(trace)
+        view.show(0)  # the first show also draws the whole-episode plot
+        out = []
+        for step in steps:
+            start = time.perf_counter()
+            view.show(int(step))
+            server.flush()
+            out.append(1e3 * (time.perf_counter() - start))
+        return out
+    finally:
+        server.stop()
 
 
 if __name__ == "__main__":
