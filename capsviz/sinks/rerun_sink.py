@@ -102,49 +102,29 @@ def _jpeg(f: dict[str, list[Any]]) -> _Columns:
     return rr.EncodedImage.columns(blob=f["jpeg"], media_type=["image/jpeg"] * len(f["jpeg"]))
 
 
+def _dynamic(archetype: str, f: dict[str, list[Any]], lists: dict[str, type], scalars: dict[str, type]) -> _Columns:
+    """Columns of a dynamic archetype: each ``lists`` field a ``[W]`` list per row (W fixed per field), each
+    ``scalars`` field one value per row; ``f`` holds the buffered rows, the dicts map field -> numpy dtype."""
+    arrays = {name: np.asarray(f[name], dtype) for name, dtype in lists.items()}
+    n = len(next(iter(arrays.values())))
+    flat = rr.DynamicArchetype.columns(archetype=archetype, components={k: v.reshape(-1) for k, v in arrays.items()})
+    single = rr.DynamicArchetype.columns(archetype=archetype, components={k: np.asarray(f[k], d) for k, d in scalars.items()})
+    return [col.partition([v.shape[1]] * n) for col, v in zip(flat, arrays.values(), strict=True)] + list(single)
+
+
 def _proposal(f: dict[str, list[Any]]) -> _Columns:
     """One row per System-2 iteration: tokens ``[L]`` and actions ``[A*D]`` as lists, the rest scalars."""
-    n = len(f["cut"])
-    tokens = np.asarray(f["tokens"], np.int64)
-    actions = np.asarray(f["actions"], np.float32)
-    flat = rr.DynamicArchetype.columns(
-        archetype="Proposal",
-        components={"tokens": tokens.reshape(-1), "actions": actions.reshape(-1)},
-    )
-    scalar = rr.DynamicArchetype.columns(
-        archetype="Proposal",
-        components={
-            "iteration": np.asarray(f["iteration"], np.int64),
-            "cut": np.asarray(f["cut"], np.int64),
-            "logp_new": np.asarray(f["logp_new"], np.float64),
-            "logp_old": np.asarray(f["logp_old"], np.float64),
-            "logq_fwd": np.asarray(f["logq_fwd"], np.float64),
-            "logq_rev": np.asarray(f["logq_rev"], np.float64),
-            "accept_prob": np.asarray(f["accept_prob"], np.float64),
-            "accepted": np.asarray(f["accepted"], np.bool_),
-        },
-    )
-    token_col, action_col = list(flat)
-    return [token_col.partition([tokens.shape[1]] * n), action_col.partition([actions.shape[1]] * n), *scalar]
+    return _dynamic("Proposal", f, {"tokens": np.int64, "actions": np.float32}, {
+        "iteration": np.int64, "cut": np.int64, "logp_new": np.float64, "logp_old": np.float64, "logq_fwd": np.float64,
+        "logq_rev": np.float64, "accept_prob": np.float64, "accepted": np.bool_})  # fmt: skip
 
 
 def _chunk_decision(f: dict[str, list[Any]]) -> _Columns:
     """One row per chunk: executed and greedy tokens ``[L]``, actions ``[A*D]``, entropy ``[L]``, the gate."""
-    n = len(f["gate_value"])
-    lists = {name: np.asarray(f[name], dtype) for name, dtype in (("tokens", np.int64), ("greedy_tokens", np.int64),
-             ("actions", np.float32), ("greedy_actions", np.float32), ("entropy", np.float64))}  # fmt: skip
-    flat = rr.DynamicArchetype.columns(archetype="Chunk", components={k: v.reshape(-1) for k, v in lists.items()})
-    scalar = rr.DynamicArchetype.columns(
-        archetype="Chunk",
-        components={
-            "gate_value": np.asarray(f["gate_value"], np.float64),
-            "gamma": np.asarray(f["gamma"], np.float64),
-            "gate_fired": np.asarray(f["gate_fired"], np.bool_),
-            "changed": np.asarray(f["changed"], np.bool_),
-            "n_proposals": np.asarray(f["n_proposals"], np.int64),
-        },
-    )
-    return [col.partition([v.shape[1]] * n) for col, v in zip(flat, lists.values(), strict=True)] + list(scalar)
+    return _dynamic("Chunk", f, {"tokens": np.int64, "greedy_tokens": np.int64, "actions": np.float32,
+                                 "greedy_actions": np.float32, "entropy": np.float64},
+                    {"gate_value": np.float64, "gamma": np.float64, "gate_fired": np.bool_, "changed": np.bool_,
+                     "n_proposals": np.int64})  # fmt: skip
 
 
 STEP_TIMES = (s.STEP, s.CHUNK, s.SIM_TIME)
