@@ -88,6 +88,9 @@ class LiveApp:
         return len(self.session.results)
 
     def close(self) -> None:
+        loop = self.session.loop
+        if loop is not None and not loop.done:
+            loop.close()
         self.sink.close("interrupted")
         self.server.stop()
         if self.rerun is not None:

@@ -135,8 +135,10 @@ class LiveSession:
     def reset(self, seed: int) -> None:
         """Abandon the running episode (its recording is finalised as interrupted) and start seed ``seed``."""
         with self.lock:
-            if self.loop is not None and not self.loop.done and self.interrupt is not None:
-                self.interrupt(self._episode_index - 1, f"reset to seed {seed} by the user")
+            if self.loop is not None and not self.loop.done:
+                if self.interrupt is not None:
+                    self.interrupt(self._episode_index - 1, f"reset to seed {seed} by the user")
+                self.loop.close()  # its environments (a finished loop has closed them already)
             self.loop = None
             self.next_seed = seed
             if self.episodes is not None:

@@ -28,13 +28,14 @@ TARGET_MS = 30.0
 def _connect_clients(port: int, n: int) -> list[int]:
     """Headless websocket clients that keep reading what the server sends (so sends are not skipped);
     returns a one-element list counting the clients that received their first message."""
+    import viser
     import websockets
 
     receiving = [0]
 
     async def client() -> None:
         try:
-            async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["viser-v1.1.1"], max_size=None) as ws:
+            async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None) as ws:
                 await ws.recv()
                 receiving[0] += 1
                 while True:

@@ -48,8 +48,6 @@ def geom_rgba(model: mujoco.MjModel, geom: int) -> np.ndarray:
     return (np.clip(rgba, 0.0, 1.0) * 255).astype(np.uint8)
 
 
-
-
 def visible_geoms(model: mujoco.MjModel) -> list[int]:
     """Geoms a viewer draws: groups 0-2 (MuJoCo's default), not fully transparent, of a drawable type."""
     return [
