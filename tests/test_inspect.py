@@ -374,11 +374,12 @@ def test_plain_inspect_hands_the_traces_to_the_browser_view(runs: dict[str, Path
     ((traces, kwargs),) = calls
     assert [t.source for t in traces] == files
     assert kwargs["host"] == "127.0.0.1" and kwargs["port"] == 8123
-    assert len(kwargs["drift"]) == 2 and kwargs["compare"] is True  # two files: side by side
+    assert len(kwargs["drift"]) == 2  # two files: side by side, with the divergence the summary printed
+    assert kwargs["compare"].step is not None and f"first divergence at step {kwargs['compare'].step}" in capsys.readouterr().out
 
-    monkeypatch.setitem(sys.modules, "capsviz.apps.review", None)  # the view is not installed
-    assert main(["inspect", files[0]]) == 2
-    assert "the browser view is not available; use --summary" in capsys.readouterr().err
+    calls.clear()
+    assert main(["inspect", files[0]]) == 0  # one file: one trace at a time
+    assert calls[0][1]["compare"] is None
 
 
 def _free_port() -> int:

@@ -92,7 +92,9 @@ def test_two_recordings_side_by_side_jump_to_their_first_divergence(traces, tmp_
     from capsviz.apps.review import serve_traces
 
     a, b = traces[0], traces[1]  # different seeds: their executed actions differ from some step on
-    app = serve_traces([a, b], port=free_port(), compare=True, block=False, print_fn=lambda _: None)
+    from capsviz.inspect import compare
+
+    app = serve_traces([a, b], port=free_port(), compare=compare(a, b), block=False, print_fn=lambda _: None)
     try:
         assert len(app.views) == 2 and app.divergence is not None
         n = min(a.n_steps, b.n_steps)

@@ -15,7 +15,7 @@ from typing import Any
 
 import viser
 
-from capsviz.inspect.compare import compare as compare_traces
+from capsviz.inspect.compare import Divergence
 from capsviz.trace import EpisodeTrace
 from capsviz.viewer import TraceView
 
@@ -120,7 +120,7 @@ def serve_traces(
     host: str = "127.0.0.1",
     port: int = 8080,
     drift: Sequence[Sequence[Any]] | None = None,
-    compare: bool = False,
+    compare: Divergence | None = None,
     print_fn: Callable[[str], None] = print,
     block: bool = True,
 ) -> ReviewApp:
@@ -128,18 +128,19 @@ def serve_traces(
 
     Args:
         drift: per trace, its drift events (anything with a ``step`` attribute, or plain step numbers).
-        compare: show the first two traces side by side (one slider) instead of one at a time.
+        compare: the first two traces' ``capsviz.inspect.compare`` result: show them side by side (one
+            slider) with a jump to where they diverge, instead of one trace at a time.
     """
     if not traces:
         raise ValueError("no recordings to show")
-    if compare and len(traces) < 2:
+    if compare is not None and len(traces) < 2:
         raise ValueError("compare mode needs two recordings")
     server = viser.ViserServer(host=host, port=port, verbose=False)
     loopback = host in ("127.0.0.1", "localhost", "::1")
     url = f"http://{'127.0.0.1' if loopback else host}:{server.get_port()}"
     drift_steps = [sorted(int(getattr(e, "step", e)) for e in events) for events in drift] if drift else [[] for _ in traces]
     traces = list(traces)
-    if compare:
+    if compare is not None:
         first = traces[0]
         from capsviz.sinks.scene import scene_model
 
@@ -149,12 +150,11 @@ def serve_traces(
                            title=f"B: {traces[1].started.method} seed {traces[1].started.seed}")]  # fmt: skip
     else:
         views = [TraceView(server)]
-    divergence = compare_traces(traces[0], traces[1]).step if compare else None
-    app = ReviewApp(server, traces, views, url, drift_steps, divergence)
+    app = ReviewApp(server, traces, views, url, drift_steps, compare.step if compare is not None else None)
     g = server.gui
-    longest = max(t.n_steps for t in (traces[:2] if compare else traces[:1]))
+    longest = max(t.n_steps for t in (traces[:2] if compare is not None else traces[:1]))
     with g.add_folder("Recording", order=-10):
-        if not compare and len(traces) > 1:
+        if compare is None and len(traces) > 1:
             labels = tuple(episode_label(i, t) for i, t in enumerate(traces))
             episode = g.add_dropdown("Episode", options=labels, initial_value=labels[0])
 
@@ -166,7 +166,7 @@ def serve_traces(
         prev_step, next_step = g.add_button("Previous step"), g.add_button("Next step")
         prev_gated, next_gated = g.add_button("Previous gated chunk"), g.add_button("Next gated chunk")
         prev_drift, next_drift = g.add_button("Previous drift event"), g.add_button("Next drift event")
-        if compare:
+        if compare is not None:
             diverge = g.add_button("Jump to first divergence")
 
             @diverge.on_click

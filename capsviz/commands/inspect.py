@@ -109,19 +109,13 @@ def _report(traces: list[Any], args: argparse.Namespace, divergence: Any) -> int
 
 
 def _serve_review(traces: list[Any], args: argparse.Namespace, divergence: Any) -> int:
-    """capsviz's browser review view (``capsviz.apps.review``), when it is installed."""
-    try:
-        from capsviz.apps.review import serve_traces
-    except ImportError as exc:
-        missing = getattr(exc, "name", None)
-        if missing not in (None, "capsviz.apps.review", "capsviz.apps"):
-            raise  # the view exists but one of its own imports is broken: show the real error
-        return fail("the browser view is not available; use --summary (or --json FILE, --plots DIR, --rerun)")
+    """The viser review view (``capsviz.apps.review``); blocks until Ctrl-C. With a ``divergence`` (two
+    files) it shows the two recordings side by side."""
+    from capsviz.apps.review import serve_traces
     from capsviz.inspect import find_drift_events
 
     drift = [find_drift_events(t) for t in traces]
-    # Blocks until Ctrl-C; compare mode shows the two recordings side by side.
-    serve_traces(traces, host=args.host, port=args.port, drift=drift, compare=divergence is not None)
+    serve_traces(traces, host=args.host, port=args.port, drift=drift, compare=divergence)
     return 0
 
 
