@@ -18,7 +18,13 @@ import numpy as np
 import rerun as rr
 
 import capsviz
-from capsviz.runtime.events import ChunkDecided, EpisodeEnded, EpisodeStarted, Event, StepTaken
+from capsviz.runtime.events import (
+    ChunkDecided,
+    EpisodeEnded,
+    EpisodeStarted,
+    Event,
+    StepTaken,
+)
 from capsviz.sinks import schema as s
 from capsviz.sinks.provenance import git_commit, new_run_id
 from capsviz.sinks.scene import log_scene, scene_model
