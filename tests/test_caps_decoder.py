@@ -16,7 +16,7 @@ from capsviz.caps import (
     preset,
     score_chunk,
 )
-from capsviz.caps.mh import proposal_tree
+from capsviz.caps.mh import likely_tree, proposal_tree
 from capsviz.policy import ActionTokenTransformer, TransformerConfig
 
 
@@ -89,6 +89,27 @@ def test_prefetching_changes_speed_not_decisions() -> None:
     assert decisions[4].model_calls < decisions[3].model_calls < decisions[0].model_calls
 
 
+def test_the_default_tree_of_likely_proposals_decides_as_one_proposal_at_a_time() -> None:
+    for model, context in [(tabular(5), torch.zeros(64)), transformer(batch=40)]:
+        batch = next(iter(context.values())).shape[0] if isinstance(context, dict) else context.shape[0]
+        seeds = torch.arange(batch)
+        sequential = decode_chunk(model, context, CapsConfig(gate="always", n_mcmc=9, prefetch=1, prefetch_depth=1), seeds=seeds)
+        default = decode_chunk(model, context, CapsConfig(gate="always", n_mcmc=9), seeds=seeds)
+        assert same_decision(sequential, default)
+        assert default.model_calls < sequential.model_calls
+
+
+def test_a_likely_tree_follows_the_chain_that_keeps_moving() -> None:
+    tree = likely_tree(span=5, rows=16, move_rate=0.9)
+    assert tree.width == 16
+    node = 0
+    for k in range(5):  # the all-moves spine: iteration k's proposal from the chunk moved to at k - 1
+        node = int(tree.child[node, k])
+        assert node > 0
+    assert bool((tree.parent[1:] < torch.arange(1, 16)).all())  # parents come first: a valid tree
+    assert likely_tree(span=5, rows=32, move_rate=0.9).width == proposal_tree(5, 5).width  # all 2**5 nodes
+
+
 def test_the_same_generator_seed_gives_the_same_decision() -> None:
     model = tabular(2)
     config = CapsConfig(gate="always", n_mcmc=10)
@@ -104,7 +125,9 @@ def test_the_same_generator_seed_gives_the_same_decision() -> None:
 
 def test_only_gated_items_enter_system_2_in_one_batch() -> None:
     """System 1 is one call per token for the whole batch; with a full-depth proposal tree, System 2 is
-    one pre-fetched pass: at most L - 1 calls, each over the gated chains' tree rows only."""
+    one pre-fetched pass: at most L - 1 calls over the gated chains' tree rows only, and at position p
+    only the rows whose prefix is new run the model: each chain's root, and each proposal whose cut is
+    at or before p (iteration k has 2**k nodes in the full tree: one per subset of the earlier ones)."""
     model = Recorder(tabular(3, vocab=4, length=4))
     config = CapsConfig(gate="random", gate_rate=0.3, n_mcmc=6, prefetch=6, prefetch_depth=6)
     decision = decode_chunk(model, torch.zeros(40), config, seeds=torch.arange(40))
@@ -112,11 +135,15 @@ def test_only_gated_items_enter_system_2_in_one_batch() -> None:
     assert 0 < gated < 40
     assert model.batches[: model.chunk_len] == [40] * model.chunk_len
     system2 = model.batches[model.chunk_len :]
-    rows_per_chain = proposal_tree(6, 6).width
-    assert rows_per_chain == 2**6  # the root and every subset of the 6 iterations
+    assert proposal_tree(6, 6).width == 2**6  # the root and every subset of the 6 iterations
     assert 0 < len(system2) <= model.chunk_len - 1
-    assert system2 == [gated * rows_per_chain] * len(system2)
-    assert bool((decision.system2.cut[:, decision.gate_fired] >= 0).all())  # all 6 iterations ran
+    cuts = decision.system2.cut[:, decision.gate_fired]  # [6, G]
+    assert bool((cuts >= 0).all())  # all 6 iterations ran
+    nodes = (2 ** torch.arange(6)).unsqueeze(1)  # [6, 1]
+    start = int(cuts.min())
+    expected = [gated + int((nodes * (cuts <= p)).sum()) for p in range(start, model.chunk_len - 1)]
+    assert system2 == expected
+    assert max(system2) < gated * 2**6
 
 
 def test_one_pre_fetched_pass_costs_at_most_L_minus_1_model_calls() -> None:

@@ -85,7 +85,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                              "rollouts) or 'random' (random weights, contexts and --chunk-len/--vocab; default fork)")
     parser.add_argument("--chunk-len", type=int, default=8, help="L of the random model (default 8)")
     parser.add_argument("--vocab", type=int, default=33, help="action tokens of the random model (default 33 bins)")
-    parser.add_argument("--contexts", type=int, default=40, help="batch-1 contexts timed per setting (default 40)")
+    parser.add_argument("--contexts", type=int, default=50, help="batch-1 contexts timed per setting (default 50)")
     parser.add_argument("--repeats", type=int, default=3, help="timed repeats per setting; the median is kept (default 3)")
     parser.add_argument("--trigger-rate", type=float, default=0.2, help="gated CAPS target trigger rate (default 0.2)")
     parser.add_argument("--logit-scale", type=float, default=6.0,
@@ -101,7 +101,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         with torch.no_grad():
             model.head.weight.mul_(args.logit_scale)
         contexts = random_contexts(model, args.contexts, seed=1)
-        calibration = stack(random_contexts(model, 400, seed=2))
         batch64 = stack(random_contexts(model, 64, seed=3))
         described = f"ActionTokenTransformer, {model.num_parameters():,} parameters, random weights (logit scale {args.logit_scale})"
     else:
@@ -109,10 +108,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         model = load_policy(args.model)
         contexts = policy_contexts(args.model, model, args.contexts, seed=1)
-        calibration = stack(policy_contexts(args.model, model, 400, seed=2))
         batch64 = stack(policy_contexts(args.model, model, 64, seed=3))
         described = f"shipped {args.model} policy, {sum(p.numel() for p in model.parameters()):,} parameters"
-    gate_values = decode_chunk(model, calibration, CapsConfig(method="greedy"), seeds=torch.arange(400)).gate_value
+    # gamma is set on the timed contexts themselves, so that gated CAPS is timed at the target trigger rate
+    # (a gamma from other contexts lands anywhere in a band around it on a sample of this size).
+    timed = stack(contexts)
+    gate_values = decode_chunk(model, timed, CapsConfig(method="greedy"), seeds=torch.arange(len(contexts))).gate_value
     gamma = calibrate_gamma(gate_values, args.trigger_rate)
 
     print(f"model: {described}, L={model.chunk_len}, V={model.vocab_size}; torch {torch.__version__}, "

@@ -54,13 +54,14 @@ class CapsConfig:
     """Distribution of the MH cut index over [0, L); ``None`` is uniform. Must have L entries summing to 1.
     Any state-independent choice keeps MH exact, because it cancels in the Hastings ratio."""
     prefetch: int | None = None
-    """MH iterations K drawn per batched pass (pre-fetching MH); ``None`` picks K from the number of gated
-    chains (see ``capsviz.caps.mh.prefetch_shape``). Only speed changes: decisions are identical for
-    every value."""
+    """MH iterations K drawn per batched pass (pre-fetching MH). ``None`` (with ``prefetch_depth`` None):
+    the most likely proposals of the next iterations, as many as the row budget of G gated chains allows
+    (``clamp(512 / G, 2, 16)`` rows per chain; see ``capsviz.caps.mh.prefetch_tree``). Only speed
+    changes: decisions are identical for every value."""
     prefetch_depth: int | None = None
-    """Moves one pre-fetch pass can follow (depth of its proposal tree); ``None`` picks the deepest tree
-    of at most ``clamp(512 / G, 2, 64)`` rows per chain for G gated chains. Only speed changes: decisions
-    are identical for every value."""
+    """Moves one pre-fetch pass can follow (depth of a full proposal tree over K iterations); ``None``
+    with a set ``prefetch`` picks the deepest tree that fits the row budget. Only speed changes:
+    decisions are identical for every value."""
     use_prefix_cache: bool = True
     """Use the model's prefix cache (``start``/``extend``/``fork``) when it has one. Decisions are identical
     either way; ``False`` recomputes every prefix through ``next_logits`` (for benchmarks and checks)."""

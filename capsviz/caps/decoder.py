@@ -122,16 +122,16 @@ def _system1(
     batch = logits.shape[0]
     base_lp = torch.empty((batch, length, vocab), dtype=torch.float64, device=logits.device)
     greedy = torch.empty((batch, length), dtype=torch.int64, device=logits.device)
-    bad = []
+    outputs = []
     for t in range(length):
-        bad.append(~torch.isfinite(logits).all(dim=-1))
+        outputs.append(logits)
         base_lp[:, t] = torch.log_softmax(logits.to(torch.float64), dim=-1)
         greedy[:, t] = base_lp[:, t].argmax(dim=-1)
         if t < length - 1:
             state, logits = iface.extend(state, greedy[:, t])
             calls.count += 1
             logits = check_logits(logits, batch, vocab, where)
-    check_finite(bad, where)
+    check_finite(outputs, where)
     return state, base_lp, greedy
 
 
@@ -159,7 +159,7 @@ def _sample_chunks(
     tokens = torch.empty((rows.numel(), length), dtype=torch.int64, device=device)
     lp_tok = torch.empty((rows.numel(), length), dtype=torch.float64, device=device)
     lp_p = base_lp[rows, 0]
-    bad = []
+    outputs = []
     for p in range(length):
         tokens[:, p] = rng.sample_categorical(lp_p, rng.uniform(row_seed, rng.STREAM_SAMPLE_TOKEN, sample_index, p))
         lp_tok[:, p] = lp_p.gather(-1, tokens[:, p : p + 1]).squeeze(-1)
@@ -167,9 +167,9 @@ def _sample_chunks(
             sample_state, logits = iface.extend(sample_state, tokens[:, p])
             calls.count += 1
             logits = check_logits(logits, rows.numel(), vocab, where)
-            bad.append(~torch.isfinite(logits).all(dim=-1))
+            outputs.append(logits)
             lp_p = torch.log_softmax(logits.to(torch.float64), dim=-1)
-    check_finite(bad, where)
+    check_finite(outputs, where)
 
     score = lp_tok.sum(-1).reshape(chains, n_samples)  # [G, N]
     samples = tokens.reshape(chains, n_samples, length)

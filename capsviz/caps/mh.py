@@ -9,16 +9,18 @@ Pre-fetching. MH is sequential, yet the next K iterations' proposals can be draw
 every draw is keyed by its iteration (``capsviz.caps.rng``), so iteration j's proposal from a given chunk
 is the same whenever it is drawn. A pass grows a *proposal tree* per chain: the root is the current chunk;
 a node proposed at iteration j has children for iterations j+1, j+2, ... (the proposals the chain would
-draw if that node were accepted), down to a depth D. A walk through the tree in iteration order then
+draw if that node were accepted). A walk through the tree in iteration order then
 replays the exact chain: at each iteration it looks up the child of the current node, accepts or not,
 and moves only when a proposal is accepted *and* differs from the current chunk (an accepted identical
 chunk changes nothing, so later proposals from it stay valid). When the walk reaches a node without the
-needed child, the next pass starts from there. With D = K the first pass covers all K iterations.
+needed child, the next pass starts from there. Which nodes a tree holds changes only the speed: by
+default, the ones the chain most likely needs (``likely_tree``); a full tree of depth K covers K
+iterations whatever they accept.
 
-All rows of a pass advance in lock-step, one model call per token position from the smallest cut on: a
-row replays its parent's tokens (teacher forcing) until its own cut, then samples, so a pass costs at most
-L - 1 model calls, whatever K and D are. Every row keeps its parent's log-probs before its cut, so the
-chain does not depend on how it was batched.
+A pass makes one model call per token position from the smallest cut on, so it costs at most L - 1
+calls, whatever the tree. Only rows with a new prefix run the model: the roots, and each proposal from
+its cut on, which joins the batch at its cut as a fork of the row whose prefix it shares. Before its cut
+a row replays that row's tokens and log-probs, so the chain does not depend on how it was batched.
 """
 
 from __future__ import annotations
@@ -62,56 +64,77 @@ class ProposalTree:
         return int(self.parent.numel())
 
 
-@functools.lru_cache(maxsize=64)
-def proposal_tree(span: int, depth: int) -> ProposalTree:
-    """Tree of the proposals for K = ``span`` iterations, down to ``depth`` moves, breadth first."""
+def _tree_of(span: int, nodes: list[tuple[int, int]]) -> ProposalTree:
+    """The tree of the given proposal nodes. Node ``(k, moved)`` is iteration k's proposal from the chunk
+    the chain holds after moving at exactly the iterations in the bit mask ``moved`` (all < k). Every
+    node's parent, ``(highest bit of moved, moved without it)`` or the root, must be in ``nodes``."""
+    nodes = sorted(nodes, key=lambda n: (n[1].bit_count(), n[0], n[1]))  # parents before children
+    index = {node: i + 1 for i, node in enumerate(nodes)}
     parent, offset, level = [0], [-1], [0]
-    child = [[-1] * span]
-    frontier = [0]
-    for d in range(1, depth + 1):
-        next_frontier = []
-        for node in frontier:
-            for k in range(offset[node] + 1, span):
-                parent.append(node)
-                offset.append(k)
-                level.append(d)
-                child.append([-1] * span)
-                child[node][k] = len(parent) - 1
-                next_frontier.append(len(parent) - 1)
-        frontier = next_frontier
+    child = [[-1] * span for _ in range(len(nodes) + 1)]
+    for k, moved in nodes:
+        last = moved.bit_length() - 1
+        holder = 0 if moved == 0 else index[(last, moved & ~(1 << last))]
+        parent.append(holder)
+        offset.append(k)
+        level.append(moved.bit_count() + 1)
+        child[holder][k] = index[(k, moved)]
     levels = torch.tensor(level)
-    deep = tuple((levels == d).nonzero().squeeze(1) for d in range(2, depth + 1) if bool((levels == d).any()))
+    deep = tuple((levels == d).nonzero().squeeze(1) for d in range(2, int(levels.max()) + 1) if bool((levels == d).any()))
     return ProposalTree(torch.tensor(parent), torch.tensor(offset), torch.tensor(child), deep)
 
 
-def tree_depth(span: int, max_rows: int) -> int:
-    """The deepest tree for ``span`` iterations with at most ``max_rows`` nodes (at least depth 1)."""
-    depth = 1
-    while depth < span and proposal_tree(span, depth + 1).width <= max_rows:
-        depth += 1
-    return depth
+@functools.lru_cache(maxsize=64)
+def proposal_tree(span: int, depth: int) -> ProposalTree:
+    """Tree of the proposals for K = ``span`` iterations, down to ``depth`` moves."""
+    return _tree_of(span, [(k, m) for k in range(span) for m in range(1 << k) if m.bit_count() < depth])
+
+
+@functools.lru_cache(maxsize=64)
+def likely_tree(span: int, rows: int, move_rate: float) -> ProposalTree:
+    """The ``rows``-node tree (root included) of the proposals a chain most likely needs in its next
+    ``span`` iterations, if it moves at each iteration with probability ``move_rate``: node ``(k, moved)``
+    is needed with probability ``move_rate**|moved| * (1 - move_rate)**(k - |moved|)``. A node's parent
+    is strictly more likely than the node, so the most likely nodes form a tree."""
+    def likelihood(node: tuple[int, int]) -> float:
+        k, moved = node
+        return move_rate ** moved.bit_count() * (1.0 - move_rate) ** (k - moved.bit_count())
+
+    candidates = [(k, m) for k in range(span) for m in range(1 << k)]
+    candidates.sort(key=lambda n: (-likelihood(n), n[0], n[1]))
+    return _tree_of(span, candidates[: rows - 1])
 
 
 def _rows_per_chain(chains: int) -> int:
     """Row budget of one chain's tree: big trees for a few chains (latency: small calls cost their
     overhead, whatever their rows), small ones for many (throughput: rows are real compute)."""
-    return max(2, min(64, 512 // max(chains, 1)))
+    return max(2, min(ROWS_PER_CHAIN, ROWS_PER_PASS // max(chains, 1)))
 
 
-def prefetch_shape(config: CapsConfig, chains: int) -> tuple[int, int]:
-    """(span K, depth D) of the pre-fetch tree for ``chains`` gated chains.
+ROWS_PER_CHAIN = 16
+ROWS_PER_PASS = 512
+MOVE_RATE = 0.8
+"""Prior probability that an MH iteration moves the chain, which shapes the automatic pre-fetch tree
+(tempered proposals at alpha = 2 are accepted about 90% of the time on the shipped policies)."""
+MAX_SPAN = 8
 
-    Automatic (``prefetch`` None): the largest K whose full tree (depth K, 2**K rows) fits the row
-    budget, so that one pass always covers K iterations, whatever they accept. A set ``prefetch`` keeps
-    its K, with the deepest tree that fits (or ``prefetch_depth``)."""
+
+def prefetch_tree(config: CapsConfig, chains: int) -> ProposalTree:
+    """The pre-fetch tree for ``chains`` gated chains.
+
+    Automatic (``prefetch`` and ``prefetch_depth`` None): the ``_rows_per_chain`` most likely nodes of
+    the next ``min(n_mcmc, MAX_SPAN)`` iterations (``likely_tree``). A set ``prefetch`` K keeps its K, with
+    ``prefetch_depth`` moves or the deepest full tree that fits the row budget."""
     budget = _rows_per_chain(chains)
-    if config.prefetch is None:
-        span = max(1, min(config.n_mcmc, budget.bit_length() - 1))
-    else:
-        span = config.prefetch
+    if config.prefetch is None and config.prefetch_depth is None:
+        return likely_tree(max(1, min(config.n_mcmc, MAX_SPAN)), budget, MOVE_RATE)
+    span = config.prefetch if config.prefetch is not None else max(1, min(config.n_mcmc, budget.bit_length() - 1))
     if config.prefetch_depth is not None:
-        return span, min(config.prefetch_depth, span)
-    return span, tree_depth(span, budget)
+        return proposal_tree(span, min(config.prefetch_depth, span))
+    depth = 1
+    while depth < span and proposal_tree(span, depth + 1).width <= budget:
+        depth += 1
+    return proposal_tree(span, depth)
 
 
 def metropolis_hastings(
@@ -135,8 +158,8 @@ def metropolis_hastings(
     chains, length, vocab = base_lp.shape
     device = chunk.device
     n_iter, alpha, temp = config.n_mcmc, config.alpha, config.temperature
-    span, depth = prefetch_shape(config, chains)
-    tree = proposal_tree(span, depth)
+    tree = prefetch_tree(config, chains)
+    span = tree.child.shape[1]
     tree_parent, tree_offset, tree_child = (x.to(device) for x in (tree.parent, tree.offset, tree.child))
     width = tree.width
     cut_probs = config.cut_probs if config.cut_probs is not None else (1.0 / length,) * length
@@ -167,26 +190,46 @@ def metropolis_hastings(
         row_seed = seeds[row_chain]
         u_token = rng.uniform(row_seed.unsqueeze(1), rng.STREAM_PROPOSAL_TOKEN, row_iter.unsqueeze(1), positions)  # [R, L]
         source = _replay_sources(row_cut, row_parent, base_row, tree, length)  # [R, L]
-        from_root = source == base_row.repeat_interleave(width).unsqueeze(1)  # [R, L]
+        row_root = base_row.repeat_interleave(width)
+        from_root = source == row_root.unsqueeze(1)  # [R, L]
 
+        # The model runs only where a row's prefix is new: at position p, on the roots (they hold the
+        # current chunks' cache) and on the rows that resample from p or earlier. A row joins at its cut,
+        # forked from its source at p - 1 (the row whose prefix it shares); before that it replays.
         start = int(row_cut.min())
-        pass_state = iface.fork(state, local.repeat_interleave(width), start)
+        roots = base_row
+        state_rows = roots  # [S] row ids, in the order of pass_state's rows
+        pass_state = iface.fork(state, local, start)
+        slot = torch.full((row_cut.numel(),), -1, dtype=torch.int64, device=device)  # row -> pass_state row
+        slot[roots] = local
+        sampling = roots  # rows drawing at p: those with cut <= p, and the roots
         tokens = chunk[row_chain]  # [R, L]; the root rows hold the current chunks and never change
         lp_rows = base_lp[row_chain]  # [R, L, V]
-        bad = []
+        drawn = torch.zeros(row_cut.numel(), dtype=torch.int64, device=device)
+        fresh = torch.empty((row_cut.numel(), vocab), dtype=torch.float64, device=device)
+        outputs = []
         for p in range(start, length):
-            drawn = rng.sample_categorical(lp_rows[:, p] / temp, u_token[:, p])
+            joining = (row_cut == p).nonzero().squeeze(1)
+            if joining.numel() > 0:
+                sampling = torch.cat([sampling, joining])
+                if p < length - 1:  # at L - 1 nothing is extended: no cache needed
+                    holder = source[joining, p - 1] if p > 0 else row_root[joining]
+                    keep_rows = torch.arange(state_rows.numel(), device=device)
+                    pass_state = iface.fork(pass_state, torch.cat([keep_rows, slot[holder]]), p)
+                    slot[joining] = state_rows.numel() + torch.arange(joining.numel(), device=device)
+                    state_rows = torch.cat([state_rows, joining])
+            drawn[sampling] = rng.sample_categorical(lp_rows[sampling, p] / temp, u_token[sampling, p])
             # Row r's token at p is the one drawn by its nearest ancestor-or-self that resamples at p.
             tokens[:, p] = torch.where(from_root[:, p], tokens[:, p], drawn[source[:, p]])
             if p < length - 1:
-                pass_state, logits = iface.extend(pass_state, tokens[:, p])
+                pass_state, logits = iface.extend(pass_state, tokens[state_rows, p])
                 calls.count += 1
-                logits = check_logits(logits, tokens.shape[0], vocab, where)
-                bad.append(~torch.isfinite(logits).all(dim=-1))
-                fresh = torch.log_softmax(logits.to(torch.float64), dim=-1)
+                logits = check_logits(logits, state_rows.numel(), vocab, where)
+                outputs.append(logits)
+                fresh[state_rows] = torch.log_softmax(logits.to(torch.float64), dim=-1)
                 # ... and its log-probs at p + 1 are that row's (identical prefix), or the current chunk's.
                 lp_rows[:, p + 1] = torch.where(from_root[:, p].unsqueeze(-1), lp_rows[:, p + 1], fresh[source[:, p]])
-        check_finite(bad, where)
+        check_finite(outputs, where)
 
         row_lp_tok = lp_rows.gather(-1, tokens.unsqueeze(-1)).squeeze(-1)  # [R, L]
         row_lq_tok = torch.log_softmax(lp_rows / temp, dim=-1).gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
@@ -236,8 +279,9 @@ def metropolis_hastings(
         lq_tok[active] = row_lq_tok[final_row]
         done[active] += consumed
         keep = (done[active] < n_iter).nonzero().squeeze(1)
-        if keep.numel() > 0:
-            state = iface.fork(pass_state, final_row[keep], length - 1)
+        if keep.numel() > 0:  # a chunk's cache is that of its source at L - 2 (same first L - 1 tokens)
+            holder = source[final_row[keep], length - 2] if length > 1 else row_root[final_row[keep]]
+            state = iface.fork(pass_state, slot[holder], length - 1)
         active = active[keep]
 
     return System2Result(chunk, lp_tok.sum(-1), trace)

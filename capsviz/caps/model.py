@@ -116,17 +116,18 @@ def check_logits(logits: object, batch: int | None, vocab_size: int, where: str)
     return logits
 
 
-def check_finite(bad: list[torch.Tensor], where: str) -> None:
-    """``bad[t]`` is ``[R]`` bool: row had a NaN/inf logit at the t-th model call of a phase."""
-    if not bad:
+def check_finite(outputs: list[torch.Tensor], where: str) -> None:
+    """Raise unless every logit is finite. ``outputs[t]`` is the ``[R_t, V]`` logits of the t-th model
+    call of a phase; they are checked together, once per phase, and located only when one is bad."""
+    if not outputs or bool(torch.isfinite(torch.cat(outputs)).all()):
         return
-    flags = torch.stack(bad)  # [T, R]
-    if bool(flags.any()):
-        call, row = (int(i) for i in flags.nonzero()[0])
-        raise CapsInputError(
-            f"{where} returned NaN or inf logits (first at model call {call}, row {row}); "
-            "a TokenModel must return finite logits (mask tokens with a large negative value, not -inf)"
-        )
+    for call, logits in enumerate(outputs):
+        rows = (~torch.isfinite(logits).all(dim=-1)).nonzero()
+        if rows.numel() > 0:
+            raise CapsInputError(
+                f"{where} returned NaN or inf logits (first at model call {call}, row {int(rows[0])}); "
+                "a TokenModel must return finite logits (mask tokens with a large negative value, not -inf)"
+            )
 
 
 @dataclass(frozen=True)

@@ -32,14 +32,14 @@ def score_chunk(model: TokenModel, context: Context, tokens: torch.Tensor) -> tu
     batch = tokens.shape[0]
     logp = torch.empty((batch, length), dtype=torch.float64, device=tokens.device)
     entropy = torch.empty_like(logp)
-    bad = []
+    outputs = []
     for t in range(length):
         logits = check_logits(logits, batch, vocab, where)
-        bad.append(~torch.isfinite(logits).all(-1))
+        outputs.append(logits)
         lp = torch.log_softmax(logits.to(torch.float64), -1)
         logp[:, t] = lp.gather(-1, tokens[:, t : t + 1].to(torch.int64).to(lp.device)).squeeze(-1)
         entropy[:, t] = token_entropy(lp)
         if t < length - 1:
             state, logits = iface.extend(state, tokens[:, t].to(torch.int64))
-    check_finite(bad, where)
+    check_finite(outputs, where)
     return logp, entropy

@@ -48,20 +48,33 @@ class TransformerConfig:
 class KVCache:
     """Keys and values of every layer for a batch of prefixes of one common length.
 
-    ``keys[i]``/``values[i]``: ``[B, heads, context_len + length, head_dim]``; ``mask``: ``[B, context_len]``
-    bool, True where the context position is padding (never attended)."""
+    ``keys[i]``/``values[i]``: ``[capacity >= B, heads, context_len + chunk_len, head_dim]`` buffers, of
+    which the first B rows and ``context_len + 1 + length`` positions are filled (context, BOS, then
+    ``length`` tokens). ``extend`` writes the next position in place, and ``fork`` appends rows in place
+    when it keeps every row in order, so a state is used once (as ``PrefixCacheModel`` allows).
+    ``mask``: ``[B, context_len]`` bool, True where the context position is padding (never attended);
+    ``bias``: the same as an additive ``[B, 1, 1, context_len]`` attention bias (0 or -inf)."""
 
     keys: tuple[torch.Tensor, ...]
     values: tuple[torch.Tensor, ...]
     mask: torch.Tensor
+    bias: torch.Tensor
     context_len: int
     length: int
 
-    def key_mask(self, total: int) -> torch.Tensor:
-        """``[B, 1, 1, total]`` bool: which of the first ``total`` positions a new query may attend."""
-        ok = torch.ones(self.mask.shape[0], total, dtype=torch.bool, device=self.mask.device)
-        ok[:, : self.context_len] = ~self.mask
-        return ok[:, None, None, :]
+    @property
+    def batch(self) -> int:
+        return int(self.mask.shape[0])
+
+    @property
+    def filled(self) -> int:
+        """Positions holding keys and values: the context, BOS and ``length`` tokens."""
+        return self.context_len + 1 + self.length
+
+
+_MATMUL_ATTENTION_ROWS = 32
+"""From this many rows on, a single-query step (``extend``) computes attention with two batched matmuls:
+on CPU that is about twice as fast as SDPA at 512 rows, and SDPA is faster below about 16 rows."""
 
 
 class _Block(nn.Module):
@@ -80,15 +93,28 @@ class _Block(nn.Module):
         return x.view(b, t, self.n_heads, d // self.n_heads).transpose(1, 2)
 
     def forward(
-        self, x: torch.Tensor, past: tuple[torch.Tensor, torch.Tensor] | None, attn_mask: torch.Tensor
+        self, x: torch.Tensor, past: tuple[torch.Tensor, torch.Tensor, int] | None, attn_mask: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """x: ``[B, T, D]`` new positions; past: cached ``(k, v)``; attn_mask: ``[B, 1, T, past + T]`` bool
-        (True = may attend). Returns the output and the full keys and values."""
+        """x: ``[B, T, D]`` new positions; past: cached ``(k, v, n)`` buffers with n positions filled, to
+        which the new keys and values are written in place; attn_mask: ``[B, 1, T, n + T]``, bool (True =
+        may attend) or an additive float bias. Returns the output and the keys and values so far."""
         q, k, v = self.qkv(self.ln1(x)).chunk(3, dim=-1)
         q, k, v = self._split(q), self._split(k), self._split(v)
         if past is not None:
-            k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)
-        attn = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0)
+            keys, values, n = past
+            keys[:, :, n : n + k.shape[2]] = k
+            values[:, :, n : n + v.shape[2]] = v
+            k, v = keys[:, :, : n + k.shape[2]], values[:, :, : n + v.shape[2]]
+        if q.shape[2] == 1 and q.shape[0] >= _MATMUL_ATTENTION_ROWS:  # one query per row, many rows
+            scores = torch.baddbmm(
+                attn_mask.expand(-1, q.shape[1], 1, -1).reshape(-1, 1, k.shape[2]),
+                q.reshape(-1, 1, q.shape[3]),
+                k.reshape(-1, k.shape[2], k.shape[3]).transpose(1, 2),
+                alpha=q.shape[3] ** -0.5,
+            )
+            attn = torch.bmm(scores.softmax(-1), v.reshape(-1, v.shape[2], v.shape[3])).view(q.shape)
+        else:
+            attn = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0)
         b, _, t, _ = attn.shape
         x = x + self.proj(attn.transpose(1, 2).reshape(b, t, -1))
         x = x + self.mlp(self.ln2(x))
@@ -154,9 +180,10 @@ class ActionTokenTransformer(nn.Module):
         """Run new positions ``x`` ``[B, T, D]`` after ``past`` (or from scratch); causal, padding masked."""
         b, t, _ = x.shape
         if past is not None and t == 1:  # one new query attends every cached position: padding only
-            mask = past.key_mask(past.keys[0].shape[2] + 1)
+            # An additive bias: SDPA's CPU kernel is several times faster with it than with a bool mask.
+            mask = F.pad(past.bias, (0, past.filled + 1 - past.context_len))
         else:
-            past_len = 0 if past is None else past.keys[0].shape[2]
+            past_len = 0 if past is None else past.filled
             total = past_len + t
             causal = torch.ones(t, total, dtype=torch.bool, device=x.device).tril(diagonal=past_len)
             key_ok = torch.ones(b, total, dtype=torch.bool, device=x.device)
@@ -164,7 +191,7 @@ class ActionTokenTransformer(nn.Module):
             mask = (causal.unsqueeze(0) & key_ok.unsqueeze(1)).unsqueeze(1)  # [B, 1, T, total]
         keys, values = [], []
         for i, block in enumerate(self.blocks):
-            x, k, v = block(x, None if past is None else (past.keys[i], past.values[i]), mask)
+            x, k, v = block(x, None if past is None else (past.keys[i][:b], past.values[i][:b], past.filled), mask)
             keys.append(k)
             values.append(v)
         return self.ln_f(x), keys, values
@@ -195,25 +222,44 @@ class ActionTokenTransformer(nn.Module):
         x = torch.cat([ctx, (self.bos + self.chunk_pos[0]).expand(b, 1, -1)], dim=1)
         h, keys, values = self._run(x, pad, None)
         # The cache holds the context and the BOS position (chunk position 0): "length 0" is that.
-        return KVCache(tuple(keys), tuple(values), pad, ctx.shape[1], 0), self.head(h[:, -1])
+        capacity = ctx.shape[1] + self.chunk_len  # context, BOS, tokens 0 .. L - 2
+        buffers = []
+        for filled in (*keys, *values):
+            buffer = filled.new_empty((*filled.shape[:2], capacity, filled.shape[3]))
+            buffer[:, :, : filled.shape[2]] = filled
+            buffers.append(buffer)
+        bias = torch.zeros(pad.shape, dtype=h.dtype, device=h.device).masked_fill_(pad, float("-inf"))[:, None, None, :]
+        layers = len(keys)
+        state = KVCache(tuple(buffers[:layers]), tuple(buffers[layers:]), pad, bias, ctx.shape[1], 0)
+        return state, self.head(h[:, -1])
 
     @torch.no_grad()
     def extend(self, state: KVCache, tokens: torch.Tensor) -> tuple[KVCache, torch.Tensor]:
         t = state.length + 1  # the new token is chunk token t - 1, fed as the input of position t
         x = (self.token_emb(tokens) + self.chunk_pos[t]).unsqueeze(1)
-        h, keys, values = self._run(x, state.mask, state)
-        return KVCache(tuple(keys), tuple(values), state.mask, state.context_len, t), self.head(h[:, -1])
+        h, _, _ = self._run(x, state.mask, state)
+        return KVCache(state.keys, state.values, state.mask, state.bias, state.context_len, t), self.head(h[:, -1])
 
     def fork(self, state: KVCache, rows: torch.Tensor, length: int) -> KVCache:
-        keep = state.context_len + 1 + length  # context, BOS position, then `length` chunk positions
+        # Positions past `length` tokens are simply no longer counted as filled. Keeping rows 0 .. B - 1 in
+        # order and appending some (what pre-fetched MH does as proposals join) copies only the new rows,
+        # into the buffers' spare capacity; anything else copies the rows into new buffers with room to grow.
         rows = rows.to(state.mask.device)
-        return KVCache(
-            tuple(k[rows, :, :keep] for k in state.keys),
-            tuple(v[rows, :, :keep] for v in state.values),
-            state.mask[rows],
-            state.context_len,
-            length,
-        )
+        kept, total = state.batch, rows.numel()
+        buffers = (*state.keys, *state.values)
+        in_place = kept <= total <= buffers[0].shape[0] and torch.equal(rows[:kept], torch.arange(kept, device=rows.device))
+        if in_place:
+            for buffer in buffers:
+                buffer[kept:total] = buffer[rows[kept:]]
+        else:
+            copies = []
+            for buffer in buffers:
+                copy = buffer.new_empty((max(4 * total, 64), *buffer.shape[1:]))
+                copy[:total] = buffer[rows]
+                copies.append(copy)
+            buffers = tuple(copies)
+        layers = len(state.keys)
+        return KVCache(buffers[:layers], buffers[layers:], state.mask[rows], state.bias[rows], state.context_len, length)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
