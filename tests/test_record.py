@@ -217,9 +217,12 @@ def test_kill_9_keeps_earlier_episodes_and_the_flushed_part(tmp_path: Path, poli
     done = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", *map(str, finished)],
                           capture_output=True, text=True, timeout=60)  # fmt: skip
     assert done.returncode == 0, done.stderr
-    partial = read(current[0])  # no footer: the flushed chunks still come back
-    steps = table(partial, s.STEP, [s.ACTION])
-    assert len(steps) > 0 and steps[f"{s.ACTION}:Scalars:scalars"].notna().any()
+    # No footer, and the kill may have cut a message in half: the flushed chunks still come back through
+    # capsviz's reader (what `capsviz inspect` uses); rerun's own RrdReader refuses a cut message.
+    from capsviz.trace.rrd import read_episode
+
+    partial = read_episode(current[0])
+    assert len(partial.steps) > 0 and all(np.isfinite(step.action).all() for step in partial.steps)
 
 
 def test_sigint_finalises_the_current_file_and_exits_non_zero(tmp_path: Path, policy_dir: Path) -> None:
