@@ -4,9 +4,13 @@ A run directory holds ``episode_0000.rrd``, ``episode_0001.rrd``, ... (applicati
 recording id each, the run id in their properties) and ``results.json`` (and ``results.parquet``), in the
 spirit of lerobot-eval's ``eval_info.json``: per-episode rows and aggregates such as ``pc_success``.
 
+By default the recording is built and written in a child process (``capsviz.sinks.ProcessSink``), beside
+the control loop, whose process only hands it the events; ``recorder="loop"`` keeps it in the loop.
+
 Crash safety: episodes run one at a time, so each file is complete (footer written) when its episode ends;
 the open file is flushed at least once a second; SIGINT/SIGTERM finalise it and the run reports the signal;
-``results.json`` is rewritten after every episode, so a ``kill -9`` leaves every earlier episode in it.
+``results.json`` is rewritten after every episode, so a ``kill -9`` leaves every earlier episode in it (and
+a recording process, seeing the loop's process gone, finalises the open file as interrupted).
 """
 
 from __future__ import annotations
@@ -36,6 +40,35 @@ EPISODE_GLOB = "episode_*.rrd"
 def episode_file(index: int) -> str:
     """File name of episode ``index`` in a run directory."""
     return f"episode_{index:04d}.rrd"
+
+
+def recording_id(run_id: str, episode: int) -> str:
+    """The Rerun recording id of episode ``episode`` of run ``run_id`` (distinct per run and episode)."""
+    return str(uuid.uuid5(uuid.NAMESPACE_URL, f"capsviz/{run_id}/episode/{episode}"))
+
+
+@dataclass(frozen=True)
+class RunRecorder:
+    """Makes the ``RerunSink`` of a run: one ``.rrd`` per episode in ``out``, the blueprint embedded.
+    Picklable, so that it can be made in the recording process."""
+
+    out: Path
+    run_id: str
+    cameras: bool = False
+
+    def __call__(self) -> Any:  # RerunSink
+        import rerun as rr
+
+        from capsviz.sinks import APPLICATION_ID, RerunSink, build_blueprint
+
+        blueprint = build_blueprint(cameras=self.cameras)
+
+        def open_recording(e: EpisodeStarted) -> rr.RecordingStream:
+            rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id(self.run_id, e.episode))
+            rec.save(self.out / episode_file(e.episode), default_blueprint=blueprint)
+            return rec
+
+        return RerunSink(open_recording, run_id=self.run_id, flush_seconds=1.0, background_flush=True)
 
 
 class RunExistsError(FileExistsError):
@@ -139,36 +172,33 @@ def record(
     lookahead: bool = True,
     progress: bool = True,
     on_event: Callable[[Event], None] | None = None,
+    recorder: str = "process",
 ) -> tuple[dict[str, Any], int | None]:
     """Record one episode per seed into the prepared run directory ``out``.
+
+    ``recorder``: "process" builds and writes the recordings in a child process (``ProcessSink``), "loop"
+    in this process, inside the control loop.
 
     Returns:
         (the results table written to ``results.json``, the number of the signal that stopped the run or
         None when every episode finished).
     """
-    import rerun as rr
     from tqdm import tqdm
 
     import capsviz
-    from capsviz.sinks import APPLICATION_ID, SCHEMA_VERSION, RerunSink, build_blueprint
+    from capsviz.sinks import SCHEMA_VERSION, ProcessSink
     from capsviz.sinks.provenance import git_commit, new_run_id
 
     run_id = new_run_id()
-    blueprint = build_blueprint(cameras=cameras)
-    recording_ids: dict[int, str] = {}
-
-    def open_recording(e: EpisodeStarted) -> rr.RecordingStream:
-        recording_ids[e.episode] = str(uuid.uuid4())
-        rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_ids[e.episode])
-        rec.save(out / episode_file(e.episode), default_blueprint=blueprint)
-        return rec
-
-    sink = RerunSink(open_recording, run_id=run_id, flush_seconds=1.0, background_flush=True)
+    if recorder not in ("process", "loop"):
+        raise ValueError(f"recorder must be 'process' or 'loop' (got {recorder!r})")
+    make_sink = RunRecorder(out, run_id, cameras)
+    sink = ProcessSink(make_sink) if recorder == "process" else make_sink()
     latency = _Latency()
     info = {
         "task": task, "method": method, "config": asdict(config), "policy": policy_name, "seeds": list(seeds),
         "run_id": run_id, "schema_version": SCHEMA_VERSION, "package_version": capsviz.__version__,
-        "git_commit": git_commit(), "cameras": cameras, "lookahead": lookahead, "interrupted": None,
+        "git_commit": git_commit(), "cameras": cameras, "lookahead": lookahead, "recorder": recorder, "interrupted": None,
     }  # fmt: skip
     rows: list[dict[str, Any]] = []
     write_results(out, info, rows)
@@ -179,7 +209,7 @@ def record(
             on_event(event)
         if isinstance(event, EpisodeEnded):
             rows.append(episode_row(event, latency.per_episode.pop(event.episode, []), episode_file(event.episode),
-                                    recording_ids.get(event.episode, "")))  # fmt: skip
+                                    recording_id(run_id, event.episode)))  # fmt: skip
             write_results(out, info, rows)
             bar.update(1)
             bar.set_postfix(success=f"{sum(r['success'] for r in rows)}/{len(rows)}")
@@ -203,6 +233,9 @@ def record(
         info["interrupted"] = signal.Signals(signum).name
         write_results(out, info, rows, parquet=True)
         return {"info": info, "aggregated": aggregate(rows), "per_episode": rows}, signum
+    except BaseException as exc:  # the open file is finalised with the reason; the error goes on up
+        sink.close(f"run failed: {type(exc).__name__}: {exc}")
+        raise
     finally:
         bar.close()
         for sig, handler in previous.items():

@@ -28,6 +28,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--gate", default=None, help="gate metric: mean_entropy, max_entropy, min_prob, random, always, never")
     parser.add_argument("--cameras", action="store_true", help="also record the top camera (JPEG; needs MUJOCO_GL=egl)")
     parser.add_argument("--no-lookahead", action="store_true", help="skip the ghost paths (no proposal rollouts)")
+    parser.add_argument("--recorder", default="process", choices=("process", "loop"),
+                        help="where the recordings are built and written: a child process beside the control loop "
+                             "(default; needs a spare core) or the control loop's own process")  # fmt: skip
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="policy device (default cpu)")
     parser.add_argument("--overwrite", action="store_true", help="replace the recordings of a non-empty --out")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -75,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
     seeds = list(range(args.seed, args.seed + args.episodes))
     results, signum = record(args.task, policy, config, seeds, out, method=args.method,
                              policy_name=str(args.policy or args.task), cameras=args.cameras,
-                             lookahead=not args.no_lookahead, progress=not args.quiet)  # fmt: skip
+                             lookahead=not args.no_lookahead, progress=not args.quiet,
+                             recorder=args.recorder)  # fmt: skip
     agg = results["aggregated"]
     done = f"{agg['n_episodes']} episode(s), success {agg['pc_success']:.1f}%" if agg["n_episodes"] else "no episode finished"
     if signum is not None:

@@ -1,6 +1,22 @@
-"""The CAPS control loop and its typed trace events (no viewer imports)."""
+"""The CAPS control loop and its typed trace events (no viewer imports).
+
+The events import only numpy; the loop (torch, MuJoCo, the decoder) is imported on first use, so that a
+process that only consumes events (a recording process, an inspector) starts without torch.
+"""
+
+from typing import Any
 
 from capsviz.runtime.events import ChunkDecided, EpisodeEnded, EpisodeStarted, Event, StepTaken
-from capsviz.runtime.loop import ControlLoop, Sink, chunk_seed, run_episodes
+
+_LOOP = ("ControlLoop", "Sink", "chunk_seed", "run_episodes")
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LOOP:
+        from capsviz.runtime import loop
+
+        return getattr(loop, name)
+    raise AttributeError(f"module 'capsviz.runtime' has no attribute {name!r}")
+
 
 __all__ = ["ChunkDecided", "ControlLoop", "EpisodeEnded", "EpisodeStarted", "Event", "Sink", "StepTaken", "chunk_seed", "run_episodes"]

@@ -1,5 +1,6 @@
 """Sinks of the control loop's trace events. ``rerun_sink.RerunSink`` writes Rerun recordings whose layout
-is ``blueprint.build_blueprint`` and whose contract is ``schema`` (``docs/recording-schema.md``).
+is ``blueprint.build_blueprint`` and whose contract is ``schema`` (``docs/recording-schema.md``);
+``process.ProcessSink`` runs any sink in a child process, beside the control loop.
 
 Only this package (and the apps) import rerun.
 """
@@ -7,7 +8,8 @@ Only this package (and the apps) import rerun.
 from __future__ import annotations
 
 from capsviz.sinks.blueprint import build_blueprint
+from capsviz.sinks.process import ProcessSink, SinkProcessError
 from capsviz.sinks.rerun_sink import RerunSink
 from capsviz.sinks.schema import APPLICATION_ID, SCHEMA_VERSION
 
-__all__ = ["APPLICATION_ID", "SCHEMA_VERSION", "RerunSink", "build_blueprint"]
+__all__ = ["APPLICATION_ID", "SCHEMA_VERSION", "ProcessSink", "RerunSink", "SinkProcessError", "build_blueprint"]

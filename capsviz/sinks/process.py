@@ -1,0 +1,184 @@
+"""``ProcessSink``: run a sink in a child process, so that building and writing the recording happens
+beside the control loop instead of inside it.
+
+The control loop's process only pickles events and writes them to a pipe (a few tens of microseconds per
+control step); the child turns them into Rerun columns, sends them and writes the files. The pipe is
+bounded, so a child that falls behind slows the loop down instead of growing a backlog.
+
+Crash safety, as ``capsviz record`` promises it:
+
+- ``close(reason)`` (the end of a run, or SIGINT/SIGTERM in the parent) finalises every open recording in
+  the child and waits for it.
+- If the parent dies without closing (``kill -9``), the child sees the pipe close, finalises the open
+  recording as interrupted and exits. If both die at once, the files hold what the child had flushed
+  (at least once a second).
+- The child ignores SIGINT and SIGTERM: Ctrl-C at a terminal reaches the whole process group, and the
+  parent is the one that decides how the run ends.
+- An exception in the child (a full disk, say) is sent back and raised in the parent, naming the child's
+  error, at the next event or at ``close``.
+"""
+
+from __future__ import annotations
+
+import atexit
+import multiprocessing
+import signal
+import time
+import traceback
+from collections.abc import Callable
+from typing import Any
+
+from capsviz.runtime.events import EpisodeEnded, EpisodeStarted, Event
+
+SinkFactory = Callable[[], Any]
+"""A picklable callable (a module-level class instance) that makes the real sink inside the child."""
+
+_BATCH_SECONDS = 0.1
+
+
+class SinkProcessError(RuntimeError):
+    """The recording process failed, or could not be reached."""
+
+
+class ProcessSink:
+    """A control-loop sink (``sink(event)``) whose real sink, made by ``factory``, runs in a child process.
+
+    Args:
+        factory: picklable; called once in the child to make the sink (for example a ``RerunSink``). The
+            sink may have ``close(reason)`` and ``interrupt(episode, reason)``, as ``RerunSink`` does.
+        batch_events: events buffered before they are sent (episode starts and ends are sent at once).
+    """
+
+    def __init__(self, factory: SinkFactory, *, batch_events: int = 64) -> None:
+        context = multiprocessing.get_context("spawn")  # the parent holds torch and rerun threads: no fork
+        self._conn, child_conn = context.Pipe(duplex=True)
+        self._process = context.Process(target=_serve, args=(factory, child_conn), name="capsviz-recording", daemon=True)
+        self._process.start()
+        child_conn.close()
+        self._pending: list[Any] = []
+        self._batch_events = batch_events
+        self._last_send = time.monotonic()
+        self._closed = False
+        self._ready = False
+        atexit.register(self._abandon)  # before multiprocessing joins its children at exit
+
+    def wait_ready(self, timeout: float = 120.0) -> float:
+        """Block until the child has made its sink (it starts in the background; events sent meanwhile
+        wait in the pipe). Returns the seconds waited. Raises ``SinkProcessError`` if it failed."""
+        start = time.monotonic()
+        while not self._ready:
+            if not self._conn.poll(timeout=max(0.0, timeout - (time.monotonic() - start))):
+                raise SinkProcessError(f"the recording process did not start within {timeout:.0f} s")
+            self._receive()
+        return time.monotonic() - start
+
+    def __call__(self, event: Event) -> None:
+        self._pending.append(event)
+        if (
+            isinstance(event, (EpisodeStarted, EpisodeEnded))
+            or len(self._pending) >= self._batch_events
+            or time.monotonic() - self._last_send >= _BATCH_SECONDS
+        ):
+            self._send_pending()
+
+    def interrupt(self, episode: int, reason: str) -> None:
+        """Finalise one open episode's recording as interrupted (as ``RerunSink.interrupt``)."""
+        self._pending.append(("interrupt", episode, reason))
+        self._send_pending()
+
+    def close(self, reason: str = "interrupted") -> None:
+        """Send what is buffered, have the child finalise every open recording with ``reason``, and wait
+        for it to exit. Safe to call more than once. Raises ``SinkProcessError`` if the child failed."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._pending.append(("close", reason))
+            self._send_pending(check=False)
+            reply = ("ready", None)
+            while reply[0] == "ready":
+                reply = self._conn.recv() if self._conn.poll(timeout=600) else ("error", "no answer within 600 s")
+        except (EOFError, OSError) as exc:
+            reply = ("error", f"the recording process exited early ({type(exc).__name__})")
+        finally:
+            self._process.join(timeout=60)
+            self._conn.close()
+            atexit.unregister(self._abandon)
+        if reply[0] == "error":
+            raise SinkProcessError(f"recording process failed: {reply[1]}")
+
+    def _abandon(self) -> None:
+        """At interpreter exit without ``close``: close the pipe, so that the child finalises and exits."""
+        if not self._closed:
+            self._closed = True
+            self._conn.close()
+
+    def _receive(self) -> None:
+        try:
+            kind, text = self._conn.recv()
+        except (EOFError, OSError) as exc:
+            self._closed = True
+            raise SinkProcessError(f"the recording process is gone ({type(exc).__name__}); exit code {self._process.exitcode}") from exc
+        if kind == "ready":
+            self._ready = True
+            return
+        self._closed = True
+        raise SinkProcessError(f"recording process failed: {text}")
+
+    def _send_pending(self, check: bool = True) -> None:
+        if self._closed and check:
+            raise SinkProcessError("the recording process was closed; no more events can be recorded")
+        while check and self._conn.poll():  # the child speaks to say it is ready, or that it failed
+            self._receive()
+        batch, self._pending = self._pending, []
+        # A signal handler that raises (SIGINT) must not cut a message in half: block them while sending.
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            self._conn.send(batch)
+        except (BrokenPipeError, EOFError, OSError) as exc:
+            self._closed = True
+            raise SinkProcessError(f"the recording process is gone ({type(exc).__name__}); exit code {self._process.exitcode}") from exc
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+        self._last_send = time.monotonic()
+
+
+def _serve(factory: SinkFactory, conn: Any) -> None:
+    """The child: make the sink, feed it every batch, finalise on close or when the parent is gone."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    sink = None
+    try:
+        sink = factory()
+        conn.send(("ready", None))
+        while True:
+            try:
+                batch = conn.recv()
+            except (EOFError, OSError):  # the parent died without closing
+                _close(sink, "interrupted: the control loop's process ended without closing the recording")
+                return
+            for item in batch:
+                if isinstance(item, tuple) and item[0] == "close":
+                    _close(sink, item[1])
+                    conn.send(("closed", None))
+                    return
+                if isinstance(item, tuple) and item[0] == "interrupt":
+                    sink.interrupt(item[1], item[2])
+                else:
+                    sink(item)
+    except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises it
+        text = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
+        try:
+            if sink is not None:
+                _close(sink, f"recording failed: {type(exc).__name__}: {exc}")
+        except BaseException:  # noqa: BLE001 - the first error is the one to report
+            pass
+        try:
+            conn.send(("error", text))
+        except (BrokenPipeError, OSError):
+            pass
+
+
+def _close(sink: Any, reason: str) -> None:
+    if hasattr(sink, "close"):
+        sink.close(reason)

@@ -1,0 +1,119 @@
+"""``ProcessSink``: the recording is built in a child process; the files are the ones an in-process
+``RerunSink`` writes, a failure in the child reaches the parent, and a parent that dies is finalised."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from capsviz.apps.record import RunRecorder, episode_file
+from capsviz.caps import preset
+from capsviz.runtime.events import EpisodeStarted, Event
+from capsviz.sinks import ProcessSink, SinkProcessError
+from capsviz.trace.rrd import read_episode
+
+RERUN = str(Path(sys.executable).parent / "rerun")
+
+
+@pytest.fixture(scope="module")
+def events() -> list[Event]:
+    """The events of two short CAPS episodes on fork (always-on, so every chunk has proposals)."""
+    from capsviz.policy.checkpoints import load_policy
+    from capsviz.runtime import run_episodes
+
+    torch.set_num_threads(1)
+    captured: list[Event] = []
+    run_episodes("fork", load_policy("fork"), preset("caps_always", n_mcmc=4), [0, 1], sinks=[captured.append],
+                 method="caps_always", batch_size=1, lookahead=True)  # fmt: skip
+    return captured
+
+
+def test_the_child_writes_the_same_recordings_as_an_in_process_sink(events: list[Event], tmp_path: Path) -> None:
+    here, there = tmp_path / "in_process", tmp_path / "child"
+    here.mkdir()
+    there.mkdir()
+    sink = RunRecorder(here, "run-a")()
+    for event in events:
+        sink(event)
+    sink.close("run ended")
+    child = ProcessSink(RunRecorder(there, "run-a"))
+    for event in events:
+        child(event)
+    child.close("run ended")
+
+    for index in (0, 1):
+        a, b = read_episode(here / episode_file(index)), read_episode(there / episode_file(index))
+        assert a.n_steps == b.n_steps > 0
+        assert len(a.chunks) == len(b.chunks) > 0
+        assert [len(c.cut) for c in a.chunks] == [len(c.cut) for c in b.chunks] == [4] * len(a.chunks)
+        assert a.ended is not None and b.ended is not None and a.ended.success == b.ended.success
+    done = subprocess.run([RERUN, "rrd", "verify", *map(str, sorted(there.glob("*.rrd")))], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+
+
+class FailingRecorder:
+    """A sink factory whose sink fails on the first episode start (a full disk, say)."""
+
+    def __call__(self):
+        def sink(event: Event) -> None:
+            if isinstance(event, EpisodeStarted):
+                raise OSError(28, "No space left on device")
+
+        return sink
+
+
+def test_a_failure_in_the_child_is_raised_in_the_parent_naming_it(events: list[Event]) -> None:
+    sink = ProcessSink(FailingRecorder())
+    sink.wait_ready()
+    with pytest.raises(SinkProcessError, match="No space left on device"):
+        for event in events:
+            sink(event)
+            time.sleep(0.01)  # let the child's report arrive before the events run out
+        sink.close("run ended")
+
+
+def test_a_parent_killed_mid_episode_leaves_a_finalised_file(tmp_path: Path) -> None:
+    script = textwrap.dedent(f"""
+        import os, signal, torch
+        from pathlib import Path
+        from capsviz.apps.record import RunRecorder
+        from capsviz.caps import preset
+        from capsviz.policy.checkpoints import load_policy
+        from capsviz.runtime import run_episodes
+        from capsviz.runtime.events import StepTaken
+        from capsviz.sinks import ProcessSink
+
+        if __name__ == "__main__":
+            torch.set_num_threads(1)
+            sink = ProcessSink(RunRecorder(Path({str(tmp_path)!r}), "run-killed"))
+            sink.wait_ready()
+
+            def die_at_step_12(event):  # runs after the ProcessSink got the event
+                if isinstance(event, StepTaken) and event.step == 12:
+                    sink._send_pending()  # what the loop had handed over so far
+                    os.kill(os.getpid(), signal.SIGKILL)
+
+            run_episodes("fork", load_policy("fork"), preset("greedy"), [0], sinks=[sink, die_at_step_12], method="greedy", batch_size=1)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    path = tmp_path / episode_file(0)
+    deadline = time.monotonic() + 60  # the orphaned child finalises on its own
+    while True:
+        done = subprocess.run([RERUN, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=60)
+        if done.returncode == 0 or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
+    assert done.returncode == 0, done.stderr
+    trace = read_episode(path)
+    assert trace.n_steps == 13 and trace.ended is None  # steps 0 .. 12, all handed over before the kill
+    assert any("interrupted" in w for w in trace.warnings)
