@@ -177,7 +177,8 @@ def record(
     """Record one episode per seed into the prepared run directory ``out``.
 
     ``recorder``: "process" builds and writes the recordings in a child process (``ProcessSink``), "loop"
-    in this process, inside the control loop.
+    in this process, inside the control loop. The child is spawned, so a script that calls ``record``
+    must keep its entry point under ``if __name__ == "__main__":``.
 
     Returns:
         (the results table written to ``results.json``, the number of the signal that stopped the run or
