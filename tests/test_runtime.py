@@ -9,7 +9,7 @@ import pytest
 from capsviz.apps.evaluate import wilson_interval
 from capsviz.caps import preset
 from capsviz.policy.checkpoints import bundled_checkpoint, load_policy
-from capsviz.runtime import ChunkDecided, EpisodeEnded, EpisodeStarted, StepTaken, run_episodes
+from capsviz.runtime import ChunkDecided, ConfigChanged, ControlLoop, EpisodeEnded, EpisodeStarted, StepTaken, run_episodes
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +40,34 @@ def test_events_add_up_to_the_episode_summaries(fork_policy) -> None:
         assert all(c.proposals.shape[0] == 4 and c.ghost_paths.shape == (4, c.actions.shape[0], 3) for c in chunks)
         assert sum(int(c.accepted.sum()) for c in chunks) == result.accepted
         assert chunks[0].step == 0 and all(b.step - a.step == a.actions.shape[0] for a, b in zip(chunks, chunks[1:]))
+
+
+def test_settings_changed_mid_episode_are_announced_and_recorded(fork_policy, tmp_path) -> None:
+    from capsviz.apps.record import RunRecorder, episode_file
+    from capsviz.trace.rrd import read_episode
+
+    events = []
+    sink = RunRecorder(tmp_path, "run-config")()
+    loop = ControlLoop("fork", fork_policy, preset("greedy"), [0], sinks=[events.append, sink], method="greedy")
+    loop.step()  # chunk 0 decided greedily
+    while not loop.chunk_boundary:
+        loop.step()
+    loop.config, loop.method = preset("caps_always", n_mcmc=3), "caps_always"
+    while not loop.done:
+        loop.step()
+    sink.close("run ended")
+
+    changes = [e for e in events if isinstance(e, ConfigChanged)]
+    assert len(changes) == 1  # once, not at every later chunk
+    change = changes[0]
+    assert change.chunk == 1 and change.method == "caps_always"
+    assert change.changes["method"] == ("greedy", "caps") and change.changes["gate"][1] == "always"
+    assert change.changes["n_mcmc"][1] == 3
+    later = [e for e in events if isinstance(e, ChunkDecided) and e.chunk >= 1]
+    assert events.index(change) < events.index(later[0]) and all(c.proposals.shape[0] == 3 for c in later)
+
+    recorded = read_episode(tmp_path / episode_file(0)).config_changes
+    assert [(c.chunk, c.step, c.method, c.changes) for c in recorded] == [(1, change.step, "caps_always", change.changes)]
 
 
 def test_wilson_interval_brackets_the_proportion() -> None:

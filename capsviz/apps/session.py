@@ -112,7 +112,7 @@ class LiveSession:
         with self.lock:
             self.config = replace(self.config, **changes)  # type: ignore[arg-type]
             if self.loop is not None:
-                self.loop.config = self.config
+                self.loop.config, self.loop.method = self.config, self.method
             return self.config
 
     def set_method(self, method: str) -> CapsConfig:
@@ -121,7 +121,7 @@ class LiveSession:
             self.config = preset(method, gamma=self.config.gamma, n_mcmc=self.config.n_mcmc)
             self.method = method
             if self.loop is not None:
-                self.loop.config = self.config
+                self.loop.config, self.loop.method = self.config, self.method
             return self.config
 
     def force_system2(self) -> None:

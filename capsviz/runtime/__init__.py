@@ -6,7 +6,7 @@ process that only consumes events (a recording process, an inspector) starts wit
 
 from typing import Any
 
-from capsviz.runtime.events import ChunkDecided, EpisodeEnded, EpisodeStarted, Event, StepTaken
+from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, Event, StepTaken
 
 _LOOP = ("ControlLoop", "Sink", "chunk_seed", "run_episodes")
 
@@ -19,4 +19,4 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module 'capsviz.runtime' has no attribute {name!r}")
 
 
-__all__ = ["ChunkDecided", "ControlLoop", "EpisodeEnded", "EpisodeStarted", "Event", "Sink", "StepTaken", "chunk_seed", "run_episodes"]
+__all__ = ["ChunkDecided", "ConfigChanged", "ControlLoop", "EpisodeEnded", "EpisodeStarted", "Event", "Sink", "StepTaken", "chunk_seed", "run_episodes"]

@@ -133,4 +133,25 @@ class EpisodeEnded:
         return self.accepted / self.proposals if self.proposals else float("nan")
 
 
-Event = EpisodeStarted | ChunkDecided | StepTaken | EpisodeEnded
+@dataclass(frozen=True)
+class ConfigChanged:
+    """The decoding settings changed mid-episode (a viewer replaced them): they apply from chunk ``chunk``
+    (which starts at control step ``step``) on, until the next change. Emitted just before that chunk's
+    ``ChunkDecided``; the settings at the start are in ``EpisodeStarted``."""
+
+    episode: int
+    step: int
+    chunk: int
+    method: str
+    config: dict[str, Any]
+    """The new ``CapsConfig`` as a plain dict."""
+    previous: dict[str, Any]
+    """The settings they replace."""
+
+    @property
+    def changes(self) -> dict[str, tuple[Any, Any]]:
+        """Field -> (old, new) for the fields that differ."""
+        return {k: (self.previous.get(k), v) for k, v in self.config.items() if self.previous.get(k) != v}
+
+
+Event = EpisodeStarted | ChunkDecided | StepTaken | EpisodeEnded | ConfigChanged

@@ -15,7 +15,7 @@ import torch
 
 from capsviz.caps import CapsConfig, ChunkDecision
 from capsviz.envs import CapsEnv, make_env
-from capsviz.runtime.events import ChunkDecided, EpisodeEnded, EpisodeStarted, Event, StepTaken
+from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, Event, StepTaken
 
 Sink = Callable[[Event], None]
 
@@ -84,7 +84,10 @@ class ControlLoop:
     ) -> None:
         self.task, self.policy, self.seeds = task, policy, list(seeds)
         self.config = config
-        """Used by every later decision (a viewer may replace it between steps)."""
+        """Used by every later decision (a viewer may replace it between steps: each episode then gets a
+        ``ConfigChanged`` before its next chunk)."""
+        self.method = method
+        """Name of ``config``'s method, reported with it (a viewer replacing ``config`` sets it too)."""
         self.force_system2 = False
         """When set, the next decision runs System 2 whatever the gate says (then it clears itself)."""
         self.sinks = list(sinks)
@@ -98,6 +101,7 @@ class ControlLoop:
 
             self.looker = [Lookahead(env) for env in self.envs]
         self.queue: list[list[np.ndarray]] = [[] for _ in range(n)]
+        self._announced = [(method, config)] * n  # the settings each episode's sinks last heard of
         self.finished = [False] * n
         self.stats = [dict(steps=0, chunks=0, gated=0, proposals=0, accepted=0, changed=0, decision_ms=0.0, success=False)
                       for _ in range(n)]  # fmt: skip
@@ -170,6 +174,11 @@ class ControlLoop:
             s["accepted"] += int(decision.system2.accepted[:, j].sum())
             s["changed"] += changed[j]
             s["decision_ms"] += 1e3 * (decision.system1_seconds + decision.system2_seconds) / len(need)
+            if self.sinks and self._announced[i] != (self.method, self.config):
+                previous = self._announced[i][1]
+                _send(self.sinks, ConfigChanged(self.episode_ids[i], s["steps"], s["chunks"], self.method,
+                                                asdict(self.config), asdict(previous)))  # fmt: skip
+                self._announced[i] = (self.method, self.config)
             if self.sinks:
                 _send(self.sinks, _chunk_event(self.episode_ids[i], s["steps"], s["chunks"], decision, j, actions[j], config,
                                                tokenizer, envs[i], self.looker[i] if self.looker else None))  # fmt: skip

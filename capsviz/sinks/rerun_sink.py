@@ -19,6 +19,7 @@ import rerun as rr
 
 import capsviz
 from capsviz.runtime.events import (
+    ConfigChanged,
     ChunkDecided,
     EpisodeEnded,
     EpisodeStarted,
@@ -102,6 +103,10 @@ def _strips(f: dict[str, list[Any]]) -> _Columns:
 
 def _text_log(f: dict[str, list[Any]]) -> _Columns:
     return rr.TextLog.columns(text=f["text"], level=f["level"])
+
+
+def _text_document(f: dict[str, list[Any]]) -> _Columns:
+    return rr.TextDocument.columns(text=f["text"])
 
 
 def _jpeg(f: dict[str, list[Any]]) -> _Columns:
@@ -214,6 +219,8 @@ class RerunSink:
                 self._start(event)
             elif isinstance(event, EpisodeEnded):
                 self._end(event)
+            elif isinstance(event, ConfigChanged):
+                self._config_changed(event)
 
     @property
     def open_episodes(self) -> int:
@@ -281,6 +288,18 @@ class RerunSink:
         ep.rec.disconnect()  # flushes, then closes the file (writing its footer) or the gRPC stream
 
     # -- per chunk ----------------------------------------------------------------------------------
+
+    def _config_changed(self, e: ConfigChanged) -> None:
+        ep = self._episodes.get(e.episode)
+        if ep is None:
+            return
+        # mcmc_iter = chunk * stride + k stays non-overlapping if the stride only grows
+        ep.stride = max(ep.stride, int(e.config.get("n_mcmc", 1) or 1))
+        times = {s.STEP: e.step, s.CHUNK: e.chunk, s.SIM_TIME: e.step * ep.started.control_dt, s.MCMC_ITER: e.chunk * ep.stride}
+        changes = ", ".join(f"{name} {old!r} -> {new!r}" for name, (old, new) in e.changes.items())
+        ep.row(s.EVENTS, CHUNK_TIMES, _text_log).add(times, level="WARN",
+            text=f"chunk {e.chunk} at step {e.step}: settings changed to {e.method}: {changes or 'same values'}")  # fmt: skip
+        ep.row(s.CONFIG, CHUNK_TIMES, _text_document).add(times, text=json.dumps({"method": e.method, "config": e.config}))
 
     def _chunk(self, e: ChunkDecided) -> None:
         ep = self._episodes.get(e.episode)

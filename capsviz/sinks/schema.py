@@ -61,6 +61,9 @@ ACCEPT_PROB = "/caps/system2/accept_prob"
 LOGP = "/caps/system2/logp"
 ACCEPTED = "/caps/system2/accepted"
 LATENCY = "/caps/latency_ms"
+CONFIG = "/caps/config"
+"""TextDocument (JSON ``{"method", "config"}``): the decoding settings from that chunk on, wherever they changed
+mid-episode (the starting ones are in the ``capsviz`` property)."""
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_\-]")
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 from capsviz.runtime.events import (
     ChunkDecided,
+    ConfigChanged,
     EpisodeEnded,
     EpisodeStarted,
     Event,
@@ -34,6 +35,8 @@ class EpisodeTrace:
     """Where the trace came from: ``live`` or the path of the ``.rrd`` it was read from."""
     warnings: list[str] = field(default_factory=list)
     """Anything the reader had to recover from (a missing footer, say)."""
+    config_changes: list[ConfigChanged] = field(default_factory=list)
+    """Settings changed mid-episode (live), in chunk order; the starting ones are ``started.config``."""
 
     def add(self, event: Event) -> None:
         """Append one event of this episode (chunks and steps must arrive in order)."""
@@ -48,6 +51,8 @@ class EpisodeTrace:
             self.subgoals.setdefault(event.subgoal_index, event.subgoal)
         elif isinstance(event, EpisodeEnded):
             self.ended = event
+        elif isinstance(event, ConfigChanged):
+            self.config_changes.append(event)
 
     @property
     def n_steps(self) -> int:

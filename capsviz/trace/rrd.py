@@ -28,7 +28,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from capsviz.runtime.events import ChunkDecided, EpisodeEnded, EpisodeStarted, StepTaken
+from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, StepTaken
 from capsviz.sinks import schema as s
 from capsviz.trace.episode import EpisodeTrace
 
@@ -143,6 +143,7 @@ def read_episode(path: str | Path) -> EpisodeTrace:
     trace.chunks = _read_chunks(store, started, action_dim, paths, timelines)
     changes = _subgoal_changes(store, paths)
     trace.steps = _build_steps(steps, started, changes)
+    trace.config_changes = _config_changes(store, started, paths)
     for step in trace.steps:
         trace.subgoals.setdefault(step.subgoal_index, step.subgoal)
 
@@ -499,6 +500,28 @@ def _subgoal_changes(store: Any, paths: set[str]) -> list[tuple[int, int, str]]:
                 if m and step is not None:
                     out.append((int(m.group(1)), int(m.group(2)), m.group(3)))
     out.sort(key=lambda c: c[0])
+    return out
+
+
+def _config_changes(store: Any, started: EpisodeStarted, paths: set[str]) -> list[ConfigChanged]:
+    """The ``ConfigChanged`` events of ``/caps/config``, by chunk; each one's ``previous`` is the settings
+    before it (the first one's: the recording's starting config)."""
+    if s.CONFIG not in paths:
+        return []
+    rows: list[tuple[int, int, dict[str, Any]]] = []
+    for chunk in store.stream().filter(content=s.CONFIG).to_chunks():
+        batch = chunk.to_record_batch()
+        if s.CHUNK not in batch.schema.names or "TextDocument:text" not in batch.schema.names:
+            continue
+        for step, index, texts in zip(batch.column(s.STEP).to_pylist(), batch.column(s.CHUNK).to_pylist(),
+                                      batch.column("TextDocument:text").to_pylist(), strict=True):  # fmt: skip
+            for text in texts or []:
+                rows.append((int(index), int(step), json.loads(text)))
+    rows.sort(key=lambda r: r[0])
+    out, previous = [], started.config
+    for index, step, doc in rows:
+        out.append(ConfigChanged(started.episode, step, index, doc["method"], doc["config"], previous))
+        previous = doc["config"]
     return out
 
 
