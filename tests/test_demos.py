@@ -106,3 +106,25 @@ def test_command_records_and_refuses_to_overwrite(tmp_path: Path, capsys: pytest
     assert _read(tmp_path / "ds").num_episodes == 2
     assert args.run(_parse(argv)) == 2
     assert "--overwrite" in capsys.readouterr().err
+
+
+def test_reactive_demos_record_clean_actions_and_mark_perturbed_steps(tmp_path: Path) -> None:
+    import torch
+
+    from capsviz.policy.training import load_demonstrations
+
+    root = record_demos("stack", 4, tmp_path / "ds", seed=0, noise=0.05, progress=False, expert="reactive", perturb=0.1)
+    dataset = _read(root)
+    assert tuple(dataset.features["action_perturbed"]["shape"]) == (1,)
+    flags = dataset.hf_dataset.with_format("torch")[:]["action_perturbed"].reshape(-1)
+    assert 0 < float(flags.sum()) < len(flags)
+    demos = load_demonstrations(root, 4)
+    perturbed = flags.to(torch.bool)
+    cut = perturbed[:-3] & (demos.episode[:-3] == demos.episode[3:])  # a perturbed step with 3 more in its episode
+    rows = cut.nonzero().squeeze(1)
+    assert rows.numel() and bool(demos.pad[rows, 1:].all()) and not bool(demos.pad[rows, 0].any())
+
+
+def test_the_reactive_expert_is_for_the_tabletop_tasks_only(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="tabletop"):
+        record_demos("fork", 1, tmp_path / "ds", progress=False, expert="reactive")

@@ -189,3 +189,42 @@ def test_sequential_sometimes_starts_with_the_distractor_in_a_bin() -> None:
         env.reset(seed=seed)
         in_bin += int((env.blocks()[:, 1] > 0.07).any())
     assert 3 <= in_bin <= 20
+
+
+@pytest.mark.parametrize("task", ["sequential", "stack"])
+def test_reactive_expert_succeeds_and_recovers_from_perturbations(task: str) -> None:
+    from capsviz.envs.tabletop import ReactivePickPlaceExpert
+
+    env = make_env(task)
+    for perturb in (0.0, 0.03):
+        expert = ReactivePickPlaceExpert(env, noise=EXPERT_NOISE, perturb=perturb)
+        outcomes, deviated = [], 0
+        for seed in range(20):
+            obs, _ = env.reset(seed=seed)
+            expert.reset(seed)
+            while True:
+                action = expert.act(obs)
+                deviated += expert.deviated
+                assert expert.label.shape == (4,) and float(np.abs(expert.label).max()) <= 1.0
+                obs, _, terminated, truncated, info = env.step(action)
+                if terminated or truncated:
+                    outcomes.append(info["success"])
+                    break
+        assert np.mean(outcomes) >= 0.9, f"{task} reactive expert (perturb {perturb}) success {np.mean(outcomes):.0%}"
+        assert (deviated > 0) == (perturb > 0)
+
+
+def test_reactive_expert_labels_a_state_it_did_not_plan_for() -> None:
+    """Memoryless: dropped anywhere, it heads for the block the instruction names first."""
+    from capsviz.envs.tabletop import MAX_STEP, ReactivePickPlaceExpert
+
+    env = make_env("sequential")
+    env.reset(seed=4)
+    block = env.spec[0][0]
+    env.data.mocap_pos[env.physics.mocap] = env.blocks()[block] + np.array([0.0, 0.0, 0.1])
+    env.step(np.zeros(4, dtype=np.float32))
+    expert = ReactivePickPlaceExpert(env)
+    state = env.state()
+    action = expert.clean_action(state)
+    assert action[3] < 0 and action[2] < 0  # open, going down onto it
+    np.testing.assert_allclose(action[:2], np.clip((state[4 + 3 * block : 6 + 3 * block] - state[:2]) / MAX_STEP, -1, 1), atol=1e-5)

@@ -17,11 +17,12 @@ from capsviz.policy.tokenizer import ActionTokenizer, InstructionTokenizer
 from capsviz.policy.training import load_demonstrations, train
 
 
-def untrained(task: str = "fork", objects: list[int] | None = None) -> CapsTokenPolicy:
+def untrained(task: str = "fork", objects: list[int] | None = None, absolute: bool = False) -> CapsTokenPolicy:
     env = env_class(task)
     vocabulary = InstructionTokenizer.from_instructions(env.INSTRUCTIONS).vocabulary
     config = CapsTokenConfig(task=task, state_dim=env.state_dim, action_dim=env.action_dim, vocabulary=vocabulary,
-                             object_indices=objects or [], device="cpu")  # fmt: skip
+                             object_indices=objects or [], object_absolute=absolute,
+                             object_words=["red", "green", "blue"] if absolute else [], device="cpu")  # fmt: skip
     return CapsTokenPolicy(config).eval()
 
 
@@ -34,6 +35,16 @@ def test_action_tokens_round_trip_to_bin_centres() -> None:
     assert torch.equal(tokenizer.encode(tokenizer.decode(tokens)), tokens)
 
 
+def test_compact_instructions_skip_the_words_every_instruction_shares() -> None:
+    instructions = env_class("sequential").INSTRUCTIONS
+    common = InstructionTokenizer.common_words(instructions)
+    assert common == ["bin", "block", "in", "put", "the", "then"]
+    tokenizer = InstructionTokenizer([w for w in InstructionTokenizer.from_instructions(instructions).vocabulary if w not in common], 4, common)
+    ids = tokenizer.encode(["put the red block in the left bin, then the blue block in the left bin"])
+    assert tokenizer.words_of(instructions[0]) == ["red", "left", "green", "left"]
+    assert bool((ids > 1).all()) and int(ids[0, 1]) == int(ids[0, 3])
+
+
 def test_instructions_become_word_ids_and_unknown_words_are_marked() -> None:
     tokenizer = InstructionTokenizer.from_instructions(["put the red block in the left bin"], max_len=10)
     ids = tokenizer.encode(["put the red block", "put the purple block"])
@@ -41,16 +52,20 @@ def test_instructions_become_word_ids_and_unknown_words_are_marked() -> None:
     assert int(ids[1, 2]) == 1  # "purple" is unknown
 
 
-@pytest.mark.parametrize("objects", [None, [4, 7, 10]], ids=["state token", "object tokens"])
-def test_the_policy_is_a_token_model_whose_cache_matches_full_recompute(objects: list[int] | None) -> None:
-    policy = untrained("sequential", objects).double()
+@pytest.mark.parametrize(("objects", "absolute"), [(None, False), ([4, 7, 10], False), ([4, 7, 10], True)],
+                         ids=["state token", "object tokens", "object tokens with positions and mentions"])
+def test_the_policy_is_a_token_model_whose_cache_matches_full_recompute(objects: list[int] | None, absolute: bool) -> None:
+    policy = untrained("sequential", objects, absolute).double()
     env = env_class("sequential")
     state = torch.randn(6, env.state_dim, dtype=torch.float64)
     context = policy.make_context(state, [env.INSTRUCTIONS[i] for i in range(6)])
     context = {k: v.double() if v.is_floating_point() else v for k, v in context.items()}
     if objects:
-        assert context["objects"].shape == (6, 3, 3)
-        assert torch.allclose(context["objects"][:, 0], (state[:, 4:7] - state[:, 0:3]).float().double() / 0.1, atol=1e-5)
+        assert context["objects"].shape == (6, 3, 6 if absolute else 3)
+        assert torch.allclose(context["objects"][:, 0, :3], (state[:, 4:7] - state[:, 0:3]).float().double() / 0.1, atol=1e-5)
+        if absolute:
+            assert torch.allclose(context["objects"][:, 1, 3:], state[:, 7:10].float().double() / 0.1, atol=1e-5)
+            assert context["object_mentions"][0].tolist() == [3, 11, 0]  # INSTRUCTIONS[0]: "put the red ... then the green ..."
     config = CapsConfig(gate="always", n_mcmc=6)
     seeds = torch.arange(6)
     cached = decode_chunk(policy, context, config, seeds=seeds)
@@ -101,3 +116,23 @@ def test_a_missing_checkpoint_names_the_folder(tmp_path: Path) -> None:
     (tmp_path / "half" / "config.json").write_text("{}")
     with pytest.raises(CheckpointError, match="has no model.safetensors"):
         load_policy(tmp_path / "half")
+
+
+def test_tabletop_training_options_reach_the_saved_policy(tmp_path: Path) -> None:
+    from capsviz.data import record_demos
+
+    root = record_demos("stack", 3, tmp_path / "ds", seed=0, progress=False, expert="reactive", perturb=0.05)
+    report = train(root, tmp_path / "ckpt", steps=3, batch_size=16, progress=False, object_absolute=True,
+                   object_words=True, compact_instructions=True)  # fmt: skip
+    policy = load_policy(report.path)
+    config = policy.config
+    assert config.instruction_skip == ["block", "on", "stack", "the"] and config.max_instruction_len == 2
+    assert config.vocabulary == ["blue", "green", "red"] and config.object_words == ["red", "green", "blue"]
+    assert config.object_absolute and config.object_indices == [4, 7, 10]
+    env = env_class("stack")
+    context = policy.make_context(torch.zeros(2, env.state_dim), ["stack the blue block on the red block"] * 2)
+    assert context["objects"].shape == (2, 3, 6) and context["instruction"].shape == (2, 2)
+    assert context["object_mentions"].tolist() == [[2, 0, 1]] * 2  # red is named second, green not, blue first
+    decision = policy.decide({"observation.state": torch.zeros(2, env.state_dim), "task": ["stack the blue block on the red block"] * 2},
+                             CapsConfig(gate="always", n_mcmc=3), seeds=torch.arange(2))  # fmt: skip
+    assert decision.tokens.shape == (2, config.chunk_len)

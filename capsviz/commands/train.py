@@ -23,6 +23,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--actions-per-chunk", type=int, default=4, help="actions per chunk (default 4)")
     parser.add_argument("--bins", type=int, default=33, help="bins per action dimension (default 33)")
     parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3, cosine to 10%%)")
+    parser.add_argument("--d-model", type=int, default=96, help="transformer width (default 96)")
+    parser.add_argument("--layers", type=int, default=3, help="transformer layers (default 3)")
+    parser.add_argument("--object-absolute", action="store_true",
+                        help="object tokens also carry each object's own position, not only its offset from the end effector")
+    parser.add_argument("--object-words", action="store_true",
+                        help="object tokens also tell where the word naming the object (red for red_x) first occurs in the instruction")
+    parser.add_argument("--compact-instructions", action="store_true",
+                        help="drop the words every instruction of the task shares (a shorter sequence trains faster)")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it already holds a checkpoint")
     parser.set_defaults(run=run)
     return parser
@@ -41,7 +49,9 @@ def run(args: argparse.Namespace) -> int:
     _quiet_lerobot()
     try:
         report = train(args.dataset, args.out, steps=args.steps, batch_size=args.batch_size, seed=args.seed,
-                       actions_per_chunk=args.actions_per_chunk, n_bins=args.bins, lr=args.lr)  # fmt: skip
+                       actions_per_chunk=args.actions_per_chunk, n_bins=args.bins, lr=args.lr, d_model=args.d_model,
+                       n_layers=args.layers, object_absolute=args.object_absolute, object_words=args.object_words,
+                       compact_instructions=args.compact_instructions)  # fmt: skip
     except FileNotFoundError as exc:
         print(f"capsviz train: {exc}", file=sys.stderr)
         return 2

@@ -12,18 +12,25 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from capsviz.envs import CapsEnv, make_env
 
 IMAGE_KEY = "observation.images.top"
+PERTURBED_KEY = "action_perturbed"
+"""``[1]`` float32, 1.0 where the executed action was a perturbation burst step rather than the recorded
+(clean) expert action: the recorded actions after it in the episode did not follow from the recorded one."""
+EXPERTS = ("scripted", "reactive")
 
 
 class DatasetExistsError(FileExistsError):
     """The output directory exists and is not empty (pass ``overwrite=True`` to replace it)."""
 
 
-def dataset_features(env: CapsEnv, images: bool = False) -> dict[str, dict[str, Any]]:
+def dataset_features(env: CapsEnv, images: bool = False, perturbed: bool = False) -> dict[str, dict[str, Any]]:
     """LeRobot feature spec for ``env``: ``observation.state`` ``[state_dim]``, ``action`` ``[action_dim]``
-    (both float32) and, with ``images``, ``observation.images.top`` ``[H, W, 3]`` uint8."""
+    (both float32), with ``images`` ``observation.images.top`` ``[H, W, 3]`` uint8, and with ``perturbed``
+    ``action_perturbed`` ``[1]`` float32."""
     features: dict[str, dict[str, Any]] = {
         "observation.state": {"dtype": "float32", "shape": (env.state_dim,), "names": list(env.STATE_NAMES)},
         "action": {"dtype": "float32", "shape": (env.action_dim,), "names": list(env.ACTION_NAMES)},
@@ -31,6 +38,8 @@ def dataset_features(env: CapsEnv, images: bool = False) -> dict[str, dict[str, 
     if images:
         height, width = env.image_size
         features[IMAGE_KEY] = {"dtype": "image", "shape": (height, width, 3), "names": ["height", "width", "channels"]}
+    if perturbed:
+        features[PERTURBED_KEY] = {"dtype": "float32", "shape": (1,), "names": ["perturbed"]}
     return features
 
 
@@ -44,6 +53,8 @@ def record_demos(
     progress: bool = True,
     overwrite: bool = False,
     max_attempts: int | None = None,
+    expert: str = "scripted",
+    perturb: float = 0.0,
 ) -> Path:
     """Record ``episodes`` successful expert episodes of ``task`` into a LeRobot dataset at ``out``.
 
@@ -56,6 +67,10 @@ def record_demos(
         progress: show a tqdm bar and print a one-line summary to stderr.
         overwrite: replace ``out`` if it exists and is not empty.
         max_attempts: give up after this many attempts (default ``2 * episodes + 20``).
+        expert: ``"scripted"`` (the task's own ``env.expert``, recording the executed, noisy actions) or, for
+            the tabletop tasks, ``"reactive"`` (``ReactivePickPlaceExpert``: executes noisy and perturbed
+            actions, records its clean ones, and marks perturbed steps in ``action_perturbed``).
+        perturb: per-step probability of a perturbation burst (``"reactive"`` only).
 
     Returns:
         ``out`` as a resolved ``Path``.
@@ -70,17 +85,26 @@ def record_demos(
 
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if expert not in EXPERTS:
+        raise ValueError(f"expert must be one of {EXPERTS}, got {expert!r}")
     env = make_env(task, render_camera=images)
+    reactive = expert == "reactive"
+    if reactive:
+        from capsviz.envs.tabletop import ReactivePickPlaceExpert, TabletopEnv
+
+        if not isinstance(env, TabletopEnv):
+            env.close()
+            raise ValueError(f"the reactive expert drives the tabletop tasks only, not {task!r}")
     root = _prepare_root(Path(out).expanduser().resolve(), overwrite)
     dataset = LeRobotDataset.create(
         repo_id=f"local/{task}",
         fps=round(1.0 / env.control_dt),
-        features=dataset_features(env, images),
+        features=dataset_features(env, images, perturbed=reactive),
         root=root,
         robot_type="sim",
         use_videos=False,
     )
-    expert = env.expert(noise=noise)
+    demonstrator = ReactivePickPlaceExpert(env, noise=noise, perturb=perturb) if reactive else env.expert(noise=noise)
     max_attempts = max_attempts if max_attempts is not None else 2 * episodes + 20
     saved = failed = frames = 0
     bar = tqdm(total=episodes, desc=f"demos {task}", unit="ep", disable=not progress)
@@ -88,7 +112,7 @@ def record_demos(
         for attempt in range(max_attempts):
             if saved == episodes:
                 break
-            episode = _run_episode(env, expert, seed + attempt, images)
+            episode = _run_episode(env, demonstrator, seed + attempt, images, reactive)
             if episode is None:
                 failed += 1
                 bar.set_postfix(failed=failed)
@@ -123,14 +147,18 @@ def _prepare_root(root: Path, overwrite: bool) -> Path:
     return root
 
 
-def _run_episode(env: CapsEnv, expert: Any, seed: int, images: bool) -> list[dict[str, Any]] | None:
-    """One expert episode as LeRobot frames, or None if the expert failed."""
+def _run_episode(env: CapsEnv, expert: Any, seed: int, images: bool, reactive: bool = False) -> list[dict[str, Any]] | None:
+    """One expert episode as LeRobot frames, or None if the expert failed. ``reactive``: record the expert's
+    clean ``label`` and whether the executed action was a perturbation."""
     obs, _ = env.reset(seed=seed)
     expert.reset(seed)
     frames: list[dict[str, Any]] = []
     while True:
         action = expert.act(obs)
         frame: dict[str, Any] = {"observation.state": obs["state"], "action": action, "task": env.instruction}
+        if reactive:
+            frame["action"] = expert.label.copy()
+            frame[PERTURBED_KEY] = np.array([float(expert.deviated)], dtype=np.float32)
         if images:
             frame[IMAGE_KEY] = obs["image"]
         frames.append(frame)

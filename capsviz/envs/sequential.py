@@ -86,6 +86,9 @@ class SequentialEnv(TabletopEnv):
             moves.append(Move(block, np.array([*spot, BIN_FLOOR + BLOCK_HALF + RELEASE_GAP])))
         return moves
 
+    def move_done(self, index: int, move: Move, blocks: np.ndarray, held: int | None) -> bool:
+        return held != move.block and in_bin(blocks[move.block], self.spec[index][1])
+
     def _placed(self, stage: int) -> bool:
         block, bin_name = self.spec[stage]
         return self.held() != block and in_bin(self.blocks()[block], bin_name)

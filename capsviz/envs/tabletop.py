@@ -169,6 +169,12 @@ class TabletopEnv(CapsEnv):
     def plan(self, blocks: np.ndarray) -> list[Move]:
         """The moves that fulfil the instruction, for block centres ``blocks`` ``[n_blocks, 3]`` (m)."""
 
+    def move_done(self, index: int, move: Move, blocks: np.ndarray, held: int | None) -> bool:
+        """Whether move ``index`` of ``plan(blocks)`` is done (for ``ReactivePickPlaceExpert``): by default,
+        its block rests, released, within 1 cm of the place position."""
+        rest = move.place - np.array([0.0, 0.0, 0.005])
+        return held != move.block and bool(np.max(np.abs(blocks[move.block] - rest)) < 0.01)
+
     def _extra_info(self) -> dict[str, Any]:
         held = self.held()
         return {"held": None if held is None else BLOCKS[held]}
@@ -244,3 +250,85 @@ class PickPlaceExpert(Expert):
         if self.noise > 0:
             move = move + self.rng.normal(0.0, self.noise, 3)
         return np.clip(np.array([*move, grip]), -1.0, 1.0).astype(np.float32)
+
+
+class ReactivePickPlaceExpert(Expert):
+    """A memoryless pick-and-place expert: its clean action is a function of the current scene only, so it
+    can label any state (its own after a perturbation, or a policy's), which ``PickPlaceExpert`` with its
+    leg list cannot.
+
+    The current move is the first of ``env.plan(...)`` that ``env.move_done`` does not count as done. For
+    that move: holding another block, open; not over the target (pick, or place when carrying the move's
+    block), rise straight up to ``CARRY_HEIGHT`` and then travel there; over it (within ``TOLERANCE``, or
+    ``ALIGN`` once descending), descend onto it and close (pick) or open (place) once within ``TOLERANCE``.
+    It uses the simulator's weld state to know what it holds (it is an oracle, not a policy).
+
+    ``noise``: Gaussian std (action units) on the executed xyz. ``perturb``: per-step probability of a burst
+    of ``PERTURB_STEPS`` steps of one random xyz action (uniform in [-1, 1]^3, the grip unchanged), the
+    DART-style way to visit states off the expert's path. ``label`` holds the clean action of the last
+    ``act`` (what a demonstration records) and ``deviated`` whether the executed action was a burst step.
+    """
+
+    TOLERANCE = 0.003  # m to count a precise waypoint as reached
+    LIFT_TOLERANCE = 0.01  # m below CARRY_HEIGHT that counts as up
+    ALIGN = 0.015  # m of horizontal error tolerated while descending (the descent corrects it)
+    PERTURB_STEPS = (2, 6)  # burst length, uniform in [low, high)
+
+    def __init__(self, env: TabletopEnv, noise: float = 0.0, perturb: float = 0.0) -> None:
+        self.env = env
+        self.noise = noise
+        self.perturb = perturb
+        self.rng = np.random.default_rng()
+        self.label = np.zeros(4, dtype=np.float32)
+        self.deviated = False
+        self._burst = 0
+        self._burst_move = np.zeros(3)
+
+    def reset(self, seed: int | None = None) -> None:
+        self.rng = np.random.default_rng(seed)
+        self._burst = 0
+        self.deviated = False
+
+    def clean_action(self, state: np.ndarray) -> np.ndarray:
+        """``[4]`` float32 action for ``state`` (the live env supplies what is held)."""
+        ee = state[:3].astype(np.float64)
+        blocks = state[4:].reshape(-1, 3).astype(np.float64)
+        held = self.env.held()
+        moves = self.env.plan(blocks)
+        current = next((m for i, m in enumerate(moves) if not self.env.move_done(i, m, blocks, held)), None)
+        if current is None:
+            return self._toward(ee, np.array([*ee[:2], CARRY_HEIGHT]), -1.0)
+        if held is not None and held != current.block:
+            return np.array([0.0, 0.0, 0.0, -1.0], dtype=np.float32)
+        carrying = held == current.block
+        target = current.place if carrying else blocks[current.block]
+        grip = 1.0 if carrying else -1.0
+        offset_xy = float(np.max(np.abs(target[:2] - ee[:2])))
+        descending = ee[2] < CARRY_HEIGHT - 0.005
+        if offset_xy <= self.TOLERANCE or (descending and offset_xy < self.ALIGN):
+            if float(np.max(np.abs(target - ee))) < self.TOLERANCE:
+                return np.array([0.0, 0.0, 0.0, -1.0 if carrying else 1.0], dtype=np.float32)
+            return self._toward(ee, target, grip)
+        if ee[2] < CARRY_HEIGHT - self.LIFT_TOLERANCE:
+            return self._toward(ee, np.array([*ee[:2], CARRY_HEIGHT]), grip)
+        return self._toward(ee, np.array([*target[:2], CARRY_HEIGHT]), grip)
+
+    @staticmethod
+    def _toward(ee: np.ndarray, waypoint: np.ndarray, grip: float) -> np.ndarray:
+        return np.array([*np.clip((waypoint - ee) / MAX_STEP, -1.0, 1.0), grip], dtype=np.float32)
+
+    def act(self, obs: Obs) -> np.ndarray:
+        state = obs["state"]
+        self.label = self.clean_action(state)
+        if self._burst == 0 and self.perturb > 0 and self.rng.random() < self.perturb:
+            self._burst = int(self.rng.integers(*self.PERTURB_STEPS))
+            self._burst_move = self.rng.uniform(-1.0, 1.0, 3)
+        self.deviated = self._burst > 0
+        if self.deviated:
+            self._burst -= 1
+            grip = 1.0 if state[3] > 0.5 else -1.0
+            return np.array([*self._burst_move, grip], dtype=np.float32)
+        move = self.label[:3].astype(np.float64)
+        if self.noise > 0:
+            move = move + self.rng.normal(0.0, self.noise, 3)
+        return np.clip(np.array([*move, self.label[3]]), -1.0, 1.0).astype(np.float32)

@@ -25,6 +25,8 @@ class CapsTokenConfig(PreTrainedConfig):
     """Bins per action dimension (odd, so that 0 is a bin centre)."""
     vocabulary: list[str] = field(default_factory=list)
     """Instruction words known to the policy."""
+    instruction_skip: list[str] = field(default_factory=list)
+    """Words dropped from instructions before encoding (empty: every word is a token)."""
     max_instruction_len: int = 16
     d_model: int = 96
     n_heads: int = 4
@@ -34,6 +36,11 @@ class CapsTokenConfig(PreTrainedConfig):
     """Index of the end effector's x in the state vector (y and z follow)."""
     object_indices: list[int] = field(default_factory=list)
     """Indices of each object's x in the state (y, z follow): one object token each (empty: none)."""
+    object_words: list[str] = field(default_factory=list)
+    """The instruction word naming each object (empty: none). When set, each object token also gets an
+    embedding of where that word first occurs in the instruction (or that it does not occur)."""
+    object_absolute: bool = False
+    """Object tokens also carry the object's own position (not only its offset from the end effector)."""
     state_mean: list[float] = field(default_factory=list)
     """Normalisation of the state vector, fitted on the training set."""
     state_std: list[float] = field(default_factory=list)
@@ -48,6 +55,8 @@ class CapsTokenConfig(PreTrainedConfig):
                 raise ValueError(f"CapsTokenConfig.{name} must be a positive int (got {value!r})")
         if self.d_model % self.n_heads:
             raise ValueError(f"CapsTokenConfig.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
+        if self.object_words and len(self.object_words) != len(self.object_indices):
+            raise ValueError(f"CapsTokenConfig.object_words has {len(self.object_words)} entries for {len(self.object_indices)} objects")
         for name in ("state_mean", "state_std"):
             value = getattr(self, name)
             if value and len(value) != self.state_dim:

@@ -33,7 +33,7 @@ class CapsTokenPolicy(PreTrainedPolicy):
         super().__init__(config)
         self.config: CapsTokenConfig = config
         self.action_tokenizer = ActionTokenizer(config.n_bins, config.action_dim, config.actions_per_chunk)
-        self.instruction_tokenizer = InstructionTokenizer(config.vocabulary, config.max_instruction_len)
+        self.instruction_tokenizer = InstructionTokenizer(config.vocabulary, config.max_instruction_len, config.instruction_skip)
         self.net = ActionTokenTransformer(
             TransformerConfig(
                 state_dim=config.state_dim,
@@ -42,6 +42,8 @@ class CapsTokenPolicy(PreTrainedPolicy):
                 instruction_vocab=self.instruction_tokenizer.size,
                 max_instruction_len=config.max_instruction_len,
                 n_objects=len(config.object_indices),
+                object_dim=6 if config.object_absolute else 3,
+                object_mentions=bool(config.object_words),
                 d_model=config.d_model,
                 n_heads=config.n_heads,
                 n_layers=config.n_layers,
@@ -63,14 +65,19 @@ class CapsTokenPolicy(PreTrainedPolicy):
         """The ``TokenModel`` context for ``[B, state_dim]`` states and B instructions."""
         device = self.state_mean.device
         raw = state.to(device=device, dtype=torch.float32)
-        context = {
-            "state": (raw - self.state_mean) / self.state_std,
-            "instruction": self.instruction_tokenizer.encode(list(instructions)).to(device),
-        }
+        words = self.instruction_tokenizer.encode(list(instructions)).to(device)
+        context = {"state": (raw - self.state_mean) / self.state_std, "instruction": words}
         if self.config.object_indices:
             ee = raw[:, self.config.ee_index : self.config.ee_index + 3]
             objects = torch.stack([raw[:, i : i + 3] - ee for i in self.config.object_indices], dim=1)
-            context["objects"] = objects / 0.1  # [B, n_objects, 3], units of 10 cm
+            if self.config.object_absolute:
+                own = torch.stack([raw[:, i : i + 3] for i in self.config.object_indices], dim=1)
+                objects = torch.cat([objects, own], dim=2)
+            context["objects"] = objects / 0.1  # [B, n_objects, 3 or 6], units of 10 cm
+        if self.config.object_words:
+            ids = torch.tensor([self.instruction_tokenizer.word_id(w) for w in self.config.object_words], device=device)
+            match = words.unsqueeze(1) == ids.view(1, -1, 1)  # [B, n_objects, I]
+            context["object_mentions"] = torch.where(match.any(2), match.to(torch.int64).argmax(2) + 1, 0)
         return context
 
     def context_from_batch(self, batch: dict[str, Any]) -> dict[str, Tensor]:

@@ -52,17 +52,38 @@ def words(text: str) -> list[str]:
 
 
 class InstructionTokenizer:
-    """Instruction text -> word ids over a fixed vocabulary (0 = padding, 1 = unknown word)."""
+    """Instruction text -> word ids over a fixed vocabulary (0 = padding, 1 = unknown word).
 
-    def __init__(self, vocabulary: Sequence[str], max_len: int) -> None:
+    Words in ``skip`` are dropped before encoding (e.g. the words every instruction of a task has, which
+    carry no information and only lengthen the sequence)."""
+
+    def __init__(self, vocabulary: Sequence[str], max_len: int, skip: Sequence[str] = ()) -> None:
         self.vocabulary = list(vocabulary)
         self.max_len = max_len
+        self.skip = frozenset(skip)
         self._ids = {word: i + 2 for i, word in enumerate(self.vocabulary)}
 
     @classmethod
     def from_instructions(cls, instructions: Sequence[str], max_len: int = 16) -> InstructionTokenizer:
         vocabulary = sorted({w for text in instructions for w in words(text)})
         return cls(vocabulary, max_len)
+
+    @staticmethod
+    def common_words(instructions: Sequence[str]) -> list[str]:
+        """Sorted words that occur the same number of times in every instruction (and in at least one):
+        they tell the instructions nothing apart."""
+        counts = [{w: words(text).count(w) for w in set(words(text))} for text in instructions]
+        if not counts:
+            return []
+        return sorted(w for w, c in counts[0].items() if all(other.get(w) == c for other in counts[1:]))
+
+    def words_of(self, text: str) -> list[str]:
+        """The words of ``text`` that get encoded (``skip`` dropped)."""
+        return [w for w in words(text) if w not in self.skip]
+
+    def word_id(self, word: str) -> int:
+        """Id of one word (``UNKNOWN`` if not in the vocabulary)."""
+        return self._ids.get(word, UNKNOWN)
 
     @property
     def size(self) -> int:
@@ -72,7 +93,7 @@ class InstructionTokenizer:
         """``B`` strings -> ``[B, max_len]`` int64 word ids, right-padded with 0."""
         out = torch.zeros((len(instructions), self.max_len), dtype=torch.int64)
         for i, text in enumerate(instructions):
-            ids = [self._ids.get(w, UNKNOWN) for w in words(text)]
+            ids = [self._ids.get(w, UNKNOWN) for w in self.words_of(text)]
             if len(ids) > self.max_len:
                 raise CapsInputError(f"instruction has {len(ids)} words, more than the policy's {self.max_len}: {text!r}")
             out[i, : len(ids)] = torch.tensor(ids, dtype=torch.int64)

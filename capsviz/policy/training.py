@@ -28,7 +28,7 @@ class Demonstrations:
     actions: torch.Tensor
     """``[N, A, action_dim]`` float32: the frame's action and the A - 1 after it."""
     pad: torch.Tensor
-    """``[N, A]`` bool: action past the end of the episode."""
+    """``[N, A]`` bool: action past the end of the episode, or after a perturbed step (masked in the loss)."""
     instruction: list[str]
     """N instruction strings."""
     episode: torch.Tensor
@@ -58,9 +58,15 @@ def load_demonstrations(dataset_dir: str | Path, actions_per_chunk: int) -> Demo
     index = (torch.arange(n).unsqueeze(1) + offsets).clamp(max=n - 1)  # [N, A]
     pad = episode[index] != episode.unsqueeze(1)
     # past the episode's end: repeat its last action (masked in the loss anyway)
+    if "action_perturbed" in columns:  # after a perturbed step, the recorded chunk did not follow from its start
+        perturbed = columns["action_perturbed"].reshape(n).to(torch.bool)[index] & ~pad  # [N, A]
+        after = torch.cat([torch.zeros(n, 1, dtype=torch.bool), perturbed[:, :-1].cumsum(1) > 0], dim=1)
+        pad_or_cut = pad | after
+    else:
+        pad_or_cut = pad
     last = torch.arange(n) + (~pad).sum(1) - 1
     actions = action[torch.where(pad, last.unsqueeze(1), index)]
-    return Demonstrations(state, actions, pad, instruction, episode, _task_of(set(tasks.values()), state.shape[1], action.shape[1], root.name), int(meta.fps))
+    return Demonstrations(state, actions, pad_or_cut, instruction, episode, _task_of(set(tasks.values()), state.shape[1], action.shape[1], root.name), int(meta.fps))
 
 
 def _task_of(instructions: set[str], state_dim: int, action_dim: int, fallback: str) -> str:
@@ -98,13 +104,21 @@ def train(
     lr: float = 1e-3,
     val_fraction: float = 0.05,
     object_tokens: bool = True,
+    object_absolute: bool = False,
+    object_words: bool = False,
+    compact_instructions: bool = False,
     progress: bool = True,
 ) -> TrainingReport:
     """Train from a fixed seed and save the policy with ``save_pretrained`` into ``out``.
 
     ``object_tokens``: for a bundled task whose state holds objects' positions (``<name>_x/_y/_z``) and the
     end effector's (``ee_x/_y/_z``), give each object a context token of its position relative to the end
-    effector."""
+    effector (with ``object_absolute``, also its own position; with ``object_words``, an embedding of where
+    the word of its name, ``red`` for ``red_x``, first occurs in the instruction, when every such word is in
+    the vocabulary).
+
+    ``compact_instructions``: drop the words that every instruction of the task has the same number of
+    times (``InstructionTokenizer.common_words``): they carry nothing, and a shorter sequence trains faster."""
     from tqdm import tqdm
 
     from capsviz.envs import TASKS, env_class
@@ -114,7 +128,12 @@ def train(
     instructions = list(env_class(demos.task).INSTRUCTIONS) if demos.task in TASKS else sorted(set(demos.instruction))
     from capsviz.policy.tokenizer import InstructionTokenizer
 
-    vocabulary = InstructionTokenizer.from_instructions(instructions + demos.instruction).vocabulary
+    skip = InstructionTokenizer.common_words(sorted(set(instructions + demos.instruction))) if compact_instructions else []
+    vocabulary = [w for w in InstructionTokenizer.from_instructions(instructions + demos.instruction).vocabulary if w not in skip]
+    max_instruction_len = 16
+    if skip:
+        reader = InstructionTokenizer(vocabulary, max_instruction_len, skip)
+        max_instruction_len = max(1, *(len(reader.words_of(text)) for text in set(instructions + demos.instruction)))
     episodes = demos.episode.unique()
     n_val = max(1, int(round(val_fraction * episodes.numel()))) if episodes.numel() > 1 else 0
     val_episodes = episodes[torch.randperm(episodes.numel(), generator=torch.Generator().manual_seed(seed))[:n_val]]
@@ -124,7 +143,8 @@ def train(
     std = demos.state[train_idx].std(0).clamp(min=1e-3)
     config = CapsTokenConfig(
         task=demos.task, state_dim=demos.state.shape[1], action_dim=demos.actions.shape[2],
-        actions_per_chunk=actions_per_chunk, n_bins=n_bins, vocabulary=vocabulary, d_model=d_model,
+        actions_per_chunk=actions_per_chunk, n_bins=n_bins, vocabulary=vocabulary, instruction_skip=skip,
+        max_instruction_len=max_instruction_len, object_absolute=object_absolute, d_model=d_model,
         n_layers=n_layers, state_mean=mean.tolist(), state_std=std.tolist(), lr=lr, device="cpu",
     )  # fmt: skip
     policy = CapsTokenPolicy(config)
@@ -134,6 +154,9 @@ def train(
             objects = [i for i, n in enumerate(names) if n.endswith("_x") and n != "ee_x" and names[i + 1 : i + 3] == [n[:-1] + "y", n[:-1] + "z"]]
             if objects:
                 config.ee_index, config.object_indices = names.index("ee_x"), objects
+                named = [names[i][:-2] for i in objects]
+                if object_words and all(n in vocabulary for n in named):
+                    config.object_words = named
                 policy = CapsTokenPolicy(config)
     optimizer = config.get_optimizer_preset().build(policy.get_optim_params())
     schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(s / steps, 1.0))))

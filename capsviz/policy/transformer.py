@@ -6,7 +6,8 @@ knows which action and which dimension it is decoding (OpenVLA-style per-dimensi
 It implements ``capsviz.caps.TokenModel`` and ``PrefixCacheModel``: ``next_logits`` recomputes the whole
 sequence, while ``start``/``extend``/``fork`` keep per-layer keys and values.
 
-Context: ``{"state": [B, state_dim] float, "instruction": [B, I] int64 word ids (0 = padding)}``.
+Context: ``{"state": [B, state_dim] float, "instruction": [B, I] int64 word ids (0 = padding)}``, with object
+tokens also ``"objects"`` (and, with ``object_mentions``, ``"object_mentions"``).
 """
 
 from __future__ import annotations
@@ -32,8 +33,13 @@ class TransformerConfig:
     """Instruction word ids, 0 being padding."""
     max_instruction_len: int = 16
     n_objects: int = 0
-    """Object tokens: ``context["objects"]`` ``[B, n_objects, 3]`` (object minus end-effector position,
+    """Object tokens: ``context["objects"]`` ``[B, n_objects, object_dim]`` (object minus end-effector position,
     in units of 10 cm), one token each, so instruction words can attend the object they name."""
+    object_dim: int = 3
+    """Features per object token (3: the offset only; 6: the offset, then the object's own position)."""
+    object_mentions: bool = False
+    """Object tokens add an embedding of ``context["object_mentions"]`` ``[B, n_objects]`` int64: 1 + the
+    instruction position where the object's name first occurs, 0 where it does not occur."""
     d_model: int = 96
     n_heads: int = 4
     n_layers: int = 3
@@ -134,9 +140,11 @@ class ActionTokenTransformer(nn.Module):
         self.word_emb = nn.Embedding(cfg.instruction_vocab, d, padding_idx=0)
         self.context_pos = nn.Parameter(torch.zeros(1 + cfg.n_objects + cfg.max_instruction_len, d))
         if cfg.n_objects:
-            self.object_proj = nn.Sequential(nn.Linear(3, d), nn.GELU(), nn.Linear(d, d))
+            self.object_proj = nn.Sequential(nn.Linear(cfg.object_dim, d), nn.GELU(), nn.Linear(d, d))
             self.object_id = nn.Parameter(torch.zeros(cfg.n_objects, d))
             nn.init.normal_(self.object_id, std=0.02)
+            if cfg.object_mentions:
+                self.mention_emb = nn.Embedding(cfg.max_instruction_len + 1, d)
         self.token_emb = nn.Embedding(cfg.vocab_size, d)
         self.chunk_pos = nn.Parameter(torch.zeros(cfg.chunk_len, d))
         self.bos = nn.Parameter(torch.zeros(d))  # input at the first chunk position
@@ -156,7 +164,10 @@ class ActionTokenTransformer(nn.Module):
         param = self.head.weight
         parts = [self.state_proj(state.to(param)).unsqueeze(1)]
         if self.cfg.n_objects:
-            parts.append(self.object_proj(context["objects"].to(param)) + self.object_id)
+            objects = self.object_proj(context["objects"].to(param)) + self.object_id
+            if self.cfg.object_mentions:
+                objects = objects + self.mention_emb(context["object_mentions"])
+            parts.append(objects)
         parts.append(self.word_emb(words))
         x = torch.cat(parts, dim=1)
         x = x + self.context_pos[: x.shape[1]]
