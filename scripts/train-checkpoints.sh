@@ -1,13 +1,25 @@
 #!/usr/bin/env bash
 # Reproduces the shipped checkpoints in capsviz/policy/checkpoints/<task>/ from scratch:
-# 600 scripted-expert demonstrations per task (seed 0), then training from seed 0.
+# 600 expert demonstrations per task (seed 0), then training from seed 0.
 # On the 2-core CPU machines of this project each training takes <= 10 minutes (1 torch thread
 # is faster than 2 whenever anything else runs on the machine; see the checkpoints' README).
+#
+# fork: the task's scripted expert, 1500 steps, the default policy.
+# sequential, stack: the reactive (memoryless) tabletop expert with perturbation bursts, recording its clean
+# actions; 1700 steps of a policy whose object tokens carry each block's own position and where its
+# colour is named in the (compacted) instruction.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 data=${DATA:-/tmp/capsviz-demos}
 for task in ${TASKS:-fork sequential stack}; do
-  .venv/bin/capsviz demos --task "$task" --episodes 600 --seed 0 --out "$data/$task" --overwrite
-  OMP_NUM_THREADS=1 .venv/bin/capsviz train --dataset "$data/$task" --out "capsviz/policy/checkpoints/$task" \
-    --steps 1500 --batch-size 256 --seed 0 --overwrite
+  if [ "$task" = fork ]; then
+    .venv/bin/capsviz demos --task "$task" --episodes 600 --seed 0 --out "$data/$task" --overwrite
+    OMP_NUM_THREADS=1 .venv/bin/capsviz train --dataset "$data/$task" --out "capsviz/policy/checkpoints/$task" \
+      --steps 1500 --batch-size 256 --seed 0 --overwrite
+  else
+    .venv/bin/capsviz demos --task "$task" --episodes 600 --seed 0 --out "$data/$task" --overwrite \
+      --expert reactive --perturb 0.03
+    OMP_NUM_THREADS=1 .venv/bin/capsviz train --dataset "$data/$task" --out "capsviz/policy/checkpoints/$task" \
+      --steps 1700 --batch-size 256 --seed 0 --overwrite --object-absolute --object-words --compact-instructions
+  fi
 done
