@@ -7,7 +7,7 @@
 # fork: the task's scripted expert, 1500 steps, the default policy.
 # sequential, stack: the reactive (memoryless) tabletop expert with perturbation bursts, recording its clean
 # actions; 1700 steps of a policy whose object tokens carry each block's own position and where its
-# colour is named in the (compacted) instruction.
+# colour is named in the (compacted) instruction; peak learning rate 2e-3 for sequential, 1e-3 for stack.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 data=${DATA:-/tmp/capsviz-demos}
@@ -19,7 +19,9 @@ for task in ${TASKS:-fork sequential stack}; do
   else
     .venv/bin/capsviz demos --task "$task" --episodes 600 --seed 0 --out "$data/$task" --overwrite \
       --expert reactive --perturb 0.03
+    lr=1e-3
+    if [ "$task" = sequential ]; then lr=2e-3; fi
     OMP_NUM_THREADS=1 .venv/bin/capsviz train --dataset "$data/$task" --out "capsviz/policy/checkpoints/$task" \
-      --steps 1700 --batch-size 256 --seed 0 --overwrite --object-absolute --object-words --compact-instructions
+      --steps 1700 --batch-size 256 --seed 0 --lr "$lr" --overwrite --object-absolute --object-words --compact-instructions
   fi
 done
