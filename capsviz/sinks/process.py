@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import atexit
 import multiprocessing
+import os
 import signal
+import sys
 import time
 import traceback
 from collections.abc import Callable
@@ -161,7 +163,11 @@ def _serve(factory: SinkFactory, conn: Any) -> None:
                 if isinstance(item, tuple) and item[0] == "close":
                     _close(sink, item[1])
                     conn.send(("closed", None))
-                    return
+                    # Every recording is finalised: skip the interpreter's shutdown (rerun's exit hooks
+                    # take about a second), which the parent would otherwise wait for.
+                    sys.stdout.flush()
+                    sys.stderr.flush()
+                    os._exit(0)
                 if isinstance(item, tuple) and item[0] == "interrupt":
                     sink.interrupt(item[1], item[2])
                 else:
