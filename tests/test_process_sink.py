@@ -44,10 +44,17 @@ def test_the_child_writes_the_same_recordings_as_an_in_process_sink(events: list
     for event in events:
         sink(event)
     sink.close("run ended")
-    child = ProcessSink(RunRecorder(there, "run-a"))
+    complete_when_reported: list[tuple[int, bool]] = []
+
+    def on_finalised(episode: int) -> None:  # the file must be complete by the time it is reported
+        trace = read_episode(there / episode_file(episode))
+        complete_when_reported.append((episode, trace.ended is not None and not trace.warnings))
+
+    child = ProcessSink(RunRecorder(there, "run-a"), on_finalised=on_finalised)
     for event in events:
         child(event)
     child.close("run ended")
+    assert complete_when_reported == [(0, True), (1, True)]
 
     for index in (0, 1):
         a, b = read_episode(here / episode_file(index)), read_episode(there / episode_file(index))

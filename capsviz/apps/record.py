@@ -9,8 +9,9 @@ the control loop, whose process only hands it the events; ``recorder="loop"`` ke
 
 Crash safety: episodes run one at a time, so each file is complete (footer written) when its episode ends;
 the open file is flushed at least once a second; SIGINT/SIGTERM finalise it and the run reports the signal;
-``results.json`` is rewritten after every episode, so a ``kill -9`` leaves every earlier episode in it (and
-a recording process, seeing the loop's process gone, finalises the open file as interrupted).
+``results.json`` is rewritten as each episode's file is complete (the recording process reports it), so
+after a ``kill -9`` every episode it lists has a complete file (and a recording process that sees the
+loop's process gone finishes what it was handed and finalises the open file as interrupted).
 """
 
 from __future__ import annotations
@@ -193,8 +194,17 @@ def record(
     run_id = new_run_id()
     if recorder not in ("process", "loop"):
         raise ValueError(f"recorder must be 'process' or 'loop' (got {recorder!r})")
+    ended: dict[int, dict[str, Any]] = {}  # rows of episodes whose file may still be being finalised
+
+    def on_finalised(episode: int) -> None:
+        """The episode's file is complete: only now does it enter the results table."""
+        rows.append(ended.pop(episode))
+        write_results(out, info, rows)
+        bar.update(1)
+        bar.set_postfix(success=f"{sum(r['success'] for r in rows)}/{len(rows)}")
+
     make_sink = RunRecorder(out, run_id, cameras)
-    sink = ProcessSink(make_sink) if recorder == "process" else make_sink()
+    sink = ProcessSink(make_sink, on_finalised=on_finalised) if recorder == "process" else make_sink()
     latency = _Latency()
     info = {
         "task": task, "method": method, "config": asdict(config), "policy": policy_name, "seeds": list(seeds),
@@ -209,11 +219,10 @@ def record(
         if on_event is not None:
             on_event(event)
         if isinstance(event, EpisodeEnded):
-            rows.append(episode_row(event, latency.per_episode.pop(event.episode, []), episode_file(event.episode),
-                                    recording_id(run_id, event.episode)))  # fmt: skip
-            write_results(out, info, rows)
-            bar.update(1)
-            bar.set_postfix(success=f"{sum(r['success'] for r in rows)}/{len(rows)}")
+            ended[event.episode] = episode_row(event, latency.per_episode.pop(event.episode, []),
+                                               episode_file(event.episode), recording_id(run_id, event.episode))  # fmt: skip
+            if recorder == "loop":  # the sink, called before this one, has finalised the file already
+                on_finalised(event.episode)
 
     stopped: list[int] = []
 

@@ -49,9 +49,14 @@ class ProcessSink:
         factory: picklable; called once in the child to make the sink (for example a ``RerunSink``). The
             sink may have ``close(reason)`` and ``interrupt(episode, reason)``, as ``RerunSink`` does.
         batch_events: events buffered before they are sent (episode starts and ends are sent at once).
+        on_finalised: called in this process with the episode index once the child's sink has handled
+            that episode's ``EpisodeEnded`` (for ``RerunSink``: its file is complete). It runs during a
+            later event or during ``close``, so it lags the loop a little.
     """
 
-    def __init__(self, factory: SinkFactory, *, batch_events: int = 64) -> None:
+    def __init__(
+        self, factory: SinkFactory, *, batch_events: int = 64, on_finalised: Callable[[int], None] | None = None
+    ) -> None:
         context = multiprocessing.get_context("spawn")  # the parent holds torch and rerun threads: no fork
         self._conn, child_conn = context.Pipe(duplex=True)
         self._process = context.Process(target=_serve, args=(factory, child_conn), name="capsviz-recording", daemon=True)
@@ -62,6 +67,7 @@ class ProcessSink:
         self._last_send = time.monotonic()
         self._closed = False
         self._ready = False
+        self._on_finalised = on_finalised
         atexit.register(self._abandon)  # before multiprocessing joins its children at exit
 
     def wait_ready(self, timeout: float = 120.0) -> float:
@@ -97,9 +103,11 @@ class ProcessSink:
         try:
             self._pending.append(("close", reason))
             self._send_pending(check=False)
-            reply = ("ready", None)
-            while reply[0] == "ready":
+            reply: tuple[str, Any] = ("ready", None)
+            while reply[0] in ("ready", "finalised"):
                 reply = self._conn.recv() if self._conn.poll(timeout=600) else ("error", "no answer within 600 s")
+                if reply[0] == "finalised" and self._on_finalised is not None:
+                    self._on_finalised(reply[1])
         except (EOFError, OSError) as exc:
             reply = ("error", f"the recording process exited early ({type(exc).__name__})")
         finally:
@@ -124,13 +132,17 @@ class ProcessSink:
         if kind == "ready":
             self._ready = True
             return
+        if kind == "finalised":
+            if self._on_finalised is not None:
+                self._on_finalised(text)
+            return
         self._closed = True
         raise SinkProcessError(f"recording process failed: {text}")
 
     def _send_pending(self, check: bool = True) -> None:
         if self._closed and check:
             raise SinkProcessError("the recording process was closed; no more events can be recorded")
-        while check and self._conn.poll():  # the child speaks to say it is ready, or that it failed
+        while check and self._conn.poll():  # the child says it is ready, an episode is finalised, or it failed
             self._receive()
         batch, self._pending = self._pending, []
         # A signal handler that raises (SIGINT) must not cut a message in half: block them while sending.
@@ -172,6 +184,8 @@ def _serve(factory: SinkFactory, conn: Any) -> None:
                     sink.interrupt(item[1], item[2])
                 else:
                     sink(item)
+                    if isinstance(item, EpisodeEnded):
+                        conn.send(("finalised", item.episode))
     except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises it
         text = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
         try:
