@@ -75,9 +75,7 @@ class ProcessSink:
         wait in the pipe). Returns the seconds waited. Raises ``SinkProcessError`` if it failed."""
         start = time.monotonic()
         while not self._ready:
-            if not self._conn.poll(timeout=max(0.0, timeout - (time.monotonic() - start))):
-                raise SinkProcessError(f"the recording process did not start within {timeout:.0f} s")
-            self._receive()
+            self._receive(timeout=max(0.0, timeout - (time.monotonic() - start)))
         return time.monotonic() - start
 
     def __call__(self, event: Event) -> None:
@@ -103,19 +101,12 @@ class ProcessSink:
         try:
             self._pending.append(("close", reason))
             self._send_pending(check=False)
-            reply: tuple[str, Any] = ("ready", None)
-            while reply[0] in ("ready", "finalised"):
-                reply = self._conn.recv() if self._conn.poll(timeout=600) else ("error", "no answer within 600 s")
-                if reply[0] == "finalised" and self._on_finalised is not None:
-                    self._on_finalised(reply[1])
-        except (EOFError, OSError) as exc:
-            reply = ("error", f"the recording process exited early ({type(exc).__name__})")
+            while self._receive(timeout=600) != "closed":
+                pass
         finally:
             self._process.join(timeout=60)
             self._conn.close()
             atexit.unregister(self._abandon)
-        if reply[0] == "error":
-            raise SinkProcessError(f"recording process failed: {reply[1]}")
 
     def _abandon(self) -> None:
         """At interpreter exit without ``close``: close the pipe, so that the child finalises and exits."""
@@ -123,21 +114,24 @@ class ProcessSink:
             self._closed = True
             self._conn.close()
 
-    def _receive(self) -> None:
+    def _receive(self, timeout: float | None = None) -> str:
+        """Handle one message of the child (waiting at most ``timeout`` seconds for it); returns its kind:
+        "ready", "finalised" or "closed". A reported failure is raised as ``SinkProcessError``."""
+        if timeout is not None and not self._conn.poll(timeout):
+            raise SinkProcessError(f"no answer from the recording process within {timeout:.0f} s")
         try:
-            kind, text = self._conn.recv()
+            kind, payload = self._conn.recv()
         except (EOFError, OSError) as exc:
             self._closed = True
             raise SinkProcessError(f"the recording process is gone ({type(exc).__name__}); exit code {self._process.exitcode}") from exc
         if kind == "ready":
             self._ready = True
-            return
-        if kind == "finalised":
-            if self._on_finalised is not None:
-                self._on_finalised(text)
-            return
-        self._closed = True
-        raise SinkProcessError(f"recording process failed: {text}")
+        elif kind == "finalised" and self._on_finalised is not None:
+            self._on_finalised(payload)
+        elif kind == "error":
+            self._closed = True
+            raise SinkProcessError(f"recording process failed: {payload}")
+        return kind
 
     def _send_pending(self, check: bool = True) -> None:
         if self._closed and check:
