@@ -181,17 +181,19 @@ def _wait_for_episodes(out: Path, n: int, proc: subprocess.Popen, timeout: float
     raise AssertionError(f"no {n} finished episodes in {timeout} s")
 
 
-def _wait_for_flushed_steps_of_the_current_episode(out: Path, proc: subprocess.Popen, timeout: float = 60.0) -> None:
-    """Return once the episode being recorded has step data on disk (its flushes reached the file)."""
+def _wait_for_flushed_steps_of_the_current_episode(out: Path, proc: subprocess.Popen, timeout: float = 60.0) -> tuple[Path, int]:
+    """Return (file, steps) once the episode being recorded has step data on disk (its flushes reached
+    the file)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         finished = {r["file"] for r in json.loads((out / "results.json").read_text())["per_episode"]}
         current = [f for f in sorted(out.glob("episode_*.rrd")) if f.name not in finished]
         if current:
             try:
-                if len(table(read(current[-1]), s.STEP, [s.ACTION])) > 0:
-                    return
-            except ValueError:  # nothing on the step timeline yet
+                steps = len(table(read(current[-1]), s.STEP, [s.ACTION]))
+                if steps > 0:
+                    return current[-1], steps
+            except (ValueError, RuntimeError):  # nothing on the step timeline yet, or a message half written
                 pass
         assert proc.poll() is None, proc.communicate()
         time.sleep(0.05)
@@ -200,29 +202,33 @@ def _wait_for_flushed_steps_of_the_current_episode(out: Path, proc: subprocess.P
 
 def test_kill_9_keeps_earlier_episodes_and_the_flushed_part(tmp_path: Path, policy_dir: Path) -> None:
     out = tmp_path / "killed"
-    # sequential episodes run their full 120 steps with the shipped policy: seconds each, so the kill
-    # lands inside the episode whose flushed steps were just seen
     proc = _start_record(out, None, episodes=20, n_mcmc=8, task="sequential")
     try:
         _wait_for_episodes(out, 1, proc)
-        _wait_for_flushed_steps_of_the_current_episode(out, proc)
+        seen, seen_steps = _wait_for_flushed_steps_of_the_current_episode(out, proc)
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
     rows = json.loads((out / "results.json").read_text())["per_episode"]
     finished = [out / r["file"] for r in rows]
     files = sorted(out.glob("episode_*.rrd"))
-    current = [f for f in files if f not in finished]
-    assert finished and len(current) == 1
+    unlisted = [f for f in files if f not in finished]
+    # results.json lists an episode once its file is complete. Unlisted: the episode the recording process
+    # was on, which it finalises as interrupted when it sees the loop's process gone, and any it still
+    # had in the pipe then (it works through them first, so more files may appear meanwhile).
+    assert finished and unlisted and unlisted == files[len(finished):]
     done = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", *map(str, finished)],
                           capture_output=True, text=True, timeout=60)  # fmt: skip
     assert done.returncode == 0, done.stderr
-    # No footer, and the kill may have cut a message in half: the flushed chunks still come back through
-    # capsviz's reader (what `capsviz inspect` uses); rerun's own RrdReader refuses a cut message.
+    # The unlisted files may lack a footer, or end in half a message: the flushed chunks still come back
+    # through capsviz's reader (what `capsviz inspect` uses); rerun's own RrdReader refuses a cut message.
     from capsviz.trace.rrd import read_episode
 
-    partial = read_episode(current[0])
-    assert len(partial.steps) > 0 and all(np.isfinite(step.action).all() for step in partial.steps)
+    for path in unlisted:
+        partial = read_episode(path)
+        assert all(np.isfinite(step.action).all() for step in partial.steps)
+        if path == seen:  # the steps seen on disk before the kill come back
+            assert partial.n_steps >= seen_steps
 
 
 def test_sigint_finalises_the_current_file_and_exits_non_zero(tmp_path: Path, policy_dir: Path) -> None:
