@@ -47,7 +47,7 @@ class ProcessSink:
 
     Args:
         factory: picklable; called once in the child to make the sink (for example a ``RerunSink``). The
-            sink may have ``close(reason)`` and ``interrupt(episode, reason)``, as ``RerunSink`` does.
+            sink may have ``close(reason)``, as ``RerunSink`` does.
         batch_events: events buffered before they are sent (episode starts and ends are sent at once).
         on_finalised: called in this process with the episode index once the child's sink has handled
             that episode's ``EpisodeEnded`` (for ``RerunSink``: its file is complete). It runs during a
@@ -86,11 +86,6 @@ class ProcessSink:
             or time.monotonic() - self._last_send >= _BATCH_SECONDS
         ):
             self._send_pending()
-
-    def interrupt(self, episode: int, reason: str) -> None:
-        """Finalise one open episode's recording as interrupted (as ``RerunSink.interrupt``)."""
-        self._pending.append(("interrupt", episode, reason))
-        self._send_pending()
 
     def close(self, reason: str = "interrupted") -> None:
         """Send what is buffered, have the child finalise every open recording with ``reason``, and wait
@@ -174,12 +169,9 @@ def _serve(factory: SinkFactory, conn: Any) -> None:
                     sys.stdout.flush()
                     sys.stderr.flush()
                     os._exit(0)
-                if isinstance(item, tuple) and item[0] == "interrupt":
-                    sink.interrupt(item[1], item[2])
-                else:
-                    sink(item)
-                    if isinstance(item, EpisodeEnded):
-                        conn.send(("finalised", item.episode))
+                sink(item)
+                if isinstance(item, EpisodeEnded):
+                    conn.send(("finalised", item.episode))
     except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises it
         text = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
         try:
