@@ -105,17 +105,23 @@ def likely_tree(span: int, rows: int, move_rate: float) -> ProposalTree:
     return _tree_of(span, candidates[: rows - 1])
 
 
+ROWS_PER_CHAIN = 16
+"""Most tree rows (root included) per chain: rows cost compute. For N = 5 at batch 1 on the fork policy,
+a 16-row likely tree made about half the row-calls of the full 32-row tree for 0.6 more model calls,
+and was the fastest setting in one (noisy) timing grid."""
+ROWS_PER_PASS = 512
+"""Most tree rows per pass over all chains (512 measured best at 64 chains, against 128 to 1024)."""
+MOVE_RATE = 0.8
+"""Prior probability that an MH iteration moves the chain, which shapes the automatic pre-fetch tree
+(tempered proposals at alpha = 2 are accepted about 90% of the time on the shipped policies)."""
+
+
 def _rows_per_chain(chains: int) -> int:
     """Row budget of one chain's tree: big trees for a few chains (latency: small calls cost their
     overhead, whatever their rows), small ones for many (throughput: rows are real compute)."""
     return max(2, min(ROWS_PER_CHAIN, ROWS_PER_PASS // max(chains, 1)))
 
 
-ROWS_PER_CHAIN = 16
-ROWS_PER_PASS = 512
-MOVE_RATE = 0.8
-"""Prior probability that an MH iteration moves the chain, which shapes the automatic pre-fetch tree
-(tempered proposals at alpha = 2 are accepted about 90% of the time on the shipped policies)."""
 MAX_SPAN = 8
 
 
