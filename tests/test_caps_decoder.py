@@ -146,6 +146,32 @@ def test_only_gated_items_enter_system_2_in_one_batch() -> None:
     assert max(system2) < gated * 2**6
 
 
+def test_always_on_caps_decodes_system_1_in_its_first_pass_and_decides_the_same() -> None:
+    """With gate "always" the greedy chunk is decoded inside System 2's first pre-fetched pass; a gate
+    that fires on every chunk after a separate System 1 (gamma below any entropy) makes the same choices."""
+    for model, context in [(tabular(6), torch.zeros(48)), transformer(batch=24)]:
+        batch = next(iter(context.values())).shape[0] if isinstance(context, dict) else context.shape[0]
+        seeds = torch.arange(batch) * 31
+        shared = decode_chunk(model, context, CapsConfig(gate="always", n_mcmc=7), seeds=seeds)
+        separate = decode_chunk(model, context, CapsConfig(gate="mean_entropy", gamma=-1.0, n_mcmc=7), seeds=seeds)
+        assert bool(separate.gate_fired.all()) and bool(shared.gate_fired.all())
+        assert same_decision(shared, separate)
+        assert torch.equal(shared.greedy_tokens, separate.greedy_tokens)
+        assert torch.allclose(shared.entropy, separate.entropy, atol=1e-9)
+        assert torch.allclose(shared.gate_value, separate.gate_value, atol=1e-9)
+        assert shared.model_calls < separate.model_calls
+
+
+def test_always_on_caps_with_a_full_tree_costs_the_model_calls_of_greedy() -> None:
+    """One shared pass: the start call, then one call per position up to L - 2, as greedy decoding."""
+    model = Recorder(tabular(3, vocab=4, length=4))
+    config = CapsConfig(gate="always", n_mcmc=5, prefetch=5, prefetch_depth=5)
+    decision = decode_chunk(model, torch.zeros(10), config, seeds=torch.arange(10))
+    assert bool((decision.system2.cut >= 0).all())  # all 5 iterations of every chain ran
+    assert decision.model_calls == len(model.batches) == model.chunk_len
+    assert model.batches[0] == 10 and max(model.batches) > 10  # the proposals joined System 1's calls
+
+
 def test_one_pre_fetched_pass_costs_at_most_L_minus_1_model_calls() -> None:
     model = tabular(4, vocab=4, length=4)
     one = decode_chunk(model, torch.zeros(1), CapsConfig(gate="always", n_mcmc=1), seeds=torch.zeros(1, dtype=torch.int64))

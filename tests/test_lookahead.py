@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from capsviz.envs import TASKS, CapsEnv, make_env
-from capsviz.sim import Lookahead, lookahead
+from capsviz.sim import Lookahead, integration_state, lookahead
 
 
 def _expert_actions(task: str, seed: int, count: int) -> list[np.ndarray]:
@@ -109,3 +109,25 @@ def test_zero_action_chunk_holds_the_mocap_gripper_still() -> None:
     result = lookahead(env, env.data, np.zeros((1, 3, 4)))
     np.testing.assert_allclose(result.ee_path[0], np.tile(start, (3, 1)))
     assert isinstance(env.data, mujoco.MjData)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_a_lookahead_from_a_saved_integration_state_predicts_what_one_from_the_live_data_does(task: str) -> None:
+    """What a recording process does: roll out from the state vector the loop attached to a decision,
+    in its own environment, and get the loop's own prediction, bit for bit."""
+    actions = _expert_actions(task, seed=7, count=60)
+    start = _window_start(task, actions)
+    env = make_env(task)
+    env.reset(seed=7)
+    for a in actions[:start]:
+        env.step(a)
+    chunks = np.concatenate([np.stack(actions[start : start + 6])[None],
+                             np.random.default_rng(3).uniform(-1, 1, (4, len(actions[start : start + 6]), env.action_dim))])
+    state = integration_state(env.model, env.data)
+    live = Lookahead(env)(env.data, chunks, bodies=True)
+    elsewhere = Lookahead(make_env(task))(state, chunks, bodies=True)  # a fresh env, as in another process
+    np.testing.assert_array_equal(elsewhere.ee_path, live.ee_path)
+    np.testing.assert_array_equal(elsewhere.body_pos, live.body_pos)
+    np.testing.assert_array_equal(elsewhere.final_qpos, live.final_qpos)
+    with pytest.raises(ValueError, match="integration state"):
+        Lookahead(env)(state[:-1], chunks)

@@ -5,7 +5,9 @@ recording id each, the run id in their properties) and ``results.json`` (and ``r
 spirit of lerobot-eval's ``eval_info.json``: per-episode rows and aggregates such as ``pc_success``.
 
 By default the recording is built and written in a child process (``capsviz.sinks.ProcessSink``), beside
-the control loop, whose process only hands it the events; ``recorder="loop"`` keeps it in the loop.
+the control loop, whose process only hands it the events; ``recorder="loop"`` keeps it in the loop. Either
+way the ghost paths are rolled out where the recording is made (``capsviz.sinks.GhostPaths``), from the
+MuJoCo state the loop attaches to each decision.
 
 Crash safety: episodes run one at a time, so each file is complete (footer written) when its episode ends;
 the open file is flushed at least once a second; SIGINT/SIGTERM finalise it and the run reports the signal;
@@ -50,17 +52,20 @@ def recording_id(run_id: str, episode: int) -> str:
 
 @dataclass(frozen=True)
 class RunRecorder:
-    """Makes the ``RerunSink`` of a run: one ``.rrd`` per episode in ``out``, the blueprint embedded.
-    Picklable, so that it can be made in the recording process."""
+    """Makes the ``RerunSink`` of a run: one ``.rrd`` per episode in ``out``, the blueprint embedded; with
+    ``ghosts``, behind a ``GhostPaths`` stage that rolls out the ghost paths from the MuJoCo states the
+    loop attaches (``sim_states``), so that the roll-outs run where the recording is made. Picklable, so
+    that it can be made in the recording process."""
 
     out: Path
     run_id: str
     cameras: bool = False
+    ghosts: bool = False
 
     def __call__(self) -> Any:  # RerunSink
         import rerun as rr
 
-        from capsviz.sinks import APPLICATION_ID, RerunSink, build_blueprint
+        from capsviz.sinks import APPLICATION_ID, GhostPaths, RerunSink, build_blueprint
 
         blueprint = build_blueprint(cameras=self.cameras)
 
@@ -69,7 +74,8 @@ class RunRecorder:
             rec.save(self.out / episode_file(e.episode), default_blueprint=blueprint)
             return rec
 
-        return RerunSink(open_recording, run_id=self.run_id, flush_seconds=1.0, background_flush=True)
+        sink = RerunSink(open_recording, run_id=self.run_id, flush_seconds=1.0, background_flush=True)
+        return GhostPaths(sink) if self.ghosts else sink
 
 
 class RunExistsError(FileExistsError):
@@ -203,7 +209,7 @@ def record(
         bar.update(1)
         bar.set_postfix(success=f"{sum(r['success'] for r in rows)}/{len(rows)}")
 
-    make_sink = RunRecorder(out, run_id, cameras)
+    make_sink = RunRecorder(out, run_id, cameras, ghosts=lookahead)
     sink = ProcessSink(make_sink, on_finalised=on_finalised) if recorder == "process" else make_sink()
     latency = _Latency()
     info = {
@@ -233,7 +239,7 @@ def record(
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         run_episodes(task, policy, config, seeds, sinks=[sink, latency, on_end], method=method, policy_name=policy_name,
-                     batch_size=1, lookahead=lookahead, cameras=cameras)  # fmt: skip
+                     batch_size=1, sim_states=lookahead, cameras=cameras)  # fmt: skip
     except KeyboardInterrupt:
         signum = stopped[0] if stopped else int(signal.SIGINT)
         # Finalise the open file, then the table; further signals during clean-up are ignored.

@@ -86,7 +86,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--chunk-len", type=int, default=8, help="L of the random model (default 8)")
     parser.add_argument("--vocab", type=int, default=33, help="action tokens of the random model (default 33 bins)")
     parser.add_argument("--contexts", type=int, default=50, help="batch-1 contexts timed per setting (default 50)")
-    parser.add_argument("--repeats", type=int, default=3, help="timed repeats per setting; the median is kept (default 3)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed repeats per setting; the median is kept (default 5)")
     parser.add_argument("--trigger-rate", type=float, default=0.2, help="gated CAPS target trigger rate (default 0.2)")
     parser.add_argument("--logit-scale", type=float, default=6.0,
                         help="scale of the random model's output layer, so that its token distributions are peaked like a trained policy's (default 6)")
@@ -135,8 +135,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             key = f"{name}|{reuse}"
             fired[key] = []
             runs[key] = sweep(model, contexts, config.with_(use_prefix_cache=reuse), fired[key])
-    for name, config in settings[:3]:
+    batched = [settings[0], settings[1], settings[2], settings[3]]  # greedy, always-on N=5 and 10, gated N=5
+    fired64: dict[str, float] = {}
+    for name, config in batched:
         runs[f"{name}|batch64"] = lambda config=config: decode_chunk(model, batch64, config, seeds=torch.arange(64))
+        fired64[name] = float(decode_chunk(model, batch64, config, seeds=torch.arange(64)).gate_fired.double().mean())
     seconds = interleaved_medians(runs, args.repeats)
 
     header = f"{'batch 1, per chunk':<34} {'prefix reuse':>14} {'ratio':>7} {'no reuse':>11} {'ratio':>7} {'trigger':>8}"
@@ -151,10 +154,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         rate = sum(fired[f"{name}|True"]) / len(contexts)
         print(f"{name:<34} {cells[0]} {cells[1]} {rate:>8.0%}")
     print()
-    print("batch 64 vs batch 1 (prefix reuse), per item:")
-    for name, _ in settings[:3]:
-        single, batched = per_chunk[f"{name}|True"], seconds[f"{name}|batch64"] / 64
-        print(f"  {name:<32} batch 1 {single * 1e3:8.2f} ms   batch 64 {batched * 1e3:8.3f} ms/item   ({batched / single:.3f} of batch 1)")
+    print("batch 64 vs batch 1 (prefix reuse), per item (64 other contexts from the same rollouts):")
+    for name, _ in batched:
+        single, per_item = per_chunk[f"{name}|True"], seconds[f"{name}|batch64"] / 64
+        print(f"  {name:<32} batch 1 {single * 1e3:8.2f} ms   batch 64 {per_item * 1e3:8.3f} ms/item   "
+              f"({per_item / single:.3f} of batch 1; trigger {fired64[name]:.0%} at batch 64)")
     return 0
 
 

@@ -1,10 +1,12 @@
 """Cost of full Rerun instrumentation (``RerunSink`` writing an .rrd) against the un-instrumented loop.
 
-Run: ``capsviz bench recording [--task fork] [--method caps] [--episodes 4] [--repeats 3]``. Prints, side by
-side from one run: wall seconds of the loop with no sink and with the sink (median over interleaved
-repeats), the overhead in percent, the sink's own cost in microseconds per control step (replaying the
-captured events into a fresh sink), and .rrd bytes per step. Ghost paths (``lookahead``) are a simulation
-cost, not a logging one: they are timed on their own line.
+Run: ``capsviz bench recording [--task fork] [--method caps] [--episodes 8] [--repeats 5]``. Prints, side by
+side from one run: wall seconds of the loop with no sink and with each kind of instrumentation (median
+over interleaved repeats), the overhead in percent, the loop's own time spent building and handing over
+events (measured inside the same runs), the sink's own cost in microseconds per control step (replaying
+the captured events into a fresh sink), and .rrd bytes per step. Ghost paths (``lookahead``) are a
+simulation cost: they are timed on their own lines; ``capsviz record`` rolls them out in the recording
+process (``GhostPaths``).
 """
 
 from __future__ import annotations
@@ -16,13 +18,14 @@ import tempfile
 import time
 import uuid
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from capsviz.caps import preset
-from capsviz.runtime import run_episodes
+from capsviz.runtime import ControlLoop
 from capsviz.runtime.events import Event, StepTaken
 
 
@@ -52,11 +55,12 @@ def _file_sink(folder: Path) -> Callable[[Event], None]:
 
 
 def _process_sink(folder: Path, startups: list[float]) -> Callable[[Event], None]:
-    """What ``capsviz record`` uses: the same sink in a child process (started, and waited for, here)."""
+    """What ``capsviz record`` uses: the same sink in a child process, behind the ``GhostPaths`` stage
+    that rolls the ghost paths out there (started, and waited for, here)."""
     from capsviz.apps.record import RunRecorder
     from capsviz.sinks import ProcessSink
 
-    sink = ProcessSink(RunRecorder(_fresh(folder), "bench"))
+    sink = ProcessSink(RunRecorder(_fresh(folder), "bench", ghosts=True))
     startups.append(sink.wait_ready())
     return sink
 
@@ -67,13 +71,26 @@ def _fresh(folder: Path) -> Path:
     return path
 
 
+@dataclass
+class _Run:
+    wall: float
+    """Seconds until every episode ran and every recording is finalised on disk."""
+    cpu: float
+    """CPU seconds of this (the loop's) process meanwhile, all its threads."""
+    events: float
+    """Seconds the loop spent building events and in its sinks' calls (``ControlLoop.event_seconds``)."""
+    close: float
+    """Seconds of the sinks' ``close`` after the last episode (the recording process finishing its file)."""
+    steps: int
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="capsviz bench recording", description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="fork")
     parser.add_argument("--method", default="caps", help="method preset (default caps, gated)")
     parser.add_argument("--n-mcmc", type=int, default=None)
-    parser.add_argument("--episodes", type=int, default=4, help="seeds per timed run")
-    parser.add_argument("--repeats", type=int, default=3, help="interleaved repeats of each variant")
+    parser.add_argument("--episodes", type=int, default=8, help="seeds per timed run (default 8)")
+    parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats of each variant (default 5)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 keeps small-batch timings stable)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -83,35 +100,43 @@ def main(argv: list[str] | None = None) -> int:
     print(f"recording bench: task {args.task}, method {args.method}, {args.episodes} episodes x {args.repeats} repeats, "
           f"batch 1, torch threads {args.threads}, {where}")  # fmt: skip
 
-    def run(sinks: list[Callable[[Event], None]], lookahead: bool = False) -> tuple[float, float, int]:
-        """Wall seconds until every episode ran and every recording is finalised on disk, the CPU seconds
-        of this (the loop's) process meanwhile, all its threads, and the control steps."""
-        start, cpu = time.perf_counter(), time.process_time()
-        ends = run_episodes(args.task, policy, config, seeds, sinks=sinks, method=args.method, batch_size=1, lookahead=lookahead)
+    def run(sinks: list[Callable[[Event], None]], lookahead: bool = False, sim_states: bool = False) -> _Run:
+        """The episodes one at a time, as ``capsviz record`` runs them (``run_episodes`` with batch 1)."""
+        start, cpu, events, steps = time.perf_counter(), time.process_time(), 0.0, 0
+        for index, seed in enumerate(seeds):
+            loop = ControlLoop(args.task, policy, config, [seed], first_index=index, sinks=sinks, method=args.method,
+                               lookahead=lookahead, sim_states=sim_states)  # fmt: skip
+            while not loop.done:
+                loop.step()
+            events += loop.event_seconds
+            steps += loop.results[0].steps
+        closing = time.perf_counter()
         for sink in sinks:
             if hasattr(sink, "close"):
                 sink.close("run ended")
-        return time.perf_counter() - start, time.process_time() - cpu, sum(e.steps for e in ends)
+        end = time.perf_counter()
+        return _Run(end - start, time.process_time() - cpu, events, end - closing, steps)
 
-    variants: dict[str, Callable[[], tuple[float, float, int]]] = {
+    def discard(event: Event) -> None:
+        """A sink that drops every event: the loop builds them (and rolls out ghosts) for nothing."""
+
+    variants: dict[str, Callable[[], _Run]] = {
         "no sink (un-instrumented)": lambda: run([]),
-        "no sink, ghost paths computed": lambda: run([], lookahead=True),
+        "events built, then dropped": lambda: run([discard]),
+        "events + ghost paths, dropped": lambda: run([discard], lookahead=True),
         "RerunSink, in the loop's process": lambda: run([_file_sink(folder)]),
         "RerunSink + ghost paths (lookahead)": lambda: run([_file_sink(folder)], lookahead=True),
-        "... in a child process (record)": lambda: run([_process_sink(folder, startups)], lookahead=True),
+        "both in a child process (record)": lambda: run([_process_sink(folder, startups)], sim_states=True),
     }
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         startups: list[float] = []
         run([])  # warm-up (allocators, first forward passes)
-        walls: dict[str, list[float]] = {name: [] for name in variants}
-        cpus: dict[str, list[float]] = {name: [] for name in variants}
-        steps = 0
+        runs: dict[str, list[_Run]] = {name: [] for name in variants}
         for _ in range(args.repeats):
             for name, variant in variants.items():
-                wall, cpu, steps = variant()
-                walls[name].append(wall)
-                cpus[name].append(cpu)
+                runs[name].append(variant())
+        steps = runs["no sink (un-instrumented)"][0].steps
         rrd_bytes = sum(p.stat().st_size for p in folder.glob("*/*.rrd")) / (3 * args.repeats)
         # The sink's own cost, free of decoder noise: replay captured events into a fresh sink.
         events: list[Event] = []
@@ -122,18 +147,25 @@ def main(argv: list[str] | None = None) -> int:
             sink(event)
         replay = time.perf_counter() - start
         n_steps = sum(isinstance(e, StepTaken) for e in events)
-    wall = {name: statistics.median(t) for name, t in walls.items()}
-    cpu = {name: statistics.median(t) for name, t in cpus.items()}
-    b, bc = wall["no sink (un-instrumented)"], cpu["no sink (un-instrumented)"]
+
+    def median(name: str, field: str) -> float:
+        return statistics.median(getattr(r, field) for r in runs[name])
+
+    base, base_cpu = median("no sink (un-instrumented)", "wall"), median("no sink (un-instrumented)", "cpu")
     load = os.getloadavg()[0]
-    print(f"  {'variant':<36} {'wall s':>8} {'vs none':>9} {'us/step':>9} {'loop CPU s':>11} {'vs none':>9}")
+    print(f"  {'variant':<36} {'wall s':>7} {'vs none':>8} {'us/step':>8} {'loop CPU':>9} {'vs none':>8} "
+          f"{'in-loop events':>15} {'close s':>8}")  # fmt: skip
     for name in variants:
-        w, c = wall[name], cpu[name]
-        cells = f"{w:8.3f} {'':>9} {1e6 * w / steps:9.1f}" if name.startswith("no sink") else \
-            f"{w:8.3f} {100 * (w - b) / b:+8.1f}% {1e6 * (w - b) / steps:+9.1f}"
-        cpu_cells = f"{c:11.3f} {'':>9}" if name.startswith("no sink") else f"{c:11.3f} {100 * (c - bc) / bc:+8.1f}%"
-        print(f"  {name:<36} {cells} {cpu_cells}")
-    print("  loop CPU: this process's CPU seconds, all threads (rerun's encoder threads too); the child's are not in it.")
+        w, c, e, close = (median(name, f) for f in ("wall", "cpu", "events", "close"))
+        own = f"{100 * e / (w - e):+6.1f}% of loop" if e else ""
+        if name == "no sink (un-instrumented)":
+            print(f"  {name:<36} {w:7.3f} {'':>8} {1e6 * w / steps:8.1f} {c:9.3f} {'':>8} {own:>15} {close:8.3f}")
+        else:
+            print(f"  {name:<36} {w:7.3f} {100 * (w - base) / base:+7.1f}% {1e6 * (w - base) / steps:+8.1f} "
+                  f"{c:9.3f} {100 * (c - base_cpu) / base_cpu:+7.1f}% {own:>15} {close:8.3f}")  # fmt: skip
+    print("  vs none: medians of interleaved runs, so machine noise (often +-5% here) is in them. in-loop events:")
+    print("  the loop's own seconds spent building events and calling its sinks, against the rest of the same runs")
+    print("  (no noise from other runs). loop CPU: this process's CPU seconds, all threads; a child's are not in it.")
     print(f"  The child variant needs a core to itself: {os.cpu_count()} cores here, load average {load:.2f} when the runs ended.")
     print(f"  recording process start (once per run, not in the times above): median {statistics.median(startups):.2f} s")
     print(f"  sink alone (replayed events, with ghosts): {1e6 * replay / n_steps:.1f} us/step over {n_steps} steps")

@@ -26,3 +26,9 @@ class System2Result:
     """``[G]`` float64 log p of those chunks."""
     trace: System2Trace
     """The trace, batch G."""
+    greedy: torch.Tensor | None = None
+    """``[G, L]`` int64 greedy chunks, when System 2 decoded them itself (``decode_greedy``)."""
+    greedy_lp: torch.Tensor | None = None
+    """``[G, L, V]`` float64 base log-probs along them, likewise."""
+    first_pass_end: float = 0.0
+    """``time.perf_counter()`` when that first pass (System 1 included) ended, likewise."""

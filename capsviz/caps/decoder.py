@@ -68,6 +68,8 @@ def decode_chunk(
     calls = CallCounter()
 
     t_start = time.perf_counter()
+    if config.method == "caps" and config.gate == "always" and config.n_mcmc > 0:
+        return _always_on(iface, context, config, generator, seeds, where, calls, t_start)
     state, base_lp, greedy = _system1(iface, context, vocab, length, where, calls)
     batch, device = greedy.shape[0], greedy.device
     seeds = _resolve_seeds(seeds, generator, batch, device)
@@ -111,6 +113,55 @@ def decode_chunk(
     )
 
 
+def _always_on(
+    iface: PrefixCacheModel | UncachedPrefix,
+    context: Context,
+    config: CapsConfig,
+    generator: torch.Generator | None,
+    seeds: torch.Tensor | None,
+    where: str,
+    calls: CallCounter,
+    t_start: float,
+) -> ChunkDecision:
+    """CAPS with gate ``always``: every item enters System 2, which is known before System 1 runs, so
+    the greedy chunks are decoded inside System 2's first pre-fetch pass (``decode_greedy``), in the
+    same model calls as its proposals. Decides exactly as System 1 then System 2; ``system1_seconds``
+    is then the time of that shared first pass, and ``system2_seconds`` the rest."""
+    vocab, length = iface.vocab_size, iface.chunk_len
+    state, logits = iface.start(context)
+    calls.count += 1
+    logits = check_logits(logits, None, vocab, where)
+    check_finite([logits], where)
+    batch, device = logits.shape[0], logits.device
+    seeds = _resolve_seeds(seeds, generator, batch, device)
+    first_lp = torch.zeros((batch, length, vocab), dtype=torch.float64, device=device)
+    first_lp[:, 0] = torch.log_softmax(logits.to(torch.float64), dim=-1)
+    result = metropolis_hastings(iface, state, None, first_lp, seeds, config, where, calls, decode_greedy=True)
+    greedy, base_lp = result.greedy, result.greedy_lp
+    entropy = token_entropy(base_lp)  # [B, L]
+    greedy_logp = base_lp.gather(-1, greedy.unsqueeze(-1)).squeeze(-1)  # [B, L]
+    value = gate_value(config.gate, entropy, greedy_logp, seeds)
+    fired = gate_fires(config, value)
+    _sync(device)
+    t_end = time.perf_counter()
+    return ChunkDecision(
+        tokens=result.tokens,
+        greedy_tokens=greedy,
+        entropy=entropy,
+        greedy_logp=greedy_logp,
+        tokens_logp=result.tokens_logp,
+        gate_value=value,
+        gate_fired=fired,
+        seeds=seeds,
+        system2=result.trace,
+        diagnostics=_diagnostics(result.trace, greedy, result.tokens, True),
+        config=config,
+        system1_seconds=result.first_pass_end - t_start,
+        system2_seconds=t_end - result.first_pass_end,
+        model_calls=calls.count,
+    )
+
+
 def _system1(
     iface: PrefixCacheModel | UncachedPrefix, context: Context, vocab: int, length: int, where: str, calls: CallCounter
 ) -> tuple[object, torch.Tensor, torch.Tensor]:
@@ -131,7 +182,7 @@ def _system1(
             state, logits = iface.extend(state, greedy[:, t])
             calls.count += 1
             logits = check_logits(logits, batch, vocab, where)
-    check_finite(outputs, where)
+    check_finite(outputs, where, calls.count - len(outputs))
     return state, base_lp, greedy
 
 
@@ -169,7 +220,7 @@ def _sample_chunks(
             logits = check_logits(logits, rows.numel(), vocab, where)
             outputs.append(logits)
             lp_p = torch.log_softmax(logits.to(torch.float64), dim=-1)
-    check_finite(outputs, where)
+    check_finite(outputs, where, calls.count - len(outputs))
 
     score = lp_tok.sum(-1).reshape(chains, n_samples)  # [G, N]
     samples = tokens.reshape(chains, n_samples, length)

@@ -26,6 +26,7 @@ a row replays that row's tokens and log-probs, so the chain does not depend on h
 from __future__ import annotations
 
 import functools
+import time
 from dataclasses import dataclass
 
 import torch
@@ -105,12 +106,18 @@ def likely_tree(span: int, rows: int, move_rate: float) -> ProposalTree:
     return _tree_of(span, candidates[: rows - 1])
 
 
-ROWS_PER_CHAIN = 16
-"""Most tree rows (root included) per chain: rows cost compute. For N = 5 at batch 1 on the fork policy,
-a 16-row likely tree made about half the row-calls of the full 32-row tree for 0.6 more model calls,
-and was the fastest setting in one (noisy) timing grid."""
-ROWS_PER_PASS = 512
-"""Most tree rows per pass over all chains (512 measured best at 64 chains, against 128 to 1024)."""
+ROWS_PER_CHAIN = 32
+"""Most tree rows (root included) per chain: a few chains are latency-bound (a model call costs about as
+much for 1 row as for 40 on this CPU), so a tree big enough for one pass wins. For N = 5 at batch 1 on the
+fork policy, 32 rows (the full tree of 5 iterations) made 5.8 System-2 calls per gated chunk against 8.5
+with 16 rows, for the same or less time (gated CAPS 1.30x greedy against 1.39x, min of 7 interleaved runs)."""
+ROWS_PER_PASS = 128
+"""Target tree rows per pass over all chains, when that leaves a chain between ``MIN_ROWS_PER_CHAIN`` and
+``ROWS_PER_CHAIN``: beyond about 128 rows a call's cost is mostly compute, which unused tree rows waste.
+Measured per item at batch 64 on the fork policy, N = 5: gated CAPS (7 gated chains) 0.66 ms with 18 rows
+per chain against 0.75 ms with 32; always-on CAPS (64 chains) 1.34 ms with 4 rows per chain, 1.41 ms
+with 8, 1.76 ms with 2."""
+MIN_ROWS_PER_CHAIN = 4
 MOVE_RATE = 0.8
 """Prior probability that an MH iteration moves the chain, which shapes the automatic pre-fetch tree
 (tempered proposals at alpha = 2 are accepted about 90% of the time on the shipped policies)."""
@@ -119,7 +126,7 @@ MOVE_RATE = 0.8
 def _rows_per_chain(chains: int) -> int:
     """Row budget of one chain's tree: big trees for a few chains (latency: small calls cost their
     overhead, whatever their rows), small ones for many (throughput: rows are real compute)."""
-    return max(2, min(ROWS_PER_CHAIN, ROWS_PER_PASS // max(chains, 1)))
+    return max(MIN_ROWS_PER_CHAIN, min(ROWS_PER_CHAIN, ROWS_PER_PASS // max(chains, 1)))
 
 
 MAX_SPAN = 8
@@ -152,17 +159,26 @@ def metropolis_hastings(
     config: CapsConfig,
     where: str,
     calls: CallCounter,
+    *,
+    decode_greedy: bool = False,
 ) -> System2Result:
     """``config.n_mcmc`` MH steps on ``p(tau)^alpha`` for G chains started at their greedy chunks.
 
     Args:
-        state: cache state of the G current chunks, prefix length L - 1.
-        chunk: ``[G, L]`` int64 current chunks (the greedy warm start).
-        base_lp: ``[G, L, V]`` float64 base log-probs at each position given the chunk's prefix.
+        state: cache state of the G current chunks, prefix length L - 1 (with ``decode_greedy``: the
+            state of ``start``, prefix length 0).
+        chunk: ``[G, L]`` int64 current chunks (the greedy warm start); ignored with ``decode_greedy``.
+        base_lp: ``[G, L, V]`` float64 base log-probs at each position given the chunk's prefix (with
+            ``decode_greedy``, only position 0 is read: the log-probs of ``start``'s logits).
         seeds: ``[G]`` int64 per-chain seeds.
+        decode_greedy: the greedy chunks are not decoded yet. The first pass decodes them (System 1) in
+            the same model calls as its proposals, which is possible when every item's gate is known to
+            fire before System 1 (gate ``always``). The chain is the same as after a separate System 1:
+            a proposal only reads the greedy prefix before its cut, which the pass has decoded by then.
+            ``System2Result.greedy`` and ``.greedy_lp`` then hold System 1's output.
     """
     chains, length, vocab = base_lp.shape
-    device = chunk.device
+    device = base_lp.device
     n_iter, alpha, temp = config.n_mcmc, config.alpha, config.temperature
     tree = prefetch_tree(config, chains)
     span = tree.child.shape[1]
@@ -172,13 +188,19 @@ def metropolis_hastings(
     cut_cdf = torch.tensor(cut_probs, dtype=torch.float64, device=device).cumsum(0)
     positions = torch.arange(length, device=device)
 
+    if decode_greedy:
+        chunk = torch.zeros((chains, length), dtype=torch.int64, device=device)  # filled by the first pass
     chunk, base_lp = chunk.clone(), base_lp.clone()
     # Per-token base and proposal log-probs of the current chunks; the warm start's come from its logits.
     lp_tok = base_lp.gather(-1, chunk.unsqueeze(-1)).squeeze(-1)  # [G, L]
     lq_tok = torch.log_softmax(base_lp / temp, dim=-1).gather(-1, chunk.unsqueeze(-1)).squeeze(-1)
+    greedy = greedy_lp = None
+    first_pass_end = 0.0
     trace = System2Trace.empty(n_iter, chains, length, device)
     done = torch.zeros(chains, dtype=torch.int64, device=device)  # iterations consumed per chain
     active = torch.arange(chains, device=device)  # chains still running, in the row order of `state`
+
+    u_cut_all, u_accept_all, u_token_all = rng.mh_uniforms(seeds, n_iter, length)  # [G, N], [G, N], [G, N, L]
 
     while active.numel() > 0:
         n_active = active.numel()
@@ -189,53 +211,63 @@ def metropolis_hastings(
         row_node_offset = tree_offset.repeat(n_active)
         row_iter = done[row_chain] + row_node_offset
         is_proposal = (row_node_offset >= 0) & (row_iter < n_iter)
-        u_cut = rng.uniform(seeds[row_chain], rng.STREAM_CUT, row_iter)
-        row_cut = torch.searchsorted(cut_cdf, u_cut * cut_cdf[-1], right=True).clamp_(max=length - 1)
+        key = (row_chain, row_iter.clamp(0, n_iter - 1))  # the draws of iteration row_iter (unused rows: any)
+        row_cut = torch.searchsorted(cut_cdf, u_cut_all[key] * cut_cdf[-1], right=True).clamp_(max=length - 1)
         row_cut = torch.where(is_proposal, row_cut, length)  # the root and unused nodes only replay
         row_parent = (base_row.unsqueeze(1) + tree_parent.unsqueeze(0)).reshape(-1)
-        row_seed = seeds[row_chain]
-        u_token = rng.uniform(row_seed.unsqueeze(1), rng.STREAM_PROPOSAL_TOKEN, row_iter.unsqueeze(1), positions)  # [R, L]
+        u_token = u_token_all[key]  # [R, L]
         source = _replay_sources(row_cut, row_parent, base_row, tree, length)  # [R, L]
         row_root = base_row.repeat_interleave(width)
-        from_root = source == row_root.unsqueeze(1)  # [R, L]
 
         # The model runs only where a row's prefix is new: at position p, on the roots (they hold the
         # current chunks' cache) and on the rows that resample from p or earlier. A row joins at its cut,
         # forked from its source at p - 1 (the row whose prefix it shares); before that it replays.
-        start = int(row_cut.min())
+        # The schedule is read once, on the host: rows in order of their cut, joined[p] of them cut <= p.
+        order = torch.argsort(row_cut, stable=True)
+        joined = torch.bincount(row_cut, minlength=length + 1).cumsum(0).tolist()
+        decoding = decode_greedy and greedy is None  # this pass also decodes the greedy chunks
+        start = 0 if decoding else next(p for p in range(length) if joined[p] > 0)
         roots = base_row
-        state_rows = roots  # [S] row ids, in the order of pass_state's rows
-        pass_state = iface.fork(state, local, start)
+        extending = joined[length - 2] if length > 1 else 0  # rows that ever run the model, roots aside
+        state_order = torch.cat([roots, order[:extending]])  # pass_state's rows, as row ids
         slot = torch.full((row_cut.numel(),), -1, dtype=torch.int64, device=device)  # row -> pass_state row
-        slot[roots] = local
-        sampling = roots  # rows drawing at p: those with cut <= p, and the roots
-        tokens = chunk[row_chain]  # [R, L]; the root rows hold the current chunks and never change
+        slot[state_order] = torch.arange(state_order.numel(), device=device)
+        pass_state = iface.fork(state, local, start)
+        tokens = chunk[row_chain]  # [R, L]; the root rows hold the current chunks (replay)
         lp_rows = base_lp[row_chain]  # [R, L, V]
         drawn = torch.zeros(row_cut.numel(), dtype=torch.int64, device=device)
         fresh = torch.empty((row_cut.numel(), vocab), dtype=torch.float64, device=device)
         outputs = []
         for p in range(start, length):
-            joining = (row_cut == p).nonzero().squeeze(1)
-            if joining.numel() > 0:
-                sampling = torch.cat([sampling, joining])
-                if p < length - 1:  # at L - 1 nothing is extended: no cache needed
-                    holder = source[joining, p - 1] if p > 0 else row_root[joining]
-                    keep_rows = torch.arange(state_rows.numel(), device=device)
-                    pass_state = iface.fork(pass_state, torch.cat([keep_rows, slot[holder]]), p)
-                    slot[joining] = state_rows.numel() + torch.arange(joining.numel(), device=device)
-                    state_rows = torch.cat([state_rows, joining])
-            drawn[sampling] = rng.sample_categorical(lp_rows[sampling, p] / temp, u_token[sampling, p])
-            # Row r's token at p is the one drawn by its nearest ancestor-or-self that resamples at p.
-            tokens[:, p] = torch.where(from_root[:, p], tokens[:, p], drawn[source[:, p]])
+            before, upto = (joined[p - 1] if p > 0 else 0), joined[p]
+            if upto > before and p < length - 1:  # rows joining at p (at L - 1 nothing is extended)
+                joining = order[before:upto]
+                holder = source[joining, p - 1] if p > 0 else row_root[joining]
+                kept = torch.arange(n_active + before, device=device)
+                pass_state = iface.fork(pass_state, torch.cat([kept, slot[holder]]), p)
+            if decoding:  # System 1: the root's token at p is its argmax (its log-probs at p are known)
+                tokens[roots, p] = lp_rows[roots, p].argmax(-1)
+            drawing = order[:upto]  # the rows with cut <= p draw their token at p
+            drawn[drawing] = rng.sample_categorical(lp_rows[drawing, p] / temp, u_token[drawing, p])
+            drawn[roots] = tokens[roots, p]
+            # Row r's token at p is the one drawn by its nearest ancestor-or-self that resamples at p,
+            # or its root's when none does (then source[r, p] is the root).
+            tokens[:, p] = drawn[source[:, p]]
             if p < length - 1:
-                pass_state, logits = iface.extend(pass_state, tokens[state_rows, p])
+                running = state_order[: n_active + min(upto, extending)]
+                pass_state, logits = iface.extend(pass_state, tokens[running, p])
                 calls.count += 1
-                logits = check_logits(logits, state_rows.numel(), vocab, where)
+                logits = check_logits(logits, running.numel(), vocab, where)
                 outputs.append(logits)
-                fresh[state_rows] = torch.log_softmax(logits.to(torch.float64), dim=-1)
-                # ... and its log-probs at p + 1 are that row's (identical prefix), or the current chunk's.
-                lp_rows[:, p + 1] = torch.where(from_root[:, p].unsqueeze(-1), lp_rows[:, p + 1], fresh[source[:, p]])
-        check_finite(outputs, where)
+                fresh[running] = torch.log_softmax(logits.to(torch.float64), dim=-1)
+                if not decoding:  # a root replays its chunk's log-probs (so the chain is batch-independent)
+                    fresh[roots] = lp_rows[roots, p + 1]
+                # ... and its log-probs at p + 1 are that row's (identical prefix).
+                lp_rows[:, p + 1] = fresh[source[:, p]]
+        check_finite(outputs, where, calls.count - len(outputs))
+        if decoding:
+            greedy, greedy_lp = tokens[roots].clone(), lp_rows[roots].clone()
+            first_pass_end = time.perf_counter()
 
         row_lp_tok = lp_rows.gather(-1, tokens.unsqueeze(-1)).squeeze(-1)  # [R, L]
         row_lq_tok = torch.log_softmax(lp_rows / temp, dim=-1).gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
@@ -247,7 +279,7 @@ def metropolis_hastings(
         logq_rev = torch.where(suffix, row_lq_tok[row_parent], zero).sum(-1)  # the old chunk's own conditionals
         log_ratio = acceptance_log_ratio(alpha, logp_new, logp_old, logq_fwd, logq_rev)
         accept_prob = log_ratio.clamp(max=0.0).exp()
-        accepted = (rng.uniform(row_seed, rng.STREAM_ACCEPT, row_iter).log() < log_ratio) & is_proposal
+        accepted = (u_accept_all[key].log() < log_ratio) & is_proposal
         moves = accepted & (tokens != tokens[row_parent]).any(-1)
 
         # Walk each chain's tree in iteration order: this is the MH chain.
@@ -290,7 +322,7 @@ def metropolis_hastings(
             state = iface.fork(pass_state, slot[holder], length - 1)
         active = active[keep]
 
-    return System2Result(chunk, lp_tok.sum(-1), trace)
+    return System2Result(chunk, lp_tok.sum(-1), trace, greedy, greedy_lp, first_pass_end)
 
 
 def _replay_sources(

@@ -116,16 +116,17 @@ def check_logits(logits: object, batch: int | None, vocab_size: int, where: str)
     return logits
 
 
-def check_finite(outputs: list[torch.Tensor], where: str) -> None:
-    """Raise unless every logit is finite. ``outputs[t]`` is the ``[R_t, V]`` logits of the t-th model
-    call of a phase; they are checked together, once per phase, and located only when one is bad."""
+def check_finite(outputs: list[torch.Tensor], where: str, first_call: int = 0) -> None:
+    """Raise unless every logit is finite. ``outputs[t]`` is the ``[R_t, V]`` logits of a phase's t-th
+    model call, which is the decision's call ``first_call + t`` (the number the error reports); they are
+    checked together, once per phase, and located only when one is bad."""
     if not outputs or bool(torch.isfinite(torch.cat(outputs)).all()):
         return
     for call, logits in enumerate(outputs):
         rows = (~torch.isfinite(logits).all(dim=-1)).nonzero()
         if rows.numel() > 0:
             raise CapsInputError(
-                f"{where} returned NaN or inf logits (first at model call {call}, row {int(rows[0])}); "
+                f"{where} returned NaN or inf logits (first at model call {first_call + call}, row {int(rows[0])}); "
                 "a TokenModel must return finite logits (mask tokens with a large negative value, not -inf)"
             )
 

@@ -66,6 +66,26 @@ def uniform(seeds: torch.Tensor, stream: int, *counters: torch.Tensor | int) -> 
     return (_shr(h, 11) & _MASK53).to(torch.float64) * (1.0 / (1 << 53))
 
 
+def mh_uniforms(seeds: torch.Tensor, n_iter: int, length: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Every uniform that ``n_iter`` MH iterations of a chain can use, for each of G seeds at once:
+    ``uniform(seeds, STREAM_CUT, m)``, ``uniform(seeds, STREAM_ACCEPT, m)`` and
+    ``uniform(seeds, STREAM_PROPOSAL_TOKEN, m, p)``, the same values, with the hash stages that the three
+    share computed once.
+
+    Returns:
+        ``[G, n_iter]`` cut uniforms, ``[G, n_iter]`` acceptance uniforms, ``[G, n_iter, length]`` token uniforms.
+    """
+    device = seeds.device
+    streams = torch.tensor([_as_int64(k * _GOLDEN) for k in (STREAM_CUT, STREAM_ACCEPT, STREAM_PROPOSAL_TOKEN)], device=device)
+    h = _mix64(seeds.to(torch.int64).unsqueeze(1) + streams)  # [G, 3]
+    h = _mix64(h.unsqueeze(2) ^ _mix64(torch.arange(n_iter, device=device) + _GOLDEN))  # [G, 3, n_iter]
+    token = _mix64(h[:, 2].unsqueeze(2) ^ _mix64(torch.arange(length, device=device) + _GOLDEN))  # [G, n_iter, L]
+    unit = (_shr(torch.cat([h[:, :2].reshape(-1), token.reshape(-1)]), 11) & _MASK53).to(torch.float64) * (1.0 / (1 << 53))
+    g = seeds.numel()
+    cuts_and_accepts = unit[: 2 * g * n_iter].view(g, 2, n_iter)
+    return cuts_and_accepts[:, 0], cuts_and_accepts[:, 1], unit[2 * g * n_iter :].view(g, n_iter, length)
+
+
 def draw_seeds(batch_size: int, generator: torch.Generator | None, device: torch.device | str = "cpu") -> torch.Tensor:
     """``[batch_size]`` int64 seeds in [0, 2**62) from ``generator`` (torch's default generator if None)."""
     seeds = torch.randint(0, 1 << 62, (batch_size,), generator=generator, dtype=torch.int64)

@@ -77,6 +77,9 @@ class ChunkDecided:
     """``[A, 3]`` predicted end-effector path of the executed chunk, when requested."""
     greedy_path: np.ndarray | None = None
     """``[A, 3]`` predicted end-effector path of the greedy chunk, when requested."""
+    sim_state: np.ndarray | None = None
+    """``[S]`` float64 MuJoCo integration state at the decision (``capsviz.sim.integration_state``), when
+    a sink stage is to compute the ghost paths instead of the loop (``capsviz.sinks.GhostPaths``)."""
 
     @property
     def changed(self) -> bool:

@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import torch
 
 from capsviz.caps import CapsConfig, ChunkDecision
 from capsviz.envs import CapsEnv, make_env
+from capsviz.sim import integration_state
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, Event, StepTaken
 
 Sink = Callable[[Event], None]
@@ -39,18 +40,22 @@ def run_episodes(
     lookahead: bool = False,
     cameras: bool = False,
     progress: Callable[[int], None] | None = None,
+    sim_states: bool = False,
 ) -> list[EpisodeEnded]:
     """Run one episode per seed, ``batch_size`` environments at a time; returns their summaries.
 
     Args:
         lookahead: roll every proposal out in scratch MuJoCo data for ghost paths (needs sinks to matter).
+        sim_states: attach the MuJoCo state to every ``ChunkDecided`` instead, so that a sink stage
+            computes the ghost paths (``capsviz.sinks.GhostPaths``, e.g. in a recording process).
         cameras: render the env's camera into every ``StepTaken`` (MUJOCO_GL must work).
         progress: called with the number of episodes just finished.
     """
     results: list[EpisodeEnded] = []
     for start in range(0, len(seeds), batch_size):
         loop = ControlLoop(task, policy, config, seeds[start : start + batch_size], first_index=start, sinks=sinks,
-                           method=method, policy_name=policy_name, lookahead=lookahead, cameras=cameras)  # fmt: skip
+                           method=method, policy_name=policy_name, lookahead=lookahead, cameras=cameras,
+                           sim_states=sim_states)  # fmt: skip
         while not loop.done:
             ended = loop.step()
             if progress and ended:
@@ -81,8 +86,10 @@ class ControlLoop:
         policy_name: str = "",
         lookahead: bool = False,
         cameras: bool = False,
+        sim_states: bool = False,
     ) -> None:
         self.task, self.policy, self.seeds = task, policy, list(seeds)
+        self.sim_states = sim_states and bool(sinks)
         self.config = config
         """Used by every later decision (a viewer may replace it between steps: each episode then gets a
         ``ConfigChanged`` before its next chunk)."""
@@ -107,12 +114,17 @@ class ControlLoop:
                       for _ in range(n)]  # fmt: skip
         self.results: list[EpisodeEnded] = []
         """Summaries of the finished episodes, in the order they finished."""
+        self.event_seconds = 0.0
+        """Wall seconds this loop spent building trace events and in its sinks' calls (0 without sinks):
+        the in-process cost of instrumentation, which ``capsviz bench recording`` reports."""
         self._t0 = time.perf_counter()
         if self.sinks:
+            t = time.perf_counter()
             for i, env in enumerate(self.envs):
-                names = tuple(env.model.body(b).name for b in range(env.model.nbody))
+                names = _body_names(env.model)
                 _send(self.sinks, EpisodeStarted(self.episode_ids[i], self.seeds[i], task, env.instruction, method,
                                                  asdict(config), policy_name, str(env.scene_file), env.control_dt, names))  # fmt: skip
+            self.event_seconds += time.perf_counter() - t
 
     @property
     def done(self) -> bool:
@@ -138,12 +150,14 @@ class ControlLoop:
             self.obs[i], _, terminated, truncated, info = env.step(action)
             s = self.stats[i]
             if self.sinks:
+                t = time.perf_counter()
                 _send(self.sinks, StepTaken(
                     self.episode_ids[i], s["steps"], float(env.data.time), np.asarray(action, np.float32), state_before,
                     env.data.site_xpos[env.physics.ee_site].copy(), env.data.xpos.copy(), env.data.xquat.copy(),
                     info["subgoal"], int(info["subgoal_index"]), float(info["subgoal_distance"]), float(info["progress"]),
                     self.obs[i].get("image"),
                 ))  # fmt: skip
+                self.event_seconds += time.perf_counter() - t
             s["steps"] += 1
             if terminated or truncated:
                 self.finished[i] = True
@@ -166,6 +180,11 @@ class ControlLoop:
         decision = self.policy.decide(batch, config, seeds=seeds_t)
         actions = tokenizer.decode(decision.tokens).numpy()
         changed = decision.changed.tolist()  # once per decision, not per item
+        arrays = None
+        if self.sinks:
+            t = time.perf_counter()
+            arrays = _DecisionArrays.of(decision, tokenizer)
+            self.event_seconds += time.perf_counter() - t
         for j, i in enumerate(need):
             self.queue[i] = list(actions[j])
             s = stats[i]
@@ -174,14 +193,16 @@ class ControlLoop:
             s["accepted"] += int(decision.system2.accepted[:, j].sum())
             s["changed"] += changed[j]
             s["decision_ms"] += 1e3 * (decision.system1_seconds + decision.system2_seconds) / len(need)
+            t = time.perf_counter()
             if self.sinks and self._announced[i] != (self.method, self.config):
                 previous = self._announced[i][1]
                 _send(self.sinks, ConfigChanged(self.episode_ids[i], s["steps"], s["chunks"], self.method,
                                                 asdict(self.config), asdict(previous)))  # fmt: skip
                 self._announced[i] = (self.method, self.config)
             if self.sinks:
-                _send(self.sinks, _chunk_event(self.episode_ids[i], s["steps"], s["chunks"], decision, j, actions[j], config,
-                                               tokenizer, envs[i], self.looker[i] if self.looker else None))  # fmt: skip
+                _send(self.sinks, _chunk_event(self.episode_ids[i], s["steps"], s["chunks"], arrays, j, actions[j], config,
+                                               envs[i], self.looker[i] if self.looker else None, self.sim_states))  # fmt: skip
+                self.event_seconds += time.perf_counter() - t
             s["chunks"] += 1
 
     def _end(self, i: int) -> EpisodeEnded:
@@ -190,32 +211,70 @@ class ControlLoop:
         end = EpisodeEnded(self.episode_ids[i], self.seeds[i], s["success"], s["steps"], s["chunks"], s["gated"],
                            s["proposals"], s["accepted"], s["changed"], s["decision_ms"], wall)  # fmt: skip
         if self.sinks:
+            t = time.perf_counter()
             _send(self.sinks, end)
+            self.event_seconds += time.perf_counter() - t
         self.results.append(end)
         if self.done:
             self.close()
         return end
 
 
-def _chunk_event(episode, step, chunk, decision: ChunkDecision, j, actions, config, tokenizer, env, looker) -> ChunkDecided:
-    fired = bool(decision.gate_fired[j])
-    trace = decision.system2
-    ran = (trace.cut[:, j] >= 0).numpy() if fired else np.zeros(trace.cut.shape[0], bool)
-    proposals = trace.proposal[:, j].numpy()[ran]
-    greedy_actions = tokenizer.decode(decision.greedy_tokens[j : j + 1])[0].numpy()
-    proposal_actions = tokenizer.decode(torch.as_tensor(proposals)).numpy() if len(proposals) else np.zeros((0, *actions.shape), np.float32)
+@dataclass(frozen=True)
+class _DecisionArrays:
+    """A batched decision as numpy arrays, converted once per decision (per-item events then slice them)."""
+
+    tokens: np.ndarray  # [B, L]
+    greedy_tokens: np.ndarray  # [B, L]
+    greedy_actions: np.ndarray  # [B, A, D]
+    entropy: np.ndarray  # [B, L]
+    gate_value: np.ndarray  # [B]
+    gate_fired: np.ndarray  # [B]
+    ran: np.ndarray  # [N, B] bool: the System-2 iteration ran
+    proposals: np.ndarray  # [N, B, L]
+    proposal_actions: np.ndarray  # [N, B, A, D]
+    scores: np.ndarray  # [5, N, B]: logp_new, logp_old, logq_fwd, logq_rev, accept_prob
+    cut: np.ndarray  # [N, B]
+    accepted: np.ndarray  # [N, B]
+    system1_ms: float
+    system2_ms: float
+
+    @classmethod
+    def of(cls, decision: ChunkDecision, tokenizer) -> _DecisionArrays:
+        trace = decision.system2
+        n, b, length = trace.proposal.shape
+        proposal_actions = tokenizer.decode(trace.proposal.reshape(n * b, length).clamp(min=0))
+        return cls(
+            decision.tokens.numpy(), decision.greedy_tokens.numpy(), tokenizer.decode(decision.greedy_tokens).numpy(),
+            decision.entropy.numpy(), decision.gate_value.numpy(), decision.gate_fired.numpy(), (trace.cut >= 0).numpy(),
+            trace.proposal.numpy(), proposal_actions.reshape(n, b, *proposal_actions.shape[1:]).numpy(),
+            torch.stack([trace.logp_new, trace.logp_old, trace.logq_fwd, trace.logq_rev, trace.accept_prob]).numpy(),
+            trace.cut.numpy(), trace.accepted.numpy(), 1e3 * decision.system1_seconds, 1e3 * decision.system2_seconds,
+        )  # fmt: skip
+
+
+def _chunk_event(episode, step, chunk, d: _DecisionArrays, j, actions, config, env, looker, sim_states: bool) -> ChunkDecided:
+    fired = bool(d.gate_fired[j])
+    ran = d.ran[:, j] & fired
+    proposals, proposal_actions = d.proposals[ran, j], d.proposal_actions[ran, j]
     ghost = executed = greedy = None
     if looker is not None:
-        paths = looker(env.data, np.concatenate([actions[None], greedy_actions[None], proposal_actions])).ee_path
+        paths = looker(env.data, np.concatenate([actions[None], d.greedy_actions[j : j + 1], proposal_actions])).ee_path
         executed, greedy, ghost = paths[0], paths[1], paths[2:]
-    pick = lambda x: x[:, j].numpy()[ran]  # noqa: E731
+    logp_new, logp_old, logq_fwd, logq_rev, accept_prob = d.scores[:, ran, j]
     return ChunkDecided(
-        episode, step, chunk, decision.tokens[j].numpy(), decision.greedy_tokens[j].numpy(), actions, greedy_actions,
-        decision.entropy[j].numpy(), float(decision.gate_value[j]), fired, float(config.gamma), proposals,
-        proposal_actions, pick(trace.cut), pick(trace.logp_new), pick(trace.logp_old), pick(trace.logq_fwd),
-        pick(trace.logq_rev), pick(trace.accept_prob), pick(trace.accepted), 1e3 * decision.system1_seconds,
-        1e3 * decision.system2_seconds, ghost, executed, greedy,
+        episode, step, chunk, d.tokens[j], d.greedy_tokens[j], actions, d.greedy_actions[j], d.entropy[j],
+        float(d.gate_value[j]), fired, float(config.gamma), proposals, proposal_actions, d.cut[ran, j], logp_new,
+        logp_old, logq_fwd, logq_rev, accept_prob, d.accepted[ran, j], d.system1_ms, d.system2_ms, ghost, executed,
+        greedy, integration_state(env.model, env.data) if sim_states else None,
     )  # fmt: skip
+
+
+def _body_names(model) -> tuple[str, ...]:  # mujoco.MjModel
+    """MuJoCo body names in body id order, read off the model's name buffer (``model.body(b).name`` per
+    body costs about 1 ms for the bundled scenes)."""
+    names = bytes(model.names)
+    return tuple(names[a : names.index(b"\0", a)].decode() for a in model.name_bodyadr)
 
 
 def _send(sinks: Sequence[Sink], event: Event) -> None:

@@ -2,7 +2,8 @@
 
 - ``load_mjcf`` / ``SceneError`` / ``scene_path``: load a scene file, with one clear error on failure.
 - ``Lookahead`` / ``lookahead`` / ``LookaheadResult`` / ``Physics``: roll K candidate action chunks out
-  from the current state in scratch ``MjData``, leaving the live data untouched.
+  from the current state in scratch ``MjData``, leaving the live data untouched; ``integration_state``
+  takes a state to roll out from later, or in another process.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import os
 # Headless rendering needs a GL backend chosen before mujoco is first imported (see PLATFORM.md).
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from capsviz.sim.lookahead import Lookahead, LookaheadResult, Physics, lookahead  # noqa: E402
+from capsviz.sim.lookahead import Lookahead, LookaheadResult, Physics, integration_state, lookahead  # noqa: E402
 from capsviz.sim.mjcf import SCENES_DIR, SceneError, load_mjcf, scene_path  # noqa: E402
 
 __all__ = [
@@ -21,6 +22,7 @@ __all__ = [
     "LookaheadResult",
     "Physics",
     "SceneError",
+    "integration_state",
     "load_mjcf",
     "lookahead",
     "scene_path",

@@ -3,7 +3,9 @@
 A CAPS decoder proposes K action chunks; a viewer wants to draw the end-effector path each would
 produce. ``Lookahead`` copies the current ``MjData`` into one preallocated scratch ``MjData`` per
 candidate roll-out (``mujoco.mj_copyData``) and steps it with the environment's own action -> physics
-map, so a prediction equals what stepping the chunk for real would do.
+map, so a prediction equals what stepping the chunk for real would do. It can also start from an
+``integration_state`` vector taken earlier or in another process (``mujoco.mj_setState``): the
+physics maps read only that state, so the prediction is the same.
 """
 
 from __future__ import annotations
@@ -60,6 +62,18 @@ class LookaheadResult:
     """``[K, nmocap, 3]`` float64 mocap body positions after the last action (``nmocap`` may be 0)."""
 
 
+INTEGRATION_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+"""What ``mj_step`` reads of ``MjData`` (time, qpos, qvel, act, warm start, ctrl, applied forces, active
+equalities, mocap poses, userdata): with it a roll-out is reproduced exactly."""
+
+
+def integration_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+    """``[S]`` float64 ``mj_getState(..., mjSTATE_INTEGRATION)`` of ``data``, which ``Lookahead`` rolls out from."""
+    state = np.empty(mujoco.mj_stateSize(model, INTEGRATION_STATE))
+    mujoco.mj_getState(model, data, state, INTEGRATION_STATE)
+    return state
+
+
 class Lookahead:
     """Reusable roll-out of candidate chunks, owning its scratch ``MjData``.
 
@@ -72,11 +86,11 @@ class Lookahead:
         self.physics: Physics = _resolve(physics)
         self._scratch = mujoco.MjData(self.physics.model)
 
-    def __call__(self, data: mujoco.MjData, chunks: np.ndarray, *, bodies: bool = False) -> LookaheadResult:
+    def __call__(self, data: mujoco.MjData | np.ndarray, chunks: np.ndarray, *, bodies: bool = False) -> LookaheadResult:
         """Roll each chunk out from the state in ``data``; ``data`` itself is only read.
 
         Args:
-            data: the live simulation state (``MjData`` of ``physics.model``).
+            data: the live simulation state (``MjData`` of ``physics.model``), or its ``integration_state``.
             chunks: ``[K, steps, action_dim]`` actions in [-1, 1] (``[steps, action_dim]`` means K = 1).
             bodies: also return every body's position after every action.
         """
@@ -87,6 +101,14 @@ class Lookahead:
         if chunks.ndim != 3:
             raise ValueError(f"chunks must be [K, steps, action_dim], got shape {chunks.shape}")
         k_count, steps, _ = chunks.shape
+        if isinstance(data, mujoco.MjData):
+            reset = lambda: mujoco.mj_copyData(self._scratch, model, data)  # noqa: E731
+        else:
+            state = np.asarray(data, dtype=np.float64)
+            if state.shape != (mujoco.mj_stateSize(model, INTEGRATION_STATE),):
+                raise ValueError(f"an integration state of this model has {mujoco.mj_stateSize(model, INTEGRATION_STATE)} "
+                                 f"values, got shape {state.shape}")  # fmt: skip
+            reset = lambda: mujoco.mj_setState(model, self._scratch, state, INTEGRATION_STATE)  # noqa: E731
         ee_site = self.physics.ee_site
         scratch = self._scratch
         ee_path = np.empty((k_count, steps, 3))
@@ -94,7 +116,7 @@ class Lookahead:
         final_qpos = np.empty((k_count, model.nq))
         final_mocap = np.empty((k_count, model.nmocap, 3))
         for k in range(k_count):
-            mujoco.mj_copyData(scratch, model, data)
+            reset()
             for t in range(steps):
                 self.physics.step(scratch, chunks[k, t])
                 ee_path[k, t] = scratch.site_xpos[ee_site]

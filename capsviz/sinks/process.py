@@ -89,17 +89,22 @@ class ProcessSink:
 
     def close(self, reason: str = "interrupted") -> None:
         """Send what is buffered, have the child finalise every open recording with ``reason``, and wait
-        for it to exit. Safe to call more than once. Raises ``SinkProcessError`` if the child failed."""
+        until it reports them complete. Safe to call more than once. Raises ``SinkProcessError`` if the
+        child failed."""
         if self._closed:
             return
         self._closed = True
+        closed = False
         try:
             self._pending.append(("close", reason))
             self._send_pending(check=False)
             while self._receive(timeout=600) != "closed":
                 pass
+            closed = True
         finally:
-            self._process.join(timeout=60)
+            # After "closed" every file is complete and the child is exiting: no need to wait for the
+            # operating system to tear it down (tens of ms); multiprocessing reaps it later.
+            self._process.join(timeout=0 if closed else 60)
             self._conn.close()
             atexit.unregister(self._abandon)
 
@@ -146,10 +151,18 @@ class ProcessSink:
         self._last_send = time.monotonic()
 
 
+_NICENESS = 19
+"""How much lower the recording process's scheduling priority is than the loop's (``os.nice``; 19 is the
+lowest priority: it still runs, and flushes, on a machine whose every core is busy, only slowly)."""
+
+
 def _serve(factory: SinkFactory, conn: Any) -> None:
     """The child: make the sink, feed it every batch, finalise on close or when the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # Below the loop's priority: on a busy machine the recording (and rerun's threads) waits for the
+    # loop rather than taking its core; the pipe holds the events meanwhile, and close() waits for them.
+    os.nice(_NICENESS)
     sink = None
     try:
         sink = factory()

@@ -1,0 +1,63 @@
+"""``GhostPaths``: a sink stage that computes the ghost paths of each decision where the sink runs.
+
+The control loop can attach the MuJoCo state of every decision to its ``ChunkDecided``
+(``run_episodes(..., sim_states=True)``) instead of rolling the chunks out itself. This stage, placed
+in front of a sink (in ``capsviz record``: in the recording process), rolls the executed, greedy and
+proposed chunks out from that state in its own copy of the episode's environment, fills in the
+event's paths and passes it on. The paths are the ones the loop's ``Lookahead`` would have computed:
+the physics reads only the state, which ``mj_setState`` restores exactly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import replace
+
+import numpy as np
+
+from capsviz.runtime.events import ChunkDecided, EpisodeEnded, EpisodeStarted, Event
+from capsviz.sim import Lookahead
+
+
+class GhostPaths:
+    """Wraps ``sink``: a ``ChunkDecided`` that carries ``sim_state`` reaches it with ``executed_path``,
+    ``greedy_path`` and ``ghost_paths`` filled in (and ``sim_state`` dropped); other events pass as they are.
+
+    Args:
+        sink: the next sink (e.g. a ``RerunSink``); ``close`` is passed on to it.
+    """
+
+    def __init__(self, sink: Callable[[Event], None]) -> None:
+        self.sink = sink
+        self._episodes: dict[int, tuple[str, str]] = {}  # episode -> (task, scene file)
+        self._lookers: dict[tuple[str, str], Lookahead] = {}
+
+    def __call__(self, event: Event) -> None:
+        if isinstance(event, EpisodeStarted):
+            self._episodes[event.episode] = (event.task, event.scene)
+        elif isinstance(event, ChunkDecided) and event.sim_state is not None:
+            event = self._with_paths(event)
+        elif isinstance(event, EpisodeEnded):
+            self._episodes.pop(event.episode, None)
+        self.sink(event)
+
+    def close(self, reason: str = "interrupted") -> None:
+        if hasattr(self.sink, "close"):
+            self.sink.close(reason)
+
+    def _with_paths(self, e: ChunkDecided) -> ChunkDecided:
+        chunks = np.concatenate([e.actions[None], e.greedy_actions[None], e.proposal_actions])  # [2 + N, A, D]
+        paths = self._looker(e.episode)(e.sim_state, chunks).ee_path
+        return replace(e, executed_path=paths[0], greedy_path=paths[1], ghost_paths=paths[2:], sim_state=None)
+
+    def _looker(self, episode: int) -> Lookahead:
+        key = self._episodes.get(episode)
+        if key is None:
+            raise ValueError(f"GhostPaths got a decision of episode {episode} before its EpisodeStarted")
+        looker = self._lookers.get(key)
+        if looker is None:
+            from capsviz.envs import make_env
+
+            looker = self._lookers[key] = Lookahead(make_env(key[0], scene=key[1]))
+        return looker
+
