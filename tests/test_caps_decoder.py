@@ -110,6 +110,19 @@ def test_a_likely_tree_follows_the_chain_that_keeps_moving() -> None:
     assert likely_tree(span=5, rows=32, move_rate=0.9).width == proposal_tree(5, 5).width  # all 2**5 nodes
 
 
+def test_the_uniforms_of_a_whole_chain_are_the_keyed_draws_one_by_one() -> None:
+    """MH draws all of a chain's uniforms at once; each is the draw keyed by its stream, iteration and
+    position, so when it is drawn cannot change it."""
+    from capsviz.caps import rng
+
+    seeds = torch.randint(0, 1 << 62, (5,), generator=torch.Generator().manual_seed(1))
+    cut, accept, token = rng.mh_uniforms(seeds, n_iter=4, length=6)
+    m, p = torch.arange(4), torch.arange(6)
+    assert torch.equal(cut, rng.uniform(seeds.unsqueeze(1), rng.STREAM_CUT, m))
+    assert torch.equal(accept, rng.uniform(seeds.unsqueeze(1), rng.STREAM_ACCEPT, m))
+    assert torch.equal(token, rng.uniform(seeds[:, None, None], rng.STREAM_PROPOSAL_TOKEN, m[:, None], p))
+
+
 def test_the_same_generator_seed_gives_the_same_decision() -> None:
     model = tabular(2)
     config = CapsConfig(gate="always", n_mcmc=10)
@@ -211,6 +224,20 @@ def test_each_gate_metric_fires_by_its_own_rule(gate: str, check) -> None:
 def test_random_gate_fires_at_its_rate() -> None:
     decision = decode_chunk(tabular(7), torch.zeros(4000), CapsConfig(gate="random", gate_rate=0.2, n_mcmc=1), seeds=torch.arange(4000))
     assert abs(float(decision.gate_fired.double().mean()) - 0.2) < 0.03
+
+
+@pytest.mark.parametrize("config", [CapsConfig(gate="never"), CapsConfig(method="greedy"), CapsConfig(gamma=1e9)])
+def test_diagnostics_without_system_2_are_those_of_an_empty_trace(config: CapsConfig) -> None:
+    from capsviz.caps.decoder import _diagnostics
+
+    d = decode_chunk(tabular(7), torch.zeros(6), config, seeds=torch.arange(6))
+    assert not bool(d.gate_fired.any()) or config.method == "greedy"
+    full = _diagnostics(d.system2, d.greedy_tokens, d.tokens, config.method == "caps")
+    for name in ("acceptance_rate", "moves", "distinct_chunks", "distinct_proposals", "hamming_from_greedy",
+                 "first_token_changed", "cut_histogram"):  # fmt: skip
+        a, b = getattr(d.diagnostics, name), getattr(full, name)
+        assert a.dtype == b.dtype and torch.equal(a.nan_to_num(-1.0) if a.is_floating_point() else a,
+                                                  b.nan_to_num(-1.0) if b.is_floating_point() else b), name  # fmt: skip
 
 
 def test_greedy_method_never_runs_system_2_whatever_the_gate() -> None:

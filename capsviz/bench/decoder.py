@@ -2,7 +2,9 @@
 reuse, and batch 1 vs batch 64. Run it as ``capsviz bench decoder``.
 
 Wall times are medians over repeats on whatever machine runs it; only the ratios measured here, in
-this one run, are meant to be compared.
+this one run, are meant to be compared. Batch-1 settings are interleaved context by context (every
+setting decides context i before any decides context i + 1), so that a slow spell of the machine hits
+them alike.
 """
 
 from __future__ import annotations
@@ -67,15 +69,30 @@ def interleaved_medians(runs: dict[str, Callable[[], object]], repeats: int) -> 
     return {name: statistics.median(t) for name, t in times.items()}
 
 
-def sweep(model, contexts: list[dict[str, torch.Tensor]], config: CapsConfig, fired: list[bool]) -> Callable[[], None]:
-    """One batch-1 decision per context; records which fired."""
-
-    def run() -> None:
-        fired.clear()
+def interleaved_per_context(
+    model, contexts: list[dict[str, torch.Tensor]], configs: dict[str, CapsConfig], repeats: int
+) -> tuple[dict[str, float], dict[str, float]]:
+    """Batch-1 decisions, timed context by context: for each context, one decision under every config in
+    turn, so that the machine's drift hits every config alike at a time scale of milliseconds. Returns
+    the median over ``repeats`` rounds of each config's seconds for all contexts, and its trigger rate.
+    One untimed warm-up round first."""
+    totals: dict[str, list[float]] = {key: [] for key in configs}
+    fired: dict[str, float] = {}
+    for round_ in range(repeats + 1):
+        seconds = dict.fromkeys(configs, 0.0)
+        gated = dict.fromkeys(configs, 0)
         for i, ctx in enumerate(contexts):
-            fired.append(bool(decode_chunk(model, ctx, config, seeds=torch.tensor([i])).gate_fired[0]))
-
-    return run
+            seeds = torch.tensor([i])
+            for key, config in configs.items():
+                start = time.perf_counter()
+                decision = decode_chunk(model, ctx, config, seeds=seeds)
+                seconds[key] += time.perf_counter() - start
+                gated[key] += bool(decision.gate_fired[0])
+        if round_ > 0:
+            for key in configs:
+                totals[key].append(seconds[key])
+        fired = {key: gated[key] / len(contexts) for key in configs}
+    return {key: statistics.median(t) for key, t in totals.items()}, fired
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -128,19 +145,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         (f"CAPS gated N=5 (gamma {gamma:.2f})", CapsConfig(gamma=gamma, n_mcmc=5)),
         (f"CAPS gated N=10 (gamma {gamma:.2f})", CapsConfig(gamma=gamma, n_mcmc=10)),
     ]
-    runs: dict[str, Callable[[], object]] = {}
-    fired: dict[str, list[bool]] = {}
-    for name, config in settings:
-        for reuse in (True, False):
-            key = f"{name}|{reuse}"
-            fired[key] = []
-            runs[key] = sweep(model, contexts, config.with_(use_prefix_cache=reuse), fired[key])
+    configs = {f"{name}|{reuse}": config.with_(use_prefix_cache=reuse) for name, config in settings for reuse in (True, False)}
+    seconds, fired = interleaved_per_context(model, contexts, configs, args.repeats)
     batched = [settings[0], settings[1], settings[2], settings[3]]  # greedy, always-on N=5 and 10, gated N=5
+    runs: dict[str, Callable[[], object]] = {}
     fired64: dict[str, float] = {}
     for name, config in batched:
         runs[f"{name}|batch64"] = lambda config=config: decode_chunk(model, batch64, config, seeds=torch.arange(64))
         fired64[name] = float(decode_chunk(model, batch64, config, seeds=torch.arange(64)).gate_fired.double().mean())
-    seconds = interleaved_medians(runs, args.repeats)
+    seconds |= interleaved_medians(runs, args.repeats)
 
     header = f"{'batch 1, per chunk':<34} {'prefix reuse':>14} {'ratio':>7} {'no reuse':>11} {'ratio':>7} {'trigger':>8}"
     print(header)
@@ -151,7 +164,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for reuse in (True, False):
             t = per_chunk[f"{name}|{reuse}"]
             cells.append(f"{t * 1e3:>{11 if reuse else 8}.2f} ms {t / per_chunk[f'greedy|{reuse}']:>6.2f}x")
-        rate = sum(fired[f"{name}|True"]) / len(contexts)
+        rate = fired[f"{name}|True"]
         print(f"{name:<34} {cells[0]} {cells[1]} {rate:>8.0%}")
     print()
     print("batch 64 vs batch 1 (prefix reuse), per item (64 other contexts from the same rollouts):")

@@ -151,21 +151,31 @@ def main(argv: list[str] | None = None) -> int:
     def median(name: str, field: str) -> float:
         return statistics.median(getattr(r, field) for r in runs[name])
 
-    base, base_cpu = median("no sink (un-instrumented)", "wall"), median("no sink (un-instrumented)", "cpu")
+    def least(name: str, field: str) -> float:
+        return min(getattr(r, field) for r in runs[name])
+
+    def paired(name: str, field: str) -> float:
+        """Median over rounds of this variant's run against the un-instrumented run of the same round."""
+        return statistics.median(getattr(a, field) / getattr(b, field) - 1.0 for a, b in zip(runs[name], runs[none], strict=True))
+
+    none = "no sink (un-instrumented)"
+    base = median(none, "wall")
     load = os.getloadavg()[0]
-    print(f"  {'variant':<36} {'wall s':>7} {'vs none':>8} {'us/step':>8} {'loop CPU':>9} {'vs none':>8} "
+    print(f"  {'variant':<36} {'wall s':>7} {'vs none':>8} {'min':>7} {'us/step':>8} {'loop CPU':>9} {'vs none':>8} "
           f"{'in-loop events':>15} {'close s':>8}")  # fmt: skip
     for name in variants:
         w, c, e, close = (median(name, f) for f in ("wall", "cpu", "events", "close"))
         own = f"{100 * e / (w - e):+6.1f}% of loop" if e else ""
-        if name == "no sink (un-instrumented)":
-            print(f"  {name:<36} {w:7.3f} {'':>8} {1e6 * w / steps:8.1f} {c:9.3f} {'':>8} {own:>15} {close:8.3f}")
+        if name == none:
+            print(f"  {name:<36} {w:7.3f} {'':>8} {'':>7} {1e6 * w / steps:8.1f} {c:9.3f} {'':>8} {own:>15} {close:8.3f}")
         else:
-            print(f"  {name:<36} {w:7.3f} {100 * (w - base) / base:+7.1f}% {1e6 * (w - base) / steps:+8.1f} "
-                  f"{c:9.3f} {100 * (c - base_cpu) / base_cpu:+7.1f}% {own:>15} {close:8.3f}")  # fmt: skip
-    print("  vs none: medians of interleaved runs, so machine noise (often +-5% here) is in them. in-loop events:")
-    print("  the loop's own seconds spent building events and calling its sinks, against the rest of the same runs")
-    print("  (no noise from other runs). loop CPU: this process's CPU seconds, all threads; a child's are not in it.")
+            print(f"  {name:<36} {w:7.3f} {100 * paired(name, 'wall'):+7.1f}% {100 * (least(name, 'wall') / least(none, 'wall') - 1):+6.1f}% "
+                  f"{1e6 * (w - base) / steps:+8.1f} {c:9.3f} {100 * paired(name, 'cpu'):+7.1f}% {own:>15} {close:8.3f}")  # fmt: skip
+    print("  vs none: median over rounds of each run against the un-instrumented run of the same round (min: the")
+    print("  fastest run against the fastest), so machine noise (often +-5% here) is in them. in-loop events: the")
+    print("  loop's own seconds spent building events and calling its sinks, against the rest of the same runs (no")
+    print("  noise from other runs). loop CPU: this process's CPU seconds, all threads; a child's are not in it.")
+    print("  close: waiting for the recordings after the last episode (included in wall).")
     print(f"  The child variant needs a core to itself: {os.cpu_count()} cores here, load average {load:.2f} when the runs ended.")
     print(f"  recording process start (once per run, not in the times above): median {statistics.median(startups):.2f} s")
     print(f"  sink alone (replayed events, with ghosts): {1e6 * replay / n_steps:.1f} us/step over {n_steps} steps")

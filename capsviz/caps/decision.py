@@ -129,9 +129,11 @@ class ChunkDecision:
     config: CapsConfig
     """The config that made this decision."""
     system1_seconds: float
-    """Wall time of System 1 (greedy decode and gate), seconds."""
+    """Wall time of System 1 (greedy decode and gate), seconds. With gate ``always`` (CAPS), System 2's
+    first pre-fetch pass decodes the greedy chunk in the same model calls, and this is that pass's time."""
     system2_seconds: float
-    """Wall time of System 2 (0 when no item was gated), seconds."""
+    """Wall time of System 2 (0 when no item was gated), seconds; with gate ``always``, what follows the
+    shared first pass."""
     model_calls: int
     """Calls of start/extend (or next_logits) made for this decision, all phases."""
 

@@ -105,7 +105,8 @@ def decode_chunk(
         gate_fired=fired,
         seeds=seeds,
         system2=trace,
-        diagnostics=_diagnostics(trace, greedy, tokens, config.method == "caps"),
+        diagnostics=_diagnostics(trace, greedy, tokens, config.method == "caps") if gated.numel() > 0 and n_iter > 0
+        else _without_system2(batch, length, device),
         config=config,
         system1_seconds=t_system1 - t_start,
         system2_seconds=t_system2 - t_system1 if gated.numel() > 0 else 0.0,
@@ -288,6 +289,20 @@ def _diagnostics(trace: System2Trace, greedy: torch.Tensor, tokens: torch.Tensor
         hamming_from_greedy=(tokens != greedy).sum(-1),
         first_token_changed=((visited[..., 0] != greedy[:, 0]) & visited_mask).any(0),
         cut_histogram=cut_hist,
+    )
+
+
+def _without_system2(batch: int, length: int, device: torch.device) -> Diagnostics:
+    """What ``_diagnostics`` reports when System 2 ran for no item, without computing it."""
+    zeros = torch.zeros(batch, dtype=torch.int64, device=device)
+    return Diagnostics(
+        acceptance_rate=torch.full((batch,), math.nan, dtype=torch.float64, device=device),
+        moves=zeros,
+        distinct_chunks=torch.ones(batch, dtype=torch.int64, device=device),
+        distinct_proposals=zeros.clone(),
+        hamming_from_greedy=zeros.clone(),
+        first_token_changed=torch.zeros(batch, dtype=torch.bool, device=device),
+        cut_histogram=torch.zeros((batch, length), dtype=torch.int64, device=device),
     )
 
 

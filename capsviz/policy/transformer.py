@@ -54,15 +54,15 @@ class TransformerConfig:
 class KVCache:
     """Keys and values of every layer for a batch of prefixes of one common length.
 
-    ``keys[i]``/``values[i]``: ``[capacity >= B, heads, context_len + chunk_len, head_dim]`` buffers, of
-    which the first B rows and ``context_len + 1 + length`` positions are filled (context, BOS, then
-    ``length`` tokens). ``extend`` writes the next position in place, and ``fork`` appends rows in place
-    when it keeps every row in order, so a state is used once (as ``PrefixCacheModel`` allows).
+    ``kv``: one ``[2 * layers, capacity >= B, heads, context_len + chunk_len, head_dim]`` buffer, layer i's
+    keys at ``kv[i]`` and its values at ``kv[layers + i]``, of which the first B rows and
+    ``context_len + 1 + length`` positions are filled (context, BOS, then ``length`` tokens). ``extend``
+    writes the next position in place, and ``fork`` appends rows in place (one copy for every layer) when
+    it keeps every row in order, so a state is used once (as ``PrefixCacheModel`` allows).
     ``mask``: ``[B, context_len]`` bool, True where the context position is padding (never attended);
     ``bias``: the same as an additive ``[B, 1, 1, context_len]`` attention bias (0 or -inf)."""
 
-    keys: tuple[torch.Tensor, ...]
-    values: tuple[torch.Tensor, ...]
+    kv: torch.Tensor
     mask: torch.Tensor
     bias: torch.Tensor
     context_len: int
@@ -202,7 +202,7 @@ class ActionTokenTransformer(nn.Module):
             mask = (causal.unsqueeze(0) & key_ok.unsqueeze(1)).unsqueeze(1)  # [B, 1, T, total]
         keys, values = [], []
         for i, block in enumerate(self.blocks):
-            x, k, v = block(x, None if past is None else (past.keys[i][:b], past.values[i][:b], past.filled), mask)
+            x, k, v = block(x, None if past is None else (past.kv[i, :b], past.kv[len(self.blocks) + i, :b], past.filled), mask)
             keys.append(k)
             values.append(v)
         return self.ln_f(x), keys, values
@@ -234,14 +234,11 @@ class ActionTokenTransformer(nn.Module):
         h, keys, values = self._run(x, pad, None)
         # The cache holds the context and the BOS position (chunk position 0): "length 0" is that.
         capacity = ctx.shape[1] + self.chunk_len  # context, BOS, tokens 0 .. L - 2
-        buffers = []
-        for filled in (*keys, *values):
-            buffer = filled.new_empty((*filled.shape[:2], capacity, filled.shape[3]))
-            buffer[:, :, : filled.shape[2]] = filled
-            buffers.append(buffer)
+        first = keys[0]
+        kv = first.new_empty((2 * len(keys), *first.shape[:2], capacity, first.shape[3]))
+        kv[:, :, :, : first.shape[2]] = torch.stack([*keys, *values])
         bias = torch.zeros(pad.shape, dtype=h.dtype, device=h.device).masked_fill_(pad, float("-inf"))[:, None, None, :]
-        layers = len(keys)
-        state = KVCache(tuple(buffers[:layers]), tuple(buffers[layers:]), pad, bias, ctx.shape[1], 0)
+        state = KVCache(kv, pad, bias, ctx.shape[1], 0)
         return state, self.head(h[:, -1])
 
     @torch.no_grad()
@@ -249,7 +246,7 @@ class ActionTokenTransformer(nn.Module):
         t = state.length + 1  # the new token is chunk token t - 1, fed as the input of position t
         x = (self.token_emb(tokens) + self.chunk_pos[t]).unsqueeze(1)
         h, _, _ = self._run(x, state.mask, state)
-        return KVCache(state.keys, state.values, state.mask, state.bias, state.context_len, t), self.head(h[:, -1])
+        return KVCache(state.kv, state.mask, state.bias, state.context_len, t), self.head(h[:, -1])
 
     def fork(self, state: KVCache, rows: torch.Tensor, length: int) -> KVCache:
         # Positions past `length` tokens are simply no longer counted as filled. Keeping rows 0 .. B - 1 in
@@ -257,20 +254,15 @@ class ActionTokenTransformer(nn.Module):
         # into the buffers' spare capacity; anything else copies the rows into new buffers with room to grow.
         rows = rows.to(state.mask.device)
         kept, total = state.batch, rows.numel()
-        buffers = (*state.keys, *state.values)
-        in_place = kept <= total <= buffers[0].shape[0] and torch.equal(rows[:kept], torch.arange(kept, device=rows.device))
+        kv = state.kv
+        in_place = kept <= total <= kv.shape[1] and torch.equal(rows[:kept], torch.arange(kept, device=rows.device))
         if in_place:
-            for buffer in buffers:
-                buffer[kept:total] = buffer[rows[kept:]]
+            kv[:, kept:total] = kv[:, rows[kept:]]
         else:
-            copies = []
-            for buffer in buffers:
-                copy = buffer.new_empty((max(4 * total, 64), *buffer.shape[1:]))
-                copy[:total] = buffer[rows]
-                copies.append(copy)
-            buffers = tuple(copies)
-        layers = len(state.keys)
-        return KVCache(buffers[:layers], buffers[layers:], state.mask[rows], state.bias[rows], state.context_len, length)
+            copy = kv.new_empty((kv.shape[0], max(4 * total, 64), *kv.shape[2:]))
+            copy[:, :total] = kv[:, rows]
+            kv = copy
+        return KVCache(kv, state.mask[rows], state.bias[rows], state.context_len, length)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

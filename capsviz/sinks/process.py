@@ -156,6 +156,15 @@ _NICENESS = 19
 lowest priority: it still runs, and flushes, on a machine whose every core is busy, only slowly)."""
 
 
+def _keep_off_the_loops_core() -> None:
+    """With two or more CPUs allowed, run on the last one only. Woken by the loop's writes, the child
+    is otherwise often started on the loop's own core (the scheduler's wake-up affinity), where it
+    slows the loop down even at the lowest priority."""
+    allowed = os.sched_getaffinity(0)
+    if len(allowed) >= 2:
+        os.sched_setaffinity(0, {max(allowed)})
+
+
 def _serve(factory: SinkFactory, conn: Any) -> None:
     """The child: make the sink, feed it every batch, finalise on close or when the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -163,6 +172,7 @@ def _serve(factory: SinkFactory, conn: Any) -> None:
     # Below the loop's priority: on a busy machine the recording (and rerun's threads) waits for the
     # loop rather than taking its core; the pipe holds the events meanwhile, and close() waits for them.
     os.nice(_NICENESS)
+    _keep_off_the_loops_core()
     sink = None
     try:
         sink = factory()
