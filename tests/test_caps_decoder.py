@@ -136,11 +136,26 @@ def test_the_same_generator_seed_gives_the_same_decision() -> None:
 # -- efficiency ------------------------------------------------------------------------------------------
 
 
+def distinct_proposals(cuts: list[int], k: int) -> int:
+    """How many different proposals iteration k has over the 2**k nodes of the full tree (one per set of
+    earlier iterations that moved): a proposal is its cut plus its prefix before the cut, and position
+    p of that prefix holds what the last move before k with cut <= p drew there, from its own prefix."""
+
+    def prefix(j: int, moved: frozenset[int]) -> tuple:
+        last = [max((i for i in moved if cuts[i] <= p), default=None) for p in range(cuts[j])]
+        return tuple(None if i is None else (i, prefix(i, frozenset(m for m in moved if m < i))) for i in last)
+
+    subsets = (frozenset(i for i in range(k) if bits >> i & 1) for bits in range(1 << k))
+    return len({prefix(k, moved) for moved in subsets})
+
+
 def test_only_gated_items_enter_system_2_in_one_batch() -> None:
     """System 1 is one call per token for the whole batch; with a full-depth proposal tree, System 2 is
     one pre-fetched pass: at most L - 1 calls over the gated chains' tree rows only, and at position p
-    only the rows whose prefix is new run the model: each chain's root, and each proposal whose cut is
-    at or before p (iteration k has 2**k nodes in the full tree: one per subset of the earlier ones)."""
+    only the rows whose prefix is new run the model: each chain's root, and each distinct proposal whose
+    cut is at or before p. Iteration k has 2**k nodes in the full tree (one per subset of the earlier
+    iterations that moved the chunk), but many propose the same chunk (a move whose cut is after k's, or
+    that a later move with an earlier cut overwrote, does not reach k's prefix): those are computed once."""
     model = Recorder(tabular(3, vocab=4, length=4))
     config = CapsConfig(gate="random", gate_rate=0.3, n_mcmc=6, prefetch=6, prefetch_depth=6)
     decision = decode_chunk(model, torch.zeros(40), config, seeds=torch.arange(40))
@@ -152,9 +167,9 @@ def test_only_gated_items_enter_system_2_in_one_batch() -> None:
     assert 0 < len(system2) <= model.chunk_len - 1
     cuts = decision.system2.cut[:, decision.gate_fired]  # [6, G]
     assert bool((cuts >= 0).all())  # all 6 iterations ran
-    nodes = (2 ** torch.arange(6)).unsqueeze(1)  # [6, 1]
+    distinct = torch.tensor([[distinct_proposals(cuts[:, g].tolist(), k) for g in range(gated)] for k in range(6)])
     start = int(cuts.min())
-    expected = [gated + int((nodes * (cuts <= p)).sum()) for p in range(start, model.chunk_len - 1)]
+    expected = [gated + int((distinct * (cuts <= p)).sum()) for p in range(start, model.chunk_len - 1)]
     assert system2 == expected
     assert max(system2) < gated * 2**6
 

@@ -21,6 +21,9 @@ A pass makes one model call per token position from the smallest cut on, so it c
 calls, whatever the tree. Only rows with a new prefix run the model: the roots, and each proposal from
 its cut on, which joins the batch at its cut as a fork of the row whose prefix it shares. Before its cut
 a row replays that row's tokens and log-probs, so the chain does not depend on how it was batched.
+Nodes of one iteration whose prefixes come from the same rows propose the same chunk (an earlier move
+whose cut is after this iteration's, or that a later move overwrote, does not reach its prefix): the
+first is computed and the others replay it, which in a full tree of 5 iterations leaves about a third.
 """
 
 from __future__ import annotations
@@ -59,6 +62,8 @@ class ProposalTree:
     """``[W, K]`` int64: the node proposed at offset k from this node, or -1 (beyond the depth)."""
     deep_levels: tuple[torch.Tensor, ...]
     """Node indices at depth 2, 3, ...: rows whose parent is itself a proposal, in dependency order."""
+    depth: torch.Tensor
+    """``[W]`` int64 moves from the root to the node's parent, plus 1 (the root: 0; its children: 1)."""
 
     @property
     def width(self) -> int:
@@ -82,7 +87,7 @@ def _tree_of(span: int, nodes: list[tuple[int, int]]) -> ProposalTree:
         child[holder][k] = index[(k, moved)]
     levels = torch.tensor(level)
     deep = tuple((levels == d).nonzero().squeeze(1) for d in range(2, int(levels.max()) + 1) if bool((levels == d).any()))
-    return ProposalTree(torch.tensor(parent), torch.tensor(offset), torch.tensor(child), deep)
+    return ProposalTree(torch.tensor(parent), torch.tensor(offset), torch.tensor(child), deep, levels)
 
 
 @functools.lru_cache(maxsize=64)
@@ -108,9 +113,10 @@ def likely_tree(span: int, rows: int, move_rate: float) -> ProposalTree:
 
 ROWS_PER_CHAIN = 32
 """Most tree rows (root included) per chain: a few chains are latency-bound (a model call costs about as
-much for 1 row as for 40 on this CPU), so a tree big enough for one pass wins. For N = 5 at batch 1 on the
-fork policy, 32 rows (the full tree of 5 iterations) made 5.8 System-2 calls per gated chunk against 8.5
-with 16 rows, for the same or less time (gated CAPS 1.30x greedy against 1.39x, min of 7 interleaved runs)."""
+much for 1 row as for 30 on this CPU), so a tree big enough for one pass wins, all the more as its
+duplicate proposals are computed once. For N = 5 at batch 1 on the fork policy, 32 rows (the full tree of
+5 iterations) made 5.8 System-2 calls per gated chunk against 8.5 with 16 rows (gated CAPS 1.31x greedy
+against 1.45x, min of 7 interleaved runs); for N = 10, 32 and 64 rows were alike and 128 slower."""
 ROWS_PER_PASS = 128
 """Target tree rows per pass over all chains, when that leaves a chain between ``MIN_ROWS_PER_CHAIN`` and
 ``ROWS_PER_CHAIN``: beyond about 128 rows a call's cost is mostly compute, which unused tree rows waste.
@@ -216,15 +222,17 @@ def metropolis_hastings(
         row_cut = torch.where(is_proposal, row_cut, length)  # the root and unused nodes only replay
         row_parent = (base_row.unsqueeze(1) + tree_parent.unsqueeze(0)).reshape(-1)
         u_token = u_token_all[key]  # [R, L]
-        source = _replay_sources(row_cut, row_parent, base_row, tree, length)  # [R, L]
+        row_group = torch.where(is_proposal, row_chain * (n_iter + span) + row_iter, -1)  # (chain, iteration)
+        source, duplicate = _replay_sources(row_cut, row_parent, row_group, base_row, tree, length)  # [R, L], [R]
+        join_cut = torch.where(duplicate, length, row_cut)  # a duplicate never runs: it replays its twin
         row_root = base_row.repeat_interleave(width)
 
         # The model runs only where a row's prefix is new: at position p, on the roots (they hold the
         # current chunks' cache) and on the rows that resample from p or earlier. A row joins at its cut,
         # forked from its source at p - 1 (the row whose prefix it shares); before that it replays.
         # The schedule is read once, on the host: rows in order of their cut, joined[p] of them cut <= p.
-        order = torch.argsort(row_cut, stable=True)
-        joined = torch.bincount(row_cut, minlength=length + 1).cumsum(0).tolist()
+        order = torch.argsort(join_cut, stable=True)
+        joined = torch.bincount(join_cut, minlength=length + 1).cumsum(0).tolist()
         decoding = decode_greedy and greedy is None  # this pass also decodes the greedy chunks
         start = 0 if decoding else next(p for p in range(length) if joined[p] > 0)
         roots = base_row
@@ -326,17 +334,42 @@ def metropolis_hastings(
 
 
 def _replay_sources(
-    row_cut: torch.Tensor, row_parent: torch.Tensor, base_row: torch.Tensor, tree: ProposalTree, length: int
-) -> torch.Tensor:
-    """``[R, L]`` int64: for row r and position p, the nearest ancestor-or-self of r that resamples at p
-    (its cut <= p), or r's root when none does. Built level by level, parents first."""
-    positions = torch.arange(length, device=row_cut.device)
-    rows = torch.arange(row_cut.numel(), device=row_cut.device)
+    row_cut: torch.Tensor,
+    row_parent: torch.Tensor,
+    row_group: torch.Tensor,
+    base_row: torch.Tensor,
+    tree: ProposalTree,
+    length: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where each row's tokens and log-probs come from, with identical proposals computed once.
+
+    Returns ``source`` ``[R, L]`` int64: for row r and position p, the nearest ancestor-or-self of r that
+    resamples at p (its cut <= p), or r's root when none does; and ``duplicate`` ``[R]`` bool. Two
+    proposals of one iteration of one chain (``row_group``, -1 for rows that are not proposals) whose
+    prefixes before the cut come from the same rows are the same proposal: same prefix, cut and
+    uniforms. Often many tree nodes are (a later iteration with an early cut does not see the earlier
+    moves after it). All but the first (the shallowest) are duplicates: their source is the first's,
+    so they replay it and never run the model. Built level by level, parents first."""
+    device = row_cut.device
+    positions = torch.arange(length, device=device)
+    rows = torch.arange(row_cut.numel(), device=device)
     roots = base_row.repeat_interleave(tree.width)
+    row_depth = tree.depth.to(device).repeat(base_row.numel())
     # depth <= 1: a node resamples itself from its cut on and replays the root before it
     source = torch.where(row_cut.unsqueeze(1) <= positions, rows.unsqueeze(1), roots.unsqueeze(1))
-    for level in tree.deep_levels:
-        level_rows = (base_row.unsqueeze(1) + level.to(row_cut.device).unsqueeze(0)).reshape(-1)
+    duplicate = torch.zeros(row_cut.numel(), dtype=torch.bool, device=device)
+    for depth, level in enumerate(tree.deep_levels, start=2):
+        level_rows = (base_row.unsqueeze(1) + level.to(device).unsqueeze(0)).reshape(-1)
         own = row_cut[level_rows].unsqueeze(1) <= positions
         source[level_rows] = torch.where(own, level_rows.unsqueeze(1), source[row_parent[level_rows]])
-    return source
+        # this level's proposals against every proposal so far: same group and same prefix sources
+        candidates = ((row_depth <= depth) & (row_group >= 0)).nonzero().squeeze(1)
+        prefix = torch.where(row_cut[candidates].unsqueeze(1) <= positions, -1, source[candidates])
+        keys = torch.cat([row_group[candidates].unsqueeze(1), prefix], dim=1)
+        _, twin_of = torch.unique(keys, dim=0, return_inverse=True)
+        first = torch.full((int(twin_of.max()) + 1,), row_cut.numel(), dtype=torch.int64, device=device)
+        first = first.scatter_reduce(0, twin_of, candidates, reduce="amin")[twin_of]  # shallowest twin (lowest row)
+        twins = first != candidates
+        source[candidates[twins]] = source[first[twins]]
+        duplicate[candidates[twins]] = True
+    return source, duplicate
