@@ -29,6 +29,7 @@ first is computed and the others replay it, which in a full tree of 5 iterations
 from __future__ import annotations
 
 import functools
+import math
 import time
 from dataclasses import dataclass
 
@@ -117,12 +118,12 @@ much for 1 row as for 30 on this CPU), so a tree big enough for one pass wins, a
 duplicate proposals are computed once. For N = 5 at batch 1 on the fork policy, 32 rows (the full tree of
 5 iterations) made 5.8 System-2 calls per gated chunk against 8.5 with 16 rows (gated CAPS 1.31x greedy
 against 1.45x, min of 7 interleaved runs); for N = 10, 32 and 64 rows were alike and 128 slower."""
-ROWS_PER_PASS = 128
-"""Target tree rows per pass over all chains, when that leaves a chain between ``MIN_ROWS_PER_CHAIN`` and
-``ROWS_PER_CHAIN``: beyond about 128 rows a call's cost is mostly compute, which unused tree rows waste.
-Measured per item at batch 64 on the fork policy, N = 5: gated CAPS (7 gated chains) 0.66 ms with 18 rows
-per chain against 0.75 ms with 32; always-on CAPS (64 chains) 1.34 ms with 4 rows per chain, 1.41 ms
-with 8, 1.76 ms with 2."""
+ROWS_AT_ONE_CHAIN = 48
+"""The row budget of a chain is ``ROWS_AT_ONE_CHAIN / sqrt(chains)``, within ``MIN_ROWS_PER_CHAIN`` and
+``ROWS_PER_CHAIN``: a call's cost is mostly overhead for a few rows and mostly compute for many, which
+unused tree rows waste. Measured per item at batch 64 on the fork policy, N = 5 (min of 5 interleaved
+runs): always-on CAPS (64 chains) 1.27 ms with 6 rows per chain, 1.34 ms with 8, 1.42 ms with 4; gated
+CAPS (7 gated chains) 0.58 ms with 18 rows, 0.61 ms with 24, 0.65 ms with 32."""
 MIN_ROWS_PER_CHAIN = 4
 MOVE_RATE = 0.8
 """Prior probability that an MH iteration moves the chain, which shapes the automatic pre-fetch tree
@@ -132,7 +133,7 @@ MOVE_RATE = 0.8
 def _rows_per_chain(chains: int) -> int:
     """Row budget of one chain's tree: big trees for a few chains (latency: small calls cost their
     overhead, whatever their rows), small ones for many (throughput: rows are real compute)."""
-    return max(MIN_ROWS_PER_CHAIN, min(ROWS_PER_CHAIN, ROWS_PER_PASS // max(chains, 1)))
+    return max(MIN_ROWS_PER_CHAIN, min(ROWS_PER_CHAIN, int(ROWS_AT_ONE_CHAIN / math.sqrt(max(chains, 1)))))
 
 
 MAX_SPAN = 8
@@ -186,10 +187,6 @@ def metropolis_hastings(
     chains, length, vocab = base_lp.shape
     device = base_lp.device
     n_iter, alpha, temp = config.n_mcmc, config.alpha, config.temperature
-    tree = prefetch_tree(config, chains)
-    span = tree.child.shape[1]
-    tree_parent, tree_offset, tree_child = (x.to(device) for x in (tree.parent, tree.offset, tree.child))
-    width = tree.width
     cut_probs = config.cut_probs if config.cut_probs is not None else (1.0 / length,) * length
     cut_cdf = torch.tensor(cut_probs, dtype=torch.float64, device=device).cumsum(0)
     positions = torch.arange(length, device=device)
@@ -210,6 +207,10 @@ def metropolis_hastings(
 
     while active.numel() > 0:
         n_active = active.numel()
+        # The tree fits the chains still running: the last few get big trees and finish in fewer passes.
+        tree = prefetch_tree(config, n_active)
+        span, width = tree.child.shape[1], tree.width
+        tree_parent, tree_offset, tree_child = (x.to(device) for x in (tree.parent, tree.offset, tree.child))
         local = torch.arange(n_active, device=device)
         base_row = local * width  # row of each chain's root
         # Rows [A * W]: row a * W + n is node n of active chain a.
@@ -222,7 +223,7 @@ def metropolis_hastings(
         row_cut = torch.where(is_proposal, row_cut, length)  # the root and unused nodes only replay
         row_parent = (base_row.unsqueeze(1) + tree_parent.unsqueeze(0)).reshape(-1)
         u_token = u_token_all[key]  # [R, L]
-        row_group = torch.where(is_proposal, row_chain * (n_iter + span) + row_iter, -1)  # (chain, iteration)
+        row_group = torch.where(is_proposal, row_chain * n_iter + row_iter, -1)  # (chain, iteration)
         source, duplicate = _replay_sources(row_cut, row_parent, row_group, base_row, tree, length)  # [R, L], [R]
         join_cut = torch.where(duplicate, length, row_cut)  # a duplicate never runs: it replays its twin
         row_root = base_row.repeat_interleave(width)
