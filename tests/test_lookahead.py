@@ -66,14 +66,20 @@ def test_lookahead_matches_stepping_the_chunk_for_real(task: str) -> None:
     assert not np.allclose(result.ee_path[1], result.ee_path[0]), "different chunks should predict different paths"
 
 
-@pytest.mark.parametrize("task", TASKS)
-def test_lookahead_leaves_the_live_data_untouched(task: str) -> None:
-    actions = _expert_actions(task, seed=2, count=40)
+def _env_at_window(task: str, seed: int, count: int) -> tuple[CapsEnv, list[np.ndarray], int]:
+    """An env stepped with the expert's actions up to ``_window_start``; the actions and that step."""
+    actions = _expert_actions(task, seed=seed, count=count)
     start = _window_start(task, actions)
     env = make_env(task)
-    env.reset(seed=2)
+    env.reset(seed=seed)
     for a in actions[:start]:
         env.step(a)
+    return env, actions, start
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_lookahead_leaves_the_live_data_untouched(task: str) -> None:
+    env, _, _ = _env_at_window(task, seed=2, count=40)
     before = _snapshot(env)
     # grip-closing, wall-bound chunks: they switch welds on / touch walls in the scratch copy only
     chunks = np.ones((6, 10, env.action_dim))
@@ -115,12 +121,7 @@ def test_zero_action_chunk_holds_the_mocap_gripper_still() -> None:
 def test_a_lookahead_from_a_saved_integration_state_predicts_what_one_from_the_live_data_does(task: str) -> None:
     """What a recording process does: roll out from the state vector the loop attached to a decision,
     in its own environment, and get the loop's own prediction, bit for bit."""
-    actions = _expert_actions(task, seed=7, count=60)
-    start = _window_start(task, actions)
-    env = make_env(task)
-    env.reset(seed=7)
-    for a in actions[:start]:
-        env.step(a)
+    env, actions, start = _env_at_window(task, seed=7, count=60)
     chunks = np.concatenate([np.stack(actions[start : start + 6])[None],
                              np.random.default_rng(3).uniform(-1, 1, (4, len(actions[start : start + 6]), env.action_dim))])
     state = integration_state(env.model, env.data)

@@ -73,10 +73,7 @@ def decode_chunk(
     state, base_lp, greedy = _system1(iface, context, vocab, length, where, calls)
     batch, device = greedy.shape[0], greedy.device
     seeds = _resolve_seeds(seeds, generator, batch, device)
-    entropy = token_entropy(base_lp)  # [B, L]
-    greedy_logp = base_lp.gather(-1, greedy.unsqueeze(-1)).squeeze(-1)  # [B, L]
-    value = gate_value(config.gate, entropy, greedy_logp, seeds)
-    fired = gate_fires(config, value)
+    entropy, greedy_logp, value, fired = _gate(config, base_lp, greedy, seeds)
     _sync(device)
     t_system1 = time.perf_counter()
 
@@ -139,10 +136,7 @@ def _always_on(
     first_lp[:, 0] = torch.log_softmax(logits.to(torch.float64), dim=-1)
     result = metropolis_hastings(iface, state, None, first_lp, seeds, config, where, calls, decode_greedy=True)
     greedy, base_lp = result.greedy, result.greedy_lp
-    entropy = token_entropy(base_lp)  # [B, L]
-    greedy_logp = base_lp.gather(-1, greedy.unsqueeze(-1)).squeeze(-1)  # [B, L]
-    value = gate_value(config.gate, entropy, greedy_logp, seeds)
-    fired = gate_fires(config, value)
+    entropy, greedy_logp, value, fired = _gate(config, base_lp, greedy, seeds)
     _sync(device)
     t_end = time.perf_counter()
     return ChunkDecision(
@@ -161,6 +155,17 @@ def _always_on(
         system2_seconds=t_end - result.first_pass_end,
         model_calls=calls.count,
     )
+
+
+def _gate(
+    config: CapsConfig, base_lp: torch.Tensor, greedy: torch.Tensor, seeds: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The gate on the greedy chunks: ``[B, L]`` per-token entropy and greedy log-probs, ``[B]`` gate
+    value and ``[B]`` bool fired, from ``[B, L, V]`` base log-probs and ``[B, L]`` greedy tokens."""
+    entropy = token_entropy(base_lp)
+    greedy_logp = base_lp.gather(-1, greedy.unsqueeze(-1)).squeeze(-1)
+    value = gate_value(config.gate, entropy, greedy_logp, seeds)
+    return entropy, greedy_logp, value, gate_fires(config, value)
 
 
 def _system1(
