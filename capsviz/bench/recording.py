@@ -54,13 +54,13 @@ def _file_sink(folder: Path) -> Callable[[Event], None]:
     return RunRecorder(_fresh(folder), "bench")()
 
 
-def _process_sink(folder: Path, startups: list[float]) -> Callable[[Event], None]:
+def _process_sink(folder: Path, startups: list[float], ghosts: bool = True) -> Callable[[Event], None]:
     """What ``capsviz record`` uses: the same sink in a child process, behind the ``GhostPaths`` stage
     that rolls the ghost paths out there (started, and waited for, here)."""
     from capsviz.apps.record import RunRecorder
     from capsviz.sinks import ProcessSink
 
-    sink = ProcessSink(RunRecorder(_fresh(folder), "bench", ghosts=True))
+    sink = ProcessSink(RunRecorder(_fresh(folder), "bench", ghosts=ghosts))
     startups.append(sink.wait_ready())
     return sink
 
@@ -126,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         "events + ghost paths, dropped": lambda: run([discard], lookahead=True),
         "RerunSink, in the loop's process": lambda: run([_file_sink(folder)]),
         "RerunSink + ghost paths (lookahead)": lambda: run([_file_sink(folder)], lookahead=True),
+        "sink in a child, ghosts in the loop": lambda: run([_process_sink(folder, startups, ghosts=False)], lookahead=True),
         "both in a child process (record)": lambda: run([_process_sink(folder, startups)], sim_states=True),
     }
     with tempfile.TemporaryDirectory() as tmp:
@@ -137,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
             for name, variant in variants.items():
                 runs[name].append(variant())
         steps = runs["no sink (un-instrumented)"][0].steps
-        rrd_bytes = sum(p.stat().st_size for p in folder.glob("*/*.rrd")) / (3 * args.repeats)
+        rrd_bytes = sum(p.stat().st_size for p in folder.glob("*/*.rrd")) / (4 * args.repeats)
         # The sink's own cost, free of decoder noise: replay captured events into a fresh sink.
         events: list[Event] = []
         run([events.append], lookahead=True)

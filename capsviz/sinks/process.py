@@ -152,17 +152,23 @@ class ProcessSink:
 
 
 _NICENESS = 19
-"""How much lower the recording process's scheduling priority is than the loop's (``os.nice``; 19 is the
-lowest priority: it still runs, and flushes, on a machine whose every core is busy, only slowly)."""
+"""The recording process's scheduling priority (``setpriority``; 19 is the lowest: it still runs, and
+flushes, on a machine whose every core is busy, only slowly)."""
 
 
-def _keep_off_the_loops_core() -> None:
-    """With two or more CPUs allowed, run on the last one only. Woken by the loop's writes, the child
-    is otherwise often started on the loop's own core (the scheduler's wake-up affinity), where it
-    slows the loop down even at the lowest priority."""
+def _step_aside() -> None:
+    """Every thread of this process (rerun's runtime starts some at import) at the lowest priority and,
+    with two or more CPUs allowed, on the last one only: woken by the loop's writes, the recording is
+    otherwise often run on the loop's own core (the scheduler's wake-up affinity), where it slows the
+    loop down. Threads started later inherit both from the thread that starts them."""
     allowed = os.sched_getaffinity(0)
-    if len(allowed) >= 2:
-        os.sched_setaffinity(0, {max(allowed)})
+    for tid in (int(t) for t in os.listdir("/proc/self/task")) if os.path.isdir("/proc/self/task") else (0,):
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, _NICENESS)
+            if len(allowed) >= 2:
+                os.sched_setaffinity(tid, {max(allowed)})
+        except (ProcessLookupError, PermissionError):  # a thread that just ended; or a locked-down system
+            pass
 
 
 def _serve(factory: SinkFactory, conn: Any) -> None:
@@ -171,11 +177,11 @@ def _serve(factory: SinkFactory, conn: Any) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # Below the loop's priority: on a busy machine the recording (and rerun's threads) waits for the
     # loop rather than taking its core; the pipe holds the events meanwhile, and close() waits for them.
-    os.nice(_NICENESS)
-    _keep_off_the_loops_core()
+    _step_aside()
     sink = None
     try:
         sink = factory()
+        _step_aside()  # and the threads the sink started
         conn.send(("ready", None))
         while True:
             try:
