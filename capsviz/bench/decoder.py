@@ -172,6 +172,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         single, per_item = per_chunk[f"{name}|True"], seconds[f"{name}|batch64"] / 64
         print(f"  {name:<32} batch 1 {single * 1e3:8.2f} ms   batch 64 {per_item * 1e3:8.3f} ms/item   "
               f"({per_item / single:.3f} of batch 1; trigger {fired64[name]:.0%} at batch 64)")
+    greedy = per_chunk["greedy|True"]
+    always, gated = per_chunk[f"{settings[1][0]}|True"] / greedy, per_chunk[f"{settings[3][0]}|True"] / greedy
+    rate = fired[f"{settings[3][0]}|True"]
+    print()
+    print("targets (issue 2), from this run:")
+    print(f"  always-on N=5 <= 2.5x greedy: {always:.2f}x, {'met' if always <= 2.5 else 'NOT met'}")
+    verdict = ("met" if gated <= 1.4 else "NOT met") if 0.15 <= rate <= 0.30 else "not measured (trigger outside 15-30%)"
+    print(f"  gated N=5 at a 15-30% trigger <= 1.4x greedy: {gated:.2f}x at {rate:.0%}, {verdict}")
+    for name, _ in batched:
+        share = seconds[f"{name}|batch64"] / 64 / per_chunk[f"{name}|True"]
+        print(f"  batch-64 per item <= 0.1 of batch 1, {name}: {share:.3f}, {'met' if share <= 0.1 else 'NOT met'}")
     return 0
 
 

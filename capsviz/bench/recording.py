@@ -177,6 +177,9 @@ def main(argv: list[str] | None = None) -> int:
     print("  loop's own seconds spent building events and calling its sinks, against the rest of the same runs (no")
     print("  noise from other runs). loop CPU: this process's CPU seconds, all threads; a child's are not in it.")
     print("  close: waiting for the recordings after the last episode (included in wall).")
+    record = paired("both in a child process (record)", "wall")
+    print(f"  target (issue 4): full instrumentation, as `capsviz record` runs it, <= 5% of the un-instrumented wall time: "
+          f"{100 * record:+.1f}% here, {'met' if record <= 0.05 else 'NOT met'}")  # fmt: skip
     print(f"  The child variant needs a core to itself: {os.cpu_count()} cores here, load average {load:.2f} when the runs ended.")
     print(f"  recording process start (once per run, not in the times above): median {statistics.median(startups):.2f} s")
     print(f"  sink alone (replayed events, with ghosts): {1e6 * replay / n_steps:.1f} us/step over {n_steps} steps")
