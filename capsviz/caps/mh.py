@@ -113,9 +113,9 @@ def likely_tree(span: int, rows: int, move_rate: float) -> ProposalTree:
 
 
 ROWS_PER_CHAIN = 32
-"""Most tree rows (root included) per chain: a few chains are latency-bound (a model call costs about as
-much for 1 row as for 30 on this CPU), so a tree big enough for one pass wins, all the more as its
-duplicate proposals are computed once. For N = 5 at batch 1 on the fork policy, 32 rows (the full tree of
+"""Most tree rows (root included) per chain: a few chains are latency-bound (a model call's fixed cost,
+about 0.5 ms on this CPU, is that of some 30 rows), so a tree big enough for one pass wins, all the more
+as its duplicate proposals are computed once. For N = 5 at batch 1 on the fork policy, 32 rows (the full tree of
 5 iterations) made 5.8 System-2 calls per gated chunk against 8.5 with 16 rows (gated CAPS 1.31x greedy
 against 1.45x, min of 7 interleaved runs); for N = 10, 32 and 64 rows were alike and 128 slower."""
 ROWS_AT_ONE_CHAIN = 48

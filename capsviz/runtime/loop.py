@@ -121,7 +121,7 @@ class ControlLoop:
         if self.sinks:
             t = time.perf_counter()
             for i, env in enumerate(self.envs):
-                names = _body_names(env.model)
+                names = tuple(env.model.body(b).name for b in range(env.model.nbody))
                 _send(self.sinks, EpisodeStarted(self.episode_ids[i], self.seeds[i], task, env.instruction, method,
                                                  asdict(config), policy_name, str(env.scene_file), env.control_dt, names))  # fmt: skip
             self.event_seconds += time.perf_counter() - t
@@ -268,13 +268,6 @@ def _chunk_event(episode, step, chunk, d: _DecisionArrays, j, actions, config, e
         logp_old, logq_fwd, logq_rev, accept_prob, d.accepted[ran, j], d.system1_ms, d.system2_ms, ghost, executed,
         greedy, integration_state(env.model, env.data) if sim_states else None,
     )  # fmt: skip
-
-
-def _body_names(model) -> tuple[str, ...]:  # mujoco.MjModel
-    """MuJoCo body names in body id order, read off the model's name buffer (``model.body(b).name`` per
-    body costs about 1 ms for the bundled scenes)."""
-    names = bytes(model.names)
-    return tuple(names[a : names.index(b"\0", a)].decode() for a in model.name_bodyadr)
 
 
 def _send(sinks: Sequence[Sink], event: Event) -> None:
