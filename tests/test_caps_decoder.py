@@ -246,7 +246,7 @@ def test_diagnostics_without_system_2_are_those_of_an_empty_trace(config: CapsCo
     from capsviz.caps.decoder import _diagnostics
 
     d = decode_chunk(tabular(7), torch.zeros(6), config, seeds=torch.arange(6))
-    assert not bool(d.gate_fired.any()) or config.method == "greedy"
+    assert not bool(d.gate_fired.any())
     full = _diagnostics(d.system2, d.greedy_tokens, d.tokens, config.method == "caps")
     for name in ("acceptance_rate", "moves", "distinct_chunks", "distinct_proposals", "hamming_from_greedy",
                  "first_token_changed", "cut_histogram"):  # fmt: skip

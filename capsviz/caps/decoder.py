@@ -69,26 +69,33 @@ def decode_chunk(
 
     t_start = time.perf_counter()
     if config.method == "caps" and config.gate == "always" and config.n_mcmc > 0:
-        return _always_on(iface, context, config, generator, seeds, where, calls, t_start)
-    state, base_lp, greedy = _system1(iface, context, vocab, length, where, calls)
-    batch, device = greedy.shape[0], greedy.device
-    seeds = _resolve_seeds(seeds, generator, batch, device)
-    entropy, greedy_logp, value, fired = _gate(config, base_lp, greedy, seeds)
-    _sync(device)
-    t_system1 = time.perf_counter()
+        # Every item enters System 2, which is known before System 1 runs: System 1 runs inside it.
+        seeds, result = _always_on(iface, context, config, generator, seeds, where, calls)
+        greedy, base_lp, t_system1 = result.greedy, result.greedy_lp, result.first_pass_end
+        batch, device = greedy.shape[0], greedy.device
+        entropy, greedy_logp, value, fired = _gate(config, base_lp, greedy, seeds)
+        tokens, tokens_logp, trace, ran = result.tokens, result.tokens_logp, result.trace, True
+    else:
+        state, base_lp, greedy = _system1(iface, context, vocab, length, where, calls)
+        batch, device = greedy.shape[0], greedy.device
+        seeds = _resolve_seeds(seeds, generator, batch, device)
+        entropy, greedy_logp, value, fired = _gate(config, base_lp, greedy, seeds)
+        _sync(device)
+        t_system1 = time.perf_counter()
 
-    gated = fired.nonzero().squeeze(1)  # [G]
-    n_iter = 1 if config.method == "sample" else config.n_mcmc
-    trace = System2Trace.empty(n_iter, batch, length, device)
-    tokens, tokens_logp = greedy.clone(), greedy_logp.sum(-1)
-    if gated.numel() > 0 and n_iter > 0:
-        sub_state = iface.fork(state, gated, length - 1)
-        if config.method == "caps":
-            result = metropolis_hastings(iface, sub_state, greedy[gated], base_lp[gated], seeds[gated], config, where, calls)
-        else:
-            result = _sample_chunks(iface, sub_state, base_lp[gated], seeds[gated], n_iter, where, calls)
-        tokens[gated], tokens_logp[gated] = result.tokens, result.tokens_logp
-        trace.scatter_items(gated, result.trace)
+        gated = fired.nonzero().squeeze(1)  # [G]
+        n_iter = 1 if config.method == "sample" else config.n_mcmc
+        trace = System2Trace.empty(n_iter, batch, length, device)
+        tokens, tokens_logp = greedy.clone(), greedy_logp.sum(-1)
+        ran = gated.numel() > 0 and n_iter > 0
+        if ran:
+            sub_state = iface.fork(state, gated, length - 1)
+            if config.method == "caps":
+                result = metropolis_hastings(iface, sub_state, greedy[gated], base_lp[gated], seeds[gated], config, where, calls)
+            else:
+                result = _sample_chunks(iface, sub_state, base_lp[gated], seeds[gated], n_iter, where, calls)
+            tokens[gated], tokens_logp[gated] = result.tokens, result.tokens_logp
+            trace.scatter_items(gated, result.trace)
     _sync(device)
     t_system2 = time.perf_counter()
 
@@ -102,11 +109,10 @@ def decode_chunk(
         gate_fired=fired,
         seeds=seeds,
         system2=trace,
-        diagnostics=_diagnostics(trace, greedy, tokens, config.method == "caps") if gated.numel() > 0 and n_iter > 0
-        else _without_system2(batch, length, device),
+        diagnostics=_diagnostics(trace, greedy, tokens, config.method == "caps") if ran else _without_system2(batch, length, device),
         config=config,
         system1_seconds=t_system1 - t_start,
-        system2_seconds=t_system2 - t_system1 if gated.numel() > 0 else 0.0,
+        system2_seconds=t_system2 - t_system1 if ran else 0.0,
         model_calls=calls.count,
     )
 
@@ -119,12 +125,11 @@ def _always_on(
     seeds: torch.Tensor | None,
     where: str,
     calls: CallCounter,
-    t_start: float,
-) -> ChunkDecision:
-    """CAPS with gate ``always``: every item enters System 2, which is known before System 1 runs, so
-    the greedy chunks are decoded inside System 2's first pre-fetch pass (``decode_greedy``), in the
-    same model calls as its proposals. Decides exactly as System 1 then System 2; ``system1_seconds``
-    is then the time of that shared first pass, and ``system2_seconds`` the rest."""
+) -> tuple[torch.Tensor, System2Result]:
+    """System 1 and 2 of CAPS with gate ``always``: the greedy chunks are decoded inside System 2's first
+    pre-fetch pass (``decode_greedy``), in the same model calls as its proposals; the chain is the same as
+    after a separate System 1. Returns the ``[B]`` seeds and the result, greedy chunks included; its
+    ``first_pass_end`` is where ``system1_seconds`` ends (that shared pass) and ``system2_seconds`` starts."""
     vocab, length = iface.vocab_size, iface.chunk_len
     state, logits = iface.start(context)
     calls.count += 1
@@ -134,27 +139,7 @@ def _always_on(
     seeds = _resolve_seeds(seeds, generator, batch, device)
     first_lp = torch.zeros((batch, length, vocab), dtype=torch.float64, device=device)
     first_lp[:, 0] = torch.log_softmax(logits.to(torch.float64), dim=-1)
-    result = metropolis_hastings(iface, state, None, first_lp, seeds, config, where, calls, decode_greedy=True)
-    greedy, base_lp = result.greedy, result.greedy_lp
-    entropy, greedy_logp, value, fired = _gate(config, base_lp, greedy, seeds)
-    _sync(device)
-    t_end = time.perf_counter()
-    return ChunkDecision(
-        tokens=result.tokens,
-        greedy_tokens=greedy,
-        entropy=entropy,
-        greedy_logp=greedy_logp,
-        tokens_logp=result.tokens_logp,
-        gate_value=value,
-        gate_fired=fired,
-        seeds=seeds,
-        system2=result.trace,
-        diagnostics=_diagnostics(result.trace, greedy, result.tokens, True),
-        config=config,
-        system1_seconds=result.first_pass_end - t_start,
-        system2_seconds=t_end - result.first_pass_end,
-        model_calls=calls.count,
-    )
+    return seeds, metropolis_hastings(iface, state, None, first_lp, seeds, config, where, calls, decode_greedy=True)
 
 
 def _gate(
