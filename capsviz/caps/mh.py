@@ -160,7 +160,7 @@ def prefetch_tree(config: CapsConfig, chains: int) -> ProposalTree:
 def metropolis_hastings(
     iface: PrefixCacheModel | UncachedPrefix,
     state: object,
-    chunk: torch.Tensor,
+    chunk: torch.Tensor | None,
     base_lp: torch.Tensor,
     seeds: torch.Tensor,
     config: CapsConfig,
@@ -174,7 +174,7 @@ def metropolis_hastings(
     Args:
         state: cache state of the G current chunks, prefix length L - 1 (with ``decode_greedy``: the
             state of ``start``, prefix length 0).
-        chunk: ``[G, L]`` int64 current chunks (the greedy warm start); ignored with ``decode_greedy``.
+        chunk: ``[G, L]`` int64 current chunks (the greedy warm start); None with ``decode_greedy``.
         base_lp: ``[G, L, V]`` float64 base log-probs at each position given the chunk's prefix (with
             ``decode_greedy``, only position 0 is read: the log-probs of ``start``'s logits).
         seeds: ``[G]`` int64 per-chain seeds.
@@ -191,8 +191,8 @@ def metropolis_hastings(
     cut_cdf = torch.tensor(cut_probs, dtype=torch.float64, device=device).cumsum(0)
     positions = torch.arange(length, device=device)
 
-    if decode_greedy:
-        chunk = torch.zeros((chains, length), dtype=torch.int64, device=device)  # filled by the first pass
+    if chunk is None:  # decode_greedy: filled by the first pass
+        chunk = torch.zeros((chains, length), dtype=torch.int64, device=device)
     chunk, base_lp = chunk.clone(), base_lp.clone()
     # Per-token base and proposal log-probs of the current chunks; the warm start's come from its logits.
     lp_tok = base_lp.gather(-1, chunk.unsqueeze(-1)).squeeze(-1)  # [G, L]
