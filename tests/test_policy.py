@@ -10,7 +10,7 @@ import torch
 
 from capsviz.caps import CapsConfig, decode_chunk
 from capsviz.envs import TASKS, env_class
-from capsviz.policy.checkpoints import CheckpointError, bundled_checkpoint, load_policy
+from capsviz.policy.checkpoints import CheckpointError, CheckpointTaskError, bundled_checkpoint, check_policy_task, load_policy
 from capsviz.policy.configuration_caps_token import CapsTokenConfig
 from capsviz.policy.modeling_caps_token import CapsTokenPolicy
 from capsviz.policy.tokenizer import ActionTokenizer, InstructionTokenizer
@@ -136,3 +136,36 @@ def test_tabletop_training_options_reach_the_saved_policy(tmp_path: Path) -> Non
     decision = policy.decide({"observation.state": torch.zeros(2, env.state_dim), "task": ["stack the blue block on the red block"] * 2},
                              CapsConfig(gate="always", n_mcmc=3), seeds=torch.arange(2))  # fmt: skip
     assert decision.tokens.shape == (2, config.chunk_len)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_each_shipped_checkpoint_passes_the_task_check_for_its_own_task(task: str) -> None:
+    assert load_policy(task, task=task).config.task == task
+
+
+def test_a_checkpoint_for_another_task_is_refused_naming_both_tasks_and_the_fix() -> None:
+    with pytest.raises(CheckpointTaskError) as info:
+        load_policy(bundled_checkpoint("stack"), task="fork")
+    assert str(info.value) == (f"checkpoint {bundled_checkpoint('stack')} was trained for task 'stack', not 'fork'; "
+                               "pass --policy with a fork checkpoint or --task stack")  # fmt: skip
+    assert issubclass(CheckpointTaskError, CheckpointError), "the commands report it as they report CheckpointError"
+
+
+def test_a_checkpoint_that_does_not_name_its_task_is_checked_by_its_shapes() -> None:
+    policy = untrained("stack")
+    policy.config.task = ""
+    check_policy_task(policy, "stack", "ckpt")  # the shapes fit
+    with pytest.raises(CheckpointTaskError, match="takes 13 state and 4 action dimensions, task 'fork' has 5 and 2"):
+        check_policy_task(policy, "fork", "ckpt")
+    policy.instruction_tokenizer.max_len = 2
+    with pytest.raises(CheckpointTaskError, match="at most 2 words"):
+        check_policy_task(policy, "stack", "ckpt")
+
+
+def test_eval_with_a_checkpoint_for_another_task_prints_one_line_and_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
+    from capsviz.cli import main
+
+    assert main(["eval", "--task", "fork", "--policy", str(bundled_checkpoint("stack")), "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("capsviz eval: checkpoint ") and err.count("\n") == 1, err
+    assert "trained for task 'stack', not 'fork'" in err and "--task stack" in err

@@ -264,3 +264,54 @@ def test_refuses_to_overwrite_and_rejects_bad_input(run_dir: Path, policy_dir: P
         assert message in done.stderr and done.stderr.strip().count("\n") == 0, done.stderr
     assert {p.name: p.stat().st_mtime_ns for p in run_dir.iterdir()} == before
     assert not (tmp_path / "a").exists() and not (tmp_path / "c").exists()
+
+
+def _record_main(args: list[str]) -> int:
+    from capsviz.cli import main
+
+    torch.set_num_threads(1)
+    return main(["record", "--quiet", *args])
+
+
+def test_a_checkpoint_for_another_task_prints_one_line_and_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from capsviz.policy.checkpoints import bundled_checkpoint
+
+    out = tmp_path / "wrong_task"
+    assert _record_main(["--task", TASK, "--episodes", "1", "--out", str(out), "--policy", str(bundled_checkpoint("stack"))]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("capsviz record: checkpoint ") and err.count("\n") == 1, err
+    assert "trained for task 'stack', not 'fork'" in err
+    assert not out.exists(), "nothing is written before the checks pass"
+
+
+def test_scene_runs_the_task_in_a_users_mjcf_and_the_recordings_name_it(tmp_path: Path, policy_dir: Path) -> None:
+    from capsviz.sim import scene_path
+
+    scene = tmp_path / "my_fork.xml"
+    box = '<geom name="decor_box" type="box" pos="0.3 0.2 0.03" size="0.02 0.02 0.03" rgba="0.9 0.2 0.9 1"/>'
+    scene.write_text(scene_path(TASK).read_text().replace("<worldbody>", f"<worldbody>{box}", 1))
+    out = tmp_path / "run"
+    assert _record_main(["--task", TASK, "--episodes", "2", "--out", str(out), "--policy", str(policy_dir), "--scene", str(scene),
+                         "--method", "greedy", "--no-lookahead", "--recorder", "loop"]) == 0  # fmt: skip
+    rows = json.loads((out / "results.json").read_text())["per_episode"]
+    assert len(rows) == 2
+    for row in rows:
+        store = read(out / row["file"])
+        props = table(store, None, ["/__properties/**"])
+        assert props["property:capsviz:scene"][0][0] == str(scene.resolve())
+        paths = [str(p) for p in store.schema().entity_paths()]
+        assert any(p.endswith("/decor_box") for p in paths), "the sink logs the meshes of the user's scene"
+
+
+def test_a_bad_scene_prints_one_line_and_exits_2_before_anything_is_written(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    plane = tmp_path / "plane_and_box.xml"
+    plane.write_text('<mujoco><worldbody><geom type="plane" size="1 1 0.1"/>'
+                     '<body><freejoint/><geom type="box" size="0.05 0.05 0.05"/></body></worldbody></mujoco>')  # fmt: skip
+    cases = [(tmp_path / "nowhere.xml", "no such file"), (plane, "cannot run task 'fork': it has no body 'puck'")]
+    for scene, message in cases:
+        out = tmp_path / f"run_{scene.stem}"
+        assert _record_main(["--task", TASK, "--episodes", "1", "--out", str(out), "--scene", str(scene)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("capsviz record: ") and str(scene) in err and message in err, err
+        assert err.count("\n") == 1, err
+        assert not out.exists()

@@ -116,6 +116,7 @@ def start_live(
     fast: bool = False,
     lookahead: bool = True,
     paused: bool = False,
+    scene: str | Path | None = None,
     print_fn: Callable[[str], None] = print,
 ) -> LiveApp:
     """Start the servers (viser; Rerun's gRPC proxy and web viewer unless ``connect`` or not
@@ -178,7 +179,7 @@ def start_live(
 
     session = LiveSession(task, policy, config, method=method, policy_name=policy_name, sinks=[*rerun_sinks, report],
                           first_seed=first_seed, episodes=episodes, lookahead=lookahead, speed=0.0 if fast else 1.0,
-                          interrupt=sink.interrupt)  # fmt: skip
+                          interrupt=sink.interrupt, scene=scene)  # fmt: skip
     session.playing = not paused
     controls = LiveControls(server, session, task=task)
     view = TraceView(server)

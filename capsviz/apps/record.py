@@ -180,12 +180,16 @@ def record(
     progress: bool = True,
     on_event: Callable[[Event], None] | None = None,
     recorder: str = "process",
+    scene: str | Path | None = None,
 ) -> tuple[dict[str, Any], int | None]:
     """Record one episode per seed into the prepared run directory ``out``.
 
     ``recorder``: "process" builds and writes the recordings in a child process (``ProcessSink``), "loop"
     in this process, inside the control loop. The child is spawned, so a script that calls ``record``
     must keep its entry point under ``if __name__ == "__main__":``.
+
+    ``scene``: an MJCF file to run the task in instead of its bundled scene (it must keep the task's named
+    parts; each recording's ``scene`` property names it). None: the bundled scene.
 
     Returns:
         (the results table written to ``results.json``, the number of the signal that stopped the run or
@@ -239,7 +243,7 @@ def record(
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         run_episodes(task, policy, config, seeds, sinks=[sink, latency, on_end], method=method, policy_name=policy_name,
-                     batch_size=1, sim_states=lookahead, cameras=cameras)  # fmt: skip
+                     batch_size=1, sim_states=lookahead, cameras=cameras, scene=scene)  # fmt: skip
     except KeyboardInterrupt:
         signum = stopped[0] if stopped else int(signal.SIGINT)
         # Finalise the open file, then the table; further signals during clean-up are ignored.

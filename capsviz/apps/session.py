@@ -12,6 +12,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 from capsviz.caps import CapsConfig, preset
@@ -32,6 +33,7 @@ class LiveSession:
             as possible.
         on_step: called (under ``lock``) after every control step with the episode's trace.
         on_episode: called (under ``lock``) when an episode starts, with its trace.
+        scene: MJCF file to run the task in instead of its bundled scene (``CapsEnv``'s ``scene``).
     """
 
     def __init__(
@@ -48,6 +50,7 @@ class LiveSession:
         lookahead: bool = True,
         speed: float = 1.0,
         interrupt: Callable[[int, str], None] | None = None,
+        scene: str | Path | None = None,
     ) -> None:
         self.task, self.policy, self.config, self.method, self.policy_name = task, policy, config, method, policy_name
         self.collector = TraceCollector()
@@ -57,6 +60,7 @@ class LiveSession:
         self.lookahead = lookahead
         self.speed = speed
         self.interrupt = interrupt
+        self.scene = scene
         """Called with (episode index, reason) when a running episode is abandoned (reset); sinks finalise it."""
         self.lock = threading.RLock()
         self.playing = True
@@ -152,7 +156,7 @@ class LiveSession:
         seed = self.next_seed
         self.next_seed += 1
         self.loop = ControlLoop(self.task, self.policy, self.config, [seed], first_index=self._episode_index, sinks=self.sinks,
-                                method=self.method, policy_name=self.policy_name, lookahead=self.lookahead)  # fmt: skip
+                                method=self.method, policy_name=self.policy_name, lookahead=self.lookahead, scene=self.scene)  # fmt: skip
         if self._force_next:
             self.loop.force_system2, self._force_next = True, False
         self._episode_index += 1

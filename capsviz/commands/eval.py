@@ -14,7 +14,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
         "eval",
         help="paired evaluation of the decoding methods on a bundled task (success, 95%% CI, trigger rate, time)",
-        description="Run every method on the same seeds with a trained policy and print success with 95%% Wilson "
+        description="Run every method on the same seeds with a trained policy and print success with 95% Wilson "
         "intervals, paired wins/losses against greedy, trigger rate and time per episode relative to greedy.",
     )
     parser.add_argument("--task", required=True, help="bundled task (fork, sequential, stack)")
@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"capsviz eval: {error}", file=sys.stderr)
             return 2
     try:
-        policy = load_policy(args.policy or args.task)
+        policy = load_policy(args.policy or args.task, task=args.task)
     except CheckpointError as exc:
         print(f"capsviz eval: {exc}", file=sys.stderr)
         return 2

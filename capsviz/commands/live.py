@@ -24,6 +24,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--policy", default=None, help="checkpoint folder (default: the task's shipped checkpoint)")
     parser.add_argument("--episodes", type=int, default=None, help="stop after this many episodes (default: never)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
+    parser.add_argument("--scene", type=Path, default=None, metavar="PATH",
+                        help="MJCF file to use instead of the task's bundled scene (scenes/<task>.xml); it must keep "
+                             "the task's named parts (bodies, sites, joints, actuators, welds)")  # fmt: skip
     parser.add_argument("--n-mcmc", type=int, default=None, help="System-2 budget N (default: the preset's)")
     parser.add_argument("--alpha", type=float, default=None, help="sharpening exponent (default: the preset's)")
     parser.add_argument("--gamma", type=float, default=None, help="gate threshold (default: the preset's)")
@@ -63,10 +66,16 @@ def run(args: argparse.Namespace) -> int:
     except CapsInputError as exc:
         return fail(str(exc))
     from capsviz.apps.live import live
+    from capsviz.envs import check_scene
     from capsviz.policy.checkpoints import CheckpointError, load_policy
+    from capsviz.sim import SceneError
 
     try:
-        policy = load_policy(args.policy or args.task, device=args.device)
+        scene = None if args.scene is None else check_scene(args.task, args.scene)
+    except SceneError as exc:
+        return fail(str(exc))
+    try:
+        policy = load_policy(args.policy or args.task, device=args.device, task=args.task)
     except CheckpointError as exc:
         return fail(str(exc))
     import signal
@@ -80,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
              episodes=args.episodes, first_seed=args.seed, connect=args.connect, web_port=args.web_port,
              grpc_port=args.grpc_port, viser_port=args.viser_port, host=args.host, paused=args.paused,
              record_dir=None if args.no_record else args.record_dir, fast=args.fast,
-             exit_when_done=args.exit_when_done)  # fmt: skip
+             exit_when_done=args.exit_when_done, scene=scene)  # fmt: skip
     except KeyboardInterrupt:
         # Stopping a live session is how it normally ends: the open recording is finalised, exit 0.
         print("capsviz live: stopped; recordings finalised", file=sys.stderr)

@@ -22,6 +22,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--method", default="caps", help="method preset: greedy, sample, best_of_n, mh_alpha1, caps_always, caps (default)")
     parser.add_argument("--policy", default=None, help="checkpoint folder (default: the task's shipped checkpoint)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
+    parser.add_argument("--scene", type=Path, default=None, metavar="PATH",
+                        help="MJCF file to use instead of the task's bundled scene (scenes/<task>.xml); it must keep "
+                             "the task's named parts (bodies, sites, joints, actuators, welds)")  # fmt: skip
     parser.add_argument("--n-mcmc", type=int, default=None, help="System-2 budget N (default: the preset's)")
     parser.add_argument("--alpha", type=float, default=None, help="sharpening exponent (default: the preset's)")
     parser.add_argument("--gamma", type=float, default=None, help="gate threshold (default: the preset's)")
@@ -63,12 +66,18 @@ def run(args: argparse.Namespace) -> int:
     except CapsInputError as exc:
         return fail(str(exc))
     from capsviz.apps.record import RunExistsError, prepare_run_dir, record
+    from capsviz.envs import check_scene
     from capsviz.policy.checkpoints import CheckpointError, load_policy
+    from capsviz.sim import SceneError
 
     if args.out.exists() and args.out.is_dir() and any(args.out.iterdir()) and not args.overwrite:
         return fail(f"run directory {args.out} is not empty; pass --overwrite to replace its recordings")
     try:
-        policy = load_policy(args.policy or args.task, device=args.device)
+        scene = None if args.scene is None else check_scene(args.task, args.scene)
+    except SceneError as exc:
+        return fail(str(exc))
+    try:
+        policy = load_policy(args.policy or args.task, device=args.device, task=args.task)
     except CheckpointError as exc:
         return fail(str(exc))
     try:
@@ -79,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     results, signum = record(args.task, policy, config, seeds, out, method=args.method,
                              policy_name=str(args.policy or args.task), cameras=args.cameras,
                              lookahead=not args.no_lookahead, progress=not args.quiet,
-                             recorder=args.recorder)  # fmt: skip
+                             recorder=args.recorder, scene=scene)  # fmt: skip
     agg = results["aggregated"]
     done = f"{agg['n_episodes']} episode(s), success {agg['pc_success']:.1f}%" if agg["n_episodes"] else "no episode finished"
     if signum is not None:

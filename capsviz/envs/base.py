@@ -16,9 +16,53 @@ import gymnasium
 import mujoco
 import numpy as np
 
-from capsviz.sim import Physics, load_mjcf, scene_path
+from capsviz.sim import Physics, SceneError, load_mjcf, scene_path
 
 Obs = dict[str, np.ndarray]
+
+_OBJECT_TYPES: dict[str, mujoco.mjtObj] = {
+    "body": mujoco.mjtObj.mjOBJ_BODY,
+    "site": mujoco.mjtObj.mjOBJ_SITE,
+    "joint": mujoco.mjtObj.mjOBJ_JOINT,
+    "actuator": mujoco.mjtObj.mjOBJ_ACTUATOR,
+    "equality": mujoco.mjtObj.mjOBJ_EQUALITY,
+    "camera": mujoco.mjtObj.mjOBJ_CAMERA,
+}
+
+
+class SceneCheck:
+    """What a model lacks to run a task: the named parts it does not have, and the parts it has that do
+    not fit (wrong kind, order or size). A task fills one in ``CapsEnv._check_scene_parts``."""
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        self.model = model
+        self.missing: list[str] = []
+        """Named parts absent from the model, e.g. ``"body 'gripper'"``."""
+        self.wrong: list[str] = []
+        """Parts present but unfit, e.g. ``"joint 'red' must be a free joint"``."""
+
+    def find(self, kind: str, name: str) -> int:
+        """Id of the ``kind`` (body, site, joint, actuator, equality, camera) called ``name``; -1 when the
+        model has none, which is noted as missing."""
+        index = int(mujoco.mj_name2id(self.model, _OBJECT_TYPES[kind], name))
+        if index < 0:
+            self.missing.append(f"{kind} {name!r}")
+        return index
+
+    def require(self, ok: bool, problem: str) -> None:
+        """Note ``problem`` (a phrase such as ``"body 'gripper' must be a mocap body"``) unless ``ok``."""
+        if not ok:
+            self.wrong.append(problem)
+
+    def error(self, scene_file: Path, task: str, bundled: Path) -> SceneError | None:
+        """The ``SceneError`` naming ``scene_file``, ``task`` and every problem noted; None when there is none."""
+        problems = ([f"it has no {', '.join(self.missing)}"] if self.missing else []) + self.wrong
+        if not problems:
+            return None
+        return SceneError(
+            f"scene {scene_file} cannot run task {task!r}: {'; '.join(problems)} "
+            f"(a task's scene must keep the bundled scene's named parts; see {bundled})"
+        )
 
 
 @dataclass(frozen=True)
@@ -64,7 +108,11 @@ class CapsEnv(gymnasium.Env[Obs, np.ndarray], abc.ABC):
         render_camera: add ``"image"`` to every observation.
         camera: name of the MJCF camera to render.
         image_size: ``(height, width)`` in pixels of rendered images.
-        scene: MJCF file to load instead of the bundled one (it must keep the bodies the task uses).
+        scene: MJCF file to load instead of the bundled one. It must keep the named parts the task uses
+            (bodies, sites, joints, actuators, equalities as in the bundled scene); anything else may change.
+
+    Raises:
+        SceneError: the scene file does not load, or lacks a part the task uses (the message names them).
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"]}
@@ -94,9 +142,10 @@ class CapsEnv(gymnasium.Env[Obs, np.ndarray], abc.ABC):
         image_size: tuple[int, int] = (128, 128),
         scene: str | Path | None = None,
     ) -> None:
-        self.scene_file: Path = Path(scene) if scene is not None else scene_path(self.scene_name)
-        """The MJCF file the model was loaded from (viewers reload it for meshes)."""
+        self.scene_file: Path = Path(scene).expanduser().resolve() if scene is not None else scene_path(self.scene_name)
+        """The MJCF file the model was loaded from, absolute (viewers reload it for meshes)."""
         self.model: mujoco.MjModel = load_mjcf(self.scene_file)
+        self._check_scene(camera if render_camera else None)
         self.data: mujoco.MjData = mujoco.MjData(self.model)
         self.physics: Physics = self._make_physics(self.model)
         self.control_dt: float = float(self.model.opt.timestep * self.physics.n_substeps)
@@ -117,6 +166,11 @@ class CapsEnv(gymnasium.Env[Obs, np.ndarray], abc.ABC):
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (self.action_dim,), np.float32)
 
     # ---- what a task provides -------------------------------------------------------------------
+
+    @abc.abstractmethod
+    def _check_scene_parts(self, check: SceneCheck) -> None:
+        """Note in ``check`` every part of ``check.model`` that the task's physics, reset and state use
+        (``check.find`` each named part, ``check.require`` each kind, order or size they rely on)."""
 
     @abc.abstractmethod
     def _make_physics(self, model: mujoco.MjModel) -> Physics:
@@ -200,6 +254,15 @@ class CapsEnv(gymnasium.Env[Obs, np.ndarray], abc.ABC):
             self._renderer = None
 
     # ---- helpers --------------------------------------------------------------------------------
+
+    def _check_scene(self, camera: str | None) -> None:
+        """Raise ``SceneError`` when the loaded model lacks a part the task uses (or ``camera``, if given)."""
+        check = SceneCheck(self.model)
+        self._check_scene_parts(check)
+        if camera is not None:
+            check.find("camera", camera)
+        if (error := check.error(self.scene_file, self.task, scene_path(self.scene_name))) is not None:
+            raise error
 
     def _observe(self) -> Obs:
         obs: Obs = {"state": self.state()}

@@ -25,7 +25,7 @@ from typing import Any, ClassVar
 import mujoco
 import numpy as np
 
-from capsviz.envs.base import CapsEnv, Expert, Obs, Progress
+from capsviz.envs.base import CapsEnv, Expert, Obs, Progress, SceneCheck
 
 MAX_SPEED = 0.4  # m/s at |action| = 1
 START = np.array([0.0, -0.2])
@@ -95,6 +95,22 @@ class ForkEnv(CapsEnv):
         super().__init__(**kwargs)
         self.route: str | None = None
         """Route the puck took: ``"channel"``, ``"around"``, or None while undecided."""
+
+    def _check_scene_parts(self, check: SceneCheck) -> None:
+        # PuckPhysics and the state read qpos[:2] / qvel[:2] as the puck's x, y and write ctrl[:2] as its servos.
+        m = check.model
+        check.find("body", "puck")
+        check.find("site", "ee")
+        for index, joint in enumerate(("puck_x", "puck_y")):
+            if (j := check.find("joint", joint)) >= 0:
+                slide = m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE
+                check.require(slide, f"joint {joint!r} must be a slide joint")
+                check.require(not slide or (m.jnt_qposadr[j] == index and m.jnt_dofadr[j] == index),
+                              f"joint {joint!r} must be joint {index} of the model (it is joint {j})")  # fmt: skip
+        for index, actuator in enumerate(("vx", "vy")):
+            if (a := check.find("actuator", actuator)) >= 0:
+                check.require(a == index, f"actuator {actuator!r} must be actuator {index} of the model (it is {a})")
+        check.require(m.nuserdata >= 2, f'it needs <size nuserdata="2"/> for the gust and wall flags (it has {m.nuserdata})')
 
     def _make_physics(self, model: mujoco.MjModel) -> PuckPhysics:
         return PuckPhysics(model)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+from pathlib import Path
 from typing import Any
 
 from capsviz.envs.base import CapsEnv
@@ -32,3 +33,15 @@ def env_class(task: str) -> type[CapsEnv]:
 def make_env(task: str, **kwargs: Any) -> CapsEnv:
     """Build the ``task`` environment; ``kwargs`` go to ``CapsEnv.__init__`` (render_camera, camera, image_size, scene)."""
     return env_class(task)(**kwargs)
+
+
+def check_scene(task: str, scene: str | Path) -> Path:
+    """Load ``scene`` as ``task``'s scene and check it has the parts the task uses; returns its absolute path.
+
+    Raises:
+        UnknownTaskError: ``task`` is not in ``TASKS``.
+        SceneError: the file does not load, or lacks a part the task uses (the message names them).
+    """
+    env = make_env(task, scene=scene)
+    env.close()
+    return env.scene_file

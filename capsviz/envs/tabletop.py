@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 import mujoco
 import numpy as np
 
-from capsviz.envs.base import CapsEnv, Expert, Obs
+from capsviz.envs.base import CapsEnv, Expert, Obs, SceneCheck
 
 BLOCKS: tuple[str, ...] = ("red", "green", "blue")
 BLOCK_HALF = 0.02  # m, half edge of every block
@@ -55,7 +55,7 @@ class GripperPhysics:
         gripper = mujoco.mj_name2id(m, obj.mjOBJ_BODY, "gripper")
         sets = {
             "ee_site": mujoco.mj_name2id(m, obj.mjOBJ_SITE, "ee"),
-            "mocap": int(m.body_mocapid[gripper]),
+            "mocap": int(m.body_mocapid[gripper]) if gripper >= 0 else -1,
             "fingers": np.array([mujoco.mj_name2id(m, obj.mjOBJ_ACTUATOR, f"finger_{s}") for s in ("left", "right")]),
             "welds": np.array([mujoco.mj_name2id(m, obj.mjOBJ_EQUALITY, f"grasp_{b}") for b in BLOCKS]),
             "block_qpos": np.array([m.jnt_qposadr[mujoco.mj_name2id(m, obj.mjOBJ_JOINT, b)] for b in BLOCKS]),
@@ -133,6 +133,22 @@ class TabletopEnv(CapsEnv):
     ACTION_NAMES: ClassVar[tuple[str, ...]] = ("dx", "dy", "dz", "grip")
     has_gripper: ClassVar[bool] = True
     physics: GripperPhysics
+
+    def _check_scene_parts(self, check: SceneCheck) -> None:
+        # GripperPhysics moves the mocap "gripper", drives the finger actuators, switches the grasp_* welds and
+        # reads each block's pose from its free joint (7 qpos: xyz and quaternion).
+        m = check.model
+        if (gripper := check.find("body", "gripper")) >= 0:
+            check.require(m.body_mocapid[gripper] >= 0, "body 'gripper' must be a mocap body (mocap=\"true\")")
+        check.find("site", "ee")
+        for side in ("left", "right"):
+            check.find("actuator", f"finger_{side}")
+        for block in BLOCKS:
+            if (weld := check.find("equality", f"grasp_{block}")) >= 0:
+                check.require(m.eq_type[weld] == mujoco.mjtEq.mjEQ_WELD, f"equality 'grasp_{block}' must be a weld")
+        for block in BLOCKS:
+            if (joint := check.find("joint", block)) >= 0:
+                check.require(m.jnt_type[joint] == mujoco.mjtJoint.mjJNT_FREE, f"joint {block!r} must be a free joint")
 
     def _make_physics(self, model: mujoco.MjModel) -> GripperPhysics:
         return GripperPhysics(model)

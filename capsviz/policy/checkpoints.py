@@ -9,7 +9,11 @@ CHECKPOINTS_DIR = Path(__file__).resolve().parent / "checkpoints"
 
 
 class CheckpointError(FileNotFoundError):
-    """A checkpoint folder is missing, incomplete or unreadable."""
+    """A checkpoint folder is missing, incomplete or unreadable, or holds a policy for another task."""
+
+
+class CheckpointTaskError(CheckpointError):
+    """A checkpoint loads but was trained for another task (or another state, action or instruction shape)."""
 
 
 def bundled_checkpoint(task: str) -> Path:
@@ -17,11 +21,16 @@ def bundled_checkpoint(task: str) -> Path:
     return CHECKPOINTS_DIR / task
 
 
-def load_policy(path_or_task: str | Path, device: str = "cpu"):  # -> CapsTokenPolicy (lazy import)
+def load_policy(path_or_task: str | Path, device: str = "cpu", task: str | None = None):  # -> CapsTokenPolicy
     """Load a ``CapsTokenPolicy`` from a checkpoint folder, or the shipped one for a task name.
+
+    Args:
+        task: when given, the task the policy is to run; a policy trained for another one is refused
+            (``check_policy_task``).
 
     Raises:
         CheckpointError: naming the folder or file that is missing or broken, and what to do.
+        CheckpointTaskError: the policy was trained for another task than ``task``.
     """
     path = Path(path_or_task)
     if not path.exists() and "/" not in str(path_or_task) and bundled_checkpoint(str(path_or_task)).exists():
@@ -44,4 +53,36 @@ def load_policy(path_or_task: str | Path, device: str = "cpu"):  # -> CapsTokenP
         policy = CapsTokenPolicy.from_pretrained(path, config=config, strict=True)
     except Exception as exc:  # lerobot/draccus/safetensors raise many types; name the file instead
         raise CheckpointError(f"could not load the checkpoint in {path}: {exc}") from exc
+    if task is not None:
+        check_policy_task(policy, task, path)
     return policy.eval()
+
+
+def check_policy_task(policy, task: str, folder: str | Path) -> None:  # policy: CapsTokenPolicy
+    """Refuse a policy that cannot run ``task``: one trained for another task (``config.task``; empty in a
+    checkpoint that does not name its task), or one whose state or action size differs from the task's or
+    whose instruction length is shorter than the task's longest instruction.
+
+    Raises:
+        CheckpointTaskError: naming ``folder``, the two tasks (or sizes) and the options that fix it.
+        UnknownTaskError: ``task`` is not a registered task.
+    """
+    from capsviz.envs import env_class
+
+    env = env_class(task)
+    config = policy.config
+    fix = f"pass --policy with a {task} checkpoint or --task {config.task or '<its task>'}"
+    if config.task and config.task != task:
+        raise CheckpointTaskError(f"checkpoint {folder} was trained for task {config.task!r}, not {task!r}; {fix}")
+    if (config.state_dim, config.action_dim) != (env.state_dim, env.action_dim):
+        raise CheckpointTaskError(
+            f"checkpoint {folder} takes {config.state_dim} state and {config.action_dim} action dimensions, task "
+            f"{task!r} has {env.state_dim} and {env.action_dim}; {fix}"
+        )
+    tokenizer = policy.instruction_tokenizer
+    longest = max(env.INSTRUCTIONS, key=lambda text: len(tokenizer.words_of(text)))
+    if len(tokenizer.words_of(longest)) > tokenizer.max_len:
+        raise CheckpointTaskError(
+            f"checkpoint {folder} reads instructions of at most {tokenizer.max_len} words, task {task!r} has "
+            f"{longest!r}; {fix}"
+        )

@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -41,6 +42,7 @@ def run_episodes(
     cameras: bool = False,
     progress: Callable[[int], None] | None = None,
     sim_states: bool = False,
+    scene: str | Path | None = None,
 ) -> list[EpisodeEnded]:
     """Run one episode per seed, ``batch_size`` environments at a time; returns their summaries.
 
@@ -50,12 +52,13 @@ def run_episodes(
             computes the ghost paths (``capsviz.sinks.GhostPaths``, e.g. in a recording process).
         cameras: render the env's camera into every ``StepTaken`` (MUJOCO_GL must work).
         progress: called with the number of episodes just finished.
+        scene: MJCF file to run the task in instead of its bundled scene (``CapsEnv``'s ``scene``).
     """
     results: list[EpisodeEnded] = []
     for start in range(0, len(seeds), batch_size):
         loop = ControlLoop(task, policy, config, seeds[start : start + batch_size], first_index=start, sinks=sinks,
                            method=method, policy_name=policy_name, lookahead=lookahead, cameras=cameras,
-                           sim_states=sim_states)  # fmt: skip
+                           sim_states=sim_states, scene=scene)  # fmt: skip
         while not loop.done:
             ended = loop.step()
             if progress and ended:
@@ -87,6 +90,7 @@ class ControlLoop:
         lookahead: bool = False,
         cameras: bool = False,
         sim_states: bool = False,
+        scene: str | Path | None = None,
     ) -> None:
         self.task, self.policy, self.seeds = task, policy, list(seeds)
         self.sim_states = sim_states and bool(sinks)
@@ -98,7 +102,7 @@ class ControlLoop:
         self.force_system2 = False
         """When set, the next decision runs System 2 whatever the gate says (then it clears itself)."""
         self.sinks = list(sinks)
-        self.envs: list[CapsEnv] = [make_env(task, render_camera=cameras) for _ in self.seeds]
+        self.envs: list[CapsEnv] = [make_env(task, render_camera=cameras, scene=scene) for _ in self.seeds]
         self.obs = [env.reset(seed=seed)[0] for env, seed in zip(self.envs, self.seeds)]
         n = len(self.envs)
         self.episode_ids = list(range(first_index, first_index + n))
