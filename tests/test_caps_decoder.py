@@ -152,10 +152,11 @@ def distinct_proposals(cuts: list[int], k: int) -> int:
 def test_only_gated_items_enter_system_2_in_one_batch() -> None:
     """System 1 is one call per token for the whole batch; with a full-depth proposal tree, System 2 is
     one pre-fetched pass: at most L - 1 calls over the gated chains' tree rows only, and at position p
-    only the rows whose prefix is new run the model: each chain's root, and each distinct proposal whose
-    cut is at or before p. Iteration k has 2**k nodes in the full tree (one per subset of the earlier
-    iterations that moved the chunk), but many propose the same chunk (a move whose cut is after k's, or
-    that a later move with an earlier cut overwrote, does not reach k's prefix): those are computed once."""
+    only the rows whose prefix is new run the model: each distinct proposal whose cut is at or before p
+    (the current chunks' own cache is grafted from, not recomputed). Iteration k has 2**k nodes in the
+    full tree (one per subset of the earlier iterations that moved the chunk), but many propose the same
+    chunk (a move whose cut is after k's, or that a later move with an earlier cut overwrote, does not
+    reach k's prefix): those are computed once."""
     model = Recorder(tabular(3, vocab=4, length=4))
     config = CapsConfig(gate="random", gate_rate=0.3, n_mcmc=6, prefetch=6, prefetch_depth=6)
     decision = decode_chunk(model, torch.zeros(40), config, seeds=torch.arange(40))
@@ -169,9 +170,53 @@ def test_only_gated_items_enter_system_2_in_one_batch() -> None:
     assert bool((cuts >= 0).all())  # all 6 iterations ran
     distinct = torch.tensor([[distinct_proposals(cuts[:, g].tolist(), k) for g in range(gated)] for k in range(6)])
     start = int(cuts.min())
-    expected = [gated + int((distinct * (cuts <= p)).sum()) for p in range(start, model.chunk_len - 1)]
+    expected = [int((distinct * (cuts <= p)).sum()) for p in range(start, model.chunk_len - 1)]
     assert system2 == expected
     assert max(system2) < gated * 2**6
+
+
+class WithoutGraft:
+    """A model's prefix cache without the optional ``graft``; records the rows of every cached call."""
+
+    def __init__(self, model) -> None:
+        self.model, self.vocab_size, self.chunk_len, self.rows = model, model.vocab_size, model.chunk_len, []
+
+    def next_logits(self, context, prefix):
+        return self.model.next_logits(context, prefix)
+
+    def start(self, context):
+        state, logits = self.model.start(context)
+        self.rows.append(logits.shape[0])
+        return state, logits
+
+    def extend(self, state, tokens):
+        self.rows.append(tokens.shape[0])
+        return self.model.extend(state, tokens)
+
+    def fork(self, state, rows, length):
+        return self.model.fork(state, rows, length)
+
+
+class Grafting(WithoutGraft):
+    def graft(self, state, rows, donor, donor_rows, length):
+        return self.model.graft(state, rows, donor, donor_rows, length)
+
+
+@pytest.mark.parametrize("config", [preset("caps_always", n_mcmc=12), preset("caps", gate="random", gate_rate=0.5, n_mcmc=9),
+                                    preset("caps", gate="random", gate_rate=0.5, n_mcmc=9, prefetch=2)], ids=str)  # fmt: skip
+def test_a_cache_without_graft_re_runs_the_current_chunks_and_decides_the_same(config: CapsConfig) -> None:
+    """``graft`` is optional: without it each pre-fetch pass re-runs the current chunks from the pass's
+    first cut (one more row per chain in those calls), and every decision is the same."""
+    for model, context in [(tabular(2, length=5), torch.zeros(24)), transformer(batch=24)]:
+        batch = next(iter(context.values())).shape[0] if isinstance(context, dict) else context.shape[0]
+        seeds = torch.arange(batch) * 13
+        plain, grafting = WithoutGraft(model), Grafting(model)
+        without = decode_chunk(plain, context, config, seeds=seeds)
+        grafted = decode_chunk(grafting, context, config, seeds=seeds)
+        assert int(without.gate_fired.sum()) > 0
+        assert same_decision(without, grafted)
+        assert without.model_calls == grafted.model_calls
+        assert sum(plain.rows) > sum(grafting.rows)
 
 
 def test_always_on_caps_decodes_system_1_in_its_first_pass_and_decides_the_same() -> None:

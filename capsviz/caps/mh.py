@@ -39,7 +39,7 @@ from capsviz.caps import rng
 from capsviz.caps._buffers import CallCounter, System2Result
 from capsviz.caps.config import CapsConfig
 from capsviz.caps.decision import System2Trace
-from capsviz.caps.model import PrefixCacheModel, UncachedPrefix, check_finite, check_logits
+from capsviz.caps.model import PrefixCacheModel, UncachedPrefix, check_finite, check_logits, grafting
 
 
 def acceptance_log_ratio(
@@ -204,6 +204,7 @@ def metropolis_hastings(
     active = torch.arange(chains, device=device)  # chains still running, in the row order of `state`
 
     u_cut_all, u_accept_all, u_token_all = rng.mh_uniforms(seeds, n_iter, length)  # [G, N], [G, N], [G, N, L]
+    grafter = grafting(iface)
 
     while active.numel() > 0:
         n_active = active.numel()
@@ -228,20 +229,34 @@ def metropolis_hastings(
         join_cut = torch.where(duplicate, length, row_cut)  # a duplicate never runs: it replays its twin
         row_root = base_row.repeat_interleave(width)
 
-        # The model runs only where a row's prefix is new: at position p, on the roots (they hold the
-        # current chunks' cache) and on the rows that resample from p or earlier. A row joins at its cut,
-        # forked from its source at p - 1 (the row whose prefix it shares); before that it replays.
-        # The schedule is read once, on the host: rows in order of their cut, joined[p] of them cut <= p.
-        order = torch.argsort(join_cut, stable=True)
-        joined = torch.bincount(join_cut, minlength=length + 1).cumsum(0).tolist()
+        # The model runs only where a row's prefix is new: on the rows that resample from p or earlier,
+        # and, without ``graft`` or while decoding the greedy chunks, on the roots (they hold the current
+        # chunks' cache). A row joins at its cut, forked from its holder, the row whose prefix it shares
+        # (its source at p - 1); before that it replays. With ``graft``, a row whose holder is its root
+        # forks straight from ``state``, the roots' own cache, which the model then need not run again.
+        # The schedule is read once, on the host: rows in order of their cut (at one cut, those held by a
+        # proposal first), joined[p] of them cut <= p, grafted[p] of those at p held by their root.
         decoding = decode_greedy and greedy is None  # this pass also decodes the greedy chunks
-        start = 0 if decoding else next(p for p in range(length) if joined[p] > 0)
+        root_free = grafter is not None and not decoding
         roots = base_row
+        if root_free:
+            at_join = source.gather(1, (join_cut - 1).clamp(0, length - 1).unsqueeze(1)).squeeze(1)
+            from_root = (join_cut == 0) | (at_join == row_root)
+            order = torch.argsort(join_cut * 2 + from_root, stable=True)
+            counts = torch.stack([torch.bincount(join_cut, minlength=length + 1),
+                                  torch.bincount(join_cut[from_root], minlength=length + 1)]).tolist()  # fmt: skip
+            grafted = counts[1]
+        else:
+            order = torch.argsort(join_cut, stable=True)
+            counts = [torch.bincount(join_cut, minlength=length + 1).tolist()]
+        joined = [sum(counts[0][: p + 1]) for p in range(length + 1)]
+        start = 0 if decoding else next(p for p in range(length) if joined[p] > 0)
         extending = joined[length - 2] if length > 1 else 0  # rows that ever run the model, roots aside
-        state_order = torch.cat([roots, order[:extending]])  # pass_state's rows, as row ids
+        state_order = order[:extending] if root_free else torch.cat([roots, order[:extending]])  # pass_state's rows
+        n_base = 0 if root_free else n_active
         slot = torch.full((row_cut.numel(),), -1, dtype=torch.int64, device=device)  # row -> pass_state row
         slot[state_order] = torch.arange(state_order.numel(), device=device)
-        pass_state = iface.fork(state, local, start)
+        pass_state = None if root_free else iface.fork(state, local, start)
         tokens = chunk[row_chain]  # [R, L]; the root rows hold the current chunks (replay)
         lp_rows = base_lp[row_chain]  # [R, L, V]
         drawn = torch.zeros(row_cut.numel(), dtype=torch.int64, device=device)
@@ -251,9 +266,14 @@ def metropolis_hastings(
             before, upto = (joined[p - 1] if p > 0 else 0), joined[p]
             if upto > before and p < length - 1:  # rows joining at p (at L - 1 nothing is extended)
                 joining = order[before:upto]
-                holder = source[joining, p - 1] if p > 0 else row_root[joining]
-                kept = torch.arange(n_active + before, device=device)
-                pass_state = iface.fork(pass_state, torch.cat([kept, slot[holder]]), p)
+                kept = torch.arange(n_base + before, device=device)
+                if root_free:
+                    held = upto - before - grafted[p]  # the first `held` of them fork from a proposal
+                    holder = source[joining[:held], p - 1]
+                    pass_state = grafter.graft(pass_state, torch.cat([kept, slot[holder]]), state, row_root[joining[held:]] // width, p)
+                else:
+                    holder = source[joining, p - 1] if p > 0 else row_root[joining]
+                    pass_state = iface.fork(pass_state, torch.cat([kept, slot[holder]]), p)
             if decoding:  # System 1: the root's token at p is its argmax (its log-probs at p are known)
                 tokens[roots, p] = lp_rows[roots, p].argmax(-1)
             drawing = order[:upto]  # the rows with cut <= p draw their token at p
@@ -262,8 +282,8 @@ def metropolis_hastings(
             # Row r's token at p is the one drawn by its nearest ancestor-or-self that resamples at p,
             # or its root's when none does (then source[r, p] is the root).
             tokens[:, p] = drawn[source[:, p]]
-            if p < length - 1:
-                running = state_order[: n_active + min(upto, extending)]
+            if p < length - 1 and n_base + min(upto, extending) > 0:
+                running = state_order[: n_base + min(upto, extending)]
                 pass_state, logits = iface.extend(pass_state, tokens[running, p])
                 calls.count += 1
                 logits = check_logits(logits, running.numel(), vocab, where)
@@ -328,10 +348,23 @@ def metropolis_hastings(
         keep = (done[active] < n_iter).nonzero().squeeze(1)
         if keep.numel() > 0:  # a chunk's cache is that of its source at L - 2 (same first L - 1 tokens)
             holder = source[final_row[keep], length - 2] if length > 1 else row_root[final_row[keep]]
-            state = iface.fork(pass_state, slot[holder], length - 1)
+            if root_free:  # chains whose holder is their root keep their cache from `state`: put them last
+                by_root = torch.argsort((holder == row_root[final_row[keep]]).to(torch.int8), stable=True)
+                keep, holder = keep[by_root], holder[by_root]
+                held = int((slot[holder] >= 0).sum())
+                state = grafter.graft(pass_state, slot[holder[:held]], state, row_root[holder[held:]] // width, length - 1)
+            else:
+                state = iface.fork(pass_state, slot[holder], length - 1)
         active = active[keep]
 
     return System2Result(chunk, lp_tok.sum(-1), trace, greedy, greedy_lp, first_pass_end)
+
+
+@functools.lru_cache(maxsize=16)
+def _hash_weights(width: int, device: torch.device) -> torch.Tensor:
+    """``[width]`` fixed odd int64 multipliers: ``(keys * w).sum(1)`` (wrapping) hashes rows of small ints."""
+    generator = torch.Generator().manual_seed(0x5EED)
+    return (torch.randint(-(2**62), 2**62, (width,), generator=generator, dtype=torch.int64) | 1).to(device)
 
 
 def _replay_sources(
@@ -363,14 +396,18 @@ def _replay_sources(
         level_rows = (base_row.unsqueeze(1) + level.to(device).unsqueeze(0)).reshape(-1)
         own = row_cut[level_rows].unsqueeze(1) <= positions
         source[level_rows] = torch.where(own, level_rows.unsqueeze(1), source[row_parent[level_rows]])
-        # this level's proposals against every proposal so far: same group and same prefix sources
+        # this level's proposals against every proposal so far: same group and same prefix sources,
+        # found through a 64-bit hash of both (one 1-D unique) and then checked, so a collision only
+        # leaves two proposals computed apart
         candidates = ((row_depth <= depth) & (row_group >= 0)).nonzero().squeeze(1)
         prefix = torch.where(row_cut[candidates].unsqueeze(1) <= positions, -1, source[candidates])
-        keys = torch.cat([row_group[candidates].unsqueeze(1), prefix], dim=1)
-        _, twin_of = torch.unique(keys, dim=0, return_inverse=True)
+        keys = torch.cat([row_group[candidates].unsqueeze(1), prefix], dim=1)  # [C, 1 + L]
+        _, twin_of = torch.unique((keys * _hash_weights(length + 1, device)).sum(1), return_inverse=True)
         first = torch.full((int(twin_of.max()) + 1,), row_cut.numel(), dtype=torch.int64, device=device)
         first = first.scatter_reduce(0, twin_of, candidates, reduce="amin")[twin_of]  # shallowest twin (lowest row)
-        twins = first != candidates
+        slot_of = torch.empty(row_cut.numel(), dtype=torch.int64, device=device)
+        slot_of[candidates] = torch.arange(candidates.numel(), device=device)
+        twins = (first != candidates) & (keys[slot_of[first]] == keys).all(1)
         source[candidates[twins]] = source[first[twins]]
         duplicate[candidates[twins]] = True
     return source, duplicate

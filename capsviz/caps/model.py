@@ -61,6 +61,20 @@ class PrefixCacheModel(TokenModel, Protocol):
         ...
 
 
+@runtime_checkable
+class GraftingPrefixCache(PrefixCacheModel, Protocol):
+    """A prefix cache that can also combine two states. Optional: with it, MH does not re-run the model on
+    the current chunks in each pre-fetch pass (their cache is kept and proposals fork from it directly);
+    decisions are the same either way."""
+
+    def graft(self, state: Any | None, rows: torch.Tensor, donor: Any, donor_rows: torch.Tensor, length: int) -> Any:
+        """A state holding rows ``rows`` of ``state`` followed by rows ``donor_rows`` of ``donor``, every row cut
+        to its first ``length`` tokens. ``state`` (None: no rows from it) is used up as by ``fork``; ``donor``
+        is only read and stays valid: the decoder grafts from it again. ``length`` is at most each state's
+        prefix length."""
+        ...
+
+
 def context_batch_size(context: Context) -> int:
     """B: the leading dimension shared by every tensor in the context."""
     sizes = {leaf.shape[0] for leaf in _leaves(context)}
@@ -85,6 +99,20 @@ def index_context(context: Context, rows: torch.Tensor) -> Context:
     if isinstance(context, dict):
         return {key: index_context(value, rows) for key, value in context.items()}
     return context  # non-tensor leaves (e.g. a shared string) are shared by every row
+
+
+def concat_context(first: Context, second: Context) -> Context:
+    """The rows of ``first`` followed by those of ``second`` (two contexts of the same structure)."""
+    if isinstance(first, torch.Tensor):
+        return torch.cat([first, second.to(first.device)])  # type: ignore[union-attr]
+    if isinstance(first, dict):
+        return {key: concat_context(value, second[key]) for key, value in first.items()}  # type: ignore[index]
+    return first
+
+
+def grafting(iface: object) -> GraftingPrefixCache | None:
+    """``iface`` when it has ``graft`` (``GraftingPrefixCache``), else None."""
+    return iface if callable(getattr(iface, "graft", None)) else None  # type: ignore[return-value]
 
 
 def _leaves(context: Context) -> list[torch.Tensor]:
@@ -158,6 +186,15 @@ class UncachedPrefix:
     def fork(self, state: _UncachedState, rows: torch.Tensor, length: int) -> _UncachedState:
         rows = rows.to(state.prefix.device)
         return _UncachedState(index_context(state.context, rows), state.prefix[rows, :length])
+
+    def graft(
+        self, state: _UncachedState | None, rows: torch.Tensor, donor: _UncachedState, donor_rows: torch.Tensor, length: int
+    ) -> _UncachedState:
+        grafted = self.fork(donor, donor_rows, length)
+        if state is None:
+            return grafted
+        kept = self.fork(state, rows, length)
+        return _UncachedState(concat_context(kept.context, grafted.context), torch.cat([kept.prefix, grafted.prefix]))
 
 
 def prefix_interface(model: TokenModel, use_cache: bool) -> PrefixCacheModel | UncachedPrefix:

@@ -119,6 +119,13 @@ class TabularTokenModel:
         code = code // self.vocab_size ** (state.length - length)  # drop the last tokens
         return _TableState(self._offsets[length] + code, length)
 
+    def graft(
+        self, state: _TableState | None, rows: torch.Tensor, donor: _TableState, donor_rows: torch.Tensor, length: int
+    ) -> _TableState:
+        grafted = self.fork(donor, donor_rows, length).rows
+        kept = self.fork(state, rows, length).rows if state is not None else grafted[:0]
+        return _TableState(torch.cat([kept, grafted]), length)
+
     # -- exact distributions -----------------------------------------------------------------------------
     def all_chunks(self) -> torch.Tensor:
         """``[V**L, L]`` int64: every chunk, in base-V order."""

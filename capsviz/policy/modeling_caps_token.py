@@ -97,6 +97,9 @@ class CapsTokenPolicy(PreTrainedPolicy):
     def fork(self, state: KVCache, rows: Tensor, length: int) -> KVCache:
         return self.net.fork(state, rows, length)
 
+    def graft(self, state: KVCache | None, rows: Tensor, donor: KVCache, donor_rows: Tensor, length: int) -> KVCache:
+        return self.net.graft(state, rows, donor, donor_rows, length)
+
     # -- LeRobot PreTrainedPolicy --------------------------------------------------------------------------
     def get_optim_params(self) -> dict:
         return self.parameters()

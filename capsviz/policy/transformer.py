@@ -264,5 +264,29 @@ class ActionTokenTransformer(nn.Module):
             kv = copy
         return KVCache(kv, state.mask[rows], state.bias[rows], state.context_len, length)
 
+    def graft(self, state: KVCache | None, rows: torch.Tensor, donor: KVCache, donor_rows: torch.Tensor, length: int) -> KVCache:
+        # Like fork, appending in place when ``state`` keeps its rows in order and has room; the donor's
+        # buffer is only read (a new state never shares it).
+        donor_rows = donor_rows.to(donor.mask.device)
+        if state is None:
+            n = donor_rows.numel()
+            kv = donor.kv.new_empty((donor.kv.shape[0], max(4 * n, 64), *donor.kv.shape[2:]))
+            kv[:, :n] = donor.kv[:, donor_rows]
+            return KVCache(kv, donor.mask[donor_rows], donor.bias[donor_rows], donor.context_len, length)
+        rows = rows.to(state.mask.device)
+        kept, own, total = state.batch, rows.numel(), rows.numel() + donor_rows.numel()
+        kv = state.kv
+        in_place = kept <= own and total <= kv.shape[1] and torch.equal(rows[:kept], torch.arange(kept, device=rows.device))
+        if in_place:
+            kv[:, kept:own] = kv[:, rows[kept:]]
+        else:
+            copy = kv.new_empty((kv.shape[0], max(4 * total, 64), *kv.shape[2:]))
+            copy[:, :own] = kv[:, rows]
+            kv = copy
+        kv[:, own:total] = donor.kv[:, donor_rows]
+        mask = torch.cat([state.mask[rows], donor.mask[donor_rows]])
+        bias = torch.cat([state.bias[rows], donor.bias[donor_rows]])
+        return KVCache(kv, mask, bias, state.context_len, length)
+
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
