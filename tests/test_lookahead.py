@@ -132,3 +132,26 @@ def test_a_lookahead_from_a_saved_integration_state_predicts_what_one_from_the_l
     np.testing.assert_array_equal(elsewhere.final_qpos, live.final_qpos)
     with pytest.raises(ValueError, match="integration state"):
         Lookahead(env)(state[:-1], chunks)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_chunks_that_share_leading_actions_are_predicted_as_if_each_were_rolled_out_alone(task: str) -> None:
+    """MH proposals keep the current chunk's prefix, and repeat one another: the prefix-tree roll-out
+    gives every chunk exactly the prediction of a roll-out of that chunk by itself."""
+    env, actions, start = _env_at_window(task, seed=11, count=60)
+    base = np.stack(actions[start : start + 5])  # [5, D]
+    rng = np.random.default_rng(4)
+    chunks = []
+    for keep in (0, 2, 5, 3, 2, 5, 1, 4, 0):  # repeats, shared prefixes of every length, a full duplicate
+        chunk = base.copy()
+        chunk[keep:] = rng.uniform(-1, 1, (5 - keep, env.action_dim))
+        chunks.append(chunk)
+    chunks.append(chunks[3].copy())
+    chunks = np.stack(chunks)
+    together = Lookahead(env)(env.data, chunks, bodies=True)
+    for k, chunk in enumerate(chunks):
+        alone = Lookahead(env)(env.data, chunk[None], bodies=True)
+        np.testing.assert_array_equal(together.ee_path[k], alone.ee_path[0])
+        np.testing.assert_array_equal(together.body_pos[k], alone.body_pos[0])
+        np.testing.assert_array_equal(together.final_qpos[k], alone.final_qpos[0])
+        np.testing.assert_array_equal(together.final_mocap_pos[k], alone.final_mocap_pos[0])

@@ -6,6 +6,12 @@ candidate roll-out (``mujoco.mj_copyData``) and steps it with the environment's 
 map, so a prediction equals what stepping the chunk for real would do. It can also start from an
 ``integration_state`` vector taken earlier or in another process (``mujoco.mj_setState``): the
 physics maps read only that state, so the prediction is the same.
+
+Candidates often share leading actions (an MH proposal keeps the prefix before its cut; the executed
+chunk is one of the proposals or the greedy chunk), so the chunks are rolled out as a prefix tree:
+in lexicographic order, each one restarts from the saved integration state after the actions it
+shares with the previous one, and a chunk equal to the previous one costs nothing. The results are
+those of rolling every chunk out from the start, bit for bit, at the cost of the distinct prefixes.
 """
 
 from __future__ import annotations
@@ -115,15 +121,32 @@ class Lookahead:
         body_pos = np.empty((k_count, steps, model.nbody, 3)) if bodies else None
         final_qpos = np.empty((k_count, model.nq))
         final_mocap = np.empty((k_count, model.nmocap, 3))
-        for k in range(k_count):
-            reset()
-            for t in range(steps):
+        # saved[t]: the integration state after the first t actions of the chunk rolled out last (t >= 1)
+        saved = np.empty((steps, mujoco.mj_stateSize(model, INTEGRATION_STATE)))
+        previous = -1
+        for k, shared in _prefix_order(chunks):
+            if shared:
+                ee_path[k, :shared] = ee_path[previous, :shared]
+                if body_pos is not None:
+                    body_pos[k, :shared] = body_pos[previous, :shared]
+            if shared == steps and previous >= 0:
+                final_qpos[k], final_mocap[k] = final_qpos[previous], final_mocap[previous]
+                previous = k
+                continue
+            if shared:
+                mujoco.mj_setState(model, scratch, saved[shared], INTEGRATION_STATE)
+            else:
+                reset()
+            for t in range(shared, steps):
                 self.physics.step(scratch, chunks[k, t])
                 ee_path[k, t] = scratch.site_xpos[ee_site]
                 if body_pos is not None:
                     body_pos[k, t] = scratch.xpos
+                if t + 1 < steps:
+                    mujoco.mj_getState(model, scratch, saved[t + 1], INTEGRATION_STATE)
             final_qpos[k] = scratch.qpos
             final_mocap[k] = scratch.mocap_pos
+            previous = k
         return LookaheadResult(ee_path=ee_path, body_pos=body_pos, final_qpos=final_qpos, final_mocap_pos=final_mocap)
 
 
@@ -132,6 +155,20 @@ def lookahead(
 ) -> LookaheadResult:
     """One-off ``Lookahead(physics)(data, chunks, bodies=bodies)``; keep a ``Lookahead`` to reuse its scratch."""
     return Lookahead(physics)(data, chunks, bodies=bodies)
+
+
+def _prefix_order(chunks: np.ndarray) -> list[tuple[int, int]]:
+    """(chunk index, leading actions it shares with the chunk before it) in lexicographic order of
+    ``chunks`` ``[K, steps, D]``, comparing bit patterns (so only bit-identical actions are shared);
+    the first chunk shares none."""
+    k_count, steps, _ = chunks.shape
+    bits = np.ascontiguousarray(chunks).view(np.uint64).reshape(k_count, steps, -1)
+    order = sorted(range(k_count), key=lambda k: bits[k].tobytes())
+    out = [(order[0], 0)] if k_count else []
+    for before, k in zip(order, order[1:]):
+        same = np.all(bits[k] == bits[before], axis=1)  # [steps]
+        out.append((k, steps if same.all() else int(np.argmin(same))))
+    return out
 
 
 def _resolve(physics: Physics | _HasPhysics) -> Physics:
