@@ -1,7 +1,8 @@
 """Cost of full Rerun instrumentation (``RerunSink`` writing an .rrd) against the un-instrumented loop.
 
-Run: ``capsviz bench recording [--task fork] [--method caps] [--episodes 8] [--repeats 5]``. Prints, side by
-side from one run: wall seconds of the loop with no sink and with each kind of instrumentation (median
+Run: ``capsviz bench recording [--task T ...] [--method caps] [--episodes 8] [--repeats 5] [--detail]``. Prints,
+for every bundled task (or each ``--task``), side by side from one run: wall seconds of the loop with no sink
+and with full instrumentation as ``capsviz record`` runs it (and, with ``--detail``, each part of it; median
 over interleaved repeats), the overhead in percent, the loop's own time spent building and handing over
 events (measured inside the same runs), the sink's own cost in microseconds per control step (replaying
 the captured events into a fresh sink), and .rrd bytes per step. Ghost paths (``lookahead``) are a
@@ -84,27 +85,49 @@ class _Run:
     steps: int
 
 
+_NONE = "no sink (un-instrumented)"
+_RECORD = "both in a child process (record)"
+_CORE = (_NONE, "events built, then dropped", _RECORD)
+"""The variants timed on every task; ``--detail`` adds the others (where the cost comes from)."""
+
+
 def main(argv: list[str] | None = None) -> int:
+    from capsviz.envs import TASKS
+
     parser = argparse.ArgumentParser(prog="capsviz bench recording", description=__doc__.splitlines()[0])
-    parser.add_argument("--task", default="fork")
+    parser.add_argument("--task", action="append", choices=TASKS, default=None,
+                        help="bundled task to time (repeat for several; default: every bundled task)")  # fmt: skip
     parser.add_argument("--method", default="caps", help="method preset (default caps, gated)")
     parser.add_argument("--n-mcmc", type=int, default=None)
     parser.add_argument("--episodes", type=int, default=8, help="seeds per timed run (default 8)")
     parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats of each variant (default 5)")
+    parser.add_argument("--detail", action="store_true",
+                        help="also time the sink and the ghost paths in the loop's own process, and the sink in a "
+                             "child with the ghosts in the loop (where the cost comes from)")  # fmt: skip
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 keeps small-batch timings stable)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    policy, where = _policy(args.task)
     config = preset(args.method, **({"n_mcmc": args.n_mcmc} if args.n_mcmc is not None else {}))
+    verdicts = [_bench_task(task, config, args) for task in (args.task or TASKS)]
+    print(f"target (issue 4): full instrumentation, as `capsviz record` runs it, <= 5% of the un-instrumented wall time, "
+          f"from this run ({os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at the end):")  # fmt: skip
+    for task, overhead in verdicts:
+        print(f"  {task:<11} {100 * overhead:+6.1f}%  {'met' if overhead <= 0.05 else 'NOT met'}")
+    return 0
+
+
+def _bench_task(task: str, config: Any, args: argparse.Namespace) -> tuple[str, float]:
+    """Time the variants on ``task``, print its table; returns (task, record's paired overhead)."""
+    policy, where = _policy(task)
     seeds = list(range(args.episodes))
-    print(f"recording bench: task {args.task}, method {args.method}, {args.episodes} episodes x {args.repeats} repeats, "
+    print(f"recording bench: task {task}, method {args.method}, {args.episodes} episodes x {args.repeats} repeats, "
           f"batch 1, torch threads {args.threads}, {where}")  # fmt: skip
 
     def run(sinks: list[Callable[[Event], None]], lookahead: bool = False, sim_states: bool = False) -> _Run:
         """The episodes one at a time, as ``capsviz record`` runs them (``run_episodes`` with batch 1)."""
         start, cpu, events, steps = time.perf_counter(), time.process_time(), 0.0, 0
         for index, seed in enumerate(seeds):
-            loop = ControlLoop(args.task, policy, config, [seed], first_index=index, sinks=sinks, method=args.method,
+            loop = ControlLoop(task, policy, config, [seed], first_index=index, sinks=sinks, method=args.method,
                                lookahead=lookahead, sim_states=sim_states)  # fmt: skip
             while not loop.done:
                 loop.step()
@@ -120,15 +143,16 @@ def main(argv: list[str] | None = None) -> int:
     def discard(event: Event) -> None:
         """A sink that drops every event: the loop builds them (and rolls out ghosts) for nothing."""
 
-    variants: dict[str, Callable[[], _Run]] = {
-        "no sink (un-instrumented)": lambda: run([]),
+    every: dict[str, Callable[[], _Run]] = {
+        _NONE: lambda: run([]),
         "events built, then dropped": lambda: run([discard]),
         "events + ghost paths, dropped": lambda: run([discard], lookahead=True),
         "RerunSink, in the loop's process": lambda: run([_file_sink(folder)]),
         "RerunSink + ghost paths (lookahead)": lambda: run([_file_sink(folder)], lookahead=True),
         "sink in a child, ghosts in the loop": lambda: run([_process_sink(folder, startups, ghosts=False)], lookahead=True),
-        "both in a child process (record)": lambda: run([_process_sink(folder, startups)], sim_states=True),
+        _RECORD: lambda: run([_process_sink(folder, startups)], sim_states=True),
     }
+    variants = {name: v for name, v in every.items() if args.detail or name in _CORE}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         startups: list[float] = []
@@ -137,8 +161,9 @@ def main(argv: list[str] | None = None) -> int:
         for _ in range(args.repeats):
             for name, variant in variants.items():
                 runs[name].append(variant())
-        steps = runs["no sink (un-instrumented)"][0].steps
-        rrd_bytes = sum(p.stat().st_size for p in folder.glob("*/*.rrd")) / (4 * args.repeats)
+        steps = runs[_NONE][0].steps
+        files = sorted(folder.glob("*/*.rrd"))
+        rrd_bytes = sum(p.stat().st_size for p in files) / max(len(files), 1) * args.episodes  # per run of the episodes
         # The sink's own cost, free of decoder noise: replay captured events into a fresh sink.
         events: list[Event] = []
         run([events.append], lookahead=True)
@@ -157,34 +182,29 @@ def main(argv: list[str] | None = None) -> int:
 
     def paired(name: str, field: str) -> float:
         """Median over rounds of this variant's run against the un-instrumented run of the same round."""
-        return statistics.median(getattr(a, field) / getattr(b, field) - 1.0 for a, b in zip(runs[name], runs[none], strict=True))
+        return statistics.median(getattr(a, field) / getattr(b, field) - 1.0 for a, b in zip(runs[name], runs[_NONE], strict=True))
 
-    none = "no sink (un-instrumented)"
-    base = median(none, "wall")
-    load = os.getloadavg()[0]
+    base = median(_NONE, "wall")
     print(f"  {'variant':<36} {'wall s':>7} {'vs none':>8} {'min':>7} {'us/step':>8} {'loop CPU':>9} {'vs none':>8} "
           f"{'in-loop events':>15} {'close s':>8}")  # fmt: skip
     for name in variants:
         w, c, e, close = (median(name, f) for f in ("wall", "cpu", "events", "close"))
         own = f"{100 * e / (w - e):+6.1f}% of loop" if e else ""
-        if name == none:
+        if name == _NONE:
             print(f"  {name:<36} {w:7.3f} {'':>8} {'':>7} {1e6 * w / steps:8.1f} {c:9.3f} {'':>8} {own:>15} {close:8.3f}")
         else:
-            print(f"  {name:<36} {w:7.3f} {100 * paired(name, 'wall'):+7.1f}% {100 * (least(name, 'wall') / least(none, 'wall') - 1):+6.1f}% "
+            print(f"  {name:<36} {w:7.3f} {100 * paired(name, 'wall'):+7.1f}% {100 * (least(name, 'wall') / least(_NONE, 'wall') - 1):+6.1f}% "
                   f"{1e6 * (w - base) / steps:+8.1f} {c:9.3f} {100 * paired(name, 'cpu'):+7.1f}% {own:>15} {close:8.3f}")  # fmt: skip
     print("  vs none: median over rounds of each run against the un-instrumented run of the same round (min: the")
     print("  fastest run against the fastest), so machine noise (often +-5% here) is in them. in-loop events: the")
     print("  loop's own seconds spent building events and calling its sinks, against the rest of the same runs (no")
     print("  noise from other runs). loop CPU: this process's CPU seconds, all threads; a child's are not in it.")
     print("  close: waiting for the recordings after the last episode (included in wall).")
-    record = paired("both in a child process (record)", "wall")
-    print(f"  target (issue 4): full instrumentation, as `capsviz record` runs it, <= 5% of the un-instrumented wall time: "
-          f"{100 * record:+.1f}% here, {'met' if record <= 0.05 else 'NOT met'}")  # fmt: skip
-    print(f"  The child variant needs a core to itself: {os.cpu_count()} cores here, load average {load:.2f} when the runs ended.")
     print(f"  recording process start (once per run, not in the times above): median {statistics.median(startups):.2f} s")
     print(f"  sink alone (replayed events, with ghosts): {1e6 * replay / n_steps:.1f} us/step over {n_steps} steps")
     print(f"  .rrd size: {rrd_bytes / steps:.0f} bytes/step ({rrd_bytes / 1e3:.0f} kB per {args.episodes} episodes, {steps} steps)")
-    return 0
+    print()
+    return task, paired(_RECORD, "wall")
 
 
 if __name__ == "__main__":
