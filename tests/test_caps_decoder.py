@@ -460,3 +460,25 @@ def test_tokens_out_of_range_are_refused() -> None:
 def test_seeds_must_match_the_batch() -> None:
     with pytest.raises(CapsInputError, match=r"seeds must be an int64 tensor of shape \[3\]"):
         decode_chunk(tabular(), torch.zeros(3), CapsConfig(), seeds=torch.arange(2))
+
+
+@pytest.mark.parametrize("which", ["transformer", "tabular"])
+def test_graft_holds_rows_of_both_states_and_leaves_the_donor_usable(which: str) -> None:
+    """``graft(state, rows, donor, donor_rows, length)``: rows of ``state`` then rows of ``donor``, each cut
+    to ``length`` tokens; the donor is only read, so it can be grafted from (and extended) again."""
+    model, context = transformer(batch=4) if which == "transformer" else (tabular(5, length=5), torch.zeros(4))
+    prefix = torch.tensor([[1, 2, 3], [3, 1, 0], [2, 2, 2], [0, 3, 1]])
+    donor, _ = model.start(context)
+    for t in range(3):
+        donor, _ = model.extend(donor, prefix[:, t])
+    own = model.fork(donor, torch.tensor([1, 0]), 2)  # rows 1 and 0, first 2 tokens
+    for _ in range(2):  # the donor stays valid: the same graft twice
+        grafted = model.graft(model.fork(own, torch.arange(2), 2), torch.tensor([0, 1]), donor, torch.tensor([3, 2]), 1)
+        rows_context = context[[1, 0, 3, 2]] if isinstance(context, torch.Tensor) else {k: v[[1, 0, 3, 2]] for k, v in context.items()}
+        cut = torch.stack([prefix[1, :1], prefix[0, :1], prefix[3, :1], prefix[2, :1]])  # every row cut to 1 token
+        next_token = torch.tensor([0, 1, 2, 3])
+        _, logits = model.extend(grafted, next_token)
+        expected = model.next_logits(rows_context, torch.cat([cut, next_token.unsqueeze(1)], dim=1))
+        assert torch.allclose(logits, expected, atol=1e-9)
+    _, logits = model.extend(donor, torch.tensor([1, 1, 1, 1]))
+    assert torch.allclose(logits, model.next_logits(context, torch.cat([prefix, torch.ones(4, 1, dtype=torch.int64)], 1)), atol=1e-9)

@@ -10,7 +10,7 @@ from capsviz.caps.decoder import decode_chunk
 from capsviz.caps.mh import acceptance_log_ratio
 from capsviz.caps.errors import CapsInputError
 from capsviz.caps.gate import calibrate_gamma, token_entropy
-from capsviz.caps.model import Context, PrefixCacheModel, TokenModel, index_context
+from capsviz.caps.model import Context, GraftingPrefixCache, PrefixCacheModel, TokenModel, index_context
 from capsviz.caps.scoring import score_chunk
 from capsviz.caps.tabular import TabularTokenModel
 
@@ -24,6 +24,7 @@ __all__ = [
     "Context",
     "Diagnostics",
     "GateMetric",
+    "GraftingPrefixCache",
     "Method",
     "PrefixCacheModel",
     "System2Trace",

@@ -18,9 +18,11 @@ default, the ones the chain most likely needs (``likely_tree``); a full tree of 
 iterations whatever they accept.
 
 A pass makes one model call per token position from the smallest cut on, so it costs at most L - 1
-calls, whatever the tree. Only rows with a new prefix run the model: the roots, and each proposal from
-its cut on, which joins the batch at its cut as a fork of the row whose prefix it shares. Before its cut
-a row replays that row's tokens and log-probs, so the chain does not depend on how it was batched.
+calls, whatever the tree. Only rows with a new prefix run the model: each proposal from its cut on,
+which joins the batch at its cut as a fork of the row whose prefix it shares (with a model that can
+``graft``, straight from the current chunk's cache when that is the row; without it, the roots re-run
+in every pass to hold that cache). Before its cut a row replays that row's tokens and log-probs, so the
+chain does not depend on how it was batched.
 Nodes of one iteration whose prefixes come from the same rows propose the same chunk (an earlier move
 whose cut is after this iteration's, or that a later move overwrote, does not reach its prefix): the
 first is computed and the others replay it, which in a full tree of 5 iterations leaves about a third.

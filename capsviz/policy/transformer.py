@@ -4,7 +4,7 @@ The sequence is ``[state token, instruction tokens..., chunk tokens...]``. The s
 one token; instruction words are embedded; chunk token t is embedded with its own position, so the model
 knows which action and which dimension it is decoding (OpenVLA-style per-dimension bins share one vocab).
 It implements ``capsviz.caps.TokenModel`` and ``PrefixCacheModel``: ``next_logits`` recomputes the whole
-sequence, while ``start``/``extend``/``fork`` keep per-layer keys and values.
+sequence, while ``start``/``extend``/``fork`` (and ``graft``, ``GraftingPrefixCache``) keep per-layer keys and values.
 
 Context: ``{"state": [B, state_dim] float, "instruction": [B, I] int64 word ids (0 = padding)}``, with object
 tokens also ``"objects"`` (and, with ``object_mentions``, ``"object_mentions"``).
