@@ -2,9 +2,9 @@
 reuse, and batch 1 vs batch 64. Run it as ``capsviz bench decoder``.
 
 Wall times are medians over repeats on whatever machine runs it; only the ratios measured here, in
-this one run, are meant to be compared. Batch-1 settings are interleaved context by context (every
-setting decides context i before any decides context i + 1), so that a slow spell of the machine hits
-them alike.
+this one run, are meant to be compared. Batch-1 settings are interleaved in blocks of 10 contexts (every
+setting decides contexts i .. i + 9 before any decides i + 10), so that a slow spell of the machine hits
+them alike, and each timed decision follows one of its own setting, as in a control loop.
 """
 
 from __future__ import annotations
@@ -70,24 +70,27 @@ def interleaved_medians(runs: dict[str, Callable[[], object]], repeats: int) -> 
 
 
 def interleaved_per_context(
-    model, contexts: list[dict[str, torch.Tensor]], configs: dict[str, CapsConfig], repeats: int
+    model, contexts: list[dict[str, torch.Tensor]], configs: dict[str, CapsConfig], repeats: int, block: int = 10
 ) -> tuple[dict[str, float], dict[str, float]]:
-    """Batch-1 decisions, timed context by context: for each context, one decision under every config in
-    turn, so that the machine's drift hits every config alike at a time scale of milliseconds. Returns
-    the median over ``repeats`` rounds of each config's seconds for all contexts, and its trigger rate.
-    One untimed warm-up round first."""
+    """Batch-1 decisions, interleaved in blocks of ``block`` contexts: for each block, every config in turn
+    decides the block's contexts one after the other, after one untimed decision of its own, so that every
+    timed decision follows one of the same config (as in a control loop: a decision after a different
+    one pays for the caches and memory that one left, up to 10% here) while the machine's drift still hits
+    every config alike within a fraction of a second. Returns the median over ``repeats`` rounds of each
+    config's seconds for all contexts, and its trigger rate. One untimed warm-up round first."""
     totals: dict[str, list[float]] = {key: [] for key in configs}
     fired: dict[str, float] = {}
     for round_ in range(repeats + 1):
         seconds = dict.fromkeys(configs, 0.0)
         gated = dict.fromkeys(configs, 0)
-        for i, ctx in enumerate(contexts):
-            seeds = torch.tensor([i])
+        for first in range(0, len(contexts), block):
             for key, config in configs.items():
-                start = time.perf_counter()
-                decision = decode_chunk(model, ctx, config, seeds=seeds)
-                seconds[key] += time.perf_counter() - start
-                gated[key] += bool(decision.gate_fired[0])
+                decode_chunk(model, contexts[first], config, seeds=torch.tensor([first]))  # untimed: its own kind before
+                for i in range(first, min(first + block, len(contexts))):
+                    start = time.perf_counter()
+                    decision = decode_chunk(model, contexts[i], config, seeds=torch.tensor([i]))
+                    seconds[key] += time.perf_counter() - start
+                    gated[key] += bool(decision.gate_fired[0])
         if round_ > 0:
             for key in configs:
                 totals[key].append(seconds[key])
