@@ -189,9 +189,7 @@ def metropolis_hastings(
     chains, length, vocab = base_lp.shape
     device = base_lp.device
     n_iter, alpha, temp = config.n_mcmc, config.alpha, config.temperature
-    cut_probs = config.cut_probs if config.cut_probs is not None else (1.0 / length,) * length
-    cut_cdf = torch.tensor(cut_probs, dtype=torch.float64, device=device).cumsum(0)
-    positions = torch.arange(length, device=device)
+    cut_cdf, positions = _cut_cdf(config.cut_probs, length, device), _positions(length, device)
 
     if chunk is None:  # decode_greedy: filled by the first pass
         chunk = torch.zeros((chains, length), dtype=torch.int64, device=device)
@@ -363,6 +361,19 @@ def metropolis_hastings(
 
 
 @functools.lru_cache(maxsize=16)
+def _cut_cdf(cut_probs: tuple[float, ...] | None, length: int, device: torch.device) -> torch.Tensor:
+    """``[L]`` float64 cumulative cut distribution (uniform over [0, L) when ``cut_probs`` is None)."""
+    probs = cut_probs if cut_probs is not None else (1.0 / length,) * length
+    return torch.tensor(probs, dtype=torch.float64, device=device).cumsum(0)
+
+
+@functools.lru_cache(maxsize=16)
+def _positions(length: int, device: torch.device) -> torch.Tensor:
+    """``[L]`` int64 token positions 0 .. L - 1 (read only)."""
+    return torch.arange(length, device=device)
+
+
+@functools.lru_cache(maxsize=16)
 def _hash_weights(width: int, device: torch.device) -> torch.Tensor:
     """``[width]`` fixed odd int64 multipliers: ``(keys * w).sum(1)`` (wrapping) hashes rows of small ints."""
     generator = torch.Generator().manual_seed(0x5EED)
@@ -387,7 +398,7 @@ def _replay_sources(
     moves after it). All but the first (the shallowest) are duplicates: their source is the first's,
     so they replay it and never run the model. Built level by level, parents first."""
     device = row_cut.device
-    positions = torch.arange(length, device=device)
+    positions = _positions(length, device)
     rows = torch.arange(row_cut.numel(), device=device)
     roots = base_row.repeat_interleave(tree.width)
     row_depth = tree.depth.to(device).repeat(base_row.numel())

@@ -13,6 +13,8 @@ splitmix64. Nothing depends on the order in which draws are made, which gives th
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 # Streams: one per purpose, so that no two kinds of draw ever share a key.
@@ -75,15 +77,23 @@ def mh_uniforms(seeds: torch.Tensor, n_iter: int, length: int) -> tuple[torch.Te
     Returns:
         ``[G, n_iter]`` cut uniforms, ``[G, n_iter]`` acceptance uniforms, ``[G, n_iter, length]`` token uniforms.
     """
-    device = seeds.device
-    streams = torch.tensor([_as_int64(k * _GOLDEN) for k in (STREAM_CUT, STREAM_ACCEPT, STREAM_PROPOSAL_TOKEN)], device=device)
+    streams, iterations, positions = _mh_keys(n_iter, length, seeds.device)
     h = _mix64(seeds.to(torch.int64).unsqueeze(1) + streams)  # [G, 3]
-    h = _mix64(h.unsqueeze(2) ^ _mix64(torch.arange(n_iter, device=device) + _GOLDEN))  # [G, 3, n_iter]
-    token = _mix64(h[:, 2].unsqueeze(2) ^ _mix64(torch.arange(length, device=device) + _GOLDEN))  # [G, n_iter, L]
+    h = _mix64(h.unsqueeze(2) ^ iterations)  # [G, 3, n_iter]
+    token = _mix64(h[:, 2].unsqueeze(2) ^ positions)  # [G, n_iter, L]
     unit = (_shr(torch.cat([h[:, :2].reshape(-1), token.reshape(-1)]), 11) & _MASK53).to(torch.float64) * (1.0 / (1 << 53))
     g = seeds.numel()
     cuts_and_accepts = unit[: 2 * g * n_iter].view(g, 2, n_iter)
     return cuts_and_accepts[:, 0], cuts_and_accepts[:, 1], unit[2 * g * n_iter :].view(g, n_iter, length)
+
+
+@functools.lru_cache(maxsize=32)
+def _mh_keys(n_iter: int, length: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The seed-independent parts of ``mh_uniforms``' hashes: the three streams' offsets ``[3]`` and the
+    mixed counters of the iterations ``[n_iter]`` and token positions ``[length]``."""
+    streams = torch.tensor([_as_int64(k * _GOLDEN) for k in (STREAM_CUT, STREAM_ACCEPT, STREAM_PROPOSAL_TOKEN)], device=device)
+    counters = (_mix64(torch.arange(n, device=device) + _GOLDEN) for n in (n_iter, length))
+    return streams, *counters
 
 
 def draw_seeds(batch_size: int, generator: torch.Generator | None, device: torch.device | str = "cpu") -> torch.Tensor:
