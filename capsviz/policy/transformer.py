@@ -253,36 +253,19 @@ class ActionTokenTransformer(nn.Module):
         # order and appending some (what pre-fetched MH does as proposals join) copies only the new rows,
         # into the buffers' spare capacity; anything else copies the rows into new buffers with room to grow.
         rows = rows.to(state.mask.device)
-        kept, total = state.batch, rows.numel()
-        kv = state.kv
-        in_place = kept <= total <= kv.shape[1] and torch.equal(rows[:kept], torch.arange(kept, device=rows.device))
-        if in_place:
-            kv[:, kept:total] = kv[:, rows[kept:]]
-        else:
-            copy = kv.new_empty((kv.shape[0], max(4 * total, 64), *kv.shape[2:]))
-            copy[:, :total] = kv[:, rows]
-            kv = copy
+        kv = _rows_into(state.kv, rows, rows.numel(), kept=state.batch)
         return KVCache(kv, state.mask[rows], state.bias[rows], state.context_len, length)
 
     def graft(self, state: KVCache | None, rows: torch.Tensor, donor: KVCache, donor_rows: torch.Tensor, length: int) -> KVCache:
-        # Like fork, appending in place when ``state`` keeps its rows in order and has room; the donor's
-        # buffer is only read (a new state never shares it).
+        # Like fork (in place when ``state`` keeps its rows in order and has room), the donor's rows after
+        # ``state``'s; the donor's buffer is only read (a new state never shares it).
         donor_rows = donor_rows.to(donor.mask.device)
         if state is None:
-            n = donor_rows.numel()
-            kv = donor.kv.new_empty((donor.kv.shape[0], max(4 * n, 64), *donor.kv.shape[2:]))
-            kv[:, :n] = donor.kv[:, donor_rows]
+            kv = _rows_into(donor.kv, donor_rows, donor_rows.numel(), kept=None)
             return KVCache(kv, donor.mask[donor_rows], donor.bias[donor_rows], donor.context_len, length)
         rows = rows.to(state.mask.device)
-        kept, own, total = state.batch, rows.numel(), rows.numel() + donor_rows.numel()
-        kv = state.kv
-        in_place = kept <= own and total <= kv.shape[1] and torch.equal(rows[:kept], torch.arange(kept, device=rows.device))
-        if in_place:
-            kv[:, kept:own] = kv[:, rows[kept:]]
-        else:
-            copy = kv.new_empty((kv.shape[0], max(4 * total, 64), *kv.shape[2:]))
-            copy[:, :own] = kv[:, rows]
-            kv = copy
+        own, total = rows.numel(), rows.numel() + donor_rows.numel()
+        kv = _rows_into(state.kv, rows, total, kept=state.batch)
         kv[:, own:total] = donor.kv[:, donor_rows]
         mask = torch.cat([state.mask[rows], donor.mask[donor_rows]])
         bias = torch.cat([state.bias[rows], donor.bias[donor_rows]])
@@ -290,3 +273,17 @@ class ActionTokenTransformer(nn.Module):
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
+
+
+def _rows_into(kv: torch.Tensor, rows: torch.Tensor, total: int, kept: int | None) -> torch.Tensor:
+    """A ``KVCache.kv`` buffer whose first ``rows.numel()`` rows are ``kv``'s rows ``rows``, with room for
+    ``total`` rows: ``kv`` itself, the rows after the first ``kept`` appended in place, when ``rows`` begins
+    with rows 0 .. ``kept`` - 1 in order and ``kv`` has the room; otherwise a new buffer (always, for
+    ``kept`` None), with room to grow."""
+    n = rows.numel()
+    if kept is not None and kept <= n and total <= kv.shape[1] and torch.equal(rows[:kept], torch.arange(kept, device=rows.device)):
+        kv[:, kept:n] = kv[:, rows[kept:]]
+        return kv
+    copy = kv.new_empty((kv.shape[0], max(4 * total, 64), *kv.shape[2:]))
+    copy[:, :n] = kv[:, rows]
+    return copy
