@@ -120,12 +120,14 @@ about 0.5 ms on this CPU, is that of some 30 rows), so a tree big enough for one
 as its duplicate proposals are computed once. For N = 5 at batch 1 on the fork policy, 32 rows (the full tree of
 5 iterations) made 5.8 System-2 calls per gated chunk against 8.5 with 16 rows (gated CAPS 1.31x greedy
 against 1.45x, min of 7 interleaved runs); for N = 10, 32 and 64 rows were alike and 128 slower."""
-ROWS_AT_ONE_CHAIN = 48
+ROWS_AT_ONE_CHAIN = 56
 """The row budget of a chain is ``ROWS_AT_ONE_CHAIN / sqrt(chains)``, within ``MIN_ROWS_PER_CHAIN`` and
 ``ROWS_PER_CHAIN``: a call's cost is mostly overhead for a few rows and mostly compute for many, which
-unused tree rows waste. Measured per item at batch 64 on the fork policy, N = 5 (min of 5 interleaved
-runs): always-on CAPS (64 chains) 1.27 ms with 6 rows per chain, 1.34 ms with 8, 1.42 ms with 4; gated
-CAPS (7 gated chains) 0.58 ms with 18 rows, 0.61 ms with 24, 0.65 ms with 32."""
+unused tree rows waste. Measured per item at batch 64 on the fork policy, N = 5, with ``graft`` (min and
+median of 9 interleaved runs): always-on CAPS (64 chains) 1.34 / 1.67 ms with 7 rows per chain (15 model
+calls), 1.66 / 1.82 ms with 6 (22 calls), 1.61 / 1.86 ms with 8, 1.82 / 2.05 ms with 10; gated CAPS (7
+gated chains) 0.70 / 0.89 ms with 21 rows, 0.74 / 0.97 ms with 18. (Before ``graft``, when each pass
+re-ran the roots, 6 rows per chain had been best.)"""
 MIN_ROWS_PER_CHAIN = 4
 MOVE_RATE = 0.8
 """Prior probability that an MH iteration moves the chain, which shapes the automatic pre-fetch tree
