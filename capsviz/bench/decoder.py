@@ -57,12 +57,14 @@ def stack(contexts: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor
 
 def interleaved_medians(runs: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
     """Median wall seconds of each run, timing them round-robin (one of each per round) so that the
-    machine's drift over the benchmark hits every setting alike. One untimed warm-up round first."""
+    machine's drift over the benchmark hits every setting alike; each timed run right after an untimed one
+    of its own, as in a control loop (see ``interleaved_per_context``). One untimed warm-up round first."""
     for fn in runs.values():
         fn()
     times: dict[str, list[float]] = {name: [] for name in runs}
     for _ in range(repeats):
         for name, fn in runs.items():
+            fn()
             start = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - start)
@@ -107,7 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--vocab", type=int, default=33, help="action tokens of the random model (default 33 bins)")
     parser.add_argument("--contexts", type=int, default=50, help="batch-1 contexts timed per setting (default 50)")
     parser.add_argument("--repeats", type=int, default=5,
-                        help="timed rounds of the batch-1 settings (three times as many for batch 64); the median is kept (default 5)")
+                        help="timed rounds of the batch-1 settings (twice as many for batch 64); the median is kept (default 5)")
     parser.add_argument("--trigger-rate", type=float, default=0.2, help="gated CAPS target trigger rate (default 0.2)")
     parser.add_argument("--logit-scale", type=float, default=6.0,
                         help="scale of the random model's output layer, so that its token distributions are peaked like a trained policy's (default 6)")
@@ -157,7 +159,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name, config in batched:
         runs[f"{name}|batch64"] = lambda config=config: decode_chunk(model, batch64, config, seeds=torch.arange(64))
         fired64[name] = float(decode_chunk(model, batch64, config, seeds=torch.arange(64)).gate_fired.double().mean())
-    seconds |= interleaved_medians(runs, 3 * args.repeats)  # a batch-64 decision is short: more repeats, steadier medians
+    seconds |= interleaved_medians(runs, 2 * args.repeats)  # a batch-64 decision is short: more rounds, steadier medians
 
     header = f"{'batch 1, per chunk':<34} {'prefix reuse':>14} {'ratio':>7} {'no reuse':>11} {'ratio':>7} {'trigger':>8}"
     print(header)
