@@ -60,8 +60,8 @@ class LiveSession:
         self.lookahead = lookahead
         self.speed = speed
         self.interrupt = interrupt
-        self.scene = scene
         """Called with (episode index, reason) when a running episode is abandoned (reset); sinks finalise it."""
+        self.scene = scene
         self.lock = threading.RLock()
         self.playing = True
         self.loop: ControlLoop | None = None
