@@ -115,3 +115,28 @@ def test_eval_command_names_a_bad_task_or_method(capsys) -> None:
     assert "unknown task 'nosuch'; valid tasks: fork, sequential, stack" in capsys.readouterr().err
     assert main(["eval", "--task", "fork", "--methods", "beam"]) == 2
     assert "unknown method 'beam'" in capsys.readouterr().err
+
+
+def test_evaluation_runs_in_a_users_scene(tmp_path, fork_policy) -> None:
+    """``scene``: every method runs in the user's MJCF. A box on the puck's start position (it collides, as the
+    walls do) fails every episode, where the bundled scene lets best-of-N succeed."""
+    from capsviz.apps.evaluate import evaluate
+    from capsviz.sim import scene_path
+
+    blocked = tmp_path / "blocked_fork.xml"
+    box = '<geom name="block_start" type="box" pos="0 -0.2 0.015" size="0.06 0.06 0.02" contype="1" conaffinity="1"/>'
+    blocked.write_text(scene_path("fork").read_text().replace("<worldbody>", f"<worldbody>{box}", 1))
+    kwargs = dict(episodes=2, n_mcmc=4, gamma=1.5, progress=False)
+    (bundled,), _ = evaluate("fork", fork_policy, ("best_of_n",), **kwargs)
+    (inside,), _ = evaluate("fork", fork_policy, ("best_of_n",), scene=blocked, **kwargs)
+    assert bundled.successes >= 1 and inside.successes == 0
+
+
+def test_eval_command_refuses_a_scene_without_the_tasks_parts(tmp_path, capsys) -> None:
+    from capsviz.cli import main
+
+    plane = tmp_path / "plane.xml"
+    plane.write_text('<mujoco><worldbody><geom type="plane" size="1 1 0.1"/></worldbody></mujoco>')
+    assert main(["eval", "--task", "fork", "--scene", str(plane), "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("capsviz eval: ") and str(plane) in err and "it has no body 'puck'" in err and err.count("\n") == 1

@@ -10,6 +10,7 @@ import math
 import sys
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import torch
 
@@ -61,9 +62,12 @@ def method_config(name: str, n_mcmc: int, alpha: float, gamma: float) -> CapsCon
     return preset(name, **overrides)
 
 
-def calibrate(task: str, policy, episodes: int, target_rate: float, gate: str = "mean_entropy") -> tuple[float, list[float]]:
-    """gamma at ``target_rate`` over every chunk of greedy rollouts on calibration seeds; also returns the
-    gate values of the episodes' first chunks."""
+def calibrate(
+    task: str, policy, episodes: int, target_rate: float, gate: str = "mean_entropy", scene: str | Path | None = None
+) -> tuple[float, list[float]]:
+    """gamma at ``target_rate`` over every chunk of greedy rollouts on calibration seeds (in ``scene``, an MJCF
+    file instead of the task's bundled scene, when given); also returns the gate values of the episodes' first
+    chunks."""
     values: list[float] = []
     first: list[float] = []
 
@@ -74,7 +78,7 @@ def calibrate(task: str, policy, episodes: int, target_rate: float, gate: str = 
                 first.append(event.gate_value)
 
     seeds = [CALIBRATION_SEED_OFFSET + s for s in range(episodes)]
-    run_episodes(task, policy, CapsConfig(method="greedy", gate=gate), seeds, sinks=[collect])
+    run_episodes(task, policy, CapsConfig(method="greedy", gate=gate), seeds, sinks=[collect], scene=scene)
     return calibrate_gamma(torch.tensor(values), target_rate, gate), first
 
 
@@ -91,11 +95,13 @@ def evaluate(
     calibration_episodes: int = 50,
     seed: int = 0,
     progress: bool = True,
+    scene: str | Path | None = None,
 ) -> tuple[list[MethodResult], float]:
+    """Every method on the same seeds; ``scene``: an MJCF file to run the task in instead of its bundled one."""
     from tqdm import tqdm
 
     if gamma is None:
-        gamma, _ = calibrate(task, policy, calibration_episodes, target_rate)
+        gamma, _ = calibrate(task, policy, calibration_episodes, target_rate, scene=scene)
     seeds = list(range(seed, seed + episodes))
     per_method: dict[str, list[EpisodeEnded]] = {}
     first_fired: dict[str, list[bool]] = {}
@@ -111,7 +117,8 @@ def evaluate(
                 fired.append(event.gate_fired)
 
         start = time.perf_counter()
-        per_method[name] = run_episodes(task, policy, config, seeds, sinks=[first_chunk], method=name, progress=bar.update)
+        per_method[name] = run_episodes(task, policy, config, seeds, sinks=[first_chunk], method=name, progress=bar.update,
+                                        scene=scene)  # fmt: skip
         timings[name] = (time.perf_counter() - start) / episodes
         first_fired[name] = fired
     bar.close()

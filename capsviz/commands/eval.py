@@ -19,6 +19,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     parser.add_argument("--task", required=True, help="bundled task (fork, sequential, stack)")
     parser.add_argument("--policy", default=None, help="checkpoint folder (default: the task's shipped checkpoint)")
+    parser.add_argument("--scene", type=Path, default=None, metavar="PATH",
+                        help="MJCF file to use instead of the task's bundled scene (scenes/<task>.xml); it must keep "
+                             "the task's named parts (bodies, sites, joints, actuators, welds)")  # fmt: skip
     parser.add_argument("--episodes", type=int, default=200, help="paired seeds per method (default 200)")
     parser.add_argument("--methods", nargs="+", default=None, help="method presets (default: all six)")
     parser.add_argument("--n-mcmc", type=int, default=10, help="System-2 budget N (default 10)")
@@ -34,7 +37,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from capsviz.apps.evaluate import DEFAULT_METHODS, evaluate, format_table
     from capsviz.commands._common import task_method_error
+    from capsviz.envs import check_scene
     from capsviz.policy.checkpoints import CheckpointError, load_policy
+    from capsviz.sim import SceneError
 
     methods = tuple(args.methods or DEFAULT_METHODS)
     for method in methods:
@@ -42,13 +47,19 @@ def run(args: argparse.Namespace) -> int:
             print(f"capsviz eval: {error}", file=sys.stderr)
             return 2
     try:
+        scene = None if args.scene is None else check_scene(args.task, args.scene)
+    except SceneError as exc:
+        print(f"capsviz eval: {exc}", file=sys.stderr)
+        return 2
+    try:
         policy = load_policy(args.policy or args.task, task=args.task)
     except CheckpointError as exc:
         print(f"capsviz eval: {exc}", file=sys.stderr)
         return 2
     results, gamma = evaluate(args.task, policy, methods, args.episodes, n_mcmc=args.n_mcmc, alpha=args.alpha,
-                              gamma=args.gamma, target_rate=args.trigger_rate, seed=args.seed)  # fmt: skip
-    print(format_table(args.task, results, gamma))
+                              gamma=args.gamma, target_rate=args.trigger_rate, seed=args.seed, scene=scene)  # fmt: skip
+    print(format_table(args.task, results, gamma, expert_note=f"; scene {scene}" if scene else ""))
     if args.json:
-        args.json.write_text(json.dumps({"task": args.task, "gamma": gamma, "results": [asdict(r) | {"success_rate": r.success_rate} for r in results]}, indent=2))
+        args.json.write_text(json.dumps({"task": args.task, "scene": str(scene) if scene else None, "gamma": gamma,
+                                         "results": [asdict(r) | {"success_rate": r.success_rate} for r in results]}, indent=2))  # fmt: skip
     return 0
