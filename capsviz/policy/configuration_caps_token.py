@@ -16,7 +16,8 @@ class CapsTokenConfig(PreTrainedConfig):
     ``actions_per_chunk * action_dim`` tokens over ``n_bins`` bins."""
 
     task: str = ""
-    """The capsviz task it was trained on (informational)."""
+    """The capsviz task it was trained on; ``eval``, ``record`` and ``live`` refuse to run it on another
+    (``capsviz.policy.checkpoints.check_policy_task``; "" = unnamed, checked by its shapes only)."""
     state_dim: int = 0
     action_dim: int = 0
     actions_per_chunk: int = 4
