@@ -144,10 +144,11 @@ def evaluate(
     return results, gamma
 
 
-def format_table(task: str, results: list[MethodResult], gamma: float, expert_note: str = "") -> str:
+def format_table(task: str, results: list[MethodResult], gamma: float, scene: str | Path | None = None) -> str:
+    """The results as a text table; its header names ``scene`` when the task ran in a user's MJCF."""
     greedy_time = next((r.seconds_per_episode for r in results if r.method == "greedy"), math.nan)
     lines = [
-        f"task {task}: {results[0].episodes} paired seeds; gated CAPS gamma = {gamma:.3f} (mean entropy, nats){expert_note}",
+        f"task {task}: {results[0].episodes} paired seeds; gated CAPS gamma = {gamma:.3f} (mean entropy, nats){f'; scene {scene}' if scene else ''}",
         f"{'method':<12} {'success':>8} {'95% CI':>15} {'vs greedy +/-':>14} {'trigger':>8} {'1st-chunk':>9} "
         f"{'accept':>7} {'changed':>8} {'time/ep':>9} {'x greedy':>9}",
     ]

@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     results, gamma = evaluate(args.task, policy, methods, args.episodes, n_mcmc=args.n_mcmc, alpha=args.alpha,
                               gamma=args.gamma, target_rate=args.trigger_rate, seed=args.seed, scene=scene)  # fmt: skip
-    print(format_table(args.task, results, gamma, expert_note=f"; scene {scene}" if scene else ""))
+    print(format_table(args.task, results, gamma, scene))
     if args.json:
         args.json.write_text(json.dumps({"task": args.task, "scene": str(scene) if scene else None, "gamma": gamma,
                                          "results": [asdict(r) | {"success_rate": r.success_rate} for r in results]}, indent=2))  # fmt: skip
