@@ -83,6 +83,9 @@ def test_a_few_training_steps_lower_the_loss(demo_dataset: Path, tmp_path: Path)
     report = train(demo_dataset, tmp_path / "ckpt", steps=40, batch_size=64, progress=False)
     after, _ = load_policy(report.path).forward(batch)
     assert float(after.detach()) < float(before.detach()) - 0.5
+    # The instruction width is the task's longest instruction ("move the puck to the green goal"): no
+    # padding column, which every decision would compute and attend (masked) for nothing.
+    assert load_policy(report.path).config.max_instruction_len == 7
 
 
 def test_save_pretrained_and_from_pretrained_round_trip(tmp_path: Path) -> None:
@@ -92,6 +95,14 @@ def test_save_pretrained_and_from_pretrained_round_trip(tmp_path: Path) -> None:
     loaded = load_policy(tmp_path / "p")
     for (name, a), (_, b) in zip(policy.state_dict().items(), loaded.state_dict().items()):
         assert torch.equal(a, b), name
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_each_shipped_checkpoint_holds_no_padding_instruction_column(task: str) -> None:
+    policy = load_policy(task)
+    widths = [len(policy.instruction_tokenizer.words_of(text)) for text in env_class(task).INSTRUCTIONS]
+    assert policy.config.max_instruction_len == max(widths)
+    assert policy.net.context_pos.shape[0] == 1 + len(policy.config.object_indices) + max(widths)
 
 
 @pytest.mark.parametrize("task", TASKS)

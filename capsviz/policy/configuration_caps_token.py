@@ -29,6 +29,7 @@ class CapsTokenConfig(PreTrainedConfig):
     instruction_skip: list[str] = field(default_factory=list)
     """Words dropped from instructions before encoding (empty: every word is a token)."""
     max_instruction_len: int = 16
+    """Instruction words the context holds (right-padded); ``train`` sets the task's longest instruction."""
     d_model: int = 96
     n_heads: int = 4
     n_layers: int = 3

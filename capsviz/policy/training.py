@@ -130,10 +130,10 @@ def train(
 
     skip = InstructionTokenizer.common_words(sorted(set(instructions + demos.instruction))) if compact_instructions else []
     vocabulary = [w for w in InstructionTokenizer.from_instructions(instructions + demos.instruction).vocabulary if w not in skip]
-    max_instruction_len = 16
-    if skip:
-        reader = InstructionTokenizer(vocabulary, max_instruction_len, skip)
-        max_instruction_len = max(1, *(len(reader.words_of(text)) for text in set(instructions + demos.instruction)))
+    # The instruction width is the task's longest instruction: a padding column is a context position
+    # every decision computes and attends (masked) for nothing.
+    reader = InstructionTokenizer(vocabulary, 0, skip)
+    max_instruction_len = max(1, *(len(reader.words_of(text)) for text in set(instructions + demos.instruction)))
     episodes = demos.episode.unique()
     n_val = max(1, int(round(val_fraction * episodes.numel()))) if episodes.numel() > 1 else 0
     val_episodes = episodes[torch.randperm(episodes.numel(), generator=torch.Generator().manual_seed(seed))[:n_val]]
