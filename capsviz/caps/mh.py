@@ -129,9 +129,15 @@ calls), 1.66 / 1.82 ms with 6 (22 calls), 1.61 / 1.86 ms with 8, 1.82 / 2.05 ms 
 gated chains) 0.70 / 0.89 ms with 21 rows, 0.74 / 0.97 ms with 18. (Before ``graft``, when each pass
 re-ran the roots, 6 rows per chain had been best.)"""
 MIN_ROWS_PER_CHAIN = 4
-MOVE_RATE = 0.8
-"""Prior probability that an MH iteration moves the chain, which shapes the automatic pre-fetch tree
-(tempered proposals at alpha = 2 are accepted about 90% of the time on the shipped policies)."""
+MOVE_RATE = 0.6
+"""Prior probability that an MH iteration moves the chain, which shapes the automatic pre-fetch tree.
+On the fork policy at alpha = 2 the chain really moves at 79% of iterations, yet 0.6 makes the better
+trees: nodes that assume fewer moves are often duplicates, which cost nothing. Counted over 128 fork
+contexts, always-on CAPS, 0.6 against 0.8 (model calls / row-steps / forked rows per decision): 64 chains
+N = 5: 17 / 1723 / 1324 against 17 / 1974 / 1678; N = 10: 31.5 / 3086 / 1324 against 38.5 / 3961 / 1901;
+7 chains N = 10: 18.1 / 411 against 21.2 / 482. The one case it loses is 1 chain at N = 10: 14.0 calls
+against 12.9. Trees of N = 5 at 1 to 3 chains are the full tree either way. 0.55 made the same trees;
+0.5 and 0.65 made worse ones."""
 
 
 def _rows_per_chain(chains: int) -> int:
