@@ -3,8 +3,9 @@ reuse, and batch 1 vs batch 64. Run it as ``capsviz bench decoder``.
 
 Wall times are medians over repeats on whatever machine runs it; only the ratios measured here, in
 this one run, are meant to be compared. Batch-1 settings are interleaved in blocks of 10 contexts (every
-setting decides contexts i .. i + 9 before any decides i + 10), so that a slow spell of the machine hits
-them alike, and each timed decision follows one of its own setting, as in a control loop.
+setting decides contexts i .. i + 9 before any decides i + 10), and each batch-64 setting is timed once
+after every block, so that a slow spell of the machine hits them all alike. Each timed decision follows
+one of its own setting, as in a control loop.
 """
 
 from __future__ import annotations
@@ -55,32 +56,29 @@ def stack(contexts: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor
     return {key: torch.cat([c[key] for c in contexts]) for key in contexts[0]}
 
 
-def interleaved_medians(runs: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
-    """Median wall seconds of each run, timing them round-robin (one of each per round) so that the
-    machine's drift over the benchmark hits every setting alike; each timed run right after an untimed one
-    of its own, as in a control loop (see ``interleaved_per_context``). One untimed warm-up round first."""
-    for fn in runs.values():
-        fn()
-    times: dict[str, list[float]] = {name: [] for name in runs}
-    for _ in range(repeats):
-        for name, fn in runs.items():
-            fn()
-            start = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - start)
-    return {name: statistics.median(t) for name, t in times.items()}
+def interleaved(
+    model,
+    contexts: list[dict[str, torch.Tensor]],
+    configs: dict[str, CapsConfig],
+    batched: dict[str, Callable[[], object]],
+    repeats: int,
+    block: int = 10,
+) -> tuple[dict[str, float], dict[str, float], dict[str, float]]:
+    """Batch-1 decisions and batched runs, interleaved so that the machine's drift hits all of them alike.
 
+    For each block of ``block`` contexts, every config in turn decides the block's contexts one after the
+    other, after one untimed decision of its own. Then every batched run is timed once, right after an
+    untimed run of its own. So every timed decision follows one of the same kind, as in a control loop: a
+    decision after a different one pays for the caches and memory that one left, up to 10% here. A
+    batch-64 ratio then compares timings taken within a second of each other. Before, the batch-64 runs were
+    timed in a phase of their own, after the batch-1 ones. On the same code, greedy's batch-64 ratio then
+    read 0.057 in one run and 0.085 in the next.
 
-def interleaved_per_context(
-    model, contexts: list[dict[str, torch.Tensor]], configs: dict[str, CapsConfig], repeats: int, block: int = 10
-) -> tuple[dict[str, float], dict[str, float]]:
-    """Batch-1 decisions, interleaved in blocks of ``block`` contexts: for each block, every config in turn
-    decides the block's contexts one after the other, after one untimed decision of its own, so that every
-    timed decision follows one of the same config (as in a control loop: a decision after a different
-    one pays for the caches and memory that one left, up to 10% here) while the machine's drift still hits
-    every config alike within a fraction of a second. Returns the median over ``repeats`` rounds of each
-    config's seconds for all contexts, and its trigger rate. One untimed warm-up round first."""
+    Returns three dicts: the median over ``repeats`` rounds of each config's seconds for all contexts, each
+    config's trigger rate, and the median seconds of each batched run (one sample per block and round). One
+    untimed warm-up round comes first."""
     totals: dict[str, list[float]] = {key: [] for key in configs}
+    samples: dict[str, list[float]] = {key: [] for key in batched}
     fired: dict[str, float] = {}
     for round_ in range(repeats + 1):
         seconds = dict.fromkeys(configs, 0.0)
@@ -93,11 +91,18 @@ def interleaved_per_context(
                     decision = decode_chunk(model, contexts[i], config, seeds=torch.tensor([i]))
                     seconds[key] += time.perf_counter() - start
                     gated[key] += bool(decision.gate_fired[0])
+            for key, run in batched.items():
+                run()  # untimed: its own kind before
+                start = time.perf_counter()
+                run()
+                if round_ > 0:
+                    samples[key].append(time.perf_counter() - start)
         if round_ > 0:
             for key in configs:
                 totals[key].append(seconds[key])
         fired = {key: gated[key] / len(contexts) for key in configs}
-    return {key: statistics.median(t) for key, t in totals.items()}, fired
+    medians = {key: statistics.median(t) for key, t in totals.items()}
+    return medians, fired, {key: statistics.median(t) for key, t in samples.items()}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -109,7 +114,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--vocab", type=int, default=33, help="action tokens of the random model (default 33 bins)")
     parser.add_argument("--contexts", type=int, default=50, help="batch-1 contexts timed per setting (default 50)")
     parser.add_argument("--repeats", type=int, default=5,
-                        help="timed rounds of the batch-1 settings (twice as many for batch 64); the median is kept (default 5)")
+                        help="timed rounds (each times every batch-64 setting once per block of 10 contexts); the median is kept (default 5)")
     parser.add_argument("--trigger-rate", type=float, default=0.2, help="gated CAPS target trigger rate (default 0.2)")
     parser.add_argument("--logit-scale", type=float, default=6.0,
                         help="scale of the random model's output layer, so that its token distributions are peaked like a trained policy's (default 6)")
@@ -152,14 +157,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         (f"CAPS gated N=10 (gamma {gamma:.2f})", CapsConfig(gamma=gamma, n_mcmc=10)),
     ]
     configs = {f"{name}|{reuse}": config.with_(use_prefix_cache=reuse) for name, config in settings for reuse in (True, False)}
-    seconds, fired = interleaved_per_context(model, contexts, configs, args.repeats)
     batched = [settings[0], settings[1], settings[2], settings[3]]  # greedy, always-on N=5 and 10, gated N=5
     runs: dict[str, Callable[[], object]] = {}
     fired64: dict[str, float] = {}
     for name, config in batched:
         runs[f"{name}|batch64"] = lambda config=config: decode_chunk(model, batch64, config, seeds=torch.arange(64))
         fired64[name] = float(decode_chunk(model, batch64, config, seeds=torch.arange(64)).gate_fired.double().mean())
-    seconds |= interleaved_medians(runs, 2 * args.repeats)  # a batch-64 decision is short: more rounds, steadier medians
+    seconds, fired, seconds64 = interleaved(model, contexts, configs, runs, args.repeats)
+    seconds |= seconds64
 
     header = f"{'batch 1, per chunk':<34} {'prefix reuse':>14} {'ratio':>7} {'no reuse':>11} {'ratio':>7} {'trigger':>8}"
     print(header)
