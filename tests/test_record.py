@@ -140,6 +140,7 @@ def test_properties_blueprint_and_outcome(run_dir: Path) -> None:
         assert props["property:capsviz:run_id"][0][0] == results["info"]["run_id"]
         assert props["property:capsviz:seed"][0][0] == row["seed"]
         assert props["property:capsviz:task"][0][0] == TASK
+        assert props["property:capsviz:scene"][0][0] == results["info"]["scene"]  # the bundled scene, by path
         assert json.loads(props["property:capsviz:config"][0][0])["n_mcmc"] == N_MCMC
         assert bool(props["property:outcome:success"][0][0]) == row["success"]
         assert props["property:outcome:steps"][0][0] == row["steps"]
@@ -293,7 +294,9 @@ def test_scene_runs_the_task_in_a_users_mjcf_and_the_recordings_name_it(tmp_path
     out = tmp_path / "run"
     assert _record_main(["--task", TASK, "--episodes", "2", "--out", str(out), "--policy", str(policy_dir), "--scene", str(scene),
                          "--method", "greedy", "--no-lookahead", "--recorder", "loop"]) == 0  # fmt: skip
-    rows = json.loads((out / "results.json").read_text())["per_episode"]
+    results = json.loads((out / "results.json").read_text())
+    assert results["info"]["scene"] == str(scene.resolve())
+    rows = results["per_episode"]
     assert len(rows) == 2
     for row in rows:
         store = read(out / row["file"])
