@@ -1,0 +1,20 @@
+"""The benchmark scripts run end to end and print their verdicts (their figures are not checked here:
+timings belong in the scripts' own output, measured side by side, not in tests)."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from capsviz.bench import decoder
+
+
+def test_the_decoder_bench_prints_every_ratio_and_a_verdict_per_target(capsys: pytest.CaptureFixture[str]) -> None:
+    assert decoder.main(["--model", "random", "--contexts", "10", "--repeats", "1", "--threads", "1"]) == 0
+    out = capsys.readouterr().out
+    for setting in ("greedy", "CAPS always-on N=5", "CAPS always-on N=10", "CAPS gated N=5"):
+        assert re.search(rf"{re.escape(setting)}\s.*ms", out), setting
+    assert len(re.findall(r"batch 64\s+[\d.]+ ms/item", out)) == 4
+    verdicts = re.findall(r"^  (?:always-on|gated|batch-64).*: [\d.]+x?.*, (met|NOT met|not measured.*)$", out, re.M)
+    assert len(verdicts) == 6, out
