@@ -285,6 +285,25 @@ def test_a_checkpoint_for_another_task_prints_one_line_and_exits_2(tmp_path: Pat
     assert not out.exists(), "nothing is written before the checks pass"
 
 
+def _recording_threads() -> int:
+    """Threads of this process that rerun starts per recording stream (its chunk batcher and its sender)."""
+    names = (Path(f"/proc/self/task/{tid}/comm").read_text().strip() for tid in os.listdir("/proc/self/task"))
+    return sum(name.startswith(("ChunkBatcher", "RecordingStream")) for name in names)
+
+
+def test_a_finished_episode_leaves_no_recording_threads_behind(tmp_path: Path, policy_dir: Path) -> None:
+    # Every episode left two streams (its own and its blueprint's) of two threads each running, 1600
+    # threads after a 400-episode run: rerun frees neither without help. Now a run keeps one blueprint
+    # stream whatever its length.
+    def threads_after(episodes: int) -> int:
+        before = _recording_threads()
+        assert _record_main(["--task", TASK, "--episodes", str(episodes), "--out", str(tmp_path / f"run{episodes}"),
+                             "--policy", str(policy_dir), "--method", "greedy", "--no-lookahead", "--recorder", "loop"]) == 0  # fmt: skip
+        return _recording_threads() - before
+
+    assert threads_after(1) == threads_after(4) <= 2
+
+
 def test_scene_runs_the_task_in_a_users_mjcf_and_the_recordings_name_it(tmp_path: Path, policy_dir: Path) -> None:
     from capsviz.sim import scene_path
 

@@ -125,11 +125,12 @@ def start_live(
     import viser
 
     from capsviz.apps.session import LiveSession
-    from capsviz.sinks import APPLICATION_ID, RerunSink, build_blueprint
+    from capsviz.sinks import APPLICATION_ID, DefaultBlueprint, RerunSink, build_blueprint
     from capsviz.viewer import TraceView
     from capsviz.viewer.controls import LiveControls
 
     blueprint = build_blueprint()
+    embedded = DefaultBlueprint(blueprint, APPLICATION_ID)  # one blueprint stream for every episode's recording
     servers = None
     target = connect
     if connect is None and rerun_viewer:
@@ -164,7 +165,7 @@ def start_live(
         sinks: list[Any] = [rr.GrpcSink(target)] if target is not None else []
         if run_dir is not None:
             sinks.append(rr.FileSink(str(run_dir / f"episode_{e.episode:04d}.rrd")))
-        rec.set_sinks(*sinks, default_blueprint=blueprint)
+        embedded.set_sinks(rec, *sinks)
         return rec
 
     sink = RerunSink(open_recording, flush_steps=20, flush_seconds=0.25, background_flush=True,

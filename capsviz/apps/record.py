@@ -65,13 +65,13 @@ class RunRecorder:
     def __call__(self) -> Any:  # RerunSink
         import rerun as rr
 
-        from capsviz.sinks import APPLICATION_ID, GhostPaths, RerunSink, build_blueprint
+        from capsviz.sinks import APPLICATION_ID, DefaultBlueprint, GhostPaths, RerunSink, build_blueprint
 
-        blueprint = build_blueprint(cameras=self.cameras)
+        blueprint = DefaultBlueprint(build_blueprint(cameras=self.cameras), APPLICATION_ID)
 
         def open_recording(e: EpisodeStarted) -> rr.RecordingStream:
             rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id(self.run_id, e.episode))
-            rec.save(self.out / episode_file(e.episode), default_blueprint=blueprint)
+            blueprint.save(rec, self.out / episode_file(e.episode))
             return rec
 
         sink = RerunSink(open_recording, run_id=self.run_id, flush_seconds=1.0, background_flush=True)

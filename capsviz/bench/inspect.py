@@ -85,11 +85,13 @@ def write_synthetic_recording(path: Path, task: str = "sequential", steps: int =
     """Write one synthetic episode (``synthetic_events``) to ``path`` with the real ``RerunSink``."""
     import rerun as rr
 
-    from capsviz.sinks import APPLICATION_ID, RerunSink, build_blueprint
+    from capsviz.sinks import APPLICATION_ID, DefaultBlueprint, RerunSink, build_blueprint
+
+    blueprint = DefaultBlueprint(build_blueprint(), APPLICATION_ID)
 
     def open_recording(e: Any) -> rr.RecordingStream:
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
-        rec.save(path, default_blueprint=build_blueprint())
+        blueprint.save(rec, path)
         return rec
 
     sink = RerunSink(open_recording)

@@ -8,10 +8,10 @@ Only this package (and the apps) import rerun.
 
 from __future__ import annotations
 
-from capsviz.sinks.blueprint import build_blueprint
+from capsviz.sinks.blueprint import DefaultBlueprint, build_blueprint
 from capsviz.sinks.ghosts import GhostPaths
 from capsviz.sinks.process import ProcessSink, SinkProcessError
 from capsviz.sinks.rerun_sink import RerunSink
 from capsviz.sinks.schema import APPLICATION_ID, SCHEMA_VERSION
 
-__all__ = ["APPLICATION_ID", "SCHEMA_VERSION", "GhostPaths", "ProcessSink", "RerunSink", "SinkProcessError", "build_blueprint"]
+__all__ = ["APPLICATION_ID", "SCHEMA_VERSION", "DefaultBlueprint", "GhostPaths", "ProcessSink", "RerunSink", "SinkProcessError", "build_blueprint"]

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
+import rerun as rr
 import rerun.blueprint as rrb
+import rerun_bindings
 
 from capsviz.sinks import schema as s
 
@@ -40,3 +45,41 @@ def build_blueprint(*, cameras: bool = False) -> rrb.Blueprint:
         rrb.TimePanel(timeline=s.STEP),
         collapse_panels=False,
     )
+
+
+class DefaultBlueprint:
+    """A blueprint to embed in many recordings, all from one blueprint stream.
+
+    ``RecordingStream.save`` and ``set_sinks`` with ``default_blueprint=`` build a new blueprint stream on
+    every call, and rerun 0.41 never frees one: each keeps two threads, each waking 5 times a second. With
+    one recording per episode, a long run piled them up in its recording process. This class logs the
+    blueprint into a fresh in-memory storage of one stream for each recording, through the same SDK
+    internals that ``rerun.sinks`` uses (rerun-sdk is pinned to 0.41.0).
+
+    Args:
+        blueprint: e.g. ``build_blueprint()``.
+        application_id: the application id of the recordings it is embedded in.
+    """
+
+    def __init__(self, blueprint: rrb.Blueprint, application_id: str) -> None:
+        self.blueprint = blueprint
+        native = rerun_bindings.new_blueprint(application_id=application_id, make_default=False,
+                                              make_thread_default=False, default_enabled=True)  # fmt: skip
+        self._stream = rr.RecordingStream._from_native(native)
+
+    def save(self, rec: rr.RecordingStream, path: str | Path) -> None:
+        """``rec.save(path, default_blueprint=self.blueprint)``: stream ``rec`` to an .rrd file."""
+        rerun_bindings.save(path=str(path), default_blueprint=self._storage(), recording=rec.to_native())
+
+    def set_sinks(self, rec: rr.RecordingStream, *sinks: Any) -> None:
+        """``rec.set_sinks(*sinks, default_blueprint=self.blueprint)`` (``rr.FileSink``, ``rr.GrpcSink``)."""
+        if len(set(sinks)) != len(sinks):
+            raise ValueError(f"duplicate sinks: {sinks}")
+        rerun_bindings.set_sinks([*sinks], default_blueprint=self._storage(), recording=rec.to_native())
+
+    def _storage(self) -> Any:
+        """The blueprint, logged into a new in-memory sink of the stream (the storage holds only that)."""
+        memory = self._stream.memory_recording()
+        self._stream.set_time("blueprint", sequence=0)
+        self.blueprint._log_to_stream(self._stream)
+        return memory.storage

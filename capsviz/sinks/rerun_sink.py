@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 import rerun as rr
+import rerun_bindings
 
 import capsviz
 from capsviz.runtime.events import (
@@ -170,6 +171,16 @@ class _Episode:
             rows.send(self.rec)
         self.steps_buffered = 0
 
+    def close(self) -> None:
+        """Send what is buffered, flush and close the recording (a file gets its footer), and free it."""
+        self.send()
+        self.rec.disconnect()
+        del self.rec  # its last reference: the stream is now "orphaned" ...
+        # ... and rerun keeps an orphaned stream, with its batcher threads, until a sweep (``rr.init`` runs
+        # one; a ``RecordingStream`` per episode never does): without it, every episode of a long run would
+        # leave two threads behind, each waking 5 times a second.
+        rerun_bindings.flush_and_cleanup_orphaned_recordings()
+
 
 class RerunSink:
     """A control-loop sink (``sink(event)``) writing one Rerun recording per episode.
@@ -255,7 +266,7 @@ class RerunSink:
         ep.rec.send_property("outcome", rr.AnyValues(success=bool(e.success), steps=e.steps, chunks=e.chunks,
             gated_chunks=e.gated_chunks, proposals=e.proposals, accepted=e.accepted, changed_chunks=e.changed_chunks,
             decision_ms=e.decision_ms, wall_seconds=e.wall_seconds))  # fmt: skip
-        self._finish(ep)
+        ep.close()
 
     def close(self, reason: str = "interrupted") -> None:
         """Finalise every open recording (send what is buffered, log ``reason``, flush, disconnect) and stop
@@ -280,12 +291,8 @@ class RerunSink:
             times = {s.STEP: step, s.CHUNK: chunk, s.SIM_TIME: step * ep.started.control_dt, s.MCMC_ITER: chunk * ep.stride}
             ep.row(s.EVENTS, CHUNK_TIMES, _text_log).add(times, level="ERROR", text=f"episode {ep.started.episode}: {reason}")
             ep.rec.send_property("outcome", rr.AnyValues(interrupted=reason))
-            self._finish(ep)
+            ep.close()
             del self._episodes[index]
-
-    def _finish(self, ep: _Episode) -> None:
-        ep.send()
-        ep.rec.disconnect()  # flushes, then closes the file (writing its footer) or the gRPC stream
 
     # -- per chunk ----------------------------------------------------------------------------------
 
