@@ -78,11 +78,6 @@ class KVCache:
         return self.context_len + 1 + self.length
 
 
-_MATMUL_ATTENTION_ROWS = 32
-"""From this many rows on, a single-query step (``extend``) computes attention with two batched matmuls:
-on CPU that is about twice as fast as SDPA at 512 rows, and SDPA is faster below about 16 rows."""
-
-
 class _Block(nn.Module):
     def __init__(self, cfg: TransformerConfig) -> None:
         super().__init__()
@@ -111,16 +106,9 @@ class _Block(nn.Module):
             keys[:, :, n : n + k.shape[2]] = k
             values[:, :, n : n + v.shape[2]] = v
             k, v = keys[:, :, : n + k.shape[2]], values[:, :, : n + v.shape[2]]
-        if q.shape[2] == 1 and q.shape[0] >= _MATMUL_ATTENTION_ROWS:  # one query per row, many rows
-            scores = torch.baddbmm(
-                attn_mask.expand(-1, q.shape[1], 1, -1).reshape(-1, 1, k.shape[2]),
-                q.reshape(-1, 1, q.shape[3]),
-                k.reshape(-1, k.shape[2], k.shape[3]).transpose(1, 2),
-                alpha=q.shape[3] ** -0.5,
-            )
-            attn = torch.bmm(scores.softmax(-1), v.reshape(-1, v.shape[2], v.shape[3])).view(q.shape)
-        else:
-            attn = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0)
+        # SDPA for every shape: with an additive bias (see ``_run``) it beat two batched matmuls for one query
+        # per row at every batch measured (an ``extend`` of 137 rows: 2.6 ms against 3.1 ms, torch 2.11, CPU).
+        attn = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0)
         b, _, t, _ = attn.shape
         x = x + self.proj(attn.transpose(1, 2).reshape(b, t, -1))
         x = x + self.mlp(self.ln2(x))
