@@ -292,9 +292,9 @@ def _recording_threads() -> int:
 
 
 def test_a_finished_episode_leaves_no_recording_threads_behind(tmp_path: Path, policy_dir: Path) -> None:
-    # Every episode left two streams (its own and its blueprint's) of two threads each running, 1600
-    # threads after a 400-episode run: rerun frees neither without help. Now a run keeps one blueprint
-    # stream whatever its length.
+    # Every episode used to leave two streams running (its own and its blueprint's), two threads each:
+    # 4 threads per episode, which rerun frees neither way without help. Now a run keeps one blueprint
+    # stream, whatever its length.
     def threads_after(episodes: int) -> int:
         before = _recording_threads()
         assert _record_main(["--task", TASK, "--episodes", str(episodes), "--out", str(tmp_path / f"run{episodes}"),
