@@ -199,7 +199,6 @@ def record(
 
     import capsviz
     from capsviz.envs import env_class
-    from capsviz.sim import scene_path
     from capsviz.sinks import SCHEMA_VERSION, ProcessSink
     from capsviz.sinks.provenance import git_commit, new_run_id
 
@@ -219,7 +218,7 @@ def record(
     sink = ProcessSink(make_sink, on_finalised=on_finalised) if recorder == "process" else make_sink()
     latency = _Latency()
     info = {
-        "task": task, "scene": str(Path(scene).resolve() if scene is not None else scene_path(env_class(task).scene_name)),
+        "task": task, "scene": str(env_class(task).scene_file_for(scene)),
         "method": method, "config": asdict(config), "policy": policy_name, "seeds": list(seeds),
         "run_id": run_id, "schema_version": SCHEMA_VERSION, "package_version": capsviz.__version__,
         "git_commit": git_commit(), "cameras": cameras, "lookahead": lookahead, "recorder": recorder, "interrupted": None,

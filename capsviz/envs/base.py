@@ -142,7 +142,7 @@ class CapsEnv(gymnasium.Env[Obs, np.ndarray], abc.ABC):
         image_size: tuple[int, int] = (128, 128),
         scene: str | Path | None = None,
     ) -> None:
-        self.scene_file: Path = Path(scene).expanduser().resolve() if scene is not None else scene_path(self.scene_name)
+        self.scene_file: Path = self.scene_file_for(scene)
         """The MJCF file the model was loaded from, absolute (viewers reload it for meshes)."""
         self.model: mujoco.MjModel = load_mjcf(self.scene_file)
         self._check_scene(camera if render_camera else None)
@@ -164,6 +164,11 @@ class CapsEnv(gymnasium.Env[Obs, np.ndarray], abc.ABC):
             spaces["image"] = gymnasium.spaces.Box(0, 255, (*image_size, 3), np.uint8)
         self.observation_space = gymnasium.spaces.Dict(spaces)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (self.action_dim,), np.float32)
+
+    @classmethod
+    def scene_file_for(cls, scene: str | Path | None) -> Path:
+        """The absolute MJCF file an env made with ``scene`` runs in: ``scene`` itself, or the bundled scene."""
+        return Path(scene).expanduser().resolve() if scene is not None else scene_path(cls.scene_name)
 
     # ---- what a task provides -------------------------------------------------------------------
 
