@@ -151,6 +151,22 @@ def test_properties_blueprint_and_outcome(run_dir: Path) -> None:
     assert agg["trigger_rate"] == 1.0
 
 
+def test_the_results_file_is_the_table_as_json_at_every_rewrite(run_dir: Path, tmp_path: Path) -> None:
+    from capsviz.apps.record import ResultsFile
+
+    recorded = json.loads((run_dir / "results.json").read_text())
+    results = ResultsFile(tmp_path, recorded["info"])
+    for row in [*recorded["per_episode"], *recorded["per_episode"]]:  # each row is serialised once, when added
+        results.add(row)
+        assert (tmp_path / "results.json").read_text() == json.dumps(results.table(), indent=2)
+    results.write()
+    assert json.loads((tmp_path / "results.json").read_text())["aggregated"]["n_episodes"] == 2 * len(recorded["per_episode"])
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    ResultsFile(empty, recorded["info"]).write()
+    assert json.loads((empty / "results.json").read_text())["per_episode"] == []
+
+
 def test_files_verify(run_dir: Path) -> None:
     files = sorted(run_dir.glob("episode_*.rrd"))
     assert len(files) == 2

@@ -153,17 +153,94 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def write_results(out: Path, info: dict[str, Any], rows: list[dict[str, Any]], *, parquet: bool = False) -> None:
-    """Write ``results.json`` atomically (a crash leaves the previous complete table), and Parquet if asked."""
-    table = {"info": info, "aggregated": aggregate(rows), "per_episode": rows}
-    tmp = out / f".{RESULTS_JSON}.tmp"
-    tmp.write_text(json.dumps(table, indent=2))
-    os.replace(tmp, out / RESULTS_JSON)
-    if parquet and rows:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
+class ResultsFile:
+    """``results.json`` of a run directory (and ``results.parquet`` on request), rewritten atomically (a
+    crash leaves the previous complete table) whenever a row is added.
 
-        pq.write_table(pa.Table.from_pylist(rows), out / RESULTS_PARQUET)
+    Each row is serialised once, when it is added: serialising the whole table at every rewrite cost 6 ms
+    at 400 rows and 19 ms at 1,000, per episode, in the control loop's process. The file is the same as
+    ``json.dumps(table, indent=2)``.
+    """
+
+    def __init__(self, out: Path, info: dict[str, Any]) -> None:
+        self.out = out
+        self.info = info
+        """Written anew at every rewrite (``record`` sets its "interrupted" entry at the end)."""
+        self.rows: list[dict[str, Any]] = []
+        self._texts: list[str] = []  # each row's part of the file
+
+    def add(self, row: dict[str, Any]) -> None:
+        """Append one episode's row and rewrite the file."""
+        self.rows.append(row)
+        self._texts.append("\n".join("    " + line for line in json.dumps(row, indent=2).splitlines()))
+        self.write()
+
+    def table(self) -> dict[str, Any]:
+        return {"info": self.info, "aggregated": aggregate(self.rows), "per_episode": self.rows}
+
+    def write(self, *, parquet: bool = False) -> None:
+        head = json.dumps({"info": self.info, "aggregated": aggregate(self.rows)}, indent=2)
+        rows = "[\n" + ",\n".join(self._texts) + "\n  ]" if self._texts else "[]"
+        tmp = self.out / f".{RESULTS_JSON}.tmp"
+        tmp.write_text(f'{head[:-2]},\n  "per_episode": {rows}\n}}')
+        os.replace(tmp, self.out / RESULTS_JSON)
+        if parquet and self.rows:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+
+            pq.write_table(pa.Table.from_pylist(self.rows), self.out / RESULTS_PARQUET)
+
+
+class RecordingRun:
+    """What ``record`` attaches to the control loop (``sinks``): the recording sink, the chunk latencies,
+    and the results table, which gets an episode's row only once its file is complete.
+
+    Args:
+        make_sink: the run's ``RunRecorder``.
+        recorder: "process" runs it in a child process (``ProcessSink``), "loop" in this process.
+        on_row: called with each row as it enters the table (``record``'s progress bar).
+        on_event: called with every event, after the recording sink.
+    """
+
+    def __init__(
+        self,
+        results: ResultsFile,
+        make_sink: RunRecorder,
+        recorder: str = "process",
+        *,
+        on_row: Callable[[dict[str, Any]], None] | None = None,
+        on_event: Callable[[Event], None] | None = None,
+    ) -> None:
+        from capsviz.sinks import ProcessSink
+
+        if recorder not in ("process", "loop"):
+            raise ValueError(f"recorder must be 'process' or 'loop' (got {recorder!r})")
+        self.results, self.recorder, self._on_row, self._on_event = results, recorder, on_row, on_event
+        self._ended: dict[int, dict[str, Any]] = {}  # rows of episodes whose file may still be being finalised
+        self._latency = _Latency()
+        self.sink = ProcessSink(make_sink, on_finalised=self._finalised) if recorder == "process" else make_sink()
+        self.sinks: list[Callable[[Event], None]] = [self.sink, self._latency, self._on_end]
+        results.write()
+
+    def close(self, reason: str) -> None:
+        """Finalise the open recordings (``reason`` logged in them) and wait for them."""
+        self.sink.close(reason)
+
+    def _finalised(self, episode: int) -> None:
+        """The episode's file is complete: only now does it enter the results table."""
+        row = self._ended.pop(episode)
+        self.results.add(row)
+        if self._on_row is not None:
+            self._on_row(row)
+
+    def _on_end(self, event: Event) -> None:
+        if self._on_event is not None:
+            self._on_event(event)
+        if isinstance(event, EpisodeEnded):
+            self._ended[event.episode] = episode_row(event, self._latency.per_episode.pop(event.episode, []),
+                                                     episode_file(event.episode), recording_id(self.results.info["run_id"], event.episode))  # fmt: skip
+            if self.recorder == "loop":  # the sink, called before this one, has finalised the file already
+                self._finalised(event.episode)
 
 
 def record(
@@ -199,42 +276,26 @@ def record(
 
     import capsviz
     from capsviz.envs import env_class
-    from capsviz.sinks import SCHEMA_VERSION, ProcessSink
+    from capsviz.sinks import SCHEMA_VERSION
     from capsviz.sinks.provenance import git_commit, new_run_id
 
     run_id = new_run_id()
-    if recorder not in ("process", "loop"):
-        raise ValueError(f"recorder must be 'process' or 'loop' (got {recorder!r})")
-    ended: dict[int, dict[str, Any]] = {}  # rows of episodes whose file may still be being finalised
-
-    def on_finalised(episode: int) -> None:
-        """The episode's file is complete: only now does it enter the results table."""
-        rows.append(ended.pop(episode))
-        write_results(out, info, rows)
-        bar.update(1)
-        bar.set_postfix(success=f"{sum(r['success'] for r in rows)}/{len(rows)}")
-
-    make_sink = RunRecorder(out, run_id, cameras, ghosts=lookahead)
-    sink = ProcessSink(make_sink, on_finalised=on_finalised) if recorder == "process" else make_sink()
-    latency = _Latency()
     info = {
         "task": task, "scene": str(env_class(task).scene_file_for(scene)),
         "method": method, "config": asdict(config), "policy": policy_name, "seeds": list(seeds),
         "run_id": run_id, "schema_version": SCHEMA_VERSION, "package_version": capsviz.__version__,
         "git_commit": git_commit(), "cameras": cameras, "lookahead": lookahead, "recorder": recorder, "interrupted": None,
     }  # fmt: skip
-    rows: list[dict[str, Any]] = []
-    write_results(out, info, rows)
-    bar = tqdm(total=len(seeds), desc=f"record {task} {method}", unit="ep", file=sys.stderr, disable=not progress)
+    successes = [0]
 
-    def on_end(event: Event) -> None:
-        if on_event is not None:
-            on_event(event)
-        if isinstance(event, EpisodeEnded):
-            ended[event.episode] = episode_row(event, latency.per_episode.pop(event.episode, []),
-                                               episode_file(event.episode), recording_id(run_id, event.episode))  # fmt: skip
-            if recorder == "loop":  # the sink, called before this one, has finalised the file already
-                on_finalised(event.episode)
+    def on_row(row: dict[str, Any]) -> None:
+        successes[0] += row["success"]
+        bar.update(1)
+        bar.set_postfix(success=f"{successes[0]}/{len(results.rows)}")
+
+    results = ResultsFile(out, info)
+    run = RecordingRun(results, RunRecorder(out, run_id, cameras, ghosts=lookahead), recorder, on_row=on_row, on_event=on_event)
+    bar = tqdm(total=len(seeds), desc=f"record {task} {method}", unit="ep", file=sys.stderr, disable=not progress)
 
     stopped: list[int] = []
 
@@ -244,24 +305,24 @@ def record(
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        run_episodes(task, policy, config, seeds, sinks=[sink, latency, on_end], method=method, policy_name=policy_name,
+        run_episodes(task, policy, config, seeds, sinks=run.sinks, method=method, policy_name=policy_name,
                      batch_size=1, sim_states=lookahead, cameras=cameras, scene=scene)  # fmt: skip
     except KeyboardInterrupt:
         signum = stopped[0] if stopped else int(signal.SIGINT)
         # Finalise the open file, then the table; further signals during clean-up are ignored.
         for sig in previous:
             signal.signal(sig, signal.SIG_IGN)
-        sink.close(f"interrupted by {signal.Signals(signum).name}")
+        run.close(f"interrupted by {signal.Signals(signum).name}")
         info["interrupted"] = signal.Signals(signum).name
-        write_results(out, info, rows, parquet=True)
-        return {"info": info, "aggregated": aggregate(rows), "per_episode": rows}, signum
+        results.write(parquet=True)
+        return results.table(), signum
     except BaseException as exc:  # the open file is finalised with the reason; the error goes on up
-        sink.close(f"run failed: {type(exc).__name__}: {exc}")
+        run.close(f"run failed: {type(exc).__name__}: {exc}")
         raise
     finally:
         bar.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    sink.close("run ended")
-    write_results(out, info, rows, parquet=True)
-    return {"info": info, "aggregated": aggregate(rows), "per_episode": rows}, None
+    run.close("run ended")
+    results.write(parquet=True)
+    return results.table(), None

@@ -247,13 +247,16 @@ class _DecisionArrays:
     def of(cls, decision: ChunkDecision, tokenizer) -> _DecisionArrays:
         trace = decision.system2
         n, b, length = trace.proposal.shape
-        proposal_actions = tokenizer.decode(trace.proposal.reshape(n * b, length).clamp(min=0))
+        # One decode for the greedy chunks and every proposal (an iteration that did not run holds -1
+        # tokens: decoded as bin 0, and never read).
+        decoded = tokenizer.decode(torch.cat([decision.greedy_tokens, trace.proposal.reshape(n * b, length).clamp(min=0)])).numpy()
+        cut = trace.cut.numpy()
         return cls(
-            decision.tokens.numpy(), decision.greedy_tokens.numpy(), tokenizer.decode(decision.greedy_tokens).numpy(),
-            decision.entropy.numpy(), decision.gate_value.numpy(), decision.gate_fired.numpy(), (trace.cut >= 0).numpy(),
-            trace.proposal.numpy(), proposal_actions.reshape(n, b, *proposal_actions.shape[1:]).numpy(),
+            decision.tokens.numpy(), decision.greedy_tokens.numpy(), decoded[:b], decision.entropy.numpy(),
+            decision.gate_value.numpy(), decision.gate_fired.numpy(), cut >= 0, trace.proposal.numpy(),
+            decoded[b:].reshape(n, b, *decoded.shape[1:]),
             torch.stack([trace.logp_new, trace.logp_old, trace.logq_fwd, trace.logq_rev, trace.accept_prob]).numpy(),
-            trace.cut.numpy(), trace.accepted.numpy(), 1e3 * decision.system1_seconds, 1e3 * decision.system2_seconds,
+            cut, trace.accepted.numpy(), 1e3 * decision.system1_seconds, 1e3 * decision.system2_seconds,
         )  # fmt: skip
 
 

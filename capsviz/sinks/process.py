@@ -1,8 +1,8 @@
 """``ProcessSink``: run a sink in a child process, so that building and writing the recording happens
 beside the control loop instead of inside it.
 
-The control loop's process only pickles events and writes them to a pipe (a few tens of microseconds per
-control step); the child turns them into Rerun columns, sends them and writes the files. The pipe is
+The control loop's process only packs events into columns (``capsviz.sinks.batches``), pickles them and
+writes them to a pipe (about 10 microseconds per control step); the child turns them into Rerun columns, sends them and writes the files. The pipe is
 bounded, so a child that falls behind slows the loop down instead of growing a backlog.
 
 Crash safety, as ``capsviz record`` promises it:
@@ -31,6 +31,7 @@ from collections.abc import Callable
 from typing import Any
 
 from capsviz.runtime.events import EpisodeEnded, EpisodeStarted, Event
+from capsviz.sinks.batches import pack_events, unpack_events
 
 SinkFactory = Callable[[], Any]
 """A picklable callable (a module-level class instance) that makes the real sink inside the child."""
@@ -68,6 +69,7 @@ class ProcessSink:
         self._closed = False
         self._ready = False
         self._on_finalised = on_finalised
+        self._finalised: set[int] = set()
         atexit.register(self._abandon)  # before multiprocessing joins its children at exit
 
     def wait_ready(self, timeout: float = 120.0) -> float:
@@ -75,6 +77,15 @@ class ProcessSink:
         wait in the pipe). Returns the seconds waited. Raises ``SinkProcessError`` if it failed."""
         start = time.monotonic()
         while not self._ready:
+            self._receive(timeout=max(0.0, timeout - (time.monotonic() - start)))
+        return time.monotonic() - start
+
+    def wait_finalised(self, episode: int, timeout: float = 600.0) -> float:
+        """Block until the child has handled ``episode``'s ``EpisodeEnded`` (for ``RerunSink``: its file is
+        complete), which must have been sent. Returns the seconds waited. Raises ``SinkProcessError`` if
+        the child failed or did not answer within ``timeout``."""
+        start = time.monotonic()
+        while episode not in self._finalised:
             self._receive(timeout=max(0.0, timeout - (time.monotonic() - start)))
         return time.monotonic() - start
 
@@ -96,8 +107,7 @@ class ProcessSink:
         self._closed = True
         closed = False
         try:
-            self._pending.append(("close", reason))
-            self._send_pending(check=False)
+            self._send_pending(check=False, then=("close", reason))
             while self._receive(timeout=600) != "closed":
                 pass
             closed = True
@@ -126,23 +136,29 @@ class ProcessSink:
             raise SinkProcessError(f"the recording process is gone ({type(exc).__name__}); exit code {self._process.exitcode}") from exc
         if kind == "ready":
             self._ready = True
-        elif kind == "finalised" and self._on_finalised is not None:
-            self._on_finalised(payload)
+        elif kind == "finalised":
+            self._finalised.add(payload)
+            if self._on_finalised is not None:
+                self._on_finalised(payload)
         elif kind == "error":
             self._closed = True
             raise SinkProcessError(f"recording process failed: {payload}")
         return kind
 
-    def _send_pending(self, check: bool = True) -> None:
+    def _send_pending(self, check: bool = True, then: tuple[str, str] | None = None) -> None:
+        """Send the buffered events as one packed batch (``capsviz.sinks.batches``), then the message
+        ``then`` if given."""
         if self._closed and check:
             raise SinkProcessError("the recording process was closed; no more events can be recorded")
         while check and self._conn.poll():  # the child says it is ready, an episode is finalised, or it failed
             self._receive()
         batch, self._pending = self._pending, []
+        messages = ([("events", pack_events(batch))] if batch else []) + ([then] if then else [])
         # A signal handler that raises (SIGINT) must not cut a message in half: block them while sending.
         blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
         try:
-            self._conn.send(batch)
+            for message in messages:
+                self._conn.send(message)
         except (BrokenPipeError, EOFError, OSError) as exc:
             self._closed = True
             raise SinkProcessError(f"the recording process is gone ({type(exc).__name__}); exit code {self._process.exitcode}") from exc
@@ -185,22 +201,22 @@ def _serve(factory: SinkFactory, conn: Any) -> None:
         conn.send(("ready", None))
         while True:
             try:
-                batch = conn.recv()
+                kind, payload = conn.recv()
             except (EOFError, OSError):  # the parent died without closing
                 _close(sink, "interrupted: the control loop's process ended without closing the recording")
                 return
-            for item in batch:
-                if isinstance(item, tuple) and item[0] == "close":
-                    _close(sink, item[1])
-                    conn.send(("closed", None))
-                    # Every recording is finalised: skip the interpreter's shutdown (rerun's exit hooks
-                    # take about a second), which the parent would otherwise wait for.
-                    sys.stdout.flush()
-                    sys.stderr.flush()
-                    os._exit(0)
-                sink(item)
-                if isinstance(item, EpisodeEnded):
-                    conn.send(("finalised", item.episode))
+            if kind == "close":
+                _close(sink, payload)
+                conn.send(("closed", None))
+                # Every recording is finalised: skip the interpreter's shutdown (rerun's exit hooks take
+                # about a second), which the parent would otherwise wait for.
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(0)
+            for event in unpack_events(payload):
+                sink(event)
+                if isinstance(event, EpisodeEnded):
+                    conn.send(("finalised", event.episode))
     except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises it
         text = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
         try:

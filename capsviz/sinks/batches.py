@@ -1,0 +1,94 @@
+"""Event batches as columns, for ``ProcessSink``'s pipe.
+
+Pickling a list of events pickles every numpy array on its own (about 3 us each); a batch of 64 events of
+the control loop holds about 400 small arrays. ``pack_events`` groups the batch by event type and turns
+each array field into one array for the whole group (``np.stack``, or ``np.concatenate`` plus lengths
+where the first dimension varies, as the proposals of gated and ungated chunks do), so that the pickle
+holds a handful of arrays. ``unpack_events`` rebuilds the same events, in the same order.
+
+Packing and pickling a fork batch costs 6-8 us per event, against 16-20 us for pickling the list of events
+(``capsviz bench recording`` times the whole hand-over).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+_Column = np.ndarray | tuple[np.ndarray, list[int]] | list[Any]
+"""One field of a group: stacked ``[n, ...]``; concatenated with each event's length; or the values as is."""
+
+_FIELDS: dict[type, tuple[str, ...]] = {}
+
+
+@dataclasses.dataclass(frozen=True)
+class PackedEvents:
+    """A batch of events, grouped by type and stored field by field."""
+
+    order: bytes
+    """The group index of each event, in the batch's order."""
+    groups: list[tuple[type, list[_Column]]]
+    """Per group: the event class and one column per dataclass field (in field order)."""
+
+
+def pack_events(events: list[Any]) -> PackedEvents:
+    """Group ``events`` (dataclass instances) by type; each numpy field becomes one column per group.
+
+    A field is stacked when every event of the group has an array (of one or more dimensions) of the same
+    shape and dtype, and concatenated when only the first dimension differs; any other field (numbers, strings, ``None``, a
+    mix) keeps its values as they are, so every event comes back with the same types and values.
+    """
+    index: dict[type, int] = {}
+    members: list[list[Any]] = []
+    order = bytearray()
+    for event in events:
+        cls = type(event)
+        k = index.get(cls)
+        if k is None:
+            k = index[cls] = len(members)
+            members.append([])
+        members[k].append(event)
+        order.append(k)
+    groups = [(type(group[0]), [_column([getattr(e, name) for e in group]) for name in _names(type(group[0]))]) for group in members]
+    return PackedEvents(bytes(order), groups)
+
+
+def unpack_events(packed: PackedEvents) -> list[Any]:
+    """The events ``pack_events`` was given, in their order (arrays are views of the group's columns)."""
+    rows = []
+    for cls, columns in packed.groups:
+        values = [_values(c) for c in columns]
+        rows.append(iter([cls(*fields) for fields in zip(*values, strict=True)]))
+    return [next(rows[k]) for k in packed.order]
+
+
+def _names(cls: type) -> tuple[str, ...]:
+    names = _FIELDS.get(cls)
+    if names is None:
+        names = _FIELDS[cls] = tuple(f.name for f in dataclasses.fields(cls) if f.init)
+    return names
+
+
+def _column(values: list[Any]) -> _Column:
+    first = values[0]
+    if type(first) is not np.ndarray or first.ndim == 0 or len(values) == 1:
+        return values
+    dtype, tail = first.dtype, first.shape[1:]
+    if not all(type(v) is np.ndarray and v.dtype == dtype for v in values):
+        return values
+    if all(v.shape == first.shape for v in values):
+        return np.stack(values)
+    if first.ndim >= 1 and all(v.ndim == first.ndim and v.shape[1:] == tail for v in values):
+        return np.concatenate(values), [len(v) for v in values]
+    return values
+
+
+def _values(column: _Column) -> list[Any]:
+    if isinstance(column, np.ndarray):
+        return list(column)
+    if isinstance(column, tuple):
+        flat, lengths = column
+        return np.split(flat, np.cumsum(lengths)[:-1])
+    return column

@@ -1,0 +1,74 @@
+"""``capsviz.sinks.batches``: a batch of trace events crosses ``ProcessSink``'s pipe as columns and comes
+back as the same events, in the same order, with the same types, shapes and dtypes."""
+
+from __future__ import annotations
+
+import dataclasses
+import pickle
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from capsviz.caps import preset
+from capsviz.runtime.events import ChunkDecided, ConfigChanged, Event, StepTaken
+from capsviz.sinks.batches import pack_events, unpack_events
+
+
+@pytest.fixture(scope="module")
+def events() -> list[Event]:
+    """Two gated CAPS episodes on fork with ghost paths: chunks with and without proposals (gamma about the
+    calibrated one, which gates about a quarter of the chunks)."""
+    from capsviz.policy.checkpoints import load_policy
+    from capsviz.runtime import run_episodes
+
+    torch.set_num_threads(1)
+    captured: list[Event] = []
+    run_episodes("fork", load_policy("fork"), preset("caps", gamma=1.6), [0, 5], sinks=[captured.append], method="caps",
+                 batch_size=2, lookahead=True)  # fmt: skip
+    gated = {len(e.cut) for e in captured if isinstance(e, ChunkDecided)}
+    assert 0 in gated and len(gated) > 1, "the fixture must mix chunks with and without proposals"
+    return captured
+
+
+def assert_same(a: Any, b: Any) -> None:
+    assert type(a) is type(b)
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert isinstance(y, np.ndarray) and x.dtype == y.dtype and x.shape == y.shape, f.name
+            np.testing.assert_array_equal(x, y, err_msg=f.name)
+        else:
+            assert type(x) is type(y) and x == y, f.name
+
+
+def round_trip(batch: list[Any]) -> list[Any]:
+    return unpack_events(pickle.loads(pickle.dumps(pack_events(batch))))
+
+
+def test_a_batch_comes_back_as_the_same_events_in_order(events: list[Event]) -> None:
+    for start in range(0, len(events), 64):
+        batch = events[start : start + 64]
+        back = round_trip(batch)
+        assert len(back) == len(batch)
+        for a, b in zip(batch, back, strict=True):
+            assert_same(a, b)
+
+
+def test_fields_that_cannot_be_stacked_keep_their_values() -> None:
+    step = StepTaken(0, 0, 0.1, np.zeros(2, np.float32), np.zeros(5, np.float32), np.zeros(3), np.zeros((3, 3)),
+                     np.zeros((3, 4)), "reach", 0, 0.3, 0.1)  # fmt: skip
+    with_image = dataclasses.replace(step, image=np.zeros((4, 6, 3), np.uint8))
+    other_dtype = dataclasses.replace(step, state=step.state.astype(np.float64))
+    scalar_array = dataclasses.replace(step, action=np.float32(0.5) * np.ones((), np.float32))
+    change = ConfigChanged(0, 3, 1, "caps", {"gamma": 1.0, "n_mcmc": 5}, {"gamma": 2.0, "n_mcmc": 5})
+    batch = [step, with_image, change, other_dtype, scalar_array, step]
+    for a, b in zip(batch, round_trip(batch), strict=True):
+        assert_same(a, b)
+
+
+def test_packing_pickles_fewer_bytes_than_the_list(events: list[Event]) -> None:
+    batch = events[:64]
+    assert len(pickle.dumps(pack_events(batch))) < len(pickle.dumps(batch))
+
