@@ -18,3 +18,14 @@ def test_the_decoder_bench_prints_every_ratio_and_a_verdict_per_target(capsys: p
     assert len(re.findall(r"batch 64\s+[\d.]+ ms/item", out)) == 4
     verdicts = re.findall(r"^  (?:always-on|gated|batch-64).*: [\d.]+x?.*, (met|NOT met|not measured.*)$", out, re.M)
     assert len(verdicts) == 6, out
+
+
+def test_the_recording_bench_prints_each_variant_and_the_verdict(capsys: pytest.CaptureFixture[str]) -> None:
+    from capsviz.bench import recording
+
+    assert recording.main(["--task", "fork", "--seconds", "0.1", "--block", "1"]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"3 rounds of 1 episodes per variant", out)
+    for variant in ("no sink (un-instrumented)", "events built, then dropped", "record (recording process)"):
+        assert re.search(rf"{re.escape(variant)}\s+[\d.]+\s+[\d.]+", out), variant
+    assert re.search(r"^  fork\s+[+-][\d.]+% \(95% interval .*\)  (met|NOT met)$", out, re.M), out

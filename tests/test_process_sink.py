@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -124,3 +125,35 @@ def test_a_parent_killed_mid_episode_leaves_a_finalised_file(tmp_path: Path) -> 
     trace = read_episode(path)
     assert trace.n_steps == 13 and trace.ended is None  # steps 0 .. 12, all handed over before the kill
     assert any("interrupted" in w for w in trace.warnings)
+
+
+
+def test_the_recording_process_runs_without_torch(tmp_path: Path) -> None:
+    """What the recording process imports to make and run the recorder (ghost paths rolled out from the
+    loop's MuJoCo states, results table) leaves torch out: it starts in about half the time."""
+    import pickle
+
+    from capsviz.policy.checkpoints import load_policy
+    from capsviz.runtime import run_episodes
+
+    captured: list[Event] = []  # as `capsviz record`'s loop sends them: each decision with its MuJoCo state
+    run_episodes("fork", load_policy("fork"), preset("caps_always", n_mcmc=3), [0, 1], sinks=[captured.append],
+                 method="caps_always", batch_size=1, sim_states=True)  # fmt: skip
+    (tmp_path / "events.pkl").write_bytes(pickle.dumps(captured))
+    script = textwrap.dedent(f"""
+        import pickle, sys
+        from pathlib import Path
+        from capsviz.apps.record import RunRecorder
+
+        out = Path({str(tmp_path)!r})
+        sink = RunRecorder(out, "run-no-torch", ghosts=True, results={{"run_id": "run-no-torch"}})()
+        for event in pickle.loads((out / "events.pkl").read_bytes()):
+            sink(event)
+        sink.close("run ended")
+        print("torch" in sys.modules)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split() == ["False"]
+    assert len(json.loads((tmp_path / "results.json").read_text())["per_episode"]) == 2
+    assert len(read_episode(tmp_path / episode_file(0)).chunks[0].ghost_paths) == 3

@@ -25,15 +25,16 @@ import signal
 import sys
 import uuid
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from capsviz.caps import CapsConfig
-from capsviz.runtime import run_episodes
 from capsviz.runtime.events import ChunkDecided, EpisodeEnded, EpisodeStarted, Event
+
+if TYPE_CHECKING:  # the recording process unpickles ``RunRecorder`` from here: it must not import torch
+    from capsviz.caps import CapsConfig
 
 RESULTS_JSON = "results.json"
 RESULTS_PARQUET = "results.parquet"
@@ -61,8 +62,11 @@ class RunRecorder:
     run_id: str
     cameras: bool = False
     ghosts: bool = False
+    results: dict[str, Any] | None = None
+    """The ``info`` of the run's results table: with it, the recorder also keeps ``results.json`` (a
+    ``ResultsTable`` stage behind the ``RerunSink``), so the table is written where the files are made."""
 
-    def __call__(self) -> Any:  # RerunSink
+    def __call__(self) -> Any:  # RerunSink, behind its stages
         import rerun as rr
 
         from capsviz.sinks import APPLICATION_ID, DefaultBlueprint, GhostPaths, RerunSink, build_blueprint
@@ -74,7 +78,9 @@ class RunRecorder:
             blueprint.save(rec, self.out / episode_file(e.episode))
             return rec
 
-        sink = RerunSink(open_recording, run_id=self.run_id, flush_seconds=1.0, background_flush=True)
+        sink: Any = RerunSink(open_recording, run_id=self.run_id, flush_seconds=1.0, background_flush=True)
+        if self.results is not None:
+            sink = ResultsTable(sink, ResultsFile(self.out, dict(self.results)))
         return GhostPaths(sink) if self.ghosts else sink
 
 
@@ -93,17 +99,6 @@ def prepare_run_dir(out: Path, overwrite: bool) -> Path:
             path.unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     return out
-
-
-@dataclass
-class _Latency:
-    """Per-episode chunk decision latencies (ms), collected from the trace."""
-
-    per_episode: dict[int, list[float]] = field(default_factory=dict)
-
-    def __call__(self, event: Event) -> None:
-        if isinstance(event, ChunkDecided):
-            self.per_episode.setdefault(event.episode, []).append(event.system1_ms + event.system2_ms)
 
 
 def _nan_to_none(x: float) -> float | None:
@@ -169,10 +164,20 @@ class ResultsFile:
         self.rows: list[dict[str, Any]] = []
         self._texts: list[str] = []  # each row's part of the file
 
+    @classmethod
+    def read(cls, out: Path) -> ResultsFile:
+        """The table in ``out``'s ``results.json``, to go on writing it."""
+        table = json.loads((out / RESULTS_JSON).read_text())
+        results = cls(out, table["info"])
+        for row in table["per_episode"]:
+            results.rows.append(row)
+            results._texts.append(_row_text(row))
+        return results
+
     def add(self, row: dict[str, Any]) -> None:
         """Append one episode's row and rewrite the file."""
         self.rows.append(row)
-        self._texts.append("\n".join("    " + line for line in json.dumps(row, indent=2).splitlines()))
+        self._texts.append(_row_text(row))
         self.write()
 
     def table(self) -> dict[str, Any]:
@@ -191,55 +196,83 @@ class ResultsFile:
             pq.write_table(pa.Table.from_pylist(self.rows), self.out / RESULTS_PARQUET)
 
 
+class ResultsTable:
+    """A sink stage: passes every event on to ``sink`` (the run's ``RerunSink``), and once the sink has
+    handled an episode's ``EpisodeEnded`` (its file is complete), adds the episode's row to ``results``.
+
+    In ``capsviz record`` it runs in the recording process, beside the files it lists: the control loop's
+    process only learns that an episode is finalised."""
+
+    def __init__(self, sink: Callable[[Event], None], results: ResultsFile) -> None:
+        self.sink, self.results = sink, results
+        self._latency: dict[int, list[float]] = {}  # per episode: each chunk's decision time, ms
+        results.write()
+
+    def __call__(self, event: Event) -> None:
+        self.sink(event)
+        if isinstance(event, ChunkDecided):
+            self._latency.setdefault(event.episode, []).append(event.system1_ms + event.system2_ms)
+        elif isinstance(event, EpisodeEnded):
+            run_id = self.results.info["run_id"]
+            self.results.add(episode_row(event, self._latency.pop(event.episode, []), episode_file(event.episode),
+                                         recording_id(run_id, event.episode)))  # fmt: skip
+
+    def close(self, reason: str = "interrupted") -> None:
+        if hasattr(self.sink, "close"):
+            self.sink.close(reason)
+
+
+def _row_text(row: dict[str, Any]) -> str:
+    """A row as ``json.dumps(table, indent=2)`` writes it inside the table."""
+    return "\n".join("    " + line for line in json.dumps(row, indent=2).splitlines())
+
+
 class RecordingRun:
-    """What ``record`` attaches to the control loop (``sinks``): the recording sink, the chunk latencies,
-    and the results table, which gets an episode's row only once its file is complete.
+    """What ``record`` attaches to the control loop (``sinks``): the run's recorder, in a child process
+    (``ProcessSink``) or in this one, which writes the files and the results table.
 
     Args:
-        make_sink: the run's ``RunRecorder``.
-        recorder: "process" runs it in a child process (``ProcessSink``), "loop" in this process.
-        on_row: called with each row as it enters the table (``record``'s progress bar).
-        on_event: called with every event, after the recording sink.
+        make_sink: the run's ``RunRecorder`` (with ``results``).
+        recorder: "process" runs it in a child process, "loop" in this process.
+        on_finalised: called with (episode, success) once the episode's file is complete and listed.
+        on_event: called with every event, after the recorder.
     """
 
     def __init__(
         self,
-        results: ResultsFile,
         make_sink: RunRecorder,
         recorder: str = "process",
         *,
-        on_row: Callable[[dict[str, Any]], None] | None = None,
+        on_finalised: Callable[[int, bool], None] | None = None,
         on_event: Callable[[Event], None] | None = None,
     ) -> None:
         from capsviz.sinks import ProcessSink
 
         if recorder not in ("process", "loop"):
             raise ValueError(f"recorder must be 'process' or 'loop' (got {recorder!r})")
-        self.results, self.recorder, self._on_row, self._on_event = results, recorder, on_row, on_event
-        self._ended: dict[int, dict[str, Any]] = {}  # rows of episodes whose file may still be being finalised
-        self._latency = _Latency()
+        self.out, self.recorder, self._on_finalised, self._on_event = make_sink.out, recorder, on_finalised, on_event
+        self._success: dict[int, bool] = {}  # of the episodes whose file may still be being finalised
+        if make_sink.results is not None:  # the empty table, before the recorder has started
+            ResultsFile(make_sink.out, dict(make_sink.results)).write()
         self.sink = ProcessSink(make_sink, on_finalised=self._finalised) if recorder == "process" else make_sink()
-        self.sinks: list[Callable[[Event], None]] = [self.sink, self._latency, self._on_end]
-        results.write()
+        self.sinks: list[Callable[[Event], None]] = [self.sink, self._on_end]
 
-    def close(self, reason: str) -> None:
-        """Finalise the open recordings (``reason`` logged in them) and wait for them."""
+    def close(self, reason: str) -> ResultsFile:
+        """Finalise the open recordings (``reason`` logged in them), wait for them; returns the table."""
         self.sink.close(reason)
+        return ResultsFile.read(self.out)
 
     def _finalised(self, episode: int) -> None:
-        """The episode's file is complete: only now does it enter the results table."""
-        row = self._ended.pop(episode)
-        self.results.add(row)
-        if self._on_row is not None:
-            self._on_row(row)
+        success = self._success.pop(episode)
+        if self._on_finalised is not None:
+            self._on_finalised(episode, success)
 
     def _on_end(self, event: Event) -> None:
         if self._on_event is not None:
             self._on_event(event)
         if isinstance(event, EpisodeEnded):
-            self._ended[event.episode] = episode_row(event, self._latency.per_episode.pop(event.episode, []),
-                                                     episode_file(event.episode), recording_id(self.results.info["run_id"], event.episode))  # fmt: skip
-            if self.recorder == "loop":  # the sink, called before this one, has finalised the file already
+            self._success[event.episode] = event.success
+            if self.recorder == "loop":  # the recorder, called before this, has finalised the file already
                 self._finalised(event.episode)
 
 
@@ -276,6 +309,7 @@ def record(
 
     import capsviz
     from capsviz.envs import env_class
+    from capsviz.runtime import run_episodes
     from capsviz.sinks import SCHEMA_VERSION
     from capsviz.sinks.provenance import git_commit, new_run_id
 
@@ -288,13 +322,13 @@ def record(
     }  # fmt: skip
     successes = [0]
 
-    def on_row(row: dict[str, Any]) -> None:
-        successes[0] += row["success"]
+    def on_finalised(episode: int, success: bool) -> None:
+        successes[0] += success
         bar.update(1)
-        bar.set_postfix(success=f"{successes[0]}/{len(results.rows)}")
+        bar.set_postfix(success=f"{successes[0]}/{bar.n}")
 
-    results = ResultsFile(out, info)
-    run = RecordingRun(results, RunRecorder(out, run_id, cameras, ghosts=lookahead), recorder, on_row=on_row, on_event=on_event)
+    run = RecordingRun(RunRecorder(out, run_id, cameras, ghosts=lookahead, results=info), recorder,
+                       on_finalised=on_finalised, on_event=on_event)  # fmt: skip
     bar = tqdm(total=len(seeds), desc=f"record {task} {method}", unit="ep", file=sys.stderr, disable=not progress)
 
     stopped: list[int] = []
@@ -312,8 +346,8 @@ def record(
         # Finalise the open file, then the table; further signals during clean-up are ignored.
         for sig in previous:
             signal.signal(sig, signal.SIG_IGN)
-        run.close(f"interrupted by {signal.Signals(signum).name}")
-        info["interrupted"] = signal.Signals(signum).name
+        results = run.close(f"interrupted by {signal.Signals(signum).name}")
+        results.info["interrupted"] = signal.Signals(signum).name
         results.write(parquet=True)
         return results.table(), signum
     except BaseException as exc:  # the open file is finalised with the reason; the error goes on up
@@ -323,6 +357,6 @@ def record(
         bar.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    run.close("run ended")
+    results = run.close("run ended")
     results.write(parquet=True)
     return results.table(), None

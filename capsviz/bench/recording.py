@@ -1,13 +1,25 @@
-"""Cost of full Rerun instrumentation (``RerunSink`` writing an .rrd) against the un-instrumented loop.
+"""Cost of full Rerun instrumentation, as ``capsviz record`` runs it, against the un-instrumented loop.
 
-Run: ``capsviz bench recording [--task T ...] [--method caps] [--episodes 8] [--repeats 5] [--detail]``. Prints,
-for every bundled task (or each ``--task``), side by side from one run: wall seconds of the loop with no sink
-and with full instrumentation as ``capsviz record`` runs it (and, with ``--detail``, each part of it; median
-over interleaved repeats), the overhead in percent, the loop's own time spent building and handing over
-events (measured inside the same runs), the sink's own cost in microseconds per control step (replaying
-the captured events into a fresh sink), and .rrd bytes per step. Ghost paths (``lookahead``) are a
-simulation cost: they are timed on their own lines; ``capsviz record`` rolls them out in the recording
-process (``GhostPaths``).
+Run: ``capsviz bench recording [--task T ...] [--method caps] [--seconds 60] [--block 4] [--detail]``.
+
+This machine is shared and noisy: the same episode takes 80 ms or 220 ms from one second to the next, so
+two runs of a few seconds each differ by more than the cost to be measured. So:
+
+- The variants take turns in blocks of ``--block`` episodes, for ``--seconds`` per task; the order rotates
+  every round. In a round every variant runs the same seeds; the seeds change from round to round.
+- The recording variant is ``capsviz record``'s own ``RecordingRun``, one for the whole task: the same
+  recording process (its start-up is printed apart), with the ghost paths rolled out and the results
+  table kept there.
+- Each block starts with one untimed episode of the same variant, so that when the timed episodes start
+  the recording process is busy with the episode before, as it is in a long run. After a block the bench
+  waits, untimed, until every file of the block is complete (the "tail"), so that the next block starts
+  on a quiet machine. Counting every tail in full gives an upper bound: a long run has one tail, at its end.
+- Overhead: the variant's timed seconds over the un-instrumented ones, summed over the rounds, minus 1,
+  with a 95% interval by bootstrap over the rounds.
+
+Also printed: microseconds per control step, the loop process's CPU seconds, the loop's own seconds
+spent building events and handing them over (``ControlLoop.event_seconds``), the sink's own cost per step
+(captured events replayed into a fresh recorder in this process), and .rrd bytes per step.
 """
 
 from __future__ import annotations
@@ -17,17 +29,21 @@ import os
 import statistics
 import tempfile
 import time
-import uuid
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from capsviz.caps import preset
 from capsviz.runtime import ControlLoop
 from capsviz.runtime.events import Event, StepTaken
+
+Sink = Callable[[Event], None]
+TARGET = 0.05
+"""Issue 4: full instrumentation costs at most 5% of the un-instrumented loop's wall time."""
 
 
 def _policy(task: str) -> tuple[Any, str]:
@@ -48,47 +64,43 @@ def _policy(task: str) -> tuple[Any, str]:
         return CapsTokenPolicy(config).eval(), "untrained policy (no checkpoint shipped yet)"
 
 
-def _file_sink(folder: Path) -> Callable[[Event], None]:
-    """What ``capsviz record`` runs in its recording process, here in the loop's own process."""
-    from capsviz.apps.record import RunRecorder
+class _Discard:
+    """A picklable factory of a sink that drops every event (the recording process of "pipe only")."""
 
-    return RunRecorder(_fresh(folder), "bench")()
-
-
-def _process_sink(folder: Path, startups: list[float], ghosts: bool = True) -> Callable[[Event], None]:
-    """What ``capsviz record`` uses: the same sink in a child process, behind the ``GhostPaths`` stage
-    that rolls the ghost paths out there (started, and waited for, here)."""
-    from capsviz.apps.record import RunRecorder
-    from capsviz.sinks import ProcessSink
-
-    sink = ProcessSink(RunRecorder(_fresh(folder), "bench", ghosts=ghosts))
-    startups.append(sink.wait_ready())
-    return sink
-
-
-def _fresh(folder: Path) -> Path:
-    path = folder / uuid.uuid4().hex[:8]
-    path.mkdir()
-    return path
+    def __call__(self) -> Sink:
+        return lambda event: None
 
 
 @dataclass
-class _Run:
+class _Variant:
+    name: str
+    sinks: list[Sink]
+    sim_states: bool = False
+    """Attach the MuJoCo state to each decision, for ghost paths rolled out where the recording is made."""
+    lookahead: bool = False
+    """Roll the ghost paths out in the loop's process."""
+    wait: Callable[[int], float] | None = None
+    """Blocks until the recording of an episode index is complete; returns the seconds waited."""
+    blocks: list[_Block] = field(default_factory=list)
+
+
+@dataclass
+class _Block:
     wall: float
-    """Seconds until every episode ran and every recording is finalised on disk."""
+    """Seconds of the timed episodes."""
     cpu: float
     """CPU seconds of this (the loop's) process meanwhile, all its threads."""
     events: float
-    """Seconds the loop spent building events and in its sinks' calls (``ControlLoop.event_seconds``)."""
-    close: float
-    """Seconds of the sinks' ``close`` after the last episode (the recording process finishing its file)."""
+    """Seconds the loop spent building events and in its sinks' calls."""
+    tail: float
+    """Seconds waited afterwards for the block's recordings to be complete."""
     steps: int
+    chunks: int
+    gated: int
 
 
 _NONE = "no sink (un-instrumented)"
-_RECORD = "both in a child process (record)"
-_CORE = (_NONE, "events built, then dropped", _RECORD)
-"""The variants timed on every task; ``--detail`` adds the others (where the cost comes from)."""
+_RECORD = "record (recording process)"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -97,114 +109,166 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="capsviz bench recording", description=__doc__.splitlines()[0])
     parser.add_argument("--task", action="append", choices=TASKS, default=None,
                         help="bundled task to time (repeat for several; default: every bundled task)")  # fmt: skip
-    parser.add_argument("--method", default="caps", help="method preset (default caps, gated)")
+    parser.add_argument("--method", default="caps", help="method preset (default caps: gated, as `capsviz record`)")
     parser.add_argument("--n-mcmc", type=int, default=None)
-    parser.add_argument("--episodes", type=int, default=8, help="seeds per timed run (default 8)")
-    parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats of each variant (default 5)")
+    parser.add_argument("--seconds", type=float, default=60.0, help="timed rounds per task, seconds (default 60)")
+    parser.add_argument("--block", type=int, default=4, help="timed episodes per block (default 4)")
     parser.add_argument("--detail", action="store_true",
-                        help="also time the sink and the ghost paths in the loop's own process, and the sink in a "
-                             "child with the ghosts in the loop (where the cost comes from)")  # fmt: skip
+                        help="also time where the cost comes from: a recording process that drops the events (the "
+                             "hand-over alone), the recorder in the loop's process, and the ghost paths in the loop")  # fmt: skip
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 keeps small-batch timings stable)")
     args = parser.parse_args(argv)
+    if args.block < 1 or args.seconds <= 0:
+        parser.error("--block must be >= 1 and --seconds > 0")
     torch.set_num_threads(args.threads)
     config = preset(args.method, **({"n_mcmc": args.n_mcmc} if args.n_mcmc is not None else {}))
     verdicts = [_bench_task(task, config, args) for task in (args.task or TASKS)]
-    print(f"target (issue 4): full instrumentation, as `capsviz record` runs it, <= 5% of the un-instrumented wall time, "
-          f"from this run ({os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at the end):")  # fmt: skip
-    for task, overhead in verdicts:
-        print(f"  {task:<11} {100 * overhead:+6.1f}%  {'met' if overhead <= 0.05 else 'NOT met'}")
+    print(f"target (issue 4): full instrumentation, as `capsviz record` runs it, <= {100 * TARGET:.0f}% of the "
+          f"un-instrumented wall time ({os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at the end):")  # fmt: skip
+    for task, (overhead, low, high, upper) in verdicts:
+        within = "within the target too" if high <= TARGET else f"above {100 * TARGET:.0f}%: not certain"
+        print(f"  {task:<11} {100 * overhead:+5.1f}% (95% interval {100 * low:+.1f}% to {100 * high:+.1f}%: {within}; "
+              f"every tail counted {100 * upper:+.1f}%)  {'met' if overhead <= TARGET else 'NOT met'}")  # fmt: skip
     return 0
 
 
-def _bench_task(task: str, config: Any, args: argparse.Namespace) -> tuple[str, float]:
-    """Time the variants on ``task``, print its table; returns (task, record's paired overhead)."""
-    policy, where = _policy(task)
-    seeds = list(range(args.episodes))
-    print(f"recording bench: task {task}, method {args.method}, {args.episodes} episodes x {args.repeats} repeats, "
-          f"batch 1, torch threads {args.threads}, {where}")  # fmt: skip
+def _bench_task(task: str, config: Any, args: argparse.Namespace) -> tuple[str, tuple[float, float, float, float]]:
+    """Time the variants on ``task`` and print its table; returns (task, record's overhead, its 95%
+    interval, and the overhead with every tail counted)."""
+    from capsviz.apps.record import RecordingRun, RunRecorder
+    from capsviz.sinks import ProcessSink
+    from capsviz.sinks.provenance import new_run_id
 
-    def run(sinks: list[Callable[[Event], None]], lookahead: bool = False, sim_states: bool = False) -> _Run:
-        """The episodes one at a time, as ``capsviz record`` runs them (``run_episodes`` with batch 1)."""
-        start, cpu, events, steps = time.perf_counter(), time.process_time(), 0.0, 0
-        for index, seed in enumerate(seeds):
-            loop = ControlLoop(task, policy, config, [seed], first_index=index, sinks=sinks, method=args.method,
-                               lookahead=lookahead, sim_states=sim_states)  # fmt: skip
-            while not loop.done:
-                loop.step()
-            events += loop.event_seconds
-            steps += loop.results[0].steps
-        closing = time.perf_counter()
-        for sink in sinks:
-            if hasattr(sink, "close"):
-                sink.close("run ended")
-        end = time.perf_counter()
-        return _Run(end - start, time.process_time() - cpu, events, end - closing, steps)
+    policy, where = _policy(task)
+    print(f"recording bench: task {task}, method {args.method} (gamma {config.gamma:g}, N {config.n_mcmc}), blocks of "
+          f"{args.block} episodes for {args.seconds:g} s, batch 1, torch threads {args.threads}, {where}")  # fmt: skip
+    tmp = tempfile.TemporaryDirectory()
+    root = Path(tmp.name)
+    runs: list[RecordingRun] = []
+    startups: list[float] = []
+
+    def recording_run(name: str, recorder: str = "process", ghosts: bool = True) -> RecordingRun:
+        out = root / name
+        out.mkdir()
+        run_id = new_run_id()
+        run = RecordingRun(RunRecorder(out, run_id, ghosts=ghosts, results={"run_id": run_id, "task": task, "bench": name}), recorder)
+        if isinstance(run.sink, ProcessSink):
+            startups.append(run.sink.wait_ready())
+        runs.append(run)
+        return run
 
     def discard(event: Event) -> None:
-        """A sink that drops every event: the loop builds them (and rolls out ghosts) for nothing."""
+        """The loop builds the events (and the MuJoCo states) for nothing."""
 
-    every: dict[str, Callable[[], _Run]] = {
-        _NONE: lambda: run([]),
-        "events built, then dropped": lambda: run([discard]),
-        "events + ghost paths, dropped": lambda: run([discard], lookahead=True),
-        "RerunSink, in the loop's process": lambda: run([_file_sink(folder)]),
-        "RerunSink + ghost paths (lookahead)": lambda: run([_file_sink(folder)], lookahead=True),
-        "sink in a child, ghosts in the loop": lambda: run([_process_sink(folder, startups, ghosts=False)], lookahead=True),
-        _RECORD: lambda: run([_process_sink(folder, startups)], sim_states=True),
-    }
-    variants = {name: v for name, v in every.items() if args.detail or name in _CORE}
-    with tempfile.TemporaryDirectory() as tmp:
-        folder = Path(tmp)
-        startups: list[float] = []
-        run([])  # warm-up (allocators, first forward passes)
-        runs: dict[str, list[_Run]] = {name: [] for name in variants}
-        for _ in range(args.repeats):
-            for name, variant in variants.items():
-                runs[name].append(variant())
-        steps = runs[_NONE][0].steps
-        files = sorted(folder.glob("*/*.rrd"))
-        rrd_bytes = sum(p.stat().st_size for p in files) / max(len(files), 1) * args.episodes  # per run of the episodes
-        # The sink's own cost, free of decoder noise: replay captured events into a fresh sink.
-        events: list[Event] = []
-        run([events.append], lookahead=True)
-        sink = _file_sink(folder)
-        start = time.perf_counter()
-        for event in events:
-            sink(event)
-        replay = time.perf_counter() - start
-        n_steps = sum(isinstance(e, StepTaken) for e in events)
+    record = recording_run("record")
+    variants = [
+        _Variant(_NONE, []),
+        _Variant("events built, then dropped", [discard], sim_states=True),
+        _Variant(_RECORD, record.sinks, sim_states=True, wait=record.sink.wait_finalised),
+    ]
+    if args.detail:
+        pipe = ProcessSink(_Discard())
+        startups.append(pipe.wait_ready())
+        in_loop = recording_run("in_loop", recorder="loop")
+        ghosts_here = recording_run("ghosts_here", ghosts=False)
+        variants += [
+            _Variant("pipe only (the process drops them)", [pipe], sim_states=True, wait=pipe.wait_finalised),
+            _Variant("recorder in the loop's process", in_loop.sinks, sim_states=True),
+            _Variant("ghost paths in the loop's process", ghosts_here.sinks, lookahead=True, wait=ghosts_here.sink.wait_finalised),
+        ]
+    index = [0]
 
-    def median(name: str, field: str) -> float:
-        return statistics.median(getattr(r, field) for r in runs[name])
+    def episode(seed: int, v: _Variant) -> ControlLoop:
+        loop = ControlLoop(task, policy, config, [seed], first_index=index[0], sinks=v.sinks, method=args.method,
+                           lookahead=v.lookahead, sim_states=v.sim_states)  # fmt: skip
+        while not loop.done:
+            loop.step()
+        index[0] += 1
+        return loop
 
-    def least(name: str, field: str) -> float:
-        return min(getattr(r, field) for r in runs[name])
+    def block(v: _Variant, seeds: list[int]) -> _Block:
+        episode(seeds[-1], v)  # untimed lead-in: the recording process is now busy, as in a long run
+        start, cpu = time.perf_counter(), time.process_time()
+        loops = [episode(seed, v) for seed in seeds]
+        wall, cpu = time.perf_counter() - start, time.process_time() - cpu
+        tail = v.wait(index[0] - 1) if v.wait else 0.0
+        ends = [loop.results[0] for loop in loops]
+        return _Block(wall, cpu, sum(loop.event_seconds for loop in loops), tail, sum(e.steps for e in ends),
+                      sum(e.chunks for e in ends), sum(e.gated_chunks for e in ends))  # fmt: skip
 
-    def paired(name: str, field: str) -> float:
-        """Median over rounds of this variant's run against the un-instrumented run of the same round."""
-        return statistics.median(getattr(a, field) / getattr(b, field) - 1.0 for a, b in zip(runs[name], runs[_NONE], strict=True))
+    try:
+        for v in variants:  # warm-up: first forward passes, first files
+            block(v, [0])
+        deadline, rounds = time.perf_counter() + args.seconds, 0
+        while rounds < 3 or time.perf_counter() < deadline:
+            seeds = [rounds * args.block + k for k in range(args.block)]
+            for v in variants[rounds % len(variants) :] + variants[: rounds % len(variants)]:
+                v.blocks.append(block(v, seeds))
+            rounds += 1
+        replay = _replay_cost(task, policy, config, args.method, root)
+    finally:
+        tables = [run.close("bench ended") for run in runs]
+        if args.detail:
+            pipe.close("bench ended")
+    rrd = sum(p.stat().st_size for p in record.out.glob("episode_*.rrd"))
+    recorded_steps = sum(r["steps"] for r in tables[0].rows)
+    tmp.cleanup()
 
-    base = median(_NONE, "wall")
-    print(f"  {'variant':<36} {'wall s':>7} {'vs none':>8} {'min':>7} {'us/step':>8} {'loop CPU':>9} {'vs none':>8} "
-          f"{'in-loop events':>15} {'close s':>8}")  # fmt: skip
-    for name in variants:
-        w, c, e, close = (median(name, f) for f in ("wall", "cpu", "events", "close"))
-        own = f"{100 * e / (w - e):+6.1f}% of loop" if e else ""
-        if name == _NONE:
-            print(f"  {name:<36} {w:7.3f} {'':>8} {'':>7} {1e6 * w / steps:8.1f} {c:9.3f} {'':>8} {own:>15} {close:8.3f}")
-        else:
-            print(f"  {name:<36} {w:7.3f} {100 * paired(name, 'wall'):+7.1f}% {100 * (least(name, 'wall') / least(_NONE, 'wall') - 1):+6.1f}% "
-                  f"{1e6 * (w - base) / steps:+8.1f} {c:9.3f} {100 * paired(name, 'cpu'):+7.1f}% {own:>15} {close:8.3f}")  # fmt: skip
-    print("  vs none: median over rounds of each run against the un-instrumented run of the same round (min: the")
-    print("  fastest run against the fastest), so machine noise (often +-5% here) is in them. in-loop events: the")
-    print("  loop's own seconds spent building events and calling its sinks, against the rest of the same runs (no")
-    print("  noise from other runs). loop CPU: this process's CPU seconds, all threads; a child's are not in it.")
-    print("  close: waiting for the recordings after the last episode (included in wall).")
+    base = variants[0]
+    none_wall = np.array([b.wall for b in base.blocks])
+    steps = sum(b.steps for b in base.blocks)
+    chunks, gated = sum(b.chunks for b in base.blocks), sum(b.gated for b in base.blocks)
+    print(f"  {rounds} rounds of {args.block} episodes per variant ({steps} steps, {chunks} chunks, System 2 on "
+          f"{100 * gated / max(chunks, 1):.0f}% of them)")  # fmt: skip
+    print(f"  {'variant':<36} {'s/round':>8} {'us/step':>8} {'overhead':>9} {'95% interval':>17} {'loop CPU':>9} "
+          f"{'in-loop events':>15} {'tail ms':>8}")  # fmt: skip
+    rng = np.random.default_rng(0)
+    picks = rng.integers(0, rounds, (2000, rounds))
+    result = (0.0, 0.0, 0.0, 0.0)
+    for v in variants:
+        wall = np.array([b.wall for b in v.blocks])
+        cpu, base_cpu = sum(b.cpu for b in v.blocks), sum(b.cpu for b in base.blocks)
+        events = sum(b.events for b in v.blocks)
+        tail = sum(b.tail for b in v.blocks)
+        per_step = 1e6 * wall.sum() / steps
+        if v is base:
+            print(f"  {v.name:<36} {wall.mean():8.3f} {per_step:8.1f}")
+            continue
+        overhead = wall.sum() / none_wall.sum() - 1
+        low, high = np.percentile(wall[picks].sum(1) / none_wall[picks].sum(1) - 1, [2.5, 97.5])
+        tail_ms = f"{1e3 * tail / rounds:8.1f}" if v.wait else ""
+        print(f"  {v.name:<36} {wall.mean():8.3f} {per_step:8.1f} {100 * overhead:+8.1f}% {100 * low:+7.1f}% .. {100 * high:+5.1f}% "
+              f"{100 * (cpu / base_cpu - 1):+8.1f}% {100 * events / none_wall.sum():12.1f}%   {tail_ms}")  # fmt: skip
+        if v.name == _RECORD:
+            result = (overhead, float(low), float(high), (wall.sum() + tail) / none_wall.sum() - 1)
+    print("  overhead: the variant's timed seconds over the un-instrumented ones, all rounds; 95% interval: bootstrap over")
+    print("  rounds. loop CPU: this process's CPU seconds against the un-instrumented blocks' (a recording process's are")
+    print("  not in it). in-loop events: the loop's own seconds building events and handing them over, as a share of the")
+    print("  un-instrumented time. tail: the wait after a block until its files were complete (not in the overhead).")
     print(f"  recording process start (once per run, not in the times above): median {statistics.median(startups):.2f} s")
-    print(f"  sink alone (replayed events, with ghosts): {1e6 * replay / n_steps:.1f} us/step over {n_steps} steps")
-    print(f"  .rrd size: {rrd_bytes / steps:.0f} bytes/step ({rrd_bytes / 1e3:.0f} kB per {args.episodes} episodes, {steps} steps)")
+    print(f"  sink alone (captured events replayed into a recorder in this process, ghost paths included): {replay:.1f} us/step")
+    print(f"  .rrd size: {rrd / max(recorded_steps, 1):.0f} bytes/step ({rrd / 1e6:.1f} MB, {recorded_steps} steps recorded)")
     print()
-    return task, paired(_RECORD, "wall")
+    return task, result
+
+
+def _replay_cost(task: str, policy: Any, config: Any, method: str, root: Path) -> float:
+    """Microseconds per control step of the recorder alone: 8 episodes' events replayed into it."""
+    from capsviz.apps.record import RunRecorder
+
+    events: list[Event] = []
+    for seed in range(8):
+        loop = ControlLoop(task, policy, config, [seed], first_index=seed, sinks=[events.append], method=method, sim_states=True)
+        while not loop.done:
+            loop.step()
+    out = root / "replay"
+    out.mkdir()
+    sink = RunRecorder(out, "replay", ghosts=True)()
+    start = time.perf_counter()
+    for event in events:
+        sink(event)
+    sink.close("replay ended")
+    return 1e6 * (time.perf_counter() - start) / sum(isinstance(e, StepTaken) for e in events)
 
 
 if __name__ == "__main__":
