@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
+import torch
 
 from capsviz.apps.evaluate import wilson_interval
 from capsviz.caps import preset
@@ -38,6 +40,12 @@ def test_events_add_up_to_the_episode_summaries(fork_policy) -> None:
         assert len(steps) == result.steps
         assert [s.step for s in steps] == list(range(result.steps))
         assert all(c.proposals.shape[0] == 4 and c.ghost_paths.shape == (4, c.actions.shape[0], 3) for c in chunks)
+        decode = fork_policy.action_tokenizer.decode  # every chunk's actions are its tokens, decoded
+        for c in chunks:
+            for tokens, actions in ((c.tokens[None], c.actions[None]), (c.greedy_tokens[None], c.greedy_actions[None]),
+                                    (c.proposals, c.proposal_actions)):  # fmt: skip
+                assert actions.dtype == np.float32
+                np.testing.assert_array_equal(actions, decode(torch.as_tensor(tokens)).numpy())
         assert sum(int(c.accepted.sum()) for c in chunks) == result.accepted
         assert chunks[0].step == 0 and all(b.step - a.step == a.actions.shape[0] for a, b in zip(chunks, chunks[1:]))
 

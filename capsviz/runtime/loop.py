@@ -107,6 +107,7 @@ class ControlLoop:
         n = len(self.envs)
         self.episode_ids = list(range(first_index, first_index + n))
         self.looker = None
+        self._decode = _BinTable(policy.action_tokenizer) if self.sinks else None
         if lookahead and self.sinks:
             from capsviz.sim import Lookahead
 
@@ -187,7 +188,7 @@ class ControlLoop:
         arrays = None
         if self.sinks:
             t = time.perf_counter()
-            arrays = _DecisionArrays.of(decision, tokenizer)
+            arrays = _DecisionArrays.of(decision, self._decode)
             self.event_seconds += time.perf_counter() - t
         for j, i in enumerate(need):
             self.queue[i] = list(actions[j])
@@ -244,20 +245,32 @@ class _DecisionArrays:
     system2_ms: float
 
     @classmethod
-    def of(cls, decision: ChunkDecision, tokenizer) -> _DecisionArrays:
+    def of(cls, decision: ChunkDecision, decode: _BinTable) -> _DecisionArrays:
+        """Only numpy here: a dozen torch calls on tensors this small cost more than all the rest (right
+        after the decision, their dispatch runs cold)."""
         trace = decision.system2
-        n, b, length = trace.proposal.shape
-        # One decode for the greedy chunks and every proposal (an iteration that did not run holds -1
-        # tokens: decoded as bin 0, and never read).
-        decoded = tokenizer.decode(torch.cat([decision.greedy_tokens, trace.proposal.reshape(n * b, length).clamp(min=0)])).numpy()
-        cut = trace.cut.numpy()
+        greedy, proposal, cut = decision.greedy_tokens.numpy(), trace.proposal.numpy(), trace.cut.numpy()
         return cls(
-            decision.tokens.numpy(), decision.greedy_tokens.numpy(), decoded[:b], decision.entropy.numpy(),
-            decision.gate_value.numpy(), decision.gate_fired.numpy(), cut >= 0, trace.proposal.numpy(),
-            decoded[b:].reshape(n, b, *decoded.shape[1:]),
-            torch.stack([trace.logp_new, trace.logp_old, trace.logq_fwd, trace.logq_rev, trace.accept_prob]).numpy(),
+            decision.tokens.numpy(), greedy, decode(greedy), decision.entropy.numpy(), decision.gate_value.numpy(),
+            decision.gate_fired.numpy(), cut >= 0, proposal,
+            decode(np.maximum(proposal, 0)),  # an iteration that did not run holds -1 tokens: bin 0, never read
+            np.stack([trace.logp_new.numpy(), trace.logp_old.numpy(), trace.logq_fwd.numpy(), trace.logq_rev.numpy(),
+                      trace.accept_prob.numpy()]),
             cut, trace.accepted.numpy(), 1e3 * decision.system1_seconds, 1e3 * decision.system2_seconds,
         )  # fmt: skip
+
+
+class _BinTable:
+    """``[..., L]`` int64 tokens -> ``[..., A, D]`` float32 actions by table lookup: element for element
+    what ``tokenizer.decode`` gives (the table is made by it)."""
+
+    def __init__(self, tokenizer) -> None:  # ActionTokenizer
+        n, length = tokenizer.n_bins, tokenizer.chunk_len
+        self.values = tokenizer.decode(torch.arange(n).unsqueeze(1).expand(n, length)).reshape(n, length)[:, 0].numpy()
+        self.chunk = (tokenizer.actions_per_chunk, tokenizer.action_dim)
+
+    def __call__(self, tokens: np.ndarray) -> np.ndarray:
+        return self.values[tokens].reshape(*tokens.shape[:-1], *self.chunk)
 
 
 def _chunk_event(episode, step, chunk, d: _DecisionArrays, j, actions, config, env, looker, sim_states: bool) -> ChunkDecided:

@@ -20,6 +20,10 @@ import numpy as np
 _Column = np.ndarray | tuple[np.ndarray, list[int]] | list[Any]
 """One field of a group: stacked ``[n, ...]``; concatenated with each event's length; or the values as is."""
 
+MIN_GROUP = 4
+"""Smaller groups are pickled as events: turning each field into a column costs a few microseconds per
+field whatever the group's size, more than pickling two or three events does."""
+
 _FIELDS: dict[type, tuple[str, ...]] = {}
 
 
@@ -29,16 +33,18 @@ class PackedEvents:
 
     order: bytes
     """The group index of each event, in the batch's order."""
-    groups: list[tuple[type, list[_Column]]]
-    """Per group: the event class and one column per dataclass field (in field order)."""
+    groups: list[tuple[type, bool, list[Any]]]
+    """Per group: the event class, whether it is stored as columns, and either one column per dataclass
+    field (in field order) or, for a group of fewer than ``MIN_GROUP`` events, the events themselves."""
 
 
 def pack_events(events: list[Any]) -> PackedEvents:
     """Group ``events`` (dataclass instances) by type; each numpy field becomes one column per group.
 
     A field is stacked when every event of the group has an array (of one or more dimensions) of the same
-    shape and dtype, and concatenated when only the first dimension differs; any other field (numbers, strings, ``None``, a
-    mix) keeps its values as they are, so every event comes back with the same types and values.
+    shape and dtype, and concatenated when only the first dimension differs; any other field (numbers,
+    strings, ``None``, a mix) keeps its values as they are, so every event comes back with the same types
+    and values. A group of fewer than ``MIN_GROUP`` events is kept as it is.
     """
     index: dict[type, int] = {}
     members: list[list[Any]] = []
@@ -51,17 +57,24 @@ def pack_events(events: list[Any]) -> PackedEvents:
             members.append([])
         members[k].append(event)
         order.append(k)
-    groups = [(type(group[0]), [_column([getattr(e, name) for e in group]) for name in _names(type(group[0]))]) for group in members]
+    groups = [(type(g[0]), True, _columns(g)) if len(g) >= MIN_GROUP else (type(g[0]), False, g) for g in members]
     return PackedEvents(bytes(order), groups)
 
 
 def unpack_events(packed: PackedEvents) -> list[Any]:
     """The events ``pack_events`` was given, in their order (arrays are views of the group's columns)."""
     rows = []
-    for cls, columns in packed.groups:
-        values = [_values(c) for c in columns]
+    for cls, as_columns, content in packed.groups:
+        if not as_columns:
+            rows.append(iter(content))
+            continue
+        values = [_values(c) for c in content]
         rows.append(iter([cls(*fields) for fields in zip(*values, strict=True)]))
     return [next(rows[k]) for k in packed.order]
+
+
+def _columns(group: list[Any]) -> list[_Column]:
+    return [_column([getattr(e, name) for e in group]) for name in _names(type(group[0]))]
 
 
 def _names(cls: type) -> tuple[str, ...]:
