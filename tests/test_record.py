@@ -226,26 +226,31 @@ def test_kill_9_keeps_earlier_episodes_and_the_flushed_part(tmp_path: Path, poli
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
+    # The recording process sees the loop's process gone: it works through what it was handed (listing each
+    # episode it completes in results.json), finalises the episode in progress as interrupted, and exits.
+    rerun = str(Path(sys.executable).parent / "rerun")
+    deadline = time.monotonic() + 60
+    while True:
+        files = sorted(out.glob("episode_*.rrd"))
+        done = subprocess.run([rerun, "rrd", "verify", *map(str, files)], capture_output=True, text=True, timeout=60)
+        if done.returncode == 0 or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
+    assert done.returncode == 0, done.stderr  # every file, the interrupted one included, is complete
+    time.sleep(0.5)  # its last row, written just after its last file
     rows = json.loads((out / "results.json").read_text())["per_episode"]
     finished = [out / r["file"] for r in rows]
-    files = sorted(out.glob("episode_*.rrd"))
     unlisted = [f for f in files if f not in finished]
-    # results.json lists an episode once its file is complete. Unlisted: the episode the recording process
-    # was on, which it finalises as interrupted when it sees the loop's process gone, and any it still
-    # had in the pipe then (it works through them first, so more files may appear meanwhile).
-    assert finished and unlisted and unlisted == files[len(finished):]
-    done = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", *map(str, finished)],
-                          capture_output=True, text=True, timeout=60)  # fmt: skip
-    assert done.returncode == 0, done.stderr
-    # The unlisted files may lack a footer, or end in half a message: the flushed chunks still come back
-    # through capsviz's reader (what `capsviz inspect` uses); rerun's own RrdReader refuses a cut message.
+    # results.json lists an episode once its file is complete, and only then; the one not listed is the
+    # episode in progress at the kill (none, if the kill fell between two episodes).
+    assert finished == files[: len(finished)] and len(unlisted) <= 1
     from capsviz.trace.rrd import read_episode
 
     for path in unlisted:
         partial = read_episode(path)
+        assert partial.ended is None and any("interrupted" in w for w in partial.warnings)
         assert all(np.isfinite(step.action).all() for step in partial.steps)
-        if path == seen:  # the steps seen on disk before the kill come back
-            assert partial.n_steps >= seen_steps
+    assert read_episode(seen).n_steps >= seen_steps  # the steps seen on disk before the kill come back
 
 
 def test_sigint_finalises_the_current_file_and_exits_non_zero(tmp_path: Path, policy_dir: Path) -> None:

@@ -6,14 +6,15 @@ spirit of lerobot-eval's ``eval_info.json``: per-episode rows and aggregates suc
 
 By default the recording is built and written in a child process (``capsviz.sinks.ProcessSink``), beside
 the control loop, whose process only hands it the events; ``recorder="loop"`` keeps it in the loop. Either
-way the ghost paths are rolled out where the recording is made (``capsviz.sinks.GhostPaths``), from the
-MuJoCo state the loop attaches to each decision.
+way the ghost paths are rolled out, and the results table is kept, where the recording is made
+(``capsviz.sinks.GhostPaths``, ``ResultsTable``), from the MuJoCo state the loop attaches to each decision.
 
 Crash safety: episodes run one at a time, so each file is complete (footer written) when its episode ends;
 the open file is flushed at least once a second; SIGINT/SIGTERM finalise it and the run reports the signal;
-``results.json`` is rewritten as each episode's file is complete (the recording process reports it), so
-after a ``kill -9`` every episode it lists has a complete file (and a recording process that sees the
-loop's process gone finishes what it was handed and finalises the open file as interrupted).
+``results.json`` gets an episode's row as soon as its file is complete, and not before, so after a
+``kill -9`` every episode it lists has a complete file. A recording process that sees the loop's process
+gone finishes what it was handed (listing each episode it completes) and finalises the open file as
+interrupted.
 """
 
 from __future__ import annotations
