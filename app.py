@@ -5,7 +5,8 @@ view (scene, ghost paths, controls, proposal review) and the Rerun web viewer (g
 process, viewer from the rerun-sdk wheel), prints both URLs and records every episode to
 `recordings/live-<time>/` (about 0.3 MB each); then it keeps serving until Ctrl-C. Any
 `capsviz live` option can be added and wins, e.g. `python app.py --method greedy`,
-`python app.py --episodes 200 --fast`, `python app.py --task sequential --method caps --gamma 1.2`.
+`python app.py --episodes 200 --fast`, `python app.py --task sequential --method caps` (gated; gamma is
+calibrated at a 25% trigger rate unless `--gamma` sets it).
 
 Why always-on on `fork`: on this task the mean-entropy gate at a 25% trigger rate never fires on the
 first chunk, where the route is chosen (see the issue notes and `capsviz eval --task fork`).

@@ -306,6 +306,21 @@ def test_a_checkpoint_for_another_task_prints_one_line_and_exits_2(tmp_path: Pat
     assert not out.exists(), "nothing is written before the checks pass"
 
 
+def test_gated_caps_without_gamma_calibrates_it_as_eval_does(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from capsviz.apps.evaluate import CALIBRATION_EPISODES, TARGET_RATE, calibrate
+    from capsviz.policy.checkpoints import load_policy
+
+    expected, _ = calibrate(TASK, load_policy(TASK), CALIBRATION_EPISODES, TARGET_RATE)
+    args = ["--task", TASK, "--episodes", "1", "--method", "caps", "--n-mcmc", "2", "--no-lookahead"]
+    assert _record_main([*args, "--out", str(tmp_path / "calibrated")]) == 0
+    assert f"gamma {expected:.4g} (calibrated" in capsys.readouterr().err
+    info = json.loads((tmp_path / "calibrated" / "results.json").read_text())["info"]
+    assert info["config"]["gamma"] == expected
+    assert _record_main([*args, "--gamma", "0.5", "--out", str(tmp_path / "given")]) == 0
+    assert "calibrated" not in capsys.readouterr().err
+    assert json.loads((tmp_path / "given" / "results.json").read_text())["info"]["config"]["gamma"] == 0.5
+
+
 def _recording_threads() -> int:
     """Threads of this process that rerun starts per recording stream (its chunk batcher and its sender)."""
     names = (Path(f"/proc/self/task/{tid}/comm").read_text().strip() for tid in os.listdir("/proc/self/task"))

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
@@ -82,6 +82,20 @@ def calibrate(
     return calibrate_gamma(torch.tensor(values), target_rate, gate), first
 
 
+THRESHOLDED_GATES = ("mean_entropy", "max_entropy", "min_prob")
+CALIBRATION_EPISODES, TARGET_RATE = 50, 0.25
+"""How ``capsviz eval``, ``record`` and ``live`` calibrate gamma when none is given."""
+
+
+def with_calibrated_gamma(task: str, policy, config: CapsConfig, scene: str | Path | None = None) -> tuple[CapsConfig, bool]:
+    """``config`` with gamma calibrated (``TARGET_RATE`` of the chunks of ``CALIBRATION_EPISODES`` greedy
+    episodes) when its method is gated on a threshold; returns (config, whether gamma was calibrated)."""
+    if config.method == "greedy" or config.gate not in THRESHOLDED_GATES:
+        return config, False
+    gamma, _ = calibrate(task, policy, CALIBRATION_EPISODES, TARGET_RATE, config.gate, scene=scene)
+    return replace(config, gamma=gamma), True
+
+
 def evaluate(
     task: str,
     policy,
@@ -91,8 +105,8 @@ def evaluate(
     n_mcmc: int = 10,
     alpha: float = 2.0,
     gamma: float | None = None,
-    target_rate: float = 0.25,
-    calibration_episodes: int = 50,
+    target_rate: float = TARGET_RATE,
+    calibration_episodes: int = CALIBRATION_EPISODES,
     seed: int = 0,
     progress: bool = True,
     scene: str | Path | None = None,

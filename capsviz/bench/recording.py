@@ -109,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="capsviz bench recording", description=__doc__.splitlines()[0])
     parser.add_argument("--task", action="append", choices=TASKS, default=None,
                         help="bundled task to time (repeat for several; default: every bundled task)")  # fmt: skip
-    parser.add_argument("--method", default="caps", help="method preset (default caps: gated, as `capsviz record`)")
+    parser.add_argument("--method", default="caps",
+                        help="method preset (default caps: gated, with gamma calibrated as `capsviz record` does)")  # fmt: skip
     parser.add_argument("--n-mcmc", type=int, default=None)
     parser.add_argument("--seconds", type=float, default=60.0, help="timed rounds per task, seconds (default 60)")
     parser.add_argument("--block", type=int, default=4, help="timed episodes per block (default 4)")
@@ -139,8 +140,11 @@ def _bench_task(task: str, config: Any, args: argparse.Namespace) -> tuple[str, 
     from capsviz.sinks import ProcessSink
     from capsviz.sinks.provenance import new_run_id
 
+    from capsviz.apps.evaluate import with_calibrated_gamma
+
     policy, where = _policy(task)
-    print(f"recording bench: task {task}, method {args.method} (gamma {config.gamma:g}, N {config.n_mcmc}), blocks of "
+    config, _ = with_calibrated_gamma(task, policy, config)  # what `capsviz record` does without --gamma
+    print(f"recording bench: task {task}, method {args.method} (gamma {config.gamma:.4g}, N {config.n_mcmc}), blocks of "
           f"{args.block} episodes for {args.seconds:g} s, batch 1, torch threads {args.threads}, {where}")  # fmt: skip
     tmp = tempfile.TemporaryDirectory()
     root = Path(tmp.name)

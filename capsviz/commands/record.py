@@ -27,7 +27,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                              "the task's named parts (bodies, sites, joints, actuators, welds)")  # fmt: skip
     parser.add_argument("--n-mcmc", type=int, default=None, help="System-2 budget N (default: the preset's)")
     parser.add_argument("--alpha", type=float, default=None, help="sharpening exponent (default: the preset's)")
-    parser.add_argument("--gamma", type=float, default=None, help="gate threshold (default: the preset's)")
+    parser.add_argument("--gamma", type=float, default=None,
+                        help="gate threshold (default: calibrated as `capsviz eval` does, so that the gate fires on 25%%"
+                             " of the chunks of 50 greedy episodes)")  # fmt: skip
     parser.add_argument("--gate", default=None, help="gate metric: mean_entropy, max_entropy, min_prob, random, always, never")
     parser.add_argument("--cameras", action="store_true", help="also record the top camera (JPEG; needs MUJOCO_GL=egl)")
     parser.add_argument("--no-lookahead", action="store_true", help="skip the ghost paths (no proposal rollouts)")
@@ -80,6 +82,13 @@ def run(args: argparse.Namespace) -> int:
         policy = load_policy(args.policy or args.task, device=args.device, task=args.task)
     except CheckpointError as exc:
         return fail(str(exc))
+    if args.gamma is None:
+        from capsviz.apps.evaluate import with_calibrated_gamma
+
+        config, calibrated = with_calibrated_gamma(args.task, policy, config, scene)
+        if calibrated:
+            print(f"capsviz record: gamma {config.gamma:.4g} (calibrated: the gate fires on 25% of the chunks of 50 greedy "
+                  f"episodes; --gamma sets it)", file=sys.stderr)  # fmt: skip
     try:
         out = prepare_run_dir(args.out, args.overwrite)
     except RunExistsError as exc:
