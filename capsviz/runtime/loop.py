@@ -246,8 +246,9 @@ class _DecisionArrays:
 
     @classmethod
     def of(cls, decision: ChunkDecision, decode: _BinTable) -> _DecisionArrays:
-        """Only numpy here: a dozen torch calls on tensors this small cost more than all the rest (right
-        after the decision, their dispatch runs cold)."""
+        """The decision's tensors as numpy arrays; the greedy chunks and the proposals decoded by table
+        lookup, in numpy (the events are built right after the decision, when every call runs cold:
+        fewer, cheaper calls)."""
         trace = decision.system2
         greedy, proposal, cut = decision.greedy_tokens.numpy(), trace.proposal.numpy(), trace.cut.numpy()
         return cls(

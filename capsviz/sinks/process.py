@@ -2,8 +2,9 @@
 beside the control loop instead of inside it.
 
 The control loop's process only packs events into columns (``capsviz.sinks.batches``), pickles them and
-writes them to a pipe (about 10 microseconds per control step); the child turns them into Rerun columns, sends them and writes the files. The pipe is
-bounded, so a child that falls behind slows the loop down instead of growing a backlog.
+writes them to a pipe (tens of microseconds per control step); the child turns them into Rerun columns,
+sends them and writes the files. The pipe is bounded, so a child that falls behind slows the loop down
+instead of growing a backlog.
 
 Crash safety, as ``capsviz record`` promises it:
 
