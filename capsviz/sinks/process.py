@@ -175,16 +175,15 @@ flushes, on a machine whose every core is busy, only slowly)."""
 
 
 def _step_aside() -> None:
-    """Every thread of this process (rerun's runtime starts some at import) at the lowest priority and,
-    with two or more CPUs allowed, on the last one only: woken by the loop's writes, the recording is
-    otherwise often run on the loop's own core (the scheduler's wake-up affinity), where it slows the
-    loop down. Threads started later inherit both from the thread that starts them."""
-    allowed = os.sched_getaffinity(0)
+    """Every thread of this process (rerun's runtime starts some at import) at the lowest priority; threads
+    started later inherit it from the thread that starts them.
+
+    No CPU affinity: pinning the recording to the last allowed CPU measured no better on 2 cores (fork,
+    300 s of interleaved blocks: +4.3% against +3.1% unpinned, each +-3.5%), and several runs sharing a
+    node (an eval sweep) would all have pinned their recording processes to that one CPU."""
     for tid in (int(t) for t in os.listdir("/proc/self/task")) if os.path.isdir("/proc/self/task") else (0,):
         try:
             os.setpriority(os.PRIO_PROCESS, tid, _NICENESS)
-            if len(allowed) >= 2:
-                os.sched_setaffinity(tid, {max(allowed)})
         except (ProcessLookupError, PermissionError):  # a thread that just ended; or a locked-down system
             pass
 
