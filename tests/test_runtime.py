@@ -50,6 +50,21 @@ def test_events_add_up_to_the_episode_summaries(fork_policy) -> None:
         assert chunks[0].step == 0 and all(b.step - a.step == a.actions.shape[0] for a, b in zip(chunks, chunks[1:]))
 
 
+def test_a_chunk_whose_gate_did_not_fire_has_empty_system2_fields_of_the_same_dtypes(fork_policy) -> None:
+    events = []
+    run_episodes("fork", fork_policy, preset("caps", gamma=1.6, n_mcmc=3), [0, 5], sinks=[events.append], batch_size=2)
+    chunks = [e for e in events if isinstance(e, ChunkDecided)]
+    calm, gated = [c for c in chunks if not c.gate_fired], [c for c in chunks if c.gate_fired]
+    assert calm and gated
+    fields = ("proposals", "proposal_actions", "cut", "logp_new", "logp_old", "logq_fwd", "logq_rev", "accept_prob", "accepted")
+    for c in calm:
+        assert c.proposals.shape == (0, c.tokens.shape[0]) and c.proposal_actions.shape == (0, *c.actions.shape)
+        assert all(len(getattr(c, f)) == 0 for f in fields)
+    for f in fields:
+        assert {getattr(c, f).dtype for c in chunks} == {getattr(gated[0], f).dtype}, f
+    assert all(len(c.cut) == 3 for c in gated)
+
+
 def test_ghost_paths_rolled_out_from_the_attached_states_are_the_loops_own(fork_policy) -> None:
     """A sink stage (in the recording process) computes the same ghost paths as the loop itself."""
     import numpy as np

@@ -6,6 +6,7 @@ taking an event). With no sink it builds no events, which keeps evaluation cheap
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
@@ -237,8 +238,8 @@ class _DecisionArrays:
     gate_fired: np.ndarray  # [B]
     ran: np.ndarray  # [N, B] bool: the System-2 iteration ran
     proposals: np.ndarray  # [N, B, L]
-    proposal_actions: np.ndarray  # [N, B, A, D]
-    scores: np.ndarray  # [5, N, B]: logp_new, logp_old, logq_fwd, logq_rev, accept_prob
+    proposal_actions: np.ndarray | None  # [N, B, A, D]; None when no item's gate fired
+    scores: np.ndarray | None  # [5, N, B]: logp_new, logp_old, logq_fwd, logq_rev, accept_prob; None likewise
     cut: np.ndarray  # [N, B]
     accepted: np.ndarray  # [N, B]
     system1_ms: float
@@ -251,12 +252,14 @@ class _DecisionArrays:
         fewer, cheaper calls)."""
         trace = decision.system2
         greedy, proposal, cut = decision.greedy_tokens.numpy(), trace.proposal.numpy(), trace.cut.numpy()
+        fired = decision.gate_fired.numpy()
+        system2 = bool(fired.any())  # else no event reads the proposals' actions and scores
         return cls(
             decision.tokens.numpy(), greedy, decode(greedy), decision.entropy.numpy(), decision.gate_value.numpy(),
-            decision.gate_fired.numpy(), cut >= 0, proposal,
-            decode(np.maximum(proposal, 0)),  # an iteration that did not run holds -1 tokens: bin 0, never read
+            fired, cut >= 0, proposal,
+            decode(np.maximum(proposal, 0)) if system2 else None,  # an iteration that did not run: -1 tokens, never read
             np.stack([trace.logp_new.numpy(), trace.logp_old.numpy(), trace.logq_fwd.numpy(), trace.logq_rev.numpy(),
-                      trace.accept_prob.numpy()]),
+                      trace.accept_prob.numpy()]) if system2 else None,
             cut, trace.accepted.numpy(), 1e3 * decision.system1_seconds, 1e3 * decision.system2_seconds,
         )  # fmt: skip
 
@@ -274,19 +277,31 @@ class _BinTable:
         return self.values[tokens].reshape(*tokens.shape[:-1], *self.chunk)
 
 
+@functools.cache
+def _no_proposals(length: int, chunk: tuple[int, ...]) -> tuple[np.ndarray, ...]:
+    """The System-2 fields of a chunk whose gate did not fire, in ``ChunkDecided``'s order: proposals
+    ``[0, L]``, their actions ``[0, A, D]``, cut, the five scores, accepted; empty, read-only, shared."""
+    arrays = (np.zeros((0, length), np.int64), np.zeros((0, *chunk), np.float32), np.zeros(0, np.int64),
+              *(np.zeros(0, np.float64) for _ in range(5)), np.zeros(0, np.bool_))  # fmt: skip
+    for a in arrays:
+        a.flags.writeable = False
+    return arrays
+
+
 def _chunk_event(episode, step, chunk, d: _DecisionArrays, j, actions, config, env, looker, sim_states: bool) -> ChunkDecided:
     fired = bool(d.gate_fired[j])
-    ran = d.ran[:, j] & fired
-    proposals, proposal_actions = d.proposals[ran, j], d.proposal_actions[ran, j]
+    if fired:
+        ran = d.ran[:, j]
+        system2 = (d.proposals[ran, j], d.proposal_actions[ran, j], d.cut[ran, j], *d.scores[:, ran, j], d.accepted[ran, j])
+    else:
+        system2 = _no_proposals(d.tokens.shape[1], d.greedy_actions.shape[1:])
     ghost = executed = greedy = None
     if looker is not None:
-        paths = looker(env.data, np.concatenate([actions[None], d.greedy_actions[j : j + 1], proposal_actions])).ee_path
+        paths = looker(env.data, np.concatenate([actions[None], d.greedy_actions[j : j + 1], system2[1]])).ee_path
         executed, greedy, ghost = paths[0], paths[1], paths[2:]
-    logp_new, logp_old, logq_fwd, logq_rev, accept_prob = d.scores[:, ran, j]
     return ChunkDecided(
         episode, step, chunk, d.tokens[j], d.greedy_tokens[j], actions, d.greedy_actions[j], d.entropy[j],
-        float(d.gate_value[j]), fired, float(config.gamma), proposals, proposal_actions, d.cut[ran, j], logp_new,
-        logp_old, logq_fwd, logq_rev, accept_prob, d.accepted[ran, j], d.system1_ms, d.system2_ms, ghost, executed,
+        float(d.gate_value[j]), fired, float(config.gamma), *system2, d.system1_ms, d.system2_ms, ghost, executed,
         greedy, integration_state(env.model, env.data) if sim_states else None,
     )  # fmt: skip
 

@@ -31,7 +31,7 @@ import traceback
 from collections.abc import Callable
 from typing import Any
 
-from capsviz.runtime.events import EpisodeEnded, EpisodeStarted, Event
+from capsviz.runtime.events import EpisodeEnded, Event
 from capsviz.sinks.batches import pack_events, unpack_events
 
 SinkFactory = Callable[[], Any]
@@ -50,8 +50,9 @@ class ProcessSink:
     Args:
         factory: picklable; called once in the child to make the sink (for example a ``RerunSink``). The
             sink may have ``close(reason)``, as ``RerunSink`` does.
-        batch_events: events buffered before they are sent (they are also sent every 0.1 s, and at an
-            episode's start and end: its file exists from the start, and is finalised at the end, at once).
+        batch_events: events buffered before they are sent (they are also sent every 0.1 s, and at the end
+            of an episode, so that its file is finalised at once). A ``kill -9`` of this process loses at
+            most the last 0.1 s of events; the child has flushed the rest, or does on seeing this process gone.
         on_finalised: called in this process with the episode index once the child's sink has handled
             that episode's ``EpisodeEnded`` (for ``RerunSink``: its file is complete). It runs during a
             later event or during ``close``, so it lags the loop a little.
@@ -94,7 +95,7 @@ class ProcessSink:
     def __call__(self, event: Event) -> None:
         self._pending.append(event)
         if (
-            isinstance(event, (EpisodeStarted, EpisodeEnded))
+            isinstance(event, EpisodeEnded)
             or len(self._pending) >= self._batch_events
             or time.monotonic() - self._last_send >= _BATCH_SECONDS
         ):
