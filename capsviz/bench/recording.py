@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from capsviz.caps import preset
+from capsviz.caps import CapsInputError, preset
 from capsviz.runtime import ControlLoop
 from capsviz.runtime.events import Event, StepTaken
 
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="bundled task to time (repeat for several; default: every bundled task)")  # fmt: skip
     parser.add_argument("--method", default="caps",
                         help="method preset (default caps: gated, with gamma calibrated as `capsviz record` does)")  # fmt: skip
-    parser.add_argument("--n-mcmc", type=int, default=None)
+    parser.add_argument("--n-mcmc", type=int, default=None, help="System-2 budget N (default: the preset's)")
     parser.add_argument("--seconds", type=float, default=60.0, help="timed rounds per task, seconds (default 60)")
     parser.add_argument("--block", type=int, default=4, help="timed episodes per block (default 4)")
     parser.add_argument("--detail", action="store_true",
@@ -122,7 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.block < 1 or args.seconds <= 0:
         parser.error("--block must be >= 1 and --seconds > 0")
     torch.set_num_threads(args.threads)
-    config = preset(args.method, **({"n_mcmc": args.n_mcmc} if args.n_mcmc is not None else {}))
+    try:
+        config = preset(args.method, **({"n_mcmc": args.n_mcmc} if args.n_mcmc is not None else {}))
+    except CapsInputError as exc:
+        parser.error(str(exc))
     verdicts = [_bench_task(task, config, args) for task in (args.task or TASKS)]
     print(f"target (issue 4): full instrumentation, as `capsviz record` runs it, <= {100 * TARGET:.0f}% of the "
           f"un-instrumented wall time ({os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at the end):")  # fmt: skip
