@@ -251,10 +251,11 @@ class RecordingRun:
 
         if recorder not in ("process", "loop"):
             raise ValueError(f"recorder must be 'process' or 'loop' (got {recorder!r})")
+        if make_sink.results is None:
+            raise ValueError("RecordingRun needs a RunRecorder with results (the info of the run's results table)")
         self.out, self.recorder, self._on_finalised, self._on_event = make_sink.out, recorder, on_finalised, on_event
         self._success: dict[int, bool] = {}  # of the episodes whose file may still be being finalised
-        if make_sink.results is not None:  # the empty table, before the recorder has started
-            ResultsFile(make_sink.out, dict(make_sink.results)).write()
+        ResultsFile(make_sink.out, dict(make_sink.results)).write()  # the empty table, before the recorder starts
         self.sink = ProcessSink(make_sink, on_finalised=self._finalised) if recorder == "process" else make_sink()
         self.sinks: list[Callable[[Event], None]] = [self.sink, self._on_end]
 

@@ -218,7 +218,7 @@ def _bench_task(task: str, config: Any, args: argparse.Namespace) -> tuple[str, 
         if args.detail:
             pipe.close("bench ended")
     rrd = sum(p.stat().st_size for p in record.out.glob("episode_*.rrd"))
-    recorded_steps = sum(r["steps"] for r in tables[0].rows)
+    recorded_steps = sum(r["steps"] for r in tables[runs.index(record)].rows)
     tmp.cleanup()
 
     base = variants[0]
@@ -260,7 +260,8 @@ def _bench_task(task: str, config: Any, args: argparse.Namespace) -> tuple[str, 
 
 
 def _replay_cost(task: str, policy: Any, config: Any, method: str, root: Path) -> float:
-    """Microseconds per control step of the recorder alone: 8 episodes' events replayed into it."""
+    """Microseconds per control step of the recorder alone (ghost paths and results table included): 8
+    episodes' events replayed into it."""
     from capsviz.apps.record import RunRecorder
 
     events: list[Event] = []
@@ -270,7 +271,7 @@ def _replay_cost(task: str, policy: Any, config: Any, method: str, root: Path) -
             loop.step()
     out = root / "replay"
     out.mkdir()
-    sink = RunRecorder(out, "replay", ghosts=True)()
+    sink = RunRecorder(out, "replay", ghosts=True, results={"run_id": "replay"})()
     start = time.perf_counter()
     for event in events:
         sink(event)
