@@ -321,6 +321,15 @@ def test_gated_caps_without_gamma_calibrates_it_as_eval_does(tmp_path: Path, cap
     assert json.loads((tmp_path / "given" / "results.json").read_text())["info"]["config"]["gamma"] == 0.5
 
 
+def test_the_progress_bar_counts_every_episode_before_it_closes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from capsviz.apps.record import prepare_run_dir, record
+
+    torch.set_num_threads(1)
+    record(TASK, make_policy(), preset("greedy"), [0, 1, 2], prepare_run_dir(tmp_path / "bar", False), method="greedy",
+           lookahead=False)  # fmt: skip
+    assert "3/3" in capsys.readouterr().err.splitlines()[-1]
+
+
 def _recording_threads() -> int:
     """Threads of this process that rerun starts per recording stream (its chunk batcher and its sender)."""
     names = (Path(f"/proc/self/task/{tid}/comm").read_text().strip() for tid in os.listdir("/proc/self/task"))

@@ -207,7 +207,6 @@ class ResultsTable:
     def __init__(self, sink: Callable[[Event], None], results: ResultsFile) -> None:
         self.sink, self.results = sink, results
         self._latency: dict[int, list[float]] = {}  # per episode: each chunk's decision time, ms
-        results.write()
 
     def __call__(self, event: Event) -> None:
         self.sink(event)
@@ -355,10 +354,11 @@ def record(
     except BaseException as exc:  # the open file is finalised with the reason; the error goes on up
         run.close(f"run failed: {type(exc).__name__}: {exc}")
         raise
+    else:
+        results = run.close("run ended")  # before the bar closes: the last episodes are counted as they complete
     finally:
         bar.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    results = run.close("run ended")
     results.write(parquet=True)
     return results.table(), None

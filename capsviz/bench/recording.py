@@ -139,11 +139,10 @@ def main(argv: list[str] | None = None) -> int:
 def _bench_task(task: str, config: Any, args: argparse.Namespace) -> tuple[str, tuple[float, float, float, float]]:
     """Time the variants on ``task`` and print its table; returns (task, record's overhead, its 95%
     interval, and the overhead with every tail counted)."""
+    from capsviz.apps.evaluate import with_calibrated_gamma
     from capsviz.apps.record import RecordingRun, RunRecorder
     from capsviz.sinks import ProcessSink
     from capsviz.sinks.provenance import new_run_id
-
-    from capsviz.apps.evaluate import with_calibrated_gamma
 
     policy, where = _policy(task)
     config, _ = with_calibrated_gamma(task, policy, config)  # what `capsviz record` does without --gamma

@@ -7,6 +7,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from capsviz.commands.record import GAMMA_HELP
+
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``live``; cheap (no rerun, torch or mujoco import)."""
@@ -29,9 +31,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                              "the task's named parts (bodies, sites, joints, actuators, welds)")  # fmt: skip
     parser.add_argument("--n-mcmc", type=int, default=None, help="System-2 budget N (default: the preset's)")
     parser.add_argument("--alpha", type=float, default=None, help="sharpening exponent (default: the preset's)")
-    parser.add_argument("--gamma", type=float, default=None,
-                        help="gate threshold (default: calibrated as `capsviz eval` does, so that the gate fires on 25%%"
-                             " of the chunks of 50 greedy episodes)")  # fmt: skip
+    parser.add_argument("--gamma", type=float, default=None, help=GAMMA_HELP)
     parser.add_argument("--gate", default=None, help="gate metric (default: the preset's)")
     parser.add_argument("--connect", default=None, metavar="URL",
                         help="stream to a viewer you already run (e.g. rerun+http://127.0.0.1:9876/proxy); serve nothing")  # fmt: skip
@@ -53,7 +53,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from capsviz.caps import CapsInputError
     from capsviz.commands._common import task_method_error
-    from capsviz.commands.record import build_config
+    from capsviz.commands.record import build_config, with_default_gamma
 
     def fail(message: str) -> int:
         print(f"capsviz live: {message}", file=sys.stderr)
@@ -80,13 +80,7 @@ def run(args: argparse.Namespace) -> int:
         policy = load_policy(args.policy or args.task, device=args.device, task=args.task)
     except CheckpointError as exc:
         return fail(str(exc))
-    if args.gamma is None:
-        from capsviz.apps.evaluate import with_calibrated_gamma
-
-        config, calibrated = with_calibrated_gamma(args.task, policy, config, scene)
-        if calibrated:
-            print(f"capsviz live: gamma {config.gamma:.4g} (calibrated: the gate fires on 25% of the chunks of 50 greedy "
-                  f"episodes; --gamma sets it)", file=sys.stderr)  # fmt: skip
+    config = with_default_gamma("live", args, args.task, policy, config, scene)
     import signal
 
     def on_sigterm(signum: int, frame: object) -> None:  # finalise the open recording as Ctrl-C does

@@ -27,9 +27,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                              "the task's named parts (bodies, sites, joints, actuators, welds)")  # fmt: skip
     parser.add_argument("--n-mcmc", type=int, default=None, help="System-2 budget N (default: the preset's)")
     parser.add_argument("--alpha", type=float, default=None, help="sharpening exponent (default: the preset's)")
-    parser.add_argument("--gamma", type=float, default=None,
-                        help="gate threshold (default: calibrated as `capsviz eval` does, so that the gate fires on 25%%"
-                             " of the chunks of 50 greedy episodes)")  # fmt: skip
+    parser.add_argument("--gamma", type=float, default=None, help=GAMMA_HELP)
     parser.add_argument("--gate", default=None, help="gate metric: mean_entropy, max_entropy, min_prob, random, always, never")
     parser.add_argument("--cameras", action="store_true", help="also record the top camera (JPEG; needs MUJOCO_GL=egl)")
     parser.add_argument("--no-lookahead", action="store_true", help="skip the ghost paths (no proposal rollouts)")
@@ -41,6 +39,25 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(run=run)
     return parser
+
+
+GAMMA_HELP = ("gate threshold (default: calibrated as `capsviz eval` does, so that the gate fires on 25%% of the "
+              "chunks of 50 greedy episodes)")
+"""``--gamma`` of ``record`` and ``live`` (``with_default_gamma``)."""
+
+
+def with_default_gamma(command: str, args: argparse.Namespace, task: str, policy, config, scene):  # -> CapsConfig
+    """``config`` with gamma calibrated when the user gave no ``--gamma`` and the method gates on a
+    threshold, saying so in one line on stderr."""
+    if args.gamma is not None:
+        return config
+    from capsviz.apps.evaluate import with_calibrated_gamma
+
+    config, calibrated = with_calibrated_gamma(task, policy, config, scene)
+    if calibrated:
+        print(f"capsviz {command}: gamma {config.gamma:.4g} (calibrated: the gate fires on 25% of the chunks of 50 "
+              f"greedy episodes; --gamma sets it)", file=sys.stderr)  # fmt: skip
+    return config
 
 
 def build_config(method: str, n_mcmc: int | None, alpha: float | None, gamma: float | None, gate: str | None):  # -> CapsConfig
@@ -82,13 +99,7 @@ def run(args: argparse.Namespace) -> int:
         policy = load_policy(args.policy or args.task, device=args.device, task=args.task)
     except CheckpointError as exc:
         return fail(str(exc))
-    if args.gamma is None:
-        from capsviz.apps.evaluate import with_calibrated_gamma
-
-        config, calibrated = with_calibrated_gamma(args.task, policy, config, scene)
-        if calibrated:
-            print(f"capsviz record: gamma {config.gamma:.4g} (calibrated: the gate fires on 25% of the chunks of 50 greedy "
-                  f"episodes; --gamma sets it)", file=sys.stderr)  # fmt: skip
+    config = with_default_gamma("record", args, args.task, policy, config, scene)
     try:
         out = prepare_run_dir(args.out, args.overwrite)
     except RunExistsError as exc:

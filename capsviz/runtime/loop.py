@@ -247,9 +247,8 @@ class _DecisionArrays:
 
     @classmethod
     def of(cls, decision: ChunkDecision, decode: _BinTable) -> _DecisionArrays:
-        """The decision's tensors as numpy arrays; the greedy chunks and the proposals decoded by table
-        lookup, in numpy (the events are built right after the decision, when every call runs cold:
-        fewer, cheaper calls)."""
+        """The decision's tensors as numpy arrays, the greedy chunks and the proposals decoded by table
+        lookup; the proposals' actions and scores only when some item's gate fired."""
         trace = decision.system2
         greedy, proposal, cut = decision.greedy_tokens.numpy(), trace.proposal.numpy(), trace.cut.numpy()
         fired = decision.gate_fired.numpy()
