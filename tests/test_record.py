@@ -382,3 +382,41 @@ def test_a_bad_scene_prints_one_line_and_exits_2_before_anything_is_written(tmp_
         assert err.startswith("capsviz record: ") and str(scene) in err and message in err, err
         assert err.count("\n") == 1, err
         assert not out.exists()
+
+
+def _blueprint_rows(path: Path) -> list[str]:
+    """The embedded blueprint's chunks as text, less row ids and log times (they differ from stream to stream)."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    (store,) = reader.blueprints()
+    rows = []
+    for chunk in reader.stream(store=store):
+        batch = chunk.to_record_batch()
+        columns = sorted((name, batch.column(name).to_pylist()) for name in batch.schema.names
+                         if "RowId" not in name and not name.startswith("log_"))  # fmt: skip
+        rows.append(f"{chunk.entity_path} {columns}")
+    return sorted(rows)
+
+
+@pytest.mark.parametrize("cameras", [False, True])
+def test_every_recording_embeds_the_blueprint_rerun_itself_would(tmp_path: Path, cameras: bool) -> None:
+    import rerun as rr
+
+    from capsviz.sinks import APPLICATION_ID, DefaultBlueprint, build_blueprint
+
+    blueprint = DefaultBlueprint(build_blueprint(cameras=cameras), APPLICATION_ID)
+    for name in ("a", "b"):  # the second recording replays the same arrays again
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=name)
+        blueprint.save(rec, tmp_path / f"{name}.rrd")
+        rec.log("/x", rr.Points3D([[0.0, 0.0, 0.0]]))
+        rec.disconnect()
+    ref = rr.RecordingStream(APPLICATION_ID, recording_id="ref")
+    ref.save(tmp_path / "ref.rrd", default_blueprint=blueprint.blueprint)
+    ref.log("/x", rr.Points3D([[0.0, 0.0, 0.0]]))
+    ref.disconnect()
+
+    expected = _blueprint_rows(tmp_path / "ref.rrd")
+    assert len(expected) > 20
+    assert _blueprint_rows(tmp_path / "a.rrd") == expected
+    assert _blueprint_rows(tmp_path / "b.rrd") == expected

@@ -228,38 +228,44 @@ class ControlLoop:
 
 @dataclass(frozen=True)
 class _DecisionArrays:
-    """A batched decision as numpy arrays, converted once per decision (per-item events then slice them)."""
+    """A batched decision as numpy arrays and lists, converted once per decision (per-item events then
+    slice them). The System-2 fields are None when no item's gate fired: no event reads them then."""
 
     tokens: np.ndarray  # [B, L]
     greedy_tokens: np.ndarray  # [B, L]
     greedy_actions: np.ndarray  # [B, A, D]
     entropy: np.ndarray  # [B, L]
-    gate_value: np.ndarray  # [B]
-    gate_fired: np.ndarray  # [B]
-    ran: np.ndarray  # [N, B] bool: the System-2 iteration ran
-    proposals: np.ndarray  # [N, B, L]
-    proposal_actions: np.ndarray | None  # [N, B, A, D]; None when no item's gate fired
-    scores: np.ndarray | None  # [5, N, B]: logp_new, logp_old, logq_fwd, logq_rev, accept_prob; None likewise
-    cut: np.ndarray  # [N, B]
-    accepted: np.ndarray  # [N, B]
+    gate_value: list[float]  # [B]
+    gate_fired: list[bool]  # [B]
+    ran: np.ndarray | None  # [N, B] bool: the System-2 iteration ran
+    proposals: np.ndarray | None  # [N, B, L]
+    proposal_actions: np.ndarray | None  # [N, B, A, D]
+    scores: tuple[np.ndarray, ...] | None  # 5 x [N, B]: logp_new, logp_old, logq_fwd, logq_rev, accept_prob
+    cut: np.ndarray | None  # [N, B]
+    accepted: np.ndarray | None  # [N, B]
     system1_ms: float
     system2_ms: float
 
     @classmethod
     def of(cls, decision: ChunkDecision, decode: _BinTable) -> _DecisionArrays:
-        """The decision's tensors as numpy arrays, the greedy chunks and the proposals decoded by table
-        lookup; the proposals' actions and scores only when some item's gate fired."""
-        trace = decision.system2
-        greedy, proposal, cut = decision.greedy_tokens.numpy(), trace.proposal.numpy(), trace.cut.numpy()
-        fired = decision.gate_fired.numpy()
-        system2 = bool(fired.any())  # else no event reads the proposals' actions and scores
+        """The decision's tensors as numpy arrays (the per-item scalars as lists), the greedy chunks and
+        the proposals decoded by table lookup.
+
+        It runs right after the decision, with the caches cold, once per chunk: hence lists rather than
+        numpy calls for the scalars, and no System-2 field when no gate fired."""
+        greedy = decision.greedy_tokens.numpy()
+        fired = decision.gate_fired.tolist()
+        system2 = None
+        if True in fired:
+            trace = decision.system2
+            cut = trace.cut.numpy()
+            proposal = trace.proposal.numpy()  # -1 where the iteration did not run: decoded, never read
+            scores = (trace.logp_new.numpy(), trace.logp_old.numpy(), trace.logq_fwd.numpy(), trace.logq_rev.numpy(),
+                      trace.accept_prob.numpy())  # fmt: skip
+            system2 = (cut >= 0, proposal, decode(proposal), scores, cut, trace.accepted.numpy())
         return cls(
-            decision.tokens.numpy(), greedy, decode(greedy), decision.entropy.numpy(), decision.gate_value.numpy(),
-            fired, cut >= 0, proposal,
-            decode(np.maximum(proposal, 0)) if system2 else None,  # an iteration that did not run: -1 tokens, never read
-            np.stack([trace.logp_new.numpy(), trace.logp_old.numpy(), trace.logq_fwd.numpy(), trace.logq_rev.numpy(),
-                      trace.accept_prob.numpy()]) if system2 else None,
-            cut, trace.accepted.numpy(), 1e3 * decision.system1_seconds, 1e3 * decision.system2_seconds,
+            decision.tokens.numpy(), greedy, decode(greedy), decision.entropy.numpy(), decision.gate_value.tolist(),
+            fired, *(system2 or (None,) * 6), 1e3 * decision.system1_seconds, 1e3 * decision.system2_seconds,
         )  # fmt: skip
 
 
@@ -273,6 +279,7 @@ class _BinTable:
         self.chunk = (tokenizer.actions_per_chunk, tokenizer.action_dim)
 
     def __call__(self, tokens: np.ndarray) -> np.ndarray:
+        """Tokens in ``[0, n_bins)``; a -1 (an iteration that did not run) gives the last bin's value."""
         return self.values[tokens].reshape(*tokens.shape[:-1], *self.chunk)
 
 
@@ -288,10 +295,11 @@ def _no_proposals(length: int, chunk: tuple[int, ...]) -> tuple[np.ndarray, ...]
 
 
 def _chunk_event(episode, step, chunk, d: _DecisionArrays, j, actions, config, env, looker, sim_states: bool) -> ChunkDecided:
-    fired = bool(d.gate_fired[j])
+    fired = d.gate_fired[j]
     if fired:
         ran = d.ran[:, j]
-        system2 = (d.proposals[ran, j], d.proposal_actions[ran, j], d.cut[ran, j], *d.scores[:, ran, j], d.accepted[ran, j])
+        system2 = (d.proposals[ran, j], d.proposal_actions[ran, j], d.cut[ran, j], *(x[ran, j] for x in d.scores),
+                   d.accepted[ran, j])  # fmt: skip
     else:
         system2 = _no_proposals(d.tokens.shape[1], d.greedy_actions.shape[1:])
     ghost = executed = greedy = None
@@ -300,7 +308,7 @@ def _chunk_event(episode, step, chunk, d: _DecisionArrays, j, actions, config, e
         executed, greedy, ghost = paths[0], paths[1], paths[2:]
     return ChunkDecided(
         episode, step, chunk, d.tokens[j], d.greedy_tokens[j], actions, d.greedy_actions[j], d.entropy[j],
-        float(d.gate_value[j]), fired, float(config.gamma), *system2, d.system1_ms, d.system2_ms, ghost, executed,
+        d.gate_value[j], fired, float(config.gamma), *system2, d.system1_ms, d.system2_ms, ghost, executed,
         greedy, integration_state(env.model, env.data) if sim_states else None,
     )  # fmt: skip
 

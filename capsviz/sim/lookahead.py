@@ -68,9 +68,10 @@ class LookaheadResult:
     """``[K, nmocap, 3]`` float64 mocap body positions after the last action (``nmocap`` may be 0)."""
 
 
-INTEGRATION_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+INTEGRATION_STATE = int(mujoco.mjtState.mjSTATE_INTEGRATION)
 """What ``mj_step`` reads of ``MjData`` (time, qpos, qvel, act, warm start, ctrl, applied forces, active
-equalities, mocap poses, userdata): with it a roll-out is reproduced exactly."""
+equalities, mocap poses, userdata): with it a roll-out is reproduced exactly. A plain int: the bindings
+take it in half the time they take the enum (``integration_state`` runs once per chunk in the loop)."""
 
 
 def integration_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:

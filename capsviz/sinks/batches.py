@@ -13,6 +13,7 @@ Packing and pickling a fork batch costs 6-8 us per event, against 16-20 us for p
 from __future__ import annotations
 
 import dataclasses
+import operator
 from typing import Any
 
 import numpy as np
@@ -24,7 +25,7 @@ MIN_GROUP = 4
 """Smaller groups are pickled as events: turning each field into a column costs a few microseconds per
 field whatever the group's size, more than pickling two or three events does."""
 
-_FIELDS: dict[type, tuple[str, ...]] = {}
+_FIELDS: dict[type, tuple[tuple[str, ...], operator.attrgetter]] = {}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,26 +75,32 @@ def unpack_events(packed: PackedEvents) -> list[Any]:
 
 
 def _columns(group: list[Any]) -> list[_Column]:
-    return [_column([getattr(e, name) for e in group]) for name in _names(type(group[0]))]
+    names, fields_of = _fields(type(group[0]))
+    values = zip(*map(fields_of, group)) if len(names) > 1 else ([v] for v in map(fields_of, group))
+    return [_column(list(v)) for v in values]
 
 
-def _names(cls: type) -> tuple[str, ...]:
-    names = _FIELDS.get(cls)
-    if names is None:
-        names = _FIELDS[cls] = tuple(f.name for f in dataclasses.fields(cls) if f.init)
-    return names
+def _fields(cls: type) -> tuple[tuple[str, ...], operator.attrgetter]:
+    """The class's ``__init__`` fields in order, and a getter of their values as one tuple."""
+    known = _FIELDS.get(cls)
+    if known is None:
+        names = tuple(f.name for f in dataclasses.fields(cls) if f.init)
+        known = _FIELDS[cls] = names, operator.attrgetter(*names)
+    return known
 
 
 def _column(values: list[Any]) -> _Column:
     first = values[0]
     if type(first) is not np.ndarray or first.ndim == 0 or len(values) == 1:
         return values
-    dtype, tail = first.dtype, first.shape[1:]
-    if not all(type(v) is np.ndarray and v.dtype == dtype for v in values):
+    try:  # one pass over the group (a set comprehension: no generator to resume per value)
+        kinds = {(type(v), v.dtype, v.shape) for v in values}
+    except AttributeError:  # a value that is no array (None, a number)
         return values
-    if all(v.shape == first.shape for v in values):
-        return np.stack(values)
-    if first.ndim >= 1 and all(v.ndim == first.ndim and v.shape[1:] == tail for v in values):
+    if len(kinds) == 1:
+        return np.array(values)  # np.stack's result, three times faster
+    dtype, tail = first.dtype, first.shape[1:]
+    if all(t is np.ndarray and d == dtype and len(shape) == first.ndim and shape[1:] == tail for t, d, shape in kinds):
         return np.concatenate(values), [len(v) for v in values]
     return values
 

@@ -62,14 +62,21 @@ class _Rows:
     def __len__(self) -> int:
         return len(self.times[self.timelines[0]])
 
-    def send(self, rec: rr.RecordingStream) -> None:
+    def send(self, rec: rr.RecordingStream, time_columns: dict[tuple[str, tuple[float | int, ...]], rr.TimeColumn]) -> None:
+        """Send the complete rows; ``time_columns`` caches the time columns of one ``_Episode.send``, which
+        most entities share (every per-step entity has the same steps)."""
         n = min([len(v) for v in self.times.values()] + [len(v) for v in self.fields.values()])
         if n:
-            indexes = [
-                rr.TimeColumn(t, duration=np.asarray(v[:n], np.float64)) if t == s.SIM_TIME
-                else rr.TimeColumn(t, sequence=np.asarray(v[:n], np.int64))
-                for t, v in self.times.items()
-            ]  # fmt: skip
+            indexes = []
+            for timeline, values in self.times.items():
+                key = (timeline, tuple(values[:n]))
+                column = time_columns.get(key)
+                if column is None:
+                    column = time_columns[key] = (
+                        rr.TimeColumn(timeline, duration=np.asarray(key[1], np.float64)) if timeline == s.SIM_TIME
+                        else rr.TimeColumn(timeline, sequence=np.asarray(key[1], np.int64))
+                    )  # fmt: skip
+                indexes.append(column)
             rec.send_columns(self.path, indexes=indexes, columns=self.make({k: v[:n] for k, v in self.fields.items()}))
         for v in self.times.values():
             v.clear()
@@ -167,8 +174,9 @@ class _Episode:
         return rows
 
     def send(self) -> None:
+        time_columns: dict[tuple[str, tuple[float | int, ...]], rr.TimeColumn] = {}
         for rows in self.rows.values():
-            rows.send(self.rec)
+            rows.send(self.rec, time_columns)
         self.steps_buffered = 0
 
     def close(self) -> None:
