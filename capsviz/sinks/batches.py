@@ -6,7 +6,7 @@ each array field into one array for the whole group (``np.stack``, or ``np.conca
 where the first dimension varies, as the proposals of gated and ungated chunks do), so that the pickle
 holds a handful of arrays. ``unpack_events`` rebuilds the same events, in the same order.
 
-Packing and pickling a fork batch costs 6-8 us per event, against 16-20 us for pickling the list of events
+Packing and pickling a fork batch costs about 5 us per event, against 16-20 us for pickling the list of events
 (``capsviz bench recording`` times the whole hand-over).
 """
 
