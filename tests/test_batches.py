@@ -68,6 +68,19 @@ def test_fields_that_cannot_be_stacked_keep_their_values() -> None:
         assert_same(a, b)
 
 
+@dataclasses.dataclass(frozen=True)
+class _OneField:
+    values: np.ndarray
+
+
+def test_a_class_of_one_field_comes_back_too() -> None:
+    batch = [_OneField(np.full(3, k, np.float32)) for k in range(6)]
+    back = round_trip(batch)
+    assert len(back) == 6
+    for a, b in zip(batch, back, strict=True):
+        assert_same(a, b)
+
+
 def test_packing_pickles_fewer_bytes_than_the_list(events: list[Event]) -> None:
     batch = events[:64]
     assert len(pickle.dumps(pack_events(batch))) < len(pickle.dumps(batch))

@@ -76,7 +76,7 @@ def unpack_events(packed: PackedEvents) -> list[Any]:
 
 def _columns(group: list[Any]) -> list[_Column]:
     names, fields_of = _fields(type(group[0]))
-    values = zip(*map(fields_of, group)) if len(names) > 1 else ([v] for v in map(fields_of, group))
+    values = zip(*map(fields_of, group)) if len(names) > 1 else [list(map(fields_of, group))]  # one name: no tuple
     return [_column(list(v)) for v in values]
 
 
