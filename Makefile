@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.capsviz-installed
 
-.PHONY: demo test bench clean-venv
+.PHONY: demo test test-fast bench clean-venv
 
 $(STAMP): pyproject.toml scripts/bootstrap.sh
 	bash scripts/bootstrap.sh $(VENV)
@@ -16,6 +16,10 @@ demo: $(STAMP)
 test: $(STAMP)
 	bash scripts/install-test-deps.sh
 	$(PY) -m pytest -q $(ARGS)
+
+# The suite without its browser and whole-demo tests (`make test` still runs everything).
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow and not browser" $(ARGS)
 
 bench: $(STAMP)
 	$(PY) -m capsviz bench decoder $(ARGS)

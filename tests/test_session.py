@@ -57,8 +57,9 @@ def test_step_takes_exactly_the_steps_asked_for(running) -> None:
     session = running()
     session.request_step(3)
     wait_for(lambda: session.step_count == 3 and idle(session))
-    time.sleep(0.3)
-    assert session.step_count == 3 and not session.playing
+    looked = session.idle_passes
+    wait_for(lambda: session.idle_passes >= looked + 2)  # the loop came round twice more with nothing to do ...
+    assert session.step_count == 3 and not session.playing  # ... and took no other step
 
 
 def test_step_chunk_stops_at_the_end_of_the_chunk(running) -> None:
@@ -108,6 +109,36 @@ def test_method_switch_keeps_gamma_and_n(running) -> None:
     session = running(preset("caps", gamma=0.7, n_mcmc=6))
     cfg = session.set_method("best_of_n")
     assert (cfg.method, cfg.gate, cfg.gamma, cfg.n_mcmc) == ("best_of_n", "always", 0.7, 6)
+
+
+def test_switching_to_gated_caps_calibrates_gamma_as_record_and_live_do(running, policy) -> None:
+    from capsviz.apps.evaluate import with_calibrated_gamma
+
+    session = running()  # caps_always: gate "always", gamma 1.0 (never calibrated)
+    assert session.config.gamma == 1.0
+    cfg = session.set_method("caps")
+    expected, calibrated = with_calibrated_gamma(TASK, policy, preset("caps", n_mcmc=3))  # record's and live's step
+    assert calibrated and cfg.gate == "mean_entropy" and cfg.gamma == expected.gamma != 1.0
+    assert "calibrated" in session.calibration_note
+    session.set_method("caps_always")
+    assert session.config.gate == "always"
+    again = session.set_method("caps")  # back again: the gamma calibrated before, with no second calibration
+    assert again.gamma == expected.gamma and "calibrated or set before" in session.calibration_note
+
+
+def test_a_gamma_given_at_the_start_is_kept_across_method_switches(running) -> None:
+    session = running(preset("caps", gamma=0.7, n_mcmc=3), gammas={"mean_entropy": 0.7})
+    session.set_method("caps_always")
+    assert session.set_method("caps").gamma == 0.7 and not session.needs_calibration(method="caps")
+
+
+def test_force_system2_is_refused_under_greedy_which_runs_no_system2(running) -> None:
+    session = running(preset("greedy"))
+    assert not session.system2_possible
+    assert session.force_system2() is False
+    session.request_chunk()
+    wait_for(lambda: session.step_count > 0 and idle(session))
+    assert not session.trace.chunks[-1].gate_fired and len(session.trace.chunks[-1].cut) == 0
 
 
 def test_reset_starts_the_seed_and_finalises_the_abandoned_recording(running, tmp_path: Path) -> None:

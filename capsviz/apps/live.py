@@ -49,6 +49,11 @@ def start_servers(web_port: int, grpc_port: int, blueprint: Any, *, bind_host: s
     return LiveServers(grpc_url, f"http://{bind_host}:{web_port}/?url={quote(grpc_url, safe='')}", host)
 
 
+def episode_recording_id(run_tag: str, episode: int) -> str:
+    """Recording id of one live episode: readable, and distinct across runs (``run_tag``) and episodes."""
+    return f"capsviz-live-{run_tag}-episode-{episode:04d}"
+
+
 @dataclass
 class LiveApp:
     """A running live session and everything that shows it (built by ``start_live``, driven by ``run``)."""
@@ -124,6 +129,7 @@ def start_live(
     import rerun as rr
     import viser
 
+    from capsviz.apps.evaluated import evaluated_line
     from capsviz.apps.session import LiveSession
     from capsviz.sinks import APPLICATION_ID, DefaultBlueprint, RerunSink, build_blueprint
     from capsviz.viewer import TraceView
@@ -160,15 +166,19 @@ def start_live(
         print_fn("recording to:     (off)")
     sys.stdout.flush()
 
+    run_tag = uuid.uuid4().hex[:8]
+
     def open_recording(e: EpisodeStarted) -> rr.RecordingStream:
-        rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=episode_recording_id(run_tag, e.episode))
         sinks: list[Any] = [rr.GrpcSink(target)] if target is not None else []
         if run_dir is not None:
             sinks.append(rr.FileSink(str(run_dir / f"episode_{e.episode:04d}.rrd")))
         embedded.set_sinks(rec, *sinks)
         return rec
 
-    sink = RerunSink(open_recording, flush_steps=20, flush_seconds=0.25, background_flush=True,
+    # Every send is one chunk per entity, and a web viewer that joins late ingests the server's history a
+    # few chunks per frame: sending every 2 s (not 4 times a second) keeps that history short.
+    sink = RerunSink(open_recording, flush_steps=100, flush_seconds=2.0, background_flush=True,
                      properties={"mode": "live"})  # fmt: skip
     rerun_sinks = [sink] if target is not None or run_dir is not None else []
 
@@ -180,12 +190,17 @@ def start_live(
 
     session = LiveSession(task, policy, config, method=method, policy_name=policy_name, sinks=[*rerun_sinks, report],
                           first_seed=first_seed, episodes=episodes, lookahead=lookahead, speed=0.0 if fast else 1.0,
-                          interrupt=sink.interrupt, scene=scene)  # fmt: skip
+                          interrupt=sink.interrupt, scene=scene, gammas=known_gammas(config))  # fmt: skip
     session.playing = not paused
-    controls = LiveControls(server, session, task=task)
+    def describe_config() -> str:
+        return evaluated_line(task, session.method, session.config, shipped_policy=policy_name in ("", task),
+                              bundled_scene=scene is None)  # fmt: skip
+
+    controls = LiveControls(server, session, task=task, describe_config=describe_config)
     view = TraceView(server)
     session.on_episode.append(view.set_trace)
     session.on_episode.append(controls.show_episode)
+    controls.on_settings.append(view.set_pending_method)
 
     def on_step(trace: Any) -> None:
         view.show(trace.n_steps - 1)
@@ -193,6 +208,13 @@ def start_live(
 
     session.on_step.append(on_step)
     return LiveApp(session, view, controls, server, sink, servers, viser_url, run_dir)
+
+
+def known_gammas(config: CapsConfig) -> dict[str, float]:
+    """The gamma a gated ``config`` starts with (calibrated or given on the command line), by gate metric."""
+    from capsviz.apps.evaluate import THRESHOLDED_GATES
+
+    return {config.gate: config.gamma} if config.method != "greedy" and config.gate in THRESHOLDED_GATES else {}
 
 
 def live(task: str, policy: Any, config: CapsConfig, *, exit_when_done: bool = False,

@@ -15,6 +15,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from capsviz.apps.evaluate import CALIBRATION_EPISODES, TARGET_RATE, THRESHOLDED_GATES, with_calibrated_gamma
 from capsviz.caps import CapsConfig, preset
 from capsviz.runtime import ControlLoop, EpisodeEnded, Event
 from capsviz.trace import EpisodeTrace, TraceCollector
@@ -34,6 +35,8 @@ class LiveSession:
         on_step: called (under ``lock``) after every control step with the episode's trace.
         on_episode: called (under ``lock``) when an episode starts, with its trace.
         scene: MJCF file to run the task in instead of its bundled scene (``CapsEnv``'s ``scene``).
+        gammas: gamma per thresholded gate metric already known (calibrated or given by the user); a switch to
+            a gated method or gate metric without one calibrates it as ``record`` and ``live`` do.
     """
 
     def __init__(
@@ -51,6 +54,7 @@ class LiveSession:
         speed: float = 1.0,
         interrupt: Callable[[int, str], None] | None = None,
         scene: str | Path | None = None,
+        gammas: dict[str, float] | None = None,
     ) -> None:
         self.task, self.policy, self.config, self.method, self.policy_name = task, policy, config, method, policy_name
         self.collector = TraceCollector()
@@ -62,6 +66,10 @@ class LiveSession:
         self.interrupt = interrupt
         """Called with (episode index, reason) when a running episode is abandoned (reset); sinks finalise it."""
         self.scene = scene
+        self.gammas: dict[str, float] = dict(gammas or {})
+        """Gate metric -> the gamma a switch to it uses (filled by calibration)."""
+        self.calibration_note = ""
+        """What the last switch did to gamma, for the controls panel ("" when it kept gamma)."""
         self.lock = threading.RLock()
         self.playing = True
         self.loop: ControlLoop | None = None
@@ -74,6 +82,8 @@ class LiveSession:
         self._pending_chunk = False
         self._force_next = False
         self._wake = threading.Event()
+        self.idle_passes = 0
+        """Times ``run`` found nothing to do and waited (a waiter can see the loop looked and took no step)."""
 
     # -- controls (any thread) ----------------------------------------------------------------------
 
@@ -112,29 +122,68 @@ class LiveSession:
         self._wake.set()
 
     def set_config(self, **changes: object) -> CapsConfig:
-        """Change config fields from the next decision on; raises ``CapsInputError`` for a bad value."""
+        """Change config fields from the next decision on; raises ``CapsInputError`` for a bad value. A new
+        thresholded gate metric without a new gamma gets the gamma calibrated for it (gammas are in the
+        metric's units: nats or a probability)."""
         with self.lock:
-            self.config = replace(self.config, **changes)  # type: ignore[arg-type]
-            if self.loop is not None:
-                self.loop.config, self.loop.method = self.config, self.method
+            config = replace(self.config, **changes)  # type: ignore[arg-type]
+            self.calibration_note = ""
+            if "gate" in changes and "gamma" not in changes and config.gate != self.config.gate:
+                config = self._with_gamma_for_gate(config)
+            if "gamma" in changes and config.gate in THRESHOLDED_GATES:
+                self.gammas[config.gate] = config.gamma
+            self._use(config, self.method)
             return self.config
 
     def set_method(self, method: str) -> CapsConfig:
-        """Switch to a method preset, keeping gamma and N."""
+        """Switch to a method preset, keeping N; a preset gated on a threshold gets the gamma calibrated for
+        its gate metric (as ``record`` and ``live`` calibrate it when no ``--gamma`` is given), others keep gamma."""
         with self.lock:
-            self.config = preset(method, gamma=self.config.gamma, n_mcmc=self.config.n_mcmc)
-            self.method = method
-            if self.loop is not None:
-                self.loop.config, self.loop.method = self.config, self.method
+            config = preset(method, gamma=self.config.gamma, n_mcmc=self.config.n_mcmc)
+            self.calibration_note = ""
+            config = self._with_gamma_for_gate(config)
+            self._use(config, method)
             return self.config
 
-    def force_system2(self) -> None:
-        """Run System 2 on the next chunk decision whatever the gate says."""
+    def needs_calibration(self, *, method: str | None = None, gate: str | None = None) -> bool:
+        """Whether switching to ``method`` (a preset) or to ``gate`` would run a calibration first."""
+        config = preset(method) if method is not None else replace(self.config, gate=gate or self.config.gate)
+        return config.method != "greedy" and config.gate in THRESHOLDED_GATES and config.gate not in self.gammas
+
+    def _with_gamma_for_gate(self, config: CapsConfig) -> CapsConfig:
+        if config.method == "greedy" or config.gate not in THRESHOLDED_GATES:
+            return config
+        if config.gate not in self.gammas:
+            # Under the lock: the loop waits, and the policy is never run from two threads at once.
+            calibrated, _ = with_calibrated_gamma(self.task, self.policy, config, self.scene)
+            self.gammas[config.gate] = calibrated.gamma
+            self.calibration_note = (f"gamma {calibrated.gamma:.4g} calibrated for gate {config.gate}: it fires on "
+                                     f"{TARGET_RATE:.0%} of the chunks of {CALIBRATION_EPISODES} greedy episodes")  # fmt: skip
+        else:
+            self.calibration_note = f"gamma {self.gammas[config.gate]:.4g} for gate {config.gate} (calibrated or set before)"
+        return replace(config, gamma=self.gammas[config.gate])
+
+    def _use(self, config: CapsConfig, method: str) -> None:
+        self.config, self.method = config, method
+        if self.loop is not None:
+            self.loop.config, self.loop.method = self.config, self.method
+
+    @property
+    def system2_possible(self) -> bool:
+        """False under greedy decoding, which runs no System 2 whatever the gate says."""
+        return self.config.method != "greedy"
+
+    def force_system2(self) -> bool:
+        """Run System 2 on the next chunk decision whatever the gate says; False (and nothing changes) under
+        greedy decoding, which runs no System 2."""
         with self.lock:
+            if not self.system2_possible:
+                return False
             if self.loop is not None and not self.loop.done:
                 self.loop.force_system2 = True
             else:
                 self._force_next = True
+            return True
 
     def reset(self, seed: int) -> None:
         """Abandon the running episode (its recording is finalised as interrupted) and start seed ``seed``."""
@@ -195,6 +244,7 @@ class LiveSession:
                         on_idle()
                     continue
             if not wanted:
+                self.idle_passes += 1
                 self._wake.wait(0.05)
                 self._wake.clear()
                 deadline = time.monotonic()

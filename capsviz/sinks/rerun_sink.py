@@ -45,6 +45,11 @@ _Columns = list[Any]
 _Maker = Callable[[dict[str, list[Any]]], _Columns]
 
 
+def recording_name(e: EpisodeStarted, outcome: str = "") -> str:
+    """Short, distinct recording name: what tells episodes apart comes first (viewer lists cut names short)."""
+    return f"ep {e.episode:03d} · seed {e.seed}{' · ' + outcome if outcome else ''} · {e.task} {e.method}"
+
+
 class _Rows:
     """Rows of one entity over one set of timelines, sent in a single ``send_columns`` call."""
 
@@ -250,7 +255,7 @@ class RerunSink:
 
     def _start(self, e: EpisodeStarted) -> None:
         rec = self.open_recording(e)
-        rec.send_recording_name(f"{e.task} {e.method} episode {e.episode} seed {e.seed}")
+        rec.send_recording_name(recording_name(e))
         rec.send_property(s.PROPERTY, rr.AnyValues(**self._properties(e)))
         body_paths = log_scene(rec, scene_model(e.scene), e.body_names)
         rec.log(s.INSTRUCTION, rr.TextDocument(e.instruction, media_type=rr.MediaType.MARKDOWN), static=True)
@@ -271,6 +276,7 @@ class RerunSink:
         ep.row(s.EVENTS, CHUNK_TIMES, _text_log).add(times, level="INFO" if e.success else "WARN",
             text=f"episode {e.episode} (seed {e.seed}): {outcome} after {e.steps} steps; {e.gated_chunks}/{e.chunks} "
                  f"chunks gated, {e.accepted}/{e.proposals} proposals accepted, {e.changed_chunks} chunks changed")  # fmt: skip
+        ep.rec.send_recording_name(recording_name(ep.started, outcome))
         ep.rec.send_property("outcome", rr.AnyValues(success=bool(e.success), steps=e.steps, chunks=e.chunks,
             gated_chunks=e.gated_chunks, proposals=e.proposals, accepted=e.accepted, changed_chunks=e.changed_chunks,
             decision_ms=e.decision_ms, wall_seconds=e.wall_seconds))  # fmt: skip

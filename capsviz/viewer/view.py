@@ -79,6 +79,8 @@ class TraceView:
         self._chunk_shown: int | None = None
         self._plot_len = -1
         self._rollout_stop = threading.Event()
+        self.pending_method: str | None = None
+        """Method the controls switched to, which applies from the next chunk decision (None: no switch)."""
         self.on_change: list[Callable[[], None]] = []
         """Called after every ``show`` (the apps refresh their own panels)."""
         s = server.scene
@@ -174,6 +176,12 @@ class TraceView:
                 cam.position = tuple(center + extent * np.array([0.0, -0.55, 0.6]))
                 cam.up = (0.0, 0.0, 1.0)
 
+    def set_pending_method(self, method: str) -> None:
+        """The controls switched to ``method``: say so in the header until a chunk is decided under it."""
+        self.pending_method = method
+        if self.trace is not None:
+            self.status.content = self.status_markdown()
+
     def show(self, step: int) -> None:
         """Draw the trace at control step ``step`` (clamped to the steps there are; -1 = before the first)."""
         trace = self.trace
@@ -256,8 +264,7 @@ class TraceView:
             self.proposal_select.options = options
             self.proposal_select.value = NONE
         else:
-            why = "System 1 (gate below gamma)" if not c.gate_fired else "System 2 ran no iterations"
-            self.proposal_table.content = f"chunk {c.chunk}: {why}; no proposals"
+            self.proposal_table.content = f"chunk {c.chunk}: {self.no_proposals_reason(c)}; no proposals"
             self.proposal_select.options = (NONE,)
 
     def _draw_plot(self) -> None:
@@ -355,6 +362,29 @@ class TraceView:
                         f"{'yes' if c.accepted[k] else 'no'} |")  # fmt: skip
         return "\n".join(rows)
 
+    def method_at(self, c: ChunkDecided | None) -> tuple[str, dict]:
+        """(method, config dict) in force when ``c`` was decided (the episode's start when ``c`` is None)."""
+        trace = self.trace
+        assert trace is not None
+        method, config = trace.started.method, trace.started.config
+        for change in trace.config_changes:
+            if c is not None and change.chunk <= c.chunk or c is None and change.step <= max(self.step, 0):
+                method, config = change.method, change.config
+        return method, config
+
+    def no_proposals_reason(self, c: ChunkDecided) -> str:
+        """Why chunk ``c`` has no System-2 proposals, in the terms of the settings it was decided under."""
+        _, config = self.method_at(c)
+        if c.gate_fired:
+            return "System 2 ran no iterations (N = 0)"
+        if config.get("method") == "greedy":
+            return f"System 1: greedy decoding runs no System 2 (gate {c.gate_value:.3f}, gamma {c.gamma:.3f} not used)"
+        gate = config.get("gate", "")
+        if gate == "never":
+            return "System 1: the gate metric is 'never'"
+        relation = ">=" if gate == "min_prob" else "<="
+        return f"System 1: the gate did not fire (gate {c.gate_value:.3f} {relation} gamma {c.gamma:.3f}, metric {gate})"
+
     def status_markdown(self) -> str:
         trace = self.trace
         if trace is None:
@@ -365,8 +395,10 @@ class TraceView:
         proposals = sum(len(c.cut) for c in chunks)
         accepted = sum(int(c.accepted.sum()) for c in chunks)
         last = chunks[-1] if chunks else None
+        method, _ = self.method_at(None)
         lines = [
-            f"**{st.task}** · {st.method} · seed {st.seed}",
+            f"**{st.task}** · {method} · seed {st.seed}" + (f" (started as {st.method})" if method != st.method else "")
+            + (f" · **{self.pending_method}** from the next chunk" if self.pending_method not in (None, method) and not trace.finished else ""),
             f"*{st.instruction}*",
             f"step **{self.step + 1}** / {trace.n_steps}" + ("" if trace.finished else " (running)"),
             f"trigger rate {gated}/{len(chunks)}" + (f" ({gated / len(chunks):.0%})" if chunks else ""),
