@@ -23,6 +23,8 @@ COMMANDS: dict[str, str] = {
     "record": "record",
     "live": "live",
     "inspect": "inspect",
+    "replay": "replay",
+    "branch": "branch",
 }
 
 

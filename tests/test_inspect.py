@@ -236,7 +236,7 @@ def test_other_bad_input_exits_2_naming_the_file_and_the_problem(tmp_path: Path,
     cases = [
         (tmp_path / "missing.rrd", "no such file"),
         (text, "not an .rrd file"),
-        (future, "unsupported schema version 99 (this capsviz reads 2)"),
+        (future, "unsupported schema version 99 (this capsviz reads 2, 3)"),
         (empty, "no episode_*.rrd files"),
     ]
     for path, message in cases:

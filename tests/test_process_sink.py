@@ -138,7 +138,7 @@ def test_the_recording_process_runs_without_torch(tmp_path: Path) -> None:
 
     captured: list[Event] = []  # as `capsviz record`'s loop sends them: each decision with its MuJoCo state
     run_episodes("fork", load_policy("fork"), preset("caps_always", n_mcmc=3), [0, 1], sinks=[captured.append],
-                 method="caps_always", batch_size=1, sim_states=True)  # fmt: skip
+                 method="caps_always", batch_size=1)  # fmt: skip
     (tmp_path / "events.pkl").write_bytes(pickle.dumps(captured))
     script = textwrap.dedent(f"""
         import pickle, sys

@@ -74,13 +74,13 @@ def test_ghost_paths_rolled_out_from_the_attached_states_are_the_loops_own(fork_
     config = preset("caps", gamma=0.0, n_mcmc=3)
     in_loop, staged, raw = [], [], []
     run_episodes("fork", fork_policy, config, [2], sinks=[in_loop.append], lookahead=True)
-    run_episodes("fork", fork_policy, config, [2], sinks=[raw.append, GhostPaths(staged.append)], sim_states=True)
+    run_episodes("fork", fork_policy, config, [2], sinks=[raw.append, GhostPaths(staged.append)])
     ours = [e for e in in_loop if isinstance(e, ChunkDecided)]
     theirs = [e for e in staged if isinstance(e, ChunkDecided)]
     assert len(ours) == len(theirs) > 0
     assert all(e.sim_state is not None and e.ghost_paths is None for e in raw if isinstance(e, ChunkDecided))
     for a, b in zip(ours, theirs, strict=True):
-        assert b.sim_state is None
+        np.testing.assert_array_equal(a.sim_state, b.sim_state)
         np.testing.assert_array_equal(a.ghost_paths, b.ghost_paths)
         np.testing.assert_array_equal(a.executed_path, b.executed_path)
         np.testing.assert_array_equal(a.greedy_path, b.greedy_path)

@@ -56,7 +56,7 @@ def recording_id(run_id: str, episode: int) -> str:
 class RunRecorder:
     """Makes the ``RerunSink`` of a run: one ``.rrd`` per episode in ``out``, the blueprint embedded; with
     ``ghosts``, behind a ``GhostPaths`` stage that rolls out the ghost paths from the MuJoCo states the
-    loop attaches (``sim_states``), so that the roll-outs run where the recording is made. Picklable, so
+    loop attaches to each decision (``ChunkDecided.sim_state``), so that the roll-outs run where the recording is made. Picklable, so
     that it can be made in the recording process."""
 
     out: Path
@@ -66,6 +66,8 @@ class RunRecorder:
     results: dict[str, Any] | None = None
     """The ``info`` of the run's results table: with it, the recorder also keeps ``results.json`` (a
     ``ResultsTable`` stage behind the ``RerunSink``), so the table is written where the files are made."""
+    properties: dict[str, Any] | None = None
+    """Extra entries of every recording's ``capsviz`` property (``capsviz branch`` names the parent here)."""
 
     def __call__(self) -> Any:  # RerunSink, behind its stages
         import rerun as rr
@@ -79,7 +81,8 @@ class RunRecorder:
             blueprint.save(rec, self.out / episode_file(e.episode))
             return rec
 
-        sink: Any = RerunSink(open_recording, run_id=self.run_id, flush_seconds=1.0, background_flush=True)
+        sink: Any = RerunSink(open_recording, run_id=self.run_id, flush_seconds=1.0, background_flush=True,
+                              properties=self.properties)
         if self.results is not None:
             sink = ResultsTable(sink, ResultsFile(self.out, dict(self.results)))
         return GhostPaths(sink) if self.ghosts else sink
@@ -341,7 +344,7 @@ def record(
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         run_episodes(task, policy, config, seeds, sinks=run.sinks, method=method, policy_name=policy_name,
-                     batch_size=1, sim_states=lookahead, cameras=cameras, scene=scene)  # fmt: skip
+                     batch_size=1, cameras=cameras, scene=scene)  # fmt: skip
     except KeyboardInterrupt:
         signum = stopped[0] if stopped else int(signal.SIGINT)
         # Finalise the open file, then the table; further signals during clean-up are ignored.

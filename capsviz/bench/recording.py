@@ -75,8 +75,6 @@ class _Discard:
 class _Variant:
     name: str
     sinks: list[Sink]
-    sim_states: bool = False
-    """Attach the MuJoCo state to each decision, for ghost paths rolled out where the recording is made."""
     lookahead: bool = False
     """Roll the ghost paths out in the loop's process."""
     wait: Callable[[int], float] | None = None
@@ -169,8 +167,8 @@ def _bench_task(task: str, config: Any, args: argparse.Namespace) -> tuple[str, 
     record = recording_run("record")
     variants = [
         _Variant(_NONE, []),
-        _Variant("events built, then dropped", [discard], sim_states=True),
-        _Variant(_RECORD, record.sinks, sim_states=True, wait=record.sink.wait_finalised),
+        _Variant("events built, then dropped", [discard]),
+        _Variant(_RECORD, record.sinks, wait=record.sink.wait_finalised),
     ]
     if args.detail:
         pipe = ProcessSink(_Discard())
@@ -178,15 +176,15 @@ def _bench_task(task: str, config: Any, args: argparse.Namespace) -> tuple[str, 
         in_loop = recording_run("in_loop", recorder="loop")
         ghosts_here = recording_run("ghosts_here", ghosts=False)
         variants += [
-            _Variant("pipe only (the process drops them)", [pipe], sim_states=True, wait=pipe.wait_finalised),
-            _Variant("recorder in the loop's process", in_loop.sinks, sim_states=True),
+            _Variant("pipe only (the process drops them)", [pipe], wait=pipe.wait_finalised),
+            _Variant("recorder in the loop's process", in_loop.sinks),
             _Variant("ghost paths in the loop's process", ghosts_here.sinks, lookahead=True, wait=ghosts_here.sink.wait_finalised),
         ]
     index = [0]
 
     def episode(seed: int, v: _Variant) -> ControlLoop:
         loop = ControlLoop(task, policy, config, [seed], first_index=index[0], sinks=v.sinks, method=args.method,
-                           lookahead=v.lookahead, sim_states=v.sim_states)  # fmt: skip
+                           lookahead=v.lookahead)  # fmt: skip
         while not loop.done:
             loop.step()
         index[0] += 1
@@ -265,7 +263,7 @@ def _replay_cost(task: str, policy: Any, config: Any, method: str, root: Path) -
 
     events: list[Event] = []
     for seed in range(8):
-        loop = ControlLoop(task, policy, config, [seed], first_index=seed, sinks=[events.append], method=method, sim_states=True)
+        loop = ControlLoop(task, policy, config, [seed], first_index=seed, sinks=[events.append], method=method)
         while not loop.done:
             loop.step()
     out = root / "replay"

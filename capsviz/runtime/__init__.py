@@ -8,7 +8,7 @@ from typing import Any
 
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, Event, StepTaken
 
-_LOOP = ("ControlLoop", "Sink", "chunk_seed", "run_episodes")
+_LOOP = ("ControlLoop", "Sink", "chunk_seed", "decision_events", "run_episodes")
 
 
 def __getattr__(name: str) -> Any:
@@ -19,4 +19,4 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module 'capsviz.runtime' has no attribute {name!r}")
 
 
-__all__ = ["ChunkDecided", "ConfigChanged", "ControlLoop", "EpisodeEnded", "EpisodeStarted", "Event", "Sink", "StepTaken", "chunk_seed", "run_episodes"]
+__all__ = ["ChunkDecided", "ConfigChanged", "ControlLoop", "EpisodeEnded", "EpisodeStarted", "Event", "Sink", "StepTaken", "chunk_seed", "decision_events", "run_episodes"]

@@ -31,6 +31,8 @@ class EpisodeStarted:
     """Simulated seconds per control step."""
     body_names: tuple[str, ...]
     """MuJoCo body names, in body id order (``StepTaken.body_pos`` rows)."""
+    model_hash: str = ""
+    """``capsviz.sim.model_hash`` of the compiled scene the episode ran in ("" when unknown: schema 2)."""
 
 
 @dataclass(frozen=True)
@@ -78,8 +80,11 @@ class ChunkDecided:
     greedy_path: np.ndarray | None = None
     """``[A, 3]`` predicted end-effector path of the greedy chunk, when requested."""
     sim_state: np.ndarray | None = None
-    """``[S]`` float64 MuJoCo integration state at the decision (``capsviz.sim.integration_state``), when
-    a sink stage is to compute the ghost paths instead of the loop (``capsviz.sinks.GhostPaths``)."""
+    """``[S]`` float64 MuJoCo integration state at the decision, before the chunk's first action
+    (``capsviz.sim.integration_state``): what restores the episode here, and what a sink stage rolls the
+    ghost paths out from (``capsviz.sinks.GhostPaths``). Attached whenever the loop has sinks."""
+    decoder_seed: int | None = None
+    """Seed the decoder drew this chunk's randomness from (``capsviz.runtime.loop.chunk_seed``)."""
 
     @property
     def changed(self) -> bool:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import functools
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -17,7 +17,7 @@ import torch
 
 from capsviz.caps import CapsConfig, ChunkDecision
 from capsviz.envs import CapsEnv, make_env
-from capsviz.sim import integration_state
+from capsviz.sim import integration_state, model_hash
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, Event, StepTaken
 
 Sink = Callable[[Event], None]
@@ -42,15 +42,14 @@ def run_episodes(
     lookahead: bool = False,
     cameras: bool = False,
     progress: Callable[[int], None] | None = None,
-    sim_states: bool = False,
     scene: str | Path | None = None,
 ) -> list[EpisodeEnded]:
     """Run one episode per seed, ``batch_size`` environments at a time; returns their summaries.
 
     Args:
-        lookahead: roll every proposal out in scratch MuJoCo data for ghost paths (needs sinks to matter).
-        sim_states: attach the MuJoCo state to every ``ChunkDecided`` instead, so that a sink stage
-            computes the ghost paths (``capsviz.sinks.GhostPaths``, e.g. in a recording process).
+        lookahead: roll every proposal out in scratch MuJoCo data for ghost paths (needs sinks to matter);
+            without it a sink stage may compute them from each ``ChunkDecided.sim_state``
+            (``capsviz.sinks.GhostPaths``, e.g. in a recording process).
         cameras: render the env's camera into every ``StepTaken`` (MUJOCO_GL must work).
         progress: called with the number of episodes just finished.
         scene: MJCF file to run the task in instead of its bundled scene (``CapsEnv``'s ``scene``).
@@ -59,7 +58,7 @@ def run_episodes(
     for start in range(0, len(seeds), batch_size):
         loop = ControlLoop(task, policy, config, seeds[start : start + batch_size], first_index=start, sinks=sinks,
                            method=method, policy_name=policy_name, lookahead=lookahead, cameras=cameras,
-                           sim_states=sim_states, scene=scene)  # fmt: skip
+                           scene=scene)  # fmt: skip
         while not loop.done:
             ended = loop.step()
             if progress and ended:
@@ -75,6 +74,13 @@ class ControlLoop:
     environment, its chunk queued and a ``ChunkDecided`` emitted; then each running environment executes
     one action (``StepTaken``). ``run_episodes`` drives it to the end; an interactive viewer calls
     ``step`` at its own pace and may change ``config`` or set ``force_system2`` between steps.
+
+    Args:
+        scripts: per environment, chunk index -> a recorded (or made-up) ``ChunkDecided`` to execute at that
+            chunk instead of deciding: its actions are queued and it is emitted again with this run's step,
+            episode and MuJoCo state. Replay, branching and explain drive a recorded episode with it.
+        decoder_keys: per environment, the key its chunk seeds derive from (``chunk_seed(key, chunk)``);
+            default its episode seed, as a recording was made.
     """
 
     def __init__(
@@ -90,11 +96,15 @@ class ControlLoop:
         policy_name: str = "",
         lookahead: bool = False,
         cameras: bool = False,
-        sim_states: bool = False,
         scene: str | Path | None = None,
+        scripts: Sequence[Mapping[int, ChunkDecided]] | None = None,
+        decoder_keys: Sequence[int] | None = None,
     ) -> None:
         self.task, self.policy, self.seeds = task, policy, list(seeds)
-        self.sim_states = sim_states and bool(sinks)
+        self.scripts: list[Mapping[int, ChunkDecided]] = list(scripts) if scripts is not None else [{}] * len(self.seeds)
+        self.decoder_keys: list[int] = list(decoder_keys) if decoder_keys is not None else list(self.seeds)
+        if len(self.scripts) != len(self.seeds) or len(self.decoder_keys) != len(self.seeds):
+            raise ValueError(f"scripts and decoder_keys need one entry per seed ({len(self.seeds)})")
         self.config = config
         """Used by every later decision (a viewer may replace it between steps: each episode then gets a
         ``ConfigChanged`` before its next chunk)."""
@@ -108,7 +118,7 @@ class ControlLoop:
         n = len(self.envs)
         self.episode_ids = list(range(first_index, first_index + n))
         self.looker = None
-        self._decode = _BinTable(policy.action_tokenizer) if self.sinks else None
+        self._decode: _BinTable | None = None  # made at the first decision (a fully scripted run needs no policy)
         if lookahead and self.sinks:
             from capsviz.sim import Lookahead
 
@@ -126,10 +136,12 @@ class ControlLoop:
         self._t0 = time.perf_counter()
         if self.sinks:
             t = time.perf_counter()
+            fingerprint = model_hash(self.envs[0].model) if self.envs else ""  # every env loads the same scene
             for i, env in enumerate(self.envs):
                 names = tuple(env.model.body(b).name for b in range(env.model.nbody))
                 _send(self.sinks, EpisodeStarted(self.episode_ids[i], self.seeds[i], task, env.instruction, method,
-                                                 asdict(config), policy_name, str(env.scene_file), env.control_dt, names))  # fmt: skip
+                                                 asdict(config), policy_name, str(env.scene_file), env.control_dt, names,
+                                                 fingerprint))  # fmt: skip
             self.event_seconds += time.perf_counter() - t
 
     @property
@@ -145,6 +157,10 @@ class ControlLoop:
         """Decide where needed, then execute one action in every running environment; returns the
         episodes that ended in this step."""
         need = [i for i in range(len(self.envs)) if not self.finished[i] and not self.queue[i]]
+        scripted = [i for i in need if self.stats[i]["chunks"] in self.scripts[i]]
+        if scripted:
+            self._execute_scripted(scripted)
+            need = [i for i in need if not self.queue[i]]
         if need:
             self._decide(need)
         ended: list[EpisodeEnded] = []
@@ -175,6 +191,23 @@ class ControlLoop:
         for env in self.envs:
             env.close()
 
+    def _execute_scripted(self, items: list[int]) -> None:
+        for i in items:
+            s = self.stats[i]
+            e = self.scripts[i][s["chunks"]]
+            self.queue[i] = list(e.actions)
+            s["gated"] += bool(e.gate_fired)
+            s["proposals"] += len(e.cut)
+            s["accepted"] += int(e.accepted.sum())
+            s["changed"] += e.changed
+            if self.sinks:
+                t = time.perf_counter()
+                env = self.envs[i]
+                _send(self.sinks, replace(e, episode=self.episode_ids[i], step=s["steps"], chunk=s["chunks"],
+                                          sim_state=integration_state(env.model, env.data)))  # fmt: skip
+                self.event_seconds += time.perf_counter() - t
+            s["chunks"] += 1
+
     def _decide(self, need: list[int]) -> None:
         config = self.config
         if self.force_system2:
@@ -182,13 +215,16 @@ class ControlLoop:
         envs, obs, stats, tokenizer = self.envs, self.obs, self.stats, self.policy.action_tokenizer
         batch = {"observation.state": torch.as_tensor(np.stack([obs[i]["state"] for i in need])),
                  "task": [envs[i].instruction for i in need]}  # fmt: skip
-        seeds_t = torch.tensor([chunk_seed(self.seeds[i], stats[i]["chunks"]) for i in need], dtype=torch.int64)
+        seeds = [chunk_seed(self.decoder_keys[i], stats[i]["chunks"]) for i in need]
+        seeds_t = torch.tensor(seeds, dtype=torch.int64)
         decision = self.policy.decide(batch, config, seeds=seeds_t)
         actions = tokenizer.decode(decision.tokens).numpy()
         changed = decision.changed.tolist()  # once per decision, not per item
         arrays = None
         if self.sinks:
             t = time.perf_counter()
+            if self._decode is None:
+                self._decode = _BinTable(tokenizer)
             arrays = _DecisionArrays.of(decision, self._decode)
             self.event_seconds += time.perf_counter() - t
         for j, i in enumerate(need):
@@ -207,7 +243,7 @@ class ControlLoop:
                 self._announced[i] = (self.method, self.config)
             if self.sinks:
                 _send(self.sinks, _chunk_event(self.episode_ids[i], s["steps"], s["chunks"], arrays, j, actions[j], config,
-                                               envs[i], self.looker[i] if self.looker else None, self.sim_states))  # fmt: skip
+                                               envs[i], self.looker[i] if self.looker else None, seeds[j]))  # fmt: skip
                 self.event_seconds += time.perf_counter() - t
             s["chunks"] += 1
 
@@ -224,6 +260,17 @@ class ControlLoop:
         if self.done:
             self.close()
         return end
+
+
+def decision_events(policy, decision: ChunkDecision, config: CapsConfig, *, episode: int, step: int, chunk: int,
+                    seeds: Sequence[int]) -> list[ChunkDecided]:  # policy: CapsTokenPolicy
+    """One ``ChunkDecided`` per item of a batched ``decision`` (made with ``seeds``), as the loop emits them
+    but without a MuJoCo state: the decisions to execute later through ``ControlLoop(scripts=...)``."""
+    tokenizer = policy.action_tokenizer
+    arrays = _DecisionArrays.of(decision, _BinTable(tokenizer))
+    actions = tokenizer.decode(decision.tokens).numpy()
+    return [_chunk_event(episode, step, chunk, arrays, j, actions[j], config, None, None, int(seed))
+            for j, seed in enumerate(seeds)]  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -294,7 +341,7 @@ def _no_proposals(length: int, chunk: tuple[int, ...]) -> tuple[np.ndarray, ...]
     return arrays
 
 
-def _chunk_event(episode, step, chunk, d: _DecisionArrays, j, actions, config, env, looker, sim_states: bool) -> ChunkDecided:
+def _chunk_event(episode, step, chunk, d: _DecisionArrays, j, actions, config, env, looker, seed: int) -> ChunkDecided:
     fired = d.gate_fired[j]
     if fired:
         ran = d.ran[:, j]
@@ -309,7 +356,7 @@ def _chunk_event(episode, step, chunk, d: _DecisionArrays, j, actions, config, e
     return ChunkDecided(
         episode, step, chunk, d.tokens[j], d.greedy_tokens[j], actions, d.greedy_actions[j], d.entropy[j],
         d.gate_value[j], fired, float(config.gamma), *system2, d.system1_ms, d.system2_ms, ghost, executed,
-        greedy, integration_state(env.model, env.data) if sim_states else None,
+        greedy, integration_state(env.model, env.data) if env is not None else None, seed,
     )  # fmt: skip
 
 

@@ -3,7 +3,7 @@
 - ``load_mjcf`` / ``SceneError`` / ``scene_path``: load a scene file, with one clear error on failure.
 - ``Lookahead`` / ``lookahead`` / ``LookaheadResult`` / ``Physics``: roll K candidate action chunks out
   from the current state in scratch ``MjData``, leaving the live data untouched; ``integration_state``
-  takes a state to roll out from later, or in another process.
+  takes a state to roll out from later, or in another process; ``model_hash`` fingerprints a compiled scene.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import os
 # Headless rendering needs a GL backend chosen before mujoco is first imported (see PLATFORM.md).
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from capsviz.sim.lookahead import Lookahead, LookaheadResult, Physics, integration_state, lookahead  # noqa: E402
+from capsviz.sim.lookahead import Lookahead, LookaheadResult, Physics, integration_state, lookahead, model_hash  # noqa: E402
 from capsviz.sim.mjcf import SCENES_DIR, SceneError, load_mjcf, scene_path  # noqa: E402
 
 __all__ = [
@@ -25,5 +25,6 @@ __all__ = [
     "integration_state",
     "load_mjcf",
     "lookahead",
+    "model_hash",
     "scene_path",
 ]

@@ -16,6 +16,7 @@ those of rolling every chunk out from the start, bit for bit, at the cost of the
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -79,6 +80,14 @@ def integration_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     state = np.empty(mujoco.mj_stateSize(model, INTEGRATION_STATE))
     mujoco.mj_getState(model, data, state, INTEGRATION_STATE)
     return state
+
+
+def model_hash(model: mujoco.MjModel) -> str:
+    """Hex sha256 of the compiled model (``mj_saveModel``'s bytes): equal for the same scene on the same
+    MuJoCo version in any process, different once the scene file compiles to anything else."""
+    buffer = np.empty(mujoco.mj_sizeModel(model), np.uint8)
+    mujoco.mj_saveModel(model, None, buffer)
+    return hashlib.sha256(buffer.tobytes()).hexdigest()
 
 
 class Lookahead:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import mujoco
@@ -25,10 +26,23 @@ def load_mjcf(path: str | Path) -> mujoco.MjModel:
         reason = "no such file" if not path.exists() else "not a file"
         raise SceneError(f"cannot load MJCF scene {path}: {reason}")
     try:
-        return mujoco.MjModel.from_xml_path(str(path))
+        return copy.copy(_compiled(str(path.resolve()), path.stat().st_mtime_ns, path.stat().st_size))
     except Exception as exc:  # mujoco raises ValueError for XML and compile errors; keep any other too
         message = str(exc).strip() or type(exc).__name__
         raise SceneError(f"cannot load MJCF scene {path}: {message}") from exc
+
+
+_CACHE: dict[tuple[str, int, int], mujoco.MjModel] = {}
+
+
+def _compiled(path: str, mtime_ns: int, size: int) -> mujoco.MjModel:
+    """The compiled model of a scene file as it is now (keyed by its modification time and size): compiling
+    the XML costs far more than copying the model, and branching makes an environment per branch."""
+    key = (path, mtime_ns, size)
+    model = _CACHE.get(key)
+    if model is None:
+        model = _CACHE[key] = mujoco.MjModel.from_xml_path(path)
+    return model
 
 
 def scene_path(name: str) -> Path:

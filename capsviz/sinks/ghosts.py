@@ -1,7 +1,7 @@
 """``GhostPaths``: a sink stage that computes the ghost paths of each decision where the sink runs.
 
 The control loop can attach the MuJoCo state of every decision to its ``ChunkDecided``
-(``run_episodes(..., sim_states=True)``) instead of rolling the chunks out itself. This stage, placed
+(``ChunkDecided.sim_state``, always there when the loop has sinks) instead of rolling the chunks out itself. This stage, placed
 in front of a sink (in ``capsviz record``: in the recording process), rolls the executed, greedy and
 proposed chunks out from that state in its own copy of the episode's environment, fills in the
 event's paths and passes it on. The paths are the ones the loop's ``Lookahead`` would have computed:
@@ -20,8 +20,9 @@ from capsviz.sim import Lookahead
 
 
 class GhostPaths:
-    """Wraps ``sink``: a ``ChunkDecided`` that carries ``sim_state`` reaches it with ``executed_path``,
-    ``greedy_path`` and ``ghost_paths`` filled in (and ``sim_state`` dropped); other events pass as they are.
+    """Wraps ``sink``: a ``ChunkDecided`` that carries ``sim_state`` but no paths reaches it with
+    ``executed_path``, ``greedy_path`` and ``ghost_paths`` filled in (``sim_state`` kept: the recording
+    stores it); other events pass as they are.
 
     Args:
         sink: the next sink (e.g. a ``RerunSink``); ``close`` is passed on to it.
@@ -35,7 +36,7 @@ class GhostPaths:
     def __call__(self, event: Event) -> None:
         if isinstance(event, EpisodeStarted):
             self._episodes[event.episode] = (event.task, event.scene)
-        elif isinstance(event, ChunkDecided) and event.sim_state is not None:
+        elif isinstance(event, ChunkDecided) and event.sim_state is not None and event.executed_path is None:
             event = self._with_paths(event)
         elif isinstance(event, EpisodeEnded):
             self._episodes.pop(event.episode, None)
@@ -48,7 +49,7 @@ class GhostPaths:
     def _with_paths(self, e: ChunkDecided) -> ChunkDecided:
         chunks = np.concatenate([e.actions[None], e.greedy_actions[None], e.proposal_actions])  # [2 + N, A, D]
         paths = self._looker(e.episode)(e.sim_state, chunks).ee_path
-        return replace(e, executed_path=paths[0], greedy_path=paths[1], ghost_paths=paths[2:], sim_state=None)
+        return replace(e, executed_path=paths[0], greedy_path=paths[1], ghost_paths=paths[2:])
 
     def _looker(self, episode: int) -> Lookahead:
         key = self._episodes.get(episode)

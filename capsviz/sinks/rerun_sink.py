@@ -146,6 +146,11 @@ def _chunk_decision(f: dict[str, list[Any]]) -> _Columns:
                      "n_proposals": np.int64})  # fmt: skip
 
 
+def _sim_state(f: dict[str, list[Any]]) -> _Columns:
+    """One row per chunk: the integration state ``[S]`` as a list, the episode's and the decoder's seeds."""
+    return _dynamic("SimState", f, {"state": np.float64}, {"episode_seed": np.int64, "decoder_seed": np.int64})
+
+
 STEP_TIMES = (s.STEP, s.CHUNK, s.SIM_TIME)
 CHUNK_TIMES = (s.STEP, s.CHUNK, s.SIM_TIME, s.MCMC_ITER)
 CHAIN_TIMES = (s.MCMC_ITER,)
@@ -336,6 +341,9 @@ class RerunSink:
             times, tokens=e.tokens, greedy_tokens=e.greedy_tokens, actions=e.actions.reshape(-1),
             greedy_actions=e.greedy_actions.reshape(-1), entropy=e.entropy, gate_value=e.gate_value, gamma=e.gamma,
             gate_fired=bool(e.gate_fired), changed=e.changed, n_proposals=n)  # fmt: skip
+        if e.sim_state is not None:
+            ep.row(s.SIM_STATE, CHUNK_TIMES, _sim_state).add(times, state=e.sim_state, episode_seed=ep.started.seed,
+                                                             decoder_seed=-1 if e.decoder_seed is None else e.decoder_seed)  # fmt: skip
         if e.executed_path is not None:
             ep.row(s.GHOST_EXECUTED, CHUNK_TIMES, _strips).add(times, strips=[e.executed_path], colors=[EXECUTED_RGBA])
             changed = e.changed and e.greedy_path is not None
@@ -451,6 +459,7 @@ class RerunSink:
             "config": json.dumps(e.config, default=str, sort_keys=True),
             "control_dt": e.control_dt,
             "scene": e.scene,
+            "model_hash": e.model_hash,
             "package_version": capsviz.__version__,
             "git_commit": git_commit(),
             **self.properties,

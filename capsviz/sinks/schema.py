@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import re
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """Bumped whenever a path, timeline, archetype or unit below changes meaning. Stored in the
 ``capsviz`` recording property as ``schema_version``."""
 
@@ -64,6 +64,12 @@ LATENCY = "/caps/latency_ms"
 CONFIG = "/caps/config"
 """TextDocument (JSON ``{"method", "config"}``): the decoding settings from that chunk on, wherever they changed
 mid-episode (the starting ones are in the ``capsviz`` property)."""
+
+# Restoring the episode (schema 3).
+SIM_STATE = "/sim/state"
+"""``SimState`` (dynamic archetype) on chunk rows: ``state`` ``[S]`` float64 MuJoCo integration state before
+the chunk's first action, ``episode_seed`` and ``decoder_seed`` int64 (the ``model_hash`` property names the
+compiled scene these states belong to)."""
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_\-]")
 

@@ -37,6 +37,10 @@ class EpisodeTrace:
     """Anything the reader had to recover from (a missing footer, say)."""
     config_changes: list[ConfigChanged] = field(default_factory=list)
     """Settings changed mid-episode (live), in chunk order; the starting ones are ``started.config``."""
+    recording_id: str = ""
+    """Rerun recording id of the file it was read from ("" when live)."""
+    schema_version: int = 0
+    """Recording schema version of the file it was read from (0 when live)."""
 
     def add(self, event: Event) -> None:
         """Append one event of this episode (chunks and steps must arrive in order)."""

@@ -1,4 +1,4 @@
-"""Read a capsviz ``.rrd`` (schema version 2, ``docs/recording-schema.md``) back into an ``EpisodeTrace``.
+"""Read a capsviz ``.rrd`` (schema version 3 or 2, ``docs/recording-schema.md``) back into an ``EpisodeTrace``.
 
 ``read_episode(path)`` rebuilds the trace events the loop emitted: ``EpisodeStarted`` from the recording
 properties, one ``ChunkDecided`` per ``/caps/chunk`` row (with its ``/caps/system2/proposal`` rows and
@@ -32,7 +32,7 @@ from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, Ep
 from capsviz.sinks import schema as s
 from capsviz.trace.episode import EpisodeTrace
 
-SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset({2})
+SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset({2, 3})
 """Recording schema versions this reader understands (``capsviz.sinks.schema.SCHEMA_VERSION`` and older
 ones whose layout it still reads)."""
 
@@ -128,12 +128,13 @@ def read_episode(path: str | Path) -> EpisodeTrace:
             unsupported schema version.
     """
     path = Path(path)
-    store, _, recovered = _open_store(path)
+    store, entry, recovered = _open_store(path)
     paths = {str(p) for p in store.schema().entity_paths()}
     timelines = {_index_name(c) for c in store.schema().index_columns()}
     props = _properties(store, path, recovered)
     started, body_entities, guessed = _started(props, paths, path)
-    trace = EpisodeTrace(started, source=str(path))
+    trace = EpisodeTrace(started, source=str(path), recording_id=entry.recording_id,
+                         schema_version=int(_one(props, f"property:{s.PROPERTY}:schema_version")))  # fmt: skip
     if guessed:
         trace.warnings.append(f"{path}: neither the recorded scene {started.scene or '(none)'} nor the bundled {started.task!r} "
                               "scene matches the recorded bodies; body names and order come from the /world/bodies entities")  # fmt: skip
@@ -281,7 +282,8 @@ def _started(props: dict[str, Any], paths: set[str], path: Path) -> tuple[Episod
     config = json.loads(p("config", "{}") or "{}")
     names, guessed = _body_names(task, scene, paths)
     started = EpisodeStarted(int(p("episode", 0)), int(p("seed", 0)), task, str(p("instruction", "")), str(p("method", "")),
-                             config, str(p("policy", "")), scene, float(p("control_dt", 0.0)), names)  # fmt: skip
+                             config, str(p("policy", "")), scene, float(p("control_dt", 0.0)), names,
+                             str(p("model_hash", "")))  # fmt: skip
     return started, s.body_paths(names), guessed
 
 
@@ -408,7 +410,7 @@ def _build_steps(steps: dict[str, Any], started: EpisodeStarted, changes: list[t
 def _read_chunks(store: Any, started: EpisodeStarted, d: int, paths: set[str], timelines: set[str]) -> list[ChunkDecided]:
     """``ChunkDecided`` events from ``/caps/chunk``, their proposals and ghost paths."""
     ghosts = [s.GHOST_PROPOSALS, s.GHOST_EXECUTED, s.GHOST_GREEDY]
-    table = _query(store, s.CHUNK, [s.CHUNK_DECISION, s.LATENCY, *ghosts], paths, timelines)
+    table = _query(store, s.CHUNK, [s.CHUNK_DECISION, s.LATENCY, s.SIM_STATE, *ghosts], paths, timelines)
     c = lambda name: f"{s.CHUNK_DECISION}:Chunk:{name}"
     if table is None or c("tokens") not in table.column_names:
         return []
@@ -428,6 +430,7 @@ def _read_chunks(store: Any, started: EpisodeStarted, d: int, paths: set[str], t
     strips = {g: _strips(_col(table, f"{g}:LineStrips3D:strips"), n) for g in ghosts} if lookahead else {}
     a = max(length // max(d, 1), 1)
     props = _read_proposals(store, length, paths, timelines)
+    states, decoder_seeds = _sim_states(table, n)
     out: list[ChunkDecided] = []
     for i in range(n):
         k = int(chunk_ix[i])
@@ -447,9 +450,28 @@ def _read_chunks(store: Any, started: EpisodeStarted, d: int, paths: set[str], t
             entropy[i], float(scalar["gate_value"][i]), bool(scalar["gate_fired"][i] > 0.5), float(scalar["gamma"][i]),
             pr["tokens"], pr["actions"].reshape(-1, a, d), pr["cut"], pr["logp_new"], pr["logp_old"], pr["logq_fwd"],
             pr["logq_rev"], pr["accept_prob"], pr["accepted"], float(latency[i, 0]), float(latency[i, 1]), ghost, executed,
-            greedy_path,
+            greedy_path, states[i], decoder_seeds[i],
         ))  # fmt: skip
     return out
+
+
+def _sim_states(table: pa.Table, n: int) -> tuple[list[np.ndarray | None], list[int | None]]:
+    """Per chunk row: its ``/sim/state`` integration state ``[S]`` float64 and decoder seed (None where the
+    row has none: schema 2, or a row cut short)."""
+    c = lambda name: f"{s.SIM_STATE}:SimState:{name}"
+    if c("state") not in table.column_names:
+        return [None] * n, [None] * n
+    column = table.column(c("state")).combine_chunks()
+    valid = column.is_valid().to_numpy(zero_copy_only=False)
+    lengths = pc.list_value_length(column).fill_null(0).to_numpy(zero_copy_only=False)
+    width = int(lengths[valid].max()) if valid.any() else 0
+    flat = _fixed(column, width, np.float64)
+    seeds = table.column(c("decoder_seed")).combine_chunks() if c("decoder_seed") in table.column_names else None
+    seed_values = seeds.to_pylist() if seeds is not None else [None] * n
+    ok = valid & (lengths == width) & (width > 0)
+    states = [flat[i].copy() if ok[i] else None for i in range(n)]
+    decoder = [int(v[0]) if ok[i] and v and v[0] >= 0 else None for i, v in enumerate(seed_values)]
+    return states, decoder
 
 
 def _no_proposals(length: int) -> dict[str, np.ndarray]:

@@ -1,0 +1,64 @@
+"""``capsviz replay REC.rrd --verify``: re-run a recorded episode from its first recorded state with its
+recorded decisions and check that every recorded body pose and decision is reproduced bit for bit."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``replay``; cheap (no rerun, torch or mujoco import)."""
+    parser = subparsers.add_parser(
+        "replay",
+        help="re-run a recorded episode from its recorded MuJoCo states and check it is reproduced bit for bit",
+        description=__doc__ + " Exit 0 when reproduced, 1 when anything differs (the first differences are "
+        "listed), 2 when the recording cannot be replayed (schema 2, missing or changed scene). The recording "
+        "is only read.",
+    )
+    parser.add_argument("recording", type=Path, metavar="REC.rrd", help="an episode recorded by `capsviz record` (schema 3)")
+    parser.add_argument("--verify", action="store_true", help="compare the re-run with the recording (required: the only mode)")
+    parser.add_argument("--policy", default=None,
+                        help="checkpoint to decide every chunk again with (default: the one the recording names)")  # fmt: skip
+    parser.add_argument("--no-decisions", action="store_true", help="compare the physics only; do not decide the chunks again")
+    parser.set_defaults(run=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    def fail(message: str) -> int:
+        print(f"capsviz replay: {message}", file=sys.stderr)
+        return 2
+
+    if not args.verify:
+        return fail("pass --verify (re-run the recording and compare it; the only mode of replay)")
+    from capsviz.replay import ReplayError, load_recorded
+    from capsviz.replay.verify import verify
+
+    try:
+        rec = load_recorded(args.recording)
+    except ReplayError as exc:
+        return fail(str(exc))
+    policy, named = None, args.policy or rec.trace.started.policy or rec.task
+    if not args.no_decisions:
+        from capsviz.policy.checkpoints import CheckpointError, load_policy
+
+        try:
+            policy = load_policy(named, task=rec.task)
+        except CheckpointError as exc:
+            if args.policy is not None:
+                return fail(str(exc))
+            print(f"capsviz replay: decisions not decided again: the recorded policy {named!r} is not available ({exc})",
+                  file=sys.stderr)  # fmt: skip
+    report = verify(rec, policy=policy)
+    decided = f", {report.decisions} decisions decided again with {named}" if policy is not None else ""
+    if report.ok:
+        print(f"{rec.path}: reproduced bit for bit: {report.steps} steps (body poses, end effector, actions, "
+              f"observations), {report.chunks} MuJoCo states{decided}")  # fmt: skip
+        return 0
+    print(f"{rec.path}: NOT reproduced ({report.steps} steps, {report.chunks} states{decided} compared):")
+    for line in report.mismatches:
+        print(f"  {line}")
+    return 1
