@@ -14,8 +14,8 @@ def demo_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    # One torch thread: on a 2-core machine with anything else running, two threads contend badly
-    # (seen here: 20x slower), and the suite's models are small.
+    # One torch thread: on a small machine with anything else running, threads contend badly, and the
+    # suite's models are small.
     import torch
 
     torch.set_num_threads(1)

@@ -16,7 +16,7 @@ from capsviz.caps import (
     preset,
     score_chunk,
 )
-from capsviz.caps.mh import likely_tree, proposal_tree
+from capsviz.caps.prefetch import likely_tree, proposal_tree
 from capsviz.policy import ActionTokenTransformer, TransformerConfig
 
 

@@ -56,8 +56,7 @@ class CapsConfig:
     prefetch: int | None = None
     """MH iterations K drawn per batched pass (pre-fetching MH). ``None`` (with ``prefetch_depth`` None):
     the most likely proposals of the next iterations, as many as the row budget of G gated chains allows
-    (``clamp(512 / G, 2, 16)`` rows per chain; see ``capsviz.caps.mh.prefetch_tree``). Only speed
-    changes: decisions are identical for every value."""
+    (``capsviz.caps.prefetch.prefetch_tree``). Only speed changes: decisions are identical for every value."""
     prefetch_depth: int | None = None
     """Moves one pre-fetch pass can follow (depth of a full proposal tree over K iterations); ``None``
     with a set ``prefetch`` picks the deepest tree that fits the row budget. Only speed changes:

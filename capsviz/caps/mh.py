@@ -5,35 +5,16 @@ resample the suffix at the proposal temperature T (default 1/alpha) to get x', a
 ``min(1, exp(alpha * (log p(x'[c:]) - log p(x[c:])) + log q(x[c:] | x[:c]) - log q(x'[c:] | x[:c])))``.
 The reverse proposal probability uses x's own conditionals under the shared prefix.
 
-Pre-fetching. MH is sequential, yet the next K iterations' proposals can be drawn in one batched pass:
-every draw is keyed by its iteration (``capsviz.caps.rng``), so iteration j's proposal from a given chunk
-is the same whenever it is drawn. A pass grows a *proposal tree* per chain: the root is the current chunk;
-a node proposed at iteration j has children for iterations j+1, j+2, ... (the proposals the chain would
-draw if that node were accepted). A walk through the tree in iteration order then
-replays the exact chain: at each iteration it looks up the child of the current node, accepts or not,
-and moves only when a proposal is accepted *and* differs from the current chunk (an accepted identical
-chunk changes nothing, so later proposals from it stay valid). When the walk reaches a node without the
-needed child, the next pass starts from there. Which nodes a tree holds changes only the speed: by
-default, the ones the chain most likely needs (``likely_tree``); a full tree of depth K covers K
-iterations whatever they accept.
-
-A pass makes one model call per token position from the smallest cut on, so it costs at most L - 1
-calls, whatever the tree. Only rows with a new prefix run the model: each proposal from its cut on,
-which joins the batch at its cut as a fork of the row whose prefix it shares (with a model that can
-``graft``, straight from the current chunk's cache when that is the row; without it, the roots re-run
-in every pass to hold that cache). Before its cut a row replays that row's tokens and log-probs, so the
-chain does not depend on how it was batched.
-Nodes of one iteration whose prefixes come from the same rows propose the same chunk (an earlier move
-whose cut is after this iteration's, or that a later move overwrote, does not reach its prefix): the
-first is computed and the others replay it, which in a full tree of 5 iterations leaves about a third.
+The pass itself (one model call per token position, rows forked at their cut, duplicates replayed) is
+here; which proposals a pass draws, the *proposal tree*, is ``capsviz.caps.prefetch``. The same chain,
+one proposal at a time and with none of this, is ``capsviz.caps.reference.reference_mh``: the tests hold
+the two to identical decisions.
 """
 
 from __future__ import annotations
 
 import functools
-import math
 import time
-from dataclasses import dataclass
 
 import torch
 
@@ -42,6 +23,7 @@ from capsviz.caps._buffers import CallCounter, System2Result
 from capsviz.caps.config import CapsConfig
 from capsviz.caps.decision import System2Trace
 from capsviz.caps.model import PrefixCacheModel, UncachedPrefix, check_finite, check_logits, grafting
+from capsviz.caps.prefetch import ProposalTree, prefetch_tree
 
 
 def acceptance_log_ratio(
@@ -51,120 +33,6 @@ def acceptance_log_ratio(
     ``alpha * (log p(new suffix) - log p(old suffix)) + log q(old | new) - log q(new | old)``.
     The shared prefix and the (state-independent) cut probability cancel."""
     return alpha * (logp_new - logp_old) + logq_rev - logq_fwd
-
-
-@dataclass(frozen=True)
-class ProposalTree:
-    """The shape of one chain's pre-fetch tree (the same for every chain). Node 0 is the root."""
-
-    parent: torch.Tensor
-    """``[W]`` int64 parent node (the root is its own parent)."""
-    offset: torch.Tensor
-    """``[W]`` int64 iteration offset k of the node's proposal within the pass (-1 for the root)."""
-    child: torch.Tensor
-    """``[W, K]`` int64: the node proposed at offset k from this node, or -1 (beyond the depth)."""
-    deep_levels: tuple[torch.Tensor, ...]
-    """Node indices at depth 2, 3, ...: rows whose parent is itself a proposal, in dependency order."""
-    depth: torch.Tensor
-    """``[W]`` int64 moves from the root to the node's parent, plus 1 (the root: 0; its children: 1)."""
-
-    @property
-    def width(self) -> int:
-        return int(self.parent.numel())
-
-
-def _tree_of(span: int, nodes: list[tuple[int, int]]) -> ProposalTree:
-    """The tree of the given proposal nodes. Node ``(k, moved)`` is iteration k's proposal from the chunk
-    the chain holds after moving at exactly the iterations in the bit mask ``moved`` (all < k). Every
-    node's parent, ``(highest bit of moved, moved without it)`` or the root, must be in ``nodes``."""
-    nodes = sorted(nodes, key=lambda n: (n[1].bit_count(), n[0], n[1]))  # parents before children
-    index = {node: i + 1 for i, node in enumerate(nodes)}
-    parent, offset, level = [0], [-1], [0]
-    child = [[-1] * span for _ in range(len(nodes) + 1)]
-    for k, moved in nodes:
-        last = moved.bit_length() - 1
-        holder = 0 if moved == 0 else index[(last, moved & ~(1 << last))]
-        parent.append(holder)
-        offset.append(k)
-        level.append(moved.bit_count() + 1)
-        child[holder][k] = index[(k, moved)]
-    levels = torch.tensor(level)
-    deep = tuple((levels == d).nonzero().squeeze(1) for d in range(2, int(levels.max()) + 1) if bool((levels == d).any()))
-    return ProposalTree(torch.tensor(parent), torch.tensor(offset), torch.tensor(child), deep, levels)
-
-
-@functools.lru_cache(maxsize=64)
-def proposal_tree(span: int, depth: int) -> ProposalTree:
-    """Tree of the proposals for K = ``span`` iterations, down to ``depth`` moves."""
-    return _tree_of(span, [(k, m) for k in range(span) for m in range(1 << k) if m.bit_count() < depth])
-
-
-@functools.lru_cache(maxsize=64)
-def likely_tree(span: int, rows: int, move_rate: float) -> ProposalTree:
-    """The ``rows``-node tree (root included) of the proposals a chain most likely needs in its next
-    ``span`` iterations, if it moves at each iteration with probability ``move_rate``: node ``(k, moved)``
-    is needed with probability ``move_rate**|moved| * (1 - move_rate)**(k - |moved|)``. A node's parent
-    is strictly more likely than the node, so the most likely nodes form a tree."""
-    def likelihood(node: tuple[int, int]) -> float:
-        k, moved = node
-        return move_rate ** moved.bit_count() * (1.0 - move_rate) ** (k - moved.bit_count())
-
-    candidates = [(k, m) for k in range(span) for m in range(1 << k)]
-    candidates.sort(key=lambda n: (-likelihood(n), n[0], n[1]))
-    return _tree_of(span, candidates[: rows - 1])
-
-
-ROWS_PER_CHAIN = 32
-"""Most tree rows (root included) per chain: a few chains are latency-bound (a model call's fixed cost,
-about 0.5 ms on this CPU, is that of some 30 rows), so a tree big enough for one pass wins, all the more
-as its duplicate proposals are computed once. For N = 5 at batch 1 on the fork policy, 32 rows (the full tree of
-5 iterations) made 5.8 System-2 calls per gated chunk against 8.5 with 16 rows (gated CAPS 1.31x greedy
-against 1.45x, min of 7 interleaved runs); for N = 10, 32 and 64 rows were alike and 128 slower."""
-ROWS_AT_ONE_CHAIN = 56
-"""The row budget of a chain is ``ROWS_AT_ONE_CHAIN / sqrt(chains)``, within ``MIN_ROWS_PER_CHAIN`` and
-``ROWS_PER_CHAIN``: a call's cost is mostly overhead for a few rows and mostly compute for many, which
-unused tree rows waste. Measured per item at batch 64 on the fork policy, N = 5, with ``graft`` (min and
-median of 9 interleaved runs): always-on CAPS (64 chains) 1.34 / 1.67 ms with 7 rows per chain (15 model
-calls), 1.66 / 1.82 ms with 6 (22 calls), 1.61 / 1.86 ms with 8, 1.82 / 2.05 ms with 10; gated CAPS (7
-gated chains) 0.70 / 0.89 ms with 21 rows, 0.74 / 0.97 ms with 18. (Before ``graft``, when each pass
-re-ran the roots, 6 rows per chain had been best.)"""
-MIN_ROWS_PER_CHAIN = 4
-MOVE_RATE = 0.6
-"""Prior probability that an MH iteration moves the chain, which shapes the automatic pre-fetch tree.
-On the fork policy at alpha = 2 the chain really moves at 79% of iterations, yet 0.6 makes the better
-trees: nodes that assume fewer moves are often duplicates, which cost nothing. Counted over 128 fork
-contexts, always-on CAPS, 0.6 against 0.8 (model calls / row-steps / forked rows per decision): 64 chains
-N = 5: 17 / 1723 / 1324 against 17 / 1974 / 1678; N = 10: 31.5 / 3086 / 1324 against 38.5 / 3961 / 1901;
-7 chains N = 10: 18.1 / 411 against 21.2 / 482. The one case it loses is 1 chain at N = 10: 14.0 calls
-against 12.9. Trees of N = 5 at 1 to 3 chains are the full tree either way. 0.55 made the same trees;
-0.5 and 0.65 made worse ones."""
-
-
-def _rows_per_chain(chains: int) -> int:
-    """Row budget of one chain's tree: big trees for a few chains (latency: small calls cost their
-    overhead, whatever their rows), small ones for many (throughput: rows are real compute)."""
-    return max(MIN_ROWS_PER_CHAIN, min(ROWS_PER_CHAIN, int(ROWS_AT_ONE_CHAIN / math.sqrt(max(chains, 1)))))
-
-
-MAX_SPAN = 8
-
-
-def prefetch_tree(config: CapsConfig, chains: int) -> ProposalTree:
-    """The pre-fetch tree for ``chains`` gated chains.
-
-    Automatic (``prefetch`` and ``prefetch_depth`` None): the ``_rows_per_chain`` most likely nodes of
-    the next ``min(n_mcmc, MAX_SPAN)`` iterations (``likely_tree``). A set ``prefetch`` K keeps its K, with
-    ``prefetch_depth`` moves or the deepest full tree that fits the row budget."""
-    budget = _rows_per_chain(chains)
-    if config.prefetch is None and config.prefetch_depth is None:
-        return likely_tree(max(1, min(config.n_mcmc, MAX_SPAN)), budget, MOVE_RATE)
-    span = config.prefetch if config.prefetch is not None else max(1, min(config.n_mcmc, budget.bit_length() - 1))
-    if config.prefetch_depth is not None:
-        return proposal_tree(span, min(config.prefetch_depth, span))
-    depth = 1
-    while depth < span and proposal_tree(span, depth + 1).width <= budget:
-        depth += 1
-    return proposal_tree(span, depth)
 
 
 def metropolis_hastings(

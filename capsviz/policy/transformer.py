@@ -106,8 +106,8 @@ class _Block(nn.Module):
             keys[:, :, n : n + k.shape[2]] = k
             values[:, :, n : n + v.shape[2]] = v
             k, v = keys[:, :, : n + k.shape[2]], values[:, :, : n + v.shape[2]]
-        # SDPA for every shape: with an additive bias (see ``_run``) it beat two batched matmuls for one query
-        # per row at every batch measured (an ``extend`` of 137 rows: 2.6 ms against 3.1 ms, torch 2.11, CPU).
+        # SDPA for every shape: with an additive bias (see ``_run``) it beats two batched matmuls even for one
+        # query per row (``capsviz bench decoder`` measures the decode).
         attn = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0)
         b, _, t, _ = attn.shape
         x = x + self.proj(attn.transpose(1, 2).reshape(b, t, -1))
