@@ -19,10 +19,12 @@ GateMetric = Literal["mean_entropy", "max_entropy", "min_prob", "random", "alway
 - ``always`` / ``never``: fire on every / no chunk (the gate value reported is then ``mean_entropy``).
 """
 
-Method = Literal["caps", "greedy", "sample", "best_of_n"]
+Method = Literal["caps", "smc", "greedy", "sample", "best_of_n"]
 """What runs when the gate fires (System 2):
 
 - ``caps``: ``n_mcmc`` Metropolis-Hastings steps on ``p(tau)^alpha`` from the greedy warm start.
+- ``smc``: sequential Monte Carlo on ``p(tau)^alpha``: ``n_mcmc`` particles grown token by token at the
+  proposal temperature, reweighted and resampled; one is picked by weight (``capsviz.caps.smc``).
 - ``greedy``: nothing: System 2 never runs, whatever the gate says.
 - ``sample``: one chunk sampled at temperature 1.
 - ``best_of_n``: ``n_mcmc`` chunks sampled at temperature 1; the one of highest base log-prob wins.
@@ -41,7 +43,7 @@ class CapsConfig:
     alpha: float = 2.0
     """Sharpening exponent of the power distribution ``p(tau)^alpha``; ``>= 1`` (the paper's sweet spot is 2-5)."""
     n_mcmc: int = 5
-    """System 2's budget N: MH iterations for ``caps``, samples for ``best_of_n``; ``>= 0``."""
+    """System 2's budget N: MH iterations for ``caps``, particles for ``smc``, samples for ``best_of_n``; ``>= 0``."""
     gate: GateMetric = "mean_entropy"
     """Gate metric; see ``GateMetric``."""
     gamma: float = 1.0
@@ -112,9 +114,12 @@ PRESETS: dict[str, dict[str, object]] = {
     "mh_alpha1": {"method": "caps", "alpha": 1.0, "gate": "always"},
     "caps_always": {"method": "caps", "gate": "always"},
     "caps": {"method": "caps"},
+    "smc_always": {"method": "smc", "gate": "always"},
+    "caps_smc": {"method": "smc"},
 }
 """The paper's methods and baselines by name: greedy decoding, temperature-1 sampling, best-of-N, MH on
-the unsharpened distribution (alpha = 1), always-on CAPS and gated CAPS."""
+the unsharpened distribution (alpha = 1), always-on CAPS and gated CAPS; and System 2 by sequential Monte
+Carlo on the same target instead of MH, always on and gated."""
 
 
 def preset(name: str, **overrides: object) -> CapsConfig:

@@ -28,6 +28,7 @@ from capsviz.caps.model import (
     prefix_interface,
 )
 from capsviz.caps.mh import metropolis_hastings
+from capsviz.caps.smc import power_smc
 
 
 def decode_chunk(
@@ -92,6 +93,8 @@ def decode_chunk(
             sub_state = iface.fork(state, gated, length - 1)
             if config.method == "caps":
                 result = metropolis_hastings(iface, sub_state, greedy[gated], base_lp[gated], seeds[gated], config, where, calls)
+            elif config.method == "smc":
+                result = power_smc(iface, sub_state, base_lp[gated], seeds[gated], config, where, calls)
             else:
                 result = _sample_chunks(iface, sub_state, base_lp[gated], seeds[gated], n_iter, where, calls)
             tokens[gated], tokens_logp[gated] = result.tokens, result.tokens_logp
