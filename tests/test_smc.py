@@ -79,3 +79,13 @@ def test_gated_smc_runs_only_where_the_gate_fires() -> None:
     decision = decode_chunk(model, torch.zeros(6), preset("caps_smc", gamma=1e9, n_mcmc=8), seeds=torch.arange(6))
     assert not bool(decision.gate_fired.any())
     assert torch.equal(decision.tokens, decision.greedy_tokens)
+
+
+def test_on_the_negative_pivotal_window_many_particles_reach_the_power_distributions_first_action() -> None:
+    eps, eps_bad, futures, alpha = 0.4, 0.6, 4, 4.0
+    model = TabularTokenModel.pivotal_window(eps, eps_bad, futures)
+    exact = eps**alpha / (eps**alpha + futures ** (1 - alpha) * eps_bad**alpha)  # p^alpha's mass on a_good
+    decision = decode_chunk(model, torch.zeros(4000), preset("smc_always", alpha=alpha, n_mcmc=256), seeds=torch.arange(4000))
+    from capsviz.caps.tabular import PIVOT_GOOD
+
+    assert abs(float((decision.tokens[:, 0] == PIVOT_GOOD).double().mean()) - exact) < 0.03

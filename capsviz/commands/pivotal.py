@@ -2,8 +2,9 @@
 
 A first action a_good (probability eps) leads to one certain future; a_bad (eps' > eps) to N dispersed
 futures. Greedy takes a_bad; the power distribution p^alpha prefers a_good once alpha is large enough.
-This runs greedy, sampling, best-of-N, MH at alpha = 1 and CAPS at several alphas on many independent
-decisions and prints how often each executes a_good, next to the exact probabilities.
+This runs greedy, sampling, best-of-N, MH at alpha = 1, CAPS (MH) and sequential Monte Carlo (SMC) at
+several alphas on many independent decisions and prints how often each executes a_good, next to the exact
+probabilities, and the model calls each decision cost.
 """
 
 from __future__ import annotations
@@ -51,6 +52,9 @@ def run(args: argparse.Namespace) -> int:
         ] + [
             (f"CAPS alpha = {a:g} (N = {args.n_mcmc})", preset("caps_always", alpha=a, n_mcmc=args.n_mcmc), None)
             for a in args.alphas
+        ] + [
+            (f"SMC alpha = {a:g} (K = {args.n_mcmc})", preset("smc_always", alpha=a, n_mcmc=args.n_mcmc), None)
+            for a in args.alphas
         ]
     except CapsInputError as exc:
         print(f"capsviz pivotal: {exc}", file=sys.stderr)
@@ -72,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
         decision = decode_chunk(model, torch.zeros(args.decisions), config, seeds=seeds)
         seconds = time.perf_counter() - start
         good = float((decision.tokens[:, 0] == PIVOT_GOOD).double().mean())
-        if config.method == "caps":
+        if config.method in ("caps", "smc"):  # SMC: the limit as its particles grow
             exact = stationary(config.alpha)
         elif config.method == "best_of_n" and good_is_top:
             exact = 1 - (1 - eps) ** config.n_mcmc  # any a_good sample wins
@@ -80,15 +84,18 @@ def run(args: argparse.Namespace) -> int:
         mh = config.method == "caps"
         rows.append((name, good, exact, float(diag.acceptance_rate.mean()) if mh else None,
                      float(diag.moves.double().mean()) if mh else None,
-                     float(diag.distinct_chunks.double().mean()), seconds / args.decisions * 1e6))
-    print(f"{'method':<28} {'executes a_good':>15} {'exact':>7} {'acceptance':>11} {'moves':>6} {'distinct chunks':>16} {'us/decision':>12}")
-    for name, good, exact, accept, moves, distinct, us in rows:
+                     float(diag.distinct_chunks.double().mean()), seconds / args.decisions * 1e6,
+                     decision.model_calls))
+    print(f"{'method':<28} {'executes a_good':>15} {'exact':>7} {'acceptance':>11} {'moves':>6} {'distinct chunks':>16} "
+          f"{'us/decision':>12} {'model calls':>12}")
+    for name, good, exact, accept, moves, distinct, us, calls in rows:
         exact_s = f"{exact:7.3f}" if exact is not None else f"{'-':>7}"
         accept_s = f"{accept:11.2f}" if accept is not None else f"{'-':>11}"
         moves_s = f"{moves:6.2f}" if moves is not None else f"{'-':>6}"
-        print(f"{name:<28} {good:15.3f} {exact_s} {accept_s} {moves_s} {distinct:16.2f} {us:12.1f}")
+        print(f"{name:<28} {good:15.3f} {exact_s} {accept_s} {moves_s} {distinct:16.2f} {us:12.1f} {calls:12d}")
     print(f"\n'exact' is the long-run (stationary) probability for MH/CAPS; with N = {args.n_mcmc} steps from the greedy "
           "warm start the chain may not have forgotten a_bad yet (the paper's finite-N sampling bias). "
           "Raise --n-mcmc to watch it converge. Acceptance counts accepted re-proposals of the same chunk; "
-          "moves counts only the accepted proposals that changed it.")
+          "moves counts only the accepted proposals that changed it. SMC's 'exact' is its limit as K grows. "
+          "Model calls are batched calls per batch of decisions (each System-2 method's cost in calls).")
     return 0
