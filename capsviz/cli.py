@@ -25,6 +25,7 @@ COMMANDS: dict[str, str] = {
     "inspect": "inspect",
     "replay": "replay",
     "branch": "branch",
+    "explain": "explain",
 }
 
 

@@ -1,0 +1,97 @@
+"""``capsviz explain REC.rrd|RUN_DIR``: why did the episode fail? The value of every recorded decision,
+measured by branching from its chunk, and the pivotal window (the chunk of largest regret; see
+docs/evaluation.md). For a run directory: every failed episode (all of them with --all).
+
+Writes nothing unless --out is given: then explain_<episode>.json, .png (success probability against step,
+the gate and the pivotal chunk marked) and .rrd (a sidecar with the episode's recording id: open it next
+to the episode in Rerun) per episode. The recordings are only read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``explain``; cheap (no rerun, torch or mujoco import)."""
+    parser = subparsers.add_parser(
+        "explain",
+        help="find the pivotal window of recorded episodes: the decision that lost the most success probability",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("target", type=Path, metavar="REC.rrd|RUN_DIR", help="a schema 3 episode recording or a run directory")
+    parser.add_argument("--samples", type=int, default=32, metavar="S", help="branches per chunk and estimate (default 32)")
+    parser.add_argument("--summary", action="store_true", help="print the per-chunk table (the default output)")
+    parser.add_argument("--json", action="store_true", help="print the explanation as JSON instead of the table")
+    parser.add_argument("--out", type=Path, default=None, help="write explain_<episode>.json/.png/.rrd into this directory")
+    parser.add_argument("--all", action="store_true", help="with a run directory: explain successful episodes too")
+    parser.add_argument("--policy", default=None, help="checkpoint (default: the one each recording names)")
+    parser.set_defaults(run=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    def fail(message: str) -> int:
+        print(f"capsviz explain: {message}", file=sys.stderr)
+        return 2
+
+    if args.samples < 1:
+        return fail(f"--samples must be >= 1, got {args.samples}")
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        return fail(f"--out {args.out} exists and is not a directory")
+    from capsviz.replay import ReplayError, load_recorded
+    from capsviz.trace.rrd import RecordingError, episode_files
+
+    try:
+        files = episode_files(args.target)
+        recs = [load_recorded(f) for f in files]
+    except (RecordingError, ReplayError) as exc:
+        return fail(str(exc))
+    if args.target.is_dir() and not args.all:
+        recs = [r for r in recs if r.trace.ended is not None and not r.trace.ended.success]
+        if not recs:
+            return fail(f"{args.target}: no failed episode to explain; pass --all to explain the successful ones")
+    if args.out is not None:
+        taken = [p for r in recs for p in _outputs(args.out, r.path) if p.exists()]
+        if taken:
+            return fail(f"{taken[0]} exists; pass a new --out directory (explain never overwrites)")
+    from capsviz.policy.checkpoints import CheckpointError, load_policy
+
+    policies: dict[str, Any] = {}
+    for r in recs:
+        name = args.policy or r.trace.started.policy or r.task
+        try:
+            with contextlib.redirect_stdout(sys.stderr):  # lerobot prints on loading; stdout may be --json
+                policies.setdefault(name, load_policy(name, task=r.task))
+        except CheckpointError as exc:
+            return fail(str(exc))
+    from capsviz.explain import explain_episode
+    from capsviz.explain.report import as_json, plot, summary_table, write_sidecar
+
+    docs = []
+    for r in recs:
+        x = explain_episode(r, policies[args.policy or r.trace.started.policy or r.task], samples=args.samples)
+        doc = as_json(x)
+        docs.append(doc)
+        if not args.json:
+            print(summary_table(x), flush=True)
+        if args.out is not None:
+            args.out.mkdir(parents=True, exist_ok=True)
+            data, png, sidecar = _outputs(args.out, r.path)
+            data.write_text(json.dumps(doc, indent=2))
+            plot(x, png)
+            write_sidecar(x, sidecar)
+    if args.json:
+        print(json.dumps(docs[0] if len(docs) == 1 and not args.target.is_dir() else docs, indent=2))
+    return 0
+
+
+def _outputs(out: Path, recording: Path) -> tuple[Path, Path, Path]:
+    stem = recording.stem.removeprefix("episode_")
+    return out / f"explain_{stem}.json", out / f"explain_{stem}.png", out / f"explain_{stem}.rrd"

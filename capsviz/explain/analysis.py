@@ -1,0 +1,281 @@
+"""``explain_episode``: the value of every recorded decision of an episode, measured by branching, and its
+pivotal window.
+
+At every chunk K (state s_K, restored as ``capsviz.replay`` does) it runs, to the episode's end and all
+batched together:
+
+- **own**: S branches under the policy's own sampling (temperature 1 at every chunk from K on): the success
+  probability from s_K under the policy itself;
+- **method**: S branches under the recorded method with fresh decoder seeds (when that method is random;
+  for a deterministic one it is the executed chunk's value);
+- the **executed** chunk, then the recorded method (once when that is deterministic, else S times);
+- the alternatives at K, each followed by the recorded method: the **greedy** chunk and every distinct
+  recorded System-2 **proposal** (R times each), **S chunks sampled** from the policy at temperature 1,
+  and **System 2 forced**: S decisions of the recorded settings with the gate forced open (for a greedy
+  recording: ``caps_always`` with its alpha and N).
+
+The value of an alternative is its branches' success fraction (a Wilson 95 % interval with it). When the
+recorded method is deterministic each sampled chunk is an alternative of its own (its value is exact);
+otherwise the sampled chunks are pooled into one ("a chunk sampled at T = 1"), so that one lucky branch
+does not count as a better chunk. System 2 forced is pooled always.
+
+**Regret** at K: the best alternative's value minus the executed chunk's (0 when none is better). The
+**pivotal window** is the chunk of largest regret; among chunks tied at that regret, the one across which
+the policy's own success probability dropped most (own(K) - own(K + 1), with own after the last chunk the
+recorded outcome), then the latest. No pivotal window when no chunk has a positive regret.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from capsviz.caps import CapsConfig, preset
+from capsviz.explain.estimate import Estimate
+from capsviz.replay.branch import Branch, branch_key, greedy_chunk, proposal_chunk, run_branches
+from capsviz.replay.recorded import Recorded
+from capsviz.runtime.events import ChunkDecided
+from capsviz.runtime.loop import chunk_seed, decision_events
+
+
+@dataclass(frozen=True)
+class Option:
+    """One decision that could have been executed at a chunk, and its value."""
+
+    label: str
+    """``executed``, ``greedy``, ``proposal I``, ``sample I``, ``sampled chunk (T=1)`` or ``System 2 forced``."""
+    value: Estimate
+    """Success of its branches (executed there, then the recorded method)."""
+    logp: float | None = None
+    """Base log-probability (T = 1, natural log) of the chunk at that state; None for a pooled option."""
+
+
+@dataclass(frozen=True)
+class ChunkValue:
+    """What branching found at one chunk."""
+
+    chunk: int
+    step: int
+    gate_value: float
+    gamma: float
+    gate_fired: bool
+    """Whether System 2 ran there in the recording."""
+    own: Estimate
+    """Success from this state on under the policy's own sampling."""
+    method: Estimate
+    """Success from this state on under the recorded method (this chunk decided again with fresh seeds)."""
+    executed: Option
+    options: list[Option]
+    """The alternatives: greedy, proposals, sampled chunks, System 2 forced."""
+    system2: Estimate
+    """System 2 forced at this chunk (also among ``options``)."""
+    executed_rank: int
+    """Rank of the executed chunk's log-probability among the distinct candidate chunks (1 = most likely)."""
+    candidates: int
+    """Distinct candidate chunks ranked (executed, greedy, proposals, samples)."""
+
+    @property
+    def best(self) -> Option:
+        """The alternative of highest value (the executed chunk when none has a value)."""
+        valued = [o for o in self.options if o.value.trials]
+        return max(valued, key=lambda o: o.value.p) if valued else self.executed
+
+    @property
+    def regret(self) -> float:
+        """Best alternative's success probability minus the executed chunk's, at least 0."""
+        return max(0.0, self.best.value.p - self.executed.value.p)
+
+
+@dataclass
+class Explanation:
+    """``explain_episode``'s answer for one recording."""
+
+    source: str
+    recording_id: str
+    task: str
+    seed: int
+    method: str
+    success: bool | None
+    steps: int
+    samples: int
+    repeats: int
+    """Branches per greedy chunk and per proposal (1 when the recorded method is deterministic)."""
+    deterministic: bool
+    """The recorded method draws nothing at random (greedy): one branch gives an exact value."""
+    system2_method: str
+    """What "System 2 forced" ran: the recorded settings with the gate open, or ``caps_always``."""
+    chunks: list[ChunkValue] = field(default_factory=list)
+    pivotal: int | None = None
+    """Index into ``chunks`` of the pivotal window (None: no decision lost anything)."""
+    branches: int = 0
+    """Branches run in all."""
+    seconds: float = 0.0
+
+    @property
+    def pivotal_chunk(self) -> ChunkValue | None:
+        return None if self.pivotal is None else self.chunks[self.pivotal]
+
+
+def explain_episode(
+    rec: Recorded,
+    policy,  # CapsTokenPolicy (or any policy with its decide / action_tokenizer / context_from_batch)
+    *,
+    samples: int = 32,
+    batch_size: int = 512,
+    progress: Callable[[str], None] | None = None,
+) -> Explanation:
+    """Branch every chunk of ``rec`` (see the module docstring) and name its pivotal window."""
+    start = time.perf_counter()
+    method, config = rec.config_at(0)
+    deterministic = config.method == "greedy" or config.gate == "never"
+    repeats = 1 if deterministic else max(1, samples // 4)
+    forced, forced_name = _system2_config(method, config)
+    chunks = [c for c in rec.chunks if c.step < rec.trace.n_steps]
+    states = np.stack([rec.trace.steps[c.step].state for c in chunks])  # [K, S] observations at each decision
+    say = progress or (lambda _: None)
+
+    say(f"deciding {len(chunks)} x {samples} sampled and System-2 chunks")
+    sampled = _decide_at(policy, rec, chunks, states, preset("sample"), samples, "sample", batch_size)
+    system2 = _decide_at(policy, rec, chunks, states, forced, samples, "system2", batch_size)
+
+    plan: list[tuple[int, str, int]] = []  # per branch of the recorded method: (chunk position, option, index)
+    branches: list[Branch] = []
+
+    def add(pos: int, option: str, first: ChunkDecided | None, count: int, index: int = 0) -> None:
+        c = chunks[pos]
+        for i in range(count):
+            branches.append(Branch(c.chunk, first, branch_key(rec.seed, c.chunk, i, f"{option}/{index}"), option))
+            plan.append((pos, option, index))
+
+    distinct: list[dict[str, tuple[np.ndarray, ChunkDecided]]] = []
+    for pos, c in enumerate(chunks):
+        add(pos, "executed", c, 1 if deterministic else samples)
+        if not deterministic:
+            add(pos, "method", None, samples)
+        found = _distinct_alternatives(c)
+        distinct.append(found)
+        for label, (_, first) in found.items():
+            add(pos, label, first, repeats)
+        for i in range(samples):
+            add(pos, "sample", sampled[pos][i], 1, i)
+            add(pos, "system2", system2[pos][i], 1, i)
+    say(f"running {len(branches)} branches under {method}")
+    ended = run_branches(rec, policy, config, branches, method=method, batch_size=batch_size)
+    say(f"running {len(chunks) * samples} branches under the policy's own sampling")
+    own_branches = [Branch(c.chunk, None, branch_key(rec.seed, c.chunk, i, "own"), "own") for c in chunks for i in range(samples)]
+    own_ended = run_branches(rec, policy, preset("sample"), own_branches, method="sample", batch_size=batch_size)
+
+    wins: dict[tuple[int, str, int], list[int]] = {}
+    for key, e in zip(plan, ended, strict=True):
+        wins.setdefault(key, []).append(int(e.success))
+    logps = _chunk_log_probs(policy, rec, chunks, states, distinct, sampled)
+
+    out = Explanation(str(rec.path), rec.trace.recording_id, rec.task, rec.seed, method,
+                      None if rec.trace.ended is None else rec.trace.ended.success, rec.trace.n_steps, samples, repeats,
+                      deterministic, forced_name, branches=len(branches) + len(own_branches))  # fmt: skip
+    for pos, c in enumerate(chunks):
+        est = lambda option, index=0: _estimate(wins.get((pos, option, index), []))  # noqa: E731
+        own = _estimate([int(e.success) for e in own_ended[pos * samples : (pos + 1) * samples]])
+        executed = Option("executed", est("executed"), logps[pos]["executed"])
+        options = [Option(label, est(label), logps[pos][label]) for label in distinct[pos]]
+        sample_values = [est("sample", i) for i in range(samples)]
+        if deterministic:
+            options += [Option(f"sample {i}", v, logps[pos][f"sample {i}"]) for i, v in enumerate(sample_values)]
+        else:
+            options.append(Option("sampled chunk (T=1)", _pool(sample_values)))
+        forced_value = _pool([est("system2", i) for i in range(samples)])
+        options.append(Option("System 2 forced", forced_value))
+        method_value = executed.value if deterministic else est("method")
+        ranked = sorted({round(v, 9) for v in logps[pos]["distinct"]}, reverse=True)
+        rank = 1 + sum(v > round(executed.logp, 9) for v in ranked)
+        out.chunks.append(ChunkValue(c.chunk, c.step, c.gate_value, c.gamma, c.gate_fired, own, method_value, executed,
+                                     options, forced_value, rank, len(ranked)))  # fmt: skip
+    out.pivotal = pivotal_window(out.chunks, out.success)
+    out.seconds = time.perf_counter() - start
+    return out
+
+
+def pivotal_window(chunks: list[ChunkValue], success: bool | None) -> int | None:
+    """Index of the pivotal window among ``chunks`` (the module docstring's rule), None without regret."""
+    regrets = [c.regret for c in chunks]
+    if not regrets or max(regrets) <= 0:
+        return None
+    top = max(regrets)
+    after = [c.own.p for c in chunks[1:]] + [float(bool(success))]
+    drops = [c.own.p - a if not (math.isnan(c.own.p) or math.isnan(a)) else -math.inf for c, a in zip(chunks, after)]
+    tied = [i for i, r in enumerate(regrets) if r >= top - 1e-12]
+    return max(tied, key=lambda i: (drops[i], i))
+
+
+def _system2_config(method: str, config: CapsConfig) -> tuple[CapsConfig, str]:
+    """System 2 forced: the recorded settings with the gate open; a greedy recording has no System 2, so
+    ``caps_always`` with its alpha and N."""
+    if config.method == "greedy":
+        return preset("caps_always", alpha=config.alpha, n_mcmc=max(config.n_mcmc, 1)), "caps_always"
+    return config.with_(gate="always"), f"{method} with the gate forced open"
+
+
+def _decide_at(policy, rec: Recorded, chunks: list[ChunkDecided], states: np.ndarray, config: CapsConfig, samples: int,
+               salt: str, batch_size: int) -> list[list[ChunkDecided]]:
+    """Per chunk, ``samples`` decisions of ``config`` at its recorded observation, seeded per branch."""
+    rows = [(pos, i) for pos in range(len(chunks)) for i in range(samples)]
+    out: list[list[ChunkDecided]] = [[] for _ in chunks]
+    instruction = rec.trace.started.instruction
+    for start in range(0, len(rows), batch_size):
+        part = rows[start : start + batch_size]
+        seeds = [chunk_seed(branch_key(rec.seed, chunks[pos].chunk, i, f"{salt}-decision"), chunks[pos].chunk) for pos, i in part]
+        batch = {"observation.state": torch.as_tensor(states[[pos for pos, _ in part]]), "task": [instruction] * len(part)}
+        decision = policy.decide(batch, config, seeds=torch.tensor(seeds, dtype=torch.int64))
+        for (pos, _), event in zip(part, decision_events(policy, decision, config, episode=0, step=0, chunk=0, seeds=seeds)):
+            out[pos].append(event)
+    return out
+
+
+def _distinct_alternatives(c: ChunkDecided) -> dict[str, tuple[np.ndarray, ChunkDecided]]:
+    """The greedy chunk and the recorded proposals that differ from the executed chunk and from each other."""
+    seen = {c.tokens.tobytes()}
+    out: dict[str, tuple[np.ndarray, ChunkDecided]] = {}
+    for label, tokens, make in [("greedy", c.greedy_tokens, lambda: greedy_chunk(c))] + [
+        (f"proposal {i}", c.proposals[i], lambda i=i: proposal_chunk(c, i)) for i in range(len(c.cut))
+    ]:
+        if tokens.tobytes() not in seen:
+            seen.add(tokens.tobytes())
+            out[label] = (tokens, make())
+    return out
+
+
+def _chunk_log_probs(policy, rec: Recorded, chunks, states, distinct, sampled) -> list[dict[str, object]]:
+    """Per chunk: label -> base log-probability of that candidate, and ``distinct``: those of every distinct
+    candidate chunk (for the executed chunk's rank)."""
+    from capsviz.caps.scoring import score_chunk
+
+    instruction = rec.trace.started.instruction
+    out = []
+    for pos, c in enumerate(chunks):
+        labelled = [("executed", c.tokens)] + [(k, v[0]) for k, v in distinct[pos].items()]
+        labelled += [(f"sample {i}", e.tokens) for i, e in enumerate(sampled[pos])]
+        tokens = torch.as_tensor(np.stack([t for _, t in labelled]))
+        batch = {"observation.state": torch.as_tensor(np.repeat(states[pos : pos + 1], len(labelled), 0)),
+                 "task": [instruction] * len(labelled)}  # fmt: skip
+        with torch.no_grad():
+            logp = score_chunk(policy, policy.context_from_batch(batch), tokens)[0].sum(1).tolist()
+        values: dict[str, object] = dict(zip([k for k, _ in labelled], logp, strict=True))
+        unique: dict[bytes, float] = {}
+        for (_, t), lp in zip(labelled, logp, strict=True):
+            unique.setdefault(np.asarray(t).tobytes(), lp)
+        values["distinct"] = list(unique.values())
+        out.append(values)
+    return out
+
+
+def _estimate(outcomes: list[int]) -> Estimate:
+    return Estimate(int(sum(outcomes)), len(outcomes))
+
+
+def _pool(estimates: list[Estimate]) -> Estimate:
+    return Estimate(sum(e.successes for e in estimates), sum(e.trials for e in estimates))

@@ -1,0 +1,169 @@
+"""An ``Explanation`` as a summary table, a JSON document, a PNG plot and a sidecar Rerun recording.
+
+The sidecar has the episode's application and recording id, so opened next to the episode in the Rerun
+viewer its ``/explain/...`` entities join the episode's own, on the same ``step`` and ``chunk`` timelines
+(``docs/recording-schema.md``, "Explain sidecar").
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+from capsviz.explain.analysis import ChunkValue, Explanation
+
+# Sidecar entity paths.
+EXPLAIN = "/explain"
+OWN = "/explain/success/own"
+METHOD = "/explain/success/method"
+EXECUTED = "/explain/value/executed"
+BEST = "/explain/value/best"
+SYSTEM2 = "/explain/value/system2"
+REGRET = "/explain/regret"
+PIVOTAL = "/explain/pivotal"
+SUMMARY = "/explain/summary"
+
+
+def _f(x: float, digits: int = 2) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+
+
+def summary_table(x: Explanation) -> str:
+    """One line per chunk, the pivotal window marked ``<<``, and a closing line naming it."""
+    outcome = "unknown" if x.success is None else ("success" if x.success else "failure")
+    lines = [f"{x.source}: {x.task} seed {x.seed}, {x.method}, {outcome} after {x.steps} steps; "
+             f"{x.samples} samples per chunk, {x.branches} branches, {x.seconds:.1f} s",
+             f"{'chunk':>5} {'step':>4} {'own [95% CI]':>17} {'method':>6} {'executed':>8} {'best alternative':>26} "
+             f"{'regret':>6} {'S2 forced':>9} {'logp':>7} {'rank':>7} {'gate':>6} {'gamma':>6} {'S2':>3}"]  # fmt: skip
+    for i, c in enumerate(x.chunks):
+        low, high = c.own.interval
+        best = c.best
+        mark = " <<" if i == x.pivotal else ""
+        lines.append(f"{c.chunk:>5} {c.step:>4} {_f(c.own.p):>5} [{_f(low)}, {_f(high)}] {_f(c.method.p):>6} "
+                     f"{_f(c.executed.value.p):>8} {best.label[:19]:>19} {_f(best.value.p):>6} {_f(c.regret):>6} "
+                     f"{_f(c.system2.p):>9} {_f(c.executed.logp):>7} {f'{c.executed_rank}/{c.candidates}':>7} "
+                     f"{_f(c.gate_value, 3):>6} {_f(c.gamma, 3):>6} {'yes' if c.gate_fired else 'no':>3}{mark}")  # fmt: skip
+    lines.append(pivotal_sentence(x))
+    return "\n".join(lines)
+
+
+def pivotal_sentence(x: Explanation) -> str:
+    """The pivotal window in one sentence."""
+    c = x.pivotal_chunk
+    if c is None:
+        return "pivotal window: none (no alternative at any chunk did better than the executed chunk)"
+    fired = "fired" if c.gate_fired else "did not fire"
+    return (f"pivotal window: chunk {c.chunk} (step {c.step}): executed chunk success {_f(c.executed.value.p)}, best "
+            f"alternative ({c.best.label}) {_f(c.best.value.p)}, regret {_f(c.regret)}; executed log-prob "
+            f"{_f(c.executed.logp)} (rank {c.executed_rank} of {c.candidates}); gate {_f(c.gate_value, 3)} vs gamma "
+            f"{_f(c.gamma, 3)}: System 2 {fired}; System 2 forced there ({x.system2_method}): success {_f(c.system2.p)} "
+            f"against {_f(c.executed.value.p)}")  # fmt: skip
+
+
+def _chunk_dict(c: ChunkValue) -> dict[str, Any]:
+    return {
+        "chunk": c.chunk, "step": c.step, "gate_value": c.gate_value, "gamma": c.gamma, "gate_fired": c.gate_fired,
+        "own": c.own.as_dict(), "method": c.method.as_dict(),
+        "executed": {"value": c.executed.value.as_dict(), "logp": c.executed.logp, "rank": c.executed_rank,
+                     "candidates": c.candidates},
+        "alternatives": [{"label": o.label, "value": o.value.as_dict(), "logp": o.logp} for o in c.options],
+        "best": {"label": c.best.label, "value": c.best.value.as_dict()},
+        "regret": c.regret, "system2_forced": c.system2.as_dict(),
+    }  # fmt: skip
+
+
+def as_json(x: Explanation) -> dict[str, Any]:
+    """The explanation as plain JSON types (NaN as None)."""
+    pivotal = x.pivotal_chunk
+    doc = {
+        "source": x.source, "recording_id": x.recording_id, "task": x.task, "seed": x.seed, "method": x.method,
+        "success": x.success, "steps": x.steps, "samples": x.samples, "repeats": x.repeats,
+        "deterministic": x.deterministic, "system2_method": x.system2_method, "branches": x.branches,
+        "seconds": x.seconds,
+        "pivotal": None if pivotal is None else {"chunk": pivotal.chunk, "step": pivotal.step, "regret": pivotal.regret,
+                                                 "sentence": pivotal_sentence(x)},
+        "chunks": [_chunk_dict(c) for c in x.chunks],
+    }  # fmt: skip
+    return _clean(doc)
+
+
+def _clean(value: Any) -> Any:
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_clean(v) for v in value]
+    return value
+
+
+def plot(x: Explanation, path: Path) -> Path:
+    """PNG: success probability against step (own sampling with its 95 % band, the recorded method, the
+    executed chunk, the best alternative), the gate value against gamma below, the pivotal chunk marked."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    steps = np.array([c.step for c in x.chunks])
+    own = np.array([c.own.p for c in x.chunks])
+    band = np.array([c.own.interval for c in x.chunks])
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(9, 6), sharex=True, height_ratios=[2, 1])
+    top.fill_between(steps, band[:, 0], band[:, 1], step="post", alpha=0.2, color="tab:blue")
+    top.step(steps, own, where="post", color="tab:blue", label="own sampling (95% CI)")
+    top.step(steps, [c.method.p for c in x.chunks], where="post", color="tab:orange", label=f"recorded method ({x.method})")
+    top.plot(steps, [c.executed.value.p for c in x.chunks], "o", color="black", label="executed chunk")
+    top.plot(steps, [c.best.value.p for c in x.chunks], "^", color="tab:green", label="best alternative")
+    top.set_ylim(-0.05, 1.05)
+    top.set_ylabel("success probability")
+    bottom.step(steps, [c.gate_value for c in x.chunks], where="post", color="tab:purple", label="gate value")
+    bottom.step(steps, [c.gamma for c in x.chunks], where="post", color="tab:orange", linestyle="--", label="gamma")
+    fired = [c.step for c in x.chunks if c.gate_fired]
+    if fired:
+        bottom.plot(fired, [c.gate_value for c in x.chunks if c.gate_fired], "s", color="tab:red", label="System 2 ran")
+    bottom.set_xlabel("step")
+    bottom.set_ylabel("gate")
+    if x.pivotal_chunk is not None:
+        for ax in (top, bottom):
+            ax.axvline(x.pivotal_chunk.step, color="tab:red", alpha=0.6)
+        top.annotate(f"pivotal: chunk {x.pivotal_chunk.chunk}", (x.pivotal_chunk.step, 1.0), color="tab:red")
+    top.legend(loc="upper right", fontsize=8)
+    bottom.legend(loc="upper right", fontsize=8)
+    top.set_title(f"{x.task} seed {x.seed} ({x.method}): explain, {x.samples} samples per chunk")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_sidecar(x: Explanation, path: Path) -> Path:
+    """The ``/explain/...`` entities as a recording with the episode's application and recording id."""
+    import numpy as np
+    import rerun as rr
+
+    from capsviz.sinks import schema as s
+
+    rec = rr.RecordingStream(s.APPLICATION_ID, recording_id=x.recording_id or None)
+    rec.save(str(path))
+    steps = np.array([c.step for c in x.chunks], np.int64)
+    chunks = np.array([c.chunk for c in x.chunks], np.int64)
+    times = [rr.TimeColumn(s.STEP, sequence=steps), rr.TimeColumn(s.CHUNK, sequence=chunks)]
+    series = {OWN: [c.own.p for c in x.chunks], METHOD: [c.method.p for c in x.chunks],
+              EXECUTED: [c.executed.value.p for c in x.chunks], BEST: [c.best.value.p for c in x.chunks],
+              SYSTEM2: [c.system2.p for c in x.chunks], REGRET: [c.regret for c in x.chunks]}  # fmt: skip
+    for entity, values in series.items():
+        rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64)))
+    for entity, low_high in ((f"{OWN}/low", 0), (f"{OWN}/high", 1)):
+        values = np.asarray([c.own.interval[low_high] for c in x.chunks], np.float64)
+        rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=values))
+    rec.log(SUMMARY, rr.TextDocument(summary_table(x)), static=True)
+    if x.pivotal_chunk is not None:
+        c = x.pivotal_chunk
+        rec.set_time(s.STEP, sequence=c.step)
+        rec.set_time(s.CHUNK, sequence=c.chunk)
+        rec.log(PIVOTAL, rr.TextLog(pivotal_sentence(x), level="WARN"))
+    rec.flush()
+    rec.disconnect()
+    return path
