@@ -1,7 +1,8 @@
 """The ``capsviz`` command line: one subcommand per module in ``capsviz.commands``.
 
 Each command module exposes ``add_parser(subparsers)`` (cheap: no torch import) and ``run(args) -> int``
-(imports what it needs), so ``capsviz --help`` answers at once.
+(imports what it needs), so ``capsviz --help`` answers at once. A new command is one module and one entry
+in ``COMMANDS``; options several commands share are defined once in ``capsviz.commands._options``.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from capsviz import __version__
 
@@ -26,8 +28,25 @@ COMMANDS: dict[str, str] = {
 }
 
 
+class CommandParser(argparse.ArgumentParser):
+    """argparse with capsviz's error convention: one line on stderr (``capsviz CMD: error: ...`` and where to
+    look), exit code 2; and ``{tasks}`` in help texts filled from the task registry only when help is shown."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+    def format_help(self) -> str:
+        if any("{tasks}" in (action.help or "") for action in self._actions):
+            from capsviz.envs.registry import TASKS  # imports mujoco: only when help is printed
+
+            for action in self._actions:
+                if action.help and "{tasks}" in action.help:
+                    action.help = action.help.replace("{tasks}", ", ".join(TASKS))
+        return super().format_help()
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="capsviz",
         description="Run an action-token policy under Context-Aware Power Sampling (CAPS) and inspect every decision.",
     )
@@ -42,8 +61,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from capsviz.commands._options import OptionError, fail
+
     try:
         return int(args.run(args) or 0)
+    except OptionError as exc:  # a bad value a command found before doing anything
+        return fail(args.command, str(exc))
     except KeyboardInterrupt:
         print("capsviz: interrupted", file=sys.stderr)
         return 130

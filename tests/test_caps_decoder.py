@@ -429,7 +429,7 @@ def test_a_model_breaking_the_contract_gets_a_clear_error(fault: str, message: s
 @pytest.mark.parametrize(
     ("fields", "message"),
     [
-        ({"alpha": 0.5}, r"alpha must be .*>= 1 \(got 0.5\)"),
+        ({"alpha": 0.5}, r"alpha must be a number from 1 to 1000 \(got 0.5\)"),
         ({"alpha": math.nan}, "alpha"),
         ({"n_mcmc": -1}, r"n_mcmc must be an integer >= 0 \(got -1\)"),
         ({"gate": "entropy"}, "gate must be one of"),

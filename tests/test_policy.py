@@ -162,12 +162,19 @@ def test_a_checkpoint_for_another_task_is_refused_naming_both_tasks_and_the_fix(
     assert issubclass(CheckpointTaskError, CheckpointError), "the commands report it as they report CheckpointError"
 
 
-def test_a_checkpoint_that_does_not_name_its_task_is_checked_by_its_shapes() -> None:
+def test_a_checkpoint_that_does_not_name_its_task_is_refused_with_the_fix() -> None:
     policy = untrained("stack")
     policy.config.task = ""
-    check_policy_task(policy, "stack", "ckpt")  # the shapes fit
+    with pytest.raises(CheckpointTaskError, match='does not say which task.*add "task": "stack"'):
+        check_policy_task(policy, "stack", "ckpt")  # even though the shapes fit
+
+
+def test_a_checkpoint_is_checked_by_its_shapes_too() -> None:
+    policy = untrained("stack")
+    policy.config.task = "fork"  # named as fork, shaped as stack
     with pytest.raises(CheckpointTaskError, match="takes 13 state and 4 action dimensions, task 'fork' has 5 and 2"):
         check_policy_task(policy, "fork", "ckpt")
+    policy.config.task = "stack"
     policy.instruction_tokenizer.max_len = 2
     with pytest.raises(CheckpointTaskError, match="at most 2 words"):
         check_policy_task(policy, "stack", "ckpt")

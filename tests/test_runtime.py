@@ -123,7 +123,7 @@ def test_wilson_interval_brackets_the_proportion() -> None:
 def test_evaluation_pairs_methods_by_seed_and_counts_wins_and_losses(fork_policy) -> None:
     from capsviz.apps.evaluate import evaluate
 
-    results, gamma = evaluate("fork", fork_policy, ("greedy", "best_of_n"), episodes=6, n_mcmc=4, gamma=1.5, progress=False)
+    results, gamma, _ = evaluate("fork", fork_policy, ("greedy", "best_of_n"), episodes=6, n_mcmc=4, gamma=1.5, progress=False)
     greedy, best = results
     assert gamma == 1.5 and greedy.episodes == best.episodes == 6
     assert greedy.wins_vs_greedy == greedy.losses_vs_greedy == 0
@@ -150,8 +150,8 @@ def test_evaluation_runs_in_a_users_scene(tmp_path, fork_policy) -> None:
     box = '<geom name="block_start" type="box" pos="0 -0.2 0.015" size="0.06 0.06 0.02" contype="1" conaffinity="1"/>'
     blocked.write_text(scene_path("fork").read_text().replace("<worldbody>", f"<worldbody>{box}", 1))
     kwargs = dict(episodes=2, n_mcmc=4, gamma=1.5, progress=False)
-    (bundled,), _ = evaluate("fork", fork_policy, ("best_of_n",), **kwargs)
-    (inside,), _ = evaluate("fork", fork_policy, ("best_of_n",), scene=blocked, **kwargs)
+    (bundled,), _, _ = evaluate("fork", fork_policy, ("best_of_n",), **kwargs)
+    (inside,), _, _ = evaluate("fork", fork_policy, ("best_of_n",), scene=blocked, **kwargs)
     assert bundled.successes >= 1 and inside.successes == 0
 
 

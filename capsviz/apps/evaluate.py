@@ -54,11 +54,14 @@ class MethodResult:
         return self.successes / self.episodes if self.episodes else math.nan
 
 
-def method_config(name: str, n_mcmc: int, alpha: float, gamma: float) -> CapsConfig:
-    """The preset ``name`` with the run's N and gamma, and its alpha unless the preset fixes alpha = 1."""
+def method_config(name: str, n_mcmc: int, alpha: float, gamma: float, gate: str | None = None) -> CapsConfig:
+    """The preset ``name`` with the run's N and gamma, its alpha unless the preset fixes alpha = 1, and
+    ``gate`` for gated CAPS (the other presets fix their gate)."""
     overrides: dict[str, object] = {"n_mcmc": n_mcmc, "gamma": gamma}
     if name in ("caps", "caps_always"):
         overrides["alpha"] = alpha
+    if name == "caps" and gate is not None:
+        overrides["gate"] = gate
     return preset(name, **overrides)
 
 
@@ -87,13 +90,19 @@ CALIBRATION_EPISODES, TARGET_RATE = 50, 0.25
 """How ``capsviz eval``, ``record`` and ``live`` calibrate gamma when none is given."""
 
 
-def with_calibrated_gamma(task: str, policy, config: CapsConfig, scene: str | Path | None = None) -> tuple[CapsConfig, bool]:
-    """``config`` with gamma calibrated (``TARGET_RATE`` of the chunks of ``CALIBRATION_EPISODES`` greedy
+def with_calibrated_gamma(
+    task: str, policy, config: CapsConfig, scene: str | Path | None = None, *, target_rate: float = TARGET_RATE
+) -> tuple[CapsConfig, bool]:
+    """``config`` with gamma calibrated (``target_rate`` of the chunks of ``CALIBRATION_EPISODES`` greedy
     episodes) when its method is gated on a threshold; returns (config, whether gamma was calibrated)."""
     if config.method == "greedy" or config.gate not in THRESHOLDED_GATES:
         return config, False
-    gamma, _ = calibrate(task, policy, CALIBRATION_EPISODES, TARGET_RATE, config.gate, scene=scene)
+    gamma, _ = calibrate(task, policy, CALIBRATION_EPISODES, target_rate, config.gate, scene=scene)
     return replace(config, gamma=gamma), True
+
+
+WARMUP_EPISODES = 2
+"""Untimed episodes each method runs before the timed ones (first calls allocate, compile and fill caches)."""
 
 
 def evaluate(
@@ -105,36 +114,51 @@ def evaluate(
     n_mcmc: int = 10,
     alpha: float = 2.0,
     gamma: float | None = None,
+    gate: str | None = None,
     target_rate: float = TARGET_RATE,
     calibration_episodes: int = CALIBRATION_EPISODES,
     seed: int = 0,
+    batch_size: int = 64,
     progress: bool = True,
     scene: str | Path | None = None,
-) -> tuple[list[MethodResult], float]:
-    """Every method on the same seeds; ``scene``: an MJCF file to run the task in instead of its bundled one."""
+) -> tuple[list[MethodResult], float, dict[str, list[EpisodeEnded]]]:
+    """Every method on the same seeds; ``scene``: an MJCF file to run the task in instead of its bundled one.
+
+    Timing is fair between methods: each first runs ``WARMUP_EPISODES`` untimed episodes, then the seeds run
+    in blocks of ``batch_size``, every method on each block before the next block, in an order that rotates
+    from block to block, so that no method absorbs the warm-up or a slow phase of the machine alone.
+
+    Returns the per-method results, gamma, and every method's episodes (in seed order).
+    """
     from tqdm import tqdm
 
+    if episodes < 1:
+        raise ValueError(f"evaluate needs at least one episode (got {episodes})")
     if gamma is None:
-        gamma, _ = calibrate(task, policy, calibration_episodes, target_rate, scene=scene)
+        gamma, _ = calibrate(task, policy, calibration_episodes, target_rate, gate or "mean_entropy", scene=scene)
     seeds = list(range(seed, seed + episodes))
-    per_method: dict[str, list[EpisodeEnded]] = {}
-    first_fired: dict[str, list[bool]] = {}
-    timings: dict[str, float] = {}
-    bar = tqdm(total=episodes * len(methods), desc=f"eval {task}", unit="ep", file=sys.stderr, disable=not progress)
-    configs = {name: method_config(name, n_mcmc, alpha, gamma) for name in methods}
+    configs = {name: method_config(name, n_mcmc, alpha, gamma, gate) for name in methods}
+    per_method: dict[str, list[EpisodeEnded]] = {name: [] for name in methods}
+    first_fired: dict[str, list[bool]] = {name: [] for name in methods}
+    seconds: dict[str, float] = dict.fromkeys(methods, 0.0)
+    warmup = [CALIBRATION_SEED_OFFSET - 1 - s for s in range(WARMUP_EPISODES)]  # seeds neither evaluated nor calibrated on
     for name, config in configs.items():
-        bar.set_postfix(method=name)
-        fired: list[bool] = []
+        run_episodes(task, policy, config, warmup, method=name, scene=scene)
+    bar = tqdm(total=episodes * len(methods), desc=f"eval {task}", unit="ep", file=sys.stderr, disable=not progress)
+    names = list(configs)
+    for block, start in enumerate(range(0, episodes, batch_size)):
+        block_seeds = seeds[start : start + batch_size]
+        for name in names[block % len(names):] + names[: block % len(names)]:
+            bar.set_postfix(method=name)
 
-        def first_chunk(event, fired=fired) -> None:
-            if isinstance(event, ChunkDecided) and event.chunk == 0:
-                fired.append(event.gate_fired)
+            def first_chunk(event, fired=first_fired[name]) -> None:
+                if isinstance(event, ChunkDecided) and event.chunk == 0:
+                    fired.append(event.gate_fired)
 
-        start = time.perf_counter()
-        per_method[name] = run_episodes(task, policy, config, seeds, sinks=[first_chunk], method=name, progress=bar.update,
-                                        scene=scene)  # fmt: skip
-        timings[name] = (time.perf_counter() - start) / episodes
-        first_fired[name] = fired
+            began = time.perf_counter()
+            per_method[name] += run_episodes(task, policy, configs[name], block_seeds, sinks=[first_chunk], method=name,
+                                             progress=bar.update, batch_size=batch_size, scene=scene)  # fmt: skip
+            seconds[name] += time.perf_counter() - began
     bar.close()
     greedy = {r.seed: r.success for r in per_method.get("greedy", [])}
     results = []
@@ -149,28 +173,68 @@ def evaluate(
             trigger_rate=sum(r.gated_chunks for r in runs) / max(chunks, 1),
             acceptance=(sum(r.accepted for r in runs) / proposals) if proposals and config.method == "caps" else math.nan,
             changed_chunk_rate=sum(r.changed_chunks for r in runs) / max(chunks, 1),
-            seconds_per_episode=timings[name],
+            seconds_per_episode=seconds[name] / episodes,
             decision_ms_per_chunk=sum(r.decision_ms for r in runs) / max(chunks, 1),
             wins_vs_greedy=sum(1 for r in runs if r.success and not greedy.get(r.seed, True)),
             losses_vs_greedy=sum(1 for r in runs if not r.success and greedy.get(r.seed, False)),
             first_chunk_trigger_rate=sum(first_fired[name]) / max(len(first_fired[name]), 1),
         ))  # fmt: skip
-    return results, gamma
+    return results, gamma, per_method
 
 
-def format_table(task: str, results: list[MethodResult], gamma: float, scene: str | Path | None = None) -> str:
+def eval_document(
+    task: str, results: list[MethodResult], gamma: float, per_method: dict[str, list[EpisodeEnded]], *,
+    scene: str | Path | None = None, gate: str | None = None,
+) -> dict:  # fmt: skip
+    """The evaluation as one JSON-ready document (``capsviz eval --json``, ``eval_info.json``): the run, one
+    row per method, and lerobot-eval's ``per_episode`` rows (with the method) and per-method ``aggregated``
+    (``pc_success``). Every NaN (e.g. an acceptance rate where nothing was proposed) is None (JSON null)."""
+    doc = {
+        "task": task,
+        "scene": str(scene) if scene else None,
+        "gamma": gamma,
+        "gate": gate or "mean_entropy",
+        "timing": f"per method: {WARMUP_EPISODES} untimed warm-up episodes, then blocks of seeds run by every method in turn",
+        "results": [asdict(r) | {"success_rate": r.success_rate} for r in results],
+        "aggregated": {r.method: {"pc_success": 100.0 * r.success_rate, "n_episodes": r.episodes,
+                                  "eval_ep_s": r.seconds_per_episode} for r in results},  # fmt: skip
+        "per_episode": [
+            {"method": name, "episode_ix": i, "seed": e.seed, "success": bool(e.success), "steps": e.steps,
+             "chunks": e.chunks, "gated_chunks": e.gated_chunks, "wall_seconds": e.wall_seconds}
+            for name, runs in per_method.items() for i, e in enumerate(runs)
+        ],  # fmt: skip
+    }
+    return _without_nan(doc)
+
+
+def _without_nan(value):
+    """``value`` with every float NaN or infinity replaced by None, in nested dicts and lists."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _without_nan(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_without_nan(v) for v in value]
+    return value
+
+
+def format_table(
+    task: str, results: list[MethodResult], gamma: float, scene: str | Path | None = None, *, gate: str | None = None
+) -> str:
     """The results as a text table; its header names ``scene`` when the task ran in a user's MJCF."""
     greedy_time = next((r.seconds_per_episode for r in results if r.method == "greedy"), math.nan)
     lines = [
-        f"task {task}: {results[0].episodes} paired seeds; gated CAPS gamma = {gamma:.3f} (mean entropy, nats){f'; scene {scene}' if scene else ''}",
+        f"task {task}: {results[0].episodes} paired seeds; gated CAPS gamma = {gamma:.3f} ({gate or 'mean_entropy'})"
+        f"{f'; scene {scene}' if scene else ''}; time after a warm-up, methods interleaved",
         f"{'method':<12} {'success':>8} {'95% CI':>15} {'vs greedy +/-':>14} {'trigger':>8} {'1st-chunk':>9} "
         f"{'accept':>7} {'changed':>8} {'time/ep':>9} {'x greedy':>9}",
     ]
     for r in results:
         accept = f"{r.acceptance:7.2f}" if not math.isnan(r.acceptance) else f"{'-':>7}"
+        ratio = f"{r.seconds_per_episode / greedy_time:8.2f}x" if math.isfinite(greedy_time) else f"{'-':>9}"
         lines.append(
             f"{r.method:<12} {r.success_rate:8.1%} {f'[{r.ci_low:.1%}, {r.ci_high:.1%}]':>15} "
             f"{f'+{r.wins_vs_greedy} / -{r.losses_vs_greedy}':>14} {r.trigger_rate:8.1%} {r.first_chunk_trigger_rate:9.1%} "
-            f"{accept} {r.changed_chunk_rate:8.1%} {r.seconds_per_episode:8.3f}s {r.seconds_per_episode / greedy_time:8.2f}x"
+            f"{accept} {r.changed_chunk_rate:8.1%} {r.seconds_per_episode:8.3f}s {ratio}"
         )
     return "\n".join(lines)

@@ -4,7 +4,7 @@ Rerun web viewer (served from the rerun-sdk wheel), both fed by the same trace e
 One gRPC server (a proxy that buffers everything for late viewers) is started once; every episode is its
 own recording (application id ``capsviz``) streamed to it, and to a file in a timestamped run directory
 under ``recordings/`` at the same time. With ``connect`` the episodes stream to a Rerun viewer the user
-already runs instead. The viser view binds to 127.0.0.1 unless asked otherwise. Works with no display.
+already runs instead. Every server binds to 127.0.0.1 unless asked otherwise. Works with no display.
 """
 
 from __future__ import annotations
@@ -28,25 +28,39 @@ class LiveServers:
     """Where the live session can be watched."""
 
     grpc_url: str
-    """``rerun+http://127.0.0.1:PORT/proxy`` (or the user's viewer with ``connect``)."""
+    """``rerun+http://HOST:PORT/proxy`` (or the user's viewer with ``connect``)."""
     web_url: str | None
     """Web viewer page already pointed at ``grpc_url``; None with ``connect``."""
     host: Any
     """The recording stream that owns the gRPC server (keep it alive while serving)."""
+    web_viewer: Any = None
+    """The ``capsviz.apps.rerun_web.WebViewer`` serving the page (stopped by ``stop``)."""
+
+    def stop(self) -> None:
+        if self.web_viewer is not None:
+            self.web_viewer.stop()
+        self.host.flush()
 
 
 def start_servers(web_port: int, grpc_port: int, blueprint: Any, *, bind_host: str = "127.0.0.1") -> LiveServers:
-    """Start the gRPC proxy and the web viewer; returns their URLs."""
+    """Start the gRPC proxy and the web viewer, both listening on ``bind_host`` only; returns their URLs.
+
+    Raises:
+        OSError: a server could not start (``WebViewerError`` for the web viewer).
+    """
     import rerun as rr
 
+    from capsviz.apps.rerun_web import start_web_viewer, url_host
     from capsviz.sinks import APPLICATION_ID
 
     # A stream that logs nothing (no properties either): it only owns the server, which outlives every episode.
     host = rr.RecordingStream(APPLICATION_ID, recording_id=f"capsviz-live-server-{uuid.uuid4().hex[:8]}", send_properties=False)
     host.send_recording_name("capsviz live server (no data; episodes are listed below it)")
-    grpc_url = host.serve_grpc(grpc_port=grpc_port, default_blueprint=blueprint)
-    rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=grpc_url)
-    return LiveServers(grpc_url, f"http://{bind_host}:{web_port}/?url={quote(grpc_url, safe='')}", host)
+    # GrpcServerSink takes a bind address (serve_grpc has none and listens on every interface).
+    host.set_sinks(rr.GrpcServerSink(bind_ip=bind_host, port=grpc_port), default_blueprint=blueprint)
+    grpc_url = f"rerun+http://{url_host(bind_host)}:{grpc_port}/proxy"
+    viewer = start_web_viewer(bind_host, web_port, grpc_url)
+    return LiveServers(grpc_url, viewer.url, host, viewer)
 
 
 @dataclass
@@ -94,7 +108,7 @@ class LiveApp:
         self.sink.close("interrupted")
         self.server.stop()
         if self.rerun is not None:
-            self.rerun.host.flush()
+            self.rerun.stop()
 
 
 def start_live(
@@ -134,7 +148,7 @@ def start_live(
     servers = None
     target = connect
     if connect is None and rerun_viewer:
-        servers = start_servers(web_port, grpc_port, blueprint)
+        servers = start_servers(web_port, grpc_port, blueprint, bind_host=host)
         target = servers.grpc_url
     server = viser.ViserServer(host=host, port=viser_port, verbose=False)
     loopback = host in ("127.0.0.1", "localhost", "::1")
@@ -146,8 +160,9 @@ def start_live(
     if servers is not None:
         print_fn(f"Rerun web viewer: {servers.web_url}")
         print_fn(f"gRPC stream:      {servers.grpc_url}  (native viewer: rerun '{servers.grpc_url}')")
-        print_fn("note: rerun-sdk 0.41's servers listen on every network interface (it has no bind option), "
-                 "so anyone who can reach this machine can watch; use --connect to stream to your own viewer")
+        if not loopback:
+            print_fn(f"warning: the Rerun web viewer and gRPC server listen on {host} and have no authentication: "
+                     "anyone who can reach this machine can watch")  # fmt: skip
         print_fn("in the Rerun viewer, pick an episode under Sources (the 'capsviz live server' entry holds no data)")
     elif connect is not None:
         print_fn(f"Rerun stream to:  {connect}")

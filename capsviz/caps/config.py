@@ -30,6 +30,18 @@ Method = Literal["caps", "greedy", "sample", "best_of_n"]
 
 GATE_METRICS: tuple[str, ...] = get_args(GateMetric)
 METHODS: tuple[str, ...] = get_args(Method)
+MAX_ALPHA = 1000.0
+"""Largest sharpening exponent: beyond it ``alpha * log p`` differences overflow float64 for masked tokens
+and the power distribution is greedy decoding to float precision anyway."""
+
+
+def _is_number(value: object) -> bool:
+    """A finite real number, not a bool (``True`` is an int to Python, never a meant alpha or gamma)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 @dataclass(frozen=True)
@@ -39,7 +51,8 @@ class CapsConfig:
     method: Method = "caps"
     """System 2's algorithm; see ``Method``."""
     alpha: float = 2.0
-    """Sharpening exponent of the power distribution ``p(tau)^alpha``; ``>= 1`` (the paper's sweet spot is 2-5)."""
+    """Sharpening exponent of the power distribution ``p(tau)^alpha``; in [1, ``MAX_ALPHA``] (the paper's sweet
+    spot is 2-5)."""
     n_mcmc: int = 5
     """System 2's budget N: MH iterations for ``caps``, samples for ``best_of_n``; ``>= 0``."""
     gate: GateMetric = "mean_entropy"
@@ -71,30 +84,33 @@ class CapsConfig:
             raise CapsInputError(f"CapsConfig.method must be one of {', '.join(METHODS)} (got {self.method!r})")
         if self.gate not in GATE_METRICS:
             raise CapsInputError(f"CapsConfig.gate must be one of {', '.join(GATE_METRICS)} (got {self.gate!r})")
-        if not (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha) and self.alpha >= 1.0):
-            raise CapsInputError(f"CapsConfig.alpha must be a finite number >= 1 (got {self.alpha!r})")
-        if isinstance(self.n_mcmc, bool) or not isinstance(self.n_mcmc, int) or self.n_mcmc < 0:
+        if not (_is_number(self.alpha) and 1.0 <= self.alpha <= MAX_ALPHA):
+            raise CapsInputError(f"CapsConfig.alpha must be a number from 1 to {MAX_ALPHA:g} (got {self.alpha!r})")
+        if not (_is_int(self.n_mcmc) and self.n_mcmc >= 0):
             raise CapsInputError(f"CapsConfig.n_mcmc must be an integer >= 0 (got {self.n_mcmc!r})")
-        if not (isinstance(self.gamma, (int, float)) and not math.isnan(self.gamma)):
-            raise CapsInputError(f"CapsConfig.gamma must be a number (got {self.gamma!r})")
-        if not (isinstance(self.gate_rate, (int, float)) and 0.0 <= self.gate_rate <= 1.0):
-            raise CapsInputError(f"CapsConfig.gate_rate must be in [0, 1] (got {self.gate_rate!r})")
+        if not _is_number(self.gamma):
+            raise CapsInputError(f"CapsConfig.gamma must be a finite number (got {self.gamma!r})")
+        if not (_is_number(self.gate_rate) and 0.0 <= self.gate_rate <= 1.0):
+            raise CapsInputError(f"CapsConfig.gate_rate must be a number in [0, 1] (got {self.gate_rate!r})")
         t = self.proposal_temperature
-        if t is not None and not (isinstance(t, (int, float)) and math.isfinite(t) and t > 0):
+        if t is not None and not (_is_number(t) and t > 0):
             raise CapsInputError(f"CapsConfig.proposal_temperature must be a finite number > 0 or None (got {t!r})")
         if self.cut_probs is not None:
-            probs = tuple(self.cut_probs)
-            if not probs or any(not math.isfinite(p) or p < 0 for p in probs) or abs(sum(probs) - 1.0) > 1e-6:
+            probs = self.cut_probs
+            if (isinstance(probs, (str, bytes)) or not hasattr(probs, "__iter__") or not (probs := tuple(probs))
+                    or not all(_is_number(p) and p >= 0 for p in probs) or abs(sum(probs) - 1.0) > 1e-6):  # fmt: skip
                 raise CapsInputError(
-                    f"CapsConfig.cut_probs must be non-negative and sum to 1 (got {self.cut_probs!r})"
+                    f"CapsConfig.cut_probs must be a sequence of non-negative numbers summing to 1 (got {self.cut_probs!r})"
                 )
-            object.__setattr__(self, "cut_probs", probs)
+            object.__setattr__(self, "cut_probs", tuple(float(p) for p in probs))
         p = self.prefetch
-        if p is not None and (isinstance(p, bool) or not isinstance(p, int) or p < 1):
+        if p is not None and not (_is_int(p) and p >= 1):
             raise CapsInputError(f"CapsConfig.prefetch must be an integer >= 1 or None (got {p!r})")
         d = self.prefetch_depth
-        if d is not None and (isinstance(d, bool) or not isinstance(d, int) or d < 1):
+        if d is not None and not (_is_int(d) and d >= 1):
             raise CapsInputError(f"CapsConfig.prefetch_depth must be an integer >= 1 or None (got {d!r})")
+        if not isinstance(self.use_prefix_cache, bool):
+            raise CapsInputError(f"CapsConfig.use_prefix_cache must be True or False (got {self.use_prefix_cache!r})")
 
     @property
     def temperature(self) -> float:
@@ -127,4 +143,4 @@ def preset(name: str, **overrides: object) -> CapsConfig:
     return CapsConfig(**fields)  # type: ignore[arg-type]
 
 
-__all__ = ["CapsConfig", "GateMetric", "Method", "GATE_METRICS", "METHODS", "PRESETS", "preset"]
+__all__ = ["CapsConfig", "GateMetric", "Method", "GATE_METRICS", "MAX_ALPHA", "METHODS", "PRESETS", "preset"]

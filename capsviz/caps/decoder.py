@@ -8,6 +8,7 @@ runs for the gated items only, all of them in the same batched model calls.
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import torch
@@ -25,6 +26,8 @@ from capsviz.caps.model import (
     UncachedPrefix,
     check_finite,
     check_logits,
+    context_batch_size,
+    context_device,
     prefix_interface,
 )
 from capsviz.caps.mh import metropolis_hastings
@@ -53,8 +56,9 @@ def decode_chunk(
         The ``ChunkDecision``: executed and greedy chunks, gate, System-2 trace, diagnostics, timings.
 
     Raises:
-        CapsInputError: NaN/inf logits, logits not ``[B, vocab_size]``, bad seeds, or ``cut_probs`` of the
-            wrong length.
+        CapsInputError: an empty batch, NaN/inf logits, logits not ``[B, vocab_size]`` (B the context's rows) or
+            not on a real device, bad seeds, ``cut_probs`` of the wrong length, or a System-2 trace
+            (``n_mcmc`` x B x L) larger than the memory available.
     """
     if not isinstance(config, CapsConfig):
         raise CapsInputError(f"decode_chunk config must be a CapsConfig (got {type(config).__name__})")
@@ -64,19 +68,21 @@ def decode_chunk(
         raise CapsInputError(
             f"CapsConfig.cut_probs has {len(config.cut_probs)} entries; the model's chunk_len is {length}"
         )
+    rows = _context_rows(context)
+    _check_system2_memory(config, rows, length, context_device(context))
     where = f"{type(model).__name__}.{'next_logits' if isinstance(iface, UncachedPrefix) else 'start/extend'}"
     calls = CallCounter()
 
     t_start = time.perf_counter()
     if config.method == "caps" and config.gate == "always" and config.n_mcmc > 0:
         # Every item enters System 2, which is known before System 1 runs: System 1 runs inside it.
-        seeds, result = _always_on(iface, context, config, generator, seeds, where, calls)
+        seeds, result = _always_on(iface, context, config, generator, seeds, where, calls, rows)
         greedy, base_lp, t_system1 = result.greedy, result.greedy_lp, result.first_pass_end
         batch, device = greedy.shape[0], greedy.device
         entropy, greedy_logp, value, fired = _gate(config, base_lp, greedy, seeds)
         tokens, tokens_logp, trace, ran = result.tokens, result.tokens_logp, result.trace, True
     else:
-        state, base_lp, greedy = _system1(iface, context, vocab, length, where, calls)
+        state, base_lp, greedy = _system1(iface, context, vocab, length, where, calls, rows)
         batch, device = greedy.shape[0], greedy.device
         seeds = _resolve_seeds(seeds, generator, batch, device)
         entropy, greedy_logp, value, fired = _gate(config, base_lp, greedy, seeds)
@@ -125,6 +131,7 @@ def _always_on(
     seeds: torch.Tensor | None,
     where: str,
     calls: CallCounter,
+    rows: int,
 ) -> tuple[torch.Tensor, System2Result]:
     """System 1 and 2 of CAPS with gate ``always``: the greedy chunks are decoded inside System 2's first
     pre-fetch pass (``decode_greedy``), in the same model calls as its proposals; the chain is the same as
@@ -133,7 +140,7 @@ def _always_on(
     vocab, length = iface.vocab_size, iface.chunk_len
     state, logits = iface.start(context)
     calls.count += 1
-    logits = check_logits(logits, None, vocab, where)
+    logits = check_logits(logits, rows, vocab, where)
     check_finite([logits], where)
     batch, device = logits.shape[0], logits.device
     seeds = _resolve_seeds(seeds, generator, batch, device)
@@ -154,13 +161,14 @@ def _gate(
 
 
 def _system1(
-    iface: PrefixCacheModel | UncachedPrefix, context: Context, vocab: int, length: int, where: str, calls: CallCounter
-) -> tuple[object, torch.Tensor, torch.Tensor]:
-    """Greedy decode. Returns the cache state (prefix length L - 1), ``[B, L, V]`` float64 base log-probs
-    along the greedy chunk and the ``[B, L]`` greedy tokens."""
+    iface: PrefixCacheModel | UncachedPrefix, context: Context, vocab: int, length: int, where: str, calls: CallCounter,
+    rows: int,
+) -> tuple[object, torch.Tensor, torch.Tensor]:  # fmt: skip
+    """Greedy decode of the context's ``rows`` items. Returns the cache state (prefix length L - 1), ``[B, L, V]``
+    float64 base log-probs along the greedy chunk and the ``[B, L]`` greedy tokens."""
     state, logits = iface.start(context)
     calls.count += 1
-    logits = check_logits(logits, None, vocab, where)
+    logits = check_logits(logits, rows, vocab, where)
     batch = logits.shape[0]
     base_lp = torch.empty((batch, length, vocab), dtype=torch.float64, device=logits.device)
     greedy = torch.empty((batch, length), dtype=torch.int64, device=logits.device)
@@ -294,6 +302,60 @@ def _without_system2(batch: int, length: int, device: torch.device) -> Diagnosti
         first_token_changed=torch.zeros(batch, dtype=torch.bool, device=device),
         cut_histogram=torch.zeros((batch, length), dtype=torch.int64, device=device),
     )
+
+
+def _context_rows(context: Context) -> int:
+    """B, the context's batch size; refuses an empty batch or a context with no batch dimension."""
+    if not isinstance(context, (torch.Tensor, dict)):
+        raise CapsInputError(f"decode_chunk context must be a tensor or a dict of tensors (got {type(context).__name__})")
+    rows = context_batch_size(context)
+    if rows == 0:
+        raise CapsInputError("decode_chunk got an empty batch (the context has 0 rows); pass at least one context")
+    return rows
+
+
+SYSTEM2_BYTES_PER_TOKEN, SYSTEM2_BYTES_PER_ITERATION = 40, 120
+"""Memory of System 2 per iteration and item: the trace's proposal and chain chunks, their copies for the gated
+items and the MH draws (per token), and the per-iteration scalars (cut, log-probs, acceptance)."""
+
+
+def system2_bytes(n_iter: int, batch: int, length: int) -> int:
+    """Estimated peak memory of System 2 on ``batch`` items of ``length`` tokens for ``n_iter`` iterations."""
+    return n_iter * batch * (SYSTEM2_BYTES_PER_ITERATION + SYSTEM2_BYTES_PER_TOKEN * length)
+
+
+def _check_system2_memory(config: CapsConfig, batch: int, length: int, device: torch.device) -> None:
+    """Refuse up front a System 2 whose trace cannot fit the memory available, instead of running out mid-way."""
+    if config.method == "greedy" or config.gate == "never":
+        return
+    n_iter = 1 if config.method == "sample" else config.n_mcmc
+    need = system2_bytes(n_iter, batch, length)
+    if need < 1 << 28:  # small enough never to matter: skip asking the system
+        return
+    available = _available_bytes(device)
+    if available is not None and need > available:
+        raise CapsInputError(
+            f"CapsConfig.n_mcmc = {config.n_mcmc} needs about {need / 1e9:.1f} GB for the System-2 trace of {batch} "
+            f"item(s) of {length} tokens, more than the {available / 1e9:.1f} GB available on {device}; lower n_mcmc "
+            "or decode fewer items at once"
+        )
+
+
+def _available_bytes(device: torch.device) -> int | None:
+    """Memory free for new tensors on ``device`` (None when unknown)."""
+    if device.type == "cuda":
+        return int(torch.cuda.mem_get_info(device)[0])
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
 
 
 def _resolve_seeds(

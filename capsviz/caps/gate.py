@@ -61,9 +61,16 @@ def calibrate_gamma(
             f"calibrate_gamma needs a thresholded gate metric (mean_entropy, max_entropy, min_prob); got {gate!r}"
             + ("" if gate in GATE_METRICS else f" (valid gates: {', '.join(GATE_METRICS)})")
         )
-    if not (isinstance(target_rate, (int, float)) and 0.0 < target_rate < 1.0):
-        raise CapsInputError(f"calibrate_gamma target_rate must be in (0, 1) (got {target_rate!r})")
-    values = torch.as_tensor(gate_values, dtype=torch.float64).flatten()
+    if isinstance(target_rate, bool) or not (isinstance(target_rate, (int, float)) and 0.0 < target_rate < 1.0):
+        raise CapsInputError(f"calibrate_gamma target_rate must be a number in (0, 1) (got {target_rate!r})")
+    if isinstance(gate_values, (str, bytes)):
+        raise CapsInputError(f"calibrate_gamma gate_values must be a tensor or a sequence of numbers (got {gate_values!r})")
+    try:
+        values = torch.as_tensor(gate_values, dtype=torch.float64).flatten()
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise CapsInputError(
+            f"calibrate_gamma gate_values must be a tensor or a sequence of numbers (got {type(gate_values).__name__}: {exc})"
+        ) from None
     if values.numel() == 0 or not bool(torch.isfinite(values).all()):
         raise CapsInputError("calibrate_gamma needs at least one gate value, all finite")
     ordered = values.sort().values

@@ -77,6 +77,8 @@ class GraftingPrefixCache(PrefixCacheModel, Protocol):
 
 def context_batch_size(context: Context) -> int:
     """B: the leading dimension shared by every tensor in the context."""
+    if any(leaf.ndim == 0 for leaf in _leaves(context)):
+        raise CapsInputError("context tensors need a leading batch dimension (got a 0-d tensor)")
     sizes = {leaf.shape[0] for leaf in _leaves(context)}
     if len(sizes) != 1:
         raise CapsInputError(
@@ -138,6 +140,8 @@ def check_logits(logits: object, batch: int | None, vocab_size: int, where: str)
     once per phase (``check_finite``), so that this stays free of device syncs."""
     if not isinstance(logits, torch.Tensor) or not logits.is_floating_point():
         raise CapsInputError(f"{where} must return a float tensor of logits (got {type(logits).__name__})")
+    if logits.device.type == "meta":
+        raise CapsInputError(f"{where} returned logits on the meta device (no values); run the model on a real device")
     expected = (batch if batch is not None else logits.shape[0], vocab_size)
     if logits.ndim != 2 or tuple(logits.shape) != expected:
         raise CapsInputError(f"{where} returned logits of shape {tuple(logits.shape)}; expected [B, vocab_size] = {list(expected)}")

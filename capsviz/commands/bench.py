@@ -15,7 +15,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "bench",
         help=f"run a benchmark ({', '.join(BENCHMARKS)})",
         description=f"Run a benchmark; it prints costs and ratios measured side by side in one run.\n\n{lines}\n\n"
-        "Arguments after NAME go to the benchmark: `capsviz bench decoder --help`.",
+        "Arguments after NAME go to the benchmark: 'capsviz bench decoder --help'.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("name", choices=sorted(BENCHMARKS), metavar="NAME", help=", ".join(sorted(BENCHMARKS)))

@@ -41,9 +41,16 @@ def run(args: argparse.Namespace) -> int:
     except UnknownTaskError as exc:
         print(f"capsviz demos: {exc}", file=sys.stderr)
         return 2
-    if args.episodes < 1:
-        print(f"capsviz demos: --episodes must be >= 1, got {args.episodes}", file=sys.stderr)
-        return 2
+    import math
+
+    from capsviz.commands._options import OptionError, check_episodes, check_output_dir
+
+    check_episodes(args.episodes, args.seed)
+    if not (math.isfinite(args.noise) and args.noise >= 0):
+        raise OptionError(f"--noise must be a finite number >= 0, got {args.noise!r}")
+    if not (math.isfinite(args.perturb) and 0 <= args.perturb <= 1):
+        raise OptionError(f"--perturb must be a probability in [0, 1], got {args.perturb!r}")
+    check_output_dir(args.out, "--out")
     try:
         root = record_demos(
             args.task, args.episodes, args.out, seed=args.seed, noise=args.noise, images=args.images,

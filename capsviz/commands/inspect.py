@@ -14,9 +14,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from capsviz.commands._options import add_server_options
+
 PROG = "capsviz inspect"
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8080
+DEFAULT_WEB_PORT = 9090
 DEFAULT_GRPC_PORT = 9876
 
 
@@ -34,10 +37,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--plots", type=Path, default=None, metavar="DIR", help="write PNG plots (entropy/gate/drift per episode, trigger-rate histogram)")
     parser.add_argument("--worst", type=int, default=5, metavar="N", help="worst episodes detailed in --summary (default 5)")
     parser.add_argument("--rerun", action="store_true", help="serve the recordings in Rerun's web viewer instead")
-    parser.add_argument("--host", default=DEFAULT_HOST, help=f"address the browser view listens on (default {DEFAULT_HOST})")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"HTTP port of the browser view (default {DEFAULT_PORT})")
-    parser.add_argument("--grpc-port", type=int, default=DEFAULT_GRPC_PORT,
-                        help=f"gRPC port of Rerun's server with --rerun (default {DEFAULT_GRPC_PORT})")  # fmt: skip
+    add_server_options(parser, viser_port=DEFAULT_PORT, web_port=DEFAULT_WEB_PORT, grpc_port=DEFAULT_GRPC_PORT,
+                       web_help="Rerun web viewer port with --rerun", grpc_help="Rerun gRPC server port with --rerun")  # fmt: skip
+    parser.add_argument("--port", type=int, default=None, metavar="PORT",
+                        help="deprecated: --viser-port, or --web-port with --rerun")  # fmt: skip
     parser.set_defaults(run=run)
     return parser
 
@@ -53,6 +56,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.worst < 0:
         return fail(f"--worst must be >= 0, got {args.worst}")
+    if args.port is not None:  # the old name of the one port each view serves its page on
+        args.web_port, args.viser_port = (args.port, args.viser_port) if args.rerun else (args.web_port, args.port)
     try:
         files = episode_files(args.paths)
         traces = read_run(files)
@@ -72,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         # With `--json -` stdout carries the JSON document alone; the text goes to stderr.
         print(divergence.describe(), file=sys.stderr if str(args.json) == "-" else sys.stdout)
     if args.rerun:
-        return serve_rerun(files, args.host, args.port, args.grpc_port)
+        return serve_rerun(files, args.host, args.web_port, args.grpc_port)
     if not (args.summary or args.json is not None or args.plots is not None):
         return _serve_review(traces, args, divergence)
     return _report(traces, args, divergence)
@@ -115,7 +120,7 @@ def _serve_review(traces: list[Any], args: argparse.Namespace, divergence: Any) 
     from capsviz.inspect import find_drift_events
 
     drift = [find_drift_events(t) for t in traces]
-    serve_traces(traces, host=args.host, port=args.port, drift=drift, compare=divergence)
+    serve_traces(traces, host=args.host, port=args.viser_port, drift=drift, compare=divergence)
     return 0
 
 
@@ -132,10 +137,15 @@ def serve_rerun(files: list[Path], host: str, port: int, grpc_port: int) -> int:
     import time
     from urllib.parse import quote
 
-    for what, p in (("--port", port), ("--grpc-port", grpc_port)):
-        if _listening(host, p):
-            return fail(f"port {p} on {host} is already in use; pass another {what}")
-    exe = _rerun_executable()
+    from capsviz.apps.rerun_web import listening as _listening, rerun_executable
+    from capsviz.commands._options import OptionError, check_port
+
+    try:
+        for what, p in (("--web-port", port), ("--grpc-port", grpc_port)):
+            check_port(host, p, what)
+    except OptionError as exc:
+        return fail(str(exc))
+    exe = rerun_executable()
     if exe is None:
         return fail("the rerun executable was not found (is rerun-sdk installed in this environment?)")
     cmd = [exe, "--serve-web", "--bind", host, "--port", str(grpc_port), "--web-viewer-port", str(port), "--hide-welcome-screen"]
@@ -192,29 +202,3 @@ def _send_recordings(files: list[Path], grpc_url: str) -> None:
 
 def _raise_interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
-
-
-def _rerun_executable() -> str | None:
-    """The native ``rerun`` binary inside rerun-sdk's ``rerun_cli`` package (not its Python wrapper, so
-    stopping it stops the server), else ``rerun`` on PATH."""
-    import shutil
-
-    try:
-        import rerun_cli
-
-        exe = Path(rerun_cli.__file__).parent / "rerun"
-        if exe.is_file():
-            return str(exe)
-    except ImportError:
-        pass
-    return shutil.which("rerun")
-
-
-def _listening(host: str, port: int) -> bool:
-    import socket
-
-    try:
-        with socket.create_connection((host, port), timeout=0.5):
-            return True
-    except OSError:
-        return False

@@ -14,15 +14,20 @@ import sys
 from typing import Any
 
 
+MAX_FUTURES = 256
+"""Largest N of futures: the tabular model holds a table of vocab x vocab conditionals."""
+MAX_DECISIONS = 1_000_000
+
+
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
         "pivotal",
         help="CAPS vs the baselines on the paper's negative pivotal window (no download, seconds)",
-        description=__doc__,
+        description=__doc__.split("\n", 2)[2],  # the docstring without its title line (which has backticks)
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--eps", type=float, default=0.4, help="p(a_good), the first action with one certain future (default 0.4)")
-    parser.add_argument("--futures", type=int, default=4, help="N, futures after a_bad, each 1/N likely (default 4)")
+    parser.add_argument("--futures", type=int, default=4, help=f"futures after a_bad, each 1/N likely, 2 to {MAX_FUTURES} (default 4)")
     parser.add_argument("--alphas", type=float, nargs="+", default=[2.0, 4.0], help="CAPS sharpening exponents (default 2 4)")
     parser.add_argument("--n-mcmc", type=int, default=10, help="System-2 budget N per decision (default 10)")
     parser.add_argument("--decisions", type=int, default=4000, help="independent decisions per method (default 4000)")
@@ -40,6 +45,18 @@ def run(args: argparse.Namespace) -> int:
     from capsviz.caps import CapsInputError, decode_chunk, preset
     from capsviz.caps.tabular import PIVOT_GOOD, TabularTokenModel
 
+    from capsviz.commands._options import MAX_N_MCMC, OptionError
+
+    if not (math.isfinite(args.eps) and 0.0 < args.eps < 1.0):
+        raise OptionError(f"--eps must be strictly between 0 and 1, got {args.eps!r}")
+    if not 2 <= args.futures <= MAX_FUTURES:
+        raise OptionError(f"--futures must be in 2..{MAX_FUTURES}, got {args.futures}")
+    if not 1 <= args.decisions <= MAX_DECISIONS:
+        raise OptionError(f"--decisions must be in 1..{MAX_DECISIONS:,}, got {args.decisions}")
+    if not 0 <= args.n_mcmc <= MAX_N_MCMC:
+        raise OptionError(f"--n-mcmc must be in 0..{MAX_N_MCMC:,}, got {args.n_mcmc}")
+    if not 0 <= args.seed <= (1 << 62) // args.decisions:
+        raise OptionError(f"--seed must be in 0..{(1 << 62) // args.decisions:,} with --decisions {args.decisions}, got {args.seed}")
     eps, eps_bad, n_futures = args.eps, 1.0 - args.eps, args.futures
     try:
         model = TabularTokenModel.pivotal_window(eps, eps_bad, n_futures)
@@ -69,7 +86,10 @@ def run(args: argparse.Namespace) -> int:
     seeds = torch.arange(args.decisions) + args.seed * args.decisions
     for name, config, exact in tqdm(methods, desc="methods", unit="method", file=sys.stderr, leave=False):
         start = time.perf_counter()
-        decision = decode_chunk(model, torch.zeros(args.decisions), config, seeds=seeds)
+        try:
+            decision = decode_chunk(model, torch.zeros(args.decisions), config, seeds=seeds)
+        except CapsInputError as exc:  # e.g. a System-2 trace (N x decisions) larger than the memory
+            raise OptionError(str(exc)) from None
         seconds = time.perf_counter() - start
         good = float((decision.tokens[:, 0] == PIVOT_GOOD).double().mean())
         if config.method == "caps":

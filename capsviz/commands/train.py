@@ -12,10 +12,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
         "train",
         help="train the built-in action-token policy on a LeRobot dataset (CPU, minutes)",
-        description="Train a CapsTokenPolicy (LeRobot PreTrainedPolicy) on a dataset written by `capsviz demos`, "
+        description="Train a CapsTokenPolicy (LeRobot PreTrainedPolicy) on a dataset written by 'capsviz demos', "
         "from a fixed seed, and save it with save_pretrained (config.json + model.safetensors).",
     )
-    parser.add_argument("--dataset", type=Path, required=True, help="LeRobot dataset folder (from `capsviz demos`)")
+    parser.add_argument("--dataset", type=Path, required=True, help="LeRobot dataset folder (from 'capsviz demos')")
     parser.add_argument("--out", type=Path, required=True, help="checkpoint folder to write")
     parser.add_argument("--steps", type=int, default=2000, help="optimisation steps (default 2000)")
     parser.add_argument("--batch-size", type=int, default=256, help="batch size (default 256)")
@@ -37,12 +37,23 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.out.exists() and any(args.out.iterdir()) and not args.overwrite:
-        print(f"capsviz train: {args.out} exists and is not empty; pass --overwrite to replace it", file=sys.stderr)
-        return 2
-    if args.steps < 1 or args.batch_size < 1:
-        print("capsviz train: --steps and --batch-size must be >= 1", file=sys.stderr)
-        return 2
+    import math
+
+    from capsviz.commands._options import OptionError, check_output_dir
+
+    for flag, value, low, high in (("--steps", args.steps, 1, 10**8), ("--batch-size", args.batch_size, 1, 1 << 16),
+                                   ("--actions-per-chunk", args.actions_per_chunk, 1, 64), ("--bins", args.bins, 2, 4096),
+                                   ("--d-model", args.d_model, 8, 4096), ("--layers", args.layers, 1, 64),
+                                   ("--seed", args.seed, 0, 2**63 - 1)):  # fmt: skip
+        if not low <= value <= high:
+            raise OptionError(f"{flag} must be in {low}..{high:,}, got {value}")
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        raise OptionError(f"--lr must be a finite number > 0, got {args.lr!r}")
+    if not args.dataset.is_dir():
+        raise OptionError(f"--dataset {args.dataset} is not a folder; write one with 'capsviz demos'")
+    if args.out.is_dir() and any(args.out.iterdir()) and not args.overwrite:
+        raise OptionError(f"{args.out} exists and is not empty; pass --overwrite to replace it")
+    check_output_dir(args.out, "--out")
     from capsviz.commands.demos import _quiet_lerobot
     from capsviz.policy.training import train
 

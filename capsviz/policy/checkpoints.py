@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 from pathlib import Path
 
 CHECKPOINTS_DIR = Path(__file__).resolve().parent / "checkpoints"
@@ -50,18 +52,35 @@ def load_policy(path_or_task: str | Path, device: str = "cpu", task: str | None 
 
         config = CapsTokenConfig.from_pretrained(path)
         config.device = device
-        policy = CapsTokenPolicy.from_pretrained(path, config=config, strict=True)
+        with contextlib.redirect_stdout(io.StringIO()):  # lerobot prints "Loading weights..." where results go
+            policy = CapsTokenPolicy.from_pretrained(path, config=config, strict=True)
     except Exception as exc:  # lerobot/draccus/safetensors raise many types; name the file instead
         raise CheckpointError(f"could not load the checkpoint in {path}: {exc}") from exc
+    check_finite_weights(policy, path)
     if task is not None:
         check_policy_task(policy, task, path)
     return policy.eval()
 
 
+def check_finite_weights(policy, folder: str | Path) -> None:  # policy: torch.nn.Module
+    """Refuse a policy with a NaN or infinite weight (a diverged or corrupted training run): it would decide
+    from NaN logits at the first chunk.
+
+    Raises:
+        CheckpointError: naming ``folder`` and the first bad tensor.
+    """
+    import torch
+
+    for name, tensor in [*policy.named_parameters(), *policy.named_buffers()]:
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            raise CheckpointError(f"checkpoint {folder} has NaN or infinite weights (first in {name}); "
+                                  "retrain it with `capsviz train` or pass another --policy")  # fmt: skip
+
+
 def check_policy_task(policy, task: str, folder: str | Path) -> None:  # policy: CapsTokenPolicy
-    """Refuse a policy that cannot run ``task``: one trained for another task (``config.task``; empty in a
-    checkpoint that does not name its task), or one whose state or action size differs from the task's or
-    whose instruction length is shorter than the task's longest instruction.
+    """Refuse a policy that cannot run ``task``: one that does not name its task (``config.task`` empty) or
+    was trained for another, or one whose state or action size differs from the task's or whose
+    instruction length is shorter than the task's longest instruction.
 
     Raises:
         CheckpointTaskError: naming ``folder``, the two tasks (or sizes) and the options that fix it.
@@ -72,7 +91,10 @@ def check_policy_task(policy, task: str, folder: str | Path) -> None:  # policy:
     env = env_class(task)
     config = policy.config
     fix = f"pass --policy with a {task} checkpoint or --task {config.task or '<its task>'}"
-    if config.task and config.task != task:
+    if not config.task:
+        raise CheckpointTaskError(f"checkpoint {folder} does not say which task it was trained for (no \"task\" in its "
+                                  f"config.json); if it is a {task} policy, add \"task\": \"{task}\" there")  # fmt: skip
+    if config.task != task:
         raise CheckpointTaskError(f"checkpoint {folder} was trained for task {config.task!r}, not {task!r}; {fix}")
     if (config.state_dim, config.action_dim) != (env.state_dim, env.action_dim):
         raise CheckpointTaskError(

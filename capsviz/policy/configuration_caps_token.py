@@ -17,7 +17,7 @@ class CapsTokenConfig(PreTrainedConfig):
 
     task: str = ""
     """The capsviz task it was trained on; ``eval``, ``record`` and ``live`` refuse to run it on another
-    (``capsviz.policy.checkpoints.check_policy_task``; "" = unnamed, checked by its shapes only)."""
+    (``capsviz.policy.checkpoints.check_policy_task``; "" = unnamed, refused by those commands)."""
     state_dim: int = 0
     action_dim: int = 0
     actions_per_chunk: int = 4

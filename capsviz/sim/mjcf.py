@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import mujoco
@@ -18,17 +19,23 @@ def load_mjcf(path: str | Path) -> mujoco.MjModel:
     """Compile the MJCF file at ``path``.
 
     Raises:
-        SceneError: the file is missing, is not a file, or MuJoCo rejects it (XML or model error).
+        SceneError: the file is missing, is not a file, MuJoCo rejects it (XML or model error), or its
+            timestep is not a finite positive number.
     """
     path = Path(path).expanduser()
     if not path.is_file():
         reason = "no such file" if not path.exists() else "not a file"
         raise SceneError(f"cannot load MJCF scene {path}: {reason}")
     try:
-        return mujoco.MjModel.from_xml_path(str(path))
+        model = mujoco.MjModel.from_xml_path(str(path))
     except Exception as exc:  # mujoco raises ValueError for XML and compile errors; keep any other too
         message = str(exc).strip() or type(exc).__name__
         raise SceneError(f"cannot load MJCF scene {path}: {message}") from exc
+    timestep = float(model.opt.timestep)
+    if not (math.isfinite(timestep) and timestep > 0):  # MuJoCo compiles both, then steps nothing or NaN
+        raise SceneError(f"cannot load MJCF scene {path}: <option timestep> must be a finite number > 0 (got {timestep:g}); "
+                         "the bundled scenes use 0.005")  # fmt: skip
+    return model
 
 
 def scene_path(name: str) -> Path:

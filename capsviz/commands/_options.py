@@ -1,0 +1,255 @@
+"""The options the commands share, defined once: each flag's name, help text and check.
+
+``add_run_options`` registers the run options (task, policy, scene, method, alpha, gamma, N, gate, trigger
+rate, device, seed, episodes) and ``add_server_options`` the ports and bind address, on any command that
+has them. ``check_run_options`` and the ``check_*`` helpers validate before anything heavy is imported or
+anything is written; each raises ``OptionError`` with one line that names the option and the fix.
+Cheap to import: the presets, gates and tasks come from registries that import no torch or mujoco.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import socket
+import sys
+from pathlib import Path
+from typing import Any
+
+from capsviz.caps.config import GATE_METRICS, MAX_ALPHA, PRESETS
+
+MAX_EPISODES = 1_000_000
+"""Most episodes one command runs: the seeds are held in memory, and a run this long takes days."""
+MAX_SEED = 2**63 - 1
+"""Largest episode seed: seeds are stored as int64 (results tables, recordings' properties)."""
+MAX_N_MCMC = 10_000
+"""Largest System-2 budget from the command line: every iteration of every gated chunk is kept in the
+decision's trace (and in the recording), so memory grows with N."""
+CALIBRATION_HELP = "calibrated on 50 greedy episodes so that the gate fires on --trigger-rate of their chunks"
+
+SCENE_HELP = ("MJCF file to use instead of the task's bundled scene (scenes/<task>.xml); it must keep the task's "
+              "named parts (bodies, sites, joints, actuators, welds)")  # fmt: skip
+
+
+class OptionError(ValueError):
+    """A bad command-line value; the message is the one line the command prints."""
+
+
+def fail(command: str, message: str) -> int:
+    """Print ``capsviz COMMAND: MESSAGE`` on stderr (one line) and return exit code 2."""
+    print(f"capsviz {command}: {' '.join(str(message).split())}", file=sys.stderr)
+    return 2
+
+
+def add_run_options(
+    parser: argparse.ArgumentParser,
+    *,
+    task_default: str | None = None,
+    many_methods: bool = False,
+    method_default: str = "caps",
+    episodes_default: int | None = None,
+    episodes_required: bool = False,
+    episodes_help: str = "number of episodes (seeds --seed, --seed + 1, ...)",
+    n_mcmc_default: int | None = None,
+    alpha_default: float | None = None,
+) -> None:
+    """Register the run options on ``parser``; the defaults differ per command, the flags and help do not."""
+    if task_default is None:  # "{tasks}" is filled in by the CLI's parser when help is shown
+        parser.add_argument("--task", required=True, metavar="TASK", help="bundled task: {tasks}")
+    else:
+        parser.add_argument("--task", default=task_default, metavar="TASK", help=f"bundled task: {{tasks}} (default {task_default})")
+    parser.add_argument("--policy", default=None, metavar="DIR", help="checkpoint folder (default: the task's shipped checkpoint)")
+    parser.add_argument("--scene", type=Path, default=None, metavar="PATH", help=SCENE_HELP)
+    methods = ", ".join(PRESETS)
+    if many_methods:
+        parser.add_argument("--methods", nargs="+", default=None, metavar="METHOD", help=f"method presets: {methods} (default: all)")
+    else:
+        parser.add_argument("--method", default=method_default, metavar="METHOD",
+                            help=f"method preset: {methods} (default {method_default})")  # fmt: skip
+    episodes = f"{episodes_help} (default {episodes_default})" if episodes_default is not None else episodes_help
+    parser.add_argument("--episodes", type=int, default=episodes_default, required=episodes_required, metavar="N",
+                        help=f"{episodes}; 1 to {MAX_EPISODES:,}")  # fmt: skip
+    parser.add_argument("--seed", type=int, default=0, help=f"seed of the first episode, 0 to 2**63 - 1 (default 0)")
+    n_default = f"default {n_mcmc_default}" if n_mcmc_default is not None else "default: the preset's"
+    parser.add_argument("--n-mcmc", type=int, default=n_mcmc_default, metavar="N",
+                        help=f"System-2 budget N: MH steps or samples per gated chunk, 0 to {MAX_N_MCMC:,} ({n_default})")  # fmt: skip
+    a_default = f"default {alpha_default:g}" if alpha_default is not None else "default: the preset's"
+    parser.add_argument("--alpha", type=float, default=alpha_default,
+                        help=f"sharpening exponent of p^alpha, 1 to {MAX_ALPHA:g} ({a_default}; mh_alpha1 keeps 1)")  # fmt: skip
+    parser.add_argument("--gamma", type=float, default=None, help=f"gate threshold (default: {CALIBRATION_HELP})")
+    parser.add_argument("--gate", default=None, metavar="GATE",
+                        help=f"gate metric of gated caps: {', '.join(GATE_METRICS)} (default: the preset's, mean_entropy)")  # fmt: skip
+    parser.add_argument("--trigger-rate", type=float, default=0.25, metavar="RATE",
+                        help="target trigger rate of the gamma calibration, in (0, 1) (default 0.25)")  # fmt: skip
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="policy device (default cpu)")
+
+
+def check_run_options(args: argparse.Namespace) -> None:
+    """Validate the run options ``add_run_options`` registered; raises ``OptionError``."""
+    from capsviz.envs.registry import TASKS
+
+    if args.task not in TASKS:
+        raise OptionError(f"unknown task {args.task!r}; valid tasks: {', '.join(TASKS)}")
+    for method in getattr(args, "methods", None) or [getattr(args, "method", "caps")]:
+        if method not in PRESETS:
+            raise OptionError(f"unknown method {method!r}; choose from {', '.join(PRESETS)}")
+    if args.gate is not None and args.gate not in GATE_METRICS:
+        raise OptionError(f"unknown gate {args.gate!r}; choose from {', '.join(GATE_METRICS)}")
+    check_episodes(args.episodes, args.seed)
+    if args.n_mcmc is not None and not 0 <= args.n_mcmc <= MAX_N_MCMC:
+        raise OptionError(f"--n-mcmc must be in 0..{MAX_N_MCMC:,} (System 2 keeps every iteration of every gated "
+                          f"chunk in memory), got {args.n_mcmc}")  # fmt: skip
+    if args.alpha is not None and not (math.isfinite(args.alpha) and 1.0 <= args.alpha <= MAX_ALPHA):
+        raise OptionError(f"--alpha must be a number from 1 to {MAX_ALPHA:g}, got {args.alpha!r}")
+    if args.gamma is not None and not math.isfinite(args.gamma):
+        raise OptionError(f"--gamma must be a finite number, got {args.gamma!r}")
+    if not (math.isfinite(args.trigger_rate) and 0.0 < args.trigger_rate < 1.0):
+        raise OptionError(f"--trigger-rate must be strictly between 0 and 1, got {args.trigger_rate!r}")
+    if args.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise OptionError("--device cuda: no CUDA device is available here; use --device cpu")
+
+
+def check_episodes(episodes: int | None, seed: int) -> None:
+    """``episodes`` (None: unbounded) in 1..MAX_EPISODES, and every seed from ``seed`` in 0..MAX_SEED."""
+    if episodes is not None and not 1 <= episodes <= MAX_EPISODES:
+        raise OptionError(f"--episodes must be in 1..{MAX_EPISODES:,}, got {episodes}")
+    if seed < 0:
+        raise OptionError(f"--seed must be >= 0, got {seed}")
+    last = seed + (episodes or 1) - 1
+    if last > MAX_SEED:
+        raise OptionError(f"--seed {seed} with --episodes {episodes or 1} reaches seed {last}, beyond 2**63 - 1 "
+                          f"(seeds are stored as int64); use --seed {MAX_SEED - (episodes or 1) + 1} or lower")  # fmt: skip
+
+
+def check_cameras() -> None:
+    """Camera frames need an off-screen OpenGL that MuJoCo knows (MUJOCO_GL=egl or osmesa here)."""
+    value = os.environ.get("MUJOCO_GL", "").strip().lower()
+    if value in ("egl", "osmesa") or value in ("glfw", "glx") and os.environ.get("DISPLAY"):
+        return
+    got = f"MUJOCO_GL={value!r}" if value else "MUJOCO_GL unset"
+    raise OptionError(f"--cameras renders with MuJoCo's off-screen OpenGL: set MUJOCO_GL=egl (or osmesa); got {got}")
+
+
+def check_output_file(path: Path, flag: str) -> None:
+    """``path`` can be written as a file: not a directory, in a directory that exists or can be made and
+    that accepts a new file."""
+    if path.is_dir():
+        raise OptionError(f"{flag} {path} is a directory; give a file name such as {path / 'eval.json'}")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise OptionError(f"{flag} {path} is not writable")
+    check_writable_dir(path.parent, flag, shown=path)
+
+
+def check_output_dir(path: Path, flag: str) -> None:
+    """``path`` is (or can be made as) a directory that accepts new files."""
+    if path.exists() and not path.is_dir():
+        raise OptionError(f"{flag} {path} exists and is not a directory")
+    check_writable_dir(path, flag, shown=path)
+
+
+def check_writable_dir(directory: Path, flag: str, *, shown: Path) -> None:
+    """Create and remove a probe file in ``directory`` (or, when it does not exist yet, in its nearest
+    existing parent): permission bits, read-only mounts and immutable flags all answer the same way."""
+    existing = Path(os.path.abspath(directory))
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise OptionError(f"{flag} {shown}: {existing} is not a directory")
+    import tempfile
+
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".capsviz-probe-", dir=existing)
+    except OSError as exc:
+        raise OptionError(f"{flag} {shown}: cannot write in {existing} ({exc.strerror or exc}); choose another path") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
+def add_server_options(
+    parser: argparse.ArgumentParser, *, viser_port: int | None = 8080, web_port: int | None = 9090, grpc_port: int | None = 9876,
+    web_help: str = "Rerun web viewer port", grpc_help: str = "Rerun gRPC server port",
+) -> None:  # fmt: skip
+    """``--host`` and the ports a command serves on; the same names (and meaning) in every command."""
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address every server binds to (default 127.0.0.1; 0.0.0.0 exposes them, unauthenticated)")  # fmt: skip
+    if viser_port is not None:
+        parser.add_argument("--viser-port", type=int, default=viser_port, metavar="PORT",
+                            help=f"viser view port (default {viser_port}; a busy port moves to the next)")  # fmt: skip
+    if web_port is not None:
+        parser.add_argument("--web-port", type=int, default=web_port, metavar="PORT", help=f"{web_help} (default {web_port})")
+    if grpc_port is not None:
+        parser.add_argument("--grpc-port", type=int, default=grpc_port, metavar="PORT", help=f"{grpc_help} (default {grpc_port})")
+
+
+def check_port_number(port: int, flag: str) -> None:
+    if not 1 <= port <= 65535:
+        raise OptionError(f"{flag} must be in 1..65535, got {port}")
+
+
+def check_port(host: str, port: int, flag: str) -> None:
+    """``port`` is a valid TCP port that nothing listens on at ``host`` (checked by binding it)."""
+    check_port_number(port, flag)
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as exc:
+        raise OptionError(f"--host {host!r} is not an address of this machine ({exc.strerror})") from None
+    family, _, _, _, address = infos[0]
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a port in TIME_WAIT is free to a server
+        try:
+            probe.bind(address)
+        except OSError as exc:
+            reason = "is already in use" if exc.errno == 98 else f"cannot be bound ({exc.strerror})"
+            raise OptionError(f"port {port} on {host} {reason}; pass another {flag}") from None
+
+
+def warn_exposed(host: str, what: str, print_fn: Any = print) -> None:
+    """The one warning about a server reachable from other machines."""
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        print_fn(f"warning: {what} listens on {host} and has no authentication: anyone who can reach this machine "
+                 "can connect")  # fmt: skip
+
+
+def build_config(args: argparse.Namespace, method: str):  # -> CapsConfig
+    """The method preset with the run options the user gave (N, alpha, gamma, gate); raises ``OptionError``."""
+    from capsviz.caps import CapsInputError, preset
+
+    overrides = {k: v for k, v in {"n_mcmc": args.n_mcmc, "alpha": args.alpha, "gamma": args.gamma, "gate": args.gate}.items()
+                 if v is not None}  # fmt: skip
+    try:
+        return preset(method, **overrides)
+    except CapsInputError as exc:
+        raise OptionError(str(exc)) from None
+
+
+def load_run(args: argparse.Namespace) -> tuple[Path | None, Any]:
+    """The checked ``--scene`` (None: the bundled one) and the loaded ``--policy`` for ``--task`` on
+    ``--device``; raises ``OptionError`` for a scene or checkpoint that cannot run the task."""
+    from capsviz.envs import check_scene
+    from capsviz.policy.checkpoints import CheckpointError, load_policy
+    from capsviz.sim import SceneError
+
+    try:
+        scene = None if args.scene is None else check_scene(args.task, args.scene)
+        policy = load_policy(args.policy or args.task, device=args.device, task=args.task)
+    except (SceneError, CheckpointError) as exc:
+        raise OptionError(str(exc)) from None
+    return scene, policy
+
+
+def with_default_gamma(command: str, args: argparse.Namespace, policy: Any, config: Any, scene: Path | None) -> Any:
+    """``config`` with gamma calibrated when the user gave no ``--gamma`` and the method gates on a
+    threshold (at ``--trigger-rate``), saying so in one line on stderr."""
+    if args.gamma is not None:
+        return config
+    from capsviz.apps.evaluate import CALIBRATION_EPISODES, with_calibrated_gamma
+
+    config, calibrated = with_calibrated_gamma(args.task, policy, config, scene, target_rate=args.trigger_rate)
+    if calibrated:
+        print(f"capsviz {command}: gamma {config.gamma:.4g} (calibrated: the gate fires on {args.trigger_rate:.0%} of "
+              f"the chunks of {CALIBRATION_EPISODES} greedy episodes; --gamma sets it)", file=sys.stderr)  # fmt: skip
+    return config
