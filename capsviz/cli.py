@@ -61,9 +61,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from capsviz.commands._options import OptionError, fail
+    from capsviz.commands._options import OptionError, check_mujoco_gl, fail
 
     try:
+        check_mujoco_gl()
         return int(args.run(args) or 0)
     except OptionError as exc:  # a bad value a command found before doing anything
         return fail(args.command, str(exc))

@@ -69,7 +69,7 @@ def decode_chunk(
             f"CapsConfig.cut_probs has {len(config.cut_probs)} entries; the model's chunk_len is {length}"
         )
     rows = _context_rows(context)
-    _check_system2_memory(config, rows, length, context_device(context))
+    check_system2_memory(config, rows, length, context_device(context))
     where = f"{type(model).__name__}.{'next_logits' if isinstance(iface, UncachedPrefix) else 'start/extend'}"
     calls = CallCounter()
 
@@ -324,7 +324,7 @@ def system2_bytes(n_iter: int, batch: int, length: int) -> int:
     return n_iter * batch * (SYSTEM2_BYTES_PER_ITERATION + SYSTEM2_BYTES_PER_TOKEN * length)
 
 
-def _check_system2_memory(config: CapsConfig, batch: int, length: int, device: torch.device) -> None:
+def check_system2_memory(config: CapsConfig, batch: int, length: int, device: torch.device) -> None:
     """Refuse up front a System 2 whose trace cannot fit the memory available, instead of running out mid-way."""
     if config.method == "greedy" or config.gate == "never":
         return

@@ -125,6 +125,18 @@ def check_episodes(episodes: int | None, seed: int) -> None:
                           f"(seeds are stored as int64); use --seed {MAX_SEED - (episodes or 1) + 1} or lower")  # fmt: skip
 
 
+MUJOCO_GL_VALUES = ("egl", "osmesa", "glfw", "glx", "", "enable", "enabled", "on", "true", "1",
+                    "disable", "disabled", "off", "false", "0")  # fmt: skip
+"""What MuJoCo accepts in MUJOCO_GL on Linux; anything else makes ``import mujoco`` raise."""
+
+
+def check_mujoco_gl() -> None:
+    """MUJOCO_GL holds a value MuJoCo accepts (every command imports mujoco; a bad value fails that import)."""
+    value = os.environ.get("MUJOCO_GL")
+    if value is not None and value.strip().lower() not in MUJOCO_GL_VALUES:
+        raise OptionError(f"MUJOCO_GL={value!r} is not a value MuJoCo accepts; use MUJOCO_GL=egl (or osmesa), or unset it")
+
+
 def check_cameras() -> None:
     """Camera frames need an off-screen OpenGL that MuJoCo knows (MUJOCO_GL=egl or osmesa here)."""
     value = os.environ.get("MUJOCO_GL", "").strip().lower()

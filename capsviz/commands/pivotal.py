@@ -43,6 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from capsviz.caps import CapsInputError, decode_chunk, preset
+    from capsviz.caps.decoder import check_system2_memory
     from capsviz.caps.tabular import PIVOT_GOOD, TabularTokenModel
 
     from capsviz.commands._options import MAX_N_MCMC, OptionError
@@ -69,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
             (f"CAPS alpha = {a:g} (N = {args.n_mcmc})", preset("caps_always", alpha=a, n_mcmc=args.n_mcmc), None)
             for a in args.alphas
         ]
+        for _, config, _ in methods:  # refuse a budget beyond the memory before any output
+            check_system2_memory(config, args.decisions, model.chunk_len, torch.device("cpu"))
     except CapsInputError as exc:
         print(f"capsviz pivotal: {exc}", file=sys.stderr)
         return 2
@@ -86,10 +89,7 @@ def run(args: argparse.Namespace) -> int:
     seeds = torch.arange(args.decisions) + args.seed * args.decisions
     for name, config, exact in tqdm(methods, desc="methods", unit="method", file=sys.stderr, leave=False):
         start = time.perf_counter()
-        try:
-            decision = decode_chunk(model, torch.zeros(args.decisions), config, seeds=seeds)
-        except CapsInputError as exc:  # e.g. a System-2 trace (N x decisions) larger than the memory
-            raise OptionError(str(exc)) from None
+        decision = decode_chunk(model, torch.zeros(args.decisions), config, seeds=seeds)
         seconds = time.perf_counter() - start
         good = float((decision.tokens[:, 0] == PIVOT_GOOD).double().mean())
         if config.method == "caps":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import mujoco
@@ -26,15 +27,24 @@ def load_mjcf(path: str | Path) -> mujoco.MjModel:
     if not path.is_file():
         reason = "no such file" if not path.exists() else "not a file"
         raise SceneError(f"cannot load MJCF scene {path}: {reason}")
+    # MuJoCo's own warnings (e.g. "XML contains a 'NaN'") would print and write MUJOCO_LOG.TXT in the working
+    # directory; collected here, they are dropped with a refused scene and re-issued as Python warnings otherwise.
+    noted: list[str] = []
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(noted.append)
     try:
         model = mujoco.MjModel.from_xml_path(str(path))
     except Exception as exc:  # mujoco raises ValueError for XML and compile errors; keep any other too
         message = str(exc).strip() or type(exc).__name__
         raise SceneError(f"cannot load MJCF scene {path}: {message}") from exc
+    finally:
+        mujoco.set_mju_user_warning(previous)
     timestep = float(model.opt.timestep)
     if not (math.isfinite(timestep) and timestep > 0):  # MuJoCo compiles both, then steps nothing or NaN
         raise SceneError(f"cannot load MJCF scene {path}: <option timestep> must be a finite number > 0 (got {timestep:g}); "
                          "the bundled scenes use 0.005")  # fmt: skip
+    for message in noted:
+        warnings.warn(f"MuJoCo, loading {path}: {message}", stacklevel=2)
     return model
 
 

@@ -1,0 +1,301 @@
+"""Every bad input gets one clear line: exit code 2 (``CapsInputError`` in the API), exactly one line on stderr,
+no traceback, and nothing deleted or half-written.
+
+The cases are a table. Most run in-process (``capsviz.cli.main`` with an argv; argparse's own errors end in
+``SystemExit(2)``), which is what the console script runs; a handful run as real subprocesses, for what only a
+process shows (the exit status, an environment variable read at import, a port held by another process).
+Each case runs in a work directory holding an earlier run (a recording and its results table) and other
+files; after the case the directory must be byte-identical: nothing deleted, nothing left half-written.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+import torch
+
+from capsviz.caps import CapsConfig, CapsInputError, TabularTokenModel, calibrate_gamma, decode_chunk
+from capsviz.cli import main
+from capsviz.policy.checkpoints import bundled_checkpoint
+from capsviz.sim import scene_path
+
+CAPSVIZ = [sys.executable, "-m", "capsviz"]
+BIG = str(10**12)
+INT64_MAX = str(2**63 - 1)
+
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Bad inputs made once: checkpoints with NaN weights or without a task, scenes with a bad timestep."""
+    from safetensors.torch import load_file, save_file
+
+    root = tmp_path_factory.mktemp("bad-assets")
+    nan_ckpt = root / "nan-checkpoint"
+    shutil.copytree(bundled_checkpoint("fork"), nan_ckpt)
+    weights = load_file(nan_ckpt / "model.safetensors")
+    name = next(k for k, v in weights.items() if v.is_floating_point())
+    weights[name] = weights[name].clone()
+    weights[name].view(-1)[0] = math.nan
+    save_file(weights, nan_ckpt / "model.safetensors")
+    taskless = root / "taskless-checkpoint"
+    shutil.copytree(bundled_checkpoint("fork"), taskless)
+    config = json.loads((taskless / "config.json").read_text())
+    config["task"] = ""
+    (taskless / "config.json").write_text(json.dumps(config))
+    paths = {"nan_ckpt": nan_ckpt, "taskless_ckpt": taskless}
+    bundled = scene_path("fork").read_text()
+    assert 'timestep="0.005"' in bundled
+    for label, value in (("nan", "nan"), ("zero", "0")):
+        scene = root / f"fork_timestep_{label}.xml"
+        scene.write_text(bundled.replace('timestep="0.005"', f'timestep="{value}"'))
+        paths[f"scene_{label}"] = scene
+    return paths
+
+
+@pytest.fixture
+def work(tmp_path: Path, assets: dict[str, Path]) -> dict[str, Path]:
+    """A work directory with an earlier run in it (``run/``: a recording and its results), a plain file and
+    an empty folder; the paths the cases refer to by name."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "episode_0000.rrd").write_bytes(os.urandom(4096))
+    (run / "results.json").write_text('{"per_episode": [{"episode_ix": 0}]}\n')
+    (tmp_path / "file.txt").write_text("not a directory\n")
+    (tmp_path / "folder").mkdir()
+    return {"tmp": tmp_path, "run": run, "file": tmp_path / "file.txt", "folder": tmp_path / "folder",
+            "new": tmp_path / "new", "readonly": Path("/proc/capsviz-out"), **assets}  # fmt: skip
+
+
+def snapshot(root: Path) -> dict[str, bytes | None]:
+    """Every path under ``root`` with its bytes (None for a folder)."""
+    return {str(p.relative_to(root)): (p.read_bytes() if p.is_file() else None) for p in sorted(root.rglob("*"))}
+
+
+# (id, argv): {name} is replaced by a path of the `work` fixture.
+CLI_CASES: list[tuple[str, list[str]]] = [
+    # eval: every numeric option, the output files, the names
+    ("eval-episodes-0", ["eval", "--task", "fork", "--episodes", "0"]),
+    ("eval-episodes-negative", ["eval", "--task", "fork", "--episodes", "-5"]),
+    ("eval-episodes-huge", ["eval", "--task", "fork", "--episodes", BIG]),
+    ("eval-episodes-not-int", ["eval", "--task", "fork", "--episodes", "abc"]),
+    ("eval-seed-negative", ["eval", "--task", "fork", "--seed", "-3"]),
+    ("eval-seed-overflows", ["eval", "--task", "fork", "--seed", INT64_MAX, "--episodes", "2"]),
+    ("eval-trigger-rate-2", ["eval", "--task", "fork", "--trigger-rate", "2"]),
+    ("eval-trigger-rate-nan", ["eval", "--task", "fork", "--trigger-rate", "nan"]),
+    ("eval-trigger-rate-0", ["eval", "--task", "fork", "--trigger-rate", "0"]),
+    ("eval-alpha-nan", ["eval", "--task", "fork", "--alpha", "nan"]),
+    ("eval-alpha-huge", ["eval", "--task", "fork", "--alpha", "1e308"]),
+    ("eval-alpha-below-1", ["eval", "--task", "fork", "--alpha", "0.5"]),
+    ("eval-gamma-nan", ["eval", "--task", "fork", "--gamma", "nan"]),
+    ("eval-gamma-inf", ["eval", "--task", "fork", "--gamma", "inf"]),
+    ("eval-n-mcmc-negative", ["eval", "--task", "fork", "--n-mcmc", "-1"]),
+    ("eval-n-mcmc-huge", ["eval", "--task", "fork", "--n-mcmc", "100000000"]),
+    ("eval-json-directory", ["eval", "--task", "fork", "--episodes", "1", "--json", "{folder}"]),
+    ("eval-json-unwritable", ["eval", "--task", "fork", "--episodes", "1", "--json", "/proc/capsviz.json"]),
+    ("eval-output-dir-is-file", ["eval", "--task", "fork", "--episodes", "1", "--output-dir", "{file}"]),
+    ("eval-unknown-task", ["eval", "--task", "nosuch"]),
+    ("eval-unknown-method", ["eval", "--task", "fork", "--methods", "beam"]),
+    ("eval-unknown-gate", ["eval", "--task", "fork", "--gate", "entropy"]),
+    ("eval-nan-checkpoint", ["eval", "--task", "fork", "--episodes", "1", "--policy", "{nan_ckpt}"]),
+    ("eval-taskless-checkpoint", ["eval", "--task", "fork", "--episodes", "1", "--policy", "{taskless_ckpt}"]),
+    ("eval-missing-checkpoint", ["eval", "--task", "fork", "--episodes", "1", "--policy", "{new}"]),
+    ("eval-scene-timestep-nan", ["eval", "--task", "fork", "--episodes", "1", "--scene", "{scene_nan}"]),
+    ("eval-scene-timestep-0", ["eval", "--task", "fork", "--episodes", "1", "--scene", "{scene_zero}"]),
+    ("eval-scene-missing", ["eval", "--task", "fork", "--episodes", "1", "--scene", "{new}"]),
+    # record: the same run options, and its run directory (an earlier run is in {run})
+    ("record-episodes-0", ["record", "--task", "fork", "--episodes", "0", "--out", "{new}"]),
+    ("record-episodes-huge", ["record", "--task", "fork", "--episodes", BIG, "--out", "{new}"]),
+    ("record-seed-negative", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--seed", "-1"]),
+    ("record-seed-overflows", ["record", "--task", "fork", "--episodes", "2", "--out", "{new}", "--seed", INT64_MAX]),
+    ("record-seed-negative-overwrite", ["record", "--task", "fork", "--episodes", "1", "--out", "{run}", "--overwrite", "--seed", "-1"]),
+    ("record-alpha-nan-overwrite", ["record", "--task", "fork", "--episodes", "1", "--out", "{run}", "--overwrite", "--alpha", "nan"]),
+    ("record-alpha-huge", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--alpha", "1e308"]),
+    ("record-gamma-nan", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--gamma", "nan"]),
+    ("record-n-mcmc-negative", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--n-mcmc", "-1"]),
+    ("record-n-mcmc-huge", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--n-mcmc", "100000000"]),
+    ("record-trigger-rate-2", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--trigger-rate", "2"]),
+    ("record-unknown-method", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--method", "beam"]),
+    ("record-unknown-gate", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--gate", "entropy"]),
+    ("record-out-not-empty", ["record", "--task", "fork", "--episodes", "1", "--out", "{run}"]),
+    ("record-out-is-file", ["record", "--task", "fork", "--episodes", "1", "--out", "{file}"]),
+    ("record-out-read-only", ["record", "--task", "fork", "--episodes", "1", "--out", "{readonly}"]),
+    ("record-nan-checkpoint-overwrite", ["record", "--task", "fork", "--episodes", "1", "--out", "{run}", "--overwrite", "--policy", "{nan_ckpt}"]),
+    ("record-taskless-checkpoint", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--policy", "{taskless_ckpt}"]),
+    ("record-other-task-checkpoint", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--policy", str(bundled_checkpoint("stack"))]),
+    ("record-scene-timestep-nan-overwrite", ["record", "--task", "fork", "--episodes", "1", "--out", "{run}", "--overwrite", "--scene", "{scene_nan}"]),
+    ("record-scene-timestep-0", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--scene", "{scene_zero}"]),
+    ("record-episodes-missing", ["record", "--task", "fork", "--out", "{new}"]),
+    # live: the run options and its servers
+    ("live-episodes-0", ["live", "--episodes", "0"]),
+    ("live-seed-negative", ["live", "--seed", "-1"]),
+    ("live-alpha-nan", ["live", "--alpha", "nan"]),
+    ("live-gamma-nan", ["live", "--gamma", "nan"]),
+    ("live-n-mcmc-negative", ["live", "--n-mcmc", "-1"]),
+    ("live-trigger-rate-nan", ["live", "--trigger-rate", "nan"]),
+    ("live-unknown-method", ["live", "--method", "beam"]),
+    ("live-web-port-out-of-range", ["live", "--web-port", "70000"]),
+    ("live-viser-port-0", ["live", "--viser-port", "0"]),
+    ("live-same-ports", ["live", "--web-port", "{free_port}", "--grpc-port", "{free_port}"]),
+    ("live-web-port-busy", ["live", "--web-port", "{busy_port}", "--grpc-port", "{free_port}"]),
+    ("live-grpc-port-busy", ["live", "--grpc-port", "{busy_port}", "--web-port", "{free_port}"]),
+    ("live-record-dir-read-only", ["live", "--record-dir", "{readonly}", "--headless"]),
+    ("live-connect-and-headless", ["live", "--connect", "--headless"]),
+    ("live-nan-checkpoint", ["live", "--headless", "--policy", "{nan_ckpt}", "--record-dir", "{new}"]),
+    # inspect
+    ("inspect-missing-path", ["inspect", "{new}", "--summary"]),
+    ("inspect-worst-negative", ["inspect", "{run}", "--summary", "--worst", "-1"]),
+    ("inspect-not-a-recording", ["inspect", "{file}", "--summary"]),
+    # pivotal
+    ("pivotal-decisions-0", ["pivotal", "--decisions", "0"]),
+    ("pivotal-eps-2", ["pivotal", "--eps", "2"]),
+    ("pivotal-eps-nan", ["pivotal", "--eps", "nan"]),
+    ("pivotal-futures-1", ["pivotal", "--futures", "1"]),
+    ("pivotal-futures-huge", ["pivotal", "--futures", BIG]),
+    ("pivotal-n-mcmc-negative", ["pivotal", "--n-mcmc", "-1"]),
+    ("pivotal-alpha-nan", ["pivotal", "--alphas", "nan"]),
+    ("pivotal-memory", ["pivotal", "--decisions", "1000000", "--n-mcmc", "10000"]),
+    ("pivotal-seed-negative", ["pivotal", "--seed", "-1"]),
+    # train, demos, bench, the top level
+    ("train-steps-0", ["train", "--dataset", "{folder}", "--out", "{new}", "--steps", "0"]),
+    ("train-lr-nan", ["train", "--dataset", "{folder}", "--out", "{new}", "--lr", "nan"]),
+    ("train-dataset-missing", ["train", "--dataset", "{new}", "--out", "{tmp}/ckpt"]),
+    ("train-out-not-empty", ["train", "--dataset", "{folder}", "--out", "{run}"]),
+    ("demos-episodes-0", ["demos", "--task", "fork", "--episodes", "0", "--out", "{new}"]),
+    ("demos-noise-nan", ["demos", "--task", "fork", "--episodes", "1", "--out", "{new}", "--noise", "nan"]),
+    ("demos-unknown-task", ["demos", "--task", "nosuch", "--episodes", "1", "--out", "{new}"]),
+    ("demos-out-is-file", ["demos", "--task", "fork", "--episodes", "1", "--out", "{file}"]),
+    ("bench-unknown", ["bench", "nosuch"]),
+    ("unknown-command", ["nosuch"]),
+    ("unknown-option", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--bogus"]),
+]
+
+SUBPROCESS_CASES: list[tuple[str, list[str], dict[str, str]]] = [
+    ("eval-episodes-negative", ["eval", "--task", "fork", "--episodes", "-5"], {}),
+    ("record-seed-negative-overwrite", ["record", "--task", "fork", "--episodes", "1", "--out", "{run}", "--overwrite", "--seed", "-1"], {}),
+    ("record-cameras-bogus-gl", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--cameras"], {"MUJOCO_GL": "bogus"}),
+    ("record-cameras-gl-off", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--cameras"], {"MUJOCO_GL": "off"}),
+    ("record-scene-timestep-nan", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--scene", "{scene_nan}"], {}),
+    ("live-grpc-port-busy", ["live", "--grpc-port", "{busy_port}", "--web-port", "{free_port}"], {}),
+]
+
+
+@pytest.fixture
+def ports() -> Iterator[dict[str, str]]:
+    """A port another socket listens on (busy) and one nobody does (free)."""
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen()
+    probe = socket.socket()
+    probe.bind(("127.0.0.1", 0))
+    free = probe.getsockname()[1]
+    probe.close()
+    yield {"busy_port": str(busy.getsockname()[1]), "free_port": str(free)}
+    busy.close()
+
+
+def fill(argv: list[str], names: dict[str, object]) -> list[str]:
+    return [arg.format(**{k: str(v) for k, v in names.items()}) for arg in argv]
+
+
+def assert_one_clean_line(stderr: str, case: str) -> None:
+    lines = stderr.splitlines()
+    assert len(lines) == 1, f"{case}: expected one line on stderr, got {len(lines)}:\n{stderr}"
+    assert "Traceback" not in stderr and lines[0].startswith("capsviz"), f"{case}: {stderr}"
+
+
+@pytest.mark.parametrize(("case", "argv"), CLI_CASES, ids=[c for c, _ in CLI_CASES])
+def test_a_bad_command_line_gets_one_line_exit_2_and_changes_nothing(
+    case: str, argv: list[str], work: dict[str, Path], ports: dict[str, str], capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:  # fmt: skip
+    monkeypatch.chdir(work["tmp"])  # live records under ./recordings by default: it must not even create that
+    before = snapshot(work["tmp"])
+    try:
+        code = main(fill(argv, work | ports))
+    except SystemExit as exc:  # argparse's own errors
+        code = exc.code
+    captured = capsys.readouterr()
+    assert code == 2, f"{case}: exit code {code}\n{captured.err}"
+    assert_one_clean_line(captured.err, case)
+    assert snapshot(work["tmp"]) == before, f"{case}: the work directory changed"
+
+
+@pytest.mark.parametrize(("case", "argv", "env"), SUBPROCESS_CASES, ids=[c for c, _, _ in SUBPROCESS_CASES])
+def test_a_bad_command_line_fails_the_same_in_a_real_process(
+    case: str, argv: list[str], env: dict[str, str], work: dict[str, Path], ports: dict[str, str]
+) -> None:
+    before = snapshot(work["tmp"])
+    proc = subprocess.run([*CAPSVIZ, *fill(argv, work | ports)], cwd=work["tmp"], env=os.environ | env,
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 2, f"{case}: exit code {proc.returncode}\n{proc.stderr}"
+    assert_one_clean_line(proc.stderr, case)
+    assert snapshot(work["tmp"]) == before, f"{case}: the work directory changed"
+
+
+class _Misbehaving:
+    """A TokenModel that breaks its contract in one way (``kind``)."""
+
+    def __init__(self, kind: str) -> None:
+        self.kind, self.vocab_size, self.chunk_len = kind, 4, 3
+
+    def next_logits(self, context: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        rows = context.shape[0]
+        if self.kind == "extra-row":
+            return torch.zeros(rows + 1, self.vocab_size)
+        if self.kind == "meta":
+            return torch.zeros(rows, self.vocab_size, device="meta")
+        return torch.full((rows, self.vocab_size), math.nan)  # "nan"
+
+
+def _tabular() -> TabularTokenModel:
+    return TabularTokenModel.pivotal_window(0.4, 0.6, 4)
+
+
+API_CASES: list[tuple[str, Callable[[], object], str]] = [
+    ("logits-with-B+1-rows", lambda: decode_chunk(_Misbehaving("extra-row"), torch.zeros(3), CapsConfig()), r"shape \(4, 4\).*\[3, 4\]"),
+    ("logits-with-B+1-rows-always-on", lambda: decode_chunk(_Misbehaving("extra-row"), torch.zeros(3), CapsConfig(gate="always")), r"\[3, 4\]"),
+    ("logits-on-meta", lambda: decode_chunk(_Misbehaving("meta"), torch.zeros(2), CapsConfig()), "meta device"),
+    ("nan-logits", lambda: decode_chunk(_Misbehaving("nan"), torch.zeros(2), CapsConfig()), "NaN or inf logits"),
+    ("nan-logits-always-on", lambda: decode_chunk(_Misbehaving("nan"), torch.zeros(2), CapsConfig(gate="always")), "NaN or inf logits"),
+    ("empty-batch-caps-always", lambda: decode_chunk(_tabular(), torch.zeros(0), CapsConfig(gate="always")), "empty batch"),
+    ("empty-batch-greedy", lambda: decode_chunk(_tabular(), torch.zeros(0), CapsConfig(method="greedy")), "empty batch"),
+    ("0-d-context", lambda: decode_chunk(_tabular(), torch.tensor(0.0), CapsConfig()), "leading batch dimension"),
+    ("trace-beyond-memory", lambda: decode_chunk(_tabular(), torch.zeros(4000), CapsConfig(gate="always", n_mcmc=10**8)), "GB"),
+    ("config-bools-and-strings", lambda: CapsConfig(alpha=True, gamma=True, use_prefix_cache="no"), "alpha"),  # type: ignore[arg-type]
+    ("config-use-prefix-cache-string", lambda: CapsConfig(use_prefix_cache="no"), "use_prefix_cache"),  # type: ignore[arg-type]
+    ("config-gamma-bool", lambda: CapsConfig(gamma=True), "gamma"),
+    ("config-gamma-nan", lambda: CapsConfig(gamma=math.nan), "gamma"),
+    ("config-alpha-huge", lambda: CapsConfig(alpha=1e308), "alpha"),
+    ("config-n-mcmc-bool", lambda: CapsConfig(n_mcmc=True), "n_mcmc"),
+    ("config-n-mcmc-string", lambda: CapsConfig(n_mcmc="5"), "n_mcmc"),  # type: ignore[arg-type]
+    ("config-cut-probs-string", lambda: CapsConfig(cut_probs="ab"), "cut_probs"),  # type: ignore[arg-type]
+    ("config-cut-probs-number", lambda: CapsConfig(cut_probs=1.0), "cut_probs"),  # type: ignore[arg-type]
+    ("config-gate-rate-bool", lambda: CapsConfig(gate_rate=True), "gate_rate"),
+    ("calibrate-gamma-string", lambda: calibrate_gamma("abc", 0.25), "gate_values"),  # type: ignore[arg-type]
+    ("calibrate-gamma-strings", lambda: calibrate_gamma(["a", "b"], 0.25), "gate_values"),  # type: ignore[list-item]
+    ("calibrate-gamma-rate-bool", lambda: calibrate_gamma([0.1, 0.2], True), "target_rate"),
+    ("calibrate-gamma-nan", lambda: calibrate_gamma([0.1, math.nan], 0.25), "finite"),
+]
+
+
+@pytest.mark.parametrize(("case", "call", "message"), API_CASES, ids=[c for c, _, _ in API_CASES])
+def test_a_bad_api_input_raises_caps_input_error_with_one_line(case: str, call: Callable[[], object], message: str) -> None:
+    with pytest.raises(CapsInputError, match=message) as info:
+        call()
+    assert "\n" not in str(info.value), f"{case}: {info.value}"
+
+
+def test_the_table_covers_every_command_and_the_api() -> None:
+    """Every command of this table's time has cases (the counts are in docs/reliability.md)."""
+    commands = {argv[0] for _, argv in CLI_CASES}
+    assert {"eval", "record", "live", "inspect", "pivotal", "train", "demos", "bench"} <= commands
+    assert len(CLI_CASES) + len(SUBPROCESS_CASES) + len(API_CASES) >= 100
