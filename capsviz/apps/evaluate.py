@@ -14,11 +14,12 @@ from pathlib import Path
 
 import torch
 
-from capsviz.caps import CapsConfig, calibrate_gamma, preset
+from capsviz.caps import PRESETS, CapsConfig, calibrate_gamma, preset
+from capsviz.caps.config import PAPER_METHODS
 from capsviz.runtime import EpisodeEnded, run_episodes
 from capsviz.runtime.events import ChunkDecided
 
-DEFAULT_METHODS = ("greedy", "sample", "best_of_n", "mh_alpha1", "caps_always", "caps")
+DEFAULT_METHODS = PAPER_METHODS
 CALIBRATION_SEED_OFFSET = 1_000_000
 
 
@@ -55,12 +56,13 @@ class MethodResult:
 
 
 def method_config(name: str, n_mcmc: int, alpha: float, gamma: float, gate: str | None = None) -> CapsConfig:
-    """The preset ``name`` with the run's N and gamma, its alpha unless the preset fixes alpha = 1, and
-    ``gate`` for gated CAPS (the other presets fix their gate)."""
+    """The preset ``name`` with the run's N and gamma; its alpha where it samples p^alpha and does not fix
+    alpha (mh_alpha1 keeps 1), and ``gate`` where it gates on one (the others fix theirs)."""
+    fixed = PRESETS[name]
     overrides: dict[str, object] = {"n_mcmc": n_mcmc, "gamma": gamma}
-    if name in ("caps", "caps_always"):
+    if fixed.get("method") in ("caps", "smc") and "alpha" not in fixed:
         overrides["alpha"] = alpha
-    if name == "caps" and gate is not None:
+    if gate is not None and "gate" not in fixed and fixed.get("method") != "greedy":
         overrides["gate"] = gate
     return preset(name, **overrides)
 

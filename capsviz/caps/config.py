@@ -138,6 +138,10 @@ the unsharpened distribution (alpha = 1), always-on CAPS and gated CAPS; and Sys
 Carlo on the same target instead of MH, always on and gated."""
 
 
+PAPER_METHODS: tuple[str, ...] = ("greedy", "sample", "best_of_n", "mh_alpha1", "caps_always", "caps")
+"""The presets of the paper's comparison (``capsviz eval``'s default)."""
+
+
 def preset(name: str, **overrides: object) -> CapsConfig:
     """``CapsConfig`` for one of ``PRESETS`` (e.g. ``preset("caps", gamma=0.8, n_mcmc=10)``)."""
     if name not in PRESETS:
@@ -147,4 +151,4 @@ def preset(name: str, **overrides: object) -> CapsConfig:
     return CapsConfig(**fields)  # type: ignore[arg-type]
 
 
-__all__ = ["CapsConfig", "GateMetric", "Method", "GATE_METRICS", "MAX_ALPHA", "METHODS", "PRESETS", "preset"]
+__all__ = ["CapsConfig", "GateMetric", "Method", "GATE_METRICS", "MAX_ALPHA", "METHODS", "PAPER_METHODS", "PRESETS", "preset"]

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from capsviz.caps.config import GATE_METRICS, MAX_ALPHA, PRESETS
+from capsviz.caps.config import GATE_METRICS, MAX_ALPHA, PAPER_METHODS, PRESETS
 
 MAX_EPISODES = 1_000_000
 """Most episodes one command runs: the seeds are held in memory, and a run this long takes days."""
@@ -63,7 +63,7 @@ def add_run_options(
     parser.add_argument("--scene", type=Path, default=None, metavar="PATH", help=SCENE_HELP)
     methods = ", ".join(PRESETS)
     if many_methods:
-        parser.add_argument("--methods", nargs="+", default=None, metavar="METHOD", help=f"method presets: {methods} (default: all)")
+        parser.add_argument("--methods", nargs="+", default=None, metavar="METHOD", help=f"method presets: {methods} (default: {', '.join(PAPER_METHODS)})")
     else:
         parser.add_argument("--method", default=method_default, metavar="METHOD",
                             help=f"method preset: {methods} (default {method_default})")  # fmt: skip
