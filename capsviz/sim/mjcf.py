@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 import warnings
 from pathlib import Path
@@ -33,7 +34,7 @@ def load_mjcf(path: str | Path) -> mujoco.MjModel:
     previous = mujoco.get_mju_user_warning()
     mujoco.set_mju_user_warning(noted.append)
     try:
-        model = mujoco.MjModel.from_xml_path(str(path))
+        model = copy.copy(_compiled(str(path.resolve()), path.stat().st_mtime_ns, path.stat().st_size))
     except Exception as exc:  # mujoco raises ValueError for XML and compile errors; keep any other too
         message = str(exc).strip() or type(exc).__name__
         raise SceneError(f"cannot load MJCF scene {path}: {message}") from exc
@@ -45,6 +46,19 @@ def load_mjcf(path: str | Path) -> mujoco.MjModel:
                          "the bundled scenes use 0.005")  # fmt: skip
     for message in noted:
         warnings.warn(f"MuJoCo, loading {path}: {message}", stacklevel=2)
+    return model
+
+
+_CACHE: dict[tuple[str, int, int], mujoco.MjModel] = {}
+
+
+def _compiled(path: str, mtime_ns: int, size: int) -> mujoco.MjModel:
+    """The compiled model of a scene file as it is now (keyed by its modification time and size): compiling
+    the XML costs far more than copying the model, and branching makes an environment per branch."""
+    key = (path, mtime_ns, size)
+    model = _CACHE.get(key)
+    if model is None:
+        model = _CACHE[key] = mujoco.MjModel.from_xml_path(path)
     return model
 
 
