@@ -164,6 +164,12 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("pivotal-alpha-nan", ["pivotal", "--alphas", "nan"]),
     ("pivotal-memory", ["pivotal", "--decisions", "1000000", "--n-mcmc", "10000"]),
     ("pivotal-seed-negative", ["pivotal", "--seed", "-1"]),
+    # replay, branch (recordings are only read)
+    ("replay-missing-recording", ["replay", "{new}", "--verify"]),
+    ("replay-not-a-recording", ["replay", "{file}", "--verify"]),
+    ("branch-samples-0", ["branch", "{run}/episode_0000.rrd", "--chunk", "0", "--out", "{new}", "--samples", "0"]),
+    ("branch-out-not-empty", ["branch", "{run}/episode_0000.rrd", "--chunk", "0", "--out", "{run}"]),
+    ("branch-not-a-recording", ["branch", "{run}/episode_0000.rrd", "--chunk", "0", "--out", "{new}"]),
     # train, demos, bench, the top level
     ("train-steps-0", ["train", "--dataset", "{folder}", "--out", "{new}", "--steps", "0"]),
     ("train-lr-nan", ["train", "--dataset", "{folder}", "--out", "{new}", "--lr", "nan"]),
@@ -297,5 +303,5 @@ def test_a_bad_api_input_raises_caps_input_error_with_one_line(case: str, call: 
 def test_the_table_covers_every_command_and_the_api() -> None:
     """Every command of this table's time has cases (the counts are in docs/reliability.md)."""
     commands = {argv[0] for _, argv in CLI_CASES}
-    assert {"eval", "record", "live", "inspect", "pivotal", "train", "demos", "bench"} <= commands
+    assert {"eval", "record", "live", "inspect", "pivotal", "train", "demos", "bench", "replay", "branch"} <= commands
     assert len(CLI_CASES) + len(SUBPROCESS_CASES) + len(API_CASES) >= 100
