@@ -51,7 +51,10 @@ def assets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     config = json.loads((taskless / "config.json").read_text())
     config["task"] = ""
     (taskless / "config.json").write_text(json.dumps(config))
-    paths = {"nan_ckpt": nan_ckpt, "taskless_ckpt": taskless}
+    recorded = root / "recorded"  # a real earlier run: one greedy episode
+    assert main(["record", "--task", "fork", "--episodes", "1", "--out", str(recorded), "--method", "greedy",
+                 "--recorder", "loop", "--no-lookahead", "--quiet"]) == 0  # fmt: skip
+    paths = {"nan_ckpt": nan_ckpt, "taskless_ckpt": taskless, "recorded": recorded}
     bundled = scene_path("fork").read_text()
     assert 'timestep="0.005"' in bundled
     for label, value in (("nan", "nan"), ("zero", "0")):
@@ -66,13 +69,12 @@ def work(tmp_path: Path, assets: dict[str, Path]) -> dict[str, Path]:
     """A work directory with an earlier run in it (``run/``: a recording and its results), a plain file and
     an empty folder; the paths the cases refer to by name."""
     run = tmp_path / "run"
-    run.mkdir()
-    (run / "episode_0000.rrd").write_bytes(os.urandom(4096))
-    (run / "results.json").write_text('{"per_episode": [{"episode_ix": 0}]}\n')
+    shutil.copytree(assets["recorded"], run)
+    assert (run / "episode_0000.rrd").is_file() and (run / "results.json").is_file()
     (tmp_path / "file.txt").write_text("not a directory\n")
     (tmp_path / "folder").mkdir()
-    return {"tmp": tmp_path, "run": run, "file": tmp_path / "file.txt", "folder": tmp_path / "folder",
-            "new": tmp_path / "new", "readonly": Path("/proc/capsviz-out"), **assets}  # fmt: skip
+    return {**assets, "tmp": tmp_path, "run": run, "file": tmp_path / "file.txt", "folder": tmp_path / "folder",
+            "new": tmp_path / "new", "readonly": Path("/proc/capsviz-out")}  # fmt: skip
 
 
 def snapshot(root: Path) -> dict[str, bytes | None]:
@@ -154,6 +156,9 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("inspect-missing-path", ["inspect", "{new}", "--summary"]),
     ("inspect-worst-negative", ["inspect", "{run}", "--summary", "--worst", "-1"]),
     ("inspect-not-a-recording", ["inspect", "{file}", "--summary"]),
+    ("inspect-connect-nobody-listens", ["inspect", "{run}", "--connect", "rerun+http://127.0.0.1:{free_port}/proxy"]),
+    ("inspect-connect-not-a-url", ["inspect", "{run}", "--connect", "localhost:9876"]),
+    ("inspect-rerun-port-busy", ["inspect", "{run}", "--rerun", "--web-port", "{busy_port}", "--grpc-port", "{free_port}"]),
     # pivotal
     ("pivotal-decisions-0", ["pivotal", "--decisions", "0"]),
     ("pivotal-eps-2", ["pivotal", "--eps", "2"]),
@@ -167,9 +172,11 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     # replay, branch (recordings are only read)
     ("replay-missing-recording", ["replay", "{new}", "--verify"]),
     ("replay-not-a-recording", ["replay", "{file}", "--verify"]),
+    ("replay-without-verify", ["replay", "{run}/episode_0000.rrd"]),
     ("branch-samples-0", ["branch", "{run}/episode_0000.rrd", "--chunk", "0", "--out", "{new}", "--samples", "0"]),
     ("branch-out-not-empty", ["branch", "{run}/episode_0000.rrd", "--chunk", "0", "--out", "{run}"]),
-    ("branch-not-a-recording", ["branch", "{run}/episode_0000.rrd", "--chunk", "0", "--out", "{new}"]),
+    ("branch-not-a-recording", ["branch", "{file}", "--chunk", "0", "--out", "{new}"]),
+    ("branch-chunk-out-of-range", ["branch", "{run}/episode_0000.rrd", "--chunk", "100000", "--out", "{new}"]),
     # train, demos, bench, the top level
     ("train-steps-0", ["train", "--dataset", "{folder}", "--out", "{new}", "--steps", "0"]),
     ("train-lr-nan", ["train", "--dataset", "{folder}", "--out", "{new}", "--lr", "nan"]),

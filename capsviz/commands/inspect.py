@@ -36,7 +36,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the report as JSON ('-' for stdout)")
     parser.add_argument("--plots", type=Path, default=None, metavar="DIR", help="write PNG plots (entropy/gate/drift per episode, trigger-rate histogram)")
     parser.add_argument("--worst", type=int, default=5, metavar="N", help="worst episodes detailed in --summary (default 5)")
-    parser.add_argument("--rerun", action="store_true", help="serve the recordings in Rerun's web viewer instead")
+    rerun = parser.add_mutually_exclusive_group()
+    rerun.add_argument("--rerun", "--serve", action="store_true", dest="rerun",
+                       help="serve the recordings in Rerun's web viewer instead (--serve is the same)")  # fmt: skip
+    rerun.add_argument("--connect", nargs="?", const="rerun+http://127.0.0.1:9876/proxy", default=None, metavar="URL",
+                       help="send the recordings to a Rerun viewer you already run (default URL "
+                            "rerun+http://127.0.0.1:9876/proxy), then exit")  # fmt: skip
     add_server_options(parser, viser_port=DEFAULT_PORT, web_port=DEFAULT_WEB_PORT, grpc_port=DEFAULT_GRPC_PORT,
                        web_help="Rerun web viewer port with --rerun", grpc_help="Rerun gRPC server port with --rerun")  # fmt: skip
     parser.add_argument("--port", type=int, default=None, metavar="PORT",
@@ -76,6 +81,22 @@ def run(args: argparse.Namespace) -> int:
             return fail(str(exc))
         # With `--json -` stdout carries the JSON document alone; the text goes to stderr.
         print(divergence.describe(), file=sys.stderr if str(args.json) == "-" else sys.stdout)
+    if args.connect is not None:
+        from urllib.parse import urlsplit
+
+        from capsviz.apps.rerun_web import listening
+
+        url = urlsplit(args.connect)
+        if not url.scheme.startswith("rerun") or url.hostname is None or url.port is None:
+            return fail(f"--connect {args.connect!r} is not a Rerun gRPC URL such as rerun+http://127.0.0.1:9876/proxy")
+        if not listening(url.hostname, url.port):
+            return fail(f"no Rerun viewer answers at {args.connect}; start one ('rerun') or pass its URL to --connect")
+        try:
+            _send_recordings(files, args.connect)
+        except Exception as exc:  # rerun raises its own types for an unreachable or bad URL
+            return fail(f"could not send the recordings to {args.connect}: {' '.join(str(exc).split())}")
+        print(f"sent {len(files)} recording(s) to {args.connect}", file=sys.stderr)
+        return 0
     if args.rerun:
         return serve_rerun(files, args.host, args.web_port, args.grpc_port)
     if not (args.summary or args.json is not None or args.plots is not None):
