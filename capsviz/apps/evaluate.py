@@ -16,6 +16,7 @@ import torch
 
 from capsviz.caps import PRESETS, CapsConfig, calibrate_gamma, preset
 from capsviz.caps.config import PAPER_METHODS
+from capsviz.caps.gate_metrics import THRESHOLDED_GATES
 from capsviz.runtime import EpisodeEnded, run_episodes
 from capsviz.runtime.events import ChunkDecided
 
@@ -87,7 +88,6 @@ def calibrate(
     return calibrate_gamma(torch.tensor(values), target_rate, gate), first
 
 
-THRESHOLDED_GATES = ("mean_entropy", "max_entropy", "min_prob")
 CALIBRATION_EPISODES, TARGET_RATE = 50, 0.25
 """How ``capsviz eval``, ``record`` and ``live`` calibrate gamma when none is given."""
 

@@ -18,6 +18,7 @@ if TYPE_CHECKING:
     from capsviz.caps.decoder import decode_chunk
     from capsviz.caps.errors import CapsInputError
     from capsviz.caps.gate import calibrate_gamma, token_entropy
+    from capsviz.caps.gate_metrics import GATES, GateSpec
     from capsviz.caps.mh import acceptance_log_ratio
     from capsviz.caps.model import Context, GraftingPrefixCache, PrefixCacheModel, TokenModel, index_context
     from capsviz.caps.scoring import score_chunk
@@ -30,6 +31,7 @@ _MODULE_OF: dict[str, str] = {
     "decode_chunk": "decoder",
     "CapsInputError": "errors",
     **dict.fromkeys(("calibrate_gamma", "token_entropy"), "gate"),
+    **dict.fromkeys(("GATES", "GateSpec"), "gate_metrics"),
     "acceptance_log_ratio": "mh",
     **dict.fromkeys(("Context", "GraftingPrefixCache", "PrefixCacheModel", "TokenModel", "index_context"), "model"),
     "score_chunk": "scoring",

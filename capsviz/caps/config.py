@@ -7,9 +7,11 @@ from dataclasses import dataclass, replace
 from typing import Literal, get_args
 
 from capsviz.caps.errors import CapsInputError
+from capsviz.caps.gate_metrics import GATES
 
 GateMetric = Literal["mean_entropy", "max_entropy", "min_prob", "random", "always", "never"]
-"""How the gate scores a greedy chunk, and when System 2 fires:
+"""How the gate scores a greedy chunk, and when System 2 fires (the registry ``capsviz.caps.gate_metrics.GATES``
+holds each one's value and rule; the names here are the same, for type checkers):
 
 - ``mean_entropy`` (the paper's inverse contextual SNR): mean Shannon entropy (nats) of the per-token
   distributions along the greedy chunk; fires when it exceeds ``gamma``.
@@ -30,7 +32,7 @@ Method = Literal["caps", "smc", "greedy", "sample", "best_of_n"]
 - ``best_of_n``: ``n_mcmc`` chunks sampled at temperature 1; the one of highest base log-prob wins.
 """
 
-GATE_METRICS: tuple[str, ...] = get_args(GateMetric)
+GATE_METRICS: tuple[str, ...] = tuple(GATES)
 METHODS: tuple[str, ...] = get_args(Method)
 MAX_ALPHA = 1000.0
 """Largest sharpening exponent: beyond it ``alpha * log p`` differences overflow float64 for masked tokens
@@ -83,8 +85,8 @@ class CapsConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise CapsInputError(f"CapsConfig.method must be one of {', '.join(METHODS)} (got {self.method!r})")
-        if self.gate not in GATE_METRICS:
-            raise CapsInputError(f"CapsConfig.gate must be one of {', '.join(GATE_METRICS)} (got {self.gate!r})")
+        if not isinstance(self.gate, str) or self.gate not in GATES:
+            raise CapsInputError(f"CapsConfig.gate must be one of {', '.join(GATES)} (got {self.gate!r})")
         if not (_is_number(self.alpha) and 1.0 <= self.alpha <= MAX_ALPHA):
             raise CapsInputError(f"CapsConfig.alpha must be a number from 1 to {MAX_ALPHA:g} (got {self.alpha!r})")
         if not (_is_int(self.n_mcmc) and self.n_mcmc >= 0):

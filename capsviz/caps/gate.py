@@ -7,8 +7,8 @@ from collections.abc import Sequence
 
 import torch
 
-from capsviz.caps import rng
-from capsviz.caps.config import GATE_METRICS, CapsConfig, GateMetric
+from capsviz.caps.config import CapsConfig, GateMetric
+from capsviz.caps.gate_metrics import GATES, THRESHOLDED_GATES, GateSpec
 from capsviz.caps.errors import CapsInputError
 
 
@@ -18,27 +18,30 @@ def token_entropy(log_probs: torch.Tensor) -> torch.Tensor:
 
 
 def gate_value(metric: GateMetric, entropy: torch.Tensor, greedy_logp: torch.Tensor, seeds: torch.Tensor) -> torch.Tensor:
-    """``[B]`` float64 gate metric from ``[B, L]`` entropies and greedy-token log-probs."""
-    if metric == "max_entropy":
-        return entropy.max(dim=-1).values
-    if metric == "min_prob":
-        return greedy_logp.min(dim=-1).values.exp()
-    if metric == "random":
-        return rng.uniform(seeds, rng.STREAM_GATE)
-    return entropy.mean(dim=-1)  # mean_entropy, and the value reported for always / never
+    """``[B]`` float64 gate metric from ``[B, L]`` entropies and greedy-token log-probs (``GATES[metric].value``)."""
+    return _spec(metric).value(entropy, greedy_logp, seeds)
 
 
 def gate_fires(config: CapsConfig, value: torch.Tensor) -> torch.Tensor:
-    """``[B]`` bool: System 2 runs on this item."""
-    if config.method == "greedy" or config.gate == "never":
+    """``[B]`` bool: System 2 runs on this item (by ``GATES[config.gate].rule``; never under greedy)."""
+    rule = _spec(config.gate).rule
+    if config.method == "greedy" or rule == "never":
         return torch.zeros_like(value, dtype=torch.bool)
-    if config.gate == "always":
+    if rule == "always":
         return torch.ones_like(value, dtype=torch.bool)
-    if config.gate == "min_prob":
+    if rule == "above_gamma":
+        return value > config.gamma
+    if rule == "below_gamma":
         return value < config.gamma
-    if config.gate == "random":
+    if rule == "below_rate":
         return value < config.gate_rate
-    return value > config.gamma
+    raise CapsInputError(f"gate {config.gate!r} has an unknown firing rule {rule!r}")
+
+
+def _spec(metric: str) -> GateSpec:
+    if metric not in GATES:
+        raise CapsInputError(f"unknown gate metric {metric!r}; valid gates: {', '.join(GATES)}")
+    return GATES[metric]
 
 
 def calibrate_gamma(
@@ -53,13 +56,13 @@ def calibrate_gamma(
         gate: the metric the values were measured with (``min_prob`` fires below gamma, entropies above).
 
     Returns:
-        gamma such that ``mean(value > gamma)`` (``value < gamma`` for ``min_prob``) is as close to the
-        target as the data's ties allow.
+        gamma such that ``mean(value > gamma)`` (``value < gamma`` for a metric that fires below gamma,
+        such as ``min_prob``) is as close to the target as the data's ties allow.
     """
-    if gate not in ("mean_entropy", "max_entropy", "min_prob"):
+    if not isinstance(gate, str) or gate not in THRESHOLDED_GATES:
         raise CapsInputError(
-            f"calibrate_gamma needs a thresholded gate metric (mean_entropy, max_entropy, min_prob); got {gate!r}"
-            + ("" if gate in GATE_METRICS else f" (valid gates: {', '.join(GATE_METRICS)})")
+            f"calibrate_gamma needs a thresholded gate metric ({', '.join(THRESHOLDED_GATES)}); got {gate!r}"
+            + ("" if isinstance(gate, str) and gate in GATES else f" (valid gates: {', '.join(GATES)})")
         )
     if isinstance(target_rate, bool) or not (isinstance(target_rate, (int, float)) and 0.0 < target_rate < 1.0):
         raise CapsInputError(f"calibrate_gamma target_rate must be a number in (0, 1) (got {target_rate!r})")
@@ -76,7 +79,7 @@ def calibrate_gamma(
     ordered = values.sort().values
     n = ordered.numel()
     k = min(max(int(round(target_rate * n)), 0), n)  # number of chunks that should fire
-    if gate == "min_prob":  # fires below gamma: gamma sits just above the k-th smallest value
+    if GATES[gate].rule == "below_gamma":  # gamma sits just above the k-th smallest value
         return math.nextafter(float(ordered[k - 1]), math.inf) if k > 0 else float(ordered[0])
     # fires above gamma: gamma sits at the (n-k)-th smallest value (strictly-above leaves exactly k, ties aside)
     return float(ordered[n - k - 1]) if k < n else math.nextafter(float(ordered[0]), -math.inf)
