@@ -2,8 +2,9 @@
 
 A first action a_good (probability eps) leads to one certain future; a_bad (eps' > eps) to N dispersed
 futures. Greedy takes a_bad; the power distribution p^alpha prefers a_good once alpha is large enough.
-This runs greedy, sampling, best-of-N, MH at alpha = 1 and CAPS at several alphas on many independent
-decisions and prints how often each executes a_good, next to the exact probabilities.
+This runs greedy, sampling, best-of-N, MH at alpha = 1, CAPS (MH) and sequential Monte Carlo (SMC) at
+several alphas on many independent decisions and prints how often each executes a_good, next to the exact
+probabilities, and the model calls each decision cost.
 """
 
 from __future__ import annotations
@@ -14,15 +15,20 @@ import sys
 from typing import Any
 
 
+MAX_FUTURES = 256
+"""Largest N of futures: the tabular model holds a table of vocab x vocab conditionals."""
+MAX_DECISIONS = 1_000_000
+
+
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
         "pivotal",
         help="CAPS vs the baselines on the paper's negative pivotal window (no download, seconds)",
-        description=__doc__,
+        description=__doc__.split("\n", 2)[2],  # the docstring without its title line (which has backticks)
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--eps", type=float, default=0.4, help="p(a_good), the first action with one certain future (default 0.4)")
-    parser.add_argument("--futures", type=int, default=4, help="N, futures after a_bad, each 1/N likely (default 4)")
+    parser.add_argument("--futures", type=int, default=4, help=f"futures after a_bad, each 1/N likely, 2 to {MAX_FUTURES} (default 4)")
     parser.add_argument("--alphas", type=float, nargs="+", default=[2.0, 4.0], help="CAPS sharpening exponents (default 2 4)")
     parser.add_argument("--n-mcmc", type=int, default=10, help="System-2 budget N per decision (default 10)")
     parser.add_argument("--decisions", type=int, default=4000, help="independent decisions per method (default 4000)")
@@ -38,8 +44,21 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from capsviz.caps import CapsInputError, decode_chunk, preset
+    from capsviz.caps.decoder import check_system2_memory
     from capsviz.caps.tabular import PIVOT_GOOD, TabularTokenModel
 
+    from capsviz.commands._options import MAX_N_MCMC, OptionError
+
+    if not (math.isfinite(args.eps) and 0.0 < args.eps < 1.0):
+        raise OptionError(f"--eps must be strictly between 0 and 1, got {args.eps!r}")
+    if not 2 <= args.futures <= MAX_FUTURES:
+        raise OptionError(f"--futures must be in 2..{MAX_FUTURES}, got {args.futures}")
+    if not 1 <= args.decisions <= MAX_DECISIONS:
+        raise OptionError(f"--decisions must be in 1..{MAX_DECISIONS:,}, got {args.decisions}")
+    if not 0 <= args.n_mcmc <= MAX_N_MCMC:
+        raise OptionError(f"--n-mcmc must be in 0..{MAX_N_MCMC:,}, got {args.n_mcmc}")
+    if not 0 <= args.seed <= (1 << 62) // args.decisions:
+        raise OptionError(f"--seed must be in 0..{(1 << 62) // args.decisions:,} with --decisions {args.decisions}, got {args.seed}")
     eps, eps_bad, n_futures = args.eps, 1.0 - args.eps, args.futures
     try:
         model = TabularTokenModel.pivotal_window(eps, eps_bad, n_futures)
@@ -51,7 +70,12 @@ def run(args: argparse.Namespace) -> int:
         ] + [
             (f"CAPS alpha = {a:g} (N = {args.n_mcmc})", preset("caps_always", alpha=a, n_mcmc=args.n_mcmc), None)
             for a in args.alphas
+        ] + [
+            (f"SMC alpha = {a:g} (K = {args.n_mcmc})", preset("smc_always", alpha=a, n_mcmc=args.n_mcmc), None)
+            for a in args.alphas
         ]
+        for _, config, _ in methods:  # refuse a budget beyond the memory before any output
+            check_system2_memory(config, args.decisions, model.chunk_len, torch.device("cpu"))
     except CapsInputError as exc:
         print(f"capsviz pivotal: {exc}", file=sys.stderr)
         return 2
@@ -72,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
         decision = decode_chunk(model, torch.zeros(args.decisions), config, seeds=seeds)
         seconds = time.perf_counter() - start
         good = float((decision.tokens[:, 0] == PIVOT_GOOD).double().mean())
-        if config.method == "caps":
+        if config.method in ("caps", "smc"):  # SMC: the limit as its particles grow
             exact = stationary(config.alpha)
         elif config.method == "best_of_n" and good_is_top:
             exact = 1 - (1 - eps) ** config.n_mcmc  # any a_good sample wins
@@ -80,15 +104,18 @@ def run(args: argparse.Namespace) -> int:
         mh = config.method == "caps"
         rows.append((name, good, exact, float(diag.acceptance_rate.mean()) if mh else None,
                      float(diag.moves.double().mean()) if mh else None,
-                     float(diag.distinct_chunks.double().mean()), seconds / args.decisions * 1e6))
-    print(f"{'method':<28} {'executes a_good':>15} {'exact':>7} {'acceptance':>11} {'moves':>6} {'distinct chunks':>16} {'us/decision':>12}")
-    for name, good, exact, accept, moves, distinct, us in rows:
+                     float(diag.distinct_chunks.double().mean()), seconds / args.decisions * 1e6,
+                     decision.model_calls))
+    print(f"{'method':<28} {'executes a_good':>15} {'exact':>7} {'acceptance':>11} {'moves':>6} {'distinct chunks':>16} "
+          f"{'us/decision':>12} {'model calls':>12}")
+    for name, good, exact, accept, moves, distinct, us, calls in rows:
         exact_s = f"{exact:7.3f}" if exact is not None else f"{'-':>7}"
         accept_s = f"{accept:11.2f}" if accept is not None else f"{'-':>11}"
         moves_s = f"{moves:6.2f}" if moves is not None else f"{'-':>6}"
-        print(f"{name:<28} {good:15.3f} {exact_s} {accept_s} {moves_s} {distinct:16.2f} {us:12.1f}")
+        print(f"{name:<28} {good:15.3f} {exact_s} {accept_s} {moves_s} {distinct:16.2f} {us:12.1f} {calls:12d}")
     print(f"\n'exact' is the long-run (stationary) probability for MH/CAPS; with N = {args.n_mcmc} steps from the greedy "
           "warm start the chain may not have forgotten a_bad yet (the paper's finite-N sampling bias). "
           "Raise --n-mcmc to watch it converge. Acceptance counts accepted re-proposals of the same chunk; "
-          "moves counts only the accepted proposals that changed it.")
+          "moves counts only the accepted proposals that changed it. SMC's 'exact' is its limit as K grows. "
+          "Model calls are batched calls per batch of decisions (each System-2 method's cost in calls).")
     return 0
