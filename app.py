@@ -19,7 +19,8 @@ import sys
 
 from capsviz.cli import main
 
+DEMO_ARGS = ["live", "--task", "fork", "--method", "caps_always", "--n-mcmc", "10", "--episodes", "20"]
+"""N = 10 and alpha 2 (the preset's) are what `capsviz eval` measured: the viser panel shows that figure."""
+
 if __name__ == "__main__":
-    # N = 10 and alpha 2 (the preset's) are what `capsviz eval` measured: the viser panel shows that figure.
-    raise SystemExit(main(["live", "--task", "fork", "--method", "caps_always", "--n-mcmc", "10", "--episodes", "20",
-                           *sys.argv[1:]]))  # fmt: skip
+    raise SystemExit(main([*DEMO_ARGS, *sys.argv[1:]]))

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rerun_web import hook, wait_for_state
 from test_record import TASK, make_policy
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -45,6 +46,7 @@ def read_line_with(proc: subprocess.Popen, needle: str, timeout: float, seen: li
     raise AssertionError(f"no line with {needle!r} within {timeout} s; stdout:\n{''.join(seen)}\nstderr:\n{stderr.read_text()[-3000:]}")
 
 
+@pytest.mark.browser
 @pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")
 def test_live_serves_the_viewer_and_records(tmp_path: Path) -> None:
     from playwright.sync_api import sync_playwright
@@ -74,7 +76,9 @@ def test_live_serves_the_viewer_and_records(tmp_path: Path) -> None:
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.goto(url)
             page.wait_for_selector("canvas", timeout=60_000)
-            time.sleep(8)  # let the viewer load the wasm, connect and draw
+            hook(page)  # the viewer's own state: the episode's recording arrived with its steps
+            wait_for_state(page, lambda st: any(t.get("step", (0, 0))[1] > 0 for t in st.timelines.values()), timeout=300,
+                           what="the episode's step data in the web viewer")  # fmt: skip
             shot = page.screenshot(path=str(tmp_path / "live.png"))
             page.goto(viser_url)  # the second URL: the viser view of the same session
             page.get_by_role("button", name="Reset with seed").wait_for(timeout=60_000)

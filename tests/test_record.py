@@ -332,7 +332,12 @@ def test_the_progress_bar_counts_every_episode_before_it_closes(tmp_path: Path, 
 
 def _recording_threads() -> int:
     """Threads of this process that rerun starts per recording stream (its chunk batcher and its sender)."""
-    names = (Path(f"/proc/self/task/{tid}/comm").read_text().strip() for tid in os.listdir("/proc/self/task"))
+    names = []
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            names.append(Path(f"/proc/self/task/{tid}/comm").read_text().strip())
+        except (FileNotFoundError, ProcessLookupError):  # the thread ended between the listing and the read
+            continue
     return sum(name.startswith(("ChunkBatcher", "RecordingStream")) for name in names)
 
 

@@ -15,7 +15,8 @@ from test_live import CHROMIUM, free_port
 from test_record import record_run
 from test_viewer import browser_page, set_slider, wait_for
 
-pytestmark = pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")
+pytestmark = [pytest.mark.browser,
+              pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")]
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +64,7 @@ def test_scrubbing_moves_the_scene_and_changes_the_proposal_panel(review, page) 
     np.testing.assert_allclose(np.array(view._ee.position), trace.steps[target].ee_pos, atol=1e-5)
     assert not np.allclose(view._ee.position, ee_before)  # the scene moved
     assert view.proposal_table.content != table_before and f"**chunk {gated[1].chunk}**" in view.proposal_table.content
-    page.get_by_text(f"chunk {gated[1].chunk}", exact=False).first.wait_for(timeout=10_000)  # the page shows it
+    page.get_by_text(f"chunk {gated[1].chunk}", exact=False).first.wait_for(timeout=60_000)  # the page shows it (slow under load)
 
 
 def test_the_gated_chunk_jump_lands_on_the_next_gated_chunk(review, page) -> None:
@@ -85,7 +86,7 @@ def test_selecting_a_recorded_proposal_highlights_its_ghost(review, page) -> Non
     page.get_by_label("Proposal", exact=True).click()
     page.get_by_role("option", name=proposal_label(chunk, 1), exact=True).click()
     wait_for(lambda: view.selected == 1, what="proposal 1 selected")
-    np.testing.assert_allclose(np.array(view._highlight.points)[-1, 1], chunk.ghost_paths[1][-1], atol=1e-5)
+    np.testing.assert_allclose(np.array(view._highlight.points)[-1, 1], chunk.ghost_paths[1][-1] + view.path_offset, atol=1e-5)
 
 
 def test_two_recordings_side_by_side_jump_to_their_first_divergence(traces, tmp_path: Path) -> None:
@@ -104,5 +105,16 @@ def test_two_recordings_side_by_side_jump_to_their_first_divergence(traces, tmp_
         assert [v.step for v in app.views] == [first, first]
         assert app.views[1].offset[0] > 0  # the second scene stands beside the first
     finally:
+        port = app.server.get_port()
         app.server.stop()
-    time.sleep(0.1)
+    deadline = time.monotonic() + 30
+    while _listening(port) and time.monotonic() < deadline:  # the server has let its port go
+        time.sleep(0.05)
+    assert not _listening(port)
+
+
+def _listening(port: int) -> bool:
+    import socket
+
+    with socket.socket() as sock:
+        return sock.connect_ex(("127.0.0.1", port)) == 0

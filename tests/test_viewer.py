@@ -20,7 +20,8 @@ import pytest
 from test_live import CHROMIUM, CHROMIUM_ARGS, free_port
 from test_record import make_policy
 
-pytestmark = pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")
+pytestmark = [pytest.mark.browser,
+              pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")]
 
 
 def wait_for(condition: Callable[[], bool], timeout: float = 30.0, what: str = "condition") -> None:
@@ -80,24 +81,70 @@ def choose(page, label: str, option: str) -> None:
     page.get_by_role("option", name=option, exact=True).click()
 
 
-def test_the_page_loads_and_the_canvas_is_not_blank(app, page) -> None:
+def canvas_pixels(page) -> np.ndarray:
+    """``[H, W, 3]`` uint8 screenshot of the 3-D canvas (the scene at the camera the page has)."""
     from PIL import Image
 
+    shot = page.locator("canvas").first.screenshot(timeout=120_000)
+    return np.asarray(Image.open(io.BytesIO(shot)).convert("RGB"))
+
+
+def colour_mask(pixels: np.ndarray, colours: np.ndarray, tol: float = 40.0) -> np.ndarray:
+    """``[H, W]`` bool: pixels within ``tol`` (RGB distance) of any of ``colours`` ``[C, 3]``."""
+    d = np.linalg.norm(pixels[:, :, None, :].astype(np.float32) - np.asarray(colours, np.float32)[None, None], axis=-1)
+    return (d < tol).any(axis=-1)
+
+
+def wait_for_pixels(page, condition: Callable[[np.ndarray], bool], timeout: float = 120.0, what: str = "pixels") -> np.ndarray:
+    """Screenshot the canvas until ``condition(pixels)`` holds (the client draws when its messages arrive)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        pixels = canvas_pixels(page)
+        if condition(pixels):
+            return pixels
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def test_the_page_loads_and_the_canvas_is_not_blank(app, page) -> None:
     page.get_by_role("button", name="Step", exact=True).click()  # one step: the scene and the first chunk's ghosts
     wait_for(lambda: app.session.step_count >= 1, what="the first step")
-    time.sleep(3)  # let the client receive the meshes and draw
-    shot = page.locator("canvas").first.screenshot()
-    pixels = np.asarray(Image.open(io.BytesIO(shot)).convert("L"), np.float32)
-    assert pixels.std() > 5, "the 3-D canvas is blank"
+    wait_for_pixels(page, lambda px: px.astype(np.float32).mean(axis=-1).std() > 5, what="a drawn scene")
 
 
 def test_step_advances_the_servers_step_counter(app, page) -> None:
     before = app.session.step_count
     page.get_by_role("button", name="Step", exact=True).click()
     wait_for(lambda: app.session.step_count == before + 1, what="one more step")
-    time.sleep(0.5)
+    looked = app.session.idle_passes
+    wait_for(lambda: app.session.idle_passes >= looked + 2, what="the loop to come round idle twice")
     assert app.session.step_count == before + 1  # exactly one
     page.get_by_text(f"step {before + 1} /").wait_for(timeout=10_000)  # and the status panel says so
+
+
+def test_the_default_camera_shows_the_ghost_paths_of_a_gated_chunk(app, page) -> None:
+    from capsviz.viewer.view import ACCEPTED_RGB, EXECUTED_RGB, REJECTED_RGB
+
+    view = app.view
+    wait_for(lambda: view.chunk is not None and len(view.chunk.cut) >= 2 and view._ghosts.visible, what="a gated chunk")
+    # The ghost colours as drawn: each proposal's base colour darkened by its log-prob weight (0.55 .. 1).
+    shades = [np.asarray(base) * w for base in (ACCEPTED_RGB, REJECTED_RGB) for w in np.linspace(0.55, 1.0, 6)]
+    colours = np.array([*shades, EXECUTED_RGB])
+    with_ghosts = wait_for_pixels(page, lambda px: colour_mask(px, colours).sum() > 0, what="ghost colours on the canvas")
+    # Hide them (server side): the pixels of those colours that go away are the ghosts' own, not the scene's.
+    with app.server.atomic():
+        view._ghosts.visible = view._ends.visible = view._executed.visible = False
+    try:
+        without = wait_for_pixels(page, lambda px: colour_mask(px, colours).sum() < colour_mask(with_ghosts, colours).sum(),
+                                  what="the canvas without the ghosts")  # fmt: skip
+    finally:
+        with app.server.atomic():
+            view._ghosts.visible = view._ends.visible = view._executed.visible = True
+    ghost_pixels = colour_mask(with_ghosts, colours) & ~colour_mask(without, colours)
+    assert ghost_pixels.sum() >= 150, f"only {ghost_pixels.sum()} ghost pixels at the default camera"
+    green = colour_mask(with_ghosts, np.array(shades[:6])) & ~colour_mask(without, np.array(shades[:6]))
+    red = colour_mask(with_ghosts, np.array(shades[6:])) & ~colour_mask(without, np.array(shades[6:]))
+    assert green.sum() + red.sum() >= 50, "the proposals' own paths (green / red) are not visible"
 
 
 def test_selecting_a_proposal_highlights_its_ghost(app, page) -> None:
@@ -111,13 +158,42 @@ def test_selecting_a_proposal_highlights_its_ghost(app, page) -> None:
     wait_for(lambda: view.selected == 0, what="proposal 0 selected")
     first = np.array(view._highlight.points)
     assert view._highlight.visible
-    np.testing.assert_allclose(first[-1, 1], chunk.ghost_paths[0][-1], atol=1e-5)  # the highlight is ghost 0
+    np.testing.assert_allclose(first[-1, 1], chunk.ghost_paths[0][-1] + view.path_offset, atol=1e-5)  # the highlight is ghost 0
     choose(page, "Proposal", proposal_label(chunk, 1))
     wait_for(lambda: view.selected == 1, what="proposal 1 selected")
     second = np.array(view._highlight.points)
-    np.testing.assert_allclose(second, path_segments(chunk.ghost_paths[1], view._decision_ee(chunk)), atol=1e-5)
+    np.testing.assert_allclose(second, path_segments(chunk.ghost_paths[1] + view.path_offset, view._decision_ee(chunk)), atol=1e-5)
+    from capsviz.viewer.view import HIGHLIGHT_RGB
+
+    wait_for_pixels(page, lambda px: colour_mask(px, np.array([HIGHLIGHT_RGB]), tol=30).sum() >= 30,
+                    what="the yellow highlight at the default camera")  # fmt: skip
+    # One line per action dimension against control step: 1 + 2 D columns of A values.
+    plot = view.actions_plot
+    a, d = chunk.greedy_actions.shape
+    assert plot is not None and plot.visible and len(plot.data) == 1 + 2 * d
+    np.testing.assert_array_equal(plot.data[0], np.arange(chunk.step, chunk.step + a))
+    np.testing.assert_allclose(plot.data[2], chunk.greedy_actions[:, 0])
+    np.testing.assert_allclose(plot.data[1], chunk.proposal_actions[1][:, 0])
     page.get_by_role("button", name="Next iteration").click()  # step through the chain
     wait_for(lambda: view.selected == 2, what="the next iteration")
+
+
+def test_switching_to_gated_caps_in_the_ui_yields_a_calibrated_gamma(app, page) -> None:
+    from capsviz.apps.evaluate import with_calibrated_gamma
+
+    session = app.session
+    if session.step_count == 0:  # run alone: one step, so the Decision header has an episode to describe
+        session.request_step(1)
+        wait_for(lambda: session.step_count == 1, what="a first step")
+    assert session.method == "caps_always" and session.config.gamma == 1.0  # never calibrated: the gate is "always"
+    choose(page, "Method", "caps")
+    wait_for(lambda: session.method == "caps", timeout=300, what="the method switch (after calibrating)")
+    expected, _ = with_calibrated_gamma("fork", session.policy, session.config)
+    assert session.config.gate == "mean_entropy" and session.config.gamma == expected.gamma != 1.0
+    page.get_by_text(f"gamma {expected.gamma:.4g} calibrated for gate mean_entropy").wait_for(timeout=30_000)
+    page.get_by_text("gate metric mean_entropy: set by the caps preset").wait_for(timeout=30_000)
+    wait_for(lambda: "from the next chunk" in app.view.status.content, what=f"the header to name the switch: {app.view.status.content}")
+    page.get_by_text("from the next chunk").wait_for(timeout=30_000)  # the Decision header names the switch
 
 
 def test_raising_gamma_above_every_entropy_stops_system2(app, page) -> None:
@@ -140,3 +216,44 @@ def test_raising_gamma_above_every_entropy_stops_system2(app, page) -> None:
     assert len(new) >= 2
     assert all(c.gamma == 5.0 and not c.gate_fired and len(c.cut) == 0 for c in new)
     assert all(c.gate_value < 5.0 for c in new)
+
+
+def test_force_system2_is_disabled_under_greedy_with_the_reason(app, page) -> None:
+    choose(page, "Method", "greedy")
+    wait_for(lambda: app.session.method == "greedy", what="the switch to greedy")
+    page.get_by_text("Force System 2 is off under greedy decoding").wait_for(timeout=30_000)
+    assert page.get_by_role("button", name="Force System 2 on the next chunk").is_disabled()
+    page.get_by_role("button", name="Step chunk").click()
+    wait_for(lambda: not app.session._pending_chunk and app.view.chunk is not None and app.view.chunk.gamma is not None
+             and app.view.method_at(app.view.chunk)[0] == "greedy", timeout=120, what="a chunk decided under greedy")  # fmt: skip
+    page.get_by_text("greedy decoding runs no System 2").wait_for(timeout=30_000)
+
+
+@pytest.fixture(scope="module")
+def finished_app() -> Iterator[object]:
+    """One episode run to its end, nothing after it (as the demo ends)."""
+    from capsviz.apps.live import start_live
+    from capsviz.caps import preset
+
+    live = start_live("fork", make_policy(), preset("caps_always", n_mcmc=4), method="caps_always", rerun_viewer=False,
+                      record_dir=None, viser_port=free_port(), episodes=1, fast=True, print_fn=lambda _: None)  # fmt: skip
+    thread = threading.Thread(target=live.run, daemon=True)
+    thread.start()
+    wait_for(lambda: live.session.exhausted, timeout=300, what="the episode to end")
+    yield live
+    live.stop()
+    thread.join(timeout=30)
+
+
+def test_selecting_a_proposal_after_the_episode_ended_still_shows_it(finished_app, page) -> None:
+    from capsviz.viewer.view import HIGHLIGHT_RGB, proposal_label
+
+    view = finished_app.view
+    assert view.trace.finished and view.chunk is not None and len(view.chunk.cut) >= 1
+    page.goto(finished_app.viser_url)  # the module's browser, on the finished session's page (the last test)
+    page.get_by_role("button", name="Step", exact=True).wait_for(timeout=60_000)
+    page.get_by_text("outcome:").wait_for(timeout=60_000)
+    choose(page, "Proposal", proposal_label(view.chunk, 0))
+    wait_for(lambda: view.selected == 0 and view._highlight.visible, what="proposal 0 highlighted")
+    wait_for_pixels(page, lambda px: colour_mask(px, np.array([HIGHLIGHT_RGB]), tol=30).sum() >= 30,
+                    what="the highlight after the episode ended")  # fmt: skip

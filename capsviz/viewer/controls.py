@@ -154,8 +154,6 @@ class LiveControls:
                 self.gamma.value = min(max(cfg.gamma, 0.0), 5.0)
         finally:
             self._syncing = False
-        self.on_settings: list[Any] = []
-        """Called with the method in force after every accepted settings change (the view's header follows)."""
         self._sync_force()
         self.refresh()
         for callback in self.on_settings:

@@ -15,6 +15,7 @@ import threading
 import time
 from collections.abc import Callable
 
+import mujoco
 import numpy as np
 import viser
 import viser.uplot
@@ -30,8 +31,16 @@ EXECUTED_RGB = (40, 120, 255)
 GREEDY_RGB = (150, 150, 150)
 HIGHLIGHT_RGB = (255, 200, 0)
 TRAIL_RGB = (20, 60, 160)
-GHOST_THICKNESS = 0.006
-"""World-space line thickness of ghost paths, metres (the highlighted one is 2.5 times thicker)."""
+DIM_COLORS = ("#2563eb", "#dc2626", "#059669", "#d97706")
+"""Line colour per action dimension in the actions plot (greedy dashed, the selected proposal solid)."""
+GHOST_PX = 3.0
+"""Screen-space line width of proposal ghost paths, pixels: readable at any camera distance (the executed
+path is drawn wider, the highlighted proposal widest)."""
+EXECUTED_PX, GREEDY_PX, HIGHLIGHT_PX, TRAIL_PX = 5.0, 4.0, 8.0, 2.0
+LIFT_MARGIN = 0.01
+"""Paths float this far (metres) above the tallest movable object, which would hide them otherwise."""
+CAMERA_DISTANCE, PANEL_SHIFT = 0.42, 0.12
+"""Default camera distance, and how far right of the workspace's centre it aims, in workspace diagonals."""
 NONE = "none"
 """Proposal dropdown entry when nothing is selected."""
 
@@ -40,6 +49,63 @@ def path_segments(path: np.ndarray, start: np.ndarray | None) -> np.ndarray:
     """``[A, 3]`` points (optionally preceded by ``start [3]``) -> ``[A-1 (or A), 2, 3]`` line segments."""
     points = path if start is None else np.concatenate([start[None], path])
     return np.stack([points[:-1], points[1:]], axis=1).astype(np.float32)
+
+
+def _forward(model: mujoco.MjModel) -> mujoco.MjData:
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    return data
+
+
+def path_lift(model: mujoco.MjModel) -> float:
+    """Metres to raise drawn paths by so the body that carries the end effector (the puck, the gripper) does
+    not hide them: from the ``ee`` site to the top of that body's geoms, plus ``LIFT_MARGIN`` (0 without a site)."""
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "ee")
+    if site < 0:
+        return 0.0
+    data = _forward(model)
+    body = int(model.site_bodyid[site])
+    subtree = {body} | {b for b in range(model.nbody) if _has_ancestor(model, b, body)}
+    geoms = [g for g in range(model.ngeom) if int(model.geom_bodyid[g]) in subtree]
+    if not geoms:
+        return 0.0
+    top = max(float(data.geom_xpos[g, 2] + model.geom_rbound[g]) for g in geoms)
+    return max(0.0, top - float(data.site_xpos[site, 2])) + LIFT_MARGIN
+
+
+def _has_ancestor(model: mujoco.MjModel, body: int, ancestor: int) -> bool:
+    while body > 0:
+        body = int(model.body_parentid[body])
+        if body == ancestor:
+            return True
+    return False
+
+
+def workspace_camera(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+    """(look-at point, camera position) that frame the scene's workspace from the front and above: the box
+    around every geom except planes (floors) and geoms larger than a metre, which ``model.stat`` includes."""
+    data = _forward(model)
+    keep = [g for g in range(model.ngeom) if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_PLANE and model.geom_rbound[g] < 1.0]
+    if not keep:
+        center, size = np.asarray(model.stat.center, np.float64), float(model.stat.extent)
+    else:
+        r = model.geom_rbound[keep][:, None]
+        lo, hi = (data.geom_xpos[keep] - r).min(axis=0), (data.geom_xpos[keep] + r).max(axis=0)
+        center, size = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+    direction = np.array([0.0, -0.62, 0.78])  # about 50 degrees above the table, from the front
+    # Aim a little right of the workspace: the GUI panel covers the right quarter of the window.
+    aim = center + np.array([PANEL_SHIFT * size, 0.0, 0.0])
+    return aim, aim + CAMERA_DISTANCE * size * direction
+
+
+def action_plot_data(greedy: np.ndarray, proposal: np.ndarray, first_step: int) -> tuple[np.ndarray, ...]:
+    """uPlot columns for ``[A, D]`` greedy and proposal chunks: control steps ``first_step .. + A - 1``, then
+    for each dimension d the proposal line and the greedy line (``1 + 2 D`` arrays of A values)."""
+    steps = np.arange(first_step, first_step + len(greedy), dtype=np.float64)
+    columns = [steps]
+    for d in range(greedy.shape[1]):
+        columns += [proposal[:, d].astype(np.float64), greedy[:, d].astype(np.float64)]
+    return tuple(columns)
 
 
 def logp_weights(logp: np.ndarray) -> np.ndarray:
@@ -84,17 +150,22 @@ class TraceView:
         self.on_change: list[Callable[[], None]] = []
         """Called after every ``show`` (the apps refresh their own panels)."""
         s = server.scene
-        self._trail = s.add_line_segments(f"{root}/trail", np.zeros((1, 2, 3)), TRAIL_RGB, thickness=0.003, visible=False)
-        self._executed = s.add_line_segments(f"{root}/executed", np.zeros((1, 2, 3)), EXECUTED_RGB, thickness=GHOST_THICKNESS,
-                                             visible=False)  # fmt: skip
-        self._greedy = s.add_line_segments(f"{root}/greedy", np.zeros((1, 2, 3)), GREEDY_RGB, thickness=GHOST_THICKNESS,
-                                           visible=False)  # fmt: skip
-        self._ghosts = s.add_line_segments(f"{root}/proposals", np.zeros((1, 2, 3)), (0, 0, 0), thickness=GHOST_THICKNESS,
-                                           visible=False)  # fmt: skip
-        self._highlight = s.add_line_segments(f"{root}/highlight", np.zeros((1, 2, 3)), HIGHLIGHT_RGB,
-                                              thickness=2.5 * GHOST_THICKNESS, visible=False)  # fmt: skip
+        def lines(name: str, color: tuple[int, int, int], px: float) -> viser.LineSegmentsHandle:
+            return s.add_line_segments(f"{root}/{name}", np.zeros((1, 2, 3)), color, thickness=px, thickness_units="screen",
+                                       visible=False)  # fmt: skip
+
+        self._trail = lines("trail", TRAIL_RGB, TRAIL_PX)
+        self._ghosts = lines("proposals", (0, 0, 0), GHOST_PX)
+        self._greedy = lines("greedy", GREEDY_RGB, GREEDY_PX)
+        self._executed = lines("executed", EXECUTED_RGB, EXECUTED_PX)
+        self._highlight = lines("highlight", HIGHLIGHT_RGB, HIGHLIGHT_PX)
+        self._ends = s.add_point_cloud(f"{root}/proposal_ends", np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8),
+                                       point_size=0.012, point_shape="circle", visible=False)  # fmt: skip
+        """Where each proposal leads: a dot at the end of its path, in its colour."""
         self._ee = s.add_icosphere(f"{root}/ee", radius=0.012, color=EXECUTED_RGB, visible=False)
-        self._ghost_ee = s.add_icosphere(f"{root}/ghost_ee", radius=0.014, color=HIGHLIGHT_RGB, visible=False)
+        self._ghost_ee = s.add_icosphere(f"{root}/ghost_ee", radius=0.016, color=HIGHLIGHT_RGB, visible=False)
+        self._lift = np.zeros(3, np.float32)
+        """Added to every drawn path and the ghost end effector (``LIFT_MARGIN`` above the tallest movable object)."""
 
         g = server.gui
         with g.add_folder(title):
@@ -112,25 +183,16 @@ class TraceView:
                 title="entropy and gate against step",
                 aspect=1.6,
             )
-        with g.add_folder("System-2 proposals"):
+        with g.add_folder("System-2 proposals") as folder:
             self.proposal_table = g.add_markdown("*no gated chunk at this step*")
             self.proposal_select = g.add_dropdown("Proposal", options=(NONE,), initial_value=NONE)
             self.prev_iter = g.add_button("Previous iteration", icon=viser.Icon.ARROW_LEFT)
             self.next_iter = g.add_button("Next iteration", icon=viser.Icon.ARROW_RIGHT)
             self.play_rollout = g.add_button("Play roll-out", icon=viser.Icon.PLAYER_PLAY)
-            self.actions_plot = g.add_uplot(
-                data=(np.zeros(2), np.zeros(2), np.zeros(2)),
-                series=(
-                    viser.uplot.Series(label="action value index"),
-                    viser.uplot.Series(label="greedy", stroke="#9ca3af", width=2),
-                    viser.uplot.Series(label="selected proposal", stroke="#eab308", width=2),
-                ),
-                scales={"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(range=(-1.0, 1.0))},
-                legend=viser.uplot.Legend(show=True),
-                title="actions: selected proposal vs greedy",
-                aspect=1.6,
-                visible=False,
-            )
+            self._proposal_folder = folder
+            self.actions_plot: viser.GuiUplotHandle | None = None
+            """Selected proposal's actions against greedy, one pair of lines per action dimension (made per D)."""
+            self._plot_dims = 0
 
         @self.proposal_select.on_update
         def _(_event: viser.GuiEvent) -> None:
@@ -168,12 +230,12 @@ class TraceView:
             model = scene_model(trace.started.scene)
             self._scene = MjcfScene(self.server, model, f"{self.root}/scene", tuple(self.offset))
             self._scene_file = trace.started.scene
-            if not self.offset.any():  # the first view frames the camera on its scene
-                center = np.asarray(model.stat.center, np.float64)
-                extent = float(model.stat.extent)
+            self._lift = np.array([0.0, 0.0, path_lift(model)], np.float32)
+            if not self.offset.any():  # the first view frames the camera on its scene's workspace
+                look_at, position = workspace_camera(model)
                 cam = self.server.initial_camera
-                cam.look_at = tuple(center)
-                cam.position = tuple(center + extent * np.array([0.0, -0.55, 0.6]))
+                cam.look_at = tuple(look_at)
+                cam.position = tuple(position)
                 cam.up = (0.0, 0.0, 1.0)
 
     def set_pending_method(self, method: str) -> None:
@@ -209,7 +271,7 @@ class TraceView:
             self._ee.position = tuple(st.ee_pos + self.offset)
             self._ee.visible = True
             if self.step >= 1:
-                trail = np.stack([s.ee_pos for s in trace.steps[: self.step + 1]]) + self.offset
+                trail = np.stack([s.ee_pos for s in trace.steps[: self.step + 1]]) + self.path_offset
                 self._trail.points = path_segments(trail, None)
                 self._trail.visible = True
             else:
@@ -218,46 +280,54 @@ class TraceView:
             self._ee.visible = self._trail.visible = False
 
     def _decision_ee(self, c: ChunkDecided) -> np.ndarray | None:
-        """End-effector position when ``c`` was decided (the paths start there)."""
+        """End-effector position when ``c`` was decided, as drawn (the paths start there)."""
         trace = self.trace
         assert trace is not None
-        return trace.steps[c.step - 1].ee_pos + self.offset if 0 < c.step <= trace.n_steps else None
+        return trace.steps[c.step - 1].ee_pos + self.path_offset if 0 < c.step <= trace.n_steps else None
+
+    @property
+    def path_offset(self) -> np.ndarray:
+        """``[3]`` added to every drawn path: the view's offset plus the lift above the end effector's body."""
+        return self.offset + self._lift
 
     def _draw_chunk(self) -> None:
         c = self.chunk
         self._highlight.visible = self._ghost_ee.visible = False
-        self.actions_plot.visible = False
+        self._hide_actions_plot()
         if c is None:
-            self._executed.visible = self._greedy.visible = self._ghosts.visible = False
+            self._executed.visible = self._greedy.visible = self._ghosts.visible = self._ends.visible = False
             self.proposal_table.content = "*no chunk decided yet*"
             self.proposal_select.options = (NONE,)
             return
         start = self._decision_ee(c)
         if c.executed_path is not None:
-            self._executed.points = path_segments(c.executed_path + self.offset, start)
+            self._executed.points = path_segments(c.executed_path + self.path_offset, start)
             self._executed.visible = True
         else:
             self._executed.visible = False
         if c.changed and c.greedy_path is not None:
-            self._greedy.points = path_segments(c.greedy_path + self.offset, start)
+            self._greedy.points = path_segments(c.greedy_path + self.path_offset, start)
             self._greedy.visible = True
         else:
             self._greedy.visible = False
         n = len(c.cut)
         if n and c.ghost_paths is not None and len(c.ghost_paths) == n:
             weights = logp_weights(c.logp_new)
-            segs, colors = [], []
+            segs, colors, ends = [], [], []
             for k in range(n):
-                seg = path_segments(c.ghost_paths[k] + self.offset, start)
+                seg = path_segments(c.ghost_paths[k] + self.path_offset, start)
                 base = ACCEPTED_RGB if c.accepted[k] else REJECTED_RGB
-                rgb = (base * weights[k] + 255 * (1 - weights[k]) * 0.35).clip(0, 255).astype(np.uint8)
+                rgb = (base * (0.55 + 0.45 * weights[k])).clip(0, 255).astype(np.uint8)  # darker, never washed out
                 segs.append(seg)
                 colors.append(np.broadcast_to(rgb, seg.shape).copy())
+                ends.append(rgb)
             self._ghosts.points = np.concatenate(segs)
             self._ghosts.colors = np.concatenate(colors)
-            self._ghosts.visible = True
+            self._ends.points = (c.ghost_paths[:, -1] + self.path_offset).astype(np.float32)
+            self._ends.colors = np.stack(ends)
+            self._ghosts.visible = self._ends.visible = True
         else:
-            self._ghosts.visible = False
+            self._ghosts.visible = self._ends.visible = False
         if n:
             self.proposal_table.content = self.proposal_markdown(c)
             options = (NONE, *(proposal_label(c, k) for k in range(n)))
@@ -303,19 +373,44 @@ class TraceView:
             self._ghost_ee.visible = False
             if k is None or c is None:
                 self._highlight.visible = False
-                self.actions_plot.visible = False
+                self._hide_actions_plot()
             else:
                 if c.ghost_paths is not None and len(c.ghost_paths) == n:
-                    self._highlight.points = path_segments(c.ghost_paths[k] + self.offset, self._decision_ee(c))
+                    self._highlight.points = path_segments(c.ghost_paths[k] + self.path_offset, self._decision_ee(c))
                     self._highlight.visible = True
-                greedy = c.greedy_actions.reshape(-1).astype(np.float64)
-                proposal = c.proposal_actions[k].reshape(-1).astype(np.float64)
-                self.actions_plot.data = (np.arange(len(greedy), dtype=np.float64), greedy, proposal)
-                self.actions_plot.visible = True
+                plot = self._actions_plot(c.greedy_actions.shape[1])
+                plot.data = action_plot_data(c.greedy_actions, c.proposal_actions[k], c.step)
+                plot.visible = True
             label = NONE if k is None or c is None else proposal_label(c, k)
             if self.proposal_select.value != label:
                 self.proposal_select.value = label
             self.status.content = self.status_markdown()
+
+    def _hide_actions_plot(self) -> None:
+        if self.actions_plot is not None:
+            self.actions_plot.visible = False
+
+    def _actions_plot(self, dims: int) -> viser.GuiUplotHandle:
+        """The actions plot for ``dims`` action dimensions (rebuilt when a task with another D is shown)."""
+        if self.actions_plot is not None and self._plot_dims == dims:
+            return self.actions_plot
+        if self.actions_plot is not None:
+            self.actions_plot.remove()
+        series = [viser.uplot.Series(label="control step")]
+        for d in range(dims):
+            color = DIM_COLORS[d % len(DIM_COLORS)]
+            # the greedy line dashed and on top: where the two coincide, the selected one shows through its gaps
+            series.append(viser.uplot.Series(label=f"selected a[{d}]", stroke=color, width=3))
+            series.append(viser.uplot.Series(label=f"greedy a[{d}]", stroke="#111827", width=2, dash=[5, 5]))
+        with self._proposal_folder:
+            self.actions_plot = self.server.gui.add_uplot(
+                data=tuple(np.zeros(2) for _ in series), series=tuple(series),
+                scales={"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(range=(-1.05, 1.05))},
+                legend=viser.uplot.Legend(show=True), title="actions: selected proposal (solid) vs greedy (dashed)",
+                aspect=1.4, visible=False,
+            )  # fmt: skip
+        self._plot_dims = dims
+        return self.actions_plot
 
     @property
     def highlighted_path(self) -> np.ndarray | None:
@@ -346,7 +441,7 @@ class TraceView:
             for point in path:
                 if stop.is_set():
                     return
-                self._ghost_ee.position = tuple(point + self.offset)
+                self._ghost_ee.position = tuple(point + self.path_offset)
                 time.sleep(seconds_per_action)
 
         threading.Thread(target=play, name="capsviz-rollout", daemon=True).start()
