@@ -122,3 +122,19 @@ def test_bad_input_prints_one_line_exits_2_and_writes_nothing(
         assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]
     else:
         assert not out.exists()
+
+
+def test_branches_restored_by_copying_one_restored_env_end_as_branches_that_replay_their_prefix(greedy_rec: Path) -> None:
+    """Without sinks (explain), each chunk is restored once and copied; with sinks (branch), every branch
+    executes its prefix: the same branches must end the same way, step for step."""
+    from capsviz.policy.checkpoints import load_policy
+    from capsviz.replay import load_recorded
+    from capsviz.replay.branch import Branch, branch_key, run_branches
+
+    rec = load_recorded(greedy_rec)
+    branches = [Branch(c.chunk, None, branch_key(rec.seed, c.chunk, i, "t")) for c in rec.chunks for i in range(2)]
+    policy = load_policy("fork")
+    copied = run_branches(rec, policy, preset("sample"), branches)
+    replayed = run_branches(rec, policy, preset("sample"), branches, sinks=[lambda event: None])
+    assert [(e.success, e.steps, e.chunks) for e in copied] == [(e.success, e.steps, e.chunks) for e in replayed]
+    assert len({e.steps for e in copied}) > 1

@@ -4,10 +4,11 @@ Run: ``python -m capsviz.explain.fork_study --failures 100 --samples 8 [--method
 0, 1, ... under the method (gated CAPS: gamma calibrated as ``capsviz eval`` does, n_mcmc 10) until that many
 episodes failed, explains each (from the live trace: no files), and prints where each pivotal window lies:
 
-- **route choice**: the puck is still below the barrier (y < -0.075 m): the decision between the channel
-  and the wide passage is still open;
-- **in the channel**: the puck is inside the gusty channel's zone;
-- **elsewhere**: anywhere else (past the barrier, in the wide passage);
+- **route choice**: the puck is below the barrier (y < -0.075 m) between the start and the channel's mouth
+  (-0.1 <= x < 0.08 m): the decision between the channel and the wide passage is still open;
+- **channel mouth**: below the barrier, under the channel (x >= 0.08 m): committed to the channel;
+- **in the channel**: inside the gusty channel's zone;
+- **elsewhere**: anywhere else (on the way round, in the wide passage, past the barrier);
 
 and whether the gate (at the calibrated gamma) fired there. One JSON line per episode goes to ``--log``.
 """
@@ -26,10 +27,12 @@ def _place(x: float, y: float) -> str:
     from capsviz.envs.fork import BARRIER_TOP, CHANNEL_ZONE
 
     x0, x1, y0, y1 = CHANNEL_ZONE
-    if y < -BARRIER_TOP:
-        return "route choice"
     if x0 <= x <= x1 and y0 <= y <= y1:
         return "in the channel"
+    if y < -BARRIER_TOP and -0.1 <= x < x0:
+        return "route choice"
+    if y < -BARRIER_TOP and x >= x0:
+        return "channel mouth"
     return "elsewhere"
 
 

@@ -9,6 +9,7 @@ environment, reset with the recorded seed: the physics is deterministic, so it r
 
 from __future__ import annotations
 
+import copy
 import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -77,7 +78,57 @@ def run_branches(
         scripts = [rec.script(b.chunk) | ({b.chunk: b.first} if b.first is not None else {}) for b in part]
         loop = ControlLoop(rec.task, policy, config, [rec.seed] * len(part), first_index=start, sinks=sinks, method=method,
                            policy_name=policy_name, scene=rec.scene, scripts=scripts, decoder_keys=[b.key for b in part])  # fmt: skip
+        if not sinks:  # nobody records the prefix: restore each chunk once and copy it
+            _restore_by_copy(loop, rec, [b.chunk for b in part])
         while not loop.done:
             loop.step()
         results += sorted(loop.results, key=lambda e: e.episode)
     return results
+
+
+_OWN_ATTRIBUTES = frozenset({"model", "data", "physics", "_renderer", "observation_space", "action_space"})
+"""What each environment keeps of its own when a restored one is copied into it (the rest is the task's
+bookkeeping: step count, route, stage, instruction, random generator)."""
+
+
+def _restore_by_copy(loop: ControlLoop, rec: Recorded, chunks: list[int]) -> None:
+    """Bring every environment of ``loop`` (all freshly reset with the recorded seed) to the start of its
+    branch chunk, as executing the recorded chunks before it would: one environment per chunk executes them
+    and is checked against the recorded state, the others copy it (MuJoCo data and the task's bookkeeping).
+
+    Raises:
+        ReplayError: the restored state is not the recorded one (the scene or the physics changed).
+    """
+    import mujoco
+
+    from capsviz.replay.recorded import ReplayError
+    from capsviz.sim import integration_state
+
+    groups: dict[int, list[int]] = {}
+    for i, chunk in enumerate(chunks):
+        groups.setdefault(chunk, []).append(i)
+    for chunk, members in groups.items():
+        if chunk == 0:
+            continue
+        leader, env = members[0], loop.envs[members[0]]
+        stats = loop.stats[leader]
+        for c in rec.chunks[:chunk]:
+            for action in c.actions:
+                loop.obs[leader], *_ = env.step(action)
+                stats["steps"] += 1
+            stats["chunks"] += 1
+            stats["gated"] += bool(c.gate_fired)
+            stats["proposals"] += len(c.cut)
+            stats["accepted"] += int(c.accepted.sum())
+            stats["changed"] += c.changed
+        if not np.array_equal(integration_state(env.model, env.data), rec.chunks[chunk].sim_state):
+            raise ReplayError(f"{rec.path}: restoring chunk {chunk} did not reach the recorded MuJoCo state; check the "
+                              f"recording with `capsviz replay {rec.path} --verify`")  # fmt: skip
+        bookkeeping = {k: v for k, v in vars(env).items() if k not in _OWN_ATTRIBUTES}
+        for i in members[1:]:
+            other = loop.envs[i]
+            mujoco.mj_copyData(other.data, other.model, env.data)
+            for k, v in bookkeeping.items():
+                setattr(other, k, copy.deepcopy(v))
+            loop.obs[i] = copy.deepcopy(loop.obs[leader])
+            loop.stats[i] = dict(stats)
