@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
@@ -33,7 +34,8 @@ COMMANDS: dict[str, str] = {
 
 class CommandParser(argparse.ArgumentParser):
     """argparse with capsviz's error convention: one line on stderr (``capsviz CMD: error: ...`` and where to
-    look), exit code 2; and ``{tasks}`` in help texts filled from the task registry only when help is shown."""
+    look), exit code 2; ``{tasks}`` in help texts filled from the task registry only when help is shown;
+    backticks shown as quotes."""
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
@@ -45,7 +47,8 @@ class CommandParser(argparse.ArgumentParser):
             for action in self._actions:
                 if action.help and "{tasks}" in action.help:
                     action.help = action.help.replace("{tasks}", ", ".join(TASKS))
-        return super().format_help()
+        # Descriptions are often module docstrings: their ``code`` marks read as quotes in a terminal.
+        return re.sub(r"``?([^`\n]+?)``?", r"'\1'", super().format_help())
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -177,6 +177,12 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("branch-out-not-empty", ["branch", "{run}/episode_0000.rrd", "--chunk", "0", "--out", "{run}"]),
     ("branch-not-a-recording", ["branch", "{file}", "--chunk", "0", "--out", "{new}"]),
     ("branch-chunk-out-of-range", ["branch", "{run}/episode_0000.rrd", "--chunk", "100000", "--out", "{new}"]),
+    ("branch-samples-huge", ["branch", "{run}/episode_0000.rrd", "--chunk", "0", "--out", "{new}", "--samples", BIG]),
+    ("explain-samples-0", ["explain", "{run}", "--samples", "0"]),
+    ("explain-samples-huge", ["explain", "{run}", "--samples", BIG]),
+    ("explain-out-is-file", ["explain", "{run}", "--out", "{file}"]),
+    ("explain-missing-recording", ["explain", "{new}"]),
+    ("explain-not-a-recording", ["explain", "{file}"]),
     # train, demos, bench, the top level
     ("train-steps-0", ["train", "--dataset", "{folder}", "--out", "{new}", "--steps", "0"]),
     ("train-lr-nan", ["train", "--dataset", "{folder}", "--out", "{new}", "--lr", "nan"]),
@@ -310,5 +316,5 @@ def test_a_bad_api_input_raises_caps_input_error_with_one_line(case: str, call: 
 def test_the_table_covers_every_command_and_the_api() -> None:
     """Every command of this table's time has cases (the counts are in docs/reliability.md)."""
     commands = {argv[0] for _, argv in CLI_CASES}
-    assert {"eval", "record", "live", "inspect", "pivotal", "train", "demos", "bench", "replay", "branch"} <= commands
+    assert {"eval", "record", "live", "inspect", "pivotal", "train", "demos", "bench", "replay", "branch", "explain"} <= commands
     assert len(CLI_CASES) + len(SUBPROCESS_CASES) + len(API_CASES) >= 100

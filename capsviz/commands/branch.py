@@ -16,6 +16,9 @@ from pathlib import Path
 from typing import Any
 
 
+MAX_SAMPLES = 10_000
+
+
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``branch``; cheap (no rerun, torch or mujoco import)."""
     parser = subparsers.add_parser(
@@ -24,7 +27,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("recording", type=Path, metavar="REC.rrd", help="an episode recorded by `capsviz record` (schema 3)")
+    parser.add_argument("recording", type=Path, metavar="REC.rrd", help="an episode recorded by 'capsviz record' (schema 3)")
     parser.add_argument("--chunk", type=int, required=True, metavar="K", help="chunk index to branch at (0-based)")
     what = parser.add_mutually_exclusive_group()
     what.add_argument("--method", default=None,
@@ -45,8 +48,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"capsviz branch: {message}", file=sys.stderr)
         return 2
 
-    if args.samples < 1:
-        return fail(f"--samples must be >= 1, got {args.samples}")
+    if not 1 <= args.samples <= MAX_SAMPLES:  # every sample is an environment stepped at once
+        return fail(f"--samples must be in 1..{MAX_SAMPLES:,}, got {args.samples}")
     if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
         return fail(f"--out {args.out} exists and is not an empty directory; pass a new directory")
     if args.method is not None:

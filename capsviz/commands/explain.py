@@ -17,6 +17,9 @@ from pathlib import Path
 from typing import Any
 
 
+MAX_SAMPLES = 10_000
+
+
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``explain``; cheap (no rerun, torch or mujoco import)."""
     parser = subparsers.add_parser(
@@ -41,8 +44,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"capsviz explain: {message}", file=sys.stderr)
         return 2
 
-    if args.samples < 1:
-        return fail(f"--samples must be >= 1, got {args.samples}")
+    if not 1 <= args.samples <= MAX_SAMPLES:  # every sample is an environment stepped at once
+        return fail(f"--samples must be in 1..{MAX_SAMPLES:,}, got {args.samples}")
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         return fail(f"--out {args.out} exists and is not a directory")
     from capsviz.replay import ReplayError, load_recorded
