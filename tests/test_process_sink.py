@@ -47,7 +47,7 @@ def test_the_child_writes_the_same_recordings_as_an_in_process_sink(events: list
     sink.close("run ended")
     complete_when_reported: list[tuple[int, bool]] = []
 
-    def on_finalised(episode: int) -> None:  # the file must be complete by the time it is reported
+    def on_finalised(episode: int, success: bool) -> None:  # the file must be complete by the time it is reported
         trace = read_episode(there / episode_file(episode))
         complete_when_reported.append((episode, trace.ended is not None and not trace.warnings))
 

@@ -217,39 +217,44 @@ def _wait_for_flushed_steps_of_the_current_episode(out: Path, proc: subprocess.P
     raise AssertionError(f"the current episode flushed no step within {timeout} s")
 
 
-def test_kill_9_keeps_earlier_episodes_and_the_flushed_part(tmp_path: Path, policy_dir: Path) -> None:
+def test_kill_9_keeps_every_episode_the_loop_ended_and_the_handed_over_part(tmp_path: Path, policy_dir: Path) -> None:
+    # One quiet trial; tests/test_faults.py repeats this (and kills of the recorder and of the whole run)
+    # under CPU load.
+    from capsviz.apps.record import read_progress
+    from capsviz.trace.rrd import read_episode
+
     out = tmp_path / "killed"
     proc = _start_record(out, None, episodes=20, n_mcmc=8, task="sequential")
     try:
         _wait_for_episodes(out, 1, proc)
         seen, seen_steps = _wait_for_flushed_steps_of_the_current_episode(out, proc)
+        recorder = next(int(c) for c in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+                        if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes())  # fmt: skip
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
-    # The recording process sees the loop's process gone: it works through what it was handed (listing each
-    # episode it completes in results.json), finalises the episode in progress as interrupted, and exits.
-    rerun = str(Path(sys.executable).parent / "rerun")
-    deadline = time.monotonic() + 60
-    while True:
-        files = sorted(out.glob("episode_*.rrd"))
-        done = subprocess.run([rerun, "rrd", "verify", *map(str, files)], capture_output=True, text=True, timeout=60)
-        if done.returncode == 0 or time.monotonic() > deadline:
-            break
-        time.sleep(0.5)
+    # The recording process sees the loop's process gone: it works through everything it was handed (the
+    # journals hold it), listing each episode it completes, finalises the episode in progress as
+    # interrupted, and exits.
+    deadline = time.monotonic() + 120
+    while Path(f"/proc/{recorder}").exists() and Path(f"/proc/{recorder}/stat").read_text().split(") ")[1][0] != "Z":
+        assert time.monotonic() < deadline, "the orphaned recording process did not exit"
+        time.sleep(0.05)
+    assert not list(out.glob("episode_*.journal"))  # every journal was worked through
+    files = sorted(out.glob("episode_*.rrd"))
+    done = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", *map(str, files)],
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
     assert done.returncode == 0, done.stderr  # every file, the interrupted one included, is complete
-    time.sleep(0.5)  # its last row, written just after its last file
+    progress = read_progress(out)
+    ended = {e["episode"]: e["step"] for e in progress if e["event"] == "ended"}
     rows = json.loads((out / "results.json").read_text())["per_episode"]
-    finished = [out / r["file"] for r in rows]
-    unlisted = [f for f in files if f not in finished]
-    # results.json lists an episode once its file is complete, and only then; the one not listed is the
-    # episode in progress at the kill (none, if the kill fell between two episodes).
-    assert finished == files[: len(finished)] and len(unlisted) <= 1
-    from capsviz.trace.rrd import read_episode
-
-    for path in unlisted:
-        partial = read_episode(path)
-        assert partial.ended is None and any("interrupted" in w for w in partial.warnings)
-        assert all(np.isfinite(step.action).all() for step in partial.steps)
+    assert {r["episode_ix"]: r["steps"] for r in rows} == ended  # every episode the loop ended, and only those
+    (interrupted,) = [f for f in files if f.name not in {r["file"] for r in rows}]
+    partial = read_episode(interrupted)
+    assert partial.ended is None and any("interrupted" in w for w in partial.warnings)
+    assert all(np.isfinite(step.action).all() for step in partial.steps)
+    logged = [e["step"] for e in progress if e["event"] == "step" and e["episode"] == partial.started.episode]
+    assert partial.n_steps > max(logged, default=-1)  # every step the loop logged was handed over and came back
     assert read_episode(seen).n_steps >= seen_steps  # the steps seen on disk before the kill come back
 
 

@@ -9,21 +9,27 @@ the control loop, whose process only hands it the events; ``recorder="loop"`` ke
 way the ghost paths are rolled out, and the results table is kept, where the recording is made
 (``capsviz.sinks.GhostPaths``, ``ResultsTable``), from the MuJoCo state the loop attaches to each decision.
 
-Crash safety: episodes run one at a time, so each file is complete (footer written) when its episode ends;
-the open file is flushed at least once a second; SIGINT/SIGTERM finalise it and the run reports the signal;
-``results.json`` gets an episode's row as soon as its file is complete, and not before, so after a
-``kill -9`` every episode it lists has a complete file. A recording process that sees the loop's process
-gone finishes what it was handed (listing each episode it completes) and finalises the open file as
-interrupted.
+Crash safety (``docs/reliability.md``): the loop's process journals every batch of events in the run
+directory before the recording process reads it (``capsviz.sinks.ProcessSink``), so a ``kill -9`` of
+either process, or of both, loses at most the last 0.1 s of events; ``progress.log`` says what the loop
+did (each episode's start and end, and its step every 0.1 s). Episodes run one at a time, so each file is
+complete (footer written) when its episode ends; the open file is flushed at least once a second;
+SIGINT/SIGTERM finalise it and the run reports the signal; ``results.json`` gets an episode's row as soon
+as its file is complete, and not before. A recording process that sees the loop's process gone finishes
+what it was handed (listing each episode it completes) and finalises the open file as interrupted; if
+the recording process dies or stalls, the loop's process finishes what it had handed over. Journals left
+by a ``kill -9`` of both are read by ``capsviz inspect``.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
 import signal
 import sys
+import time
 import uuid
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -32,14 +38,16 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from capsviz.runtime.events import ChunkDecided, EpisodeEnded, EpisodeStarted, Event
+from capsviz.runtime.events import ChunkDecided, EpisodeEnded, EpisodeStarted, Event, StepTaken
 
 if TYPE_CHECKING:  # the recording process unpickles ``RunRecorder`` from here: it must not import torch
     from capsviz.caps import CapsConfig
 
 RESULTS_JSON = "results.json"
 RESULTS_PARQUET = "results.parquet"
+PROGRESS_LOG = "progress.log"
 EPISODE_GLOB = "episode_*.rrd"
+JOURNAL_GLOB = "episode_*.journal"  # capsviz.sinks.process.journal_file: ProcessSink's hand-over journals
 
 
 def episode_file(index: int) -> str:
@@ -80,25 +88,55 @@ class RunRecorder:
             return rec
 
         sink: Any = RerunSink(open_recording, run_id=self.run_id, flush_seconds=1.0, background_flush=True)
-        if self.results is not None:
-            sink = ResultsTable(sink, ResultsFile(self.out, dict(self.results)))
+        if self.results is not None:  # go on with the table on disk (made again after a recording process died)
+            table = ResultsFile.read(self.out) if (self.out / RESULTS_JSON).is_file() else ResultsFile(self.out, dict(self.results))
+            sink = ResultsTable(sink, table)
         return GhostPaths(sink) if self.ghosts else sink
 
 
-class RunExistsError(FileExistsError):
+class RunDirError(OSError):
+    """The run directory cannot be used; the message is one line naming it and the fix."""
+
+
+class RunExistsError(RunDirError, FileExistsError):
     """The run directory exists and is not empty (pass ``overwrite=True`` to replace its recordings)."""
 
 
+def run_files(out: Path) -> list[Path]:
+    """What a run writes in ``out`` (and ``overwrite`` removes)."""
+    named = [out / RESULTS_JSON, out / RESULTS_PARQUET, out / PROGRESS_LOG, out / f".{RESULTS_JSON}.tmp"]
+    return [*sorted(out.glob(EPISODE_GLOB)), *sorted(out.glob(JOURNAL_GLOB)), *(p for p in named if p.exists() or p.is_symlink())]
+
+
 def prepare_run_dir(out: Path, overwrite: bool) -> Path:
-    """Create ``out``; refuse a non-empty one unless ``overwrite``, which removes only what a run writes."""
+    """Create ``out``; refuse a non-empty one unless ``overwrite``, which removes only what a run writes.
+
+    Everything is checked before anything is removed: that ``out`` is a directory this process can write
+    in (a file is made and removed there) and that every file to replace is a file.
+
+    Raises:
+        RunExistsError: ``out`` is not empty and not ``overwrite``, or is not a directory.
+        RunDirError: ``out`` cannot be created or written, or holds a directory where a run writes a file.
+    """
     if out.exists() and not out.is_dir():
         raise RunExistsError(f"{out} exists and is not a directory")
-    if out.exists() and any(out.iterdir()):
-        if not overwrite:
-            raise RunExistsError(f"run directory {out} is not empty; pass --overwrite to replace its recordings")
-        for path in [*out.glob(EPISODE_GLOB), out / RESULTS_JSON, out / RESULTS_PARQUET]:
-            path.unlink(missing_ok=True)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".capsviz-write-test-{os.getpid()}"
+        probe.write_bytes(b"x")
+        probe.unlink()
+    except OSError as exc:
+        raise RunDirError(f"cannot write in run directory {out}: {exc.strerror or exc}") from None
+    existing = run_files(out)
+    if any(out.iterdir()) and not overwrite:
+        raise RunExistsError(f"run directory {out} is not empty; pass --overwrite to replace its recordings")
+    if bad := [p for p in existing if p.is_dir() and not p.is_symlink()]:
+        raise RunDirError(f"{bad[0]} is a directory; --overwrite replaces only files: move it away")
+    try:
+        for path in existing:
+            path.unlink()
+    except OSError as exc:
+        raise RunDirError(f"cannot remove {exc.filename} from run directory {out}: {exc.strerror or exc}") from None
     return out
 
 
@@ -176,9 +214,14 @@ class ResultsFile:
         return results
 
     def add(self, row: dict[str, Any]) -> None:
-        """Append one episode's row and rewrite the file."""
-        self.rows.append(row)
-        self._texts.append(_row_text(row))
+        """Append one episode's row (or replace its row: an episode finished again from its journal after
+        a recording process died) and rewrite the file."""
+        same = [i for i, r in enumerate(self.rows) if r["episode_ix"] == row["episode_ix"]]
+        if same:
+            self.rows[same[0]], self._texts[same[0]] = row, _row_text(row)
+        else:
+            self.rows.append(row)
+            self._texts.append(_row_text(row))
         self.write()
 
     def table(self) -> dict[str, Any]:
@@ -188,13 +231,23 @@ class ResultsFile:
         head = json.dumps({"info": self.info, "aggregated": aggregate(self.rows)}, indent=2)
         rows = "[\n" + ",\n".join(self._texts) + "\n  ]" if self._texts else "[]"
         tmp = self.out / f".{RESULTS_JSON}.tmp"
-        tmp.write_text(f'{head[:-2]},\n  "per_episode": {rows}\n}}')
-        os.replace(tmp, self.out / RESULTS_JSON)
+        try:
+            tmp.write_text(f'{head[:-2]},\n  "per_episode": {rows}\n}}')
+            os.replace(tmp, self.out / RESULTS_JSON)
+        except BaseException:  # a full disk: the previous complete table stays, and no half-written copy
+            tmp.unlink(missing_ok=True)
+            raise
         if parquet and self.rows:
             import pyarrow as pa
             import pyarrow.parquet as pq
 
-            pq.write_table(pa.Table.from_pylist(self.rows), self.out / RESULTS_PARQUET)
+            tmp = self.out / f".{RESULTS_PARQUET}.tmp"
+            try:
+                pq.write_table(pa.Table.from_pylist(self.rows), tmp)
+                os.replace(tmp, self.out / RESULTS_PARQUET)
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
 
 
 class ResultsTable:
@@ -213,6 +266,7 @@ class ResultsTable:
         if isinstance(event, ChunkDecided):
             self._latency.setdefault(event.episode, []).append(event.system1_ms + event.system2_ms)
         elif isinstance(event, EpisodeEnded):
+            _check_complete(self.results.out / episode_file(event.episode))
             run_id = self.results.info["run_id"]
             self.results.add(episode_row(event, self._latency.pop(event.episode, []), episode_file(event.episode),
                                          recording_id(run_id, event.episode)))  # fmt: skip
@@ -222,20 +276,94 @@ class ResultsTable:
             self.sink.close(reason)
 
 
+def _check_complete(path: Path) -> None:
+    """Raise ``OSError`` unless the finalised recording at ``path`` is complete: rerun reports a failed
+    write (a full disk) only in its log, and a file is listed only once it is complete."""
+    from capsviz.trace.rrd import has_footer
+
+    if not has_footer(path):
+        free = os.statvfs(path.parent)
+        full = free.f_bavail * free.f_frsize < 1 << 20
+        raise OSError(errno.ENOSPC if full else errno.EIO, os.strerror(errno.ENOSPC if full else errno.EIO) +
+                      " (the recording was not written completely)", str(path))  # fmt: skip
+
+
 def _row_text(row: dict[str, Any]) -> str:
     """A row as ``json.dumps(table, indent=2)`` writes it inside the table."""
     return "\n".join("    " + line for line in json.dumps(row, indent=2).splitlines())
 
 
+class ProgressLog:
+    """A sink that says what the control loop did, one JSON line per entry in ``progress.log``: each
+    episode's start and end, its step at most every ``every`` seconds, and when its file is complete.
+
+    Each line is one ``write`` to a file opened for appending (no buffer in this process), so a ``kill -9``
+    loses none; nothing is fsynced (the promise is about killed processes, not a lost machine). Placed
+    after the recorder in the loop's sinks, so that an "ended" line means the episode's end was handed over.
+    Lines: ``{"time": unix seconds, "event": "started" | "step" | "ended" | "finalised", "episode": i,
+    "step": k}`` (for "ended": the episode's step count).
+    """
+
+    def __init__(self, path: Path, *, every: float = 0.1) -> None:
+        from capsviz.sinks import SinkProcessError
+
+        self.path, self.every, self._last = path, every, 0.0
+        try:
+            self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        except OSError as exc:
+            raise SinkProcessError(f"cannot write {path}: {exc.strerror or exc}", storage=True) from None
+
+    def __call__(self, event: Event) -> None:
+        if isinstance(event, StepTaken):
+            now = time.monotonic()
+            if now - self._last >= self.every:
+                self._last = now
+                self._write("step", event.episode, event.step)
+        elif isinstance(event, EpisodeStarted):
+            self._write("started", event.episode, 0)
+        elif isinstance(event, EpisodeEnded):
+            self._write("ended", event.episode, event.steps)
+
+    def finalised(self, episode: int) -> None:
+        self._write("finalised", episode, None)
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+    def _write(self, kind: str, episode: int, step: int | None) -> None:
+        from capsviz.sinks import SinkProcessError
+
+        line = json.dumps({"time": round(time.time(), 4), "event": kind, "episode": episode, "step": step}) + "\n"
+        try:
+            os.write(self._fd, line.encode())
+        except OSError as exc:
+            raise SinkProcessError(f"cannot write {self.path}: {exc.strerror or exc}", storage=True) from None
+
+
+def read_progress(out: Path) -> list[dict[str, Any]]:
+    """The entries of ``out``'s ``progress.log`` (a line cut by a crash is left out)."""
+    entries = []
+    for line in (out / PROGRESS_LOG).read_text().splitlines():
+        try:
+            entries.append(json.loads(line))
+        except json.JSONDecodeError:
+            pass
+    return entries
+
+
 class RecordingRun:
     """What ``record`` attaches to the control loop (``sinks``): the run's recorder, in a child process
-    (``ProcessSink``) or in this one, which writes the files and the results table.
+    (``ProcessSink``, which journals the events in the run directory) or in this one, which writes the
+    files and the results table, and the run's ``ProgressLog``.
 
     Args:
         make_sink: the run's ``RunRecorder`` (with ``results``).
         recorder: "process" runs it in a child process, "loop" in this process.
         on_finalised: called with (episode, success) once the episode's file is complete and listed.
         on_event: called with every event, after the recorder.
+        stall_seconds: a recording process silent for this long is taken for stopped (``ProcessSink``).
     """
 
     def __init__(
@@ -245,36 +373,71 @@ class RecordingRun:
         *,
         on_finalised: Callable[[int, bool], None] | None = None,
         on_event: Callable[[Event], None] | None = None,
+        stall_seconds: float | None = None,
     ) -> None:
         from capsviz.sinks import ProcessSink
+        from capsviz.sinks.process import STALL_SECONDS
 
         if recorder not in ("process", "loop"):
             raise ValueError(f"recorder must be 'process' or 'loop' (got {recorder!r})")
         if make_sink.results is None:
             raise ValueError("RecordingRun needs a RunRecorder with results (the info of the run's results table)")
         self.out, self.recorder, self._on_finalised, self._on_event = make_sink.out, recorder, on_finalised, on_event
-        self._success: dict[int, bool] = {}  # of the episodes whose file may still be being finalised
-        ResultsFile(make_sink.out, dict(make_sink.results)).write()  # the empty table, before the recorder starts
-        self.sink = ProcessSink(make_sink, on_finalised=self._finalised) if recorder == "process" else make_sink()
-        self.sinks: list[Callable[[Event], None]] = [self.sink, self._on_end]
+        self.progress = ProgressLog(make_sink.out / PROGRESS_LOG)
+        try:
+            ResultsFile(make_sink.out, dict(make_sink.results)).write()  # the empty table, before the recorder starts
+        except OSError as exc:
+            from capsviz.sinks import SinkProcessError
+
+            raise SinkProcessError(f"cannot write {make_sink.out / RESULTS_JSON}: {exc.strerror or exc}", storage=True) from None
+        if recorder == "process":
+            self.sink: Any = ProcessSink(make_sink, journal=make_sink.out, on_finalised=self._finalised,
+                                         stall_seconds=stall_seconds or STALL_SECONDS)  # fmt: skip
+        else:
+            self.sink = make_sink()
+        self.sinks: list[Callable[[Event], None]] = [self.sink, self.progress, self._on_end]
 
     def close(self, reason: str) -> ResultsFile:
-        """Finalise the open recordings (``reason`` logged in them), wait for them; returns the table."""
-        self.sink.close(reason)
+        """Finalise the open recordings (``reason`` logged in them), wait for them; returns the table.
+        Raises ``SinkProcessError`` if the recorder failed (the table on disk is then as far as it got)."""
+        try:
+            self.sink.close(reason)
+        finally:
+            self.progress.close()
         return ResultsFile.read(self.out)
 
-    def _finalised(self, episode: int) -> None:
-        success = self._success.pop(episode)
+    def _finalised(self, episode: int, success: bool) -> None:
+        self.progress.finalised(episode)
         if self._on_finalised is not None:
             self._on_finalised(episode, success)
 
     def _on_end(self, event: Event) -> None:
         if self._on_event is not None:
             self._on_event(event)
-        if isinstance(event, EpisodeEnded):
-            self._success[event.episode] = event.success
-            if self.recorder == "loop":  # the recorder, called before this, has finalised the file already
-                self._finalised(event.episode)
+        if isinstance(event, EpisodeEnded) and self.recorder == "loop":  # the recorder has finalised the file already
+            self._finalised(event.episode, bool(event.success))
+
+
+class RecordingFailed(RuntimeError):
+    """The run stopped because its recordings could not be made; the message is one line. What was
+    complete by then is on disk and listed in ``results.json``."""
+
+    def __init__(self, message: str, *, storage: bool, signum: int | None) -> None:
+        super().__init__(message)
+        self.storage = storage
+        """The file system was the cause (full, read-only): the user's fix."""
+        self.signum = signum
+        """The signal that was stopping the run meanwhile, if any."""
+
+
+_STORAGE_ERRNOS = (errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EDQUOT, errno.EPERM)
+
+
+def _stall_seconds() -> float | None:
+    """``CAPSVIZ_RECORDER_STALL_SECONDS``: how long a silent recording process is waited for (tests of a
+    stopped one set it low)."""
+    value = os.environ.get("CAPSVIZ_RECORDER_STALL_SECONDS")
+    return float(value) if value else None
 
 
 def record(
@@ -305,6 +468,10 @@ def record(
     Returns:
         (the results table written to ``results.json``, the number of the signal that stopped the run or
         None when every episode finished).
+
+    Raises:
+        RecordingFailed: the recordings could not be made (a full or read-only disk, a recording process
+            that died or stopped answering); what was complete is on disk and listed.
     """
     from tqdm import tqdm
 
@@ -328,8 +495,13 @@ def record(
         bar.update(1)
         bar.set_postfix(success=f"{successes[0]}/{bar.n}")
 
-    run = RecordingRun(RunRecorder(out, run_id, cameras, ghosts=lookahead, results=info), recorder,
-                       on_finalised=on_finalised, on_event=on_event)  # fmt: skip
+    from capsviz.sinks import SinkProcessError
+
+    try:
+        run = RecordingRun(RunRecorder(out, run_id, cameras, ghosts=lookahead, results=info), recorder,
+                           on_finalised=on_finalised, on_event=on_event, stall_seconds=_stall_seconds())  # fmt: skip
+    except SinkProcessError as exc:
+        raise RecordingFailed(str(exc), storage=exc.storage, signum=None) from None
     bar = tqdm(total=len(seeds), desc=f"record {task} {method}", unit="ep", file=sys.stderr, disable=not progress)
 
     stopped: list[int] = []
@@ -339,26 +511,46 @@ def record(
         raise KeyboardInterrupt
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    failure: BaseException | None = None
     try:
-        run_episodes(task, policy, config, seeds, sinks=run.sinks, method=method, policy_name=policy_name,
-                     batch_size=1, sim_states=lookahead, cameras=cameras, scene=scene)  # fmt: skip
-    except KeyboardInterrupt:
-        signum = stopped[0] if stopped else int(signal.SIGINT)
+        try:
+            run_episodes(task, policy, config, seeds, sinks=run.sinks, method=method, policy_name=policy_name,
+                         batch_size=1, sim_states=lookahead, cameras=cameras, scene=scene)  # fmt: skip
+            reason = "run ended"
+        except KeyboardInterrupt:
+            reason = f"interrupted by {signal.Signals(stopped[0] if stopped else signal.SIGINT).name}"
+        except BaseException as exc:  # the open file is finalised with the reason
+            failure, reason = exc, f"run failed: {type(exc).__name__}: {exc}"
         # Finalise the open file, then the table; further signals during clean-up are ignored.
         for sig in previous:
             signal.signal(sig, signal.SIG_IGN)
-        results = run.close(f"interrupted by {signal.Signals(signum).name}")
-        results.info["interrupted"] = signal.Signals(signum).name
-        results.write(parquet=True)
-        return results.table(), signum
-    except BaseException as exc:  # the open file is finalised with the reason; the error goes on up
-        run.close(f"run failed: {type(exc).__name__}: {exc}")
-        raise
-    else:
-        results = run.close("run ended")  # before the bar closes: the last episodes are counted as they complete
+        try:
+            run.close(reason)  # before the bar closes: the last episodes are counted as they complete
+        except BaseException as exc:
+            failure = failure or exc
     finally:
         bar.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    results.write(parquet=True)
-    return results.table(), None
+    signum = (stopped[0] if stopped else int(signal.SIGINT)) if reason.startswith("interrupted") else None
+    results = ResultsFile.read(out)
+    if signum is not None:
+        results.info["interrupted"] = signal.Signals(signum).name
+    elif failure is not None:
+        results.info["interrupted"] = f"failed: {type(failure).__name__}"
+    try:
+        results.write(parquet=True)
+    except OSError as exc:
+        failure = failure or exc
+    if failure is not None:
+        from capsviz.sinks import SinkProcessError
+
+        storage = getattr(failure, "storage", False) or (isinstance(failure, OSError) and failure.errno in _STORAGE_ERRNOS)
+        if not isinstance(failure, (SinkProcessError, OSError)) or (isinstance(failure, OSError) and not storage):
+            raise failure
+        n = len(results.rows)
+        text = str(failure) if isinstance(failure, SinkProcessError) else f"{failure.strerror}: {failure.filename or out}"
+        stop = f"interrupted ({signal.Signals(signum).name}); " if signum is not None else ""
+        raise RecordingFailed(f"{stop}{text}; {n} complete episode(s) listed in {out / RESULTS_JSON}", storage=storage,
+                              signum=signum) from None  # fmt: skip
+    return results.table(), signum

@@ -49,18 +49,18 @@ def fail(message: str) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from capsviz.trace.rrd import RecordingError, episode_files, read_run
+    from capsviz.trace.rrd import RecordingError, recover_run
 
     if args.worst < 0:
         return fail(f"--worst must be >= 0, got {args.worst}")
     try:
-        files = episode_files(args.paths)
-        traces = read_run(files)
+        # A run directory's unreadable file is left out with a warning; journals left by a kill are read.
+        traces, problems = recover_run(args.paths)
+        files = [Path(t.source) for t in traces if t.source.endswith(".rrd")]  # what --rerun serves
     except RecordingError as exc:
         return fail(str(exc))
-    for trace in traces:
-        for warning in trace.warnings:
-            print(f"{PROG}: warning: {warning}", file=sys.stderr)
+    for warning in [*problems, *(w for trace in traces for w in trace.warnings)]:
+        print(f"{PROG}: warning: {warning}", file=sys.stderr)
     divergence = None
     if len(args.paths) == 2 and all(p.is_file() for p in args.paths):
         from capsviz.inspect import compare

@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         config = build_config(args.method, args.n_mcmc, args.alpha, args.gamma, args.gate)
     except CapsInputError as exc:
         return fail(str(exc))
-    from capsviz.apps.record import RunExistsError, prepare_run_dir, record
+    from capsviz.apps.record import RecordingFailed, RunDirError, prepare_run_dir, record
     from capsviz.envs import check_scene
     from capsviz.policy.checkpoints import CheckpointError, load_policy
     from capsviz.sim import SceneError
@@ -102,13 +102,17 @@ def run(args: argparse.Namespace) -> int:
     config = with_default_gamma("record", args, args.task, policy, config, scene)
     try:
         out = prepare_run_dir(args.out, args.overwrite)
-    except RunExistsError as exc:
+    except RunDirError as exc:
         return fail(str(exc))
     seeds = list(range(args.seed, args.seed + args.episodes))
-    results, signum = record(args.task, policy, config, seeds, out, method=args.method,
-                             policy_name=str(args.policy or args.task), cameras=args.cameras,
-                             lookahead=not args.no_lookahead, progress=not args.quiet,
-                             recorder=args.recorder, scene=scene)  # fmt: skip
+    try:
+        results, signum = record(args.task, policy, config, seeds, out, method=args.method,
+                                 policy_name=str(args.policy or args.task), cameras=args.cameras,
+                                 lookahead=not args.no_lookahead, progress=not args.quiet,
+                                 recorder=args.recorder, scene=scene)  # fmt: skip
+    except RecordingFailed as exc:  # a full or read-only disk (2), a recording process that died or stalled (1)
+        print(f"capsviz record: error: {exc}", file=sys.stderr)
+        return 2 if exc.storage else 1
     agg = results["aggregated"]
     done = f"{agg['n_episodes']} episode(s), success {agg['pc_success']:.1f}%" if agg["n_episodes"] else "no episode finished"
     if signum is not None:

@@ -1,34 +1,51 @@
 """``ProcessSink``: run a sink in a child process, so that building and writing the recording happens
 beside the control loop instead of inside it.
 
-The control loop's process only packs events into columns (``capsviz.sinks.batches``), pickles them and
-writes them to a pipe (tens of microseconds per control step); the child turns them into Rerun columns,
-sends them and writes the files. The pipe is bounded, so a child that falls behind slows the loop down
-instead of growing a backlog.
+The hand-over is durable. The control loop's process packs each batch of events into columns
+(``capsviz.sinks.batches``), appends it to the episode's journal file (``episode_NNNN.journal`` in the
+journal directory, one length-prefixed pickle per batch) and only then tells the child, over a pipe, how
+many bytes to read. Once a ``write`` returned, a ``kill -9`` of either process, or of both, cannot lose
+the batch: the child, or whoever reads the journal later (``capsviz.trace.journal``), has it. The child
+deletes an episode's journal once the episode's file is complete (its sink handled ``EpisodeEnded``).
 
 Crash safety, as ``capsviz record`` promises it:
 
 - ``close(reason)`` (the end of a run, or SIGINT/SIGTERM in the parent) finalises every open recording in
   the child and waits for it.
-- If the parent dies without closing (``kill -9``), the child sees the pipe close, finalises the open
-  recording as interrupted and exits. If both die at once, the files hold what the child had flushed
-  (at least once a second).
+- If the parent dies without closing (``kill -9``), the child goes on reading: every batch announced
+  on the pipe, then whatever else the journals hold, then finalises the open recording as interrupted.
+  A report it cannot deliver (the parent is gone: ``EPIPE``) never stops it.
+- If both die at once, the journals hold every batch that was handed over; the loop buffers at most
+  0.1 s (or ``batch_events`` events) before handing them over.
+- If the child dies, or stops answering for ``stall_seconds`` (it sends a heartbeat every second, so a
+  merely slow child is not taken for a stopped one), the parent kills it, replays the journals of the
+  episodes it had not finished into the sink made in this process, finalises the open one as
+  interrupted, and raises ``SinkProcessError`` saying so in one line.
+- Back-pressure: the loop waits while the child is more than ``max_behind`` batches behind, so that the
+  journals, and the time ``close`` waits for the child to catch up, stay bounded.
 - The child ignores SIGINT and SIGTERM: Ctrl-C at a terminal reaches the whole process group, and the
   parent is the one that decides how the run ends.
 - An exception in the child (a full disk, say) is sent back and raised in the parent, naming the child's
-  error, at the next event or at ``close``.
+  error, at the next event or at ``close``; its journals stay on disk.
 """
 
 from __future__ import annotations
 
 import atexit
+import errno
 import multiprocessing
 import os
+import pickle
+import shutil
 import signal
+import struct
 import sys
+import tempfile
+import threading
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 from capsviz.runtime.events import EpisodeEnded, Event
@@ -38,10 +55,62 @@ SinkFactory = Callable[[], Any]
 """A picklable callable (a module-level class instance) that makes the real sink inside the child."""
 
 _BATCH_SECONDS = 0.1
+_HEARTBEAT_SECONDS = 1.0
+STALL_SECONDS = 60.0
+"""Default ``stall_seconds``. Generous: at the lowest priority on a busy machine even the heartbeat can
+wait seconds for the CPU (and for the interpreter lock, held by the starved main thread)."""
+_STARTUP_FACTOR = 5
+"""Before it says it is ready the child is still importing (no heartbeat yet): it gets this many times
+``stall_seconds``."""
+MAX_BEHIND = 200
+"""Default ``max_behind``: batches the child may have unread (about 20 s of the loop's events). The
+journal keeps them safe whatever the backlog; the bound keeps ``close``'s wait for it, and the pipe, small."""
+
+JOURNAL_SUFFIX = ".journal"
+_FRAME = struct.Struct("<Q")
+"""Each journal frame: payload length (little-endian u64), then the pickled ``PackedEvents``."""
+
+
+def journal_file(directory: Path, episode: int) -> Path:
+    """The journal of episode ``episode`` in ``directory``."""
+    return directory / f"episode_{episode:04d}{JOURNAL_SUFFIX}"
+
+
+def journal_episode(path: Path) -> int:
+    """The episode index of a journal file."""
+    return int(path.name.removeprefix("episode_").removesuffix(JOURNAL_SUFFIX))
+
+
+def read_journal(path: Path, offset: int = 0, size: int | None = None) -> tuple[list[Event], int]:
+    """The events of the complete frames of ``path`` from byte ``offset`` (at most ``size`` bytes), and
+    the offset after the last complete frame (a frame cut by a crash is left out)."""
+    events: list[Event] = []
+    with path.open("rb") as f:
+        f.seek(offset)
+        data = f.read() if size is None else f.read(size)
+    at = 0
+    while at + _FRAME.size <= len(data):
+        (length,) = _FRAME.unpack_from(data, at)
+        end = at + _FRAME.size + length
+        if end > len(data):
+            break
+        events += unpack_events(pickle.loads(data[at + _FRAME.size : end]))
+        at = end
+    return events, offset + at
+
+
+def journals(directory: Path) -> list[Path]:
+    """The journal files in ``directory``, in episode order."""
+    return sorted(directory.glob(f"episode_*{JOURNAL_SUFFIX}"), key=journal_episode)
 
 
 class SinkProcessError(RuntimeError):
-    """The recording process failed, or could not be reached."""
+    """The recording process failed, died or stopped answering; the message is one line."""
+
+    def __init__(self, message: str, *, storage: bool = False) -> None:
+        super().__init__(message)
+        self.storage = storage
+        """The cause is the file system (a full disk, a read-only or unwritable directory)."""
 
 
 class ProcessSink:
@@ -49,35 +118,69 @@ class ProcessSink:
 
     Args:
         factory: picklable; called once in the child to make the sink (for example a ``RerunSink``). The
-            sink may have ``close(reason)``, as ``RerunSink`` does.
-        batch_events: events buffered before they are sent (they are also sent every 0.1 s, and at the end
-            of an episode, so that its file is finalised at once). A ``kill -9`` of this process loses at
-            most the last 0.1 s of events; the child has flushed the rest, or does on seeing this process gone.
-        on_finalised: called in this process with the episode index once the child's sink has handled
-            that episode's ``EpisodeEnded`` (for ``RerunSink``: its file is complete). It runs during a
-            later event or during ``close``, so it lags the loop a little.
+            sink may have ``close(reason)``, as ``RerunSink`` does. Called again in this process if the
+            child dies, to finish what it was handed.
+        journal: directory of the hand-over journals (``capsviz record``: the run directory); None: a
+            temporary one, removed at ``close``.
+        batch_events: events buffered before they are handed over (they are also handed over every 0.1 s,
+            and at the end of an episode).
+        on_finalised: called in this process with (episode, success) once the sink has handled that
+            episode's ``EpisodeEnded`` (for ``RerunSink``: its file is complete). It runs during a later
+            event or during ``close``, so it lags the loop a little.
+        max_behind: the loop waits while the child has more than this many batches unread.
+        stall_seconds: a child that sends nothing (not even its heartbeat) for this long is taken for
+            stopped or hung.
     """
 
     def __init__(
-        self, factory: SinkFactory, *, batch_events: int = 64, on_finalised: Callable[[int], None] | None = None
+        self,
+        factory: SinkFactory,
+        *,
+        journal: Path | None = None,
+        batch_events: int = 64,
+        on_finalised: Callable[[int, bool], None] | None = None,
+        max_behind: int = MAX_BEHIND,
+        stall_seconds: float = STALL_SECONDS,
     ) -> None:
+        self._own_journal = journal is None
+        self.journal = Path(tempfile.mkdtemp(prefix="capsviz-journal-")) if journal is None else Path(journal)
+        self._factory = factory
         context = multiprocessing.get_context("spawn")  # the parent holds torch and rerun threads: no fork
         self._conn, child_conn = context.Pipe(duplex=True)
-        self._process = context.Process(target=_serve, args=(factory, child_conn), name="capsviz-recording", daemon=True)
-        self._process.start()
+        self._process = context.Process(target=_serve, args=(factory, child_conn, self.journal), name="capsviz-recording",
+                                        daemon=True)  # fmt: skip
+        # Rerun logs a failed write on stderr, several lines per file; the child reports it as one error.
+        rust_log = os.environ.get("RUST_LOG")
+        os.environ["RUST_LOG"] = rust_log if rust_log is not None else "off"
+        try:
+            self._process.start()
+        finally:
+            if rust_log is None:
+                del os.environ["RUST_LOG"]
         child_conn.close()
         self._pending: list[Any] = []
         self._batch_events = batch_events
+        self._max_behind = max_behind
+        self._stall_seconds = stall_seconds
         self._last_send = time.monotonic()
+        self._last_heard = time.monotonic()
         self._closed = False
         self._ready = False
         self._on_finalised = on_finalised
         self._finalised: set[int] = set()
+        self._open: dict[int, int] = {}  # episode -> fd of its journal, while the loop runs it
+        self._sent = 0  # batches announced to the child
+        self._read = 0  # ... and read by it
         atexit.register(self._abandon)  # before multiprocessing joins its children at exit
 
+    @property
+    def pid(self) -> int | None:
+        """The recording process's id."""
+        return self._process.pid
+
     def wait_ready(self, timeout: float = 120.0) -> float:
-        """Block until the child has made its sink (it starts in the background; events sent meanwhile
-        wait in the pipe). Returns the seconds waited. Raises ``SinkProcessError`` if it failed."""
+        """Block until the child has made its sink (it starts in the background; events handed over
+        meanwhile wait in the journal). Returns the seconds waited. Raises ``SinkProcessError`` if it failed."""
         start = time.monotonic()
         while not self._ready:
             self._receive(timeout=max(0.0, timeout - (time.monotonic() - start)))
@@ -85,8 +188,8 @@ class ProcessSink:
 
     def wait_finalised(self, episode: int, timeout: float = 600.0) -> float:
         """Block until the child has handled ``episode``'s ``EpisodeEnded`` (for ``RerunSink``: its file is
-        complete), which must have been sent. Returns the seconds waited. Raises ``SinkProcessError`` if
-        the child failed or did not answer within ``timeout``."""
+        complete), which must have been handed over. Returns the seconds waited. Raises ``SinkProcessError``
+        if the child failed or did not answer within ``timeout``."""
         start = time.monotonic()
         while episode not in self._finalised:
             self._receive(timeout=max(0.0, timeout - (time.monotonic() - start)))
@@ -102,24 +205,189 @@ class ProcessSink:
             self._send_pending()
 
     def close(self, reason: str = "interrupted") -> None:
-        """Send what is buffered, have the child finalise every open recording with ``reason``, and wait
-        until it reports them complete. Safe to call more than once. Raises ``SinkProcessError`` if the
-        child failed."""
+        """Hand over what is buffered, have the child finalise every open recording with ``reason``, and
+        wait until it reports them complete. Safe to call more than once. Raises ``SinkProcessError`` if
+        the child failed, died or stopped answering (then what it was handed is finished here)."""
         if self._closed:
             return
-        self._closed = True
         closed = False
         try:
-            self._send_pending(check=False, then=("close", reason))
-            while self._receive(timeout=600) != "closed":
+            self._send_pending(then=("close", reason))
+            self._closed = True
+            while self._await(reason) != "closed":
                 pass
             closed = True
         finally:
+            self._closed = True
             # After "closed" every file is complete and the child is exiting: no need to wait for the
             # operating system to tear it down (tens of ms); multiprocessing reaps it later.
-            self._process.join(timeout=0 if closed else 60)
+            if self._process.is_alive() and not closed:
+                self._process.join(timeout=5)
             self._conn.close()
+            for fd in self._open.values():
+                os.close(fd)
+            self._open.clear()
+            if self._own_journal:
+                shutil.rmtree(self.journal, ignore_errors=True)
             atexit.unregister(self._abandon)
+
+    # -- the child's answers ------------------------------------------------------------------------------
+
+    def _await(self, reason: str) -> str:
+        """Handle the child's next message; if it dies or stalls, take over (which raises)."""
+        try:
+            return self._receive(timeout=self._silence_limit())
+        except _ChildGone as gone:
+            self._take_over(str(gone), reason)
+            raise AssertionError("unreachable") from None
+
+    def _receive(self, timeout: float | None = None) -> str:
+        """Handle one message of the child (waiting at most ``timeout`` seconds for it); returns its kind:
+        "ready", "alive", "read", "finalised" or "closed". A reported failure is raised as
+        ``SinkProcessError``; a dead or silent child as ``_ChildGone``."""
+        if timeout is not None and not self._conn.poll(timeout):
+            if not self._process.is_alive():
+                raise _ChildGone(self._gone_text())
+            raise _ChildGone(f"the recording process (pid {self.pid}) sent nothing for {timeout:.0f} s (stopped or hung)")
+        try:
+            kind, payload = self._conn.recv()
+        except (EOFError, OSError):
+            raise _ChildGone(self._gone_text()) from None
+        self._last_heard = time.monotonic()
+        if kind == "ready":
+            self._ready = True
+        elif kind == "read":
+            self._read += payload
+        elif kind == "finalised":
+            episode, success = payload
+            self._finalised.add(episode)
+            if self._on_finalised is not None:
+                self._on_finalised(episode, success)
+        elif kind == "error":
+            text, storage = payload
+            self._closed = True
+            raise SinkProcessError(f"the recording process failed: {text}", storage=storage)
+        return kind
+
+    def _silence_limit(self) -> float:
+        return self._stall_seconds * (1 if self._ready else _STARTUP_FACTOR)
+
+    def _gone_text(self) -> str:
+        self._process.join(timeout=2)
+        code = self._process.exitcode
+        how = f"killed by {signal.Signals(-code).name}" if code is not None and code < 0 else f"exit code {code}"
+        return f"the recording process (pid {self.pid}) died ({how})"
+
+    # -- handing over -------------------------------------------------------------------------------------
+
+    def _send_pending(self, then: tuple[str, str] | None = None) -> None:
+        """Journal the buffered events (one frame per episode) and announce them to the child, then the
+        message ``then`` if given; wait while the child is more than ``max_behind`` batches behind."""
+        if self._closed:
+            raise SinkProcessError("the recording process was closed; no more events can be recorded")
+        # A signal handler that raises (SIGINT) must not drop the batch, or cut a frame or a message in half.
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        gone: _ChildGone | None = None
+        try:
+            batch, self._pending = self._pending, []
+            for episode, events in _by_episode(batch):
+                size = self._journal(episode, events)
+                try:
+                    self._conn.send(("events", (episode, size)))
+                    self._sent += 1
+                except OSError:  # BrokenPipeError, ConnectionResetError: the child is gone; the journal has it
+                    gone = _ChildGone(self._gone_text())
+            if then is not None and gone is None:
+                try:
+                    self._conn.send(then)
+                except OSError:
+                    gone = _ChildGone(self._gone_text())
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+        self._last_send = time.monotonic()
+        if gone is not None:
+            self._take_over(str(gone), then[1] if then else None)
+        try:
+            while self._conn.poll():  # the child is ready, has read, finalised an episode, or failed
+                self._receive()
+            while self._sent - self._read > self._max_behind:  # back-pressure
+                self._receive(timeout=self._silence_limit())
+        except _ChildGone as exc:
+            self._take_over(str(exc), then[1] if then else None)
+
+    def _journal(self, episode: int, events: list[Event]) -> int:
+        """Append one frame of ``events`` to the episode's journal; returns its size in bytes."""
+        data = pickle.dumps(pack_events(events), protocol=pickle.HIGHEST_PROTOCOL)
+        frame = _FRAME.pack(len(data)) + data
+        path = journal_file(self.journal, episode)
+        try:
+            fd = self._open.get(episode)
+            if fd is None:
+                fd = self._open[episode] = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+            view = memoryview(frame)
+            while view:
+                view = view[os.write(fd, view) :]
+        except OSError as exc:
+            self._closed = True
+            raise SinkProcessError(f"cannot write {path}: {exc.strerror or exc}", storage=True) from None
+        if isinstance(events[-1], EpisodeEnded):
+            os.close(self._open.pop(episode))
+        return len(frame)
+
+    # -- when the child is gone ---------------------------------------------------------------------------
+
+    def _take_over(self, why: str, reason: str | None) -> None:
+        """The child died or stalled: kill it, finish the journaled episodes in this process, raise."""
+        self._closed = True
+        if self._process.is_alive():
+            os.kill(self._process.pid, signal.SIGKILL)  # a stopped process dies of SIGKILL too
+            self._process.join(timeout=10)
+            why += "; killed it"
+        for fd in self._open.values():
+            os.close(fd)
+        self._open.clear()
+        pending, self._pending = self._pending, []
+        finished: list[int] = []
+        interrupted: list[int] = []
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            sink = self._factory()
+            open_episodes: set[int] = set()
+            for path in journals(self.journal):
+                events, _ = read_journal(path)
+                for event in events:
+                    sink(event)
+                    open_episodes.add(event.episode)
+                    if isinstance(event, EpisodeEnded):
+                        open_episodes.discard(event.episode)
+                        finished.append(event.episode)
+                        self._report_finalised(event)
+            for event in pending:
+                sink(event)
+                open_episodes.add(event.episode)
+                if isinstance(event, EpisodeEnded):
+                    open_episodes.discard(event.episode)
+                    finished.append(event.episode)
+                    self._report_finalised(event)
+            interrupted = sorted(open_episodes)
+            if hasattr(sink, "close"):
+                sink.close(f"{reason or 'interrupted'}; {why}")
+            for path in journals(self.journal):
+                path.unlink()
+        except Exception as exc:  # noqa: BLE001 - the journals stay for `capsviz inspect`
+            raise SinkProcessError(f"{why}; finishing its recordings in the loop's process failed too "
+                                   f"({type(exc).__name__}: {exc}); the journals in {self.journal} keep the events",
+                                   storage=isinstance(exc, OSError)) from None  # fmt: skip
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+        done = ", ".join([*(f"episode {e} finished" for e in finished), *(f"episode {e} interrupted" for e in interrupted)])
+        raise SinkProcessError(f"{why}; the loop's process wrote what it had handed over ({done or 'nothing was left'})")
+
+    def _report_finalised(self, event: EpisodeEnded) -> None:
+        if event.episode not in self._finalised:
+            self._finalised.add(event.episode)
+            if self._on_finalised is not None:
+                self._on_finalised(event.episode, event.success)
 
     def _abandon(self) -> None:
         """At interpreter exit without ``close``: close the pipe, so that the child finalises and exits."""
@@ -127,61 +395,35 @@ class ProcessSink:
             self._closed = True
             self._conn.close()
 
-    def _receive(self, timeout: float | None = None) -> str:
-        """Handle one message of the child (waiting at most ``timeout`` seconds for it); returns its kind:
-        "ready", "finalised" or "closed". A reported failure is raised as ``SinkProcessError``."""
-        if timeout is not None and not self._conn.poll(timeout):
-            raise SinkProcessError(f"no answer from the recording process within {timeout:.0f} s")
-        try:
-            kind, payload = self._conn.recv()
-        except (EOFError, OSError) as exc:
-            self._closed = True
-            raise SinkProcessError(f"the recording process is gone ({type(exc).__name__}); exit code {self._process.exitcode}") from exc
-        if kind == "ready":
-            self._ready = True
-        elif kind == "finalised":
-            self._finalised.add(payload)
-            if self._on_finalised is not None:
-                self._on_finalised(payload)
-        elif kind == "error":
-            self._closed = True
-            raise SinkProcessError(f"recording process failed: {payload}")
-        return kind
 
-    def _send_pending(self, check: bool = True, then: tuple[str, str] | None = None) -> None:
-        """Send the buffered events as one packed batch (``capsviz.sinks.batches``), then the message
-        ``then`` if given."""
-        if self._closed and check:
-            raise SinkProcessError("the recording process was closed; no more events can be recorded")
-        while check and self._conn.poll():  # the child says it is ready, an episode is finalised, or it failed
-            self._receive()
-        batch, self._pending = self._pending, []
-        messages = ([("events", pack_events(batch))] if batch else []) + ([then] if then else [])
-        # A signal handler that raises (SIGINT) must not cut a message in half: block them while sending.
-        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-        try:
-            for message in messages:
-                self._conn.send(message)
-        except (BrokenPipeError, EOFError, OSError) as exc:
-            self._closed = True
-            raise SinkProcessError(f"the recording process is gone ({type(exc).__name__}); exit code {self._process.exitcode}") from exc
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
-        self._last_send = time.monotonic()
+class _ChildGone(SinkProcessError):
+    """The child died or stopped answering (``ProcessSink`` takes over from it)."""
+
+
+def _by_episode(events: list[Event]) -> Iterator[tuple[int, list[Event]]]:
+    """Consecutive runs of events of one episode."""
+    run: list[Event] = []
+    for event in events:
+        if run and event.episode != run[0].episode:
+            yield run[0].episode, run
+            run = []
+        run.append(event)
+    if run:
+        yield run[0].episode, run
 
 
 _NICENESS = 19
 """The recording process's scheduling priority (``setpriority``; 19 is the lowest: it still runs, and
-flushes, on a machine whose every core is busy, only slowly)."""
+flushes, on a machine whose every core is busy, only slowly; back-pressure keeps it from falling far behind)."""
 
 
 def _step_aside() -> None:
     """Every thread of this process (rerun's runtime starts some at import) at the lowest priority; threads
     started later inherit it from the thread that starts them.
 
-    No CPU affinity: pinning the recording to the last allowed CPU measured no better on 2 cores (fork,
-    300 s of interleaved blocks: +4.3% against +3.1% unpinned, each +-3.5%), and several runs sharing a
-    node (an eval sweep) would all have pinned their recording processes to that one CPU."""
+    No CPU affinity: pinning the recording to the last allowed CPU measured no better on 2 cores (see the
+    history of ``capsviz bench recording``), and several runs sharing a node (an eval sweep) would all
+    have pinned their recording processes to that one CPU."""
     for tid in (int(t) for t in os.listdir("/proc/self/task")) if os.path.isdir("/proc/self/task") else (0,):
         try:
             os.setpriority(os.PRIO_PROCESS, tid, _NICENESS)
@@ -189,47 +431,114 @@ def _step_aside() -> None:
             pass
 
 
-def _serve(factory: SinkFactory, conn: Any) -> None:
+class _Reports:
+    """The child's side of the pipe's replies: thread-safe, and silent once the parent is gone (a reply
+    that cannot be delivered must never stop the child from finishing what it was handed)."""
+
+    def __init__(self, conn: Any) -> None:
+        self.conn, self.lock, self.parent_alive = conn, threading.Lock(), True
+
+    def say(self, message: tuple[str, Any]) -> None:
+        with self.lock:
+            if not self.parent_alive:
+                return
+            try:
+                self.conn.send(message)
+            except OSError:  # EPIPE, ECONNRESET: the parent died
+                self.parent_alive = False
+
+    def heartbeat(self) -> None:
+        while self.parent_alive:
+            time.sleep(_HEARTBEAT_SECONDS)
+            self.say(("alive", None))
+
+
+class _Journals:
+    """The child's reading position in every episode's journal."""
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = directory
+        self.offsets: dict[int, int] = {}
+        self.done: set[int] = set()
+
+    def read(self, episode: int, size: int) -> list[Event]:
+        events, self.offsets[episode] = read_journal(journal_file(self.directory, episode), self.offsets.get(episode, 0), size)
+        return events
+
+    def rest(self) -> list[Event]:
+        """Everything journaled but never announced (the parent died between the two)."""
+        events: list[Event] = []
+        for path in journals(self.directory):
+            episode = journal_episode(path)
+            if episode not in self.done:
+                more, self.offsets[episode] = read_journal(path, self.offsets.get(episode, 0))
+                events += more
+        return events
+
+    def remove(self, episode: int) -> None:
+        self.done.add(episode)
+        journal_file(self.directory, episode).unlink(missing_ok=True)
+
+    def remove_all(self) -> None:
+        for path in journals(self.directory):
+            self.remove(journal_episode(path))
+
+
+def _serve(factory: SinkFactory, conn: Any, directory: Path) -> None:
     """The child: make the sink, feed it every batch, finalise on close or when the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # Below the loop's priority: on a busy machine the recording (and rerun's threads) waits for the
-    # loop rather than taking its core; the pipe holds the events meanwhile, and close() waits for them.
+    # loop rather than taking its core; the journal holds the events meanwhile, and close() waits for them.
     _step_aside()
+    reports = _Reports(conn)
+    threading.Thread(target=reports.heartbeat, name="capsviz-heartbeat", daemon=True).start()
+    journal = _Journals(directory)
     sink = None
+
+    def handle(events: list[Event]) -> None:
+        for event in events:
+            sink(event)
+            if isinstance(event, EpisodeEnded):  # its file is complete and listed: the journal has done its job
+                journal.remove(event.episode)
+                reports.say(("finalised", (event.episode, bool(event.success))))
+
     try:
         sink = factory()
         _step_aside()  # and the threads the sink started
-        conn.send(("ready", None))
+        reports.say(("ready", None))
         while True:
             try:
                 kind, payload = conn.recv()
             except (EOFError, OSError):  # the parent died without closing
+                reports.parent_alive = False
+                handle(journal.rest())
                 _close(sink, "interrupted: the control loop's process ended without closing the recording")
+                journal.remove_all()
                 return
             if kind == "close":
                 _close(sink, payload)
-                conn.send(("closed", None))
+                journal.remove_all()
+                reports.say(("closed", None))
                 # Every recording is finalised: skip the interpreter's shutdown (rerun's exit hooks take
                 # about a second), which the parent would otherwise wait for.
                 sys.stdout.flush()
                 sys.stderr.flush()
                 os._exit(0)
-            for event in unpack_events(payload):
-                sink(event)
-                if isinstance(event, EpisodeEnded):
-                    conn.send(("finalised", event.episode))
+            episode, size = payload
+            handle(journal.read(episode, size))
+            reports.say(("read", 1))
     except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises it
-        text = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
+        text = f"{type(exc).__name__}: {exc}"
+        storage = isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EDQUOT, errno.EPERM)
         try:
             if sink is not None:
-                _close(sink, f"recording failed: {type(exc).__name__}: {exc}")
+                _close(sink, f"recording failed: {text}")
         except BaseException:  # noqa: BLE001 - the first error is the one to report
             pass
-        try:
-            conn.send(("error", text))
-        except (BrokenPipeError, OSError):
-            pass
+        if not storage:
+            text += " | " + traceback.format_exc(limit=4).replace("\n", " | ")
+        reports.say(("error", (text.strip(" |"), storage)))
 
 
 def _close(sink: Any, reason: str) -> None:

@@ -30,6 +30,7 @@ import pyarrow.compute as pc
 
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, StepTaken
 from capsviz.sinks import schema as s
+from capsviz.sinks.process import JOURNAL_SUFFIX
 from capsviz.trace.episode import EpisodeTrace
 
 SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset({2})
@@ -38,6 +39,9 @@ ones whose layout it still reads)."""
 
 EPISODE_GLOB = "episode_*.rrd"
 """Episode files of a run directory (``capsviz record`` and ``capsviz live`` both name them so)."""
+JOURNAL_GLOB = f"episode_*{JOURNAL_SUFFIX}"
+"""Hand-over journals ``capsviz record`` leaves in a run directory when its recording process was killed
+(``capsviz.sinks.process``; read by ``capsviz.trace.journal``)."""
 
 _MAGIC = b"RRF2"
 """FourCC every Rerun 0.41 ``.rrd`` starts with."""
@@ -75,25 +79,48 @@ class RecordingStore:
 
 def episode_files(paths: str | Path | Iterable[str | Path]) -> list[Path]:
     """The ``.rrd`` files named by ``paths``: files as given, run directories expanded into their sorted
-    ``episode_*.rrd`` files (any ``*.rrd`` when none is named so).
+    ``episode_*.rrd`` files (any ``*.rrd`` when none is named so); a file named twice (directly and through
+    its directory, say) is listed once.
 
     Raises:
         RecordingError: a path does not exist, or a directory holds no ``.rrd``.
     """
-    items = [paths] if isinstance(paths, (str, Path)) else list(paths)
     files: list[Path] = []
+    seen: set[Path] = set()
+    for path, _ in _sources(paths, journals=False):
+        if path.resolve() not in seen:
+            seen.add(path.resolve())
+            files.append(path)
+    return files
+
+
+def _sources(paths: str | Path | Iterable[str | Path], *, journals: bool) -> list[tuple[Path, bool]]:
+    """(file, found in a directory) for every ``.rrd`` named by ``paths``; with ``journals``, also every
+    hand-over journal (``episode_*.journal``) of a run directory, in episode order with the files."""
+    items = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    out: list[tuple[Path, bool]] = []
     for item in items:
         path = Path(item)
         if path.is_dir():
             found = sorted(path.glob(EPISODE_GLOB)) or sorted(path.glob("*.rrd"))
-            if not found:
+            extra = sorted(path.glob(JOURNAL_GLOB)) if journals else []
+            if not found and not extra:
                 raise RecordingError(f"{path}: no {EPISODE_GLOB} files in this directory; pass a run directory of `capsviz record`")
-            files += found
+            out += [(p, True) for p in sorted([*found, *extra], key=lambda p: (p.name.split(".")[0], p.suffix))]
         elif not path.exists():
             raise RecordingError(f"{path}: no such file or directory")
         else:
-            files.append(path)
-    return files
+            out.append((path, False))
+    return out
+
+
+def has_footer(path: str | Path) -> bool:
+    """Whether the ``.rrd`` at ``path`` ends with Rerun's stream footer (it was finalised completely)."""
+    path = Path(path)
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        f.seek(max(size - 12, 0))
+        return f.read(12)[: len(_FOOTER_MAGIC)] == _FOOTER_MAGIC
 
 
 def read_run(paths: str | Path | Iterable[str | Path]) -> list[EpisodeTrace]:
@@ -103,6 +130,52 @@ def read_run(paths: str | Path | Iterable[str | Path]) -> list[EpisodeTrace]:
         RecordingError: on the first file that cannot be read (its message names it).
     """
     return [read_episode(path) for path in episode_files(paths)]
+
+
+def recover_run(paths: str | Path | Iterable[str | Path]) -> tuple[list[EpisodeTrace], list[str]]:
+    """Every episode that can be read from ``paths`` (as ``read_run``), and one warning per file left out.
+
+    In a run directory, an episode whose hand-over journal is still there (its recording process was
+    killed before it finished the episode, ``capsviz.trace.journal``) is read from the journal, which
+    holds all the loop handed over, instead of its cut ``.rrd``; a file of the directory that cannot be
+    read is named in a warning and left out. A file named explicitly must be readable; each file is read
+    once however often it is named.
+
+    Raises:
+        RecordingError: a file named explicitly cannot be read, or nothing at all can.
+    """
+    from capsviz.trace.journal import read_journal_trace
+
+    traces: list[EpisodeTrace] = []
+    problems: list[str] = []
+    seen: set[Path] = set()
+    sources = _sources(paths, journals=True)
+    for i, (path, in_directory) in enumerate(sources):
+        key = path.resolve()
+        if key in seen:
+            continue
+        seen.add(key)
+        if path.suffix == JOURNAL_SUFFIX:
+            recorded = path.with_name(path.name.split(".")[0] + ".rrd")
+            if (recorded.resolve(), True) not in {(p.resolve(), d) for p, d in sources[i + 1 :]}:
+                recorded = None
+            try:
+                trace = read_episode(recorded) if recorded is not None else None
+            except RecordingError:
+                trace = None
+            if trace is not None and trace.ended is not None and not trace.warnings:
+                continue  # the recording was complete; the process was killed before it removed the journal
+            if recorded is not None:
+                seen.add(recorded.resolve())  # the cut file the killed recording process was writing: the journal holds more
+        try:
+            traces.append(read_journal_trace(path) if path.suffix == JOURNAL_SUFFIX else read_episode(path))
+        except RecordingError as exc:
+            if not in_directory:
+                raise
+            problems.append(f"{exc}; left out")
+    if not traces:
+        raise RecordingError(problems[0].removesuffix("; left out") if problems else "no episode to read")
+    return traces, problems
 
 
 def open_recording(path: str | Path) -> RecordingStore:
