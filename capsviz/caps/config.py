@@ -19,10 +19,12 @@ GateMetric = Literal["mean_entropy", "max_entropy", "min_prob", "random", "alway
 - ``always`` / ``never``: fire on every / no chunk (the gate value reported is then ``mean_entropy``).
 """
 
-Method = Literal["caps", "greedy", "sample", "best_of_n"]
+Method = Literal["caps", "smc", "greedy", "sample", "best_of_n"]
 """What runs when the gate fires (System 2):
 
 - ``caps``: ``n_mcmc`` Metropolis-Hastings steps on ``p(tau)^alpha`` from the greedy warm start.
+- ``smc``: sequential Monte Carlo on ``p(tau)^alpha``: ``n_mcmc`` particles grown token by token at the
+  proposal temperature, reweighted and resampled; one is picked by weight (``capsviz.caps.smc``).
 - ``greedy``: nothing: System 2 never runs, whatever the gate says.
 - ``sample``: one chunk sampled at temperature 1.
 - ``best_of_n``: ``n_mcmc`` chunks sampled at temperature 1; the one of highest base log-prob wins.
@@ -41,7 +43,7 @@ class CapsConfig:
     alpha: float = 2.0
     """Sharpening exponent of the power distribution ``p(tau)^alpha``; ``>= 1`` (the paper's sweet spot is 2-5)."""
     n_mcmc: int = 5
-    """System 2's budget N: MH iterations for ``caps``, samples for ``best_of_n``; ``>= 0``."""
+    """System 2's budget N: MH iterations for ``caps``, particles for ``smc``, samples for ``best_of_n``; ``>= 0``."""
     gate: GateMetric = "mean_entropy"
     """Gate metric; see ``GateMetric``."""
     gamma: float = 1.0
@@ -56,8 +58,7 @@ class CapsConfig:
     prefetch: int | None = None
     """MH iterations K drawn per batched pass (pre-fetching MH). ``None`` (with ``prefetch_depth`` None):
     the most likely proposals of the next iterations, as many as the row budget of G gated chains allows
-    (``clamp(512 / G, 2, 16)`` rows per chain; see ``capsviz.caps.mh.prefetch_tree``). Only speed
-    changes: decisions are identical for every value."""
+    (``capsviz.caps.prefetch.prefetch_tree``). Only speed changes: decisions are identical for every value."""
     prefetch_depth: int | None = None
     """Moves one pre-fetch pass can follow (depth of a full proposal tree over K iterations); ``None``
     with a set ``prefetch`` picks the deepest tree that fits the row budget. Only speed changes:
@@ -113,9 +114,12 @@ PRESETS: dict[str, dict[str, object]] = {
     "mh_alpha1": {"method": "caps", "alpha": 1.0, "gate": "always"},
     "caps_always": {"method": "caps", "gate": "always"},
     "caps": {"method": "caps"},
+    "smc_always": {"method": "smc", "gate": "always"},
+    "caps_smc": {"method": "smc"},
 }
 """The paper's methods and baselines by name: greedy decoding, temperature-1 sampling, best-of-N, MH on
-the unsharpened distribution (alpha = 1), always-on CAPS and gated CAPS."""
+the unsharpened distribution (alpha = 1), always-on CAPS and gated CAPS; and System 2 by sequential Monte
+Carlo on the same target instead of MH, always on and gated."""
 
 
 def preset(name: str, **overrides: object) -> CapsConfig:
