@@ -156,11 +156,15 @@ def test_the_results_file_is_the_table_as_json_at_every_rewrite(run_dir: Path, t
 
     recorded = json.loads((run_dir / "results.json").read_text())
     results = ResultsFile(tmp_path, recorded["info"])
-    for row in [*recorded["per_episode"], *recorded["per_episode"]]:  # each row is serialised once, when added
+    rows = recorded["per_episode"]
+    again = [row | {"episode_ix": row["episode_ix"] + len(rows)} for row in rows]
+    for row in [*rows, *again]:  # each row is serialised once, when added
         results.add(row)
         assert (tmp_path / "results.json").read_text() == json.dumps(results.table(), indent=2)
     results.write()
-    assert json.loads((tmp_path / "results.json").read_text())["aggregated"]["n_episodes"] == 2 * len(recorded["per_episode"])
+    assert json.loads((tmp_path / "results.json").read_text())["aggregated"]["n_episodes"] == 2 * len(rows)
+    results.add(rows[0] | {"success": not rows[0]["success"]})  # an episode finished again (from its journal): one row
+    assert len(results.rows) == 2 * len(rows) and results.rows[0]["success"] != rows[0]["success"]
     empty = tmp_path / "empty"
     empty.mkdir()
     ResultsFile(empty, recorded["info"]).write()
@@ -253,8 +257,10 @@ def test_kill_9_keeps_every_episode_the_loop_ended_and_the_handed_over_part(tmp_
     partial = read_episode(interrupted)
     assert partial.ended is None and any("interrupted" in w for w in partial.warnings)
     assert all(np.isfinite(step.action).all() for step in partial.steps)
-    logged = [e["step"] for e in progress if e["event"] == "step" and e["episode"] == partial.started.episode]
-    assert partial.n_steps > max(logged, default=-1)  # every step the loop logged was handed over and came back
+    # The loop hands its events over at least every 0.1 s: every step it logged before its last 0.15 s came back.
+    handed = [e["step"] for e in progress if e["event"] == "step" and e["episode"] == partial.started.episode
+              and e["time"] <= progress[-1]["time"] - 0.15]  # fmt: skip
+    assert partial.n_steps > max(handed, default=-1)
     assert read_episode(seen).n_steps >= seen_steps  # the steps seen on disk before the kill come back
 
 
