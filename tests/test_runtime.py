@@ -74,13 +74,13 @@ def test_ghost_paths_rolled_out_from_the_attached_states_are_the_loops_own(fork_
     config = preset("caps", gamma=0.0, n_mcmc=3)
     in_loop, staged, raw = [], [], []
     run_episodes("fork", fork_policy, config, [2], sinks=[in_loop.append], lookahead=True)
-    run_episodes("fork", fork_policy, config, [2], sinks=[raw.append, GhostPaths(staged.append)], sim_states=True)
+    run_episodes("fork", fork_policy, config, [2], sinks=[raw.append, GhostPaths(staged.append)])
     ours = [e for e in in_loop if isinstance(e, ChunkDecided)]
     theirs = [e for e in staged if isinstance(e, ChunkDecided)]
     assert len(ours) == len(theirs) > 0
     assert all(e.sim_state is not None and e.ghost_paths is None for e in raw if isinstance(e, ChunkDecided))
     for a, b in zip(ours, theirs, strict=True):
-        assert b.sim_state is None
+        np.testing.assert_array_equal(a.sim_state, b.sim_state)
         np.testing.assert_array_equal(a.ghost_paths, b.ghost_paths)
         np.testing.assert_array_equal(a.executed_path, b.executed_path)
         np.testing.assert_array_equal(a.greedy_path, b.greedy_path)
@@ -123,7 +123,7 @@ def test_wilson_interval_brackets_the_proportion() -> None:
 def test_evaluation_pairs_methods_by_seed_and_counts_wins_and_losses(fork_policy) -> None:
     from capsviz.apps.evaluate import evaluate
 
-    results, gamma = evaluate("fork", fork_policy, ("greedy", "best_of_n"), episodes=6, n_mcmc=4, gamma=1.5, progress=False)
+    results, gamma, _ = evaluate("fork", fork_policy, ("greedy", "best_of_n"), episodes=6, n_mcmc=4, gamma=1.5, progress=False)
     greedy, best = results
     assert gamma == 1.5 and greedy.episodes == best.episodes == 6
     assert greedy.wins_vs_greedy == greedy.losses_vs_greedy == 0
@@ -150,8 +150,8 @@ def test_evaluation_runs_in_a_users_scene(tmp_path, fork_policy) -> None:
     box = '<geom name="block_start" type="box" pos="0 -0.2 0.015" size="0.06 0.06 0.02" contype="1" conaffinity="1"/>'
     blocked.write_text(scene_path("fork").read_text().replace("<worldbody>", f"<worldbody>{box}", 1))
     kwargs = dict(episodes=2, n_mcmc=4, gamma=1.5, progress=False)
-    (bundled,), _ = evaluate("fork", fork_policy, ("best_of_n",), **kwargs)
-    (inside,), _ = evaluate("fork", fork_policy, ("best_of_n",), scene=blocked, **kwargs)
+    (bundled,), _, _ = evaluate("fork", fork_policy, ("best_of_n",), **kwargs)
+    (inside,), _, _ = evaluate("fork", fork_policy, ("best_of_n",), scene=blocked, **kwargs)
     assert bundled.successes >= 1 and inside.successes == 0
 
 

@@ -64,7 +64,7 @@ def recording_id(run_id: str, episode: int) -> str:
 class RunRecorder:
     """Makes the ``RerunSink`` of a run: one ``.rrd`` per episode in ``out``, the blueprint embedded; with
     ``ghosts``, behind a ``GhostPaths`` stage that rolls out the ghost paths from the MuJoCo states the
-    loop attaches (``sim_states``), so that the roll-outs run where the recording is made. Picklable, so
+    loop attaches to each decision (``ChunkDecided.sim_state``), so that the roll-outs run where the recording is made. Picklable, so
     that it can be made in the recording process."""
 
     out: Path
@@ -74,6 +74,8 @@ class RunRecorder:
     results: dict[str, Any] | None = None
     """The ``info`` of the run's results table: with it, the recorder also keeps ``results.json`` (a
     ``ResultsTable`` stage behind the ``RerunSink``), so the table is written where the files are made."""
+    properties: dict[str, Any] | None = None
+    """Extra entries of every recording's ``capsviz`` property (``capsviz branch`` names the parent here)."""
 
     def __call__(self) -> Any:  # RerunSink, behind its stages
         import rerun as rr
@@ -87,7 +89,8 @@ class RunRecorder:
             blueprint.save(rec, self.out / episode_file(e.episode))
             return rec
 
-        sink: Any = RerunSink(open_recording, run_id=self.run_id, flush_seconds=1.0, background_flush=True)
+        sink: Any = RerunSink(open_recording, run_id=self.run_id, flush_seconds=1.0, background_flush=True,
+                              properties=self.properties)
         if self.results is not None:  # go on with the table on disk (made again after a recording process died)
             table = ResultsFile.read(self.out) if (self.out / RESULTS_JSON).is_file() else ResultsFile(self.out, dict(self.results))
             sink = ResultsTable(sink, table)
@@ -515,7 +518,7 @@ def record(
     try:
         try:
             run_episodes(task, policy, config, seeds, sinks=run.sinks, method=method, policy_name=policy_name,
-                         batch_size=1, sim_states=lookahead, cameras=cameras, scene=scene)  # fmt: skip
+                         batch_size=1, cameras=cameras, scene=scene)  # fmt: skip
             reason = "run ended"
         except KeyboardInterrupt:
             reason = f"interrupted by {signal.Signals(stopped[0] if stopped else signal.SIGINT).name}"
