@@ -51,17 +51,21 @@ def run(args: argparse.Namespace) -> int:
         check_cameras()
     scene, policy = load_run(args)
     config = with_default_gamma("record", args, policy, config, scene)
-    from capsviz.apps.record import RunExistsError, prepare_run_dir, record
+    from capsviz.apps.record import RecordingFailed, RunDirError, prepare_run_dir, record
 
     try:
         out = prepare_run_dir(args.out, args.overwrite)
-    except RunExistsError as exc:
+    except RunDirError as exc:
         raise OptionError(str(exc)) from None
     seeds = range(args.seed, args.seed + args.episodes)
-    results, signum = record(args.task, policy, config, list(seeds), out, method=args.method,
-                             policy_name=str(args.policy or args.task), cameras=args.cameras,
-                             lookahead=not args.no_lookahead, progress=not args.quiet,
-                             recorder=args.recorder, scene=scene)  # fmt: skip
+    try:
+        results, signum = record(args.task, policy, config, list(seeds), out, method=args.method,
+                                 policy_name=str(args.policy or args.task), cameras=args.cameras,
+                                 lookahead=not args.no_lookahead, progress=not args.quiet,
+                                 recorder=args.recorder, scene=scene)  # fmt: skip
+    except RecordingFailed as exc:  # a full or read-only disk (2), a recording process that died or stalled (1)
+        print(f"capsviz record: error: {exc}", file=sys.stderr)
+        return 2 if exc.storage else 1
     agg = results["aggregated"]
     done = f"{agg['n_episodes']} episode(s), success {agg['pc_success']:.1f}%" if agg["n_episodes"] else "no episode finished"
     if signum is not None:
