@@ -65,16 +65,23 @@ def assets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 @pytest.fixture
-def work(tmp_path: Path, assets: dict[str, Path]) -> dict[str, Path]:
-    """A work directory with an earlier run in it (``run/``: a recording and its results), a plain file and
-    an empty folder; the paths the cases refer to by name."""
+def work(tmp_path: Path, assets: dict[str, Path]) -> Iterator[dict[str, Path]]:
+    """A work directory with an earlier run in it (``run/``: a recording and its results), a plain file, an
+    empty folder and an immutable one (``chattr +i``, where the file system has it); the paths the cases
+    refer to by name."""
     run = tmp_path / "run"
     shutil.copytree(assets["recorded"], run)
     assert (run / "episode_0000.rrd").is_file() and (run / "results.json").is_file()
     (tmp_path / "file.txt").write_text("not a directory\n")
     (tmp_path / "folder").mkdir()
-    return {**assets, "tmp": tmp_path, "run": run, "file": tmp_path / "file.txt", "folder": tmp_path / "folder",
-            "new": tmp_path / "new", "readonly": Path("/proc/capsviz-out")}  # fmt: skip
+    immutable = tmp_path / "immutable"
+    immutable.mkdir()
+    locked = shutil.which("chattr") is not None and subprocess.run(["chattr", "+i", str(immutable)], capture_output=True).returncode == 0
+    yield {**assets, "tmp": tmp_path, "run": run, "file": tmp_path / "file.txt", "folder": tmp_path / "folder",
+           "new": tmp_path / "new", "readonly": Path("/proc/capsviz-out"),
+           "immutable": immutable if locked else Path("/proc/capsviz-immutable")}  # fmt: skip
+    if locked:
+        subprocess.run(["chattr", "-i", str(immutable)], check=True)
 
 
 def snapshot(root: Path) -> dict[str, bytes | None]:
@@ -103,6 +110,7 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("eval-n-mcmc-huge", ["eval", "--task", "fork", "--n-mcmc", "100000000"]),
     ("eval-json-directory", ["eval", "--task", "fork", "--episodes", "1", "--json", "{folder}"]),
     ("eval-json-unwritable", ["eval", "--task", "fork", "--episodes", "1", "--json", "/proc/capsviz.json"]),
+    ("eval-json-in-immutable", ["eval", "--task", "fork", "--episodes", "1", "--json", "{immutable}/eval.json"]),
     ("eval-output-dir-is-file", ["eval", "--task", "fork", "--episodes", "1", "--output-dir", "{file}"]),
     ("eval-unknown-task", ["eval", "--task", "nosuch"]),
     ("eval-unknown-method", ["eval", "--task", "fork", "--methods", "beam"]),
@@ -130,6 +138,10 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("record-out-not-empty", ["record", "--task", "fork", "--episodes", "1", "--out", "{run}"]),
     ("record-out-is-file", ["record", "--task", "fork", "--episodes", "1", "--out", "{file}"]),
     ("record-out-read-only", ["record", "--task", "fork", "--episodes", "1", "--out", "{readonly}"]),
+    ("record-out-immutable", ["record", "--task", "fork", "--episodes", "1", "--out", "{immutable}"]),
+    ("record-out-inside-immutable", ["record", "--task", "fork", "--episodes", "1", "--out", "{immutable}/run"]),
+    ("record-device-cuda-without-cuda" if not torch.cuda.is_available() else "record-device-bogus",
+     ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--device", "cuda" if not torch.cuda.is_available() else "tpu"]),
     ("record-nan-checkpoint-overwrite", ["record", "--task", "fork", "--episodes", "1", "--out", "{run}", "--overwrite", "--policy", "{nan_ckpt}"]),
     ("record-taskless-checkpoint", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--policy", "{taskless_ckpt}"]),
     ("record-other-task-checkpoint", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--policy", str(bundled_checkpoint("stack"))]),
