@@ -1,11 +1,11 @@
 """Cost of ``capsviz explain`` on failed fork episodes, against recording them.
 
-Run: ``capsviz bench explain [--samples 32] [--scaling 4 8 16 32] [--episodes 3]``. Records failed greedy fork
-episodes (seeds 0, 1, ...) one at a time into .rrd files as ``capsviz record --recorder loop`` does, timing
-each, then explains them from the files. Prints: explain of the first failed episode at ``--samples``
+Run: ``capsviz bench explain [--samples 32] [--scaling 4 8 16 32] [--episodes 3]``. Records greedy fork episodes
+(seeds 0, 1, ...) one at a time into .rrd files as ``capsviz record --recorder loop`` does, timing each,
+until one failed and ``--episodes`` lengths were seen, then explains them from the files. Prints: explain of the first failed episode at ``--samples``
 (seconds, and the ratio to recording it); the cost as S grows on that episode (seconds per branch should stay
-flat: linear in S); and the cost over episodes of different lengths at the smallest S (seconds per chunk x
-step, flat if the cost is linear in chunks x steps).
+flat: linear in S); and the cost over episodes of different lengths (successful ones too) at the smallest S (ms
+per chunk x step, flat if the cost grows as chunks x steps, i.e. with the square of the length).
 """
 
 from __future__ import annotations
@@ -36,18 +36,23 @@ def main(argv: list[str] | None = None) -> int:
     policy = load_policy("fork")
     root = Path(tempfile.mkdtemp(prefix="capsviz-bench-explain-"))
     failed: list[tuple[Path, float]] = []  # (recording, seconds to record it)
+    lengths: dict[int, Path] = {}  # steps -> a recording of that length (failed or not), for the length rows
     seed = 0
-    while len(failed) < max(args.episodes, 1) and seed < 200:
+    while (not failed or len(lengths) < args.episodes) and seed < 40:
         out = prepare_run_dir(root / f"seed{seed}", False)
         start = time.perf_counter()
         results, _ = record("fork", policy, preset("greedy"), [seed], out, method="greedy", policy_name="fork", progress=False,
                             recorder="loop")  # fmt: skip
         seconds = time.perf_counter() - start
-        if not results["per_episode"][0]["success"]:
+        row = results["per_episode"][0]
+        if not row["success"]:
             failed.append((out / "episode_0000.rrd", seconds))
+        lengths.setdefault(row["steps"], out / "episode_0000.rrd")
         seed += 1
-    recs = [(load_recorded(path), seconds) for path, seconds in failed]
-    rec, record_seconds = recs[0]
+    rec, record_seconds = load_recorded(failed[0][0]), failed[0][1]
+    spread = sorted(lengths)
+    picks = [spread[round(i * (len(spread) - 1) / max(args.episodes - 1, 1))] for i in range(args.episodes)]
+    recs = [load_recorded(lengths[n]) for n in dict.fromkeys(picks)]
     x = explain_episode(rec, policy, samples=args.samples)
     print(f"fork greedy seed {rec.seed}: {rec.trace.n_steps} steps, {len(rec.chunks)} chunks; recorded in {record_seconds:.2f} s "
           f"(record --recorder loop, lookahead on)")  # fmt: skip
@@ -60,9 +65,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{s:>4} {y.seconds:>8.2f} {y.branches:>8} {1e3 * y.seconds / y.branches:>9.1f} {y.seconds / s:>8.3f}")
     small = min(args.scaling)
     print(f"\ncost as the episode grows (S = {small}):")
-    print(f"{'seed':>4} {'steps':>5} {'chunks':>6} {'seconds':>8} {'branches':>8} {'ms/(chunk*step)':>15}")
-    for r, _ in sorted(recs, key=lambda item: item[0].trace.n_steps):
+    print(f"{'seed':>4} {'steps':>5} {'chunks':>6} {'outcome':>7} {'seconds':>8} {'branches':>8} {'ms/(chunk*step)':>15}")
+    for r in recs:
         y = explain_episode(r, policy, samples=small)
-        print(f"{r.seed:>4} {r.trace.n_steps:>5} {len(r.chunks):>6} {y.seconds:>8.2f} {y.branches:>8} "
+        outcome = "success" if r.trace.ended.success else "failure"
+        print(f"{r.seed:>4} {r.trace.n_steps:>5} {len(r.chunks):>6} {outcome:>7} {y.seconds:>8.2f} {y.branches:>8} "
               f"{1e3 * y.seconds / (len(r.chunks) * r.trace.n_steps):>15.2f}")  # fmt: skip
     return 0
