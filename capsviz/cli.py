@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "demos": "demos",
     "train": "train",
     "eval": "eval",
+    "study": "study",
     "record": "record",
     "live": "live",
     "inspect": "inspect",

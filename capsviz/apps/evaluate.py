@@ -68,12 +68,11 @@ def method_config(name: str, n_mcmc: int, alpha: float, gamma: float, gate: str 
     return preset(name, **overrides)
 
 
-def calibrate(
-    task: str, policy, episodes: int, target_rate: float, gate: str = "mean_entropy", scene: str | Path | None = None
-) -> tuple[float, list[float]]:
-    """gamma at ``target_rate`` over every chunk of greedy rollouts on calibration seeds (in ``scene``, an MJCF
-    file instead of the task's bundled scene, when given); also returns the gate values of the episodes' first
-    chunks."""
+def calibration_values(
+    task: str, policy, episodes: int, gate: str = "mean_entropy", scene: str | Path | None = None
+) -> tuple[list[float], list[float]]:
+    """The gate values of every chunk of greedy rollouts on the calibration seeds (in ``scene``, an MJCF file
+    instead of the task's bundled scene, when given), and those of the episodes' first chunks."""
     values: list[float] = []
     first: list[float] = []
 
@@ -85,6 +84,15 @@ def calibrate(
 
     seeds = [CALIBRATION_SEED_OFFSET + s for s in range(episodes)]
     run_episodes(task, policy, CapsConfig(method="greedy", gate=gate), seeds, sinks=[collect], scene=scene)
+    return values, first
+
+
+def calibrate(
+    task: str, policy, episodes: int, target_rate: float, gate: str = "mean_entropy", scene: str | Path | None = None
+) -> tuple[float, list[float]]:
+    """gamma at ``target_rate`` over every chunk of ``calibration_values``; also returns the gate values of the
+    episodes' first chunks."""
+    values, first = calibration_values(task, policy, episodes, gate, scene)
     return calibrate_gamma(torch.tensor(values), target_rate, gate), first
 
 
@@ -132,21 +140,43 @@ def evaluate(
 
     Returns the per-method results, gamma, and every method's episodes (in seed order).
     """
-    from tqdm import tqdm
-
     if episodes < 1:
         raise ValueError(f"evaluate needs at least one episode (got {episodes})")
     if gamma is None:
         gamma, _ = calibrate(task, policy, calibration_episodes, target_rate, gate or "mean_entropy", scene=scene)
-    seeds = list(range(seed, seed + episodes))
     configs = {name: method_config(name, n_mcmc, alpha, gamma, gate) for name in methods}
+    results, per_method = evaluate_configs(task, policy, configs, episodes, seed=seed, batch_size=batch_size,
+                                           progress=progress, scene=scene)  # fmt: skip
+    return results, gamma, per_method
+
+
+def evaluate_configs(
+    task: str,
+    policy,
+    configs: dict[str, CapsConfig],
+    episodes: int,
+    *,
+    seed: int = 0,
+    batch_size: int = 64,
+    progress: bool = True,
+    scene: str | Path | None = None,
+    desc: str | None = None,
+) -> tuple[list[MethodResult], dict[str, list[EpisodeEnded]]]:
+    """Every configuration (by label; "greedy" is the reference of the paired columns) on the same seeds, timed
+    fairly as ``evaluate`` describes. Returns the per-label results and every label's episodes (in seed order)."""
+    from tqdm import tqdm
+
+    if episodes < 1:
+        raise ValueError(f"evaluate needs at least one episode (got {episodes})")
+    methods = tuple(configs)
+    seeds = list(range(seed, seed + episodes))
     per_method: dict[str, list[EpisodeEnded]] = {name: [] for name in methods}
     first_fired: dict[str, list[bool]] = {name: [] for name in methods}
     seconds: dict[str, float] = dict.fromkeys(methods, 0.0)
     warmup = [CALIBRATION_SEED_OFFSET - 1 - s for s in range(WARMUP_EPISODES)]  # seeds neither evaluated nor calibrated on
     for name, config in configs.items():
         run_episodes(task, policy, config, warmup, method=name, scene=scene)
-    bar = tqdm(total=episodes * len(methods), desc=f"eval {task}", unit="ep", file=sys.stderr, disable=not progress)
+    bar = tqdm(total=episodes * len(methods), desc=desc or f"eval {task}", unit="ep", file=sys.stderr, disable=not progress)
     names = list(configs)
     for block, start in enumerate(range(0, episodes, batch_size)):
         block_seeds = seeds[start : start + batch_size]
@@ -181,7 +211,7 @@ def evaluate(
             losses_vs_greedy=sum(1 for r in runs if not r.success and greedy.get(r.seed, False)),
             first_chunk_trigger_rate=sum(first_fired[name]) / max(len(first_fired[name]), 1),
         ))  # fmt: skip
-    return results, gamma, per_method
+    return results, per_method
 
 
 def eval_document(

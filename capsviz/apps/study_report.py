@@ -1,0 +1,99 @@
+"""Write a study run as a report directory: ``report.md``, ``study.json`` and one PNG per study."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from capsviz.apps.study import Study, StudyContext, study_document
+
+
+def write_report(out: Path, ctx: StudyContext, studies: list[Study], seconds: float) -> list[Path]:
+    """Write the report into ``out`` (created); returns the files written. Each file is written whole or not
+    at all (a temporary name, then renamed)."""
+    out.mkdir(parents=True, exist_ok=True)
+    written = [_write(out / "study.json", json.dumps(study_document(ctx, studies, seconds), indent=2, allow_nan=False) + "\n")]
+    for study in studies:
+        written.append(_plot(out / f"{study.name}.png", ctx, study))
+    written.append(_write(out / "report.md", markdown(ctx, studies, seconds)))
+    return written
+
+
+def verdict_lines(task: str, studies: list[Study]) -> list[str]:
+    """The plain-words summary: one line per claim."""
+    return [f"[{task}] {v.outcome.upper()}: {v.claim} ({v.evidence})" for s in studies for v in s.verdicts]
+
+
+def markdown(ctx: StudyContext, studies: list[Study], seconds: float) -> str:
+    lines = [
+        f"# The paper's studies on `{ctx.task}`",
+        "",
+        f"{ctx.episodes} paired seeds from {ctx.seed} per arm (every arm runs the same seeds), N = {ctx.n_mcmc}, "
+        f"alpha = {ctx.alpha:g} unless swept; gamma calibrated on greedy rollouts of separate seeds. Costs are seconds "
+        f"per episode relative to greedy in the same study (methods interleaved after a warm-up). 95% intervals: "
+        f"Wilson for a success rate, normal approximation of the paired differences for a comparison. "
+        f"The whole run took {seconds / 60:.1f} min.",
+        "",
+        "## What reproduces",
+        "",
+        *(f"- **{v.outcome}**: {v.claim}. {v.evidence}." for s in studies for v in s.verdicts),
+    ]
+    for study in studies:
+        lines += ["", f"## {study.title}", "", f"![{study.name}]({study.name}.png)", "",
+                  "| arm | success | 95% CI | vs greedy +/- | trigger | acceptance | cost vs greedy |",
+                  "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for r in study.results:
+            accept = f"{r.acceptance:.0%}" if not math.isnan(r.acceptance) else "-"
+            lines.append(f"| {r.method} | {r.success_rate:.1%} | [{r.ci_low:.1%}, {r.ci_high:.1%}] | +{r.wins_vs_greedy} / "
+                         f"-{r.losses_vs_greedy} | {r.trigger_rate:.0%} | {accept} | {study.cost(r.method):.2f}x |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def _plot(path: Path, ctx: StudyContext, study: Study) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.6), dpi=110)
+    arms = [r for r in study.results if r.method != "greedy"] if study.parameter else study.results
+    greedy = study.result("greedy")
+    if study.parameter:  # a sweep: success against the swept value, greedy as a band
+        xs = [study.parameter[r.method] for r in arms]
+        ys = [r.success_rate for r in arms]
+        err = [[y - r.ci_low for y, r in zip(ys, arms)], [r.ci_high - y for y, r in zip(ys, arms)]]
+        ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label="success (95% CI)")
+        ax.axhspan(greedy.ci_low, greedy.ci_high, color="0.85", label=f"greedy {greedy.success_rate:.0%}")
+        ax.set_xlabel(next(iter(study.parameter)).split("=")[0])
+        twin = ax.twinx()
+        if study.name == "alpha":
+            twin.plot(xs, [r.acceptance for r in arms], "s--", color="tab:red", label="MH acceptance")
+            twin.set_ylabel("acceptance")
+        else:
+            twin.plot(xs, [study.cost(r.method) for r in arms], "s--", color="tab:red", label="cost vs greedy")
+            twin.set_ylabel("cost (x greedy)")
+        twin.legend(loc="lower right", fontsize=8)
+    else:
+        names = [r.method for r in arms]
+        ys = [r.success_rate for r in arms]
+        err = [[y - r.ci_low for y, r in zip(ys, arms)], [r.ci_high - y for y, r in zip(ys, arms)]]
+        ax.bar(names, ys, yerr=err, capsize=3, color=["0.6" if n == "greedy" else "tab:blue" for n in names])
+        ax.tick_params(axis="x", labelrotation=30, labelsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success")
+    ax.set_title(f"{ctx.task}: {study.title}", fontsize=9)
+    ax.legend(loc="upper left", fontsize=8) if study.parameter else None
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def _write(path: Path, text: str) -> Path:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+    return path

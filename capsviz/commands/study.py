@@ -1,0 +1,88 @@
+"""capsviz study: the paper's studies on a bundled task, written as a report directory.
+
+Runs, each as one paired evaluation with greedy alongside (the same seeds for every arm):
+  ablation   greedy, temperature-1 sampling, best-of-N, MH at alpha = 1, always-on and gated CAPS (and SMC)
+  alpha      always-on CAPS at alpha = 1, 2, 3, 5, 10: success and MH acceptance
+  n          gated CAPS at N = 1, 5, 10, 20: success and cost
+  metric     gated CAPS gated by mean entropy, max entropy, min probability and at random, at equal trigger rate
+  threshold  gated CAPS at trigger rates 10% to 40%
+and prints which of the paper's claims reproduce on this task, in plain words. DIR gets report.md, study.json
+and one PNG per study, and report.md records how long the run took. Time: QUICK_TIME
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+QUICK_EPISODES, FULL_EPISODES = 40, 200
+QUICK_TIME = "not measured yet on this machine (29 arms of --episodes seeds each, plus 150 greedy calibration episodes)."
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    from capsviz.commands._options import SCENE_HELP
+
+    parser = subparsers.add_parser(
+        "study",
+        help="the paper's ablation, alpha / N / metric sweeps and threshold sensitivity on a bundled task",
+        description=__doc__.replace("QUICK_TIME", QUICK_TIME),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--task", required=True, metavar="TASK", help="bundled task: {tasks}")
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="report directory (created)")
+    parser.add_argument("--quick", action="store_true", help=f"{QUICK_EPISODES} seeds per arm instead of {FULL_EPISODES}")
+    parser.add_argument("--episodes", type=int, default=None, metavar="N",
+                        help=f"paired seeds per arm (default {FULL_EPISODES}, {QUICK_EPISODES} with --quick)")  # fmt: skip
+    parser.add_argument("--studies", nargs="+", default=None, metavar="NAME",
+                        help="which studies (default all): ablation, alpha, n, metric, threshold")  # fmt: skip
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
+    parser.add_argument("--n-mcmc", type=int, default=10, metavar="N", help="System-2 budget N where not swept (default 10)")
+    parser.add_argument("--alpha", type=float, default=2.0, help="sharpening exponent where not swept (default 2)")
+    parser.add_argument("--policy", default=None, help="checkpoint folder (default: the task's shipped checkpoint)")
+    parser.add_argument("--scene", type=Path, default=None, metavar="PATH", help=SCENE_HELP)
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="policy device (default cpu)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing report in DIR")
+    parser.set_defaults(run=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    from capsviz.caps.config import MAX_ALPHA
+    from capsviz.commands._options import MAX_N_MCMC, OptionError, check_episodes, check_output_dir, load_run
+    from capsviz.envs.registry import TASKS
+
+    names = ("ablation", "alpha", "n", "metric", "threshold")
+    if args.task not in TASKS:
+        raise OptionError(f"unknown task {args.task!r}; valid tasks: {', '.join(TASKS)}")
+    studies = tuple(dict.fromkeys(args.studies)) if args.studies else names
+    unknown = [s for s in studies if s not in names]
+    if unknown:
+        raise OptionError(f"unknown study {unknown[0]!r}; choose from {', '.join(names)}")
+    episodes = args.episodes if args.episodes is not None else QUICK_EPISODES if args.quick else FULL_EPISODES
+    check_episodes(episodes, args.seed)
+    if episodes < 2:
+        raise OptionError("--episodes must be at least 2 (paired intervals need two seeds)")
+    if not 1 <= args.n_mcmc <= MAX_N_MCMC:
+        raise OptionError(f"--n-mcmc must be in 1..{MAX_N_MCMC:,}, got {args.n_mcmc}")
+    if not 1.0 <= args.alpha <= MAX_ALPHA:  # also refuses NaN
+        raise OptionError(f"--alpha must be in [1, {MAX_ALPHA:g}], got {args.alpha}")
+    check_output_dir(args.out, "--out")
+    if (args.out / "report.md").exists() and not args.overwrite:
+        raise OptionError(f"--out {args.out} already holds a report; pass --overwrite to replace it, or choose another DIR")
+    scene, policy = load_run(args)
+
+    from capsviz.apps.study import StudyContext, run_studies
+    from capsviz.apps.study_report import verdict_lines, write_report
+
+    began = time.perf_counter()
+    ctx = StudyContext(args.task, policy, episodes, args.seed, args.n_mcmc, args.alpha, scene, progress=True)
+    results = run_studies(ctx, studies)
+    seconds = time.perf_counter() - began
+    for line in verdict_lines(args.task, results):
+        print(line)
+    written = write_report(args.out, ctx, results, seconds)
+    print(f"capsviz study: {len(written)} files in {args.out} ({seconds / 60:.1f} min)", file=sys.stderr)
+    return 0

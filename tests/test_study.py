@@ -1,0 +1,70 @@
+"""capsviz study: the paper's studies as paired evaluations, a report directory and plain-words verdicts."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from capsviz.apps.study import Study, compare, paired_difference
+from capsviz.apps.evaluate import MethodResult
+from capsviz.cli import main
+
+
+def result(label: str, successes: list[bool], seconds: float = 1.0) -> MethodResult:
+    return MethodResult(method=label, config={}, episodes=len(successes), successes=sum(successes), ci_low=0.0, ci_high=1.0,
+                        trigger_rate=0.0, acceptance=float("nan"), changed_chunk_rate=0.0, seconds_per_episode=seconds,
+                        decision_ms_per_chunk=0.0, wins_vs_greedy=0, losses_vs_greedy=0, first_chunk_trigger_rate=0.0)  # fmt: skip
+
+
+def test_a_paired_difference_has_the_mean_of_the_differences_and_an_interval_around_it() -> None:
+    mean, low, high = paired_difference([True] * 30 + [False] * 10, [False] * 40)
+    assert mean == pytest.approx(0.75) and low < 0.75 < high and low > 0.5
+
+
+@pytest.mark.parametrize(("better", "worse", "outcome"), [
+    ([True] * 35 + [False] * 5, [False] * 35 + [True] * 5, "reproduces"),
+    ([False] * 35 + [True] * 5, [True] * 35 + [False] * 5, "does not reproduce"),
+    ([True, False] * 20, [False, True] * 20, "inconclusive"),
+])  # fmt: skip
+def test_a_claim_reproduces_only_when_the_paired_interval_excludes_zero(better, worse, outcome) -> None:
+    study = Study("s", "s", [result("a", better), result("greedy", worse)], per_episode={"a": better, "greedy": worse})
+    assert compare(study, "a", "greedy", "a beats greedy").outcome == outcome
+
+
+def test_a_small_study_writes_its_report_and_says_what_reproduces(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "report"
+    code = main(["study", "--task", "fork", "--out", str(out), "--episodes", "3", "--n-mcmc", "2", "--studies", "alpha", "threshold"])
+    assert code == 0
+    assert {p.name for p in out.iterdir()} == {"report.md", "study.json", "alpha.png", "threshold.png"}
+    doc = json.loads((out / "study.json").read_text())
+    alpha = next(s for s in doc["studies"] if s["name"] == "alpha")
+    assert [r["method"] for r in alpha["results"]] == ["greedy", "alpha=1", "alpha=2", "alpha=3", "alpha=5", "alpha=10"]
+    assert all(r["episodes"] == 3 for r in alpha["results"])
+    assert next(r for r in alpha["results"] if r["method"] == "greedy")["cost_vs_greedy"] == pytest.approx(1.0)
+    assert all(0.0 <= r["acceptance"] <= 1.0 for r in alpha["results"][1:])
+    printed = capsys.readouterr().out.splitlines()
+    assert any("MH acceptance falls as alpha grows" in line and line.startswith("[fork] ") for line in printed)
+    assert "## What reproduces" in (out / "report.md").read_text()
+
+
+def test_an_existing_report_is_kept_unless_overwrite_is_given(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "report.md").write_text("earlier results\n")
+    assert main(["study", "--task", "fork", "--out", str(tmp_path), "--episodes", "3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--overwrite" in err[0]
+    assert (tmp_path / "report.md").read_text() == "earlier results\n"
+
+
+@pytest.mark.parametrize("argv", [
+    ["--studies", "ablations"], ["--episodes", "1"], ["--alpha", "nan"], ["--n-mcmc", "0"], ["--task", "forks"],
+])  # fmt: skip
+def test_bad_options_are_one_line_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str], argv: list[str]) -> None:
+    base = {"--task": "fork", "--out": str(tmp_path / "r")}
+    for flag, value in zip(argv[::2], argv[1::2]):
+        base[flag] = value
+    assert main(["study", *[x for kv in base.items() for x in kv]]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("capsviz study: ")
+    assert not (tmp_path / "r").exists()
