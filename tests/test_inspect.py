@@ -202,6 +202,64 @@ def test_the_drift_of_a_deliberately_failing_recorded_episode_is_found_where_it_
     assert f"regress steps 8-{regress.end_step}" in done.stdout and f"stall steps {stall.step}-79" in done.stdout
 
 
+# -- end reasons --------------------------------------------------------------------------------------------
+
+GOLDEN_SCHEMA_2 = Path(__file__).parent / "artifacts" / "schema2_fork_greedy_seed0.rrd"
+"""A fork greedy episode recorded by capsviz before end reasons existed (schema 2, no ``end_*`` outcome fields)."""
+
+
+def event_lines(path: Path) -> list[tuple[int, str]]:
+    """(step, text) of every ``/log/events`` row of a recording."""
+    from capsviz.trace.rrd import open_recording
+
+    out = []
+    for chunk in open_recording(path).store.stream().filter(content="/log/events").to_chunks():
+        batch = chunk.to_record_batch()
+        for step, texts in zip(batch.column("step").to_pylist(), batch.column("TextLog:text").to_pylist(), strict=True):
+            out += [(step, t) for t in texts or []]
+    return out
+
+
+@pytest.mark.parametrize("run", ["greedy", "failing"])
+def test_the_end_reason_round_trips_through_the_rrd_to_inspect_json(run: str, runs: dict[str, Path], tmp_path: Path) -> None:
+    from capsviz.runtime import run_episodes
+
+    (row,) = results(runs[run])["per_episode"]
+    policy = make_policy() if run == "greedy" else ScriptedPolicy(make_policy(), {(2, FREEZE_FROM_CHUNK): [0.0, -0.5],
+                                                                                   (FREEZE_FROM_CHUNK, 1000): [0.0, 0.0]})  # fmt: skip
+    (live,) = run_episodes(TASK, policy, preset("greedy"), [0], method="greedy")  # no sinks: what eval sees
+    reason = live.reason
+    if run == "failing":  # backs away, then holds still: the step limit ends it
+        assert reason.code == "timeout" and reason.step == 79
+    else:
+        assert reason.code in ("wall_contact", "success") and reason.step == row["steps"] - 1
+    assert (row["end_reason"], row["end_step"], row["end_text"]) == (reason.code, reason.step, reason.text)
+
+    report = tmp_path / "report.json"
+    done = inspect_cli(str(runs[run]), "--json", str(report))
+    assert done.returncode == 0, done.stderr
+    (episode,) = json.loads(report.read_text())["episodes"]
+    got = episode["end_reason"]
+    assert (got["code"], got["step"], got["text"], got["subject"], got["ended_episode"]) == (
+        reason.code.value, reason.step, reason.text, reason.subject, reason.ended_episode)
+    assert got["position"] == (None if reason.position is None else pytest.approx(list(reason.position)))
+    assert (reason.step, f"step {reason.step}: end reason {reason.code.value}: {reason.text}") in event_lines(runs[run] / row["file"])
+
+    summary = inspect_cli(str(runs[run]), "--summary")
+    assert f"{reason.code.value}@{reason.step}" in summary.stdout and f"ended: {reason.code.value}: {reason.text}" in summary.stdout
+
+
+def test_a_recording_made_before_end_reasons_still_reads_and_reports_unknown(tmp_path: Path) -> None:
+    trace = read_episode(GOLDEN_SCHEMA_2)
+    assert trace.ended is not None and trace.n_steps == trace.ended.steps > 0
+    assert trace.ended.reason.code == "unknown" and trace.ended.reason.step == -1
+    summary = summarize(trace)
+    assert summary.end_reason.code == "unknown" and summary.to_dict()["end_reason"]["code"] == "unknown"
+    done = inspect_cli(str(GOLDEN_SCHEMA_2), "--summary")
+    assert done.returncode == 0, done.stderr
+    assert "end reasons: unknown 1" in done.stdout
+
+
 # -- bad and damaged input -----------------------------------------------------------------------------------
 
 

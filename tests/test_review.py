@@ -88,6 +88,23 @@ def test_selecting_a_recorded_proposal_highlights_its_ghost(review, page) -> Non
     np.testing.assert_allclose(np.array(view._highlight.points)[-1, 1], chunk.ghost_paths[1][-1], atol=1e-5)
 
 
+def test_the_end_reason_shows_at_the_step_where_it_happened(review, page) -> None:
+    view = review.views[0]
+    reason = review.traces[0].ended.reason
+    assert reason.code != "unknown" and reason.step >= 1
+    scrub(page, reason.step - 1)
+    wait_for(lambda: review.step == reason.step - 1, what="the step before the end reason")
+    assert "(later)" in view.status.content and not view._end.visible
+    scrub(page, reason.step)
+    wait_for(lambda: review.step == reason.step, what="the end reason's step")
+    assert "this step" in view.status.content and reason.text in view.status.content
+    if reason.position is not None:  # its place is marked in the scene from its step on
+        assert view._end.visible
+        np.testing.assert_allclose(np.array(view._end.position), reason.position, atol=1e-5)
+    page.get_by_text(reason.text, exact=False).first.wait_for(timeout=10_000)  # the page shows it
+    assert f"ended: {reason.code.value} at step {reason.step}" in review.gui["where"].content
+
+
 def test_two_recordings_side_by_side_jump_to_their_first_divergence(traces, tmp_path: Path) -> None:
     from capsviz.apps.review import serve_traces
 

@@ -126,6 +126,10 @@ def episode_row(end: EpisodeEnded, latencies: list[float], file: str, recording_
         "latency_ms_p50": _nan_to_none(float(np.median(lat))),
         "latency_ms_max": _nan_to_none(float(np.max(lat))),
         "wall_seconds": end.wall_seconds,
+        "end_reason": end.reason.code.value,
+        "end_step": end.reason.step,
+        "end_text": end.reason.text,
+        "end_position": None if end.reason.position is None else list(end.reason.position),
         "file": file,
         "recording_id": recording_id,
     }

@@ -25,7 +25,7 @@ SIDE_BY_SIDE_GAP = 1.25
 
 def episode_label(i: int, trace: EpisodeTrace) -> str:
     st = trace.started
-    outcome = "running/cut short" if trace.ended is None else ("success" if trace.ended.success else "failure")
+    outcome = "running/cut short" if trace.ended is None else ("success" if trace.ended.success else trace.ended.reason.short())
     return f"{i}: {st.task} {st.method} seed {st.seed} ({outcome}, {trace.n_steps} steps)"
 
 
@@ -98,6 +98,8 @@ class ReviewApp:
         lines = [(f"step **{self.step}** of {trace.n_steps - 1}; gated chunks start at "
                  f"{', '.join(map(str, self.gated_steps()[:20])) or 'none'}")]  # fmt: skip
         lines.append(f"drift events at steps {', '.join(map(str, drift[:20])) or 'none'}")
+        if trace.ended is not None and trace.ended.reason.step >= 0:
+            lines.append(f"ended: {trace.ended.reason.code.value} at step {trace.ended.reason.step}")
         if self.compare:
             lines.append("executed actions first diverge at step " + (str(self.divergence) if self.divergence is not None
                                                                         else "none (identical over the common steps)"))  # fmt: skip

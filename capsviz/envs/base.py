@@ -16,6 +16,7 @@ import gymnasium
 import mujoco
 import numpy as np
 
+from capsviz.envs.endings import EndCode, EndReason
 from capsviz.sim import Physics, SceneError, load_mjcf, scene_path
 
 Obs = dict[str, np.ndarray]
@@ -156,6 +157,8 @@ class CapsEnv(gymnasium.Env[Obs, np.ndarray], abc.ABC):
         self.instruction: str = self.INSTRUCTIONS[0]
         self.steps: int = 0
         """Control steps taken in the current episode."""
+        self.ending: EndReason | None = None
+        """Why the current episode ended; None while it runs (also in the last step's ``info["end_reason"]``)."""
         self._renderer: mujoco.Renderer | None = None
         spaces: dict[str, gymnasium.spaces.Space[Any]] = {
             "state": gymnasium.spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32)
@@ -201,6 +204,27 @@ class CapsEnv(gymnasium.Env[Obs, np.ndarray], abc.ABC):
         """Whether the episode has failed irrecoverably (ends it with ``terminated=True``)."""
         return False
 
+    def _failure_reason(self, step: int) -> EndReason:
+        """The ``EndReason`` of the failure ``is_failure`` reports, which ended the episode at ``step``; a
+        task with an ``is_failure`` must say which failure it was."""
+        raise NotImplementedError(f"task {self.task!r} reports failures but not their end reason")
+
+    def _timeout_reason(self, step: int) -> EndReason:
+        """The ``EndReason`` when the step limit ends the episode at ``step``: by default a plain timeout; a
+        task names the failure it recorded earlier that explains it (``ended_episode`` False)."""
+        return self.timeout(step)
+
+    def _track(self) -> None:
+        """Note what happened in the step just taken (grasps, releases, ...) for ``_timeout_reason``; called
+        after every step, with ``self.steps - 1`` the step's index."""
+
+    def _reset_tracking(self) -> None:
+        """Forget what ``_track`` noted; called at every reset, after the scene is placed."""
+
+    def _physics_step(self, action: np.ndarray) -> None:
+        """Apply one control step to the live data (a task may watch its substeps)."""
+        self.physics.step(self.data, action)
+
     @abc.abstractmethod
     def expert(self, noise: float = 0.0) -> Expert:
         """A scripted expert for this instance; ``noise`` is the std of Gaussian noise added to its actions."""
@@ -229,21 +253,44 @@ class CapsEnv(gymnasium.Env[Obs, np.ndarray], abc.ABC):
             self.instruction = self.INSTRUCTIONS[int(choice)]
         mujoco.mj_resetData(self.model, self.data)
         self.steps = 0
+        self.ending = None
         self._reset_scene(np.random.default_rng(scene_seq))
         mujoco.mj_forward(self.model, self.data)
+        self._reset_tracking()
         return self._observe(), self._info()
 
     def step(self, action: np.ndarray) -> tuple[Obs, float, bool, bool, dict[str, Any]]:
         action = np.asarray(action, dtype=np.float32).reshape(-1)
         if action.shape != (self.action_dim,):
             raise ValueError(f"{self.task}: action must have shape ({self.action_dim},), got {action.shape}")
-        self.physics.step(self.data, action)
+        self._physics_step(action)
         self.steps += 1
+        self._track()
         info = self._info()
         success = bool(info["success"])
         terminated = success or bool(info["failure"])
         truncated = not terminated and self.steps >= self.max_steps
+        if terminated or truncated:
+            self.ending = info["end_reason"] = self.end_reason(success=success, failure=bool(info["failure"]))
         return self._observe(), float(success), terminated, truncated, info
+
+    def end_reason(self, *, success: bool, failure: bool) -> EndReason:
+        """Why the episode ends after the step just taken (``success``, ``failure`` as in its ``info``)."""
+        step = self.steps - 1
+        if success:
+            return EndReason(EndCode.SUCCESS, f"{self._success_text()} at step {step}", step)
+        if failure:
+            return self._failure_reason(step)
+        return self._timeout_reason(step)
+
+    def _success_text(self) -> str:
+        return f"done: {self.instruction}"
+
+    def timeout(self, step: int, why: str = "") -> EndReason:
+        """A plain timeout at ``step``; ``why`` (e.g. ``"still holding red"``) ends the sentence."""
+        progress = self.progress()
+        text = f"the step limit ({self.max_steps} steps) ended the episode at step {step}, in subgoal {progress.subgoal!r}"
+        return EndReason(EndCode.TIMEOUT, f"{text}: {why}" if why else text, step)
 
     def render(self) -> np.ndarray:
         """``[H, W, 3]`` uint8 image of the live data from ``self.camera``."""

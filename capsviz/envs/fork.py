@@ -19,6 +19,7 @@ sampler scoring whole chunks prefers the consistent one. Actions are ``[vx, vy]`
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -26,6 +27,7 @@ import mujoco
 import numpy as np
 
 from capsviz.envs.base import CapsEnv, Expert, Obs, Progress, SceneCheck
+from capsviz.envs.endings import EndCode, EndReason, at
 
 MAX_SPEED = 0.4  # m/s at |action| = 1
 START = np.array([0.0, -0.2])
@@ -59,15 +61,50 @@ class PuckPhysics:
         object.__setattr__(self, "ee_site", mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "ee"))
         object.__setattr__(self, "puck_body", mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "puck"))
 
-    def step(self, data: mujoco.MjData, action: np.ndarray) -> None:
+    def step(self, data: mujoco.MjData, action: np.ndarray, *, on_contact: Callable[[mujoco.MjData], None] | None = None) -> None:
+        """One control step; ``on_contact(data)`` is called at the substep of the first wall contact, while
+        ``data.contact`` holds it (the live env names the wall; a lookahead passes none)."""
         action = np.clip(np.asarray(action, dtype=np.float64)[:2], -1.0, 1.0)
         data.ctrl[:2] = action * MAX_SPEED
         for _ in range(self.n_substeps):
             data.xfrc_applied[self.puck_body, 0] = disturbance(data.qpos[0], data.qpos[1], data.userdata[1])
             mujoco.mj_step(self.model, data)
             if data.ncon:
+                if on_contact is not None and data.userdata[0] < 0.5:
+                    on_contact(data)
                 data.userdata[0] = 1.0
         mujoco.mj_kinematics(self.model, data)
+
+
+@dataclass(frozen=True)
+class WallContact:
+    """The first contact of the puck with a wall."""
+
+    geom: str
+    """Name of the wall geom (``wall_*`` in ``scenes/fork.xml``)."""
+    position: tuple[float, float, float]
+    """Contact point (m, world frame)."""
+
+
+def first_wall_contact(model: mujoco.MjModel, data: mujoco.MjData, puck_geom: int) -> WallContact:
+    """The wall contact in ``data.contact`` (only puck-wall pairs collide: the first one's other geom)."""
+    contact = data.contact[0]
+    other = int(contact.geom2 if contact.geom1 == puck_geom else contact.geom1)
+    name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, other) or f"geom {other}"
+    return WallContact(name, (float(contact.pos[0]), float(contact.pos[1]), float(contact.pos[2])))
+
+
+def describe_wall(geom: str, position: tuple[float, float, float]) -> str:
+    """The wall in words: the channel's sides are parts of the barrier's blocks facing the channel."""
+    x, y = position[0], position[1]
+    x0, x1, y0, y1 = CHANNEL_ZONE
+    if geom.startswith("wall_barrier_") and x0 <= x <= x1 and y0 <= y <= y1 and abs(x - CHANNEL_X) > 0.02:
+        part = " at its entrance" if y < -0.055 else (" at its exit" if y > 0.055 else "")
+        return f"the channel's {'left' if x < CHANNEL_X else 'right'} wall{part}"
+    names = {"wall_barrier_left": "the barrier's left block", "wall_barrier_right": "the barrier's right block",
+             "wall_left": "the arena's left wall", "wall_right": "the arena's right wall",
+             "wall_back": "the arena's back wall", "wall_front": "the arena's front wall"}  # fmt: skip
+    return names.get(geom, f"the wall {geom!r}")
 
 
 def disturbance(x: float, y: float, direction: float) -> float:
@@ -95,6 +132,10 @@ class ForkEnv(CapsEnv):
         super().__init__(**kwargs)
         self.route: str | None = None
         """Route the puck took: ``"channel"``, ``"around"``, or None while undecided."""
+        self.contact: WallContact | None = None
+        """The puck's first wall contact in this episode, with ``contact_step`` its control step."""
+        self.contact_step = -1
+        self._puck_geom = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "puck")
 
     def _check_scene_parts(self, check: SceneCheck) -> None:
         # PuckPhysics and the state read qpos[:2] / qvel[:2] as the puck's x, y and write ctrl[:2] as its servos.
@@ -129,6 +170,31 @@ class ForkEnv(CapsEnv):
 
     def touched_wall(self) -> bool:
         return bool(self.data.userdata[0] > 0.5)
+
+    def _physics_step(self, action: np.ndarray) -> None:
+        self.physics.step(self.data, action, on_contact=self._on_contact)
+
+    def _on_contact(self, data: mujoco.MjData) -> None:
+        self.contact, self.contact_step = first_wall_contact(self.model, data, self._puck_geom), self.steps
+
+    def _reset_tracking(self) -> None:
+        self.contact, self.contact_step = None, -1
+
+    def _failure_reason(self, step: int) -> EndReason:
+        if self.contact is None:  # the wall flag came with the state (a restored episode): no contact seen
+            pos = tuple(float(v) for v in self.data.site_xpos[self.physics.ee_site])
+            return EndReason(EndCode.WALL_CONTACT, f"the puck touched a wall by step {step} {at(pos)}", step, pos)
+        c = self.contact
+        wall = describe_wall(c.geom, c.position)
+        return EndReason(EndCode.WALL_CONTACT, f"the puck touched {wall} at step {self.contact_step} {at(c.position)}",
+                         self.contact_step, c.position, c.geom)  # fmt: skip
+
+    def _success_text(self) -> str:
+        return f"the puck reached the goal by the {self.route or 'unknown'} route"
+
+    def _timeout_reason(self, step: int) -> EndReason:
+        pos = self._position()
+        return self.timeout(step, f"the puck is {float(np.linalg.norm(pos - GOAL)) * 100:.1f} cm from the goal")
 
     def is_success(self) -> bool:
         return not self.touched_wall() and float(np.linalg.norm(self._position() - GOAL)) < GOAL_RADIUS

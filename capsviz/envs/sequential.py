@@ -14,6 +14,7 @@ from typing import ClassVar
 import numpy as np
 
 from capsviz.envs.base import Progress
+from capsviz.envs.endings import EndCode, EndReason, at
 from capsviz.envs.tabletop import BLOCK_HALF, BLOCKS, Move, PickPlaceExpert, TabletopEnv, sample_block_xy
 
 BINS: dict[str, np.ndarray] = {"left": np.array([-0.2, 0.15]), "right": np.array([0.2, 0.15])}
@@ -107,6 +108,33 @@ class SequentialEnv(TabletopEnv):
             return Progress.from_distances(2 * self._stage + 1, self.subgoals, distance, reference=0.4)
         distance = float(np.linalg.norm(self.ee() - blocks[block]))
         return Progress.from_distances(2 * self._stage, self.subgoals, distance, reference=0.3)
+
+    def _success_text(self) -> str:
+        (a, bin_a), (b, bin_b) = self.spec
+        return f"the {BLOCKS[a]} block is in the {bin_a} bin and the {BLOCKS[b]} block in the {bin_b} bin"
+
+    def _timeout_reason(self, step: int) -> EndReason:
+        # A block put where the instruction puts nothing first (the distractor in a bin, a block in the other
+        # bin), then the first unfinished stage: what kept its block from its bin.
+        blocks = self.blocks()
+        asked = {block for block, _ in self.spec}
+        for block in range(len(BLOCKS)):
+            target = dict(self.spec).get(block)
+            for bin_name in BINS:
+                if bin_name == target or not in_bin(blocks[block], bin_name) or in_bin(self.start_blocks[block], bin_name):
+                    continue
+                release = self.last("release", block)
+                when, where = (release.step, release.position) if release else (-1, tuple(map(float, blocks[block])))
+                name = BLOCKS[block]
+                if target is None:
+                    return EndReason(EndCode.WRONG_BLOCK, f"the {name} block, which the instruction does not name, was put "
+                                     f"into the {bin_name} bin at step {when} {at(where)}", when, where, name, ended_episode=False)  # fmt: skip
+                return EndReason(EndCode.WRONG_BIN, f"the {name} block was put into the {bin_name} bin at step {when} "
+                                 f"{at(where)}, not the {target} bin", when, where, name, ended_episode=False)  # fmt: skip
+        for stage, (block, bin_name) in enumerate(self.spec):
+            if not self._placed(stage):
+                return self._unfinished(block, f"in the {bin_name} bin", step, asked)
+        return self.timeout(step, "both blocks lie in their bins but were still moving")
 
     def expert(self, noise: float = 0.0) -> PickPlaceExpert:
         return PickPlaceExpert(self, noise=noise)

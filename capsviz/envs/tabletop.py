@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import mujoco
 import numpy as np
 
 from capsviz.envs.base import CapsEnv, Expert, Obs, SceneCheck
+from capsviz.envs.endings import EndCode, EndReason, at
 
 BLOCKS: tuple[str, ...] = ("red", "green", "blue")
 BLOCK_HALF = 0.02  # m, half edge of every block
@@ -98,6 +99,10 @@ def held_block(physics: GripperPhysics, data: mujoco.MjData) -> int | None:
     return int(active[0]) if active.size else None
 
 
+def _xyz(v: np.ndarray) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
 def sample_block_xy(
     rng: np.random.Generator, low: tuple[float, float], high: tuple[float, float], count: int, spacing: float
 ) -> np.ndarray:
@@ -107,6 +112,20 @@ def sample_block_xy(
         gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(count)
         if gaps.min() >= spacing:
             return xy
+
+
+@dataclass(frozen=True)
+class Handling:
+    """Something the gripper did to a block, noted at the step it happened (``TabletopEnv.handled``)."""
+
+    kind: Literal["grasp", "release", "miss"]
+    """A weld switched on (grasp) or off (release), or the gripper closed with no block in reach (miss)."""
+    block: int
+    """Index in ``BLOCKS`` (-1 for a miss)."""
+    step: int
+    """Control step (0-based) of the action that did it."""
+    position: tuple[float, float, float]
+    """The block's centre after the step (the end effector's for a miss), m."""
 
 
 @dataclass(frozen=True)
@@ -194,6 +213,53 @@ class TabletopEnv(CapsEnv):
     def _extra_info(self) -> dict[str, Any]:
         held = self.held()
         return {"held": None if held is None else BLOCKS[held]}
+
+    # ---- what happened to the blocks (for the end reason) -----------------------------------------
+
+    def _gripper_closed(self) -> bool:
+        return bool(self.data.ctrl[self.physics.fingers[0]] > 0.5 * FINGER_TRAVEL)
+
+    def _reset_tracking(self) -> None:
+        self.handled: list[Handling] = []
+        """Grasps, releases and missed grasps of the episode, in order."""
+        self.start_blocks: np.ndarray = self.blocks().copy()
+        """``[n_blocks, 3]`` block centres (m) at the start of the episode."""
+        self._held_before, self._closed_before = self.held(), self._gripper_closed()
+
+    def _track(self) -> None:
+        step, held, closed = self.steps - 1, self.held(), self._gripper_closed()
+        if held != self._held_before:
+            blocks = self.blocks()
+            for kind, block in (("release", self._held_before), ("grasp", held)):
+                if block is not None:
+                    self.handled.append(Handling(kind, block, step, _xyz(blocks[block])))  # type: ignore[arg-type]
+        if closed and not self._closed_before and held is None:
+            self.handled.append(Handling("miss", -1, step, _xyz(self.ee())))
+        self._held_before, self._closed_before = held, closed
+
+    def last(self, kind: str, block: int | None = None) -> Handling | None:
+        """The latest ``kind`` handling (of ``block``, when given), if any."""
+        return next((h for h in reversed(self.handled) if h.kind == kind and (block is None or h.block == block)), None)
+
+    def _unfinished(self, block: int, goal: str, step: int, allowed: set[int]) -> EndReason:
+        """Why the step limit came before ``block`` reached ``goal`` (words, e.g. ``"in the left bin"``): a
+        release elsewhere, a block outside ``allowed`` picked instead, a missed grasp, or plain slowness."""
+        name, now = BLOCKS[block], self.blocks()[block]
+        if self.held() == block:
+            return self.timeout(step, f"still holding the {name} block")
+        if (release := self.last("release", block)) is not None:
+            resting = f"on another block {at(now)}" if now[2] > 3 * BLOCK_HALF else at(now)
+            return EndReason(EndCode.BLOCK_DROPPED, f"the {name} block was let go at step {release.step} {at(release.position)} "
+                             f"and came to rest {resting}, not {goal}", release.step, release.position, name, ended_episode=False)  # fmt: skip
+        wrong = next((h for h in self.handled if h.kind == "grasp" and h.block not in allowed), None)
+        if wrong is not None:
+            other = BLOCKS[wrong.block]
+            return EndReason(EndCode.WRONG_BLOCK, f"the {other} block was picked up at step {wrong.step} {at(wrong.position)}, "
+                             f"and the {name} block never", wrong.step, wrong.position, other, ended_episode=False)  # fmt: skip
+        if (miss := self.last("miss")) is not None:
+            return EndReason(EndCode.MISSED_GRASP, f"the gripper closed on nothing at step {miss.step} {at(miss.position)}; "
+                             f"the {name} block {at(now)} was never picked up", miss.step, miss.position, name, ended_episode=False)  # fmt: skip
+        return self.timeout(step, f"the {name} block was never picked up")
 
 
 class PickPlaceExpert(Expert):

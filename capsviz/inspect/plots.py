@@ -1,8 +1,8 @@
 """PNG plots of recorded episodes (matplotlib, Agg backend: no display needed).
 
 - ``plot_episode``: token entropy per step (mean over the step's ``D`` tokens) and the chunk's gate value
-  against step, the gamma line, System-2 chunks marked, drift events shaded; below it, progress and the
-  subgoal distance.
+  against step, the gamma line, System-2 chunks marked, drift events shaded, the end reason's step marked;
+  below it, progress and the subgoal distance.
 - ``plot_trigger_histogram``: the trigger rate of every episode of a run.
 """
 
@@ -13,12 +13,15 @@ from pathlib import Path
 
 import numpy as np
 
+from capsviz.envs.endings import EndCode
 from capsviz.inspect.drift import DriftEvent
 from capsviz.inspect.summary import EpisodeSummary
 from capsviz.trace.episode import EpisodeTrace
 
 DRIFT_COLORS = {"stall": "#f0a030", "regress": "#e04040"}
 """Shading of drift events by kind."""
+END_COLORS = {True: "#208040", False: "#c00000"}
+"""The end reason's step line: success, any other reason."""
 DPI = 110
 
 
@@ -69,16 +72,22 @@ def plot_episode(trace: EpisodeTrace, events: Sequence[DriftEvent], path: Path) 
     distance = [st.subgoal_distance for st in trace.steps]
     bottom.plot(steps, progress, color="#208040", label="progress")
     bottom.plot(steps, distance, color="#806020", lw=1.0, label="subgoal distance (m)")
+    reason = trace.ended.reason if trace.ended is not None else None
     for ax in (top, bottom):
         for e in events:
             ax.axvspan(e.step - 0.5, e.end_step + 0.5, color=DRIFT_COLORS[e.kind], alpha=0.25, lw=0,
                        label=f"drift: {e.kind}" if ax is top else None)  # fmt: skip
+        if reason is not None and reason.step >= 0:
+            ax.axvline(reason.step, color=END_COLORS[reason.code == EndCode.SUCCESS], lw=1.5, ls=":",
+                       label=f"end reason: {reason.code.value} (step {reason.step})" if ax is top else None)  # fmt: skip
     _dedupe_legend(top, loc="upper right", fontsize=7)
     bottom.legend(loc="upper left", fontsize=7)
     top.set_ylabel("nats")
     bottom.set_xlabel("step")
     s = trace.started
     outcome = {True: "success", False: "failure", None: "no outcome"}[trace.success]
+    if reason is not None and reason.code != EndCode.SUCCESS:
+        outcome += f" ({reason.short()})"
     top.set_title(f"{s.task} {s.method} episode {s.episode} seed {s.seed}: {outcome}, {trace.n_steps} steps, "
                   f"{len(trace.gated_chunks())}/{len(trace.chunks)} chunks gated, {len(events)} drift event(s)", fontsize=9)  # fmt: skip
     fig.tight_layout()

@@ -3,6 +3,7 @@ and where the episode drifted; worst episodes first; as a JSON document or print
 
 from __future__ import annotations
 
+import collections
 import itertools
 import math
 from dataclasses import asdict, dataclass, field
@@ -10,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from capsviz.envs.endings import EndReason, unknown_reason
 from capsviz.inspect.drift import DriftEvent, DriftThresholds, find_drift_events
 from capsviz.trace.episode import EpisodeTrace
 
@@ -43,6 +45,8 @@ class EpisodeSummary:
     max_progress: float
     drift_events: tuple[DriftEvent, ...]
     warnings: tuple[str, ...] = ()
+    end_reason: EndReason = field(default_factory=unknown_reason)
+    """Why the episode ended (``unknown`` for a recording without one, or without an outcome)."""
 
     @property
     def trigger_rate(self) -> float:
@@ -63,6 +67,9 @@ class EpisodeSummary:
         d = asdict(self)
         d["drift_events"] = [_event_dict(e) for e in self.drift_events]
         d["warnings"] = list(self.warnings)
+        r = self.end_reason
+        d["end_reason"] = {"code": r.code.value, "text": r.text, "step": r.step, "position": None if r.position is None
+                           else list(r.position), "subject": r.subject, "ended_episode": r.ended_episode}  # fmt: skip
         d |= {"trigger_rate": self.trigger_rate, "acceptance": self.acceptance, "outcome": self.outcome}
         return d
 
@@ -133,6 +140,7 @@ class RunSummary:
             "changed_chunks": sum(e.changed_chunks for e in self.episodes),
             "total_drift_events": self.total_drift_events,
             "drift_events_by_kind": {k: sum(ev.kind == k for e in self.episodes for ev in e.drift_events) for k in ("stall", "regress")},
+            "end_reasons": dict(sorted(collections.Counter(e.end_reason.code.value for e in self.episodes).items())),
         }  # fmt: skip
 
 
@@ -163,6 +171,7 @@ def summarize(trace: EpisodeTrace, thresholds: DriftThresholds | None = None) ->
         trace.source, s.episode, s.seed, s.task, s.method, trace.success, trace.n_steps, len(chunks), gated, proposals,
         accepted, changed, mode_switches(trace), float(progress[-1]) if progress else 0.0,
         float(max(progress)) if progress else 0.0, tuple(find_drift_events(trace, thresholds)), tuple(warnings),
+        end.reason if end is not None else unknown_reason("the recording has no outcome"),
     )  # fmt: skip
 
 
@@ -203,11 +212,12 @@ def format_report(run: RunSummary, worst: int = 5) -> str:
             + f"; trigger rate {_pct(run.trigger_rate)} (mean per episode {_pct(run.mean_trigger_rate)}), "
             f"acceptance {_pct(run.acceptance)}; {run.total_drift_events} drift event(s) "
             f"({agg['drift_events_by_kind']['stall']} stall, {agg['drift_events_by_kind']['regress']} regress)")  # fmt: skip
-    cols = f"  {'ep':>4} {'seed':>5} {'outcome':<8} {'steps':>5} {'chunks':>6} {'gated':>5} {'trigger':>7} " \
+    cols = f"  {'ep':>4} {'seed':>5} {'outcome':<8} {'ended':<18} {'steps':>5} {'chunks':>6} {'gated':>5} {'trigger':>7} " \
            f"{'accept':>7} {'switch':>6} {'changed':>7} {'drift':>5} {'progress':>8}  file"  # fmt: skip
-    lines = [head, "", cols]
+    ended = ", ".join(f"{code} {n}" for code, n in agg["end_reasons"].items())
+    lines = [head, f"end reasons: {ended or '-'}", "", cols]
     for e in run.episodes:
-        lines.append(f"  {e.episode:>4} {e.seed:>5} {e.outcome:<8} {e.steps:>5} {e.chunks:>6} {e.gated_chunks:>5} "
+        lines.append(f"  {e.episode:>4} {e.seed:>5} {e.outcome:<8} {e.end_reason.short():<18} {e.steps:>5} {e.chunks:>6} {e.gated_chunks:>5} "
                      f"{_pct(e.trigger_rate):>7} {_pct(e.acceptance):>7} {e.mode_switches:>6} {e.changed_chunks:>7} "
                      f"{len(e.drift_events):>5} {e.final_progress:>8.3f}  {e.source}")  # fmt: skip
     shown = [e for e in run.worst() if e.success is not True or e.drift_events][:worst]
@@ -216,6 +226,7 @@ def format_report(run: RunSummary, worst: int = 5) -> str:
     for e in shown:
         lines.append(f"  episode {e.episode} (seed {e.seed}, {e.source}): {e.outcome} after {e.steps} steps, "
                      f"final progress {e.final_progress:.3f}, {len(e.drift_events)} drift event(s)")  # fmt: skip
+        lines.append(f"    ended: {e.end_reason.code.value}: {e.end_reason.text}")
         lines += [f"    - {ev.describe()}" for ev in e.drift_events]
     warnings = [w for e in run.episodes for w in e.warnings]
     if warnings:

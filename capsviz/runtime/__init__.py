@@ -1,6 +1,7 @@
 """The CAPS control loop and its typed trace events (no viewer imports).
 
-The events import only numpy; the loop (torch, MuJoCo, the decoder) is imported on first use, so that a
+The events import only numpy and the end reasons (``capsviz.envs.endings``, plain data, though importing it loads
+the envs package: MuJoCo, no torch); the loop (torch, the decoder) is imported on first use, so that a
 process that only consumes events (a recording process, an inspector) starts without torch.
 """
 

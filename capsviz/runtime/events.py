@@ -11,6 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from capsviz.envs.endings import EndReason, unknown_reason
+
 
 @dataclass(frozen=True)
 class EpisodeStarted:
@@ -126,6 +128,8 @@ class EpisodeEnded:
     """Sum of this episode's decision wall times, milliseconds."""
     wall_seconds: float
     extra: dict[str, Any] = field(default_factory=dict)
+    reason: EndReason = field(default_factory=unknown_reason)
+    """Why it ended (``capsviz.envs.endings``): success, timeout, or the task's failure mode, with its step."""
 
     @property
     def trigger_rate(self) -> float:

@@ -17,6 +17,7 @@ import torch
 
 from capsviz.caps import CapsConfig, ChunkDecision
 from capsviz.envs import CapsEnv, make_env
+from capsviz.envs.endings import unknown_reason
 from capsviz.sim import integration_state
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, Event, StepTaken
 
@@ -215,7 +216,8 @@ class ControlLoop:
         s = self.stats[i]
         wall = (time.perf_counter() - self._t0) / len(self.envs)
         end = EpisodeEnded(self.episode_ids[i], self.seeds[i], s["success"], s["steps"], s["chunks"], s["gated"],
-                           s["proposals"], s["accepted"], s["changed"], s["decision_ms"], wall)  # fmt: skip
+                           s["proposals"], s["accepted"], s["changed"], s["decision_ms"], wall,
+                           reason=self.envs[i].ending or unknown_reason())  # fmt: skip
         if self.sinks:
             t = time.perf_counter()
             _send(self.sinks, end)

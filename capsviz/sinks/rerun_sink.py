@@ -8,6 +8,7 @@ rare events (the scene, the instruction, properties) use ``rr.log`` once. Paths 
 
 from __future__ import annotations
 
+import bisect
 import json
 import threading
 import time
@@ -38,6 +39,10 @@ ACCEPTED_RGBA = (60, 200, 90, 255)
 REJECTED_RGBA = (230, 60, 60, 160)
 EXECUTED_RGBA = (40, 120, 255, 255)
 GREEDY_RGBA = (170, 170, 170, 255)
+SUCCESS_RGBA = (60, 200, 90, 255)
+FAILURE_RGBA = (255, 40, 40, 255)
+END_RADIUS = 0.012
+"""Radius of the end-reason marker, metres."""
 GHOST_RADIUS = 0.005
 """Line radius of ghost paths, metres."""
 
@@ -109,6 +114,12 @@ def _strips(f: dict[str, list[Any]]) -> _Columns:
     return cols.partition(lengths)
 
 
+def _labelled_point(f: dict[str, list[Any]]) -> _Columns:
+    n = len(f["p"])
+    return rr.Points3D.columns(positions=np.asarray(f["p"], np.float32), labels=f["label"],
+                               colors=np.asarray(f["color"], np.uint8), radii=np.full(n, END_RADIUS, np.float32)).partition([1] * n)  # fmt: skip
+
+
 def _text_log(f: dict[str, list[Any]]) -> _Columns:
     return rr.TextLog.columns(text=f["text"], level=f["level"])
 
@@ -163,6 +174,8 @@ class _Episode:
         self.last_step: StepTaken | None = None
         self.pending_chain_start: int | None = None
         self.subgoal = ""
+        self.chunk_steps: list[int] = []
+        """First step of each chunk so far, in order (the chunk of a step, for the end reason's row)."""
         self.steps_buffered = 0
         self.last_flush = time.monotonic()
 
@@ -268,13 +281,28 @@ class RerunSink:
         times = {s.STEP: step, s.CHUNK: chunk, s.SIM_TIME: step * ep.started.control_dt, s.MCMC_ITER: chunk * ep.stride}
         ep.row(s.SUCCESS, CHUNK_TIMES, _scalars).add(times, v=float(e.success))
         outcome = "success" if e.success else "failure"
-        ep.row(s.EVENTS, CHUNK_TIMES, _text_log).add(times, level="INFO" if e.success else "WARN",
-            text=f"episode {e.episode} (seed {e.seed}): {outcome} after {e.steps} steps; {e.gated_chunks}/{e.chunks} "
-                 f"chunks gated, {e.accepted}/{e.proposals} proposals accepted, {e.changed_chunks} chunks changed")  # fmt: skip
+        level = "INFO" if e.success else "WARN"
+        ep.row(s.EVENTS, CHUNK_TIMES, _text_log).add(times, level=level,
+            text=f"episode {e.episode} (seed {e.seed}): {outcome} after {e.steps} steps ({e.reason.code.value}); "
+                 f"{e.gated_chunks}/{e.chunks} chunks gated, {e.accepted}/{e.proposals} proposals accepted, "
+                 f"{e.changed_chunks} chunks changed")  # fmt: skip
+        self._end_reason(ep, e, level)
         ep.rec.send_property("outcome", rr.AnyValues(success=bool(e.success), steps=e.steps, chunks=e.chunks,
             gated_chunks=e.gated_chunks, proposals=e.proposals, accepted=e.accepted, changed_chunks=e.changed_chunks,
-            decision_ms=e.decision_ms, wall_seconds=e.wall_seconds))  # fmt: skip
+            decision_ms=e.decision_ms, wall_seconds=e.wall_seconds, **e.reason.to_fields()))  # fmt: skip
         ep.close()
+
+    def _end_reason(self, ep: _Episode, e: EpisodeEnded, level: str) -> None:
+        """The end reason at the step it happened: a ``/log/events`` line and, where it has a place, a
+        labelled point at ``/world/end_reason``."""
+        r = e.reason
+        step = r.step if r.step >= 0 else max(e.steps - 1, 0)
+        chunk = max(bisect.bisect_right(ep.chunk_steps, step) - 1, 0)
+        times = {s.STEP: step, s.CHUNK: chunk, s.SIM_TIME: step * ep.started.control_dt, s.MCMC_ITER: chunk * ep.stride}
+        ep.row(s.EVENTS, CHUNK_TIMES, _text_log).add(times, level=level, text=f"step {step}: end reason {r.code.value}: {r.text}")
+        if r.position is not None:
+            ep.row(s.END_REASON, CHUNK_TIMES, _labelled_point).add(times, p=r.position, label=r.code.value,
+                                                                    color=SUCCESS_RGBA if e.success else FAILURE_RGBA)  # fmt: skip
 
     def close(self, reason: str = "interrupted") -> None:
         """Finalise every open recording (send what is buffered, log ``reason``, flush, disconnect) and stop
@@ -321,6 +349,7 @@ class RerunSink:
         if ep is None:
             return
         ep.chunk = e
+        ep.chunk_steps.append(e.step)
         a, d = e.actions.shape
         ep.chunk_entropy = e.entropy.reshape(a, d) if e.entropy.size == a * d else np.full((a, 1), e.entropy.mean())
         first_iter = e.chunk * ep.stride

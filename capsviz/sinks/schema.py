@@ -36,6 +36,8 @@ GHOST_PROPOSALS = "/world/ghosts/proposals"
 GHOST_CHAIN = "/world/ghosts/chain"
 GHOST_EXECUTED = "/world/ghosts/executed"
 GHOST_GREEDY = "/world/ghosts/greedy"
+END_REASON = "/world/end_reason"
+"""Points3D labelled with the end reason's code, where and when it happened (a fork wall contact, a released block)."""
 
 # Training-data view (what rerun-lerobot reads).
 ACTION = "/action"

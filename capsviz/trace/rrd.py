@@ -28,6 +28,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from capsviz.envs.endings import EndReason
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, StepTaken
 from capsviz.sinks import schema as s
 from capsviz.trace.episode import EpisodeTrace
@@ -320,9 +321,12 @@ def _scene_candidates(task: str, scene: str) -> list[str]:
 
 def _ended(props: dict[str, Any], started: EpisodeStarted) -> EpisodeEnded:
     o = lambda name, default=0: _one(props, f"property:outcome:{name}", default)
+    reason = {k: o(k, None) for k in ("end_reason", "end_step", "end_text", "end_subject", "end_ended_episode")}
+    reason["end_position"] = props.get("property:outcome:end_position")  # the whole [3] list, not its first value
     return EpisodeEnded(started.episode, started.seed, bool(o("success", False)), int(o("steps")), int(o("chunks")),
                         int(o("gated_chunks")), int(o("proposals")), int(o("accepted")), int(o("changed_chunks")),
-                        float(o("decision_ms", 0.0)), float(o("wall_seconds", 0.0)))  # fmt: skip
+                        float(o("decision_ms", 0.0)), float(o("wall_seconds", 0.0)),
+                        reason=EndReason.from_fields({k: v for k, v in reason.items() if v is not None}))  # fmt: skip
 
 
 # -- the four timelines -----------------------------------------------------------------------------------

@@ -30,6 +30,8 @@ EXECUTED_RGB = (40, 120, 255)
 GREEDY_RGB = (150, 150, 150)
 HIGHLIGHT_RGB = (255, 200, 0)
 TRAIL_RGB = (20, 60, 160)
+END_RGB = {True: (60, 200, 90), False: (255, 40, 40)}
+"""The end-reason marker: success, any other reason."""
 GHOST_THICKNESS = 0.006
 """World-space line thickness of ghost paths, metres (the highlighted one is 2.5 times thicker)."""
 NONE = "none"
@@ -93,6 +95,7 @@ class TraceView:
                                               thickness=2.5 * GHOST_THICKNESS, visible=False)  # fmt: skip
         self._ee = s.add_icosphere(f"{root}/ee", radius=0.012, color=EXECUTED_RGB, visible=False)
         self._ghost_ee = s.add_icosphere(f"{root}/ghost_ee", radius=0.014, color=HIGHLIGHT_RGB, visible=False)
+        self._end = s.add_icosphere(f"{root}/end_reason", radius=0.016, color=END_RGB[False], visible=False)
 
         g = server.gui
         with g.add_folder(title):
@@ -208,6 +211,18 @@ class TraceView:
                 self._trail.visible = False
         else:
             self._ee.visible = self._trail.visible = False
+        self._draw_end_reason()
+
+    def _draw_end_reason(self) -> None:
+        """The end reason's place, from its step on (where it has one)."""
+        ended = self.trace.ended if self.trace is not None else None
+        reason = ended.reason if ended is not None else None
+        if reason is None or reason.position is None or reason.step < 0 or self.step < reason.step:
+            self._end.visible = False
+            return
+        self._end.color = END_RGB[ended.success]
+        self._end.position = tuple(np.asarray(reason.position, np.float32) + self.offset)
+        self._end.visible = True
 
     def _decision_ee(self, c: ChunkDecided) -> np.ndarray | None:
         """End-effector position when ``c`` was decided (the paths start there)."""
@@ -380,5 +395,9 @@ class TraceView:
             s = trace.steps[self.step]
             lines.append(f"subgoal {s.subgoal_index}: {s.subgoal} ({s.subgoal_distance:.3f} m to go), progress {s.progress:.0%}")
         if trace.ended is not None:
-            lines.append(f"outcome: **{'success' if trace.ended.success else 'failure'}**")
+            r = trace.ended.reason
+            here = " ← **this step**" if r.step == self.step else (" (later)" if r.step > self.step else "")
+            lines.append(f"outcome: **{'success' if trace.ended.success else 'failure'}**: "
+                         f"{r.code.value}" + (f" at step {r.step}" if r.step >= 0 else "") + here)  # fmt: skip
+            lines.append(f"*{r.text}*")
         return "  \n".join(lines)
