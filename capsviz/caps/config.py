@@ -7,9 +7,11 @@ from dataclasses import dataclass, replace
 from typing import Literal, get_args
 
 from capsviz.caps.errors import CapsInputError
+from capsviz.caps.gate_metrics import GATES
 
 GateMetric = Literal["mean_entropy", "max_entropy", "min_prob", "random", "always", "never"]
-"""How the gate scores a greedy chunk, and when System 2 fires:
+"""How the gate scores a greedy chunk, and when System 2 fires (the registry ``capsviz.caps.gate_metrics.GATES``
+holds each one's value and rule; the names here are the same, for type checkers):
 
 - ``mean_entropy`` (the paper's inverse contextual SNR): mean Shannon entropy (nats) of the per-token
   distributions along the greedy chunk; fires when it exceeds ``gamma``.
@@ -19,17 +21,31 @@ GateMetric = Literal["mean_entropy", "max_entropy", "min_prob", "random", "alway
 - ``always`` / ``never``: fire on every / no chunk (the gate value reported is then ``mean_entropy``).
 """
 
-Method = Literal["caps", "greedy", "sample", "best_of_n"]
+Method = Literal["caps", "smc", "greedy", "sample", "best_of_n"]
 """What runs when the gate fires (System 2):
 
 - ``caps``: ``n_mcmc`` Metropolis-Hastings steps on ``p(tau)^alpha`` from the greedy warm start.
+- ``smc``: sequential Monte Carlo on ``p(tau)^alpha``: ``n_mcmc`` particles grown token by token at the
+  proposal temperature, reweighted and resampled; one is picked by weight (``capsviz.caps.smc``).
 - ``greedy``: nothing: System 2 never runs, whatever the gate says.
 - ``sample``: one chunk sampled at temperature 1.
 - ``best_of_n``: ``n_mcmc`` chunks sampled at temperature 1; the one of highest base log-prob wins.
 """
 
-GATE_METRICS: tuple[str, ...] = get_args(GateMetric)
+GATE_METRICS: tuple[str, ...] = tuple(GATES)
 METHODS: tuple[str, ...] = get_args(Method)
+MAX_ALPHA = 1000.0
+"""Largest sharpening exponent: beyond it ``alpha * log p`` differences overflow float64 for masked tokens
+and the power distribution is greedy decoding to float precision anyway."""
+
+
+def _is_number(value: object) -> bool:
+    """A finite real number, not a bool (``True`` is an int to Python, never a meant alpha or gamma)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 @dataclass(frozen=True)
@@ -39,9 +55,10 @@ class CapsConfig:
     method: Method = "caps"
     """System 2's algorithm; see ``Method``."""
     alpha: float = 2.0
-    """Sharpening exponent of the power distribution ``p(tau)^alpha``; ``>= 1`` (the paper's sweet spot is 2-5)."""
+    """Sharpening exponent of the power distribution ``p(tau)^alpha``; in [1, ``MAX_ALPHA``] (the paper's sweet
+    spot is 2-5)."""
     n_mcmc: int = 5
-    """System 2's budget N: MH iterations for ``caps``, samples for ``best_of_n``; ``>= 0``."""
+    """System 2's budget N: MH iterations for ``caps``, particles for ``smc``, samples for ``best_of_n``; ``>= 0``."""
     gate: GateMetric = "mean_entropy"
     """Gate metric; see ``GateMetric``."""
     gamma: float = 1.0
@@ -56,8 +73,7 @@ class CapsConfig:
     prefetch: int | None = None
     """MH iterations K drawn per batched pass (pre-fetching MH). ``None`` (with ``prefetch_depth`` None):
     the most likely proposals of the next iterations, as many as the row budget of G gated chains allows
-    (``clamp(512 / G, 2, 16)`` rows per chain; see ``capsviz.caps.mh.prefetch_tree``). Only speed
-    changes: decisions are identical for every value."""
+    (``capsviz.caps.prefetch.prefetch_tree``). Only speed changes: decisions are identical for every value."""
     prefetch_depth: int | None = None
     """Moves one pre-fetch pass can follow (depth of a full proposal tree over K iterations); ``None``
     with a set ``prefetch`` picks the deepest tree that fits the row budget. Only speed changes:
@@ -69,32 +85,35 @@ class CapsConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise CapsInputError(f"CapsConfig.method must be one of {', '.join(METHODS)} (got {self.method!r})")
-        if self.gate not in GATE_METRICS:
-            raise CapsInputError(f"CapsConfig.gate must be one of {', '.join(GATE_METRICS)} (got {self.gate!r})")
-        if not (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha) and self.alpha >= 1.0):
-            raise CapsInputError(f"CapsConfig.alpha must be a finite number >= 1 (got {self.alpha!r})")
-        if isinstance(self.n_mcmc, bool) or not isinstance(self.n_mcmc, int) or self.n_mcmc < 0:
+        if not isinstance(self.gate, str) or self.gate not in GATES:
+            raise CapsInputError(f"CapsConfig.gate must be one of {', '.join(GATES)} (got {self.gate!r})")
+        if not (_is_number(self.alpha) and 1.0 <= self.alpha <= MAX_ALPHA):
+            raise CapsInputError(f"CapsConfig.alpha must be a number from 1 to {MAX_ALPHA:g} (got {self.alpha!r})")
+        if not (_is_int(self.n_mcmc) and self.n_mcmc >= 0):
             raise CapsInputError(f"CapsConfig.n_mcmc must be an integer >= 0 (got {self.n_mcmc!r})")
-        if not (isinstance(self.gamma, (int, float)) and not math.isnan(self.gamma)):
-            raise CapsInputError(f"CapsConfig.gamma must be a number (got {self.gamma!r})")
-        if not (isinstance(self.gate_rate, (int, float)) and 0.0 <= self.gate_rate <= 1.0):
-            raise CapsInputError(f"CapsConfig.gate_rate must be in [0, 1] (got {self.gate_rate!r})")
+        if not _is_number(self.gamma):
+            raise CapsInputError(f"CapsConfig.gamma must be a finite number (got {self.gamma!r})")
+        if not (_is_number(self.gate_rate) and 0.0 <= self.gate_rate <= 1.0):
+            raise CapsInputError(f"CapsConfig.gate_rate must be a number in [0, 1] (got {self.gate_rate!r})")
         t = self.proposal_temperature
-        if t is not None and not (isinstance(t, (int, float)) and math.isfinite(t) and t > 0):
+        if t is not None and not (_is_number(t) and t > 0):
             raise CapsInputError(f"CapsConfig.proposal_temperature must be a finite number > 0 or None (got {t!r})")
         if self.cut_probs is not None:
-            probs = tuple(self.cut_probs)
-            if not probs or any(not math.isfinite(p) or p < 0 for p in probs) or abs(sum(probs) - 1.0) > 1e-6:
+            probs = self.cut_probs
+            if (isinstance(probs, (str, bytes)) or not hasattr(probs, "__iter__") or not (probs := tuple(probs))
+                    or not all(_is_number(p) and p >= 0 for p in probs) or abs(sum(probs) - 1.0) > 1e-6):  # fmt: skip
                 raise CapsInputError(
-                    f"CapsConfig.cut_probs must be non-negative and sum to 1 (got {self.cut_probs!r})"
+                    f"CapsConfig.cut_probs must be a sequence of non-negative numbers summing to 1 (got {self.cut_probs!r})"
                 )
-            object.__setattr__(self, "cut_probs", probs)
+            object.__setattr__(self, "cut_probs", tuple(float(p) for p in probs))
         p = self.prefetch
-        if p is not None and (isinstance(p, bool) or not isinstance(p, int) or p < 1):
+        if p is not None and not (_is_int(p) and p >= 1):
             raise CapsInputError(f"CapsConfig.prefetch must be an integer >= 1 or None (got {p!r})")
         d = self.prefetch_depth
-        if d is not None and (isinstance(d, bool) or not isinstance(d, int) or d < 1):
+        if d is not None and not (_is_int(d) and d >= 1):
             raise CapsInputError(f"CapsConfig.prefetch_depth must be an integer >= 1 or None (got {d!r})")
+        if not isinstance(self.use_prefix_cache, bool):
+            raise CapsInputError(f"CapsConfig.use_prefix_cache must be True or False (got {self.use_prefix_cache!r})")
 
     @property
     def temperature(self) -> float:
@@ -113,9 +132,16 @@ PRESETS: dict[str, dict[str, object]] = {
     "mh_alpha1": {"method": "caps", "alpha": 1.0, "gate": "always"},
     "caps_always": {"method": "caps", "gate": "always"},
     "caps": {"method": "caps"},
+    "smc_always": {"method": "smc", "gate": "always"},
+    "caps_smc": {"method": "smc"},
 }
 """The paper's methods and baselines by name: greedy decoding, temperature-1 sampling, best-of-N, MH on
-the unsharpened distribution (alpha = 1), always-on CAPS and gated CAPS."""
+the unsharpened distribution (alpha = 1), always-on CAPS and gated CAPS; and System 2 by sequential Monte
+Carlo on the same target instead of MH, always on and gated."""
+
+
+PAPER_METHODS: tuple[str, ...] = ("greedy", "sample", "best_of_n", "mh_alpha1", "caps_always", "caps")
+"""The presets of the paper's comparison (``capsviz eval``'s default)."""
 
 
 def preset(name: str, **overrides: object) -> CapsConfig:
@@ -127,4 +153,4 @@ def preset(name: str, **overrides: object) -> CapsConfig:
     return CapsConfig(**fields)  # type: ignore[arg-type]
 
 
-__all__ = ["CapsConfig", "GateMetric", "Method", "GATE_METRICS", "METHODS", "PRESETS", "preset"]
+__all__ = ["CapsConfig", "GateMetric", "Method", "GATE_METRICS", "MAX_ALPHA", "METHODS", "PAPER_METHODS", "PRESETS", "preset"]

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import copy
+import math
+import warnings
 from pathlib import Path
 
 import mujoco
@@ -18,17 +21,45 @@ def load_mjcf(path: str | Path) -> mujoco.MjModel:
     """Compile the MJCF file at ``path``.
 
     Raises:
-        SceneError: the file is missing, is not a file, or MuJoCo rejects it (XML or model error).
+        SceneError: the file is missing, is not a file, MuJoCo rejects it (XML or model error), or its
+            timestep is not a finite positive number.
     """
     path = Path(path).expanduser()
     if not path.is_file():
         reason = "no such file" if not path.exists() else "not a file"
         raise SceneError(f"cannot load MJCF scene {path}: {reason}")
+    # MuJoCo's own warnings (e.g. "XML contains a 'NaN'") would print and write MUJOCO_LOG.TXT in the working
+    # directory; collected here, they are dropped with a refused scene and re-issued as Python warnings otherwise.
+    noted: list[str] = []
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(noted.append)
     try:
-        return mujoco.MjModel.from_xml_path(str(path))
+        model = copy.copy(_compiled(str(path.resolve()), path.stat().st_mtime_ns, path.stat().st_size))
     except Exception as exc:  # mujoco raises ValueError for XML and compile errors; keep any other too
         message = str(exc).strip() or type(exc).__name__
         raise SceneError(f"cannot load MJCF scene {path}: {message}") from exc
+    finally:
+        mujoco.set_mju_user_warning(previous)
+    timestep = float(model.opt.timestep)
+    if not (math.isfinite(timestep) and timestep > 0):  # MuJoCo compiles both, then steps nothing or NaN
+        raise SceneError(f"cannot load MJCF scene {path}: <option timestep> must be a finite number > 0 (got {timestep:g}); "
+                         "the bundled scenes use 0.005")  # fmt: skip
+    for message in noted:
+        warnings.warn(f"MuJoCo, loading {path}: {message}", stacklevel=2)
+    return model
+
+
+_CACHE: dict[tuple[str, int, int], mujoco.MjModel] = {}
+
+
+def _compiled(path: str, mtime_ns: int, size: int) -> mujoco.MjModel:
+    """The compiled model of a scene file as it is now (keyed by its modification time and size): compiling
+    the XML costs far more than copying the model, and branching makes an environment per branch."""
+    key = (path, mtime_ns, size)
+    model = _CACHE.get(key)
+    if model is None:
+        model = _CACHE[key] = mujoco.MjModel.from_xml_path(path)
+    return model
 
 
 def scene_path(name: str) -> Path:

@@ -1,4 +1,4 @@
-"""Read a capsviz ``.rrd`` (schema version 2, ``docs/recording-schema.md``) back into an ``EpisodeTrace``.
+"""Read a capsviz ``.rrd`` (schema version 3 or 2, ``docs/recording-schema.md``) back into an ``EpisodeTrace``.
 
 ``read_episode(path)`` rebuilds the trace events the loop emitted: ``EpisodeStarted`` from the recording
 properties, one ``ChunkDecided`` per ``/caps/chunk`` row (with its ``/caps/system2/proposal`` rows and
@@ -31,14 +31,18 @@ import pyarrow.compute as pc
 from capsviz.envs.endings import EndReason
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, StepTaken
 from capsviz.sinks import schema as s
+from capsviz.sinks.process import JOURNAL_SUFFIX
 from capsviz.trace.episode import EpisodeTrace
 
-SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset({2})
+SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset({2, 3})
 """Recording schema versions this reader understands (``capsviz.sinks.schema.SCHEMA_VERSION`` and older
 ones whose layout it still reads)."""
 
 EPISODE_GLOB = "episode_*.rrd"
 """Episode files of a run directory (``capsviz record`` and ``capsviz live`` both name them so)."""
+JOURNAL_GLOB = f"episode_*{JOURNAL_SUFFIX}"
+"""Hand-over journals ``capsviz record`` leaves in a run directory when its recording process was killed
+(``capsviz.sinks.process``; read by ``capsviz.trace.journal``)."""
 
 _MAGIC = b"RRF2"
 """FourCC every Rerun 0.41 ``.rrd`` starts with."""
@@ -76,25 +80,48 @@ class RecordingStore:
 
 def episode_files(paths: str | Path | Iterable[str | Path]) -> list[Path]:
     """The ``.rrd`` files named by ``paths``: files as given, run directories expanded into their sorted
-    ``episode_*.rrd`` files (any ``*.rrd`` when none is named so).
+    ``episode_*.rrd`` files (any ``*.rrd`` when none is named so); a file named twice (directly and through
+    its directory, say) is listed once.
 
     Raises:
         RecordingError: a path does not exist, or a directory holds no ``.rrd``.
     """
-    items = [paths] if isinstance(paths, (str, Path)) else list(paths)
     files: list[Path] = []
+    seen: set[Path] = set()
+    for path, _ in _sources(paths, journals=False):
+        if path.resolve() not in seen:
+            seen.add(path.resolve())
+            files.append(path)
+    return files
+
+
+def _sources(paths: str | Path | Iterable[str | Path], *, journals: bool) -> list[tuple[Path, bool]]:
+    """(file, found in a directory) for every ``.rrd`` named by ``paths``; with ``journals``, also every
+    hand-over journal (``episode_*.journal``) of a run directory, in episode order with the files."""
+    items = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    out: list[tuple[Path, bool]] = []
     for item in items:
         path = Path(item)
         if path.is_dir():
             found = sorted(path.glob(EPISODE_GLOB)) or sorted(path.glob("*.rrd"))
-            if not found:
+            extra = sorted(path.glob(JOURNAL_GLOB)) if journals else []
+            if not found and not extra:
                 raise RecordingError(f"{path}: no {EPISODE_GLOB} files in this directory; pass a run directory of `capsviz record`")
-            files += found
+            out += [(p, True) for p in sorted([*found, *extra], key=lambda p: (p.name.split(".")[0], p.suffix))]
         elif not path.exists():
             raise RecordingError(f"{path}: no such file or directory")
         else:
-            files.append(path)
-    return files
+            out.append((path, False))
+    return out
+
+
+def has_footer(path: str | Path) -> bool:
+    """Whether the ``.rrd`` at ``path`` ends with Rerun's stream footer (it was finalised completely)."""
+    path = Path(path)
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        f.seek(max(size - 12, 0))
+        return f.read(12)[: len(_FOOTER_MAGIC)] == _FOOTER_MAGIC
 
 
 def read_run(paths: str | Path | Iterable[str | Path]) -> list[EpisodeTrace]:
@@ -104,6 +131,52 @@ def read_run(paths: str | Path | Iterable[str | Path]) -> list[EpisodeTrace]:
         RecordingError: on the first file that cannot be read (its message names it).
     """
     return [read_episode(path) for path in episode_files(paths)]
+
+
+def recover_run(paths: str | Path | Iterable[str | Path]) -> tuple[list[EpisodeTrace], list[str]]:
+    """Every episode that can be read from ``paths`` (as ``read_run``), and one warning per file left out.
+
+    In a run directory, an episode whose hand-over journal is still there (its recording process was
+    killed before it finished the episode, ``capsviz.trace.journal``) is read from the journal, which
+    holds all the loop handed over, instead of its cut ``.rrd``; a file of the directory that cannot be
+    read is named in a warning and left out. A file named explicitly must be readable; each file is read
+    once however often it is named.
+
+    Raises:
+        RecordingError: a file named explicitly cannot be read, or nothing at all can.
+    """
+    from capsviz.trace.journal import read_journal_trace
+
+    traces: list[EpisodeTrace] = []
+    problems: list[str] = []
+    seen: set[Path] = set()
+    sources = _sources(paths, journals=True)
+    for i, (path, in_directory) in enumerate(sources):
+        key = path.resolve()
+        if key in seen:
+            continue
+        seen.add(key)
+        if path.suffix == JOURNAL_SUFFIX:
+            recorded = path.with_name(path.name.split(".")[0] + ".rrd")
+            if (recorded.resolve(), True) not in {(p.resolve(), d) for p, d in sources[i + 1 :]}:
+                recorded = None
+            try:
+                trace = read_episode(recorded) if recorded is not None else None
+            except RecordingError:
+                trace = None
+            if trace is not None and trace.ended is not None and not trace.warnings:
+                continue  # the recording was complete; the process was killed before it removed the journal
+            if recorded is not None:
+                seen.add(recorded.resolve())  # the cut file the killed recording process was writing: the journal holds more
+        try:
+            traces.append(read_journal_trace(path) if path.suffix == JOURNAL_SUFFIX else read_episode(path))
+        except RecordingError as exc:
+            if not in_directory:
+                raise
+            problems.append(f"{exc}; left out")
+    if not traces:
+        raise RecordingError(problems[0].removesuffix("; left out") if problems else "no episode to read")
+    return traces, problems
 
 
 def open_recording(path: str | Path) -> RecordingStore:
@@ -129,12 +202,13 @@ def read_episode(path: str | Path) -> EpisodeTrace:
             unsupported schema version.
     """
     path = Path(path)
-    store, _, recovered = _open_store(path)
+    store, entry, recovered = _open_store(path)
     paths = {str(p) for p in store.schema().entity_paths()}
     timelines = {_index_name(c) for c in store.schema().index_columns()}
     props = _properties(store, path, recovered)
     started, body_entities, guessed = _started(props, paths, path)
-    trace = EpisodeTrace(started, source=str(path))
+    trace = EpisodeTrace(started, source=str(path), recording_id=entry.recording_id,
+                         schema_version=int(_one(props, f"property:{s.PROPERTY}:schema_version")))  # fmt: skip
     if guessed:
         trace.warnings.append(f"{path}: neither the recorded scene {started.scene or '(none)'} nor the bundled {started.task!r} "
                               "scene matches the recorded bodies; body names and order come from the /world/bodies entities")  # fmt: skip
@@ -282,7 +356,8 @@ def _started(props: dict[str, Any], paths: set[str], path: Path) -> tuple[Episod
     config = json.loads(p("config", "{}") or "{}")
     names, guessed = _body_names(task, scene, paths)
     started = EpisodeStarted(int(p("episode", 0)), int(p("seed", 0)), task, str(p("instruction", "")), str(p("method", "")),
-                             config, str(p("policy", "")), scene, float(p("control_dt", 0.0)), names)  # fmt: skip
+                             config, str(p("policy", "")), scene, float(p("control_dt", 0.0)), names,
+                             str(p("model_hash", "")))  # fmt: skip
     return started, s.body_paths(names), guessed
 
 
@@ -412,7 +487,7 @@ def _build_steps(steps: dict[str, Any], started: EpisodeStarted, changes: list[t
 def _read_chunks(store: Any, started: EpisodeStarted, d: int, paths: set[str], timelines: set[str]) -> list[ChunkDecided]:
     """``ChunkDecided`` events from ``/caps/chunk``, their proposals and ghost paths."""
     ghosts = [s.GHOST_PROPOSALS, s.GHOST_EXECUTED, s.GHOST_GREEDY]
-    table = _query(store, s.CHUNK, [s.CHUNK_DECISION, s.LATENCY, *ghosts], paths, timelines)
+    table = _query(store, s.CHUNK, [s.CHUNK_DECISION, s.LATENCY, s.SIM_STATE, *ghosts], paths, timelines)
     c = lambda name: f"{s.CHUNK_DECISION}:Chunk:{name}"
     if table is None or c("tokens") not in table.column_names:
         return []
@@ -432,6 +507,7 @@ def _read_chunks(store: Any, started: EpisodeStarted, d: int, paths: set[str], t
     strips = {g: _strips(_col(table, f"{g}:LineStrips3D:strips"), n) for g in ghosts} if lookahead else {}
     a = max(length // max(d, 1), 1)
     props = _read_proposals(store, length, paths, timelines)
+    states, decoder_seeds = _sim_states(table, n)
     out: list[ChunkDecided] = []
     for i in range(n):
         k = int(chunk_ix[i])
@@ -451,9 +527,28 @@ def _read_chunks(store: Any, started: EpisodeStarted, d: int, paths: set[str], t
             entropy[i], float(scalar["gate_value"][i]), bool(scalar["gate_fired"][i] > 0.5), float(scalar["gamma"][i]),
             pr["tokens"], pr["actions"].reshape(-1, a, d), pr["cut"], pr["logp_new"], pr["logp_old"], pr["logq_fwd"],
             pr["logq_rev"], pr["accept_prob"], pr["accepted"], float(latency[i, 0]), float(latency[i, 1]), ghost, executed,
-            greedy_path,
+            greedy_path, states[i], decoder_seeds[i],
         ))  # fmt: skip
     return out
+
+
+def _sim_states(table: pa.Table, n: int) -> tuple[list[np.ndarray | None], list[int | None]]:
+    """Per chunk row: its ``/sim/state`` integration state ``[S]`` float64 and decoder seed (None where the
+    row has none: schema 2, or a row cut short)."""
+    c = lambda name: f"{s.SIM_STATE}:SimState:{name}"
+    if c("state") not in table.column_names:
+        return [None] * n, [None] * n
+    column = table.column(c("state")).combine_chunks()
+    valid = column.is_valid().to_numpy(zero_copy_only=False)
+    lengths = pc.list_value_length(column).fill_null(0).to_numpy(zero_copy_only=False)
+    width = int(lengths[valid].max()) if valid.any() else 0
+    flat = _fixed(column, width, np.float64)
+    seeds = table.column(c("decoder_seed")).combine_chunks() if c("decoder_seed") in table.column_names else None
+    seed_values = seeds.to_pylist() if seeds is not None else [None] * n
+    ok = valid & (lengths == width) & (width > 0)
+    states = [flat[i].copy() if ok[i] else None for i in range(n)]
+    decoder = [int(v[0]) if ok[i] and v and v[0] >= 0 else None for i, v in enumerate(seed_values)]
+    return states, decoder
 
 
 def _no_proposals(length: int) -> dict[str, np.ndarray]:
