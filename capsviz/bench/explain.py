@@ -65,10 +65,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{s:>4} {y.seconds:>8.2f} {y.branches:>8} {1e3 * y.seconds / y.branches:>9.1f} {y.seconds / s:>8.3f}")
     small = min(args.scaling)
     print(f"\ncost as the episode grows (S = {small}):")
-    print(f"{'seed':>4} {'steps':>5} {'chunks':>6} {'outcome':>7} {'seconds':>8} {'branches':>8} {'ms/(chunk*step)':>15}")
+    print(f"{'seed':>4} {'steps':>5} {'chunks':>6} {'outcome':>7} {'seconds':>8} {'branches':>8} {'s/chunk':>8} {'ms/(chunk*step)':>15}")
     for r in recs:
         y = explain_episode(r, policy, samples=small)
         outcome = "success" if r.trace.ended.success else "failure"
-        print(f"{r.seed:>4} {r.trace.n_steps:>5} {len(r.chunks):>6} {outcome:>7} {y.seconds:>8.2f} {y.branches:>8} "
+        print(f"{r.seed:>4} {r.trace.n_steps:>5} {len(r.chunks):>6} {outcome:>7} {y.seconds:>8.2f} {y.branches:>8} {y.seconds / len(r.chunks):>8.2f} "
               f"{1e3 * y.seconds / (len(r.chunks) * r.trace.n_steps):>15.2f}")  # fmt: skip
     return 0

@@ -113,7 +113,7 @@ class Explanation:
     pivotal: int | None = None
     """Index into ``chunks`` of the pivotal window (None: no decision lost anything)."""
     branches: int = 0
-    """Branches run in all."""
+    """Branches run in all (under a deterministic method, equal chunks at one chunk index run once)."""
     seconds: float = 0.0
 
     @property
@@ -164,11 +164,14 @@ def explain_episode(
         for i in range(samples):
             add(pos, "sample", sampled[pos][i], 1, i)
             add(pos, "system2", system2[pos][i], 1, i)
-    say(f"running {len(branches)} branches under {method}")
-    ended = run_branches(rec, policy, config, branches, method=method, batch_size=batch_size)
+    unique, where = _unique_branches(branches, deterministic)
+    say(f"running {len(unique)} branches under {method} ({len(branches)} before merging equal ones)")
+    pool: list = []  # environments shared by every batch of branches
+    ended = run_branches(rec, policy, config, unique, method=method, batch_size=batch_size, pool=pool)
+    ended = [ended[k] for k in where]
     say(f"running {len(chunks) * samples} branches under the policy's own sampling")
     own_branches = [Branch(c.chunk, None, branch_key(rec.seed, c.chunk, i, "own"), "own") for c in chunks for i in range(samples)]
-    own_ended = run_branches(rec, policy, preset("sample"), own_branches, method="sample", batch_size=batch_size)
+    own_ended = run_branches(rec, policy, preset("sample"), own_branches, method="sample", batch_size=batch_size, pool=pool)
 
     wins: dict[tuple[int, str, int], list[int]] = {}
     for key, e in zip(plan, ended, strict=True):
@@ -177,7 +180,7 @@ def explain_episode(
 
     out = Explanation(str(rec.path), rec.trace.recording_id, rec.task, rec.seed, method,
                       None if rec.trace.ended is None else rec.trace.ended.success, rec.trace.n_steps, samples, repeats,
-                      deterministic, forced_name, branches=len(branches) + len(own_branches))  # fmt: skip
+                      deterministic, forced_name, branches=len(unique) + len(own_branches))  # fmt: skip
     for pos, c in enumerate(chunks):
         est = lambda option, index=0: _estimate(wins.get((pos, option, index), []))  # noqa: E731
         own = _estimate([int(e.success) for e in own_ended[pos * samples : (pos + 1) * samples]])
@@ -210,6 +213,27 @@ def pivotal_window(chunks: list[ChunkValue], success: bool | None) -> int | None
     drops = [c.own.p - a if not (math.isnan(c.own.p) or math.isnan(a)) else -math.inf for c, a in zip(chunks, after)]
     tied = [i for i, r in enumerate(regrets) if r >= top - 1e-12]
     return max(tied, key=lambda i: (drops[i], i))
+
+
+def _unique_branches(branches: list[Branch], deterministic: bool) -> tuple[list[Branch], list[int]]:
+    """The branches to run and, per branch, the index of the one whose outcome it shares: under a deterministic
+    method a branch's outcome is a function of its chunk and the tokens executed there, so equal ones run once."""
+    if not deterministic:
+        return branches, list(range(len(branches)))
+    index: dict[tuple[int, bytes], int] = {}
+    unique: list[Branch] = []
+    where: list[int] = []
+    for b in branches:
+        if b.first is None:
+            where.append(len(unique))
+            unique.append(b)
+            continue
+        key = (b.chunk, b.first.tokens.tobytes())
+        if key not in index:
+            index[key] = len(unique)
+            unique.append(b)
+        where.append(index[key])
+    return unique, where
 
 
 def _system2_config(method: str, config: CapsConfig) -> tuple[CapsConfig, str]:

@@ -69,15 +69,25 @@ def run_branches(
     sinks: Sequence[Sink] = (),
     policy_name: str = "",
     batch_size: int = 256,
+    pool: list | None = None,
 ) -> list[EpisodeEnded]:
     """Run every branch to its episode's end under ``config`` (after its first decision); their summaries,
-    in branch order (``EpisodeEnded.episode`` is the branch's index)."""
+    in branch order (``EpisodeEnded.episode`` is the branch's index).
+
+    ``pool``: environments of the recording's task and scene to reuse across calls (grown as needed)."""
+    from capsviz.envs import make_env
+
     results: list[EpisodeEnded] = []
     for start in range(0, len(branches), batch_size):
         part = branches[start : start + batch_size]
         scripts = [rec.script(b.chunk) | ({b.chunk: b.first} if b.first is not None else {}) for b in part]
+        envs = None
+        if pool is not None:
+            pool += [make_env(rec.task, scene=rec.scene) for _ in range(len(part) - len(pool))]
+            envs = pool[: len(part)]
         loop = ControlLoop(rec.task, policy, config, [rec.seed] * len(part), first_index=start, sinks=sinks, method=method,
-                           policy_name=policy_name, scene=rec.scene, scripts=scripts, decoder_keys=[b.key for b in part])  # fmt: skip
+                           policy_name=policy_name, scene=rec.scene, scripts=scripts, decoder_keys=[b.key for b in part],
+                           envs=envs)  # fmt: skip
         if not sinks:  # nobody records the prefix: restore each chunk once and copy it
             _restore_by_copy(loop, rec, [b.chunk for b in part])
         while not loop.done:

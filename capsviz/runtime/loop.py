@@ -82,6 +82,8 @@ class ControlLoop:
             episode and MuJoCo state. Replay, branching and explain drive a recorded episode with it.
         decoder_keys: per environment, the key its chunk seeds derive from (``chunk_seed(key, chunk)``);
             default its episode seed, as a recording was made.
+        envs: environments of ``task`` (and ``scene``) to reuse, one per seed, instead of making new ones
+            (each is reset with its seed; branching runs many loops and makes thousands of environments).
     """
 
     def __init__(
@@ -100,6 +102,7 @@ class ControlLoop:
         scene: str | Path | None = None,
         scripts: Sequence[Mapping[int, ChunkDecided]] | None = None,
         decoder_keys: Sequence[int] | None = None,
+        envs: Sequence[CapsEnv] | None = None,
     ) -> None:
         self.task, self.policy, self.seeds = task, policy, list(seeds)
         self.scripts: list[Mapping[int, ChunkDecided]] = list(scripts) if scripts is not None else [{}] * len(self.seeds)
@@ -114,7 +117,9 @@ class ControlLoop:
         self.force_system2 = False
         """When set, the next decision runs System 2 whatever the gate says (then it clears itself)."""
         self.sinks = list(sinks)
-        self.envs: list[CapsEnv] = [make_env(task, render_camera=cameras, scene=scene) for _ in self.seeds]
+        if envs is not None and len(envs) != len(self.seeds):
+            raise ValueError(f"envs needs one environment per seed ({len(self.seeds)}), got {len(envs)}")
+        self.envs: list[CapsEnv] = list(envs) if envs is not None else [make_env(task, render_camera=cameras, scene=scene) for _ in self.seeds]
         self.obs = [env.reset(seed=seed)[0] for env, seed in zip(self.envs, self.seeds)]
         n = len(self.envs)
         self.episode_ids = list(range(first_index, first_index + n))
