@@ -163,6 +163,8 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("live-grpc-port-busy", ["live", "--grpc-port", "{busy_port}", "--web-port", "{free_port}"]),
     ("live-record-dir-read-only", ["live", "--record-dir", "{readonly}", "--headless"]),
     ("live-connect-and-headless", ["live", "--connect", "--headless"]),
+    ("live-connect-nobody-listens", ["live", "--connect", "rerun+http://127.0.0.1:{free_port}/proxy"]),
+    ("live-connect-not-a-url", ["live", "--connect", "http://127.0.0.1:bad/proxy"]),
     ("live-nan-checkpoint", ["live", "--headless", "--policy", "{nan_ckpt}", "--record-dir", "{new}"]),
     # inspect
     ("inspect-missing-path", ["inspect", "{new}", "--summary"]),

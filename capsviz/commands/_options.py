@@ -219,6 +219,23 @@ def check_port(host: str, port: int, flag: str) -> None:
             raise OptionError(f"port {port} on {host} {reason}; pass another {flag}") from None
 
 
+def check_viewer_url(url: str, flag: str = "--connect") -> None:
+    """``url`` is a Rerun gRPC URL (``rerun+http://HOST:PORT/proxy``) at which something listens."""
+    from urllib.parse import urlsplit
+
+    from capsviz.apps.rerun_web import listening
+
+    parts = urlsplit(url)
+    try:
+        host, port = parts.hostname, parts.port
+    except ValueError:  # a port that is not a number
+        host = port = None
+    if not parts.scheme.startswith("rerun") or host is None or port is None:
+        raise OptionError(f"{flag} {url!r} is not a Rerun gRPC URL such as rerun+http://127.0.0.1:9876/proxy")
+    if not listening(host, port):
+        raise OptionError(f"no Rerun viewer answers at {url}; start one ('rerun') or pass its URL to {flag}")
+
+
 def warn_exposed(host: str, what: str, print_fn: Any = print) -> None:
     """The one warning about a server reachable from other machines."""
     if host not in ("127.0.0.1", "localhost", "::1"):

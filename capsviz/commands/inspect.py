@@ -82,15 +82,12 @@ def run(args: argparse.Namespace) -> int:
         # With `--json -` stdout carries the JSON document alone; the text goes to stderr.
         print(divergence.describe(), file=sys.stderr if str(args.json) == "-" else sys.stdout)
     if args.connect is not None:
-        from urllib.parse import urlsplit
+        from capsviz.commands._options import OptionError, check_viewer_url
 
-        from capsviz.apps.rerun_web import listening
-
-        url = urlsplit(args.connect)
-        if not url.scheme.startswith("rerun") or url.hostname is None or url.port is None:
-            return fail(f"--connect {args.connect!r} is not a Rerun gRPC URL such as rerun+http://127.0.0.1:9876/proxy")
-        if not listening(url.hostname, url.port):
-            return fail(f"no Rerun viewer answers at {args.connect}; start one ('rerun') or pass its URL to --connect")
+        try:
+            check_viewer_url(args.connect)
+        except OptionError as exc:
+            return fail(str(exc))
         try:
             _send_recordings(files, args.connect)
         except Exception as exc:  # rerun raises its own types for an unreachable or bad URL

@@ -52,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
         check_port,
         check_port_number,
         check_run_options,
+        check_viewer_url,
         fail,
         load_run,
         with_default_gamma,
@@ -60,6 +61,8 @@ def run(args: argparse.Namespace) -> int:
     check_run_options(args)
     config = build_config(args, args.method)
     check_port_number(args.viser_port, "--viser-port")  # viser moves a busy port to the next itself
+    if args.connect is not None:
+        check_viewer_url(args.connect)
     serve = args.connect is None and not args.headless
     if serve:  # before anything runs: a busy port would otherwise surface after the first episode
         check_port(args.host, args.web_port, "--web-port")
