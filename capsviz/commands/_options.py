@@ -68,9 +68,9 @@ def add_run_options(
         parser.add_argument("--method", default=method_default, metavar="METHOD",
                             help=f"method preset: {methods} (default {method_default})")  # fmt: skip
     episodes = f"{episodes_help} (default {episodes_default})" if episodes_default is not None else episodes_help
-    parser.add_argument("--episodes", type=int, default=episodes_default, required=episodes_required, metavar="N",
+    parser.add_argument("--episodes", type=int, default=episodes_default, required=episodes_required,
                         help=f"{episodes}; 1 to {MAX_EPISODES:,}")  # fmt: skip
-    parser.add_argument("--seed", type=int, default=0, help=f"seed of the first episode, 0 to 2**63 - 1 (default 0)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode, 0 to 2**63 - 1 (default 0)")
     n_default = f"default {n_mcmc_default}" if n_mcmc_default is not None else "default: the preset's"
     parser.add_argument("--n-mcmc", type=int, default=n_mcmc_default, metavar="N",
                         help=f"System-2 budget N: MH steps or samples per gated chunk, 0 to {MAX_N_MCMC:,} ({n_default})")  # fmt: skip
@@ -234,13 +234,6 @@ def check_viewer_url(url: str, flag: str = "--connect") -> None:
         raise OptionError(f"{flag} {url!r} is not a Rerun gRPC URL such as rerun+http://127.0.0.1:9876/proxy")
     if not listening(host, port):
         raise OptionError(f"no Rerun viewer answers at {url}; start one ('rerun') or pass its URL to {flag}")
-
-
-def warn_exposed(host: str, what: str, print_fn: Any = print) -> None:
-    """The one warning about a server reachable from other machines."""
-    if host not in ("127.0.0.1", "localhost", "::1"):
-        print_fn(f"warning: {what} listens on {host} and has no authentication: anyone who can reach this machine "
-                 "can connect")  # fmt: skip
 
 
 def build_config(args: argparse.Namespace, method: str):  # -> CapsConfig
