@@ -161,6 +161,7 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("live-same-ports", ["live", "--web-port", "{free_port}", "--grpc-port", "{free_port}"]),
     ("live-web-port-busy", ["live", "--web-port", "{busy_port}", "--grpc-port", "{free_port}"]),
     ("live-grpc-port-busy", ["live", "--grpc-port", "{busy_port}", "--web-port", "{free_port}"]),
+    ("live-host-not-an-address", ["live", "--host", "example.invalid"]),
     ("live-record-dir-read-only", ["live", "--record-dir", "{readonly}", "--headless"]),
     ("live-connect-and-headless", ["live", "--connect", "--headless"]),
     ("live-connect-nobody-listens", ["live", "--connect", "rerun+http://127.0.0.1:{free_port}/proxy"]),
@@ -172,6 +173,7 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("inspect-not-a-recording", ["inspect", "{file}", "--summary"]),
     ("inspect-connect-nobody-listens", ["inspect", "{run}", "--connect", "rerun+http://127.0.0.1:{free_port}/proxy"]),
     ("inspect-connect-not-a-url", ["inspect", "{run}", "--connect", "localhost:9876"]),
+    ("inspect-host-not-an-address", ["inspect", "{run}", "--host", "example.invalid"]),
     ("inspect-rerun-port-busy", ["inspect", "{run}", "--rerun", "--web-port", "{busy_port}", "--grpc-port", "{free_port}"]),
     # pivotal
     ("pivotal-decisions-0", ["pivotal", "--decisions", "0"]),

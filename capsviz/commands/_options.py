@@ -197,6 +197,18 @@ def add_server_options(
         parser.add_argument("--grpc-port", type=int, default=grpc_port, metavar="PORT", help=f"{grpc_help} (default {grpc_port})")
 
 
+def check_host(host: str) -> str:
+    """``--host`` as an IP address the servers can bind (``localhost`` is 127.0.0.1); raises ``OptionError``."""
+    import ipaddress
+
+    if host == "localhost":
+        return "127.0.0.1"
+    try:
+        return str(ipaddress.ip_address(host))
+    except ValueError:
+        raise OptionError(f"--host {host!r} is not an IP address; use 127.0.0.1 (default), 0.0.0.0 or an address of this machine") from None
+
+
 def check_port_number(port: int, flag: str) -> None:
     if not 1 <= port <= 65535:
         raise OptionError(f"{flag} must be in 1..65535, got {port}")

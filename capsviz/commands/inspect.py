@@ -61,6 +61,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.worst < 0:
         return fail(f"--worst must be >= 0, got {args.worst}")
+    from capsviz.commands._options import OptionError, check_host
+
+    try:
+        args.host = check_host(args.host)
+    except OptionError as exc:
+        return fail(str(exc))
     if args.port is not None:  # the old name of the one port each view serves its page on
         args.web_port, args.viser_port = (args.port, args.viser_port) if args.rerun else (args.web_port, args.port)
     try:

@@ -48,6 +48,7 @@ def run(args: argparse.Namespace) -> int:
     from capsviz.commands._options import (
         OptionError,
         build_config,
+        check_host,
         check_output_dir,
         check_port,
         check_port_number,
@@ -60,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
 
     check_run_options(args)
     config = build_config(args, args.method)
+    args.host = check_host(args.host)
     check_port_number(args.viser_port, "--viser-port")  # viser moves a busy port to the next itself
     if args.connect is not None:
         check_viewer_url(args.connect)
