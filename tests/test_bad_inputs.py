@@ -54,7 +54,13 @@ def assets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     recorded = root / "recorded"  # a real earlier run: one greedy episode
     assert main(["record", "--task", "fork", "--episodes", "1", "--out", str(recorded), "--method", "greedy",
                  "--recorder", "loop", "--no-lookahead", "--quiet"]) == 0  # fmt: skip
-    paths = {"nan_ckpt": nan_ckpt, "taskless_ckpt": taskless, "recorded": recorded}
+    custom = root / "my_fork.xml"  # a recording made in a custom scene that was deleted since
+    custom.write_text(scene_path("fork").read_text())
+    orphan = root / "orphan"
+    assert main(["record", "--task", "fork", "--episodes", "1", "--out", str(orphan), "--method", "greedy", "--scene",
+                 str(custom), "--recorder", "loop", "--no-lookahead", "--quiet"]) == 0  # fmt: skip
+    custom.unlink()
+    paths = {"nan_ckpt": nan_ckpt, "taskless_ckpt": taskless, "recorded": recorded, "orphan": orphan}
     bundled = scene_path("fork").read_text()
     assert 'timestep="0.005"' in bundled
     for label, value in (("nan", "nan"), ("zero", "0")):
@@ -173,6 +179,7 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("inspect-not-a-recording", ["inspect", "{file}", "--summary"]),
     ("inspect-connect-nobody-listens", ["inspect", "{run}", "--connect", "rerun+http://127.0.0.1:{free_port}/proxy"]),
     ("inspect-connect-not-a-url", ["inspect", "{run}", "--connect", "localhost:9876"]),
+    ("inspect-review-of-a-deleted-scene", ["inspect", "{orphan}/episode_0000.rrd"]),
     ("inspect-host-not-an-address", ["inspect", "{run}", "--host", "example.invalid"]),
     ("inspect-rerun-port-busy", ["inspect", "{run}", "--rerun", "--web-port", "{busy_port}", "--grpc-port", "{free_port}"]),
     # pivotal

@@ -46,6 +46,8 @@ class MethodResult:
     acceptance: float
     changed_chunk_rate: float
     seconds_per_episode: float
+    seconds_per_step: float
+    """Wall time per control step: what "x greedy" compares (methods that fail more run longer episodes)."""
     decision_ms_per_chunk: float
     wins_vs_greedy: int
     losses_vs_greedy: int
@@ -105,6 +107,9 @@ def with_calibrated_gamma(
 
 WARMUP_EPISODES = 2
 """Untimed episodes each method runs before the timed ones (first calls allocate, compile and fill caches)."""
+MIN_ROUNDS, MIN_BLOCK = 4, 8
+"""The seeds run in at least ``MIN_ROUNDS`` blocks (of at least ``MIN_BLOCK`` seeds, at most ``batch_size``), every
+method on each block in turn: a slow phase of a shared machine then lands on every method, not on one."""
 
 
 def evaluate(
@@ -127,8 +132,9 @@ def evaluate(
     """Every method on the same seeds; ``scene``: an MJCF file to run the task in instead of its bundled one.
 
     Timing is fair between methods: each first runs ``WARMUP_EPISODES`` untimed episodes, then the seeds run
-    in blocks of ``batch_size``, every method on each block before the next block, in an order that rotates
-    from block to block, so that no method absorbs the warm-up or a slow phase of the machine alone.
+    in blocks (``MIN_ROUNDS``), every method on each block before the next block, in an order that rotates
+    from block to block, so that no method absorbs the warm-up or a slow phase of the machine alone. The
+    cost ratio is per control step, since a method that fails more runs longer episodes.
 
     Returns the per-method results, gamma, and every method's episodes (in seed order).
     """
@@ -148,8 +154,9 @@ def evaluate(
         run_episodes(task, policy, config, warmup, method=name, scene=scene)
     bar = tqdm(total=episodes * len(methods), desc=f"eval {task}", unit="ep", file=sys.stderr, disable=not progress)
     names = list(configs)
-    for block, start in enumerate(range(0, episodes, batch_size)):
-        block_seeds = seeds[start : start + batch_size]
+    block_size = min(batch_size, max(MIN_BLOCK, math.ceil(episodes / MIN_ROUNDS)))  # several rounds, each method in turn
+    for block, start in enumerate(range(0, episodes, block_size)):
+        block_seeds = seeds[start : start + block_size]
         for name in names[block % len(names):] + names[: block % len(names)]:
             bar.set_postfix(method=name)
 
@@ -176,6 +183,7 @@ def evaluate(
             acceptance=(sum(r.accepted for r in runs) / proposals) if proposals and config.method == "caps" else math.nan,
             changed_chunk_rate=sum(r.changed_chunks for r in runs) / max(chunks, 1),
             seconds_per_episode=seconds[name] / episodes,
+            seconds_per_step=seconds[name] / max(sum(r.steps for r in runs), 1),
             decision_ms_per_chunk=sum(r.decision_ms for r in runs) / max(chunks, 1),
             wins_vs_greedy=sum(1 for r in runs if r.success and not greedy.get(r.seed, True)),
             losses_vs_greedy=sum(1 for r in runs if not r.success and greedy.get(r.seed, False)),
@@ -196,7 +204,8 @@ def eval_document(
         "scene": str(scene) if scene else None,
         "gamma": gamma,
         "gate": gate or "mean_entropy",
-        "timing": f"per method: {WARMUP_EPISODES} untimed warm-up episodes, then blocks of seeds run by every method in turn",
+        "timing": f"per method: {WARMUP_EPISODES} untimed warm-up episodes, then blocks of seeds run by every method "
+                  "in turn; seconds_per_step is the cost compared",
         "results": [asdict(r) | {"success_rate": r.success_rate} for r in results],
         "aggregated": {r.method: {"pc_success": 100.0 * r.success_rate, "n_episodes": r.episodes,
                                   "eval_ep_s": r.seconds_per_episode} for r in results},  # fmt: skip
@@ -224,16 +233,17 @@ def format_table(
     task: str, results: list[MethodResult], gamma: float, scene: str | Path | None = None, *, gate: str | None = None
 ) -> str:
     """The results as a text table; its header names ``scene`` when the task ran in a user's MJCF."""
-    greedy_time = next((r.seconds_per_episode for r in results if r.method == "greedy"), math.nan)
+    greedy_time = next((r.seconds_per_step for r in results if r.method == "greedy"), math.nan)
     lines = [
         f"task {task}: {results[0].episodes} paired seeds; gated CAPS gamma = {gamma:.3f} ({gate or 'mean_entropy'})"
-        f"{f'; scene {scene}' if scene else ''}; time after a warm-up, methods interleaved",
+        f"{f'; scene {scene}' if scene else ''}",
+        "times after a warm-up, the methods interleaved block by block; x greedy: time per control step against greedy's",
         f"{'method':<12} {'success':>8} {'95% CI':>15} {'vs greedy +/-':>14} {'trigger':>8} {'1st-chunk':>9} "
         f"{'accept':>7} {'changed':>8} {'time/ep':>9} {'x greedy':>9}",
     ]
     for r in results:
         accept = f"{r.acceptance:7.2f}" if not math.isnan(r.acceptance) else f"{'-':>7}"
-        ratio = f"{r.seconds_per_episode / greedy_time:8.2f}x" if math.isfinite(greedy_time) else f"{'-':>9}"
+        ratio = f"{r.seconds_per_step / greedy_time:8.2f}x" if math.isfinite(greedy_time) else f"{'-':>9}"
         lines.append(
             f"{r.method:<12} {r.success_rate:8.1%} {f'[{r.ci_low:.1%}, {r.ci_high:.1%}]':>15} "
             f"{f'+{r.wins_vs_greedy} / -{r.losses_vs_greedy}':>14} {r.trigger_rate:8.1%} {r.first_chunk_trigger_rate:9.1%} "

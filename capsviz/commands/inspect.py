@@ -142,7 +142,14 @@ def _serve_review(traces: list[Any], args: argparse.Namespace, divergence: Any) 
     files) it shows the two recordings side by side."""
     from capsviz.apps.review import serve_traces
     from capsviz.inspect import find_drift_events
+    from capsviz.sim import SceneError, load_mjcf
 
+    for trace in traces:  # the view draws each recording's own scene: a deleted custom scene is one line, not a traceback
+        try:
+            load_mjcf(trace.started.scene)
+        except SceneError as exc:
+            return fail(f"{trace.source} was recorded in a scene that does not load now ({exc}); the review view "
+                        "needs it (--summary, --json, --plots and --rerun do not)")  # fmt: skip
     drift = [find_drift_events(t) for t in traces]
     serve_traces(traces, host=args.host, port=args.viser_port, drift=drift, compare=divergence)
     return 0
