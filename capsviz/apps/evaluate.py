@@ -46,12 +46,12 @@ class MethodResult:
     acceptance: float
     changed_chunk_rate: float
     seconds_per_episode: float
-    seconds_per_step: float
-    """Wall time per control step: what "x greedy" compares (methods that fail more run longer episodes)."""
     decision_ms_per_chunk: float
     wins_vs_greedy: int
     losses_vs_greedy: int
     first_chunk_trigger_rate: float
+    seconds_per_step: float = math.nan
+    """Wall time per control step: what "x greedy" compares (methods that fail more run longer episodes)."""
 
     @property
     def success_rate(self) -> float:
