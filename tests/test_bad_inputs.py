@@ -54,7 +54,13 @@ def assets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     recorded = root / "recorded"  # a real earlier run: one greedy episode
     assert main(["record", "--task", "fork", "--episodes", "1", "--out", str(recorded), "--method", "greedy",
                  "--recorder", "loop", "--no-lookahead", "--quiet"]) == 0  # fmt: skip
-    paths = {"nan_ckpt": nan_ckpt, "taskless_ckpt": taskless, "recorded": recorded}
+    custom = root / "my_fork.xml"  # a recording made in a custom scene that was deleted since
+    custom.write_text(scene_path("fork").read_text())
+    orphan = root / "orphan"
+    assert main(["record", "--task", "fork", "--episodes", "1", "--out", str(orphan), "--method", "greedy", "--scene",
+                 str(custom), "--recorder", "loop", "--no-lookahead", "--quiet"]) == 0  # fmt: skip
+    custom.unlink()
+    paths = {"nan_ckpt": nan_ckpt, "taskless_ckpt": taskless, "recorded": recorded, "orphan": orphan}
     bundled = scene_path("fork").read_text()
     assert 'timestep="0.005"' in bundled
     for label, value in (("nan", "nan"), ("zero", "0")):
@@ -161,8 +167,11 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("live-same-ports", ["live", "--web-port", "{free_port}", "--grpc-port", "{free_port}"]),
     ("live-web-port-busy", ["live", "--web-port", "{busy_port}", "--grpc-port", "{free_port}"]),
     ("live-grpc-port-busy", ["live", "--grpc-port", "{busy_port}", "--web-port", "{free_port}"]),
+    ("live-host-not-an-address", ["live", "--host", "example.invalid"]),
     ("live-record-dir-read-only", ["live", "--record-dir", "{readonly}", "--headless"]),
     ("live-connect-and-headless", ["live", "--connect", "--headless"]),
+    ("live-connect-nobody-listens", ["live", "--connect", "rerun+http://127.0.0.1:{free_port}/proxy"]),
+    ("live-connect-not-a-url", ["live", "--connect", "http://127.0.0.1:bad/proxy"]),
     ("live-nan-checkpoint", ["live", "--headless", "--policy", "{nan_ckpt}", "--record-dir", "{new}"]),
     # inspect
     ("inspect-missing-path", ["inspect", "{new}", "--summary"]),
@@ -170,6 +179,8 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("inspect-not-a-recording", ["inspect", "{file}", "--summary"]),
     ("inspect-connect-nobody-listens", ["inspect", "{run}", "--connect", "rerun+http://127.0.0.1:{free_port}/proxy"]),
     ("inspect-connect-not-a-url", ["inspect", "{run}", "--connect", "localhost:9876"]),
+    ("inspect-review-of-a-deleted-scene", ["inspect", "{orphan}/episode_0000.rrd"]),
+    ("inspect-host-not-an-address", ["inspect", "{run}", "--host", "example.invalid"]),
     ("inspect-rerun-port-busy", ["inspect", "{run}", "--rerun", "--web-port", "{busy_port}", "--grpc-port", "{free_port}"]),
     # pivotal
     ("pivotal-decisions-0", ["pivotal", "--decisions", "0"]),
