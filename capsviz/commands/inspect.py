@@ -57,20 +57,26 @@ def fail(message: str) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from capsviz.trace.rrd import RecordingError, episode_files, read_run
+    from capsviz.trace.rrd import RecordingError, recover_run
 
     if args.worst < 0:
         return fail(f"--worst must be >= 0, got {args.worst}")
+    from capsviz.commands._options import OptionError, check_host
+
+    try:
+        args.host = check_host(args.host)
+    except OptionError as exc:
+        return fail(str(exc))
     if args.port is not None:  # the old name of the one port each view serves its page on
         args.web_port, args.viser_port = (args.port, args.viser_port) if args.rerun else (args.web_port, args.port)
     try:
-        files = episode_files(args.paths)
-        traces = read_run(files)
+        # A run directory's unreadable file is left out with a warning; journals left by a kill are read.
+        traces, problems = recover_run(args.paths)
+        files = [Path(t.source) for t in traces if t.source.endswith(".rrd")]  # what --rerun serves
     except RecordingError as exc:
         return fail(str(exc))
-    for trace in traces:
-        for warning in trace.warnings:
-            print(f"{PROG}: warning: {warning}", file=sys.stderr)
+    for warning in [*problems, *(w for trace in traces for w in trace.warnings)]:
+        print(f"{PROG}: warning: {warning}", file=sys.stderr)
     divergence = None
     if len(args.paths) == 2 and all(p.is_file() for p in args.paths):
         from capsviz.inspect import compare
@@ -82,15 +88,12 @@ def run(args: argparse.Namespace) -> int:
         # With `--json -` stdout carries the JSON document alone; the text goes to stderr.
         print(divergence.describe(), file=sys.stderr if str(args.json) == "-" else sys.stdout)
     if args.connect is not None:
-        from urllib.parse import urlsplit
+        from capsviz.commands._options import OptionError, check_viewer_url
 
-        from capsviz.apps.rerun_web import listening
-
-        url = urlsplit(args.connect)
-        if not url.scheme.startswith("rerun") or url.hostname is None or url.port is None:
-            return fail(f"--connect {args.connect!r} is not a Rerun gRPC URL such as rerun+http://127.0.0.1:9876/proxy")
-        if not listening(url.hostname, url.port):
-            return fail(f"no Rerun viewer answers at {args.connect}; start one ('rerun') or pass its URL to --connect")
+        try:
+            check_viewer_url(args.connect)
+        except OptionError as exc:
+            return fail(str(exc))
         try:
             _send_recordings(files, args.connect)
         except Exception as exc:  # rerun raises its own types for an unreachable or bad URL
@@ -139,7 +142,14 @@ def _serve_review(traces: list[Any], args: argparse.Namespace, divergence: Any) 
     files) it shows the two recordings side by side."""
     from capsviz.apps.review import serve_traces
     from capsviz.inspect import find_drift_events
+    from capsviz.sim import SceneError, load_mjcf
 
+    for trace in traces:  # the view draws each recording's own scene: a deleted custom scene is one line, not a traceback
+        try:
+            load_mjcf(trace.started.scene)
+        except SceneError as exc:
+            return fail(f"{trace.source} was recorded in a scene that does not load now ({exc}); the review view "
+                        "needs it (--summary, --json, --plots and --rerun do not)")  # fmt: skip
     drift = [find_drift_events(t) for t in traces]
     serve_traces(traces, host=args.host, port=args.viser_port, drift=drift, compare=divergence)
     return 0

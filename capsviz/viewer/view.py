@@ -41,6 +41,8 @@ LIFT_MARGIN = 0.01
 """Paths float this far (metres) above the tallest movable object, which would hide them otherwise."""
 CAMERA_DISTANCE, PANEL_SHIFT = 0.42, 0.12
 """Default camera distance, and how far right of the workspace's centre it aims, in workspace diagonals."""
+END_RGB = {True: (60, 200, 90), False: (255, 40, 40)}
+"""The end-reason marker: success, any other reason."""
 NONE = "none"
 """Proposal dropdown entry when nothing is selected."""
 
@@ -166,6 +168,7 @@ class TraceView:
         self._ghost_ee = s.add_icosphere(f"{root}/ghost_ee", radius=0.016, color=HIGHLIGHT_RGB, visible=False)
         self._lift = np.zeros(3, np.float32)
         """Added to every drawn path and the ghost end effector (``LIFT_MARGIN`` above the tallest movable object)."""
+        self._end = s.add_icosphere(f"{root}/end_reason", radius=0.016, color=END_RGB[False], visible=False)
 
         g = server.gui
         with g.add_folder(title):
@@ -278,6 +281,18 @@ class TraceView:
                 self._trail.visible = False
         else:
             self._ee.visible = self._trail.visible = False
+        self._draw_end_reason()
+
+    def _draw_end_reason(self) -> None:
+        """The end reason's place, from its step on (where it has one)."""
+        ended = self.trace.ended if self.trace is not None else None
+        reason = ended.reason if ended is not None else None
+        if reason is None or reason.position is None or reason.step < 0 or self.step < reason.step:
+            self._end.visible = False
+            return
+        self._end.color = END_RGB[ended.success]
+        self._end.position = tuple(np.asarray(reason.position, np.float32) + self.offset)
+        self._end.visible = True
 
     def _decision_ee(self, c: ChunkDecided) -> np.ndarray | None:
         """End-effector position when ``c`` was decided, as drawn (the paths start there)."""
@@ -507,5 +522,9 @@ class TraceView:
             s = trace.steps[self.step]
             lines.append(f"subgoal {s.subgoal_index}: {s.subgoal} ({s.subgoal_distance:.3f} m to go), progress {s.progress:.0%}")
         if trace.ended is not None:
-            lines.append(f"outcome: **{'success' if trace.ended.success else 'failure'}**")
+            r = trace.ended.reason
+            here = " ← **this step**" if r.step == self.step else (" (later)" if r.step > self.step else "")
+            lines.append(f"outcome: **{'success' if trace.ended.success else 'failure'}**: "
+                         f"{r.code.value}" + (f" at step {r.step}" if r.step >= 0 else "") + here)  # fmt: skip
+            lines.append(f"*{r.text}*")
         return "  \n".join(lines)
