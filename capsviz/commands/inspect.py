@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     for warning in [*problems, *(w for trace in traces for w in trace.warnings)]:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)
     divergence = None
-    if len(args.paths) == 2 and all(p.is_file() for p in args.paths):
+    if len(args.paths) == 2 and all(p.is_file() for p in args.paths) and len(traces) == 2:  # one file named twice: no compare
         from capsviz.inspect import compare
 
         try:

@@ -46,7 +46,7 @@ import time
 import traceback
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from capsviz.runtime.events import EpisodeEnded, Event
 from capsviz.sinks.batches import pack_events, unpack_events
@@ -56,6 +56,8 @@ SinkFactory = Callable[[], Any]
 
 _BATCH_SECONDS = 0.1
 _HEARTBEAT_SECONDS = 1.0
+_ACK_EVERY = 32
+"""The child says how many batches it read at least this often (and whenever it has read every one)."""
 STALL_SECONDS = 60.0
 """Default ``stall_seconds``. Generous: at the lowest priority on a busy machine even the heartbeat can
 wait seconds for the CPU (and for the interpreter lock, held by the starved main thread)."""
@@ -169,6 +171,7 @@ class ProcessSink:
         self._on_finalised = on_finalised
         self._finalised: set[int] = set()
         self._open: dict[int, int] = {}  # episode -> fd of its journal, while the loop runs it
+        self._journaled: set[int] = set()
         self._sent = 0  # batches announced to the child
         self._read = 0  # ... and read by it
         atexit.register(self._abandon)  # before multiprocessing joins its children at exit
@@ -239,7 +242,6 @@ class ProcessSink:
             return self._receive(timeout=self._silence_limit())
         except _ChildGone as gone:
             self._take_over(str(gone), reason)
-            raise AssertionError("unreachable") from None
 
     def _receive(self, timeout: float | None = None) -> str:
         """Handle one message of the child (waiting at most ``timeout`` seconds for it); returns its kind:
@@ -323,6 +325,9 @@ class ProcessSink:
         try:
             fd = self._open.get(episode)
             if fd is None:
+                if episode in self._journaled:  # its journal may still be being removed by the child
+                    raise ValueError(f"episode index {episode} was handed over before: each episode needs its own index")
+                self._journaled.add(episode)
                 fd = self._open[episode] = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
             view = memoryview(frame)
             while view:
@@ -336,7 +341,7 @@ class ProcessSink:
 
     # -- when the child is gone ---------------------------------------------------------------------------
 
-    def _take_over(self, why: str, reason: str | None) -> None:
+    def _take_over(self, why: str, reason: str | None) -> NoReturn:
         """The child died or stalled: kill it, finish the journaled episodes in this process, raise."""
         self._closed = True
         if self._process.is_alive():
@@ -459,7 +464,6 @@ class _Journals:
     def __init__(self, directory: Path) -> None:
         self.directory = directory
         self.offsets: dict[int, int] = {}
-        self.done: set[int] = set()
 
     def read(self, episode: int, size: int) -> list[Event]:
         events, self.offsets[episode] = read_journal(journal_file(self.directory, episode), self.offsets.get(episode, 0), size)
@@ -470,13 +474,13 @@ class _Journals:
         events: list[Event] = []
         for path in journals(self.directory):
             episode = journal_episode(path)
-            if episode not in self.done:
-                more, self.offsets[episode] = read_journal(path, self.offsets.get(episode, 0))
-                events += more
+            more, self.offsets[episode] = read_journal(path, self.offsets.get(episode, 0))
+            events += more
         return events
 
     def remove(self, episode: int) -> None:
-        self.done.add(episode)
+        """The episode's file is complete: its journal has done its job (an index used again starts afresh)."""
+        self.offsets.pop(episode, None)
         journal_file(self.directory, episode).unlink(missing_ok=True)
 
     def remove_all(self) -> None:
@@ -495,6 +499,7 @@ def _serve(factory: SinkFactory, conn: Any, directory: Path) -> None:
     threading.Thread(target=reports.heartbeat, name="capsviz-heartbeat", daemon=True).start()
     journal = _Journals(directory)
     sink = None
+    unread = 0  # batches read since the last "read" reply
 
     def handle(events: list[Event]) -> None:
         for event in events:
@@ -527,7 +532,10 @@ def _serve(factory: SinkFactory, conn: Any, directory: Path) -> None:
                 os._exit(0)
             episode, size = payload
             handle(journal.read(episode, size))
-            reports.say(("read", 1))
+            unread += 1
+            if unread >= _ACK_EVERY or not conn.poll():  # one reply per burst, not per batch: the loop reads them all
+                reports.say(("read", unread))
+                unread = 0
     except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises it
         text = f"{type(exc).__name__}: {exc}"
         storage = isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EDQUOT, errno.EPERM)
