@@ -260,6 +260,25 @@ def test_a_recording_made_before_end_reasons_still_reads_and_reports_unknown(tmp
     assert "end reasons: unknown 1" in done.stdout
 
 
+def test_a_failure_that_ends_the_episode_at_once_is_a_drift_event_at_its_step_naming_its_cause() -> None:
+    from capsviz.inspect.summary import format_report
+    from capsviz.runtime import run_episodes
+    from capsviz.trace import TraceCollector
+
+    collector = TraceCollector()
+    policy = ScriptedPolicy(make_policy(), {(0, 1000): [1.0, 0.0]})  # straight right into the arena's wall
+    (end,) = run_episodes(TASK, policy, preset("greedy"), [0], sinks=[collector], method="greedy")
+    trace = collector.traces[0]
+    assert end.reason.code == "wall_contact" and end.reason.subject == "wall_right"
+    events = find_drift_events(trace)
+    failures = [e for e in events if e.kind == "failure"]
+    assert len(failures) == 1 and failures[0].step == failures[0].end_step == end.reason.step
+    assert failures[0].cause == end.reason.text and not failures[0].system2_fired
+    assert [n.chunk for n in failures[0].chunks_before] == [c.chunk for c in trace.chunks if c.step >= end.reason.step - 8]
+    report = format_report(summarize_run([trace]))
+    assert f"- failure at step {end.reason.step}" in report and end.reason.text in report and "1 failure)" in report
+
+
 # -- bad and damaged input -----------------------------------------------------------------------------------
 
 

@@ -15,6 +15,9 @@ backstop for tasks whose distance means little.
 - **stall**: at least ``STALL_WINDOW`` steps outside any regress during which the episode neither
   advances (``STALL_MIN_APPROACH_M`` closer, ``STALL_MIN_PROGRESS`` more progress, or a new subgoal) nor
   regresses from where the run began.
+- **failure**: the step where the task detected the failure the episode ended with (its end reason, e.g.
+  the puck touching a wall), with its sentence as ``cause``. A failure that ends the episode at once (fork)
+  leaves the progress signal no time to stall or regress, so without it such an episode shows no event.
 
 The defaults were set on the bundled tasks' scripted experts (40 seeds each, action noise 0.1, every
 episode a success): their longest such run is 15 steps and their worst setback 4.5 cm / 0.05 progress,
@@ -23,14 +26,15 @@ so a successful demonstration yields no event, while a policy that freezes, dith
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
 
+from capsviz.envs.endings import EndCode
 from capsviz.trace.episode import EpisodeTrace
 
-DriftKind = Literal["stall", "regress"]
+DriftKind = Literal["stall", "regress", "failure"]
 
 SUBGOAL_ADVANCE_M = 1.0
 """Metres of advance a new subgoal is worth (more than any subgoal distance in the bundled tasks)."""
@@ -112,6 +116,8 @@ class DriftEvent:
     """System 2 ran on at least one of ``chunks_before``."""
     changed: bool
     """... and changed the executed chunk on at least one of them."""
+    cause: str = ""
+    """For a failure: the end reason's sentence (``EndReason.text``); "" otherwise."""
 
     @property
     def steps(self) -> int:
@@ -125,13 +131,22 @@ class DriftEvent:
 
     def describe(self) -> str:
         """One line, e.g. ``regress steps 8-16 (subgoal 0 'pass barrier'): progress 0.255 -> 0.176, 7.9 cm back``."""
+        if self.kind == "failure":
+            return (f"failure at step {self.step} (subgoal {self.subgoal_index} {self.subgoal!r}, progress "
+                    f"{self.progress_end:.3f}): {self.cause}; chunks before: {self._chunks_text() or 'none'}; {self._system2_text()}")  # fmt: skip
         what = f"{self.setback_m * 100:.1f} cm back" if self.kind == "regress" else f"{self.steps} steps without advance"
-        chunks = ", ".join(f"{n.chunk} (gate {n.gate_value:.2f}{', high' if n.high_entropy else ''}"
-                           f"{', S2' if n.gate_fired else ''}{', changed' if n.changed else ''})" for n in self.chunks_before)  # fmt: skip
-        s2 = ("System 2 fired and changed the chunk" if self.changed else "System 2 fired, kept the greedy chunk") \
-            if self.system2_fired else "System 2 did not fire"  # fmt: skip
         return (f"{self.kind} steps {self.step}-{self.end_step} (subgoal {self.subgoal_index} {self.subgoal!r}): progress "
-                f"{self.progress_start:.3f} -> {self.progress_end:.3f}, {what}; chunks before: {chunks or 'none'}; {s2}")  # fmt: skip
+                f"{self.progress_start:.3f} -> {self.progress_end:.3f}, {what}; chunks before: {self._chunks_text() or 'none'}; "
+                f"{self._system2_text()}")  # fmt: skip
+
+    def _chunks_text(self) -> str:
+        return ", ".join(f"{n.chunk} (gate {n.gate_value:.2f}{', high' if n.high_entropy else ''}"
+                         f"{', S2' if n.gate_fired else ''}{', changed' if n.changed else ''})" for n in self.chunks_before)  # fmt: skip
+
+    def _system2_text(self) -> str:
+        if not self.system2_fired:
+            return "System 2 did not fire"
+        return "System 2 fired and changed the chunk" if self.changed else "System 2 fired, kept the greedy chunk"
 
 
 def advance_signal(trace: EpisodeTrace) -> tuple[np.ndarray, np.ndarray]:
@@ -151,7 +166,12 @@ def find_drift_events(trace: EpisodeTrace, thresholds: DriftThresholds | None = 
     regress = _regress_spans(advance, progress, th)
     stalls = _stall_spans(advance, progress, regress, th)
     spans = sorted([("regress", a, b) for a, b in regress] + [("stall", a, b) for a, b in stalls], key=lambda e: e[1])
-    return [_event(trace, kind, a, b, advance, progress, th) for kind, a, b in spans]  # type: ignore[arg-type]
+    events = [_event(trace, kind, a, b, advance, progress, th) for kind, a, b in spans]  # type: ignore[arg-type]
+    reason = trace.ended.reason if trace.ended is not None else None
+    if reason is not None and reason.failure and reason.code != EndCode.TIMEOUT and 0 <= reason.step < len(trace.steps):
+        failure = _event(trace, "failure", reason.step, reason.step, advance, progress, th)
+        events = sorted([*events, replace(failure, cause=reason.text)], key=lambda e: (e.step, e.kind == "failure"))
+    return events
 
 
 def _regress_spans(adv: np.ndarray, prog: np.ndarray, th: DriftThresholds) -> list[tuple[int, int]]:

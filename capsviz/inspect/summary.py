@@ -139,7 +139,7 @@ class RunSummary:
             "mode_switches": sum(e.mode_switches for e in self.episodes),
             "changed_chunks": sum(e.changed_chunks for e in self.episodes),
             "total_drift_events": self.total_drift_events,
-            "drift_events_by_kind": {k: sum(ev.kind == k for e in self.episodes for ev in e.drift_events) for k in ("stall", "regress")},
+            "drift_events_by_kind": {k: sum(ev.kind == k for e in self.episodes for ev in e.drift_events) for k in ("stall", "regress", "failure")},
             "end_reasons": dict(sorted(collections.Counter(e.end_reason.code.value for e in self.episodes).items())),
         }  # fmt: skip
 
@@ -211,7 +211,8 @@ def format_report(run: RunSummary, worst: int = 5) -> str:
             + (f", {agg['n_unknown']} without outcome" if agg["n_unknown"] else "")
             + f"; trigger rate {_pct(run.trigger_rate)} (mean per episode {_pct(run.mean_trigger_rate)}), "
             f"acceptance {_pct(run.acceptance)}; {run.total_drift_events} drift event(s) "
-            f"({agg['drift_events_by_kind']['stall']} stall, {agg['drift_events_by_kind']['regress']} regress)")  # fmt: skip
+            f"({agg['drift_events_by_kind']['stall']} stall, {agg['drift_events_by_kind']['regress']} regress, "
+            f"{agg['drift_events_by_kind']['failure']} failure)")  # fmt: skip
     cols = f"  {'ep':>4} {'seed':>5} {'outcome':<8} {'ended':<18} {'steps':>5} {'chunks':>6} {'gated':>5} {'trigger':>7} " \
            f"{'accept':>7} {'switch':>6} {'changed':>7} {'drift':>5} {'progress':>8}  file"  # fmt: skip
     ended = ", ".join(f"{code} {n}" for code, n in agg["end_reasons"].items())
