@@ -68,9 +68,9 @@ def add_run_options(
         parser.add_argument("--method", default=method_default, metavar="METHOD",
                             help=f"method preset: {methods} (default {method_default})")  # fmt: skip
     episodes = f"{episodes_help} (default {episodes_default})" if episodes_default is not None else episodes_help
-    parser.add_argument("--episodes", type=int, default=episodes_default, required=episodes_required, metavar="N",
+    parser.add_argument("--episodes", type=int, default=episodes_default, required=episodes_required,
                         help=f"{episodes}; 1 to {MAX_EPISODES:,}")  # fmt: skip
-    parser.add_argument("--seed", type=int, default=0, help=f"seed of the first episode, 0 to 2**63 - 1 (default 0)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode, 0 to 2**63 - 1 (default 0)")
     n_default = f"default {n_mcmc_default}" if n_mcmc_default is not None else "default: the preset's"
     parser.add_argument("--n-mcmc", type=int, default=n_mcmc_default, metavar="N",
                         help=f"System-2 budget N: MH steps or samples per gated chunk, 0 to {MAX_N_MCMC:,} ({n_default})")  # fmt: skip
@@ -197,6 +197,18 @@ def add_server_options(
         parser.add_argument("--grpc-port", type=int, default=grpc_port, metavar="PORT", help=f"{grpc_help} (default {grpc_port})")
 
 
+def check_host(host: str) -> str:
+    """``--host`` as an IP address the servers can bind (``localhost`` is 127.0.0.1); raises ``OptionError``."""
+    import ipaddress
+
+    if host == "localhost":
+        return "127.0.0.1"
+    try:
+        return str(ipaddress.ip_address(host))
+    except ValueError:
+        raise OptionError(f"--host {host!r} is not an IP address; use 127.0.0.1 (default), 0.0.0.0 or an address of this machine") from None
+
+
 def check_port_number(port: int, flag: str) -> None:
     if not 1 <= port <= 65535:
         raise OptionError(f"{flag} must be in 1..65535, got {port}")
@@ -219,11 +231,21 @@ def check_port(host: str, port: int, flag: str) -> None:
             raise OptionError(f"port {port} on {host} {reason}; pass another {flag}") from None
 
 
-def warn_exposed(host: str, what: str, print_fn: Any = print) -> None:
-    """The one warning about a server reachable from other machines."""
-    if host not in ("127.0.0.1", "localhost", "::1"):
-        print_fn(f"warning: {what} listens on {host} and has no authentication: anyone who can reach this machine "
-                 "can connect")  # fmt: skip
+def check_viewer_url(url: str, flag: str = "--connect") -> None:
+    """``url`` is a Rerun gRPC URL (``rerun+http://HOST:PORT/proxy``) at which something listens."""
+    from urllib.parse import urlsplit
+
+    from capsviz.apps.rerun_web import listening
+
+    parts = urlsplit(url)
+    try:
+        host, port = parts.hostname, parts.port
+    except ValueError:  # a port that is not a number
+        host = port = None
+    if not parts.scheme.startswith("rerun") or host is None or port is None:
+        raise OptionError(f"{flag} {url!r} is not a Rerun gRPC URL such as rerun+http://127.0.0.1:9876/proxy")
+    if not listening(host, port):
+        raise OptionError(f"no Rerun viewer answers at {url}; start one ('rerun') or pass its URL to {flag}")
 
 
 def build_config(args: argparse.Namespace, method: str):  # -> CapsConfig
