@@ -1,13 +1,13 @@
 """Event batches as columns, for ``ProcessSink``'s pipe.
 
-Pickling a list of events pickles every numpy array on its own (about 3 us each); a batch of 64 events of
-the control loop holds about 400 small arrays. ``pack_events`` groups the batch by event type and turns
+Pickling a list of events pickles every numpy array on its own, and a batch of the control loop's events
+holds hundreds of small arrays. ``pack_events`` groups the batch by event type and turns
 each array field into one array for the whole group (``np.stack``, or ``np.concatenate`` plus lengths
 where the first dimension varies, as the proposals of gated and ungated chunks do), so that the pickle
 holds a handful of arrays. ``unpack_events`` rebuilds the same events, in the same order.
 
-Packing and pickling a fork batch costs about 5 us per event, against 16-20 us for pickling the list of events
-(``capsviz bench recording`` times the whole hand-over).
+Packing and pickling costs a fraction of pickling the list of events (``capsviz bench recording`` times
+the whole hand-over).
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ def _column(values: list[Any]) -> _Column:
     except AttributeError:  # a value that is no array (None, a number)
         return values
     if len(kinds) == 1:
-        return np.array(values)  # np.stack's result, three times faster
+        return np.array(values)  # np.stack's result, faster for many small arrays
     dtype, tail = first.dtype, first.shape[1:]
     if all(t is np.ndarray and d == dtype and len(shape) == first.ndim and shape[1:] == tail for t, d, shape in kinds):
         return np.concatenate(values), [len(v) for v in values]
