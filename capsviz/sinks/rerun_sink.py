@@ -50,6 +50,11 @@ _Columns = list[Any]
 _Maker = Callable[[dict[str, list[Any]]], _Columns]
 
 
+def recording_name(e: EpisodeStarted, outcome: str = "") -> str:
+    """Short, distinct recording name: what tells episodes apart comes first (viewer lists cut names short)."""
+    return f"ep {e.episode:03d} · seed {e.seed}{' · ' + outcome if outcome else ''} · {e.task} {e.method}"
+
+
 class _Rows:
     """Rows of one entity over one set of timelines, sent in a single ``send_columns`` call."""
 
@@ -268,7 +273,7 @@ class RerunSink:
 
     def _start(self, e: EpisodeStarted) -> None:
         rec = self.open_recording(e)
-        rec.send_recording_name(f"{e.task} {e.method} episode {e.episode} seed {e.seed}")
+        rec.send_recording_name(recording_name(e))
         rec.send_property(s.PROPERTY, rr.AnyValues(**self._properties(e)))
         body_paths = log_scene(rec, scene_model(e.scene), e.body_names)
         rec.log(s.INSTRUCTION, rr.TextDocument(e.instruction, media_type=rr.MediaType.MARKDOWN), static=True)
@@ -292,6 +297,7 @@ class RerunSink:
                  f"{e.gated_chunks}/{e.chunks} chunks gated, {e.accepted}/{e.proposals} proposals accepted, "
                  f"{e.changed_chunks} chunks changed")  # fmt: skip
         self._end_reason(ep, e, level)
+        ep.rec.send_recording_name(recording_name(ep.started, outcome))
         ep.rec.send_property("outcome", rr.AnyValues(success=bool(e.success), steps=e.steps, chunks=e.chunks,
             gated_chunks=e.gated_chunks, proposals=e.proposals, accepted=e.accepted, changed_chunks=e.changed_chunks,
             decision_ms=e.decision_ms, wall_seconds=e.wall_seconds, **e.reason.to_fields()))  # fmt: skip
