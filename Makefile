@@ -15,6 +15,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	bash scripts/install-test-deps.sh
+	$(PY) -m ruff check capsviz tests scripts app.py
 	$(PY) -m pytest -q $(ARGS)
 
 # The suite without its browser and whole-demo tests (`make test` still runs everything).

@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any
-from urllib.parse import quote
 
 from capsviz.caps import CapsConfig
 from capsviz.runtime.events import EpisodeEnded, EpisodeStarted, Event
