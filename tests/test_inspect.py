@@ -276,7 +276,7 @@ def test_a_failure_that_ends_the_episode_at_once_is_a_drift_event_at_its_step_na
     assert failures[0].cause == end.reason.text and not failures[0].system2_fired
     assert [n.chunk for n in failures[0].chunks_before] == [c.chunk for c in trace.chunks if c.step >= end.reason.step - 8]
     report = format_report(summarize_run([trace]))
-    assert f"- failure at step {end.reason.step}" in report and end.reason.text in report and "1 failure)" in report
+    assert f"- failure at step {end.reason.step}" in report and end.reason.text in report and "1 failure, 0 pivotal)" in report
 
 
 # -- bad and damaged input -----------------------------------------------------------------------------------

@@ -36,6 +36,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the report as JSON ('-' for stdout)")
     parser.add_argument("--plots", type=Path, default=None, metavar="DIR", help="write PNG plots (entropy/gate/drift per episode, trigger-rate histogram)")
     parser.add_argument("--worst", type=int, default=5, metavar="N", help="worst episodes detailed in --summary (default 5)")
+    parser.add_argument("--explain", action="store_true",
+                        help="first run capsviz explain on every failed episode that has no explanation yet, writing "
+                             "explain_<episode>.json/.png/.rrd beside it; the report (--summary by default) then shows "
+                             "each one's pivotal window")  # fmt: skip
+    parser.add_argument("--samples", type=int, default=32, metavar="S", help="explain's branches per chunk with --explain (default 32)")
     rerun = parser.add_mutually_exclusive_group()
     rerun.add_argument("--rerun", "--serve", action="store_true", dest="rerun",
                        help="serve the recordings in Rerun's web viewer instead (--serve is the same)")  # fmt: skip
@@ -61,6 +66,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.worst < 0:
         return fail(f"--worst must be >= 0, got {args.worst}")
+    from capsviz.commands.explain import MAX_SAMPLES
+
+    if args.explain and not 1 <= args.samples <= MAX_SAMPLES:
+        return fail(f"--samples must be in 1..{MAX_SAMPLES:,}, got {args.samples}")
     from capsviz.commands._options import OptionError, check_host
 
     try:
@@ -100,6 +109,11 @@ def run(args: argparse.Namespace) -> int:
             return fail(f"could not send the recordings to {args.connect}: {' '.join(str(exc).split())}")
         print(f"sent {len(files)} recording(s) to {args.connect}", file=sys.stderr)
         return 0
+    if args.explain:
+        code = _explain(traces, args)
+        if code:
+            return code
+        args.summary = args.summary or (args.json is None and args.plots is None)
     if args.rerun:
         return serve_rerun(files, args.host, args.web_port, args.grpc_port)
     if not (args.summary or args.json is not None or args.plots is not None):
@@ -134,6 +148,27 @@ def _report(traces: list[Any], args: argparse.Namespace, divergence: Any) -> int
 
         written = write_plots(traces, run_summary.episodes, args.plots)
         print(f"wrote {len(written)} plot(s) to {args.plots}", file=sys.stderr)
+    return 0
+
+
+def _explain(traces: list[Any], args: argparse.Namespace) -> int:
+    """``capsviz explain REC --samples S --out <REC's directory>`` for every failed recorded episode without
+    an explanation beside it (``capsviz.inspect.sidecar``); its table goes to stderr when stdout is --json."""
+    import contextlib
+
+    from capsviz.commands import explain
+    from capsviz.inspect.sidecar import explanation_path
+
+    todo = [Path(t.source) for t in traces if t.source.endswith(".rrd") and t.ended is not None and not t.ended.success
+            and not explanation_path(t.source).exists()]  # fmt: skip
+    out = sys.stderr if str(args.json) == "-" else sys.stdout
+    for rec in todo:
+        print(f"explaining {rec} (S = {args.samples}): capsviz explain {rec} --samples {args.samples} --out {rec.parent}", file=sys.stderr)
+        with contextlib.redirect_stdout(out):
+            code = explain.run(argparse.Namespace(target=rec, samples=args.samples, summary=False, json=False,
+                                                  out=rec.parent, all=False, policy=None))  # fmt: skip
+        if code:
+            return code
     return 0
 
 

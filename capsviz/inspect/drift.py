@@ -18,6 +18,10 @@ backstop for tasks whose distance means little.
 - **failure**: the step where the task detected the failure the episode ended with (its end reason, e.g.
   the puck touching a wall), with its sentence as ``cause``. A failure that ends the episode at once (fork)
   leaves the progress signal no time to stall or regress, so without it such an episode shows no event.
+- **pivotal**: given an explanation of the episode (``capsviz explain``'s JSON), the first step of its
+  pivotal window, the decision that lost the most success probability, with its regret, the gate against
+  gamma and whether System 2 fired there as ``cause``. Progress rarely moves where the decision is made
+  (fork's route choice), so this is the one event placed by value rather than by the progress signal.
 
 The defaults were set on the bundled tasks' scripted experts (40 seeds each, action noise 0.1, every
 episode a success): their longest such run is 15 steps and their worst setback 4.5 cm / 0.05 progress,
@@ -26,15 +30,16 @@ so a successful demonstration yields no event, while a policy that freezes, dith
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
 from capsviz.envs.endings import EndCode
 from capsviz.trace.episode import EpisodeTrace
 
-DriftKind = Literal["stall", "regress", "failure"]
+DriftKind = Literal["stall", "regress", "failure", "pivotal"]
 
 SUBGOAL_ADVANCE_M = 1.0
 """Metres of advance a new subgoal is worth (more than any subgoal distance in the bundled tasks)."""
@@ -117,7 +122,8 @@ class DriftEvent:
     changed: bool
     """... and changed the executed chunk on at least one of them."""
     cause: str = ""
-    """For a failure: the end reason's sentence (``EndReason.text``); "" otherwise."""
+    """For a failure: the end reason's sentence (``EndReason.text``); for a pivotal event: its regret, gate
+    and System 2; "" otherwise."""
 
     @property
     def steps(self) -> int:
@@ -131,6 +137,9 @@ class DriftEvent:
 
     def describe(self) -> str:
         """One line, e.g. ``regress steps 8-16 (subgoal 0 'pass barrier'): progress 0.255 -> 0.176, 7.9 cm back``."""
+        if self.kind == "pivotal":
+            return (f"pivotal window at step {self.step} (subgoal {self.subgoal_index} {self.subgoal!r}, progress "
+                    f"{self.progress_end:.3f}): {self.cause}")  # fmt: skip
         if self.kind == "failure":
             return (f"failure at step {self.step} (subgoal {self.subgoal_index} {self.subgoal!r}, progress "
                     f"{self.progress_end:.3f}): {self.cause}; chunks before: {self._chunks_text() or 'none'}; {self._system2_text()}")  # fmt: skip
@@ -157,8 +166,10 @@ def advance_signal(trace: EpisodeTrace) -> tuple[np.ndarray, np.ndarray]:
     return SUBGOAL_ADVANCE_M * index - distance, progress
 
 
-def find_drift_events(trace: EpisodeTrace, thresholds: DriftThresholds | None = None) -> list[DriftEvent]:
-    """Every stall and regress of ``trace``, by first step (see the module docstring for the rules)."""
+def find_drift_events(trace: EpisodeTrace, thresholds: DriftThresholds | None = None, *,
+                      explanation: Mapping[str, Any] | None = None) -> list[DriftEvent]:  # fmt: skip
+    """Every stall, regress and failure of ``trace``, and with ``explanation`` (``capsviz explain``'s JSON
+    for this episode) its pivotal window, by first step (see the module docstring for the rules)."""
     th = thresholds or DriftThresholds()
     if not trace.steps:
         return []
@@ -171,7 +182,35 @@ def find_drift_events(trace: EpisodeTrace, thresholds: DriftThresholds | None = 
     if reason is not None and reason.failure and reason.code != EndCode.TIMEOUT and 0 <= reason.step < len(trace.steps):
         failure = _event(trace, "failure", reason.step, reason.step, advance, progress, th)
         events = sorted([*events, replace(failure, cause=reason.text)], key=lambda e: (e.step, e.kind == "failure"))
+    pivotal = pivotal_event(trace, explanation, th) if explanation is not None else None
+    if pivotal is not None:
+        events = sorted([*events, pivotal], key=lambda e: (e.step, e.kind != "pivotal"))
     return events
+
+
+def pivotal_event(trace: EpisodeTrace, explanation: Mapping[str, Any], thresholds: DriftThresholds | None = None) -> DriftEvent | None:
+    """The drift event at ``explanation``'s pivotal window; None when it names none, or names another
+    recording or a step this trace does not have (the explanation is of another episode)."""
+    th = thresholds or DriftThresholds()
+    pivot = explanation.get("pivotal")
+    rid = explanation.get("recording_id")
+    if not pivot or not trace.steps or (rid and trace.recording_id and rid != trace.recording_id):
+        return None
+    positions = [i for i, st in enumerate(trace.steps) if st.step == pivot["step"]]
+    if not positions:
+        return None
+    chunk = next((c for c in explanation.get("chunks", ()) if c.get("chunk") == pivot["chunk"]), None)
+    regret = pivot.get("regret")
+    text = f"chunk {pivot['chunk']}" + (f", regret {regret:.2f}" if regret is not None else "")
+    if chunk is not None:
+        best = chunk.get("best") or {}
+        executed = ((chunk.get("executed") or {}).get("value") or {}).get("p")
+        if executed is not None and best.get("value", {}).get("p") is not None:
+            text += f" (executed chunk {executed:.2f} against {best.get('label')} {best['value']['p']:.2f})"
+        fired = "fired" if chunk.get("gate_fired") else "did not fire"
+        text += f"; gate {chunk['gate_value']:.3f} vs gamma {chunk['gamma']:.3f}: System 2 {fired}"
+    advance, progress = advance_signal(trace)
+    return replace(_event(trace, "pivotal", positions[0], positions[0], advance, progress, th), cause=text)
 
 
 def _regress_spans(adv: np.ndarray, prog: np.ndarray, th: DriftThresholds) -> list[tuple[int, int]]:

@@ -18,7 +18,7 @@ from capsviz.inspect.drift import DriftEvent
 from capsviz.inspect.summary import EpisodeSummary
 from capsviz.trace.episode import EpisodeTrace
 
-DRIFT_COLORS = {"stall": "#f0a030", "regress": "#e04040", "failure": "#800000"}
+DRIFT_COLORS = {"stall": "#f0a030", "regress": "#e04040", "failure": "#800000", "pivotal": "#6030c0"}
 """Shading of drift events by kind."""
 END_COLORS = {True: "#208040", False: "#c00000"}
 """The end reason's step line: success, any other reason."""

@@ -13,6 +13,7 @@ import numpy as np
 
 from capsviz.envs.endings import EndReason, unknown_reason
 from capsviz.inspect.drift import DriftEvent, DriftThresholds, find_drift_events
+from capsviz.inspect.sidecar import read_explanation
 from capsviz.trace.episode import EpisodeTrace
 
 REPORT_VERSION = 1
@@ -139,7 +140,7 @@ class RunSummary:
             "mode_switches": sum(e.mode_switches for e in self.episodes),
             "changed_chunks": sum(e.changed_chunks for e in self.episodes),
             "total_drift_events": self.total_drift_events,
-            "drift_events_by_kind": {k: sum(ev.kind == k for e in self.episodes for ev in e.drift_events) for k in ("stall", "regress", "failure")},
+            "drift_events_by_kind": {k: sum(ev.kind == k for e in self.episodes for ev in e.drift_events) for k in ("stall", "regress", "failure", "pivotal")},
             "end_reasons": dict(sorted(collections.Counter(e.end_reason.code.value for e in self.episodes).items())),
         }  # fmt: skip
 
@@ -151,7 +152,8 @@ def mode_switches(trace: EpisodeTrace) -> int:
 
 
 def summarize(trace: EpisodeTrace, thresholds: DriftThresholds | None = None) -> EpisodeSummary:
-    """The ``EpisodeSummary`` of one trace (drift events by ``find_drift_events`` with ``thresholds``)."""
+    """The ``EpisodeSummary`` of one trace (drift events by ``find_drift_events`` with ``thresholds``, and
+    with the explanation beside its recording when there is one: ``capsviz.inspect.sidecar``)."""
     chunks = trace.chunks
     progress = [st.progress for st in trace.steps]
     gated = sum(bool(c.gate_fired) for c in chunks)
@@ -166,11 +168,16 @@ def summarize(trace: EpisodeTrace, thresholds: DriftThresholds | None = None) ->
         off = [f"{k} {v} (outcome says {getattr(end, k)})" for k, v in counted.items() if v != getattr(end, k)]
         if off:
             warnings.append(f"{trace.source}: the trace disagrees with its recorded outcome: {', '.join(off)}")
+    try:
+        explanation = read_explanation(trace)
+    except ValueError as exc:
+        explanation = None
+        warnings.append(str(exc))
     s = trace.started
     return EpisodeSummary(
         trace.source, s.episode, s.seed, s.task, s.method, trace.success, trace.n_steps, len(chunks), gated, proposals,
         accepted, changed, mode_switches(trace), float(progress[-1]) if progress else 0.0,
-        float(max(progress)) if progress else 0.0, tuple(find_drift_events(trace, thresholds)), tuple(warnings),
+        float(max(progress)) if progress else 0.0, tuple(find_drift_events(trace, thresholds, explanation=explanation)), tuple(warnings),
         end.reason if end is not None else unknown_reason("the recording has no outcome"),
     )  # fmt: skip
 
@@ -212,7 +219,7 @@ def format_report(run: RunSummary, worst: int = 5) -> str:
             + f"; trigger rate {_pct(run.trigger_rate)} (mean per episode {_pct(run.mean_trigger_rate)}), "
             f"acceptance {_pct(run.acceptance)}; {run.total_drift_events} drift event(s) "
             f"({agg['drift_events_by_kind']['stall']} stall, {agg['drift_events_by_kind']['regress']} regress, "
-            f"{agg['drift_events_by_kind']['failure']} failure)")  # fmt: skip
+            f"{agg['drift_events_by_kind']['failure']} failure, {agg['drift_events_by_kind']['pivotal']} pivotal)")  # fmt: skip
     cols = f"  {'ep':>4} {'seed':>5} {'outcome':<8} {'ended':<18} {'steps':>5} {'chunks':>6} {'gated':>5} {'trigger':>7} " \
            f"{'accept':>7} {'switch':>6} {'changed':>7} {'drift':>5} {'progress':>8}  file"  # fmt: skip
     ended = ", ".join(f"{code} {n}" for code, n in agg["end_reasons"].items())
