@@ -57,6 +57,13 @@ def test_a_web_viewer_opened_after_the_demo_shows_the_first_and_last_episodes_st
                                    timeout=900, what="step data of episodes 0 and 19")  # fmt: skip
             assert state.active is not None and state.active.startswith("Recording:capsviz:")
             page.screenshot(path=str(tmp_path / "late-join.png"))
+            # Switching recordings: a click on another row of the Sources panel (top left) shows that episode.
+            before = state.active
+            page.mouse.click(120, 110)
+            switched = wait_for_state(page, lambda st: st.active not in (None, before), timeout=120,
+                                      what="another recording shown after a click in Sources")  # fmt: skip
+            assert "-episode-" in switched.active and switched.timelines[switched.active].get("step") is not None
+            page.screenshot(path=str(tmp_path / "late-join-switched.png"))
             browser.close()
     finally:
         proc.send_signal(signal.SIGINT)
