@@ -139,10 +139,12 @@ def check_mujoco_gl() -> None:
 
 def check_cameras() -> None:
     """Camera frames need an off-screen OpenGL that MuJoCo knows (MUJOCO_GL=egl or osmesa here)."""
-    value = os.environ.get("MUJOCO_GL", "").strip().lower()
+    if "MUJOCO_GL" not in os.environ:  # capsviz.sim sets egl before mujoco is imported
+        return
+    value = os.environ["MUJOCO_GL"].strip().lower()
     if value in ("egl", "osmesa") or value in ("glfw", "glx") and os.environ.get("DISPLAY"):
         return
-    got = f"MUJOCO_GL={value!r}" if value else "MUJOCO_GL unset"
+    got = f"MUJOCO_GL={value!r}"
     raise OptionError(f"--cameras renders with MuJoCo's off-screen OpenGL: set MUJOCO_GL=egl (or osmesa); got {got}")
 
 
