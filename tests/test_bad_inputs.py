@@ -80,10 +80,13 @@ def work(tmp_path: Path, assets: dict[str, Path]) -> Iterator[dict[str, Path]]:
     assert (run / "episode_0000.rrd").is_file() and (run / "results.json").is_file()
     (tmp_path / "file.txt").write_text("not a directory\n")
     (tmp_path / "folder").mkdir()
+    odd_run = tmp_path / "odd-run"  # an earlier run whose results.json is a directory
+    shutil.copytree(assets["recorded"], odd_run, ignore=shutil.ignore_patterns("results.json"))
+    (odd_run / "results.json").mkdir()
     immutable = tmp_path / "immutable"
     immutable.mkdir()
     locked = shutil.which("chattr") is not None and subprocess.run(["chattr", "+i", str(immutable)], capture_output=True).returncode == 0
-    yield {**assets, "tmp": tmp_path, "run": run, "file": tmp_path / "file.txt", "folder": tmp_path / "folder",
+    yield {**assets, "tmp": tmp_path, "run": run, "odd_run": odd_run, "file": tmp_path / "file.txt", "folder": tmp_path / "folder",
            "new": tmp_path / "new", "readonly": Path("/proc/capsviz-out"),
            "immutable": immutable if locked else Path("/proc/capsviz-immutable")}  # fmt: skip
     if locked:
@@ -142,6 +145,8 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("record-unknown-method", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--method", "beam"]),
     ("record-unknown-gate", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--gate", "entropy"]),
     ("record-out-not-empty", ["record", "--task", "fork", "--episodes", "1", "--out", "{run}"]),
+    ("record-overwrite-results-json-is-a-directory", ["record", "--task", "fork", "--episodes", "1", "--out", "{odd_run}",
+                                                      "--overwrite", "--gamma", "1.0"]),
     ("record-out-is-file", ["record", "--task", "fork", "--episodes", "1", "--out", "{file}"]),
     ("record-out-read-only", ["record", "--task", "fork", "--episodes", "1", "--out", "{readonly}"]),
     ("record-out-immutable", ["record", "--task", "fork", "--episodes", "1", "--out", "{immutable}"]),
