@@ -65,8 +65,9 @@ class Study:
         return next(r for r in self.results if r.method == label)
 
     def cost(self, label: str) -> float:
-        """Seconds per episode relative to greedy in the same run."""
-        return self.result(label).seconds_per_episode / self.result("greedy").seconds_per_episode
+        """Seconds per control step relative to greedy in the same run (a method that fails more runs longer
+        episodes, so time per episode would not compare costs)."""
+        return self.result(label).seconds_per_step / self.result("greedy").seconds_per_step
 
 
 def paired_difference(a: list[bool], b: list[bool], z: float = 1.96) -> tuple[float, float, float]:

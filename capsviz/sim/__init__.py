@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 
-# Headless rendering needs a GL backend chosen before mujoco is first imported (see PLATFORM.md).
+# Headless rendering needs a GL backend chosen before mujoco is first imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from capsviz.sim.lookahead import Lookahead, LookaheadResult, Physics, integration_state, lookahead, model_hash  # noqa: E402
