@@ -20,6 +20,7 @@ test: $(STAMP)
 
 # The suite without its browser and whole-demo tests (`make test` still runs everything).
 test-fast: $(STAMP)
+	$(PY) -m ruff check capsviz tests scripts app.py
 	$(PY) -m pytest -q -m "not slow and not browser" $(ARGS)
 
 bench: $(STAMP)
