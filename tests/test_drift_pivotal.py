@@ -104,3 +104,29 @@ def test_inspect_explain_refuses_bad_samples_with_one_line_and_exit_2(tmp_path: 
     assert main(["inspect", str(schema2), "--explain", "--samples", "0"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--samples must be in 1..10,000, got 0" in err
+
+
+def test_the_review_panel_names_the_pivotal_window_of_an_explained_episode_and_jumps_to_it() -> None:
+    from test_live import free_port
+
+    from capsviz.apps.review import serve_traces
+
+    trace = _wall_crash()
+    events = find_drift_events(trace, explanation=_explanation(trace, 1))
+    app = serve_traces([trace], port=free_port(), drift=[events], block=False, print_fn=lambda _: None)
+    try:
+        app.show(0)
+        step = trace.chunks[1].step
+        assert f"**pivotal window at step {step}" in app.gui["where"].content
+        assert "gate 1.250 vs gamma 1.500: System 2 did not fire" in app.gui["where"].content
+        assert step in app.drift_steps[0]
+        app.jump(app.drift_steps[0], +1)
+        assert app.step == min(s for s in app.drift_steps[0] if s > 0)
+    finally:
+        app.server.stop()
+    plain = serve_traces([trace], port=free_port(), drift=[find_drift_events(trace)], block=False, print_fn=lambda _: None)
+    try:
+        plain.show(0)
+        assert "pivotal window" not in plain.gui["where"].content
+    finally:
+        plain.server.stop()

@@ -50,6 +50,8 @@ class ReviewApp:
     """Per trace, the steps where drift events start."""
     divergence: int | None = None
     """Compare mode: first step where the two recordings' executed actions differ (or one has ended)."""
+    pivotal: list[str] = field(default_factory=list)
+    """Per trace, its pivotal window in one line ("" when it has no explanation; ``capsviz explain``)."""
     current: int = 0
     """Index of the trace shown (in single mode)."""
     step: int = 0
@@ -100,6 +102,8 @@ class ReviewApp:
         lines.append(f"drift events at steps {', '.join(map(str, drift[:20])) or 'none'}")
         if trace.ended is not None and trace.ended.reason.step >= 0:
             lines.append(f"ended: {trace.ended.reason.code.value} at step {trace.ended.reason.step}")
+        if self.pivotal and self.pivotal[self.traces.index(trace)]:
+            lines.append(f"**{self.pivotal[self.traces.index(trace)]}**")
         if self.compare:
             lines.append("executed actions first diverge at step " + (str(self.divergence) if self.divergence is not None
                                                                         else "none (identical over the common steps)"))  # fmt: skip
@@ -129,7 +133,8 @@ def serve_traces(
     """Serve ``traces`` in the viser view; blocks until Ctrl-C when ``block``.
 
     Args:
-        drift: per trace, its drift events (anything with a ``step`` attribute, or plain step numbers).
+        drift: per trace, its drift events (anything with a ``step`` attribute, or plain step numbers); a
+            ``pivotal`` event (``find_drift_events`` given an explanation) is also named in the panel.
         compare: the first two traces' ``capsviz.inspect.compare`` result: show them side by side (one
             slider) with a jump to where they diverge, instead of one trace at a time.
     """
@@ -152,7 +157,8 @@ def serve_traces(
                            title=f"B: {traces[1].started.method} seed {traces[1].started.seed}")]  # fmt: skip
     else:
         views = [TraceView(server)]
-    app = ReviewApp(server, traces, views, url, drift_steps, compare.step if compare is not None else None)
+    pivotal = [next((e.describe() for e in events if getattr(e, "kind", "") == "pivotal"), "") for events in drift] if drift else []
+    app = ReviewApp(server, traces, views, url, drift_steps, compare.step if compare is not None else None, pivotal)
     g = server.gui
     longest = max(t.n_steps for t in (traces[:2] if compare is not None else traces[:1]))
     with g.add_folder("Recording", order=-10):

@@ -185,7 +185,15 @@ def _serve_review(traces: list[Any], args: argparse.Namespace, divergence: Any) 
         except SceneError as exc:
             return fail(f"{trace.source} was recorded in a scene that does not load now ({exc}); the review view "
                         "needs it (--summary, --json, --plots and --rerun do not)")  # fmt: skip
-    drift = [find_drift_events(t) for t in traces]
+    from capsviz.inspect.sidecar import read_explanation
+
+    drift = []
+    for t in traces:  # the pivotal window of an explained episode (explain_<stem>.json beside it) is one of its events
+        try:
+            drift.append(find_drift_events(t, explanation=read_explanation(t)))
+        except ValueError as exc:
+            print(f"{PROG}: warning: {exc}", file=sys.stderr)
+            drift.append(find_drift_events(t))
     serve_traces(traces, host=args.host, port=args.viser_port, drift=drift, compare=divergence)
     return 0
 
