@@ -82,9 +82,8 @@ def test_a_failure_in_the_child_is_raised_in_the_parent_naming_it(events: list[E
     sink = ProcessSink(FailingRecorder())
     sink.wait_ready()
     with pytest.raises(SinkProcessError, match="No space left on device"):
-        for event in events:
+        for event in events:  # the error is raised at a later event or, if the events run out first, at close
             sink(event)
-            time.sleep(0.01)  # let the child's report arrive before the events run out
         sink.close("run ended")
 
 

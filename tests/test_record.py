@@ -268,7 +268,7 @@ def test_sigint_finalises_the_current_file_and_exits_non_zero(tmp_path: Path, po
     out = tmp_path / "interrupted"
     proc = _start_record(out, policy_dir, episodes=20, n_mcmc=24)
     _wait_for_episodes(out, 1, proc)
-    time.sleep(1.0)
+    _wait_for_flushed_steps_of_the_current_episode(out, proc)  # the signal lands inside an episode
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 128 + signal.SIGINT, err
