@@ -120,6 +120,8 @@ def main(argv: list[str] | None = None) -> int:
         rows["before"].append((pivot, [e.step for e in before(trace)]))
         rows["today"].append((pivot, [e.step for e in find_drift_events(trace)]))
         rows["with explain"].append((pivot, [e.step for e in find_drift_events(trace, explanation=doc)]))
+        print(json.dumps({"seed": seed, "steps": trace.n_steps, "pivotal_step": pivot} |
+                         {name: eps[-1][1] for name, eps in rows.items()}), file=sys.stderr, flush=True)  # fmt: skip
     if unexplained:
         print(f"  {len(unexplained)} failed seed(s) not in --pivots, left out: {unexplained[:10]}", file=sys.stderr)
     print(f"{args.task}: {len(rows['today'])} failed greedy episodes with a pivotal window; "
