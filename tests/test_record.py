@@ -253,14 +253,22 @@ def test_kill_9_keeps_every_episode_the_loop_ended_and_the_handed_over_part(tmp_
     ended = {e["episode"]: e["step"] for e in progress if e["event"] == "ended"}
     rows = json.loads((out / "results.json").read_text())["per_episode"]
     assert {r["episode_ix"]: r["steps"] for r in rows} == ended  # every episode the loop ended, and only those
-    (interrupted,) = [f for f in files if f.name not in {r["file"] for r in rows}]
-    partial = read_episode(interrupted)
-    assert partial.ended is None and any("interrupted" in w for w in partial.warnings)
-    assert all(np.isfinite(step.action).all() for step in partial.steps)
-    # The loop hands its events over at least every 0.1 s: every step it logged before its last 0.15 s came back.
-    handed = [e["step"] for e in progress if e["event"] == "step" and e["episode"] == partial.started.episode
-              and e["time"] <= progress[-1]["time"] - 0.15]  # fmt: skip
-    assert partial.n_steps > max(handed, default=-1)
+    # The episode running at the kill, if one had begun (the kill can land between two episodes: the episode
+    # seen on disk may have ended in the meantime), is the one unlisted file, finalised as interrupted.
+    unlisted = [f for f in files if f.name not in {r["file"] for r in rows}]
+    assert len(unlisted) <= 1, unlisted
+    for interrupted in unlisted:
+        partial = read_episode(interrupted)
+        assert partial.ended is None and any("interrupted" in w for w in partial.warnings)
+        assert all(np.isfinite(step.action).all() for step in partial.steps)
+        # The loop hands its events over at least every 0.1 s: every step it logged before its last 0.15 s came back.
+        handed = [e["step"] for e in progress if e["event"] == "step" and e["episode"] == partial.started.episode
+                  and e["time"] <= progress[-1]["time"] - 0.15]  # fmt: skip
+        assert partial.n_steps > max(handed, default=-1)
+    filed = {int(f.name[len("episode_"):-len(".rrd")]) for f in files}
+    for e in progress:  # an episode the loop began without a file yet: begun within the last 0.15 s
+        if e["event"] == "step" and e["episode"] not in filed:
+            assert e["time"] > progress[-1]["time"] - 0.15, e
     assert read_episode(seen).n_steps >= seen_steps  # the steps seen on disk before the kill come back
 
 
