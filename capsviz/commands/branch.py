@@ -11,7 +11,6 @@ decides chunk K again with fresh seeds. The source recording is only read.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -44,39 +43,37 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    def fail(message: str) -> int:
-        print(f"capsviz branch: {message}", file=sys.stderr)
-        return 2
+    from capsviz.commands._options import OptionError  # one line, exit 2 (capsviz.cli)
 
     if not 1 <= args.samples <= MAX_SAMPLES:  # every sample is an environment stepped at once
-        return fail(f"--samples must be in 1..{MAX_SAMPLES:,}, got {args.samples}")
+        raise OptionError(f"--samples must be in 1..{MAX_SAMPLES:,}, got {args.samples}")
     if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
-        return fail(f"--out {args.out} exists and is not an empty directory; pass a new directory")
+        raise OptionError(f"--out {args.out} exists and is not an empty directory; pass a new directory")
     if args.method is not None:
         from capsviz.caps import PRESETS
 
         if args.method not in PRESETS:
-            return fail(f"unknown method {args.method!r}; choose from {', '.join(PRESETS)}")
+            raise OptionError(f"unknown method {args.method!r}; choose from {', '.join(PRESETS)}")
     from capsviz.replay import ReplayError, load_recorded
 
     try:
         rec = load_recorded(args.recording)
     except ReplayError as exc:
-        return fail(str(exc))
+        raise OptionError(str(exc))
     n = len(rec.chunks)
     if not 0 <= args.chunk < n:
-        return fail(f"--chunk {args.chunk} is out of range: {args.recording} has chunks 0..{n - 1}")
+        raise OptionError(f"--chunk {args.chunk} is out of range: {args.recording} has chunks 0..{n - 1}")
     chunk = rec.chunks[args.chunk]
     if args.proposal is not None and not 0 <= args.proposal < len(chunk.cut):
         have = f"proposals 0..{len(chunk.cut) - 1}" if len(chunk.cut) else "no proposals (System 2 did not run there)"
-        return fail(f"--proposal {args.proposal}: chunk {args.chunk} of {args.recording} has {have}")
+        raise OptionError(f"--proposal {args.proposal}: chunk {args.chunk} of {args.recording} has {have}")
     from capsviz.policy.checkpoints import CheckpointError, load_policy
 
     policy_name = args.policy or rec.trace.started.policy or rec.task
     try:
         policy = load_policy(policy_name, task=rec.task)
     except CheckpointError as exc:
-        return fail(str(exc))
+        raise OptionError(str(exc))
     from capsviz.apps.branch import branch
 
     summary = branch(rec, policy, chunk=args.chunk, method=args.method, proposal=args.proposal, greedy=args.greedy,

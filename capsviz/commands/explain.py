@@ -40,14 +40,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    def fail(message: str) -> int:
-        print(f"capsviz explain: {message}", file=sys.stderr)
-        return 2
+    from capsviz.commands._options import OptionError  # one line, exit 2 (capsviz.cli)
 
     if not 1 <= args.samples <= MAX_SAMPLES:  # every sample is an environment stepped at once
-        return fail(f"--samples must be in 1..{MAX_SAMPLES:,}, got {args.samples}")
+        raise OptionError(f"--samples must be in 1..{MAX_SAMPLES:,}, got {args.samples}")
     if args.out is not None and args.out.exists() and not args.out.is_dir():
-        return fail(f"--out {args.out} exists and is not a directory")
+        raise OptionError(f"--out {args.out} exists and is not a directory")
     from capsviz.replay import ReplayError, load_recorded
     from capsviz.trace.rrd import RecordingError, episode_files
 
@@ -55,15 +53,15 @@ def run(args: argparse.Namespace) -> int:
         files = episode_files(args.target)
         recs = [load_recorded(f) for f in files]
     except (RecordingError, ReplayError) as exc:
-        return fail(str(exc))
+        raise OptionError(str(exc))
     if args.target.is_dir() and not args.all:
         recs = [r for r in recs if r.trace.ended is not None and not r.trace.ended.success]
         if not recs:
-            return fail(f"{args.target}: no failed episode to explain; pass --all to explain the successful ones")
+            raise OptionError(f"{args.target}: no failed episode to explain; pass --all to explain the successful ones")
     if args.out is not None:
         taken = [p for r in recs for p in _outputs(args.out, r.path) if p.exists()]
         if taken:
-            return fail(f"{taken[0]} exists; pass a new --out directory (explain never overwrites)")
+            raise OptionError(f"{taken[0]} exists; pass a new --out directory (explain never overwrites)")
     from capsviz.policy.checkpoints import CheckpointError, load_policy
 
     policies: dict[str, Any] = {}
@@ -73,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
             with contextlib.redirect_stdout(sys.stderr):  # lerobot prints on loading; stdout may be --json
                 policies.setdefault(name, load_policy(name, task=r.task))
         except CheckpointError as exc:
-            return fail(str(exc))
+            raise OptionError(str(exc))
     from capsviz.explain import explain_episode
     from capsviz.explain.report import as_json, plot, summary_table, write_sidecar
 

@@ -28,19 +28,17 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    def fail(message: str) -> int:
-        print(f"capsviz replay: {message}", file=sys.stderr)
-        return 2
+    from capsviz.commands._options import OptionError  # one line, exit 2 (capsviz.cli)
 
     if not args.verify:
-        return fail("pass --verify (re-run the recording and compare it; the only mode of replay)")
+        raise OptionError("pass --verify (re-run the recording and compare it; the only mode of replay)")
     from capsviz.replay import ReplayError, load_recorded
     from capsviz.replay.verify import verify
 
     try:
         rec = load_recorded(args.recording)
     except ReplayError as exc:
-        return fail(str(exc))
+        raise OptionError(str(exc))
     policy, named = None, args.policy or rec.trace.started.policy or rec.task
     if not args.no_decisions:
         from capsviz.policy.checkpoints import CheckpointError, load_policy
@@ -49,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
             policy = load_policy(named, task=rec.task)
         except CheckpointError as exc:
             if args.policy is not None:
-                return fail(str(exc))
+                raise OptionError(str(exc))
             print(f"capsviz replay: decisions not decided again: the recorded policy {named!r} is not available ({exc})",
                   file=sys.stderr)  # fmt: skip
     report = verify(rec, policy=policy)
