@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import atexit
 import errno
-import itertools
 import multiprocessing
 import os
 import pickle
@@ -359,8 +358,16 @@ class ProcessSink:
         try:
             sink = self._factory()
             open_episodes: set[int] = set()
-            journaled = (event for path in journals(self.journal) for event in read_journal(path)[0])
-            for event in itertools.chain(journaled, pending):
+            for path in journals(self.journal):
+                events, _ = read_journal(path)
+                for event in events:
+                    sink(event)
+                    open_episodes.add(event.episode)
+                    if isinstance(event, EpisodeEnded):
+                        open_episodes.discard(event.episode)
+                        finished.append(event.episode)
+                        self._report_finalised(event)
+            for event in pending:
                 sink(event)
                 open_episodes.add(event.episode)
                 if isinstance(event, EpisodeEnded):
