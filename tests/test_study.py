@@ -23,6 +23,23 @@ def test_a_paired_difference_has_the_mean_of_the_differences_and_an_interval_aro
     assert mean == pytest.approx(0.75) and low < 0.75 < high and low > 0.5
 
 
+@pytest.mark.parametrize("outcome", [True, False])
+def test_a_paired_difference_keeps_an_honest_width_when_every_seed_agrees(outcome: bool) -> None:
+    mean, low, high = paired_difference([outcome] * 4, [outcome] * 4)
+    assert mean == 0.0 and low < -0.3 and high > 0.3, "4 agreeing seeds cannot show the arms are equal"
+    _, low_200, high_200 = paired_difference([outcome] * 200, [outcome] * 200)
+    assert low < low_200 < 0.0 < high_200 < high and high_200 < 0.03, "more agreeing seeds narrow it"
+
+
+def test_the_paired_interval_matches_newcombes_worked_example() -> None:
+    # Newcombe (1998), Statistics in Medicine 17:2635, example (a, b, c, d) = (36, 12, 2, 0): method 10 gives
+    # 0.2000 in [0.0569, 0.3404] (the normal approximation: [0.0628, 0.3372]).
+    a = [True] * 36 + [True] * 12 + [False] * 2 + [False] * 0
+    b = [True] * 36 + [False] * 12 + [True] * 2 + [False] * 0
+    mean, low, high = paired_difference(a, b)
+    assert mean == pytest.approx(0.2) and low == pytest.approx(0.0569, abs=5e-5) and high == pytest.approx(0.3404, abs=5e-5)
+
+
 @pytest.mark.parametrize(("better", "worse", "outcome"), [
     ([True] * 35 + [False] * 5, [False] * 35 + [True] * 5, "reproduces"),
     ([False] * 35 + [True] * 5, [True] * 35 + [False] * 5, "does not reproduce"),

@@ -21,6 +21,7 @@ from capsviz.apps.evaluate import (
     MethodResult,
     calibration_values,
     evaluate_configs,
+    wilson_interval,
 )
 from capsviz.caps import CapsConfig, calibrate_gamma, preset
 from capsviz.caps.gate_metrics import THRESHOLDED_GATES
@@ -71,20 +72,32 @@ class Study:
 
 
 def paired_difference(a: list[bool], b: list[bool], z: float = 1.96) -> tuple[float, float, float]:
-    """Mean of ``a - b`` over paired seeds and its 95% interval (normal approximation of the paired differences)."""
+    """Mean of ``a - b`` over paired seeds and its 95% interval: Newcombe's score interval for a difference of
+    paired proportions (his method 10: the two success rates' Wilson intervals combined with the pairs'
+    correlation). Unlike the normal approximation of the differences, it keeps a width when every seed
+    agrees (with 4 seeds all won by both arms the difference is 0 in [-49%, +49%], not [0, 0])."""
     n = len(a)
-    d = [float(x) - float(y) for x, y in zip(a, b, strict=True)]
-    mean = sum(d) / n
-    var = sum((x - mean) ** 2 for x in d) / (n - 1) if n > 1 else math.nan
-    half = z * math.sqrt(var / n) if n > 1 else math.nan
-    return mean, mean - half, mean + half
+    both = sum(x and y for x, y in zip(a, b, strict=True))
+    only_a = sum(x and not y for x, y in zip(a, b, strict=True))
+    only_b = sum(y and not x for x, y in zip(a, b, strict=True))
+    neither = n - both - only_a - only_b
+    p1, p2 = (both + only_a) / n, (both + only_b) / n
+    (l1, u1), (l2, u2) = wilson_interval(both + only_a, n, z), wilson_interval(both + only_b, n, z)
+    margins = (both + only_a) * (only_b + neither) * (both + only_b) * (only_a + neither)
+    phi = (both * neither - only_a * only_b) / math.sqrt(margins) if margins > 0 else 0.0
+    below = math.sqrt(max((p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2, 0.0))
+    above = math.sqrt(max((u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2, 0.0))
+    mean = p1 - p2
+    return mean, max(mean - below, -1.0), min(mean + above, 1.0)
 
 
 def compare(study: Study, better: str, worse: str, claim: str) -> Verdict:
     """Verdict on "``better`` succeeds more often than ``worse``" from the paired seeds."""
-    mean, low, high = paired_difference(study.per_episode[better], study.per_episode[worse])
+    ours, theirs = study.per_episode[better], study.per_episode[worse]
+    mean, low, high = paired_difference(ours, theirs)
+    agree = " (all seeds agree)" if ours == theirs else ""
     evidence = f"{better} {study.result(better).success_rate:.1%} vs {worse} {study.result(worse).success_rate:.1%}: " \
-               f"difference {mean:+.1%} [{low:+.1%}, {high:+.1%}]"  # fmt: skip
+               f"difference {mean:+.1%} [{low:+.1%}, {high:+.1%}] over {len(ours)} paired seeds{agree}"  # fmt: skip
     outcome = "reproduces" if low > 0 else "does not reproduce" if high < 0 else "inconclusive"
     return Verdict(claim, outcome, evidence)
 

@@ -32,7 +32,7 @@ def markdown(ctx: StudyContext, studies: list[Study], seconds: float) -> str:
         f"{ctx.episodes} paired seeds from {ctx.seed} per arm (every arm runs the same seeds), N = {ctx.n_mcmc}, "
         f"alpha = {ctx.alpha:g} unless swept; gamma calibrated on greedy rollouts of separate seeds. Costs are seconds "
         f"per control step relative to greedy in the same study (methods interleaved after a warm-up). 95% intervals: "
-        f"Wilson for a success rate, normal approximation of the paired differences for a comparison. "
+        f"Wilson for a success rate, Newcombe's score interval for paired proportions (his method 10) for a comparison. "
         f"The whole run took {seconds / 60:.1f} min.",
         "",
         "## What reproduces",
