@@ -29,3 +29,13 @@ def test_the_recording_bench_prints_each_variant_and_the_verdict(capsys: pytest.
     for variant in ("no sink (un-instrumented)", "events built, then dropped", "record (recording process)"):
         assert re.search(rf"{re.escape(variant)}\s+[\d.]+\s+[\d.]+", out), variant
     assert re.search(r"^  fork\s+[+-][\d.]+% \(95% interval .*\)  (met|NOT met)$", out, re.M), out
+
+
+def test_the_transformers_adapter_bench_prints_cached_and_uncached_costs_side_by_side(capsys: pytest.CaptureFixture[str]) -> None:
+    from capsviz.bench import hf
+
+    argv = ["--hidden", "32", "--layers", "1", "--prompt-len", "8", "--contexts", "2", "--repeats", "1", "--batch", "2", "--threads", "1"]
+    assert hf.main(argv) == 0
+    out = capsys.readouterr().out
+    for setting in ("greedy", "CAPS always-on N=5", "CAPS always-on N=10"):
+        assert len(re.findall(rf"^{re.escape(setting)}\s+[12]\s+[\d.]+ ms\s+[\d.]+ ms\s+[\d.]+x$", out, re.M)) == 2, out

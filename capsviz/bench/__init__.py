@@ -7,5 +7,6 @@ BENCHMARKS: dict[str, str] = {
     "recording": "full Rerun instrumentation (RerunSink to .rrd) vs the un-instrumented loop: %, us and bytes per step",
     "viewer": "server-side ms per step update of the viser view (target <= 30 ms), with a websocket client connected",
     "inspect": "read a 10,000-step .rrd back (index into an EpisodeTrace) and scrub it: seconds and ms per scrub",
+    "hf": "transformers adapter (a LlamaForCausalLM): decode cost with its past_key_values cache vs without, batch 1 and batched",
     "explain": "explain of a failed fork episode at S = 32 (target <= 30 s) vs recording it; cost vs S and episode length",
 }
