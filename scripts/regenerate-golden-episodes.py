@@ -5,22 +5,25 @@ alters any decision on these seeds fails tests/test_golden_episodes.py. Regenera
 is meant to alter decisions (a retrained checkpoint, a new scene), and say so in the commit message:
 
     .venv/bin/python scripts/regenerate-golden-episodes.py
+    .venv/bin/python scripts/regenerate-golden-episodes.py --task sort   # only sort's entries; the others kept as they are
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
 
 ARTIFACT = Path(__file__).resolve().parent.parent / "tests" / "artifacts" / "golden_episodes.json"
-TASKS = ("fork", "sequential", "stack")
+TASKS = ("fork", "sequential", "stack", "sort")
 SEEDS = (0, 1, 2, 3)
 METHODS = {"greedy": {}, "caps_always": {"n_mcmc": 4}, "caps": {"n_mcmc": 4, "gamma": 1.0}, "smc_always": {"n_mcmc": 4}}
 
 
-def golden_episodes() -> dict:
-    """Per task and method: each seed's success, steps, end reason and every chunk's executed tokens and gate."""
+def golden_episodes(tasks: tuple[str, ...] = TASKS) -> dict:
+    """Per task (of ``tasks``) and method: each seed's success, steps, end reason and every chunk's executed tokens
+    and gate."""
     import torch
 
     from capsviz.caps import preset
@@ -30,7 +33,7 @@ def golden_episodes() -> dict:
 
     torch.set_num_threads(1)
     doc: dict = {"seeds": list(SEEDS), "methods": METHODS, "episodes": {}}
-    for task in TASKS:
+    for task in tasks:
         policy = load_policy(task)
         for method, overrides in METHODS.items():
             chunks: dict[int, list] = {}
@@ -51,8 +54,16 @@ def golden_episodes() -> dict:
 
 
 if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description="Regenerate tests/artifacts/golden_episodes.json.")
+    parser.add_argument("--task", action="append", choices=TASKS,
+                        help="regenerate only this task's entries (repeatable); the other tasks' entries are kept as they are")
+    args = parser.parse_args()
     ARTIFACT.parent.mkdir(parents=True, exist_ok=True)
-    doc = golden_episodes()
+    doc = golden_episodes(tuple(args.task) if args.task else TASKS)
+    if args.task:  # keep every other task's entries, in TASKS order
+        kept = json.loads(ARTIFACT.read_text())["episodes"]
+        merged = {**{k: v for k, v in kept.items() if k.split("/")[0] not in args.task}, **doc["episodes"]}
+        doc["episodes"] = dict(sorted(merged.items(), key=lambda item: TASKS.index(item[0].split("/")[0])))  # stable: methods keep their order
     lines = [json.dumps({k: v for k, v in doc.items() if k != "episodes"})[:-1] + ', "episodes": {']
     runs = list(doc["episodes"].items())
     for i, (key, episodes) in enumerate(runs):  # one line per episode, so that a diff names the episode

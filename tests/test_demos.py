@@ -95,7 +95,7 @@ def _parse(argv: list[str]) -> argparse.Namespace:
 def test_command_rejects_an_unknown_task_listing_the_valid_ones(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     args = _parse(["demos", "--task", "juggle", "--episodes", "1", "--out", str(tmp_path / "ds")])
     assert args.run(args) == 2
-    assert "unknown task 'juggle'; valid tasks: fork, sequential, stack" in capsys.readouterr().err
+    assert "unknown task 'juggle'; valid tasks: fork, sequential, stack, sort" in capsys.readouterr().err
     assert not (tmp_path / "ds").exists()
 
 

@@ -55,7 +55,7 @@ def test_spaces_and_attributes(task: str) -> None:
     assert env.action_space.shape == (env.action_dim,)
     assert len(env.STATE_NAMES) == env.state_dim and len(env.ACTION_NAMES) == env.action_dim
     assert env.instruction in env.INSTRUCTIONS
-    assert 0.0 < env.control_dt <= 0.1 and env.max_steps <= 120
+    assert 0.0 < env.control_dt <= 0.1 and env.max_steps <= 200  # sort, the long-horizon task, has 180
     with pytest.raises(ValueError, match="shape"):
         env.step(np.zeros(env.action_dim + 1))
 
@@ -88,7 +88,7 @@ def test_progress_signal_is_present_and_sensible(task: str) -> None:
 
 
 def test_unknown_task_lists_the_valid_ones() -> None:
-    with pytest.raises(UnknownTaskError, match="valid tasks: fork, sequential, stack"):
+    with pytest.raises(UnknownTaskError, match="valid tasks: fork, sequential, stack, sort"):
         make_env("juggle")
 
 
@@ -191,7 +191,77 @@ def test_sequential_sometimes_starts_with_the_distractor_in_a_bin() -> None:
     assert 3 <= in_bin <= 20
 
 
-@pytest.mark.parametrize("task", ["sequential", "stack"])
+# ---- sort --------------------------------------------------------------------------------------------
+
+
+def test_sort_has_162_three_stage_instructions_naming_every_block_once() -> None:
+    from capsviz.envs.sort import SortEnv
+
+    assert len(set(SortEnv.INSTRUCTIONS)) == 162  # 3! block orders x 3^3 bin choices
+    one = "put the red block in the left bin, then the green block in the middle bin, then the blue block in the left bin"
+    assert one in SortEnv.INSTRUCTIONS
+    assert all(sorted(block for block, _ in spec) == [0, 1, 2] for spec in SortEnv.SPECS.values())
+    env = make_env("sort")
+    env.reset(seed=0, options={"instruction": one})
+    assert env.subgoals == ("grasp red", "put red in left bin", "grasp green", "put green in middle bin",
+                            "grasp blue", "put blue in left bin")  # fmt: skip
+
+
+def test_sort_state_does_not_leak_the_instruction_or_the_stage() -> None:
+    env = make_env("sort")
+    one = "put the red block in the left bin, then the green block in the middle bin, then the blue block in the right bin"
+    two = "put the blue block in the right bin, then the red block in the left bin, then the green block in the left bin"
+    actions = np.random.default_rng(5).uniform(-1, 1, (30, 4)).astype(np.float32)
+    for seed in range(10):
+        trajectories = []
+        for instruction in (one, two):
+            obs, _ = env.reset(seed=seed, options={"instruction": instruction})
+            trajectories.append(np.stack([obs["state"], *(env.step(a)[0]["state"] for a in actions)]))
+        np.testing.assert_array_equal(trajectories[0], trajectories[1], err_msg=f"seed {seed}: the state depends on the instruction")
+
+
+def test_sort_expert_walks_all_six_subgoals_in_order_and_succeeds() -> None:
+    env = make_env("sort")
+    instruction = "put the blue block in the middle bin, then the red block in the middle bin, then the green block in the right bin"
+    obs, info = env.reset(seed=7, options={"instruction": instruction})
+    expert = env.expert(noise=EXPERT_NOISE)
+    expert.reset(7)
+    seen = [info["subgoal_index"]]
+    while True:
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        seen.append(info["subgoal_index"])
+        if terminated or truncated:
+            break
+    assert info["success"] and env.steps < env.max_steps
+    assert seen == sorted(seen) and set(seen) == set(range(6)), "the subgoals advance one by one, never back"
+    assert env.ending is not None and env.ending.text.startswith(
+        "the blue block is in the middle bin, the red block in the middle bin and the green block in the right bin at step")
+
+
+def test_sort_sometimes_starts_with_a_block_already_in_a_bin() -> None:
+    env = make_env("sort")
+    starts_in_bin = 0
+    for seed in range(60):
+        env.reset(seed=seed)
+        starts_in_bin += int((env.blocks()[:, 1] > 0.07).sum() == 1)
+    assert 8 <= starts_in_bin <= 32
+
+
+def test_sort_names_the_block_put_into_the_wrong_bin() -> None:
+    from capsviz.envs.endings import EndCode
+    from capsviz.envs.sort import BINS, BIN_FLOOR
+    from capsviz.envs.tabletop import BLOCK_HALF
+
+    env = make_env("sort")
+    instruction = "put the red block in the left bin, then the green block in the middle bin, then the blue block in the right bin"
+    seed = next(s for s in range(50) if not (env.reset(seed=s, options={"instruction": instruction}) and (env.blocks()[:, 1] > 0.07).any()))
+    env.reset(seed=seed, options={"instruction": instruction})  # a seed that starts with every block on the table
+    env._place_block(0, np.array([*BINS["right"], BIN_FLOOR + BLOCK_HALF]))
+    reason = env._timeout_reason(env.max_steps - 1)
+    assert reason.code == EndCode.WRONG_BIN and reason.subject == "red" and "right bin" in reason.text and "not the left bin" in reason.text
+
+
+@pytest.mark.parametrize("task", ["sequential", "stack", "sort"])
 def test_reactive_expert_succeeds_and_recovers_from_perturbations(task: str) -> None:
     from capsviz.envs.tabletop import ReactivePickPlaceExpert
 

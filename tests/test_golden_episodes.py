@@ -40,4 +40,4 @@ def test_the_golden_seeds_cover_successes_failures_and_system_2() -> None:
     episodes = [e for run in GOLDEN["episodes"].values() for e in run]
     assert {e["success"] for e in episodes} == {True, False}
     assert any(c["gate_fired"] for e in episodes for c in e["chunks"])
-    assert {run.split("/")[0] for run in GOLDEN["episodes"]} == {"fork", "sequential", "stack"}
+    assert {run.split("/")[0] for run in GOLDEN["episodes"]} == {"fork", "sequential", "stack", "sort"}

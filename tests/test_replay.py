@@ -37,7 +37,7 @@ def _record(task: str, out: Path, seeds: list[int], *, scene: Path | None = None
 def recordings(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """One recorded episode of every bundled task."""
     root = tmp_path_factory.mktemp("replay")
-    return {task: _record(task, root / task, [3])[0] for task in ("fork", "sequential", "stack")}
+    return {task: _record(task, root / task, [3])[0] for task in ("fork", "sequential", "stack", "sort")}
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +106,7 @@ def test_the_reader_still_reads_schema_2_recordings_which_have_no_states() -> No
     assert trace.started.model_hash == ""
 
 
-@pytest.mark.parametrize("task", ["fork", "sequential", "stack"])
+@pytest.mark.parametrize("task", ["fork", "sequential", "stack", "sort"])
 def test_replay_verify_reproduces_every_pose_and_decision_of_a_recording_of_each_task(
     task: str, recordings, capsys: pytest.CaptureFixture[str]
 ) -> None:

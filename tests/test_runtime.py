@@ -135,7 +135,7 @@ def test_eval_command_names_a_bad_task_or_method(capsys) -> None:
     from capsviz.cli import main
 
     assert main(["eval", "--task", "nosuch"]) == 2
-    assert "unknown task 'nosuch'; valid tasks: fork, sequential, stack" in capsys.readouterr().err
+    assert "unknown task 'nosuch'; valid tasks: fork, sequential, stack, sort" in capsys.readouterr().err
     assert main(["eval", "--task", "fork", "--methods", "beam"]) == 2
     assert "unknown method 'beam'" in capsys.readouterr().err
 

@@ -18,7 +18,7 @@ SCENES = sorted(SCENES_DIR.glob("*.xml"))
 
 
 def test_scene_dir_holds_the_task_scenes() -> None:
-    assert {p.stem for p in SCENES} >= {"fork", "sequential", "stack"}
+    assert {p.stem for p in SCENES} >= {"fork", "sequential", "stack", "sort"}
 
 
 @pytest.mark.parametrize("path", SCENES, ids=lambda p: p.stem)
@@ -68,7 +68,7 @@ def test_scene_error_is_a_value_error() -> None:
 
 # ---- a user's scene for a task: checked at construction against the parts the task uses ------------------
 
-TASK_NAMES = ("fork", "sequential", "stack")
+TASK_NAMES = ("fork", "sequential", "stack", "sort")
 DECOR_BOX = '<geom name="decor_box" type="box" pos="0.3 0.2 0.03" size="0.02 0.02 0.03" rgba="0.9 0.2 0.9 1"/>'
 PLANE_AND_BOX = (
     '<mujoco><worldbody><geom name="floor" type="plane" size="1 1 0.1"/>'

@@ -108,7 +108,7 @@ def interleaved(
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="capsviz bench decoder", description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", default="fork",
-                        help="a shipped policy's task (fork: L=8, sequential/stack: L=16; contexts from its own greedy "
+                        help="a shipped policy's task (fork: L=8, sequential/stack/sort: L=16; contexts from its own greedy "
                              "rollouts) or 'random' (random weights, contexts and --chunk-len/--vocab; default fork)")
     parser.add_argument("--chunk-len", type=int, default=8, help="L of the random model (default 8)")
     parser.add_argument("--vocab", type=int, default=33, help="action tokens of the random model (default 33 bins)")

@@ -15,7 +15,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="record scripted-expert demonstrations as a LeRobot dataset",
         description="Record successful scripted-expert episodes of a task into a local LeRobot v3 dataset.",
     )
-    parser.add_argument("--task", required=True, help="task name (fork, sequential, stack)")
+    parser.add_argument("--task", required=True, help="task name (fork, sequential, stack, sort)")
     parser.add_argument("--episodes", type=int, required=True, help="number of successful episodes to record")
     parser.add_argument("--out", type=Path, required=True, help="dataset directory (created)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first attempt; attempt i uses seed + i")

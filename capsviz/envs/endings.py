@@ -32,7 +32,7 @@ class EndCode(StrEnum):
     WRONG_BLOCK = "wrong_block"
     """A block the instruction does not ask for was picked up (and not the one it asks for)."""
     WRONG_BIN = "wrong_bin"
-    """sequential: a block was put into a bin, but not the one the instruction names for it."""
+    """sequential, sort: a block was put into a bin, but not the one the instruction names for it."""
     MISSED_GRASP = "missed_grasp"
     """The gripper closed on nothing (no block within reach) and the block to pick was never picked."""
     UNKNOWN = "unknown"

@@ -13,6 +13,7 @@ _REGISTRY: dict[str, str] = {
     "fork": "fork:ForkEnv",
     "sequential": "sequential:SequentialEnv",
     "stack": "stack:StackEnv",
+    "sort": "sort:SortEnv",
 }
 TASKS: tuple[str, ...] = tuple(_REGISTRY)
 

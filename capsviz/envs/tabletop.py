@@ -1,4 +1,4 @@
-"""Shared parts of the tabletop tasks (``sequential``, ``stack``): the mocap gripper's physics, the
+"""Shared parts of the tabletop tasks (``sequential``, ``stack``, ``sort``): the mocap gripper's physics, the
 state layout, and a pick-and-place expert.
 
 The gripper is a mocap body; an action ``[dx, dy, dz, grip]`` in [-1, 1] moves it by up to

@@ -65,7 +65,7 @@ def _fmt(s: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", default="fork", choices=("fork", "sequential", "stack"))
+    parser.add_argument("--task", default="fork", choices=("fork", "sequential", "stack", "sort"))
     parser.add_argument("--seeds", type=int, default=400, help="seeds 0..N-1 are run (default 400)")
     parser.add_argument("--pivots", type=Path, default=None, help="per-episode JSON lines with seed and pivotal chunk")
     parser.add_argument("--samples", type=int, default=8, help="explain's S when there is no --pivots")
