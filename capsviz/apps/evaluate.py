@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -136,6 +137,7 @@ def evaluate(
     batch_size: int = 64,
     progress: bool = True,
     scene: str | Path | None = None,
+    run_configs: Callable[..., tuple[list[MethodResult], dict[str, list[EpisodeEnded]]]] | None = None,
 ) -> tuple[list[MethodResult], float, dict[str, list[EpisodeEnded]]]:
     """Every method on the same seeds; ``scene``: an MJCF file to run the task in instead of its bundled one.
 
@@ -144,6 +146,9 @@ def evaluate(
     from block to block, so that no method absorbs the warm-up or a slow phase of the machine alone. The
     cost ratio is per control step, since a method that fails more runs longer episodes.
 
+    ``run_configs``: what runs the configurations (``evaluate_configs``'s signature; default it, in this
+    process; ``capsviz.apps.distributed`` passes its Ray backend's).
+
     Returns the per-method results, gamma, and every method's episodes (in seed order).
     """
     if episodes < 1:
@@ -151,8 +156,8 @@ def evaluate(
     if gamma is None:
         gamma, _ = calibrate(task, policy, calibration_episodes, target_rate, gate or "mean_entropy", scene=scene)
     configs = {name: method_config(name, n_mcmc, alpha, gamma, gate) for name in methods}
-    results, per_method = evaluate_configs(task, policy, configs, episodes, seed=seed, batch_size=batch_size,
-                                           progress=progress, scene=scene)  # fmt: skip
+    results, per_method = (run_configs or evaluate_configs)(task, policy, configs, episodes, seed=seed, batch_size=batch_size,
+                                                            progress=progress, scene=scene)  # fmt: skip
     return results, gamma, per_method
 
 
@@ -199,6 +204,18 @@ def evaluate_configs(
                                              progress=bar.update, batch_size=batch_size, scene=scene)  # fmt: skip
             seconds[name] += time.perf_counter() - began
     bar.close()
+    return method_results(configs, per_method, first_fired, seconds, episodes), per_method
+
+
+def method_results(
+    configs: dict[str, CapsConfig],
+    per_method: dict[str, list[EpisodeEnded]],
+    first_fired: dict[str, list[bool]],
+    seconds: dict[str, float],
+    episodes: int,
+) -> list[MethodResult]:
+    """Each label's ``MethodResult`` from its episodes, whether each first chunk's gate fired, and the
+    seconds its timed episodes took (the local and the distributed backends both summarise here)."""
     greedy = {r.seed: r.success for r in per_method.get("greedy", [])}
     results = []
     for name, config in configs.items():
@@ -219,7 +236,7 @@ def evaluate_configs(
             losses_vs_greedy=sum(1 for r in runs if not r.success and greedy.get(r.seed, False)),
             first_chunk_trigger_rate=sum(first_fired[name]) / max(len(first_fired[name]), 1),
         ))  # fmt: skip
-    return results, per_method
+    return results
 
 
 def eval_document(

@@ -220,6 +220,13 @@ class ResultsFile:
             results._texts.append(_row_text(row))
         return results
 
+    @classmethod
+    def from_rows(cls, out: Path, info: dict[str, Any], rows: list[dict[str, Any]]) -> ResultsFile:
+        """A table of ``rows`` (in that order), not yet written."""
+        results = cls(out, info)
+        results.rows, results._texts = list(rows), [_row_text(row) for row in rows]
+        return results
+
     def add(self, row: dict[str, Any]) -> None:
         """Append one episode's row (or replace its row: an episode finished again from its journal after
         a recording process died) and rewrite the file."""

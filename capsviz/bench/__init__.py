@@ -8,4 +8,5 @@ BENCHMARKS: dict[str, str] = {
     "viewer": "server-side ms per step update of the viser view (target <= 30 ms), with a websocket client connected",
     "inspect": "read a 10,000-step .rrd back (index into an EpisodeTrace) and scrub it: seconds and ms per scrub",
     "explain": "explain of a failed fork episode at S = 32 (target <= 30 s) vs recording it; cost vs S and episode length",
+    "scale": "recording episodes/s: local vs Ray with 1 and 2 workers, Ray's per-episode overhead, projection for W workers; resume check of 1,000 episodes",
 }

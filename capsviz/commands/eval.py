@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from capsviz.commands._backend import add_backend_options
 from capsviz.commands._options import add_run_options
 
 EVAL_INFO = "eval_info.json"
@@ -26,6 +27,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the results to this JSON file")
     parser.add_argument("--output-dir", type=Path, default=None, metavar="DIR",
                         help=f"also write the results to DIR/{EVAL_INFO}, as lerobot-eval does (created)")  # fmt: skip
+    add_backend_options(parser)
     parser.set_defaults(run=run)
     return parser
 
@@ -33,6 +35,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from capsviz.commands._options import build_config, check_output_dir, check_output_file, check_run_options, load_run
 
+    from capsviz.commands._backend import check_backend_options
+
+    backend = check_backend_options(args)
     check_run_options(args)
     methods = tuple(dict.fromkeys(args.methods)) if args.methods else None
     for method in methods or ():
@@ -46,9 +51,14 @@ def run(args: argparse.Namespace) -> int:
     from capsviz.apps.evaluate import DEFAULT_METHODS, eval_document, evaluate, format_table
 
     methods = methods or DEFAULT_METHODS
+    run_configs = None
+    if backend is not None:  # the episodes on Ray workers (gamma is still calibrated here)
+        from capsviz.apps.distributed import evaluate_configs_distributed, load_args_of
+
+        run_configs = evaluate_configs_distributed(backend, load_args_of(args))
     results, gamma, episodes = evaluate(args.task, policy, methods, args.episodes, n_mcmc=args.n_mcmc, alpha=args.alpha,
                                         gamma=args.gamma, gate=args.gate, target_rate=args.trigger_rate, seed=args.seed,
-                                        scene=scene)  # fmt: skip
+                                        scene=scene, run_configs=run_configs)  # fmt: skip
     print(format_table(args.task, results, gamma, scene, gate=args.gate))
     text = json.dumps(eval_document(args.task, results, gamma, episodes, scene=scene, gate=args.gate), indent=2, allow_nan=False)
     if args.json is not None:

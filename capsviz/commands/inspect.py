@@ -40,10 +40,16 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         help="first run capsviz explain on every failed episode that has no explanation yet, writing "
                              "explain_<episode>.json/.png/.rrd beside it; the report (--summary by default) then shows "
                              "each one's pivotal window")  # fmt: skip
+    parser.add_argument("--merge-out", type=Path, default=None, metavar="FILE",
+                        help="with two .rrd files: write one recording holding both, under /a and /b, with a side-by-side "
+                             "blueprint (a world view each, their entropy and gate overlaid on one timeline)")  # fmt: skip
     parser.add_argument("--samples", type=int, default=32, metavar="S", help="explain's branches per chunk with --explain (default 32)")
     rerun = parser.add_mutually_exclusive_group()
-    rerun.add_argument("--rerun", "--serve", action="store_true", dest="rerun",
-                       help="serve the recordings in Rerun's web viewer instead (--serve is the same)")  # fmt: skip
+    rerun.add_argument("--rerun", action="store_true", help="serve the recordings in Rerun's web viewer instead")
+    rerun.add_argument("--serve", action="store_true",
+                       help="serve run directories through Rerun's catalog server on --grpc-port (a dataset per directory, "
+                            "a segment per episode, its properties as columns); print deep links to each episode's drift "
+                            "and pivotal events (also in --json FILE) and flag incomplete files; until Ctrl-C")  # fmt: skip
     rerun.add_argument("--connect", nargs="?", const="rerun+http://127.0.0.1:9876/proxy", default=None, metavar="URL",
                        help="send the recordings to a Rerun viewer you already run (default URL "
                             "rerun+http://127.0.0.1:9876/proxy), then exit")  # fmt: skip
@@ -76,6 +82,10 @@ def run(args: argparse.Namespace) -> int:
         args.host = check_host(args.host)
     except OptionError as exc:
         return fail(str(exc))
+    if args.merge_out is not None:
+        return _merge(args)
+    if args.serve:
+        return _serve_catalog(args)
     if args.port is not None:  # the old name of the one port each view serves its page on
         args.web_port, args.viser_port = (args.port, args.viser_port) if args.rerun else (args.web_port, args.port)
     try:
@@ -119,6 +129,79 @@ def run(args: argparse.Namespace) -> int:
     if not (args.summary or args.json is not None or args.plots is not None):
         return _serve_review(traces, args, divergence)
     return _report(traces, args, divergence)
+
+
+def _serve_catalog(args: argparse.Namespace) -> int:
+    """``--serve``: the run directories through Rerun's catalog server (``capsviz.apps.catalog``), until a signal."""
+    import json
+    import signal
+
+    from capsviz.commands._options import OptionError, check_output_file, check_port
+
+    if bad := [p for p in args.paths if not p.is_dir()]:
+        return fail(f"--serve serves run directories; {bad[0]} is not a directory")
+    try:
+        check_port(args.host, args.grpc_port, "--grpc-port")
+        if args.json is not None and str(args.json) != "-":
+            check_output_file(args.json, "--json")
+    except OptionError as exc:
+        return fail(str(exc))
+    from capsviz.apps.catalog import format_catalog, serve_catalog
+    from capsviz.trace.rrd import RecordingError
+
+    try:
+        catalog = serve_catalog(args.paths, host=args.host, port=args.grpc_port)
+    except RecordingError as exc:
+        return fail(str(exc))
+    try:
+        print(format_catalog(catalog), file=sys.stderr if str(args.json) == "-" else sys.stdout, flush=True)
+        if args.json is not None:
+            text = json.dumps(catalog.to_dict(), indent=2, default=str)
+            if str(args.json) == "-":
+                print(text, flush=True)
+            else:
+                tmp = args.json.with_name(f".{args.json.name}.tmp")
+                tmp.write_text(text + "\n")
+                tmp.replace(args.json)
+        signals = {signal.SIGINT, signal.SIGTERM}
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, signals)  # taken by sigwait, not as an exception mid-print
+        try:
+            print(f"serving until Ctrl-C: {catalog.url}", file=sys.stderr, flush=True)
+            signal.sigwait(signals)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+    finally:
+        catalog.close()
+    return 0
+
+
+def _merge(args: argparse.Namespace) -> int:
+    """``--merge-out``: both recordings in one file (``capsviz.sinks.merge``); checked before anything is read."""
+    from capsviz.commands._options import OptionError, check_output_file
+
+    if len(args.paths) != 2 or not all(p.is_file() and p.suffix == ".rrd" for p in args.paths):
+        return fail(f"--merge-out needs exactly two .rrd files, got {' '.join(map(str, args.paths))}")
+    out = args.merge_out
+    if out.exists() or out.is_symlink():
+        return fail(f"--merge-out {out} exists; give a new file name (it is never overwritten)")
+    if out.suffix != ".rrd":
+        return fail(f"--merge-out {out}: give a file name ending in .rrd")
+    try:
+        check_output_file(out, "--merge-out")
+    except OptionError as exc:
+        return fail(str(exc))
+    from capsviz.sinks.merge import PREFIXES, merge_recordings
+    from capsviz.trace.rrd import RecordingError
+
+    try:
+        sources = merge_recordings(args.paths[0], args.paths[1], out)
+    except RecordingError as exc:
+        return fail(str(exc))
+    except OSError as exc:
+        return fail(f"cannot write --merge-out {out}: {exc.strerror or exc}")
+    a, b = (sources[p.strip("/")] for p in PREFIXES)
+    print(f"{out}: {a['name']} under {PREFIXES[0]}, {b['name']} under {PREFIXES[1]}; open it with: rerun {out}")
+    return 0
 
 
 def _report(traces: list[Any], args: argparse.Namespace, divergence: Any) -> int:

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from capsviz.commands._backend import add_backend_options
 from capsviz.commands._options import add_run_options
 
 
@@ -27,6 +28,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                              "(default; needs a spare core) or the control loop's own process")  # fmt: skip
     parser.add_argument("--overwrite", action="store_true", help="replace the recordings of a non-empty --out")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_backend_options(parser, resume=True)
     parser.set_defaults(run=run)
     return parser
 
@@ -42,8 +44,15 @@ def run(args: argparse.Namespace) -> int:
         with_default_gamma,
     )
 
+    from capsviz.commands._backend import check_backend_options
+
+    backend = check_backend_options(args)
     check_run_options(args)
     config = build_config(args, args.method)
+    if backend is not None:  # Ray workers: keyed, resumable run directory (capsviz.apps.distributed)
+        from capsviz.apps.distributed import record_command
+
+        return record_command(args, backend, config)
     if args.out.is_dir() and any(args.out.iterdir()) and not args.overwrite:
         raise OptionError(f"run directory {args.out} is not empty; pass --overwrite to replace its recordings")
     check_output_dir(args.out, "--out")

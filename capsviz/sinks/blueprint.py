@@ -112,3 +112,25 @@ class _CapturedLogs:
             if array is not None:
                 components.setdefault(batch.component_descriptor(), array)
         self.logs.append((entity_path, components, static))
+
+
+def build_comparison_blueprint(prefixes: tuple[str, str], names: tuple[str, str]) -> rrb.Blueprint:
+    """Two runs side by side in one recording (``capsviz.sinks.merge``): a world view per run (each under its
+    entity prefix) above one time-series view that overlays both runs' entropy, gate value and gate
+    decision on the shared ``step`` timeline.
+
+    Args:
+        prefixes: the two runs' entity prefixes, e.g. ``("/a", "/b")``.
+        names: what the views call each run (file names).
+    """
+    worlds = [rrb.Spatial3DView(name=f"{name}: world", origin=f"{prefix}{s.WORLD}", contents=[f"{prefix}{s.WORLD}/**"])
+              for prefix, name in zip(prefixes, names)]  # fmt: skip
+    overlaid = [path for prefix in prefixes for path in (f"{prefix}{s.ENTROPY}/**", f"{prefix}{s.ENTROPY}",
+                                                          f"{prefix}{s.GATE_VALUE}", f"{prefix}{s.GATE_SYSTEM}")]  # fmt: skip
+    signals = rrb.TimeSeriesView(name=f"Entropy and gate: {names[0]} vs {names[1]}", origin="/", contents=overlaid)
+    logs = [rrb.TextLogView(name=f"{name}: events", origin=f"{prefix}/log") for prefix, name in zip(prefixes, names)]
+    return rrb.Blueprint(
+        rrb.Vertical(rrb.Horizontal(*worlds), signals, rrb.Horizontal(*logs), row_shares=[3, 2, 1]),
+        rrb.TimePanel(timeline=s.STEP),
+        collapse_panels=False,
+    )

@@ -299,7 +299,8 @@ class RerunSink:
         self._end_reason(ep, e, level)
         ep.rec.send_recording_name(recording_name(ep.started, outcome))
         ep.rec.send_property("outcome", rr.AnyValues(success=bool(e.success), steps=e.steps, chunks=e.chunks,
-            gated_chunks=e.gated_chunks, proposals=e.proposals, accepted=e.accepted, changed_chunks=e.changed_chunks,
+            gated_chunks=e.gated_chunks, trigger_rate=float(e.trigger_rate), proposals=e.proposals, accepted=e.accepted,
+            changed_chunks=e.changed_chunks,
             decision_ms=e.decision_ms, wall_seconds=e.wall_seconds, **e.reason.to_fields()))  # fmt: skip
         ep.close()
 

@@ -1,0 +1,252 @@
+"""``--backend ray``: the same episodes as the local backend, and no episode lost, duplicated or half-listed
+when a worker or the driver dies, when the driver is interrupted, or when two drivers share a run directory.
+
+One local Ray instance serves the whole test session (``ray_address``; it takes 10-20 s to start here):
+two CPUs, a small object store, no dashboard, token authentication off. The drivers under fault run as
+real subprocesses (``python -m capsviz record --backend ray --address ...``) joined to it; faults are
+injected when a condition on disk holds (a row written, a ``.partial`` open), never after a fixed time.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("ray")
+
+from capsviz.apps.episode_store import MANIFEST, complete_rows, episode_keys  # noqa: E402
+from capsviz.cli import main  # noqa: E402
+from capsviz.trace.rrd import has_footer  # noqa: E402
+
+CAPSVIZ = [sys.executable, "-m", "capsviz"]
+RERUN = str(Path(sys.executable).parent / "rerun")
+EPISODES = 6
+RUN = ["record", "--task", "fork", "--method", "caps", "--gamma", "1.2", "--episodes", str(EPISODES), "--no-lookahead"]
+"""A gated run whose gate fires on some chunks and not others (System 2 decisions are compared too)."""
+COMPARED = ("seed", "success", "steps", "chunks", "gated_chunks", "proposals", "accepted", "changed_chunks", "end_reason", "end_step")
+DEADLINE = 900.0
+"""Seconds a condition is waited for (a loaded 2-core machine starts a worker in 20-60 s)."""
+
+
+@pytest.fixture(scope="session")
+def ray_address(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """The address of the session's local Ray instance (this process is its first driver)."""
+    import ray
+
+    os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=100 * 1024 * 1024, log_to_driver=False,
+             _temp_dir=str(tmp_path_factory.mktemp("ray")))  # fmt: skip
+    yield ray.get_runtime_context().gcs_address
+    ray.shutdown()
+
+
+def _wait(condition: Callable[[], bool], what: str, proc: subprocess.Popen | None = None) -> None:
+    deadline = time.monotonic() + DEADLINE
+    while not condition():
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"the driver ended (exit {proc.returncode}) before {what}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.2)
+
+
+def _driver(out: Path, address: str, log: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([*CAPSVIZ, *RUN, "--out", str(out), "--backend", "ray", "--address", address, "--workers", "2",
+                             "--quiet", *extra], stdout=log.open("w"), stderr=subprocess.STDOUT,
+                            env=os.environ | {"PYTHONUNBUFFERED": "1"})  # fmt: skip
+
+
+def _rows_on_disk(out: Path) -> int:
+    return len(list(out.glob("episode_*.row.json")))
+
+
+def _partials(out: Path) -> list[Path]:
+    return sorted(out.glob("episode_*.rrd.*.partial"))
+
+
+def _check_complete_run(out: Path, reference: dict[int, dict]) -> dict:
+    """The run in ``out`` is complete: every seed once, in seed order, each file verified, the decisions the
+    local backend made; returns the table."""
+    table = json.loads((out / "results.json").read_text())
+    rows = table["per_episode"]
+    assert [r["seed"] for r in rows] == list(range(EPISODES)), "each seed exactly once, in seed order"
+    for row in rows:
+        assert not row["file"].endswith(".partial")
+        assert has_footer(out / row["file"]) and (out / row["file"]).stat().st_size == row["file_bytes"]
+        assert {k: row[k] for k in COMPARED} == {k: reference[row["seed"]][k] for k in COMPARED}
+    verify = subprocess.run([RERUN, "rrd", "verify", *(str(out / r["file"]) for r in rows)], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+    manifest = json.loads((out / MANIFEST).read_text())
+    assert len(complete_rows(out, episode_keys(manifest))) == EPISODES
+    return table
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory: pytest.TempPathFactory) -> dict[int, dict]:
+    """The local backend's rows of the same seeds, by seed."""
+    out = tmp_path_factory.mktemp("local") / "run"
+    assert main([*RUN, "--out", str(out), "--recorder", "loop", "--quiet"]) == 0
+    return {r["seed"]: r for r in json.loads((out / "results.json").read_text())["per_episode"]}
+
+
+def test_ray_recording_gives_the_local_backends_episodes_and_deterministic_ids(ray_address: str, local_run: dict, tmp_path: Path) -> None:
+    out = tmp_path / "ray"
+    assert main([*RUN, "--out", str(out), "--backend", "ray", "--address", ray_address, "--workers", "2", "--quiet"]) == 0
+    table = _check_complete_run(out, local_run)
+    assert not _partials(out)
+    ids = [r["recording_id"] for r in table["per_episode"]]
+    assert len(set(ids)) == EPISODES
+    # the same command in another directory gives the same run id, files and recording ids
+    again = tmp_path / "again"
+    assert main([*RUN, "--out", str(again), "--backend", "ray", "--address", ray_address, "--workers", "1", "--quiet"]) == 0
+    rows = json.loads((again / "results.json").read_text())["per_episode"]
+    assert [r["recording_id"] for r in rows] == ids and [r["file"] for r in rows] == [r["file"] for r in table["per_episode"]]
+    # and running it again where it is complete runs nothing and changes no file
+    before = {p.name: p.stat().st_mtime_ns for p in again.glob("episode_*.rrd")}
+    assert main([*RUN, "--out", str(again), "--backend", "ray", "--address", ray_address, "--quiet"]) == 0
+    assert {p.name: p.stat().st_mtime_ns for p in again.glob("episode_*.rrd")} == before
+
+
+def test_ray_eval_gives_the_local_backends_results(ray_address: str) -> None:
+    from capsviz.apps.distributed import Backend, evaluate_configs_distributed
+    from capsviz.apps.evaluate import evaluate
+    from capsviz.policy.checkpoints import load_policy
+
+    policy = load_policy("fork", task="fork")
+    args = {"task": "fork", "policy": None, "scene": None}
+    local = evaluate("fork", policy, ("greedy", "caps"), 8, gamma=1.2, progress=False)
+    distributed = evaluate("fork", policy, ("greedy", "caps"), 8, gamma=1.2, progress=False,
+                           run_configs=evaluate_configs_distributed(Backend(address=ray_address, workers=2), args))  # fmt: skip
+    for name in ("greedy", "caps"):
+        assert [(e.seed, e.success, e.steps, e.gated_chunks, e.accepted) for e in distributed[2][name]] == \
+               [(e.seed, e.success, e.steps, e.gated_chunks, e.accepted) for e in local[2][name]]  # fmt: skip
+    assert [(r.method, r.successes, r.trigger_rate, r.first_chunk_trigger_rate) for r in distributed[0]] == \
+           [(r.method, r.successes, r.trigger_rate, r.first_chunk_trigger_rate) for r in local[0]]  # fmt: skip
+
+
+def _worker_pids(session_dir_hint: str) -> list[int]:
+    """Processes of this session's Ray instance that run a capsviz worker (their raylet names the session)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            if not (entry / "cmdline").read_bytes().startswith(b"ray::EpisodeWorker"):
+                continue
+            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            if session_dir_hint.encode() in Path(f"/proc/{ppid}/cmdline").read_bytes():
+                pids.append(int(entry.name))
+        except (OSError, ValueError, IndexError):
+            continue
+    return pids
+
+
+def _session_hint() -> str:
+    """The session directory of this test session's Ray instance (its raylet's command line names it)."""
+    import ray
+
+    return ray._private.worker.global_worker.node.get_session_dir_path()
+
+
+def test_a_killed_worker_is_replaced_and_its_unfinished_episodes_are_run_again(ray_address: str, local_run: dict, tmp_path: Path) -> None:
+    out, log = tmp_path / "run", tmp_path / "driver.log"
+    driver = _driver(out, ray_address, log)
+    hint = _session_hint()
+    _wait(lambda: _rows_on_disk(out) >= 1 and bool(_partials(out)) and bool(_worker_pids(hint)), "a row and an open episode", driver)
+    victim = _worker_pids(hint)[0]
+    os.kill(victim, signal.SIGKILL)
+    assert driver.wait(timeout=DEADLINE) == 0, log.read_text()
+    table = _check_complete_run(out, local_run)
+    assert table["info"]["worker_restarts"] >= 1
+    assert "restarts=" in log.read_text() or table["info"]["worker_restarts"] >= 1
+
+
+def test_a_killed_driver_resumes_skipping_every_complete_episode(ray_address: str, local_run: dict, tmp_path: Path) -> None:
+    out, log = tmp_path / "run", tmp_path / "driver.log"
+    driver = _driver(out, ray_address, log)
+    _wait(lambda: _rows_on_disk(out) >= 2, "two complete episodes", driver)
+    driver.kill()
+    driver.wait()
+    manifest = json.loads((out / MANIFEST).read_text())
+    complete = complete_rows(out, episode_keys(manifest))
+    assert complete, "the episodes complete at the kill"
+    kept = {i: (out / r["file"]).stat().st_ino for i, r in complete.items()}
+    resumed = subprocess.run([*CAPSVIZ, *RUN, "--out", str(out), "--backend", "ray", "--address", ray_address, "--quiet"],
+                             capture_output=True, text=True, timeout=DEADLINE)  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr
+    skipped = int(re.search(r"\((\d+) already complete, skipped\)", resumed.stdout).group(1))
+    assert skipped >= len(complete)
+    _check_complete_run(out, local_run)
+    for i, inode in kept.items():  # complete episodes are not redone (a late write of the killed run's workers may remain)
+        assert (out / complete[i]["file"]).stat().st_ino == inode or skipped > len(complete)
+
+
+def test_sigint_stops_the_workers_leaving_complete_files_and_partials_that_resume_redoes(ray_address: str, local_run: dict,
+                                                                                         tmp_path: Path) -> None:  # fmt: skip
+    out, log = tmp_path / "run", tmp_path / "driver.log"
+    driver = _driver(out, ray_address, log)
+    _wait(lambda: _rows_on_disk(out) >= 1 and bool(_partials(out)), "a row and an open episode", driver)
+    driver.send_signal(signal.SIGINT)
+    assert driver.wait(timeout=DEADLINE) == 128 + signal.SIGINT, log.read_text()
+    table = json.loads((out / "results.json").read_text())
+    assert table["info"]["interrupted"] == "SIGINT"
+    listed = table["per_episode"]
+    assert 1 <= len(listed) < EPISODES
+    for row in listed:
+        assert has_footer(out / row["file"])
+    for path in out.iterdir():  # every file is complete, a row, a partial, or the run's own
+        assert path.suffix in (".rrd", ".json", ".partial", ".parquet", ".lock"), path
+    assert main([*RUN, "--out", str(out), "--backend", "ray", "--address", ray_address, "--resume", "--quiet"]) == 0
+    _check_complete_run(out, local_run)
+
+
+def test_a_second_driver_on_the_same_run_directory_is_refused(ray_address: str, local_run: dict, tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    out, log = tmp_path / "run", tmp_path / "driver.log"
+    first = _driver(out, ray_address, log)
+    _wait(lambda: (out / MANIFEST).exists(), "the first driver's manifest", first)
+    for extra in ((), ("--resume",), ("--overwrite",)):
+        assert main([*RUN, "--out", str(out), "--backend", "ray", "--address", ray_address, "--quiet", *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "in use by another capsviz driver" in err[0], err
+    assert first.wait(timeout=DEADLINE) == 0, log.read_text()
+    _check_complete_run(out, local_run)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (("--workers", "0"), "--workers must be in"),
+    (("--gpus-per-worker", "nan"), "--gpus-per-worker must be"),
+    (("--address", "auto", "--backend", "local"), "--address needs --backend ray"),
+    (("--resume", "--backend", "local"), "--resume needs --backend ray"),
+    (("--resume",), "holds no run to resume"),
+    (("--device", "cuda", "--gpus-per-worker", "0"), "--gpus-per-worker 0"),
+    (("--recorder", "loop"), "--recorder is for --backend local"),
+])  # fmt: skip
+def test_bad_backend_options_get_one_line_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: tuple[str, ...],
+                                                     message: str) -> None:  # fmt: skip
+    argv = [*RUN, "--out", str(tmp_path / "run"), "--backend", "ray", *extra]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_ray_run_refuses_a_local_run_directory_and_leaves_it_unchanged(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "local"
+    out.mkdir()
+    (out / "episode_0000.rrd").write_bytes(b"earlier")
+    (out / "results.json").write_text("{}")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert main([*RUN, "--out", str(out), "--backend", "ray", "--quiet"]) == 2
+    assert "is not empty; pass --overwrite" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
