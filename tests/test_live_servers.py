@@ -61,3 +61,35 @@ def test_live_binds_every_server_to_loopback_and_stops_on_sigint_when_started_in
     while any(listeners(p) for p in (web, grpc, viser)) and time.monotonic() < deadline:
         time.sleep(0.1)  # the web viewer child exits after capsviz stops it
     assert not any(listeners(p) for p in (web, grpc, viser)), "a server outlived capsviz live"
+
+
+def _has_default_route() -> bool:
+    """This machine routes traffic off itself (an IPv4 default route in /proc/net/route)."""
+    return any(line.split()[1] == "00000000" for line in Path("/proc/net/route").read_text().splitlines()[1:])
+
+
+def test_with_a_wildcard_host_the_links_name_an_address_other_machines_reach_and_a_given_address_as_given() -> None:
+    """``--host 0.0.0.0``: the gRPC URL inside the web viewer's link (and the link itself) names this machine's
+    network address, not 127.0.0.1 (which would send a browser on another machine to itself); an address the
+    user gave is used as given. Both answer at those addresses."""
+    import socket
+    from urllib.parse import quote
+
+    from capsviz.apps.live import start_servers
+    from capsviz.apps.rerun_web import reachable_address
+    from capsviz.sinks import build_blueprint
+
+    address = reachable_address()
+    if _has_default_route():
+        assert not address.startswith("127."), f"a machine with a network got {address}"
+    for bind, shown in (("0.0.0.0", address), (address, address)):
+        web, grpc = free_port(), free_port()
+        servers = start_servers(web, grpc, build_blueprint(), bind_host=bind)
+        try:
+            assert servers.grpc_url == f"rerun+http://{shown}:{grpc}/proxy"
+            assert servers.web_url == f"http://{shown}:{web}/?url={quote(servers.grpc_url, safe='')}"
+            for port in (web, grpc):
+                with socket.create_connection((shown, port), timeout=10):
+                    pass  # reachable at the address the links name
+        finally:
+            servers.stop()

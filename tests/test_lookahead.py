@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from capsviz.envs import TASKS, CapsEnv, make_env
-from capsviz.sim import Lookahead, integration_state, lookahead
+from capsviz.sim import GHOST_HORIZON, Lookahead, hold_last_action, integration_state, lookahead
 
 
 def _expert_actions(task: str, seed: int, count: int) -> list[np.ndarray]:
@@ -155,3 +155,33 @@ def test_chunks_that_share_leading_actions_are_predicted_as_if_each_were_rolled_
         np.testing.assert_array_equal(together.body_pos[k], alone.body_pos[0])
         np.testing.assert_array_equal(together.final_qpos[k], alone.final_qpos[0])
         np.testing.assert_array_equal(together.final_mocap_pos[k], alone.final_mocap_pos[0])
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_a_ghost_horizon_rolls_the_chunk_out_then_holds_its_last_action_as_stepping_for_real_would(task: str) -> None:
+    """The ghost paths past a chunk: its actions, then its last action repeated up to the horizon, bit for bit
+    what stepping those actions in the live environment gives, and no longer than asked."""
+    env, actions, start = _env_at_window(task, seed=5, count=60)
+    chunk = np.stack(actions[start : start + 4])  # [4, D]
+    others = np.random.default_rng(2).uniform(-1, 1, (2, 4, env.action_dim))
+    chunks = np.concatenate([chunk[None], others, others[:1]])  # a duplicate shares its whole roll-out
+    result = Lookahead(env)(env.data, chunks, bodies=True, horizon=GHOST_HORIZON)
+    assert result.ee_path.shape == (4, GHOST_HORIZON, 3) and result.body_pos.shape[:2] == (4, GHOST_HORIZON)
+    np.testing.assert_array_equal(result.ee_path[1], result.ee_path[3])
+    np.testing.assert_array_equal(result.ee_path[:, :4], Lookahead(env)(env.data, chunks).ee_path)  # the chunk part is the chunk's
+    real = []
+    for a in [*chunk, *[chunk[-1]] * (GHOST_HORIZON - 4)]:
+        env.step(a)
+        real.append(env.data.site_xpos[env.physics.ee_site].copy())
+    np.testing.assert_array_equal(result.ee_path[0], np.stack(real))
+    np.testing.assert_array_equal(result.final_qpos[0], env.data.qpos)
+    assert Lookahead(env)(env.data, chunks, horizon=3).ee_path.shape == (4, 4, 3)  # never shorter than the chunk
+
+
+def test_holding_the_last_action_repeats_it_to_the_horizon_and_leaves_short_horizons_alone() -> None:
+    chunks = np.arange(2 * 3 * 2, dtype=np.float64).reshape(2, 3, 2)
+    held = hold_last_action(chunks, 5)
+    assert held.shape == (2, 5, 2)
+    np.testing.assert_array_equal(held[:, :3], chunks)
+    np.testing.assert_array_equal(held[:, 3:], np.repeat(chunks[:, -1:], 2, axis=1))
+    assert hold_last_action(chunks, None) is chunks and hold_last_action(chunks, 3) is chunks

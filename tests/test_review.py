@@ -94,11 +94,13 @@ def test_the_end_reason_shows_at_the_step_where_it_happened(review, page) -> Non
     reason = review.traces[0].ended.reason
     assert reason.code != "unknown" and reason.step >= 1
     scrub(page, reason.step - 1)
-    wait_for(lambda: review.step == reason.step - 1, what="the step before the end reason")
+    # review.step is set before the view redraws: wait on what the view shows
+    wait_for(lambda: review.step == reason.step - 1 and f"step **{reason.step}** /" in view.status.content,
+             what="the step before the end reason")  # fmt: skip
     assert "(later)" in view.status.content and not view._end.visible
     scrub(page, reason.step)
-    wait_for(lambda: review.step == reason.step, what="the end reason's step")
-    assert "this step" in view.status.content and reason.text in view.status.content
+    wait_for(lambda: review.step == reason.step and "this step" in view.status.content, what="the end reason's step")
+    assert reason.text in view.status.content
     if reason.position is not None:  # its place is marked in the scene from its step on
         assert view._end.visible
         np.testing.assert_allclose(np.array(view._end.position), reason.position, atol=1e-5)

@@ -12,6 +12,7 @@ from capsviz.apps.evaluate import wilson_interval
 from capsviz.caps import preset
 from capsviz.policy.checkpoints import bundled_checkpoint, load_policy
 from capsviz.runtime import ChunkDecided, ConfigChanged, ControlLoop, EpisodeEnded, EpisodeStarted, StepTaken, run_episodes
+from capsviz.sim import GHOST_HORIZON
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +40,7 @@ def test_events_add_up_to_the_episode_summaries(fork_policy) -> None:
         assert len(chunks) == result.chunks == result.gated_chunks
         assert len(steps) == result.steps
         assert [s.step for s in steps] == list(range(result.steps))
-        assert all(c.proposals.shape[0] == 4 and c.ghost_paths.shape == (4, c.actions.shape[0], 3) for c in chunks)
+        assert all(c.proposals.shape[0] == 4 and c.ghost_paths.shape == (4, max(c.actions.shape[0], GHOST_HORIZON), 3) for c in chunks)
         decode = fork_policy.action_tokenizer.decode  # every chunk's actions are its tokens, decoded
         for c in chunks:
             for tokens, actions in ((c.tokens[None], c.actions[None]), (c.greedy_tokens[None], c.greedy_actions[None]),

@@ -20,6 +20,8 @@ import pytest
 from test_live import CHROMIUM, CHROMIUM_ARGS, free_port
 from test_record import make_policy
 
+from capsviz.envs import TASKS
+
 pytestmark = [pytest.mark.browser,
               pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")]
 
@@ -122,29 +124,61 @@ def test_step_advances_the_servers_step_counter(app, page) -> None:
     page.get_by_text(f"step {before + 1} /").wait_for(timeout=10_000)  # and the status panel says so
 
 
-def test_the_default_camera_shows_the_ghost_paths_of_a_gated_chunk(app, page) -> None:
+def assert_the_default_camera_shows_the_ghost_paths(app, page) -> None:
+    """The gated chunk on screen draws its proposals' ghost paths (green / red) and the executed path in
+    pixels of their colours, past the chunk too (the held last action), at the camera the page opened with."""
+    from capsviz.sim import GHOST_HORIZON
     from capsviz.viewer.view import ACCEPTED_RGB, EXECUTED_RGB, REJECTED_RGB
 
     view = app.view
+    if app.session.step_count == 0:  # run alone: one step, so that a chunk is on screen (gated under caps_always)
+        app.session.request_step(1)
     wait_for(lambda: view.chunk is not None and len(view.chunk.cut) >= 2 and view._ghosts.visible, what="a gated chunk")
+    chunk = view.chunk
+    assert chunk.ghost_paths.shape[1] == GHOST_HORIZON and view._horizon.visible  # the paths run on past the chunk
+    assert "held for" in view.path_legend.content  # and the panel says what that part is
     # The ghost colours as drawn: each proposal's base colour darkened by its log-prob weight (0.55 .. 1).
     shades = [np.asarray(base) * w for base in (ACCEPTED_RGB, REJECTED_RGB) for w in np.linspace(0.55, 1.0, 6)]
     colours = np.array([*shades, EXECUTED_RGB])
     with_ghosts = wait_for_pixels(page, lambda px: colour_mask(px, colours).sum() > 0, what="ghost colours on the canvas")
     # Hide them (server side): the pixels of those colours that go away are the ghosts' own, not the scene's.
+    handles = (view._ghosts, view._ends, view._executed, view._horizon)
     with app.server.atomic():
-        view._ghosts.visible = view._ends.visible = view._executed.visible = False
+        for handle in handles:
+            handle.visible = False
     try:
         without = wait_for_pixels(page, lambda px: colour_mask(px, colours).sum() < colour_mask(with_ghosts, colours).sum(),
                                   what="the canvas without the ghosts")  # fmt: skip
     finally:
         with app.server.atomic():
-            view._ghosts.visible = view._ends.visible = view._executed.visible = True
+            for handle in handles:
+                handle.visible = True
     ghost_pixels = colour_mask(with_ghosts, colours) & ~colour_mask(without, colours)
     assert ghost_pixels.sum() >= 150, f"only {ghost_pixels.sum()} ghost pixels at the default camera"
     green = colour_mask(with_ghosts, np.array(shades[:6])) & ~colour_mask(without, np.array(shades[:6]))
     red = colour_mask(with_ghosts, np.array(shades[6:])) & ~colour_mask(without, np.array(shades[6:]))
     assert green.sum() + red.sum() >= 50, "the proposals' own paths (green / red) are not visible"
+
+
+def test_the_default_camera_shows_the_ghost_paths_of_a_gated_chunk(app, page) -> None:
+    assert_the_default_camera_shows_the_ghost_paths(app, page)
+
+
+@pytest.mark.parametrize("task", [t for t in TASKS if t != "fork"])  # fork: the test above, on the shared app
+def test_the_default_camera_shows_the_ghost_paths_of_a_gated_chunk_on_every_other_task(task: str) -> None:
+    from capsviz.apps.live import start_live
+    from capsviz.caps import preset
+
+    live = start_live(task, make_policy(task), preset("caps_always", n_mcmc=4), method="caps_always", rerun_viewer=False,
+                      record_dir=None, viser_port=free_port(), paused=True, fast=True, print_fn=lambda _: None)  # fmt: skip
+    thread = threading.Thread(target=live.run, daemon=True)
+    thread.start()
+    try:
+        with browser_page(live.viser_url, "Step") as page:
+            assert_the_default_camera_shows_the_ghost_paths(live, page)
+    finally:
+        live.stop()
+        thread.join(timeout=30)
 
 
 def test_selecting_a_proposal_highlights_its_ghost(app, page) -> None:

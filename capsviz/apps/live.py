@@ -155,9 +155,11 @@ def start_live(
     if connect is None and rerun_viewer:
         servers = start_servers(web_port, grpc_port, blueprint, bind_host=host)
         target = servers.grpc_url
+    from capsviz.apps.rerun_web import url_host
+
     server = viser.ViserServer(host=host, port=viser_port, verbose=False)
     loopback = host in ("127.0.0.1", "localhost", "::1")
-    viser_url = f"http://{'127.0.0.1' if loopback else host}:{server.get_port()}"
+    viser_url = f"http://{url_host(host)}:{server.get_port()}"
     print_fn(f"viser view:       {viser_url}")
     if not loopback:
         print_fn(f"warning: the viser view listens on {host} and has no authentication: anyone who can reach this "

@@ -45,13 +45,38 @@ def listening(host: str, port: int) -> bool:
         return False
 
 
+WILDCARD_HOSTS = ("0.0.0.0", "", "::")
+"""Bind addresses that listen on every interface."""
+
+
 def url_host(host: str) -> str:
-    """The host to put in a URL for a server bound to ``host`` (a wildcard bind is reached on loopback here)."""
-    if host in ("0.0.0.0", "", "localhost"):
+    """The host to put in a URL for a server bound to ``host``: the address given, or for a wildcard bind an
+    address other machines reach this one at (``reachable_address``), since a link that says 127.0.0.1 sends
+    a browser elsewhere to its own machine."""
+    if host == "localhost":
         return "127.0.0.1"
-    if host == "::":
-        return "[::1]"
+    if host in WILDCARD_HOSTS:
+        host = reachable_address(ipv6=host == "::")
     return f"[{host}]" if ":" in host else host
+
+
+def reachable_address(*, ipv6: bool = False) -> str:
+    """This machine's address on the interface its outgoing traffic leaves by (a connected UDP socket's local
+    address: nothing is sent), else its host name's address, else loopback when it has no network."""
+    family, probe, loopback = (socket.AF_INET6, "2001:db8::1", "::1") if ipv6 else (socket.AF_INET, "192.0.2.1", "127.0.0.1")
+    try:
+        with socket.socket(family, socket.SOCK_DGRAM) as s:
+            s.connect((probe, 9))
+            address = s.getsockname()[0]
+        if address not in ("0.0.0.0", "::"):
+            return address
+    except OSError:
+        pass
+    try:
+        address = socket.getaddrinfo(socket.gethostname(), None, family)[0][4][0]
+        return address
+    except (OSError, IndexError):
+        return loopback
 
 
 @dataclass

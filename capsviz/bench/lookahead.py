@@ -1,8 +1,9 @@
 """Cost of one ``Lookahead`` call (K candidate chunks rolled out from the live state) per task.
 
-Run: ``capsviz bench lookahead [--k 10] [--steps 4] [--repeats 20]``. Prints ms per call, for K independent
-random chunks and for K chunks that share leading actions as one System-2 call's proposals do (``Lookahead``
-simulates each shared prefix once).
+Run: ``capsviz bench lookahead [--k 10] [--steps 4] [--repeats 20] [--horizon 16]``. Prints ms per call, for K
+independent random chunks and for K chunks that share leading actions as one System-2 call's proposals do
+(``Lookahead`` simulates each shared prefix once); each for the chunk alone and rolled out to the ghost
+horizon (the chunk, then its last action held), timed in turns, and their ratio.
 """
 
 from __future__ import annotations
@@ -13,11 +14,13 @@ import time
 import numpy as np
 
 from capsviz.envs import TASKS, make_env
-from capsviz.sim import Lookahead
+from capsviz.sim import GHOST_HORIZON, Lookahead
 
 
-def bench(task: str, k: int, steps: int, repeats: int, bodies: bool, proposals: bool = False) -> tuple[float, int]:
-    """(median ms per call, substeps per control step), from ten expert steps into seed 0's episode.
+def bench(task: str, k: int, steps: int, repeats: int, bodies: bool, proposals: bool = False,
+          horizons: tuple[int | None, ...] = (None,)) -> tuple[list[float], int]:  # fmt: skip
+    """(median ms per call for each of ``horizons``, substeps per control step), from ten expert steps into
+    seed 0's episode; the horizons take turns, call by call, so load hits them alike.
 
     ``proposals``: chunks shaped like one System-2 call's, each keeping the actions of a base chunk before
     a uniform cut (as an MH proposal keeps the current chunk's prefix), so that they share leading actions;
@@ -34,13 +37,15 @@ def bench(task: str, k: int, steps: int, repeats: int, bodies: bool, proposals: 
     if proposals:
         for chunk, cut in zip(chunks, rng.integers(0, steps, k)):
             chunk[:cut] = chunks[0, :cut]
-    look(env.data, chunks, bodies=bodies)  # warm-up
-    times = []
+    times: list[list[float]] = [[] for _ in horizons]
+    for horizon in horizons:
+        look(env.data, chunks, bodies=bodies, horizon=horizon)  # warm-up
     for _ in range(repeats):
-        start = time.perf_counter()
-        look(env.data, chunks, bodies=bodies)
-        times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times)), env.physics.n_substeps
+        for i, horizon in enumerate(horizons):
+            start = time.perf_counter()
+            look(env.data, chunks, bodies=bodies, horizon=horizon)
+            times[i].append(time.perf_counter() - start)
+    return [1e3 * float(np.median(t)) for t in times], env.physics.n_substeps
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,16 +54,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=4, help="actions per chunk")
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--bodies", action="store_true", help="also collect every body's position")
+    parser.add_argument("--horizon", type=int, default=GHOST_HORIZON,
+                        help=f"control steps a ghost path covers (default {GHOST_HORIZON}: what the viewers draw)")  # fmt: skip
     args = parser.parse_args(argv)
-    print(f"lookahead K={args.k} steps={args.steps} bodies={args.bodies}")
+    horizons = (None, args.horizon)
+    print(f"lookahead K={args.k} steps={args.steps} bodies={args.bodies}: the chunk alone vs rolled out to "
+          f"{args.horizon} control steps (last action held), timed in turns")  # fmt: skip
     for task in TASKS:
-        ms, substeps = bench(task, args.k, args.steps, args.repeats, args.bodies)
-        shared, _ = bench(task, args.k, args.steps, args.repeats, args.bodies, proposals=True)
-        per_step = ms / (args.k * args.steps)
-        print(f"  {task:<11} {ms:7.2f} ms/call  ({per_step:.3f} ms per control step, {substeps} substeps); "
-              f"proposal-like chunks (shared prefixes): {shared:.2f} ms/call")  # fmt: skip
+        (alone, long), substeps = bench(task, args.k, args.steps, args.repeats, args.bodies, horizons=horizons)
+        (shared, shared_long), _ = bench(task, args.k, args.steps, args.repeats, args.bodies, proposals=True, horizons=horizons)
+        print(f"  {task:<11} independent chunks {alone:6.2f} -> {long:6.2f} ms/call ({long / alone:.2f}x); "
+              f"proposal-like chunks (shared prefixes) {shared:6.2f} -> {shared_long:6.2f} ms/call "
+              f"({shared_long / shared:.2f}x); {alone / (args.k * args.steps):.3f} ms per control step, {substeps} substeps")  # fmt: skip
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -76,11 +76,13 @@ class ChunkDecided:
     system2_ms: float
     """Wall time of this chunk's batched decision, milliseconds (shared by the episodes decided together)."""
     ghost_paths: np.ndarray | None = None
-    """``[N, A, 3]`` predicted end-effector paths of the proposals (lookahead), when requested."""
+    """``[N, T, 3]`` predicted end-effector paths of the proposals (lookahead), when requested: T >= A control
+    steps, the first A under the chunk's actions, the rest (``horizon_steps``) holding its last action
+    (``capsviz.sim.GHOST_HORIZON``; recordings made before it have T = A)."""
     executed_path: np.ndarray | None = None
-    """``[A, 3]`` predicted end-effector path of the executed chunk, when requested."""
+    """``[T, 3]`` predicted end-effector path of the executed chunk (as ``ghost_paths``), when requested."""
     greedy_path: np.ndarray | None = None
-    """``[A, 3]`` predicted end-effector path of the greedy chunk, when requested."""
+    """``[T, 3]`` predicted end-effector path of the greedy chunk (as ``ghost_paths``), when requested."""
     sim_state: np.ndarray | None = None
     """``[S]`` float64 MuJoCo integration state at the decision, before the chunk's first action
     (``capsviz.sim.integration_state``): what restores the episode here, and what a sink stage rolls the
@@ -91,6 +93,14 @@ class ChunkDecided:
     @property
     def changed(self) -> bool:
         return bool((self.tokens != self.greedy_tokens).any())
+
+    @property
+    def horizon_steps(self) -> int:
+        """Control steps of the predicted paths past the chunk's own (its last action held); 0 without paths."""
+        path = self.executed_path
+        if path is None and self.ghost_paths is not None and len(self.ghost_paths):
+            path = self.ghost_paths[0]
+        return 0 if path is None else max(len(path) - len(self.actions), 0)
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ import torch
 from capsviz.caps import CapsConfig, ChunkDecision
 from capsviz.envs import CapsEnv, make_env
 from capsviz.envs.endings import unknown_reason
-from capsviz.sim import integration_state, model_hash
+from capsviz.sim import GHOST_HORIZON, integration_state, model_hash
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, Event, StepTaken
 
 Sink = Callable[[Event], None]
@@ -48,7 +48,8 @@ def run_episodes(
     """Run one episode per seed, ``batch_size`` environments at a time; returns their summaries.
 
     Args:
-        lookahead: roll every proposal out in scratch MuJoCo data for ghost paths (needs sinks to matter);
+        lookahead: roll every proposal out in scratch MuJoCo data for ghost paths, ``GHOST_HORIZON`` control
+            steps each (``capsviz.sim.lookahead``; needs sinks to matter);
             without it a sink stage may compute them from each ``ChunkDecided.sim_state``
             (``capsviz.sinks.GhostPaths``, e.g. in a recording process).
         cameras: render the env's camera into every ``StepTaken`` (MUJOCO_GL must work).
@@ -358,7 +359,8 @@ def _chunk_event(episode, step, chunk, d: _DecisionArrays, j, actions, config, e
         system2 = _no_proposals(d.tokens.shape[1], d.greedy_actions.shape[1:])
     ghost = executed = greedy = None
     if looker is not None:
-        paths = looker(env.data, np.concatenate([actions[None], d.greedy_actions[j : j + 1], system2[1]])).ee_path
+        chunks = np.concatenate([actions[None], d.greedy_actions[j : j + 1], system2[1]])
+        paths = looker(env.data, chunks, horizon=GHOST_HORIZON).ee_path
         executed, greedy, ghost = paths[0], paths[1], paths[2:]
     return ChunkDecided(
         episode, step, chunk, d.tokens[j], d.greedy_tokens[j], actions, d.greedy_actions[j], d.entropy[j],

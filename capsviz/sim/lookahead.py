@@ -12,6 +12,11 @@ chunk is one of the proposals or the greedy chunk), so the chunks are rolled out
 in lexicographic order, each one restarts from the saved integration state after the actions it
 shares with the previous one, and a chunk equal to the previous one costs nothing. The results are
 those of rolling every chunk out from the start, bit for bit, at the cost of the distinct prefixes.
+
+A chunk is a few control steps, too short to show where it leads, so the ghost paths viewers draw are
+rolled out to ``GHOST_HORIZON`` control steps: the chunk, then its last action held until the horizon
+(``horizon=``). That continuation is an extrapolation of the chunk's last motion under the real physics,
+not a prediction of what the policy would do next; viewers draw and label it apart from the chunk.
 """
 
 from __future__ import annotations
@@ -60,13 +65,28 @@ class LookaheadResult:
     """Predicted outcome of K action chunks rolled out from one state."""
 
     ee_path: np.ndarray
-    """``[K, steps, 3]`` float64 end-effector site position (world frame, m) after each action."""
+    """``[K, T, 3]`` float64 end-effector site position (world frame, m) after each control step: T = the
+    chunk's steps, or the ``horizon`` when longer (the chunk's first, then its held last action)."""
     body_pos: np.ndarray | None
-    """``[K, steps, nbody, 3]`` float64 body positions (``MjData.xpos``, m) after each action, when asked."""
+    """``[K, T, nbody, 3]`` float64 body positions (``MjData.xpos``, m) after each control step, when asked."""
     final_qpos: np.ndarray
-    """``[K, nq]`` float64 joint positions after the last action of each chunk."""
+    """``[K, nq]`` float64 joint positions after the last control step rolled out."""
     final_mocap_pos: np.ndarray
-    """``[K, nmocap, 3]`` float64 mocap body positions after the last action (``nmocap`` may be 0)."""
+    """``[K, nmocap, 3]`` float64 mocap body positions after the last control step (``nmocap`` may be 0)."""
+
+
+GHOST_HORIZON = 16
+"""Control steps the ghost paths of a decision cover (``Lookahead(..., horizon=GHOST_HORIZON)``): the chunk's
+actions, then its last action held. ``capsviz bench lookahead`` measures what the longer roll-out costs."""
+
+
+def hold_last_action(chunks: np.ndarray, horizon: int | None) -> np.ndarray:
+    """``[K, steps, D]`` chunks -> ``[K, max(steps, horizon), D]``: each chunk, then its last action repeated
+    up to ``horizon`` control steps (None, or a horizon no longer than the chunk: the chunks as they are)."""
+    steps = chunks.shape[1]
+    if horizon is None or horizon <= steps or steps == 0:
+        return chunks
+    return np.concatenate([chunks, np.repeat(chunks[:, -1:], horizon - steps, axis=1)], axis=1)
 
 
 INTEGRATION_STATE = int(mujoco.mjtState.mjSTATE_INTEGRATION)
@@ -102,13 +122,16 @@ class Lookahead:
         self.physics: Physics = _resolve(physics)
         self._scratch = mujoco.MjData(self.physics.model)
 
-    def __call__(self, data: mujoco.MjData | np.ndarray, chunks: np.ndarray, *, bodies: bool = False) -> LookaheadResult:
+    def __call__(self, data: mujoco.MjData | np.ndarray, chunks: np.ndarray, *, bodies: bool = False,
+                 horizon: int | None = None) -> LookaheadResult:  # fmt: skip
         """Roll each chunk out from the state in ``data``; ``data`` itself is only read.
 
         Args:
             data: the live simulation state (``MjData`` of ``physics.model``), or its ``integration_state``.
             chunks: ``[K, steps, action_dim]`` actions in [-1, 1] (``[steps, action_dim]`` means K = 1).
             bodies: also return every body's position after every action.
+            horizon: roll out this many control steps: the chunk, then its last action held
+                (``hold_last_action``); None or no longer than the chunk: the chunk alone.
         """
         model = self.physics.model
         chunks = np.asarray(chunks, dtype=np.float64)
@@ -116,6 +139,7 @@ class Lookahead:
             chunks = chunks[None]
         if chunks.ndim != 3:
             raise ValueError(f"chunks must be [K, steps, action_dim], got shape {chunks.shape}")
+        chunks = hold_last_action(chunks, horizon)
         k_count, steps, _ = chunks.shape
         if isinstance(data, mujoco.MjData):
             reset = lambda: mujoco.mj_copyData(self._scratch, model, data)  # noqa: E731
@@ -161,10 +185,11 @@ class Lookahead:
 
 
 def lookahead(
-    physics: Physics | _HasPhysics, data: mujoco.MjData, chunks: np.ndarray, *, bodies: bool = False
+    physics: Physics | _HasPhysics, data: mujoco.MjData, chunks: np.ndarray, *, bodies: bool = False,
+    horizon: int | None = None,
 ) -> LookaheadResult:
-    """One-off ``Lookahead(physics)(data, chunks, bodies=bodies)``; keep a ``Lookahead`` to reuse its scratch."""
-    return Lookahead(physics)(data, chunks, bodies=bodies)
+    """One-off ``Lookahead(physics)(data, chunks, ...)``; keep a ``Lookahead`` to reuse its scratch."""
+    return Lookahead(physics)(data, chunks, bodies=bodies, horizon=horizon)
 
 
 def _prefix_order(chunks: np.ndarray) -> list[tuple[int, int]]:

@@ -9,6 +9,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 import rerun_bindings
 
+from capsviz.sim import GHOST_HORIZON
 from capsviz.sinks import schema as s
 
 
@@ -18,7 +19,8 @@ def build_blueprint(*, cameras: bool = False) -> rrb.Blueprint:
     Args:
         cameras: add the camera image view (only recordings made with cameras have ``/camera/top``).
     """
-    world = rrb.Spatial3DView(name="World (ghosts: green accepted, red rejected, blue executed, grey greedy)",
+    world = rrb.Spatial3DView(name=f"World (ghosts: green accepted, red rejected, blue executed, grey greedy; each the "
+                                   f"chunk, then its last action held to {GHOST_HORIZON} steps)",
                               origin=s.WORLD, contents=[f"{s.WORLD}/**"])  # fmt: skip
     signals = rrb.Vertical(
         rrb.TimeSeriesView(name="Entropy per token (nats) vs gate and gamma", origin="/caps",

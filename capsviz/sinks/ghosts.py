@@ -4,7 +4,8 @@ The control loop can attach the MuJoCo state of every decision to its ``ChunkDec
 (``ChunkDecided.sim_state``, always there when the loop has sinks) instead of rolling the chunks out itself. This stage, placed
 in front of a sink (in ``capsviz record``: in the recording process), rolls the executed, greedy and
 proposed chunks out from that state in its own copy of the episode's environment, fills in the
-event's paths and passes it on. The paths are the ones the loop's ``Lookahead`` would have computed:
+event's paths (``GHOST_HORIZON`` control steps each: the chunk, then its last action held) and passes it
+on. The paths are the ones the loop's ``Lookahead`` would have computed:
 the physics reads only the state, which ``mj_setState`` restores exactly.
 """
 
@@ -16,7 +17,7 @@ from dataclasses import replace
 import numpy as np
 
 from capsviz.runtime.events import ChunkDecided, EpisodeEnded, EpisodeStarted, Event
-from capsviz.sim import Lookahead
+from capsviz.sim import GHOST_HORIZON, Lookahead
 
 
 class GhostPaths:
@@ -48,7 +49,7 @@ class GhostPaths:
 
     def _with_paths(self, e: ChunkDecided) -> ChunkDecided:
         chunks = np.concatenate([e.actions[None], e.greedy_actions[None], e.proposal_actions])  # [2 + N, A, D]
-        paths = self._looker(e.episode)(e.sim_state, chunks).ee_path
+        paths = self._looker(e.episode)(e.sim_state, chunks, horizon=GHOST_HORIZON).ee_path  # [2 + N, T, 3]
         return replace(e, executed_path=paths[0], greedy_path=paths[1], ghost_paths=paths[2:])
 
     def _looker(self, episode: int) -> Lookahead:

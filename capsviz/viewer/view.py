@@ -4,9 +4,11 @@ It reads only an ``EpisodeTrace`` (never the live loop), so the live app and the
 the same code: ``set_trace`` then ``show(step)``. At the step it draws the bodies' poses, the end-effector
 trail so far, the executed chunk's predicted path (blue), the greedy chunk's (grey, when CAPS changed it)
 and, at a gated chunk, every System-2 proposal as a ghost path (green accepted, red rejected; the brighter,
-the higher its log-prob). The proposal panel lists the chain; selecting an iteration highlights its ghost
-(yellow), shows its actions against the greedy chunk, and plays its lookahead roll-out as a ghost
-end effector.
+the higher its log-prob). Each path is drawn thick over its chunk's actions and thin past them, where the
+lookahead held the chunk's last action up to ``capsviz.sim.GHOST_HORIZON`` control steps (an extrapolation
+under the real physics, not the policy's next chunks; the panel says so). The proposal panel lists the
+chain; selecting an iteration highlights its ghost (yellow), shows its actions against the greedy chunk,
+and plays its lookahead roll-out as a ghost end effector.
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ GHOST_PX = 3.0
 """Screen-space line width of proposal ghost paths, pixels: readable at any camera distance (the executed
 path is drawn wider, the highlighted proposal widest)."""
 EXECUTED_PX, GREEDY_PX, HIGHLIGHT_PX, TRAIL_PX = 5.0, 4.0, 8.0, 2.0
+HORIZON_PX = 2.0
+"""Width of every path past its chunk (the held last action): thinner than any chunk, so the two read apart."""
 LIFT_MARGIN = 0.01
 """Paths float this far (metres) above the tallest movable object, which would hide them otherwise."""
 CAMERA_DISTANCE, PANEL_SHIFT = 0.42, 0.12
@@ -45,6 +49,14 @@ END_RGB = {True: (60, 200, 90), False: (255, 40, 40)}
 """The end-reason marker: success, any other reason."""
 NONE = "none"
 """Proposal dropdown entry when nothing is selected."""
+
+
+def split_path(path: np.ndarray, actions: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """``[T, 3]`` predicted path -> (the chunk's ``[actions, 3]`` points, the held part ``[T - actions + 1, 3]``
+    from the chunk's last point on, None when the path stops at the chunk)."""
+    if len(path) <= actions or actions < 1:
+        return path, None
+    return path[:actions], path[actions - 1 :]
 
 
 def path_segments(path: np.ndarray, start: np.ndarray | None) -> np.ndarray:
@@ -161,6 +173,8 @@ class TraceView:
         self._greedy = lines("greedy", GREEDY_RGB, GREEDY_PX)
         self._executed = lines("executed", EXECUTED_RGB, EXECUTED_PX)
         self._highlight = lines("highlight", HIGHLIGHT_RGB, HIGHLIGHT_PX)
+        self._horizon = lines("horizon", (0, 0, 0), HORIZON_PX)
+        """Every drawn path past its chunk (the held last action), each in its path's colour."""
         self._ends = s.add_point_cloud(f"{root}/proposal_ends", np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8),
                                        point_size=0.012, point_shape="circle", visible=False)  # fmt: skip
         """Where each proposal leads: a dot at the end of its path, in its colour."""
@@ -187,6 +201,8 @@ class TraceView:
                 aspect=1.6,
             )
         with g.add_folder("System-2 proposals") as folder:
+            self.path_legend = g.add_markdown("")
+            """What the drawn paths cover (the chunk, then the held last action), for the chunk shown."""
             self.proposal_table = g.add_markdown("*no gated chunk at this step*")
             self.proposal_select = g.add_dropdown("Proposal", options=(NONE,), initial_value=NONE)
             self.prev_iter = g.add_button("Previous iteration", icon=viser.Icon.ARROW_LEFT)
@@ -311,17 +327,29 @@ class TraceView:
         self._hide_actions_plot()
         if c is None:
             self._executed.visible = self._greedy.visible = self._ghosts.visible = self._ends.visible = False
+            self._horizon.visible = False
+            self.path_legend.content = ""
             self.proposal_table.content = "*no chunk decided yet*"
             self.proposal_select.options = (NONE,)
             return
         start = self._decision_ee(c)
+        a = len(c.actions)
+        tails: list[tuple[np.ndarray, np.ndarray]] = []  # (held part [P, 3], rgb [3]) of every path drawn
+
+        def chunk_part(path: np.ndarray, rgb: np.ndarray) -> np.ndarray:
+            """Segments of ``path``'s chunk; its held part goes to ``tails``."""
+            head, tail = split_path(path + self.path_offset, a)
+            if tail is not None:
+                tails.append((tail, rgb))
+            return path_segments(head, start)
+
         if c.executed_path is not None:
-            self._executed.points = path_segments(c.executed_path + self.path_offset, start)
+            self._executed.points = chunk_part(c.executed_path, np.array(EXECUTED_RGB))
             self._executed.visible = True
         else:
             self._executed.visible = False
         if c.changed and c.greedy_path is not None:
-            self._greedy.points = path_segments(c.greedy_path + self.path_offset, start)
+            self._greedy.points = chunk_part(c.greedy_path, np.array(GREEDY_RGB))
             self._greedy.visible = True
         else:
             self._greedy.visible = False
@@ -330,9 +358,9 @@ class TraceView:
             weights = logp_weights(c.logp_new)
             segs, colors, ends = [], [], []
             for k in range(n):
-                seg = path_segments(c.ghost_paths[k] + self.path_offset, start)
                 base = ACCEPTED_RGB if c.accepted[k] else REJECTED_RGB
                 rgb = (base * (0.55 + 0.45 * weights[k])).clip(0, 255).astype(np.uint8)  # darker, never washed out
+                seg = chunk_part(c.ghost_paths[k], rgb)
                 segs.append(seg)
                 colors.append(np.broadcast_to(rgb, seg.shape).copy())
                 ends.append(rgb)
@@ -343,6 +371,14 @@ class TraceView:
             self._ghosts.visible = self._ends.visible = True
         else:
             self._ghosts.visible = self._ends.visible = False
+        if tails:
+            segs = [path_segments(tail, None) for tail, _ in tails]
+            self._horizon.points = np.concatenate(segs)
+            self._horizon.colors = np.concatenate([np.broadcast_to(np.asarray(rgb, np.uint8), seg.shape) for seg, (_, rgb) in zip(segs, tails)])
+            self._horizon.visible = True
+        else:
+            self._horizon.visible = False
+        self.path_legend.content = self.path_legend_markdown(c)
         if n:
             self.proposal_table.content = self.proposal_markdown(c)
             options = (NONE, *(proposal_label(c, k) for k in range(n)))
@@ -429,7 +465,7 @@ class TraceView:
 
     @property
     def highlighted_path(self) -> np.ndarray | None:
-        """``[A, 3]`` ghost path drawn highlighted (None when nothing is)."""
+        """``[T, 3]`` ghost path drawn highlighted, its held part included (None when nothing is)."""
         c = self.chunk
         if self.selected is None or c is None or c.ghost_paths is None:
             return None
@@ -462,6 +498,17 @@ class TraceView:
         threading.Thread(target=play, name="capsviz-rollout", daemon=True).start()
 
     # -- text ---------------------------------------------------------------------------------------
+
+    @staticmethod
+    def path_legend_markdown(c: ChunkDecided) -> str:
+        """What the paths drawn for ``c`` cover: its chunk (thick) and the held last action (thin)."""
+        a, held = len(c.actions), c.horizon_steps
+        if c.executed_path is None and c.ghost_paths is None:
+            return "*no predicted paths (recorded without lookahead)*"
+        if not held:
+            return f"paths: the chunk's {a} control steps"
+        return (f"paths: **thick** = the chunk's {a} control steps; **thin** = its last action held for {held} more "
+                f"(to {a + held} steps): an extrapolation under the physics, not the policy's next chunks")  # fmt: skip
 
     def proposal_markdown(self, c: ChunkDecided) -> str:
         rows = [(f"**chunk {c.chunk}** (step {c.step}): gate {c.gate_value:.3f} vs gamma {c.gamma:.3f}; "
