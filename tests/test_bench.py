@@ -39,3 +39,12 @@ def test_the_transformers_adapter_bench_prints_cached_and_uncached_costs_side_by
     out = capsys.readouterr().out
     for setting in ("greedy", "CAPS always-on N=5", "CAPS always-on N=10"):
         assert len(re.findall(rf"^{re.escape(setting)}\s+[12]\s+[\d.]+ ms\s+[\d.]+ ms\s+[\d.]+x$", out, re.M)) == 2, out
+
+
+def test_the_scale_bench_prints_the_resume_check_against_a_full_read(capsys: pytest.CaptureFixture[str]) -> None:
+    from capsviz.bench import scale
+
+    assert scale.main(["--episodes", "1", "--skip-ray", "--resume-episodes", "20"]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"local \(recorder in the loop's process\)\s+[\d.]+\s+[\d.]+", out), out
+    assert re.search(r"resume of 20 episodes, 18 complete .*\(18 found complete; .*read every file in full", out), out

@@ -230,6 +230,8 @@ def test_a_second_driver_on_the_same_run_directory_is_refused(ray_address: str, 
     (("--resume", "--backend", "local"), "--resume needs --backend ray"),
     (("--resume",), "holds no run to resume"),
     (("--device", "cuda", "--gpus-per-worker", "0"), "--gpus-per-worker 0"),
+    (("--address", "127.0.0.1:1"), "no Ray head node answers there"),
+    (("--address", "bogus"), "is not 'auto' or HOST:PORT"),
     (("--recorder", "loop"), "--recorder is for --backend local"),
 ])  # fmt: skip
 def test_bad_backend_options_get_one_line_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: tuple[str, ...],

@@ -247,7 +247,7 @@ class Pool:
         """Run ``jobs`` to the end; returns each label's timed seconds. ``is_done(job, index)``: whether an
         episode of a dead worker's job is complete after all (checked before it is run again)."""
         import ray
-        from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError, RayTaskError
+        from ray.exceptions import RayActorError, RayError, RayTaskError
 
         pending, idle = deque(jobs), list(range(len(self.actors)))
         running: dict[Any, tuple[int, Job, set[int]]] = {}
@@ -265,7 +265,7 @@ class Pool:
                     del running[gen]
                     idle.append(slot)
                     continue
-                except (ActorDiedError, ActorUnavailableError) as exc:
+                except RayActorError as exc:  # the worker died (or cannot be reached): a new one takes its place
                     self._replace(slot, exc)
                     del running[gen]
                     idle.append(slot)
@@ -276,9 +276,9 @@ class Pool:
                     continue
                 except RayTaskError as exc:
                     cause = exc.cause if isinstance(exc.cause, BaseException) else exc
-                    if isinstance(cause, RayActorError):
-                        raise
                     raise WorkerFailed(f"a worker failed: {type(cause).__name__}: {' '.join(str(cause).split())[:300]}") from None
+                except RayError as exc:  # e.g. no node can hold a worker (--gpus-per-worker beyond the cluster's GPUs)
+                    raise WorkerFailed(f"Ray: {type(exc).__name__}: {' '.join(str(exc).split())[:300]}") from None
                 if isinstance(item, EpisodeDone):
                     done.add(item.index)
                     on_episode(job, item)
@@ -287,7 +287,13 @@ class Pool:
         return seconds
 
     def _replace(self, slot: int, exc: BaseException) -> None:
+        import ray
+
         self.restarts += 1
+        try:  # one that is only unreachable must not go on holding its CPU (or GPU) beside its replacement
+            ray.kill(self.actors[slot], no_restart=True)
+        except Exception:  # already gone
+            pass
         if self.restarts > RESTARTS_PER_WORKER * len(self.actors):
             raise WorkerFailed(f"workers died {self.restarts} times (last: {' '.join(str(exc).split())[:200]}); stopping the run")
         self.actors[slot] = self._new()
@@ -513,15 +519,20 @@ def record_command(args: argparse.Namespace, backend: Backend, config: Any) -> i
     manifest = record_manifest(args.task, args.method, config, policy_name=str(args.policy or args.task),
                                scene=str(env_class(args.task).scene_file_for(scene)), seeds=seeds,
                                lookahead=not args.no_lookahead, cameras=args.cameras)  # fmt: skip
+    keys = episode_keys(manifest)
+    finished = existing is not None and existing.get("run_id") == manifest["run_id"] and existing.get("episodes") == len(keys) \
+        and len(complete_rows(args.out, keys)) == len(keys)  # a complete run: nothing to run, no cluster needed
+    if not finished:
+        try:  # before anything is written: a bad --address leaves nothing behind
+            connect(backend)
+        except Exception as exc:  # no cluster at --address, a bad address
+            where = f"--address {backend.address}" if backend.address else "--backend ray"
+            raise OptionError(f"{where}: cannot start or join a Ray cluster ({' '.join(str(exc).split())[:200]})") from None
     try:
         lock, resuming = open_run_dir(args.out, manifest, overwrite=args.overwrite, resume=args.resume)
     except RunDirError as exc:
         raise OptionError(str(exc)) from None
     try:
-        try:
-            connect(backend)
-        except Exception as exc:  # no cluster at --address, a bad address
-            raise OptionError(f"--address {backend.address}: cannot join a Ray cluster ({' '.join(str(exc).split())[:200]})") from None
         results, signum, skipped = record_distributed(manifest, config, args.out, backend, load_args=load_args_of(args),
                                                       scene=None if scene is None else str(scene), resuming=resuming,
                                                       progress=not args.quiet)  # fmt: skip

@@ -49,8 +49,8 @@ def check_backend_options(args: argparse.Namespace) -> Any:  # Backend | None
         raise OptionError(f"--gpus-per-worker must be a number from 0 to 64 (fractions allowed), got {args.gpus_per_worker!r}")
     if args.device == "cuda" and gpus == 0:
         raise OptionError("--device cuda with --gpus-per-worker 0: the workers would see no GPU; give --gpus-per-worker (e.g. 1 or 0.5)")
-    if args.address is not None and not args.address.strip():
-        raise OptionError("--address is empty; give 'auto' or a head node's address such as 10.0.0.1:6379")
+    if args.address is not None:
+        check_address(args.address)
     if getattr(args, "recorder", "process") != "process":
         raise OptionError("--recorder is for --backend local; Ray workers record in their own process")
     if importlib.util.find_spec("ray") is None:
@@ -60,3 +60,17 @@ def check_backend_options(args: argparse.Namespace) -> Any:  # Backend | None
     backend = Backend(address=args.address, workers=workers, gpus_per_worker=gpus, device=args.device)
     args.device = "cpu"
     return backend
+
+
+def check_address(address: str) -> None:
+    """``--address`` is ``auto``, a ``ray://`` client URL, or ``HOST:PORT`` where something listens (Ray
+    itself retries an address where nothing answers for minutes)."""
+    if address in ("auto",) or address.startswith("ray://"):
+        return
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise OptionError(f"--address {address!r} is not 'auto' or HOST:PORT of a Ray head node (such as 10.0.0.1:6379)")
+    from capsviz.apps.rerun_web import listening
+
+    if not listening(host.strip("[]"), int(port)):
+        raise OptionError(f"--address {address}: no Ray head node answers there; start one (ray start --head) or fix the address")

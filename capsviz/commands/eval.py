@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -51,14 +52,18 @@ def run(args: argparse.Namespace) -> int:
     from capsviz.apps.evaluate import DEFAULT_METHODS, eval_document, evaluate, format_table
 
     methods = methods or DEFAULT_METHODS
-    run_configs = None
+    run_configs, failed = None, ()
     if backend is not None:  # the episodes on Ray workers (gamma is still calibrated here)
-        from capsviz.apps.distributed import evaluate_configs_distributed, load_args_of
+        from capsviz.apps.distributed import WorkerFailed, evaluate_configs_distributed, load_args_of
 
-        run_configs = evaluate_configs_distributed(backend, load_args_of(args))
-    results, gamma, episodes = evaluate(args.task, policy, methods, args.episodes, n_mcmc=args.n_mcmc, alpha=args.alpha,
-                                        gamma=args.gamma, gate=args.gate, target_rate=args.trigger_rate, seed=args.seed,
-                                        scene=scene, run_configs=run_configs)  # fmt: skip
+        run_configs, failed = evaluate_configs_distributed(backend, load_args_of(args)), (WorkerFailed,)
+    try:
+        results, gamma, episodes = evaluate(args.task, policy, methods, args.episodes, n_mcmc=args.n_mcmc, alpha=args.alpha,
+                                            gamma=args.gamma, gate=args.gate, target_rate=args.trigger_rate, seed=args.seed,
+                                            scene=scene, run_configs=run_configs)  # fmt: skip
+    except failed as exc:  # a Ray worker failed: one line
+        print(f"capsviz eval: error: {exc}", file=sys.stderr)
+        return 1
     print(format_table(args.task, results, gamma, scene, gate=args.gate))
     text = json.dumps(eval_document(args.task, results, gamma, episodes, scene=scene, gate=args.gate), indent=2, allow_nan=False)
     if args.json is not None:
