@@ -186,6 +186,9 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("inspect-connect-not-a-url", ["inspect", "{run}", "--connect", "localhost:9876"]),
     ("inspect-review-of-a-deleted-scene", ["inspect", "{orphan}/episode_0000.rrd"]),
     ("inspect-host-not-an-address", ["inspect", "{run}", "--host", "example.invalid"]),
+    ("inspect-explanations-missing", ["inspect", "{run}", "--summary", "--explanations", "{new}"]),
+    ("inspect-explanations-is-file", ["inspect", "{run}", "--summary", "--explanations", "{file}"]),
+    ("inspect-explanations-empty", ["inspect", "{run}", "--summary", "--explanations", "{folder}"]),
     ("inspect-rerun-port-busy", ["inspect", "{run}", "--rerun", "--web-port", "{busy_port}", "--grpc-port", "{free_port}"]),
     # pivotal
     ("pivotal-decisions-0", ["pivotal", "--decisions", "0"]),

@@ -101,6 +101,8 @@ def test_the_pivotal_window_is_the_chunk_where_the_planted_losing_branch_was_tak
     x = explain_episode(rec, policy, samples=16)
     assert x.deterministic and x.pivotal_chunk is not None
     assert x.pivotal_chunk.chunk == k
+    assert x.chunks[x.located].chunk == k  # bisection on own success probability located it
+    assert x.total_chunks == len(starts) and len(x.chunks) <= 1 + int(np.ceil(np.log2(x.total_chunks)))
     pivot = x.pivotal_chunk
     assert pivot.executed.value.p == 0.0 and pivot.best.value.p == 1.0 and pivot.regret == 1.0
     assert pivot.best.label.startswith("sample")  # a sampled "left" chunk
@@ -165,3 +167,29 @@ def test_explain_of_a_recorded_fork_episode_prints_json_and_writes_its_outputs_w
     assert path.read_bytes() == before
     assert main(["explain", str(path), "--samples", "2", "--out", str(out)]) == 2  # never overwrites
     assert "exists" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("chunks", [1, 2, 5, 7, 20, 30, 64, 100])
+def test_bisection_locates_a_planted_drop_with_one_plus_log2_chunks_probes(chunks: int) -> None:
+    import math
+
+    from capsviz.explain.analysis import locate_drop
+
+    for k in sorted({0, chunks // 3, chunks - 1}):
+        probed: list[int] = []
+
+        def probe(pos: int) -> float:
+            probed.append(pos)
+            return 0.4 if pos <= k else 0.0  # success still possible up to chunk k, lost after it
+
+        assert locate_drop(chunks, probe=probe, outcome=0.0) == k
+        assert len(probed) == len(set(probed)) <= 1 + math.ceil(math.log2(chunks)) if chunks > 1 else probed == [0]
+
+
+def test_bisection_follows_the_larger_drop_and_finds_a_late_loss_of_a_success_recording() -> None:
+    from capsviz.explain.analysis import locate_drop
+
+    values = [0.9, 0.9, 0.5, 0.5, 0.5, 0.45, 0.45, 0.45]  # the big drop is across chunk 1
+    assert locate_drop(len(values), probe=values.__getitem__, outcome=0.4) == 1
+    assert locate_drop(4, probe=lambda pos: 1.0, outcome=0.0) == 3  # certain until the last chunk failed
+    assert locate_drop(0, probe=lambda pos: 1.0, outcome=0.0) is None

@@ -1,6 +1,9 @@
 """Browse saved recordings in the viser view: scrub steps, jump between gated chunks and drift events, and
 review the System-2 proposals of any gated chunk. Two recordings are shown side by side, driven by one
-slider, with a jump to the step where their executed actions first diverge.
+slider, with a jump to the step where their executed actions first diverge. Branch recordings
+(``capsviz branch``) opened with their parent are drawn in the parent's scene from the branch point,
+coloured by outcome; an episode's explanation (``capsviz explain``) is a panel with a marker in the scene
+at its pivotal chunk.
 
 The view code is the live app's ``TraceView``; here it is fed ``EpisodeTrace``s read from ``.rrd`` files
 (``capsviz.trace.rrd``) instead of the running loop.
@@ -18,6 +21,8 @@ import viser
 from capsviz.inspect.compare import Divergence
 from capsviz.trace import EpisodeTrace
 from capsviz.viewer import TraceView
+from capsviz.viewer.branches import BranchOverlay, branch_legend, children_of
+from capsviz.viewer.explain_panel import ExplainPanel
 
 SIDE_BY_SIDE_GAP = 1.25
 """Second scene's x offset in compare mode, in units of the first scene's extent."""
@@ -52,6 +57,12 @@ class ReviewApp:
     """Compare mode: first step where the two recordings' executed actions differ (or one has ended)."""
     pivotal: list[str] = field(default_factory=list)
     """Per trace, its pivotal window in one line ("" when it has no explanation; ``capsviz explain``)."""
+    explanations: list[dict[str, Any] | None] = field(default_factory=list)
+    """Per trace, its explanation (``capsviz explain``'s JSON document) or None."""
+    overlays: list[BranchOverlay] = field(default_factory=list)
+    """Per view, the branch paths of the trace it shows."""
+    panel: ExplainPanel | None = None
+    """The explanation of the (first) trace shown."""
     current: int = 0
     """Index of the trace shown (in single mode)."""
     step: int = 0
@@ -81,9 +92,22 @@ class ReviewApp:
         self.current = index
         trace = self.traces[index]
         self.views[0].set_trace(trace)
+        self.refresh_overlays()
         slider = self.gui["slider"]
         slider.max = max(trace.n_steps - 1, 1)
         self.show(0)
+
+    def refresh_overlays(self) -> None:
+        """Each view's branch paths and the explanation panel, for the traces now shown."""
+        for view, overlay, trace in zip(self.views, self.overlays, self.shown()):
+            overlay.show(children_of(trace, self.traces), offset=view.path_offset)
+        if "branches" in self.gui:
+            self.gui["branches"].content = "  \n".join(filter(None, (branch_legend(o.children) for o in self.overlays))) or \
+                "*no branch recordings of this episode opened (`capsviz branch REC --chunk K --out DIR`, then open REC and DIR together)*"
+        if self.panel is not None:
+            first = self.shown()[0]
+            doc = self.explanations[self.traces.index(first)] if self.explanations else None
+            self.panel.show(doc, first, offset=self.views[0].path_offset)
 
     def gated_steps(self) -> list[int]:
         trace = self.shown()[0]
@@ -127,6 +151,7 @@ def serve_traces(
     port: int = 8080,
     drift: Sequence[Sequence[Any]] | None = None,
     compare: Divergence | None = None,
+    explanations: Sequence[dict[str, Any] | None] | None = None,
     print_fn: Callable[[str], None] = print,
     block: bool = True,
 ) -> ReviewApp:
@@ -137,6 +162,10 @@ def serve_traces(
             ``pivotal`` event (``find_drift_events`` given an explanation) is also named in the panel.
         compare: the first two traces' ``capsviz.inspect.compare`` result: show them side by side (one
             slider) with a jump to where they diverge, instead of one trace at a time.
+        explanations: per trace, its explanation (``capsviz explain``'s JSON) or None: the explain panel.
+
+    Branch recordings among ``traces`` are drawn in their parent's scene; the first episode shown is the
+    first one that has branches among ``traces`` (else the first).
     """
     if not traces:
         raise ValueError("no recordings to show")
@@ -158,13 +187,17 @@ def serve_traces(
     else:
         views = [TraceView(server)]
     pivotal = [next((e.describe() for e in events if getattr(e, "kind", "") == "pivotal"), "") for events in drift] if drift else []
-    app = ReviewApp(server, traces, views, url, drift_steps, compare.step if compare is not None else None, pivotal)
+    app = ReviewApp(server, traces, views, url, drift_steps, compare.step if compare is not None else None, pivotal,
+                    list(explanations) if explanations is not None else [None] * len(traces))  # fmt: skip
+    app.overlays = [BranchOverlay(server, root=view.root) for view in views]
+    if compare is None:
+        app.current = next((i for i, t in enumerate(traces) if children_of(t, traces)), 0)
     g = server.gui
-    longest = max(t.n_steps for t in (traces[:2] if compare is not None else traces[:1]))
+    longest = max(t.n_steps for t in app.shown())
     with g.add_folder("Recording", order=-10):
         if compare is None and len(traces) > 1:
             labels = tuple(episode_label(i, t) for i, t in enumerate(traces))
-            episode = g.add_dropdown("Episode", options=labels, initial_value=labels[0])
+            episode = g.add_dropdown("Episode", options=labels, initial_value=labels[app.current])
 
             @episode.on_update
             def _(_: viser.GuiEvent) -> None:
@@ -183,6 +216,21 @@ def serve_traces(
                     app.show(app.divergence)
 
         app.gui["where"] = g.add_markdown("")
+    with g.add_folder("Branches", order=-6):
+        show_branches = g.add_checkbox("Show branch paths", initial_value=True)
+        app.gui["branches"] = g.add_markdown("")
+
+    @show_branches.on_update
+    def _(_: viser.GuiEvent) -> None:
+        for overlay in app.overlays:
+            overlay.set_enabled(bool(show_branches.value))
+
+    app.panel = panel = ExplainPanel(server, root=views[0].root)
+
+    @panel.jump.on_click
+    def _(_: viser.GuiEvent) -> None:
+        if panel.pivotal_step is not None:
+            app.show(panel.pivotal_step)
 
     @slider.on_update
     def _(_: viser.GuiEvent) -> None:
@@ -199,6 +247,7 @@ def serve_traces(
 
     for view, trace in zip(views, app.shown()):
         view.set_trace(trace)
+    app.refresh_overlays()
     app.show(0)
     print_fn(f"viser view: {url}")
     if not loopback:

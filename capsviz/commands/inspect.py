@@ -41,6 +41,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                              "explain_<episode>.json/.png/.rrd beside it; the report (--summary by default) then shows "
                              "each one's pivotal window")  # fmt: skip
     parser.add_argument("--samples", type=int, default=32, metavar="S", help="explain's branches per chunk with --explain (default 32)")
+    parser.add_argument("--explanations", type=Path, default=None, metavar="DIR",
+                        help="read the episodes' explanations from DIR (what capsviz explain REC --out DIR wrote; matched "
+                             "by recording id) before looking beside each recording; with --explain, write them there")  # fmt: skip
     rerun = parser.add_mutually_exclusive_group()
     rerun.add_argument("--rerun", "--serve", action="store_true", dest="rerun",
                        help="serve the recordings in Rerun's web viewer instead (--serve is the same)")  # fmt: skip
@@ -76,6 +79,17 @@ def run(args: argparse.Namespace) -> int:
         args.host = check_host(args.host)
     except OptionError as exc:
         return fail(str(exc))
+    explanations = None
+    if args.explanations is not None:
+        if args.explanations.exists() and not args.explanations.is_dir():
+            return fail(f"--explanations {args.explanations}: not a directory; pass the directory given to capsviz explain --out")
+        if not args.explain:
+            from capsviz.inspect.sidecar import explanation_index
+
+            try:
+                explanations = explanation_index(args.explanations)
+            except ValueError as exc:
+                return fail(str(exc))
     if args.port is not None:  # the old name of the one port each view serves its page on
         args.web_port, args.viser_port = (args.port, args.viser_port) if args.rerun else (args.web_port, args.port)
     try:
@@ -84,6 +98,9 @@ def run(args: argparse.Namespace) -> int:
         files = [Path(t.source) for t in traces if t.source.endswith(".rrd")]  # what --rerun serves
     except RecordingError as exc:
         return fail(str(exc))
+    if explanations is not None and not any(t.recording_id in explanations for t in traces):
+        return fail(f"--explanations {args.explanations}: none of its {len(explanations)} explanation(s) is of these "
+                    "recordings (matched by recording id); pass the directory explain --out wrote for them")  # fmt: skip
     for warning in [*problems, *(w for trace in traces for w in trace.warnings)]:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)
     divergence = None
@@ -113,7 +130,15 @@ def run(args: argparse.Namespace) -> int:
         code = _explain(traces, args)
         if code:
             return code
+        if args.explanations is not None and any(args.explanations.glob("explain_*.json")):  # none: nothing failed
+            from capsviz.inspect.sidecar import explanation_index
+
+            try:
+                explanations = explanation_index(args.explanations)
+            except ValueError as exc:
+                return fail(str(exc))
         args.summary = args.summary or (args.json is None and args.plots is None)
+    args.explanation_index = explanations
     if args.rerun:
         return serve_rerun(files, args.host, args.web_port, args.grpc_port)
     if not (args.summary or args.json is not None or args.plots is not None):
@@ -126,7 +151,7 @@ def _report(traces: list[Any], args: argparse.Namespace, divergence: Any) -> int
 
     from capsviz.inspect import format_report, report_dict, summarize_run
 
-    run_summary = summarize_run(traces)
+    run_summary = summarize_run(traces, explanations=args.explanation_index)
     if args.summary:
         print(format_report(run_summary, worst=args.worst), file=sys.stderr if str(args.json) == "-" else sys.stdout)
     if args.json is not None:
@@ -152,21 +177,31 @@ def _report(traces: list[Any], args: argparse.Namespace, divergence: Any) -> int
 
 
 def _explain(traces: list[Any], args: argparse.Namespace) -> int:
-    """``capsviz explain REC --samples S --out <REC's directory>`` for every failed recorded episode without
-    an explanation beside it (``capsviz.inspect.sidecar``); its table goes to stderr when stdout is --json."""
+    """``capsviz explain REC --samples S --out <REC's directory, or --explanations DIR>`` for every failed
+    recorded episode without an explanation there (``capsviz.inspect.sidecar``); its table goes to stderr
+    when stdout is --json."""
     import contextlib
 
     from capsviz.commands import explain
-    from capsviz.inspect.sidecar import explanation_path
+    from capsviz.inspect.sidecar import explanation_index, explanation_path
 
+    have: set[str] = set()
+    if args.explanations is not None and args.explanations.is_dir() and any(args.explanations.glob("explain_*.json")):
+        try:
+            have = set(explanation_index(args.explanations))
+        except ValueError as exc:
+            return fail(str(exc))
+    where = lambda rec: args.explanations if args.explanations is not None else rec.parent  # noqa: E731
     todo = [Path(t.source) for t in traces if t.source.endswith(".rrd") and t.ended is not None and not t.ended.success
-            and not explanation_path(t.source).exists()]  # fmt: skip
+            and t.recording_id not in have
+            and not (where(Path(t.source)) / explanation_path(t.source).name).exists()]  # fmt: skip
     out = sys.stderr if str(args.json) == "-" else sys.stdout
     for rec in todo:
-        print(f"explaining {rec} (S = {args.samples}): capsviz explain {rec} --samples {args.samples} --out {rec.parent}", file=sys.stderr)
+        print(f"explaining {rec} (S = {args.samples}): capsviz explain {rec} --samples {args.samples} --out {where(rec)}",
+              file=sys.stderr)  # fmt: skip
         with contextlib.redirect_stdout(out):
             code = explain.run(argparse.Namespace(target=rec, samples=args.samples, summary=False, json=False,
-                                                  out=rec.parent, all=False, policy=None))  # fmt: skip
+                                                  out=where(rec), all=False, policy=None))  # fmt: skip
         if code:
             return code
     return 0
@@ -187,14 +222,15 @@ def _serve_review(traces: list[Any], args: argparse.Namespace, divergence: Any) 
                         "needs it (--summary, --json, --plots and --rerun do not)")  # fmt: skip
     from capsviz.inspect.sidecar import read_explanation
 
-    drift = []
-    for t in traces:  # the pivotal window of an explained episode (explain_<stem>.json beside it) is one of its events
+    drift, docs = [], []
+    for t in traces:  # the pivotal window of an explained episode (--explanations, or beside it) is one of its events
         try:
-            drift.append(find_drift_events(t, explanation=read_explanation(t)))
+            docs.append(read_explanation(t, index=args.explanation_index))
         except ValueError as exc:
             print(f"{PROG}: warning: {exc}", file=sys.stderr)
-            drift.append(find_drift_events(t))
-    serve_traces(traces, host=args.host, port=args.viser_port, drift=drift, compare=divergence)
+            docs.append(None)
+        drift.append(find_drift_events(t, explanation=docs[-1]))
+    serve_traces(traces, host=args.host, port=args.viser_port, drift=drift, compare=divergence, explanations=docs)
     return 0
 
 

@@ -1,17 +1,21 @@
-"""``explain_episode``: the value of every recorded decision of an episode, measured by branching, and its
-pivotal window.
+"""``explain_episode``: the value of the recorded decisions of an episode, measured by branching, and its
+pivotal window, at a cost linear in S and O(T log T) in the episode's T chunks.
 
-At every chunk K (state s_K, restored as ``capsviz.replay`` does) it runs, to the episode's end and all
-batched together:
+**Locating** (bisection on success probability): own(K), the success probability from the recorded state s_K
+under the policy's own sampling (S branches at temperature 1 from K to the episode's end), is estimated at
+chunk 0; own after the last chunk is the recorded outcome. With [lo, hi] = [0, T], explain probes
+m = (lo + hi) // 2 and keeps the half across which own dropped more (the later half on a tie) until
+hi = lo + 1: chunk lo, the **located chunk**, is one across which own dropped. That probes
+1 + ceil(log2 T) chunks instead of all T.
 
-- **own**: S branches under the policy's own sampling (temperature 1 at every chunk from K on): the success
-  probability from s_K under the policy itself;
+**Valuing** (at every probed chunk K, all batched together, each branch to the episode's end):
+
 - **method**: S branches under the recorded method with fresh decoder seeds (when that method is random;
   for a deterministic one it is the executed chunk's value);
 - the **executed** chunk, then the recorded method (once when that is deterministic, else S times);
 - the alternatives at K, each followed by the recorded method: the **greedy** chunk and every distinct
   recorded System-2 **proposal** (R times each), **S chunks sampled** from the policy at temperature 1,
-  and **System 2 forced**: S decisions of the recorded settings with the gate forced open (for a greedy
+  and **System 2 forced**: S decisions of the recorded settings with the gate forced open (for a greedy or sampled
   recording: ``caps_always`` with its alpha and N).
 
 The value of an alternative is its branches' success fraction (a Wilson 95 % interval with it). When the
@@ -20,9 +24,10 @@ otherwise the sampled chunks are pooled into one ("a chunk sampled at T = 1"), s
 does not count as a better chunk. System 2 forced is pooled always.
 
 **Regret** at K: the best alternative's value minus the executed chunk's (0 when none is better). The
-**pivotal window** is the chunk of largest regret; among chunks tied at that regret, the one across which
-the policy's own success probability dropped most (own(K) - own(K + 1), with own after the last chunk the
-recorded outcome), then the latest. No pivotal window when no chunk has a positive regret.
+**pivotal window** is the probed chunk of largest regret; among probed chunks tied at that regret, the
+located chunk, then the one across which own dropped most to the next probed chunk (own(K) - own(next),
+with own after the last chunk the recorded outcome), then the latest. No pivotal window when no probed
+chunk has a positive regret. Chunks not probed have no values (``Explanation.chunks`` lists the probed ones).
 """
 
 from __future__ import annotations
@@ -110,11 +115,16 @@ class Explanation:
     system2_method: str
     """What "System 2 forced" ran: the recorded settings with the gate open, or ``caps_always``."""
     chunks: list[ChunkValue] = field(default_factory=list)
+    """The probed chunks, in chunk order."""
     pivotal: int | None = None
     """Index into ``chunks`` of the pivotal window (None: no decision lost anything)."""
     branches: int = 0
     """Branches run in all (under a deterministic method, equal chunks at one chunk index run once)."""
     seconds: float = 0.0
+    total_chunks: int = 0
+    """Chunks the episode decided (``chunks`` holds the probed ones)."""
+    located: int | None = None
+    """Index into ``chunks`` of the chunk the bisection located (None without chunks)."""
 
     @property
     def pivotal_chunk(self) -> ChunkValue | None:
@@ -129,21 +139,36 @@ def explain_episode(
     batch_size: int = 512,
     progress: Callable[[str], None] | None = None,
 ) -> Explanation:
-    """Branch every chunk of ``rec`` (see the module docstring) and name its pivotal window."""
+    """Locate by bisection and value the probed chunks of ``rec`` (the module docstring); name its pivotal window."""
     start = time.perf_counter()
     method, config = rec.config_at(0)
     deterministic = config.method == "greedy" or config.gate == "never"
     repeats = 1 if deterministic else max(1, samples // 4)
     forced, forced_name = _system2_config(method, config)
-    chunks = [c for c in rec.chunks if c.step < rec.trace.n_steps]
-    states = np.stack([rec.trace.steps[c.step].state for c in chunks])  # [K, S] observations at each decision
+    recorded = [c for c in rec.chunks if c.step < rec.trace.n_steps]
+    success = None if rec.trace.ended is None else rec.trace.ended.success
     say = progress or (lambda _: None)
+    pool: list = []  # environments shared by every batch of branches
+
+    own: dict[int, Estimate] = {}  # chunk position -> own(K)
+
+    def probe(pos: int) -> None:
+        branches = [Branch(recorded[pos].chunk, None, branch_key(rec.seed, recorded[pos].chunk, i, "own"), "own")
+                    for i in range(samples)]  # fmt: skip
+        ended = run_branches(rec, policy, preset("sample"), branches, method="sample", batch_size=batch_size, pool=pool)
+        own[pos] = _estimate([int(e.success) for e in ended])
+
+    located = locate_drop(len(recorded), probe=lambda pos: (probe(pos), own[pos].p)[1], outcome=float(bool(success)),
+                          progress=say)  # fmt: skip
+    positions = sorted(own)
+    chunks = [recorded[pos] for pos in positions]
+    states = np.stack([rec.trace.steps[c.step].state for c in chunks]) if chunks else np.zeros((0, 0))  # [P, S] observations
 
     say(f"deciding {len(chunks)} x {samples} sampled and System-2 chunks")
     sampled = _decide_at(policy, rec, chunks, states, preset("sample"), samples, "sample", batch_size)
     system2 = _decide_at(policy, rec, chunks, states, forced, samples, "system2", batch_size)
 
-    plan: list[tuple[int, str, int]] = []  # per branch of the recorded method: (chunk position, option, index)
+    plan: list[tuple[int, str, int]] = []  # per branch of the recorded method: (probe index, option, index)
     branches: list[Branch] = []
 
     def add(pos: int, option: str, first: ChunkDecided | None, count: int, index: int = 0) -> None:
@@ -165,25 +190,20 @@ def explain_episode(
             add(pos, "sample", sampled[pos][i], 1, i)
             add(pos, "system2", system2[pos][i], 1, i)
     unique, where = _unique_branches(branches, deterministic)
-    say(f"running {len(unique)} branches under {method} ({len(branches)} before merging equal ones)")
-    pool: list = []  # environments shared by every batch of branches
-    ended = run_branches(rec, policy, config, unique, method=method, batch_size=batch_size, pool=pool)
+    say(f"running {len(unique)} branches under {method} at {len(chunks)} probed chunks ({len(branches)} before merging equal ones)")
+    ended = run_branches(rec, policy, config, unique, method=method, batch_size=batch_size, pool=pool) if unique else []
     ended = [ended[k] for k in where]
-    say(f"running {len(chunks) * samples} branches under the policy's own sampling")
-    own_branches = [Branch(c.chunk, None, branch_key(rec.seed, c.chunk, i, "own"), "own") for c in chunks for i in range(samples)]
-    own_ended = run_branches(rec, policy, preset("sample"), own_branches, method="sample", batch_size=batch_size, pool=pool)
 
     wins: dict[tuple[int, str, int], list[int]] = {}
     for key, e in zip(plan, ended, strict=True):
         wins.setdefault(key, []).append(int(e.success))
     logps = _chunk_log_probs(policy, rec, chunks, states, distinct, sampled)
 
-    out = Explanation(str(rec.path), rec.trace.recording_id, rec.task, rec.seed, method,
-                      None if rec.trace.ended is None else rec.trace.ended.success, rec.trace.n_steps, samples, repeats,
-                      deterministic, forced_name, branches=len(unique) + len(own_branches))  # fmt: skip
+    out = Explanation(str(rec.path), rec.trace.recording_id, rec.task, rec.seed, method, success, rec.trace.n_steps,
+                      samples, repeats, deterministic, forced_name, branches=len(unique) + samples * len(chunks),
+                      total_chunks=len(recorded))  # fmt: skip
     for pos, c in enumerate(chunks):
         est = lambda option, index=0: _estimate(wins.get((pos, option, index), []))  # noqa: E731
-        own = _estimate([int(e.success) for e in own_ended[pos * samples : (pos + 1) * samples]])
         executed = Option("executed", est("executed"), logps[pos]["executed"])
         options = [Option(label, est(label), logps[pos][label]) for label in distinct[pos]]
         sample_values = [est("sample", i) for i in range(samples)]
@@ -196,23 +216,50 @@ def explain_episode(
         method_value = executed.value if deterministic else est("method")
         ranked = sorted({round(v, 9) for v in logps[pos]["distinct"]}, reverse=True)
         rank = 1 + sum(v > round(executed.logp, 9) for v in ranked)
-        out.chunks.append(ChunkValue(c.chunk, c.step, c.gate_value, c.gamma, c.gate_fired, own, method_value, executed,
-                                     options, forced_value, rank, len(ranked)))  # fmt: skip
-    out.pivotal = pivotal_window(out.chunks, out.success)
+        out.chunks.append(ChunkValue(c.chunk, c.step, c.gate_value, c.gamma, c.gate_fired, own[positions[pos]], method_value,
+                                     executed, options, forced_value, rank, len(ranked)))  # fmt: skip
+    out.located = None if located is None else positions.index(located)
+    out.pivotal = pivotal_window(out.chunks, success, located=out.located)
     out.seconds = time.perf_counter() - start
     return out
 
 
-def pivotal_window(chunks: list[ChunkValue], success: bool | None) -> int | None:
-    """Index of the pivotal window among ``chunks`` (the module docstring's rule), None without regret."""
+def locate_drop(chunks: int, *, probe: Callable[[int], float], outcome: float,
+                progress: Callable[[str], None] | None = None) -> int | None:  # fmt: skip
+    """Bisection for a chunk across which the success probability dropped: ``probe(K)`` estimates it at chunk
+    K (called once per probed chunk), ``outcome`` is its value after the last chunk (the recorded outcome).
+    Probes chunk 0 and then ``m = (lo + hi) // 2`` of [lo, hi] = [0, ``chunks``], keeping the half across
+    which it dropped more (the later one on a tie), until hi = lo + 1; returns lo (None without chunks).
+    1 + ceil(log2 ``chunks``) probes."""
+    if chunks <= 0:
+        return None
+    say = progress or (lambda _: None)
+    values = {0: probe(0), chunks: outcome}
+    lo, hi = 0, chunks
+    while hi - lo > 1:
+        m = (lo + hi) // 2
+        say(f"bisection: probing chunk {m} of [{lo}, {hi}]")
+        values[m] = probe(m)
+        left, right = _drop(values[lo], values[m]), _drop(values[m], values[hi])
+        lo, hi = (m, hi) if right >= left else (lo, m)
+    return lo
+
+
+def _drop(before: float, after: float) -> float:
+    return -math.inf if math.isnan(before) or math.isnan(after) else before - after
+
+
+def pivotal_window(chunks: list[ChunkValue], success: bool | None, *, located: int | None = None) -> int | None:
+    """Index of the pivotal window among ``chunks`` (the probed chunks, in order; the module docstring's rule),
+    None without regret. ``located``: index of the chunk the bisection located, first among ties."""
     regrets = [c.regret for c in chunks]
     if not regrets or max(regrets) <= 0:
         return None
     top = max(regrets)
     after = [c.own.p for c in chunks[1:]] + [float(bool(success))]
-    drops = [c.own.p - a if not (math.isnan(c.own.p) or math.isnan(a)) else -math.inf for c, a in zip(chunks, after)]
+    drops = [_drop(c.own.p, a) for c, a in zip(chunks, after)]
     tied = [i for i, r in enumerate(regrets) if r >= top - 1e-12]
-    return max(tied, key=lambda i: (drops[i], i))
+    return max(tied, key=lambda i: (i == located, drops[i], i))
 
 
 def _unique_branches(branches: list[Branch], deterministic: bool) -> tuple[list[Branch], list[int]]:
@@ -237,9 +284,9 @@ def _unique_branches(branches: list[Branch], deterministic: bool) -> tuple[list[
 
 
 def _system2_config(method: str, config: CapsConfig) -> tuple[CapsConfig, str]:
-    """System 2 forced: the recorded settings with the gate open; a greedy recording has no System 2, so
-    ``caps_always`` with its alpha and N."""
-    if config.method == "greedy":
+    """System 2 forced: the recorded settings with the gate open; a greedy or sampled recording has no
+    System 2, so ``caps_always`` with its alpha and N."""
+    if config.method in ("greedy", "sample"):
         return preset("caps_always", alpha=config.alpha, n_mcmc=max(config.n_mcmc, 1)), "caps_always"
     return config.with_(gate="always"), f"{method} with the gate forced open"
 

@@ -1,10 +1,12 @@
 """How well drift events find the pivotal window: precision and recall against ``capsviz explain``.
 
 Run: ``python -m capsviz.explain.drift_study --task fork --pivots docs/explain-fork-greedy.jsonl`` or
-``python -m capsviz.explain.drift_study --task sequential --seeds 400 --samples 8``. Runs seeds 0 .. N-1
-under greedy (batched), keeps the failed episodes, takes each one's pivotal window from ``--pivots`` (the
-per-episode lines of ``capsviz.explain.fork_study``, whose ``pivotal`` is a chunk index) or else explains
-it, and scores three detectors on the same traces:
+``python -m capsviz.explain.drift_study --task sequential --method sample --failures 100 --samples 4 --log FILE``.
+Runs seeds 0, 1, ... under the method (greedy, or ``sample``: temperature 1 at every chunk, which fails far
+more often than greedy where the shipped policies rarely fail greedily), batched, until ``--failures``
+episodes failed (or ``--seeds`` seeds ran); takes each failed episode's pivotal window from ``--pivots``
+(the per-episode lines of ``capsviz.explain.fork_study``, whose ``pivotal`` is a chunk index) or else
+explains it, and scores three detectors on the same traces:
 
 - **before**: ``capsviz/inspect/drift.py`` as of commit ``BEFORE_COMMIT`` (stall and regress on progress),
   read from git history;
@@ -13,7 +15,9 @@ it, and scores three detectors on the same traces:
 
 An event **hits** when its first step is within ``WINDOW_STEPS`` steps of the pivotal chunk's first step.
 Precision: hitting events / all events, over the episodes that have a pivotal window. Recall: those
-episodes with at least one hitting event / all of them.
+episodes with at least one hitting event / all of them. ``--log`` writes one JSON line per failed episode
+(seed, end reason, pivotal step, each detector's event steps); ``--score LOG`` scores such a file again
+(also one cut short).
 """
 
 from __future__ import annotations
@@ -63,14 +67,47 @@ def _fmt(s: dict[str, Any]) -> str:
     return f"precision {p} ({s['hits']}/{s['events']} events), recall {r} ({s['found']}/{s['episodes']} episodes)"
 
 
+def score_log(path: Path) -> dict[str, dict[str, Any]]:
+    """Per detector, ``score`` over the lines of a ``--log`` file that have a pivotal window."""
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    rows = [r for r in rows if r.get("pivotal_step") is not None]
+    return {name: score([(r["pivotal_step"], r[name]) for r in rows]) for name in DETECTORS}
+
+
+DETECTORS = ("before", "today", "with explain")
+
+
+def _print_scores(header: str, scores: dict[str, dict[str, Any]]) -> None:
+    print(header)
+    for name in DETECTORS:
+        print(f"  {name:<13} {_fmt(scores[name])}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", default="fork", choices=("fork", "sequential", "stack"))
-    parser.add_argument("--seeds", type=int, default=400, help="seeds 0..N-1 are run (default 400)")
+    parser.add_argument("--method", default="greedy", choices=("greedy", "sample"), help="the recorded method (default greedy)")
+    parser.add_argument("--seeds", type=int, default=400, help="at most seeds 0..N-1 are run (default 400)")
+    parser.add_argument("--failures", type=int, default=None, help="stop once this many episodes failed (default: all seeds)")
     parser.add_argument("--pivots", type=Path, default=None, help="per-episode JSON lines with seed and pivotal chunk")
     parser.add_argument("--samples", type=int, default=8, help="explain's S when there is no --pivots")
     parser.add_argument("--batch", type=int, default=50)
+    parser.add_argument("--log", type=Path, default=None, help="write one JSON line per failed episode here")
+    parser.add_argument("--score", type=Path, default=None, metavar="LOG", help="only score a --log file again")
     args = parser.parse_args(argv)
+    if args.score is not None:
+        if not args.score.is_file():
+            parser.error(f"--score {args.score}: no such file")
+        rows = [json.loads(line) for line in args.score.read_text().splitlines() if line.strip()]
+        _print_scores(f"{args.score}: {len(rows)} failed episodes, {sum(r.get('pivotal_step') is not None for r in rows)} with a "
+                      f"pivotal window; a drift event within {WINDOW_STEPS} steps of its first step:", score_log(args.score))  # fmt: skip
+        return 0
+    if args.seeds < 1 or (args.failures is not None and args.failures < 1) or not 1 <= args.samples <= 10_000 or args.batch < 1:
+        parser.error("--seeds, --failures, --samples and --batch must be positive (--samples at most 10000)")
+    if args.log is not None and args.log.exists():
+        parser.error(f"--log {args.log} exists; pass a new file")
+
+    import collections
 
     import torch
 
@@ -91,43 +128,55 @@ def main(argv: list[str] | None = None) -> int:
         pivots = {r["seed"]: r["pivotal"] for r in map(json.loads, filter(str.strip, args.pivots.read_text().splitlines()))}
     policy = load_policy(args.task)
     scene = make_env(args.task).scene_file
-    failed = []
+    wanted = args.failures or args.seeds
+    log = args.log.open("w") if args.log is not None else None
+    rows: dict[str, list[tuple[int, list[int]]]] = {name: [] for name in DETECTORS}
+    unexplained, failed, reasons, ran = [], 0, collections.Counter(), 0
     for first in range(0, args.seeds, args.batch):
+        if failed >= wanted:
+            break
         seeds = list(range(first, min(first + args.batch, args.seeds)))
         collector = TraceCollector()
-        loop = ControlLoop(args.task, policy, preset("greedy"), seeds, sinks=[collector], method="greedy", scene=scene)
+        loop = ControlLoop(args.task, policy, preset(args.method), seeds, sinks=[collector], method=args.method, scene=scene)
         while not loop.done:
             loop.step()
-        failed += [(seed, t) for seed, t in zip(seeds, (collector.traces[i] for i in range(len(seeds)))) if not t.ended.success]
-    print(f"{args.task}, greedy: {len(failed)} failed of {args.seeds} seeds (0..{args.seeds - 1})", file=sys.stderr)
-    rows: dict[str, list[tuple[int, list[int]]]] = {"before": [], "today": [], "with explain": []}
-    unexplained = []
-    for seed, trace in failed:
-        if pivots is not None:
-            if seed not in pivots:
-                unexplained.append(seed)
+        ran = seeds[-1] + 1
+        for i, seed in enumerate(seeds):
+            trace = collector.traces[i]
+            if trace.ended.success or failed >= wanted:
                 continue
-            chunk = pivots[seed]
-            doc = None if chunk is None else {"recording_id": trace.recording_id,
-                                               "pivotal": {"chunk": chunk, "step": trace.chunks[chunk].step, "regret": None},
-                                               "chunks": []}  # fmt: skip
-        else:
-            x = explain_episode(Recorded(Path(f"{args.task}-seed-{seed}"), trace, scene), policy, samples=args.samples)
-            doc = as_json(x)
-        if doc is None or doc["pivotal"] is None:
-            continue
-        pivot = doc["pivotal"]["step"]
-        rows["before"].append((pivot, [e.step for e in before(trace)]))
-        rows["today"].append((pivot, [e.step for e in find_drift_events(trace)]))
-        rows["with explain"].append((pivot, [e.step for e in find_drift_events(trace, explanation=doc)]))
-        print(json.dumps({"seed": seed, "steps": trace.n_steps, "pivotal_step": pivot} |
-                         {name: eps[-1][1] for name, eps in rows.items()}), file=sys.stderr, flush=True)  # fmt: skip
+            failed += 1
+            reasons[trace.ended.reason.code.value] += 1
+            if pivots is not None:
+                if seed not in pivots:
+                    unexplained.append(seed)
+                    continue
+                chunk = pivots[seed]
+                doc = None if chunk is None else {"recording_id": trace.recording_id,
+                                                   "pivotal": {"chunk": chunk, "step": trace.chunks[chunk].step, "regret": None},
+                                                   "chunks": []}  # fmt: skip
+            else:
+                x = explain_episode(Recorded(Path(f"{args.task}-seed-{seed}"), trace, scene), policy, samples=args.samples)
+                doc = as_json(x)
+            pivot = None if doc is None or doc["pivotal"] is None else doc["pivotal"]["step"]
+            events = {"before": [e.step for e in before(trace)], "today": [e.step for e in find_drift_events(trace)],
+                      "with explain": [e.step for e in find_drift_events(trace, explanation=doc)]}  # fmt: skip
+            line = {"seed": seed, "steps": trace.n_steps, "end_reason": trace.ended.reason.short(), "pivotal_step": pivot,
+                    "pivotal_chunk": None if pivot is None else doc["pivotal"]["chunk"],
+                    "seconds": None if pivots is not None else round(x.seconds, 2)} | events  # fmt: skip
+            print(json.dumps(line), file=log or sys.stderr, flush=True)
+            if pivot is None:
+                continue
+            for name in DETECTORS:
+                rows[name].append((pivot, events[name]))
+    if log is not None:
+        log.close()
+    print(f"{args.task}, {args.method}: {failed} failed episodes in seeds 0..{ran - 1} "
+          f"({', '.join(f'{k} {v}' for k, v in reasons.most_common())})")  # fmt: skip
     if unexplained:
-        print(f"  {len(unexplained)} failed seed(s) not in --pivots, left out: {unexplained[:10]}", file=sys.stderr)
-    print(f"{args.task}: {len(rows['today'])} failed greedy episodes with a pivotal window; "
-          f"a drift event within {WINDOW_STEPS} steps of its first step:")
-    for name, eps in rows.items():
-        print(f"  {name:<13} {_fmt(score(eps))}")
+        print(f"  {len(unexplained)} failed seed(s) not in --pivots, left out: {unexplained[:10]}")
+    _print_scores(f"{len(rows['today'])} of them with a pivotal window (S = {args.samples}); a drift event within "
+                  f"{WINDOW_STEPS} steps of its first step:", {name: score(eps) for name, eps in rows.items()})  # fmt: skip
     return 0
 
 

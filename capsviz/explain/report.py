@@ -33,13 +33,14 @@ def summary_table(x: Explanation) -> str:
     """One line per chunk, the pivotal window marked ``<<``, and a closing line naming it."""
     outcome = "unknown" if x.success is None else ("success" if x.success else "failure")
     lines = [f"{x.source}: {x.task} seed {x.seed}, {x.method}, {outcome} after {x.steps} steps; "
-             f"{x.samples} samples per chunk, {x.branches} branches, {x.seconds:.1f} s",
+             f"{x.samples} samples per chunk, {len(x.chunks)} of {x.total_chunks} chunks probed by bisection, "
+             f"{x.branches} branches, {x.seconds:.1f} s",
              f"{'chunk':>5} {'step':>4} {'own [95% CI]':>17} {'method':>6} {'executed':>8} {'best alternative':>26} "
              f"{'regret':>6} {'S2 forced':>9} {'logp':>7} {'rank':>7} {'gate':>6} {'gamma':>6} {'S2':>3}"]  # fmt: skip
     for i, c in enumerate(x.chunks):
         low, high = c.own.interval
         best = c.best
-        mark = " <<" if i == x.pivotal else ""
+        mark = (" <<" if i == x.pivotal else "") + (" (located)" if i == x.located else "")
         lines.append(f"{c.chunk:>5} {c.step:>4} {_f(c.own.p):>5} [{_f(low)}, {_f(high)}] {_f(c.method.p):>6} "
                      f"{_f(c.executed.value.p):>8} {best.label[:19]:>19} {_f(best.value.p):>6} {_f(c.regret):>6} "
                      f"{_f(c.system2.p):>9} {_f(c.executed.logp):>7} {f'{c.executed_rank}/{c.candidates}':>7} "
@@ -80,7 +81,8 @@ def as_json(x: Explanation) -> dict[str, Any]:
         "source": x.source, "recording_id": x.recording_id, "task": x.task, "seed": x.seed, "method": x.method,
         "success": x.success, "steps": x.steps, "samples": x.samples, "repeats": x.repeats,
         "deterministic": x.deterministic, "system2_method": x.system2_method, "branches": x.branches,
-        "seconds": x.seconds,
+        "seconds": x.seconds, "total_chunks": x.total_chunks,
+        "located": None if x.located is None else x.chunks[x.located].chunk,
         "pivotal": None if pivotal is None else {"chunk": pivotal.chunk, "step": pivotal.step, "regret": pivotal.regret,
                                                  "sentence": pivotal_sentence(x)},
         "chunks": [_chunk_dict(c) for c in x.chunks],
@@ -99,7 +101,7 @@ def _clean(value: Any) -> Any:
 
 
 def plot(x: Explanation, path: Path) -> Path:
-    """PNG: success probability against step (own sampling with its 95 % band, the recorded method, the
+    """PNG: success probability against step at the probed chunks (own sampling with its 95 % band, the recorded method, the
     executed chunk, the best alternative), the gate value against gamma below, the pivotal chunk marked."""
     import matplotlib
 
@@ -111,9 +113,10 @@ def plot(x: Explanation, path: Path) -> Path:
     own = np.array([c.own.p for c in x.chunks])
     band = np.array([c.own.interval for c in x.chunks])
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(9, 6), sharex=True, height_ratios=[2, 1])
-    top.fill_between(steps, band[:, 0], band[:, 1], step="post", alpha=0.2, color="tab:blue")
-    top.step(steps, own, where="post", color="tab:blue", label="own sampling (95% CI)")
-    top.step(steps, [c.method.p for c in x.chunks], where="post", color="tab:orange", label=f"recorded method ({x.method})")
+    # only the probed chunks have values: points joined by lines, not steps held until the next chunk
+    top.fill_between(steps, band[:, 0], band[:, 1], alpha=0.2, color="tab:blue")
+    top.plot(steps, own, ".-", color="tab:blue", label="own sampling (95% CI)")
+    top.plot(steps, [c.method.p for c in x.chunks], ".--", color="tab:orange", label=f"recorded method ({x.method})")
     top.plot(steps, [c.executed.value.p for c in x.chunks], "o", color="black", label="executed chunk")
     top.plot(steps, [c.best.value.p for c in x.chunks], "^", color="tab:green", label="best alternative")
     top.set_ylim(-0.05, 1.05)

@@ -6,7 +6,9 @@ from __future__ import annotations
 import collections
 import itertools
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -151,9 +153,11 @@ def mode_switches(trace: EpisodeTrace) -> int:
     return sum(a != b for a, b in itertools.pairwise(fired))
 
 
-def summarize(trace: EpisodeTrace, thresholds: DriftThresholds | None = None) -> EpisodeSummary:
+def summarize(trace: EpisodeTrace, thresholds: DriftThresholds | None = None, *,
+              explanations: Mapping[str, Path] | None = None) -> EpisodeSummary:  # fmt: skip
     """The ``EpisodeSummary`` of one trace (drift events by ``find_drift_events`` with ``thresholds``, and
-    with the explanation beside its recording when there is one: ``capsviz.inspect.sidecar``)."""
+    with its explanation when there is one, from ``explanations`` or beside its recording:
+    ``capsviz.inspect.sidecar``)."""
     chunks = trace.chunks
     progress = [st.progress for st in trace.steps]
     gated = sum(bool(c.gate_fired) for c in chunks)
@@ -169,7 +173,7 @@ def summarize(trace: EpisodeTrace, thresholds: DriftThresholds | None = None) ->
         if off:
             warnings.append(f"{trace.source}: the trace disagrees with its recorded outcome: {', '.join(off)}")
     try:
-        explanation = read_explanation(trace)
+        explanation = read_explanation(trace, index=explanations)
     except ValueError as exc:
         explanation = None
         warnings.append(str(exc))
@@ -182,10 +186,12 @@ def summarize(trace: EpisodeTrace, thresholds: DriftThresholds | None = None) ->
     )  # fmt: skip
 
 
-def summarize_run(traces: list[EpisodeTrace], thresholds: DriftThresholds | None = None) -> RunSummary:
-    """The ``RunSummary`` of many traces (any mix of tasks and methods)."""
+def summarize_run(traces: list[EpisodeTrace], thresholds: DriftThresholds | None = None, *,
+                  explanations: Mapping[str, Path] | None = None) -> RunSummary:  # fmt: skip
+    """The ``RunSummary`` of many traces (any mix of tasks and methods); ``explanations``: an
+    ``explanation_index`` to look each one's explanation up in first."""
     th = thresholds or DriftThresholds()
-    return RunSummary(tuple(summarize(t, th) for t in traces), th)
+    return RunSummary(tuple(summarize(t, th, explanations=explanations) for t in traces), th)
 
 
 # -- reports ----------------------------------------------------------------------------------------------

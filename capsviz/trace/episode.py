@@ -41,6 +41,14 @@ class EpisodeTrace:
     """Rerun recording id of the file it was read from ("" when live)."""
     schema_version: int = 0
     """Recording schema version of the file it was read from (0 when live)."""
+    parent_recording_id: str = ""
+    """A branch recording (``capsviz branch``): its parent episode's recording id ("" otherwise)."""
+    branch_chunk: int = -1
+    """A branch recording: the chunk it departs from its parent at (-1 otherwise)."""
+    branch_step: int = -1
+    """A branch recording: that chunk's first step (-1 otherwise)."""
+    branch_label: str = ""
+    """A branch recording: what it executed at ``branch_chunk`` (``greedy``, ``proposal I``, a method, ...)."""
 
     def add(self, event: Event) -> None:
         """Append one event of this episode (chunks and steps must arrive in order)."""

@@ -209,6 +209,9 @@ def read_episode(path: str | Path) -> EpisodeTrace:
     started, body_entities, guessed = _started(props, paths, path)
     trace = EpisodeTrace(started, source=str(path), recording_id=entry.recording_id,
                          schema_version=int(_one(props, f"property:{s.PROPERTY}:schema_version")))  # fmt: skip
+    branch = lambda name, default: _one(props, f"property:{s.PROPERTY}:{name}", default)  # noqa: E731
+    trace.parent_recording_id, trace.branch_label = str(branch("parent_recording_id", "")), str(branch("branch", ""))
+    trace.branch_chunk, trace.branch_step = int(branch("branch_chunk", -1)), int(branch("branch_step", -1))
     if guessed:
         trace.warnings.append(f"{path}: neither the recorded scene {started.scene or '(none)'} nor the bundled {started.task!r} "
                               "scene matches the recorded bodies; body names and order come from the /world/bodies entities")  # fmt: skip
