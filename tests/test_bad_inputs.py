@@ -178,6 +178,11 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("live-connect-nobody-listens", ["live", "--connect", "rerun+http://127.0.0.1:{free_port}/proxy"]),
     ("live-connect-not-a-url", ["live", "--connect", "http://127.0.0.1:bad/proxy"]),
     ("live-nan-checkpoint", ["live", "--headless", "--policy", "{nan_ckpt}", "--record-dir", "{new}"]),
+    ("live-save-existing-file", ["live", "--headless", "--save", "{run}/episode_0000.rrd"]),
+    ("live-save-not-rrd", ["live", "--headless", "--save", "{file}"]),
+    ("live-save-a-directory", ["live", "--headless", "--save", "{folder}"]),
+    ("live-save-read-only", ["live", "--headless", "--save", "{readonly}/live.rrd"]),
+    ("live-save-immutable", ["live", "--headless", "--save", "{immutable}/live.rrd", "--overwrite"]),
     # inspect
     ("inspect-missing-path", ["inspect", "{new}", "--summary"]),
     ("inspect-worst-negative", ["inspect", "{run}", "--summary", "--worst", "-1"]),

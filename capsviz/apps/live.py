@@ -3,8 +3,8 @@ Rerun web viewer (served from the rerun-sdk wheel), both fed by the same trace e
 
 One gRPC server (a proxy that buffers everything for late viewers) is started once; every episode is its
 own recording (application id ``capsviz``) streamed to it, and to a file in a timestamped run directory
-under ``recordings/`` at the same time. With ``connect`` the episodes stream to a Rerun viewer the user
-already runs instead. Every server binds to 127.0.0.1 unless asked otherwise. Works with no display.
+under ``recordings/`` at the same time; with ``save`` the whole session also goes to one .rrd file
+(``capsviz.apps.save``). With ``connect`` the episodes stream to a Rerun viewer the user already runs instead. Every server binds to 127.0.0.1 unless asked otherwise. Works with no display.
 """
 
 from __future__ import annotations
@@ -79,6 +79,8 @@ class LiveApp:
     rerun: LiveServers | None
     viser_url: str
     run_dir: Path | None
+    saved: Any = None  # SessionFile
+    """Keeps the ``save`` file holding every finished episode (None without ``save``)."""
     stopped: threading.Event = field(default_factory=threading.Event)
     """Set by ``stop`` (from any thread): ``run`` returns after the current step."""
 
@@ -110,6 +112,8 @@ class LiveApp:
         if loop is not None and not loop.done:
             loop.close()
         self.sink.close("interrupted")
+        if self.saved is not None:
+            self.saved.close()
         self.server.stop()
         if self.rerun is not None:
             self.rerun.stop()
@@ -131,6 +135,7 @@ def start_live(
     viser_port: int = 8080,
     host: str = "127.0.0.1",
     record_dir: Path | None = Path("recordings"),
+    save: Path | None = None,
     fast: bool = False,
     lookahead: bool = True,
     paused: bool = False,
@@ -138,7 +143,10 @@ def start_live(
     print_fn: Callable[[str], None] = print,
 ) -> LiveApp:
     """Start the servers (viser; Rerun's gRPC proxy and web viewer unless ``connect`` or not
-    ``rerun_viewer``), print their URLs, and build the session; nothing steps until ``LiveApp.run``."""
+    ``rerun_viewer``), print their URLs, and build the session; nothing steps until ``LiveApp.run``.
+
+    ``save``: also keep this .rrd file holding the whole session, every episode's recording (the caller has
+    checked that it may be written: ``capsviz live --save`` refuses an existing file without ``--overwrite``)."""
     import rerun as rr
     import viser
 
@@ -180,6 +188,15 @@ def start_live(
         print_fn(f"recording to:     {run_dir}/")
     else:
         print_fn("recording to:     (off)")
+    saved = None
+    episode_dir = run_dir
+    if save is not None:
+        from capsviz.apps.save import SessionFile, staging_dir
+
+        episode_dir = run_dir if run_dir is not None else staging_dir(save)
+        saved = SessionFile(save, episode_dir, episode_file=live_episode_file, remove_episodes=run_dir is None,
+                            warn=lambda line: print(f"capsviz live: warning: {line}", file=sys.stderr))  # fmt: skip
+        print_fn(f"saving to:        {save} (every finished episode; the running one when it ends or at Ctrl-C)")
     sys.stdout.flush()
 
     run_tag = uuid.uuid4().hex[:8]
@@ -187,8 +204,8 @@ def start_live(
     def open_recording(e: EpisodeStarted) -> rr.RecordingStream:
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=episode_recording_id(run_tag, e.episode))
         sinks: list[Any] = [rr.GrpcSink(target)] if target is not None else []
-        if run_dir is not None:
-            sinks.append(rr.FileSink(str(run_dir / f"episode_{e.episode:04d}.rrd")))
+        if episode_dir is not None:
+            sinks.append(rr.FileSink(str(episode_dir / live_episode_file(e.episode))))
         embedded.set_sinks(rec, *sinks)
         return rec
 
@@ -196,7 +213,9 @@ def start_live(
     # few chunks per frame: sending every 2 s (not 4 times a second) keeps that history short.
     sink = RerunSink(open_recording, flush_steps=100, flush_seconds=2.0, background_flush=True,
                      properties={"mode": "live"})  # fmt: skip
-    rerun_sinks = [sink] if target is not None or run_dir is not None else []
+    rerun_sinks = [sink] if target is not None or episode_dir is not None else []
+    if saved is not None:
+        rerun_sinks.append(saved)  # after the sink: an episode's file is final when its EpisodeEnded gets here
 
     def report(event: Event) -> None:
         if isinstance(event, EpisodeEnded):
@@ -223,7 +242,12 @@ def start_live(
         controls.refresh()
 
     session.on_step.append(on_step)
-    return LiveApp(session, view, controls, server, sink, servers, viser_url, run_dir)
+    return LiveApp(session, view, controls, server, sink, servers, viser_url, run_dir, saved)
+
+
+def live_episode_file(episode: int) -> str:
+    """File name of one live episode's recording in the run directory."""
+    return f"episode_{episode:04d}.rrd"
 
 
 def known_gammas(config: CapsConfig) -> dict[str, float]:

@@ -158,6 +158,17 @@ def check_output_file(path: Path, flag: str) -> None:
     check_writable_dir(path.parent, flag, shown=path)
 
 
+def check_save_file(path: Path, *, overwrite: bool, flag: str = "--save") -> None:
+    """``path`` can take a new .rrd file: it ends in .rrd, and is not an existing file unless ``overwrite``."""
+    if path.is_dir():
+        raise OptionError(f"{flag} {path} is a directory; give a file name such as {path / 'live.rrd'}")
+    if path.suffix != ".rrd":
+        raise OptionError(f"{flag} {path}: give a file name ending in .rrd, such as {path.with_suffix('.rrd').name}")
+    if path.exists() and not path.is_dir() and not overwrite:
+        raise OptionError(f"{flag} {path} already exists; add --overwrite to replace it, or give a new file name")
+    check_output_file(path, flag)
+
+
 def check_output_dir(path: Path, flag: str) -> None:
     """``path`` is (or can be made as) a directory that accepts new files."""
     if path.exists() and not path.is_dir():

@@ -33,7 +33,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     rerun.add_argument("--headless", action="store_true", help="no Rerun viewer at all: the viser view and the recordings only")
     add_server_options(parser)
     parser.add_argument("--paused", action="store_true", help="start paused (press Play or Step in the viser view)")
-    parser.add_argument("--no-record", action="store_true", help="do not write .rrd files")
+    parser.add_argument("--save", type=Path, default=None, metavar="FILE",
+                        help="also save the whole session, every episode's recording, to this one .rrd file (rewritten as "
+                             "each episode ends; an existing file only with --overwrite), as Rerun's --save does")  # fmt: skip
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --save FILE")
+    parser.add_argument("--no-record", action="store_true", help="do not write the run directory's per-episode .rrd files")
     parser.add_argument("--record-dir", type=Path, default=Path("recordings"), metavar="DIR",
                         help="parent of the run directory (default recordings/)")  # fmt: skip
     parser.add_argument("--fast", action="store_true", help="do not sleep to real time between control steps")
@@ -53,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
         check_port,
         check_port_number,
         check_run_options,
+        check_save_file,
         check_viewer_url,
         fail,
         load_run,
@@ -73,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
             raise OptionError(f"--web-port and --grpc-port are both {args.web_port}; give them different ports")
     if not args.no_record:
         check_output_dir(args.record_dir, "--record-dir")
+    if args.save is not None:
+        check_save_file(args.save, overwrite=args.overwrite)
     # Installed explicitly: a shell starts a background job with SIGINT ignored, and Python then keeps it so.
     signal.signal(signal.SIGINT, _raise_interrupt)
     signal.signal(signal.SIGTERM, _raise_interrupt)  # finalise the open recording as Ctrl-C does
@@ -84,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         live(args.task, policy, config, method=args.method, policy_name=str(args.policy or args.task),
              episodes=args.episodes, first_seed=args.seed, connect=args.connect, rerun_viewer=not args.headless,
              web_port=args.web_port, grpc_port=args.grpc_port, viser_port=args.viser_port, host=args.host,
-             paused=args.paused, record_dir=None if args.no_record else args.record_dir, fast=args.fast,
+             paused=args.paused, record_dir=None if args.no_record else args.record_dir, save=args.save, fast=args.fast,
              exit_when_done=args.exit_when_done, scene=scene)  # fmt: skip
     except KeyboardInterrupt:
         # Stopping a live session is how it normally ends: the open recording is finalised, exit 0.
