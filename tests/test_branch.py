@@ -14,7 +14,8 @@ from capsviz.cli import main
 
 
 def _record(out: Path, method: str, **overrides) -> Path:
-    from capsviz.apps.record import prepare_run_dir, record
+    from capsviz.apps.record import record
+    from capsviz.sinks.run_dir import prepare_run_dir
     from capsviz.policy.checkpoints import load_policy
 
     record("fork", load_policy("fork"), preset(method, **overrides), [1], prepare_run_dir(out, False), method=method,

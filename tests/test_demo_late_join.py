@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 from rerun_web import hook, wait_for_state
-from test_live import CHROMIUM, CHROMIUM_ARGS, free_port, read_line_with
+from helpers import CHROMIUM, CHROMIUM_ARGS, free_port, read_line_with
 
 ROOT = Path(__file__).resolve().parents[1]
 

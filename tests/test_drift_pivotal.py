@@ -73,7 +73,8 @@ def test_the_detector_read_from_before_failure_events_finds_the_same_progress_ev
 def test_inspect_explain_writes_the_explanation_beside_the_recording_and_the_summary_shows_its_pivotal_window(
     tmp_path: Path, capsys
 ) -> None:
-    from capsviz.apps.record import prepare_run_dir, record
+    from capsviz.apps.record import record
+    from capsviz.sinks.run_dir import prepare_run_dir
     from capsviz.policy.checkpoints import load_policy
 
     run = prepare_run_dir(tmp_path / "run", False)
@@ -107,7 +108,7 @@ def test_inspect_explain_refuses_bad_samples_with_one_line_and_exit_2(tmp_path: 
 
 
 def test_the_review_panel_names_the_pivotal_window_of_an_explained_episode_and_jumps_to_it() -> None:
-    from test_live import free_port
+    from helpers import free_port
 
     from capsviz.apps.review import serve_traces
 

@@ -72,7 +72,7 @@ class PlantedForkPolicy:
 
 
 def _planted_recording(k: int, out: Path) -> tuple[Path, PlantedForkPolicy]:
-    from capsviz.apps.record import RunRecorder, episode_file
+    from capsviz.sinks.run_dir import RunRecorder, episode_file
     from capsviz.runtime import ControlLoop
 
     policy = PlantedForkPolicy(k)
@@ -147,7 +147,8 @@ def test_explain_refuses_bad_input_with_one_line_and_exit_2(tmp_path: Path, caps
 
 
 def test_explain_of_a_recorded_fork_episode_prints_json_and_writes_its_outputs_without_touching_it(tmp_path: Path, capsys) -> None:
-    from capsviz.apps.record import prepare_run_dir, record
+    from capsviz.apps.record import record
+    from capsviz.sinks.run_dir import prepare_run_dir
     from capsviz.policy.checkpoints import load_policy
 
     run = prepare_run_dir(tmp_path / "run", False)

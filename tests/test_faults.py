@@ -30,7 +30,7 @@ from pathlib import Path
 
 import pytest
 
-from capsviz.apps.record import read_progress
+from capsviz.sinks.run_dir import read_progress
 
 TRIALS = int(os.environ.get("CAPSVIZ_FAULT_TRIALS", "1"))
 SEED = int(os.environ.get("CAPSVIZ_FAULT_SEED", "0"))
@@ -196,7 +196,7 @@ def test_kill_9_loses_no_finished_episode_and_at_most_a_second(target: str, tria
             os.killpg(proc.pid, signal.SIGKILL)
         else:
             os.kill(recorder, signal.SIGKILL)
-        proc.wait(timeout=240)
+        _wait_or_kill(proc, 240)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -227,7 +227,7 @@ def test_a_signal_finalises_the_run_at_any_phase(signum: int, when: str, trial: 
             _wait_for(lambda: any(e["event"] == "ended" and e["episode"] >= episode for e in _progress(out)), proc, out,
                       f"end of episode {episode}")  # fmt: skip
         proc.send_signal(signum)
-        proc.wait(timeout=240)
+        _wait_or_kill(proc, 240)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -254,7 +254,7 @@ def test_a_stalled_recorder_does_not_hang_the_signal(signum: int, trial: int, tm
         lines = len(_progress(out))
         _wait_for(lambda: len(_progress(out)) > lines, proc, out, "a progress line after the stop")
         proc.send_signal(signum)
-        proc.wait(timeout=60)  # the stall timeout, the take-over, the table: far less than this
+        _wait_or_kill(proc, 60)  # the stall timeout, the take-over, the table: far less than this
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -278,13 +278,14 @@ def _mount_tmpfs(path: Path, *options: str) -> None:
         pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
 
 
-def test_a_full_disk_stops_the_run_with_one_line_and_keeps_the_complete_files(tmp_path: Path) -> None:
+@pytest.mark.parametrize("trial", range(TRIALS))
+def test_a_full_disk_stops_the_run_with_one_line_and_keeps_the_complete_files(tmp_path: Path, trial: int) -> None:
     disk = tmp_path / "small"
     _mount_tmpfs(disk, "size=1200k")
     try:
         out = disk / "run"
         proc = _start(out)
-        proc.wait(timeout=600)
+        _wait_or_kill(proc, 600)
         assert proc.returncode == 2, _stderr(out)
         line = _one_line(_stderr(out))
         assert line.startswith("capsviz record: error: ") and "No space left on device" in line, line
@@ -292,9 +293,39 @@ def test_a_full_disk_stops_the_run_with_one_line_and_keeps_the_complete_files(tm
         rows = json.loads((out / "results.json").read_text())["per_episode"]
         assert rows, "episodes completed before the disk filled"
         assert all(_verify(out / row["file"]) for row in rows)
-        print("fault-trial", json.dumps({"fault": "disk full", "listed": len(rows)}))
+        print("fault-trial", json.dumps({"fault": "disk full", "trial": trial, "listed": len(rows)}))
     finally:
         subprocess.run(["umount", "-l", str(disk)], check=False)
+
+
+@pytest.mark.parametrize("trial", range(TRIALS))
+def test_a_recording_file_that_fills_the_disk_stops_the_run_with_one_line(tmp_path: Path, trial: int) -> None:
+    """The recording process's file fills the disk first (rerun's writer then never finishes a flush)."""
+    disk = tmp_path / "tiny"
+    _mount_tmpfs(disk, "size=200k")  # an episode's journal fits, its recording does not
+    try:
+        out = disk / "run"
+        proc = _start(out, episodes=3)
+        _wait_or_kill(proc, 600)
+        assert proc.returncode == 2, _stderr(out)
+        line = _one_line(_stderr(out))
+        assert line.startswith("capsviz record: error: ") and "No space left on device" in line, line
+        assert not list(out.glob(".*.tmp")), "no half-written table is left"
+        rows = json.loads((out / "results.json").read_text())["per_episode"]
+        assert all(_verify(out / row["file"]) for row in rows), "only complete files are listed"
+        print("fault-trial", json.dumps({"fault": "recording fills the disk", "trial": trial, "listed": len(rows)}))
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], check=False)
+
+
+def _wait_or_kill(proc: subprocess.Popen, timeout: float) -> None:
+    """Wait for the run to exit; one still running after ``timeout`` s is killed (process group) and fails the test."""
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        pytest.fail(f"capsviz record did not exit within {timeout:.0f} s")
 
 
 def test_a_read_only_run_directory_is_refused_with_one_line_and_nothing_is_lost(tmp_path: Path) -> None:
@@ -308,7 +339,7 @@ def test_a_read_only_run_directory_is_refused_with_one_line_and_nothing_is_lost(
         subprocess.run(["mount", "-o", "remount,ro", str(disk)], check=True, capture_output=True)
         before = {p.name: p.read_bytes() for p in out.iterdir()}
         proc = _start(out, extra=("--overwrite",))
-        proc.wait(timeout=300)
+        _wait_or_kill(proc, 300)
         assert proc.returncode == 2, _stderr(out)
         line = _one_line(_stderr(out))
         assert line.startswith("capsviz record: ") and str(out) in line and "Read-only file system" in line, line

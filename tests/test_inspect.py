@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import free_port
 from test_record import CAPSVIZ, TASK, make_policy
 
 from capsviz.caps import preset
@@ -62,7 +63,8 @@ class ScriptedPolicy:
 
 
 def record_run(out: Path, method: str, seeds: list[int], policy=None, **overrides) -> Path:
-    from capsviz.apps.record import prepare_run_dir, record
+    from capsviz.apps.record import record
+    from capsviz.sinks.run_dir import prepare_run_dir
 
     torch.set_num_threads(1)
     config = preset(method, **overrides)
@@ -459,14 +461,10 @@ def test_plain_inspect_hands_the_traces_to_the_browser_view(runs: dict[str, Path
     assert calls[0][1]["compare"] is None
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def test_rerun_flag_serves_the_recordings_in_the_rerun_web_viewer(runs: dict[str, Path]) -> None:
-    web, grpc = _free_port(), _free_port()
+    web, grpc = free_port(), free_port()
     proc = subprocess.Popen([*CAPSVIZ, "inspect", str(runs["caps"]), "--rerun", "--port", str(web), "--grpc-port", str(grpc)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:

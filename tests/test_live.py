@@ -5,45 +5,22 @@ from __future__ import annotations
 
 import io
 import os
-import select
-import shutil
 import signal
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from helpers import CHROMIUM, CHROMIUM_ARGS, free_port, read_line_with
 from rerun_web import hook, wait_for_state
 from test_record import TASK, make_policy
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                 "--disable-background-networking", "--disable-component-update", "--no-first-run", "--disable-sync"]  # fmt: skip
 
 
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
-def read_line_with(proc: subprocess.Popen, needle: str, timeout: float, seen: list[str], stderr: Path) -> str:
-    """The first stdout line containing ``needle``; every line read is appended to ``seen``, and the error
-    shows them with the tail of the process's ``stderr`` file."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        ready, _, _ = select.select([proc.stdout], [], [], 0.5)
-        if ready:
-            line = proc.stdout.readline()
-            seen.append(line)
-            if needle in line:
-                return line
-        assert proc.poll() is None, f"exited {proc.returncode}; stdout:\n{''.join(seen)}\nstderr:\n{stderr.read_text()[-3000:]}"
-    raise AssertionError(f"no line with {needle!r} within {timeout} s; stdout:\n{''.join(seen)}\nstderr:\n{stderr.read_text()[-3000:]}")
 
 
 @pytest.mark.browser

@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from test_live import free_port, read_line_with
+from helpers import free_port, read_line_with
 
 CAPSVIZ = [sys.executable, "-m", "capsviz"]
 

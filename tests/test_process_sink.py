@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from capsviz.apps.record import RunRecorder, episode_file
+from capsviz.sinks.run_dir import RunRecorder, episode_file
 from capsviz.caps import preset
 from capsviz.runtime.events import EpisodeStarted, Event
 from capsviz.sinks import ProcessSink, SinkProcessError
@@ -91,7 +91,7 @@ def test_a_parent_killed_mid_episode_leaves_a_finalised_file(tmp_path: Path) -> 
     script = textwrap.dedent(f"""
         import os, signal, torch
         from pathlib import Path
-        from capsviz.apps.record import RunRecorder
+        from capsviz.sinks.run_dir import RunRecorder
         from capsviz.caps import preset
         from capsviz.policy.checkpoints import load_policy
         from capsviz.runtime import run_episodes
@@ -142,7 +142,7 @@ def test_the_recording_process_runs_without_torch(tmp_path: Path) -> None:
     script = textwrap.dedent(f"""
         import pickle, sys
         from pathlib import Path
-        from capsviz.apps.record import RunRecorder
+        from capsviz.sinks.run_dir import RunRecorder
 
         out = Path({str(tmp_path)!r})
         sink = RunRecorder(out, "run-no-torch", ghosts=True, results={{"run_id": "run-no-torch"}})()

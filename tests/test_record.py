@@ -42,7 +42,8 @@ def make_policy(task: str = TASK):
 
 
 def record_run(out: Path, seeds: list[int], n_mcmc: int = N_MCMC) -> dict:
-    from capsviz.apps.record import prepare_run_dir, record
+    from capsviz.apps.record import record
+    from capsviz.sinks.run_dir import prepare_run_dir
 
     torch.set_num_threads(1)
     config = preset("caps", gate="always", n_mcmc=n_mcmc)
@@ -152,7 +153,7 @@ def test_properties_blueprint_and_outcome(run_dir: Path) -> None:
 
 
 def test_the_results_file_is_the_table_as_json_at_every_rewrite(run_dir: Path, tmp_path: Path) -> None:
-    from capsviz.apps.record import ResultsFile
+    from capsviz.sinks.run_dir import ResultsFile
 
     recorded = json.loads((run_dir / "results.json").read_text())
     results = ResultsFile(tmp_path, recorded["info"])
@@ -224,7 +225,7 @@ def _wait_for_flushed_steps_of_the_current_episode(out: Path, proc: subprocess.P
 def test_kill_9_keeps_every_episode_the_loop_ended_and_the_handed_over_part(tmp_path: Path, policy_dir: Path) -> None:
     # One quiet trial; tests/test_faults.py repeats this (and kills of the recorder and of the whole run)
     # under CPU load.
-    from capsviz.apps.record import read_progress
+    from capsviz.sinks.run_dir import read_progress
     from capsviz.trace.rrd import read_episode
 
     out = tmp_path / "killed"
@@ -341,7 +342,8 @@ def test_gated_caps_without_gamma_calibrates_it_as_eval_does(tmp_path: Path, cap
 
 
 def test_the_progress_bar_counts_every_episode_before_it_closes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from capsviz.apps.record import prepare_run_dir, record
+    from capsviz.apps.record import record
+    from capsviz.sinks.run_dir import prepare_run_dir
 
     torch.set_num_threads(1)
     record(TASK, make_policy(), preset("greedy"), [0, 1, 2], prepare_run_dir(tmp_path / "bar", False), method="greedy",

@@ -94,7 +94,7 @@ class _Nothing:
 
 
 def test_overwrite_checks_everything_before_it_removes_a_file(base: Path, tmp_path: Path) -> None:
-    from capsviz.apps.record import RunDirError, prepare_run_dir
+    from capsviz.sinks.run_dir import RunDirError, prepare_run_dir
 
     run = tmp_path / "run"
     shutil.copytree(base, run)

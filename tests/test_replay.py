@@ -24,7 +24,8 @@ CONFIG = dict(n_mcmc=3, gamma=0.3)
 
 
 def _record(task: str, out: Path, seeds: list[int], *, scene: Path | None = None, method: str = "caps") -> list[Path]:
-    from capsviz.apps.record import prepare_run_dir, record
+    from capsviz.apps.record import record
+    from capsviz.sinks.run_dir import prepare_run_dir
     from capsviz.policy.checkpoints import load_policy
 
     config = preset(method, **(CONFIG if method == "caps" else {}))

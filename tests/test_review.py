@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_live import CHROMIUM, free_port
+from helpers import CHROMIUM, free_port
 from test_record import record_run
 from test_viewer import browser_page, set_slider, wait_for
 

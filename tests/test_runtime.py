@@ -87,7 +87,7 @@ def test_ghost_paths_rolled_out_from_the_attached_states_are_the_loops_own(fork_
 
 
 def test_settings_changed_mid_episode_are_announced_and_recorded(fork_policy, tmp_path) -> None:
-    from capsviz.apps.record import RunRecorder, episode_file
+    from capsviz.sinks.run_dir import RunRecorder, episode_file
     from capsviz.trace.rrd import read_episode
 
     events = []

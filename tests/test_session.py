@@ -4,24 +4,17 @@ and resets do exactly what the viser controls promise, and a reset finalises the
 from __future__ import annotations
 
 import threading
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from helpers import wait_for
 from test_record import TASK, make_policy
 
 from capsviz.apps.session import LiveSession
 from capsviz.caps import CapsInputError, preset
 
 
-def wait_for(condition: Callable[[], bool], timeout: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return
-        time.sleep(0.02)
-    raise AssertionError("timed out")
 
 
 @pytest.fixture(scope="module")

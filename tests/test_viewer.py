@@ -17,20 +17,13 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
-from test_live import CHROMIUM, CHROMIUM_ARGS, free_port
+from helpers import CHROMIUM, CHROMIUM_ARGS, free_port, wait_for
 from test_record import make_policy
 
 pytestmark = [pytest.mark.browser,
               pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")]
 
 
-def wait_for(condition: Callable[[], bool], timeout: float = 30.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 @pytest.fixture(scope="module")

@@ -29,7 +29,7 @@ def branch(
     recorded method decides the chunk again with fresh seeds.
     """
     import capsviz
-    from capsviz.apps.record import RunRecorder, prepare_run_dir
+    from capsviz.sinks.run_dir import RunRecorder, prepare_run_dir
     from capsviz.caps import preset
     from capsviz.sinks import SCHEMA_VERSION
     from capsviz.sinks.provenance import git_commit, new_run_id

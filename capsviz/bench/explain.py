@@ -26,7 +26,8 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from capsviz.apps.record import prepare_run_dir, record
+    from capsviz.apps.record import record
+    from capsviz.sinks.run_dir import prepare_run_dir
     from capsviz.caps import preset
     from capsviz.explain import explain_episode
     from capsviz.policy.checkpoints import load_policy

@@ -138,7 +138,7 @@ def _bench_task(task: str, config: Any, args: argparse.Namespace) -> tuple[str, 
     """Time the variants on ``task`` and print its table; returns (task, record's overhead, its 95%
     interval, and the overhead with every tail counted)."""
     from capsviz.apps.evaluate import with_calibrated_gamma
-    from capsviz.apps.record import RecordingRun, RunRecorder
+    from capsviz.sinks.run_dir import RecordingRun, RunRecorder
     from capsviz.sinks import ProcessSink
     from capsviz.sinks.provenance import new_run_id
 
@@ -259,7 +259,7 @@ def _bench_task(task: str, config: Any, args: argparse.Namespace) -> tuple[str, 
 def _replay_cost(task: str, policy: Any, config: Any, method: str, root: Path) -> float:
     """Microseconds per control step of the recorder alone (ghost paths and results table included): 8
     episodes' events replayed into it."""
-    from capsviz.apps.record import RunRecorder
+    from capsviz.sinks.run_dir import RunRecorder
 
     events: list[Event] = []
     for seed in range(8):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -51,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
         check_cameras()
     scene, policy = load_run(args)
     config = with_default_gamma("record", args, policy, config, scene)
-    from capsviz.apps.record import RecordingFailed, RunDirError, prepare_run_dir, record
+    from capsviz.apps.record import RecordingFailed, record
+    from capsviz.sinks.run_dir import RunDirError, prepare_run_dir
 
     try:
         out = prepare_run_dir(args.out, args.overwrite)
@@ -65,6 +67,10 @@ def run(args: argparse.Namespace) -> int:
                                  recorder=args.recorder, scene=scene)  # fmt: skip
     except RecordingFailed as exc:  # a full or read-only disk (2), a recording process that died or stalled (1)
         print(f"capsviz record: error: {exc}", file=sys.stderr)
+        if exc.storage and args.recorder == "loop":  # rerun's exit hook would wait forever for a file writer stopped by a full disk
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(2)
         return 2 if exc.storage else 1
     agg = results["aggregated"]
     done = f"{agg['n_episodes']} episode(s), success {agg['pc_success']:.1f}%" if agg["n_episodes"] else "no episode finished"

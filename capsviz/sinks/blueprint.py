@@ -56,8 +56,8 @@ class DefaultBlueprint:
     blueprint into a fresh in-memory storage of one stream for each recording, through the same SDK
     internals that ``rerun.sinks`` uses (rerun-sdk is pinned to 0.41.0).
 
-    The blueprint's Arrow arrays are made once: each recording replays them (0.5 ms, where building the
-    blueprint again takes 3 ms of the recording process's time per episode).
+    The blueprint's Arrow arrays are made once and each recording replays them: building the blueprint again
+    per episode costs the recording process several times more (``capsviz bench recording`` times a run).
 
     Args:
         blueprint: e.g. ``build_blueprint()``.

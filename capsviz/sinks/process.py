@@ -65,7 +65,7 @@ _STARTUP_FACTOR = 5
 """Before it says it is ready the child is still importing (no heartbeat yet): it gets this many times
 ``stall_seconds``."""
 MAX_BEHIND = 200
-"""Default ``max_behind``: batches the child may have unread (about 20 s of the loop's events). The
+"""Default ``max_behind``: batches the child may have unread (one batch per ``_BATCH_SECONDS`` at most). The
 journal keeps them safe whatever the backlog; the bound keeps ``close``'s wait for it, and the pipe, small."""
 
 JOURNAL_SUFFIX = ".journal"
@@ -547,6 +547,10 @@ def _serve(factory: SinkFactory, conn: Any, directory: Path) -> None:
         if not storage:
             text += " | " + traceback.format_exc(limit=4).replace("\n", " | ")
         reports.say(("error", (text.strip(" |"), storage)))
+        # A file writer that failed (a full disk) would hang rerun's exit hook: the parent has the error.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(1)
 
 
 def _close(sink: Any, reason: str) -> None:

@@ -9,10 +9,13 @@ rare events (the scene, the instruction, properties) use ``rr.log`` once. Paths 
 from __future__ import annotations
 
 import bisect
+import errno
 import json
+import os
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -172,11 +175,42 @@ CHUNK_TIMES = (s.STEP, s.CHUNK, s.SIM_TIME, s.MCMC_ITER)
 CHAIN_TIMES = (s.MCMC_ITER,)
 
 
+_DISCONNECT_POLL_SECONDS = 1.0
+_FULL_DISK_BYTES = 64 << 10
+"""Free space below which a file system counts as full: what is left after a write failed with ENOSPC."""
+
+
+def _disconnect(rec: rr.RecordingStream, storage: Path | None) -> None:
+    """``rec.disconnect()`` (flush, footer, close); with ``storage``, raise ``OSError(ENOSPC)`` once that file
+    system fills instead of waiting: rerun's file writer stops at ENOSPC, and its flush and disconnect (and
+    its exit hook) then never return, so the caller must also leave the process with ``os._exit``."""
+    if storage is None:
+        rec.disconnect()
+        return
+    done, failed = threading.Event(), []
+
+    def run() -> None:
+        try:
+            rec.disconnect()
+        except BaseException as exc:  # noqa: BLE001 - raised in the caller's thread
+            failed.append(exc)
+        finally:
+            done.set()
+
+    threading.Thread(target=run, name="capsviz-rerun-disconnect", daemon=True).start()
+    while not done.wait(_DISCONNECT_POLL_SECONDS):
+        stat = os.statvfs(storage)
+        if stat.f_bavail * stat.f_frsize < _FULL_DISK_BYTES:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC) + " (a recording could not be completed)", str(storage))
+    if failed:
+        raise failed[0]
+
+
 class _Episode:
     """Buffers of one episode's recording."""
 
-    def __init__(self, rec: rr.RecordingStream, started: EpisodeStarted, body_paths: list[str]) -> None:
-        self.rec, self.started, self.body_paths = rec, started, body_paths
+    def __init__(self, rec: rr.RecordingStream, started: EpisodeStarted, body_paths: list[str], storage: Path | None = None) -> None:
+        self.rec, self.started, self.body_paths, self.storage = rec, started, body_paths, storage
         self.rows: dict[tuple[str, tuple[str, ...]], _Rows] = {}
         self.chunk: ChunkDecided | None = None
         self.chunk_entropy: np.ndarray = np.zeros((1, 1))
@@ -205,7 +239,7 @@ class _Episode:
     def close(self) -> None:
         """Send what is buffered, flush and close the recording (a file gets its footer), and free it."""
         self.send()
-        self.rec.disconnect()
+        _disconnect(self.rec, self.storage)
         del self.rec  # its last reference: the stream is now "orphaned" ...
         # ... and rerun keeps an orphaned stream, with its batcher threads, until a sweep (``rr.init`` runs
         # one; a ``RecordingStream`` per episode never does): without it, every episode of a long run would
@@ -226,6 +260,8 @@ class RerunSink:
         properties: extra entries for the ``capsviz`` recording property.
         background_flush: also flush from a daemon thread when no event came for ``flush_seconds`` (a
             slow decision), so the file on disk is never more than about ``flush_seconds`` behind.
+        storage: the directory the recordings are files in: closing one raises ``OSError(ENOSPC)`` when
+            its file system fills, where rerun would wait forever. None: recordings that are not files.
     """
 
     def __init__(
@@ -238,8 +274,10 @@ class RerunSink:
         jpeg_quality: int = 85,
         properties: dict[str, Any] | None = None,
         background_flush: bool = False,
+        storage: Path | None = None,
     ) -> None:
         self.open_recording = open_recording
+        self.storage = storage
         self.run_id = run_id or new_run_id()
         self.flush_steps = flush_steps
         self.flush_seconds = flush_seconds
@@ -281,7 +319,7 @@ class RerunSink:
         rec.log(s.GATE_VALUE, rr.SeriesLines(colors=[(150, 60, 210)], names=["gate value"], widths=[2.0]), static=True)
         rec.log(s.GATE_SYSTEM, rr.SeriesLines(names=["system (0 = System 1, 1 = System 2)"]), static=True)
         rec.log(s.EE, rr.Points3D.from_fields(radii=[0.008], colors=[EXECUTED_RGBA]), static=True)
-        self._episodes[e.episode] = _Episode(rec, e, body_paths)
+        self._episodes[e.episode] = _Episode(rec, e, body_paths, self.storage)
 
     def _end(self, e: EpisodeEnded) -> None:
         ep = self._episodes.pop(e.episode, None)

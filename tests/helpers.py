@@ -1,0 +1,55 @@
+"""What several test modules share: free ports, waiting on a condition, headless Chromium, reading a
+process's output. Tests wait on conditions, never on fixed times."""
+
+from __future__ import annotations
+
+import select
+import shutil
+import socket
+import subprocess
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+"""Debian's chromium, which Playwright drives (software WebGL through SwiftShader)."""
+CHROMIUM_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                 "--disable-background-networking", "--disable-component-update", "--no-first-run", "--disable-sync"]  # fmt: skip
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nobody listened on a moment ago."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def listening(port: int, host: str = "127.0.0.1") -> bool:
+    """Whether something accepts TCP connections on ``host:port``."""
+    with socket.socket() as sock:
+        return sock.connect_ex((host, port)) == 0
+
+
+def wait_for(condition: Callable[[], bool], timeout: float = 60.0, what: str = "condition", interval: float = 0.05) -> None:
+    """Return as soon as ``condition()`` is true; fail after ``timeout`` seconds, naming ``what``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def read_line_with(proc: subprocess.Popen, needle: str, timeout: float, seen: list[str], stderr: Path) -> str:
+    """The first stdout line containing ``needle``; every line read is appended to ``seen``, and the error
+    shows them with the tail of the process's ``stderr`` file."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([proc.stdout], [], [], 0.5)
+        if ready:
+            line = proc.stdout.readline()
+            seen.append(line)
+            if needle in line:
+                return line
+        assert proc.poll() is None, f"exited {proc.returncode}; stdout:\n{''.join(seen)}\nstderr:\n{stderr.read_text()[-3000:]}"
+    raise AssertionError(f"no line with {needle!r} within {timeout} s; stdout:\n{''.join(seen)}\nstderr:\n{stderr.read_text()[-3000:]}")
