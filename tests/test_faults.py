@@ -346,3 +346,36 @@ def test_a_read_only_run_directory_is_refused_with_one_line_and_nothing_is_lost(
         assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     finally:
         subprocess.run(["umount", "-l", str(disk)], check=False)
+
+
+_FILL_AND_CLOSE = """
+import errno, os, sys
+import numpy as np
+import rerun as rr
+from capsviz.sinks.rerun_sink import _disconnect
+rec = rr.RecordingStream("capsviz-test", recording_id="full-disk")
+rec.save(sys.argv[1] + "/episode_0000.rrd")
+for i in range(200):
+    rec.set_time("step", sequence=i)
+    rec.log("/points", rr.Points3D(np.random.default_rng(i).random((200, 3))))
+try:
+    _disconnect(rec, __import__("pathlib").Path(sys.argv[1]))
+    print("closed")
+except OSError as exc:
+    print("errno", errno.errorcode[exc.errno])
+sys.stdout.flush()
+os._exit(0)
+"""
+
+
+def test_closing_a_recording_whose_disk_filled_raises_enospc_instead_of_waiting_forever(tmp_path: Path) -> None:
+    """rerun's file writer stops at ENOSPC; its disconnect then never returns (nor does its exit hook)."""
+    disk = tmp_path / "tiny"
+    _mount_tmpfs(disk, "size=300k")  # less than the points logged
+    try:
+        proc = subprocess.Popen([sys.executable, "-c", _FILL_AND_CLOSE, str(disk)], stdout=subprocess.PIPE,
+                                stderr=subprocess.DEVNULL, text=True, start_new_session=True)  # fmt: skip
+        _wait_or_kill(proc, 300)
+        assert proc.stdout.read().strip() == "errno ENOSPC"
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], check=False)
