@@ -40,7 +40,8 @@ def made(tmp_path_factory) -> dict[str, Path]:
     under the policy's own sampling."""
     import torch
 
-    from capsviz.apps.record import prepare_run_dir, record
+    from capsviz.apps.record import record
+    from capsviz.sinks.run_dir import prepare_run_dir
     from capsviz.caps import preset
     from capsviz.policy.checkpoints import load_policy
 
