@@ -149,7 +149,7 @@ class EpisodeFiles:
             self._complete(event)
 
     def _complete(self, end: EpisodeEnded) -> None:
-        from capsviz.apps.record import episode_row
+        from capsviz.sinks.run_dir import episode_row
         from capsviz.trace.rrd import has_footer
 
         key, partial = self.keys[end.episode], self.partials.pop(end.episode)
@@ -494,7 +494,7 @@ def load_args_of(args: argparse.Namespace) -> dict[str, Any]:
 
 def record_command(args: argparse.Namespace, backend: Backend, config: Any) -> int:
     """``capsviz record --backend ray``: checks, then ``record_distributed``; returns the exit code."""
-    from capsviz.apps.record import RunDirError
+    from capsviz.sinks.run_dir import RunDirError
     from capsviz.commands._options import OptionError, check_cameras, check_output_dir, load_run, with_default_gamma
     from capsviz.envs import env_class
 

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from capsviz.apps.record import RESULTS_JSON, ResultsFile, RunDirError, RunExistsError, episode_file, run_files
+from capsviz.sinks.run_dir import RESULTS_JSON, ResultsFile, RunDirError, RunExistsError, episode_file, run_files
 
 MANIFEST = "run.json"
 LOCK = ".capsviz-driver.lock"

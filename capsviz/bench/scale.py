@@ -27,7 +27,8 @@ from pathlib import Path
 
 
 def _local(task: str, method: str, seeds: list[int], out: Path) -> float:
-    from capsviz.apps.record import prepare_run_dir, record
+    from capsviz.apps.record import record
+    from capsviz.sinks.run_dir import prepare_run_dir
     from capsviz.caps import preset
     from capsviz.policy.checkpoints import load_policy
 
