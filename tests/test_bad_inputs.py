@@ -229,6 +229,7 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("demos-unknown-task", ["demos", "--task", "nosuch", "--episodes", "1", "--out", "{new}"]),
     ("demos-out-is-file", ["demos", "--task", "fork", "--episodes", "1", "--out", "{file}"]),
     ("bench-unknown", ["bench", "nosuch"]),
+    ("bench-explain-samples-0", ["bench", "explain", "--samples", "0"]),
     ("unknown-command", ["nosuch"]),
     ("unknown-option", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--bogus"]),
 ]

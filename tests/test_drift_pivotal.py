@@ -131,3 +131,25 @@ def test_the_review_panel_names_the_pivotal_window_of_an_explained_episode_and_j
         assert "pivotal window" not in plain.gui["where"].content
     finally:
         plain.server.stop()
+
+
+def test_the_drift_study_scores_its_log_again_and_refuses_bad_options_with_one_line(tmp_path: Path, capsys) -> None:
+    from capsviz.explain.drift_study import main, score_log
+
+    log = tmp_path / "log.jsonl"
+    rows = [{"seed": 1, "pivotal_step": 4, "before": [30], "today": [30, 31], "with explain": [4, 30, 31]},
+            {"seed": 2, "pivotal_step": None, "before": [], "today": [9], "with explain": [9]},
+            {"seed": 3, "pivotal_step": 20, "before": [14], "today": [14], "with explain": [14, 20]}]  # fmt: skip
+    log.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    scores = score_log(log)
+    assert scores["before"] == {"episodes": 2, "events": 2, "hits": 1, "precision": 0.5, "found": 1, "recall": 0.5}
+    assert scores["with explain"]["found"] == 2 and scores["with explain"]["hits"] == 3
+    before = log.read_bytes()
+    for argv in (["--seeds", "0"], ["--score", str(tmp_path / "none.jsonl")], ["--log", str(log)], ["--samples", "0"],
+                 ["--pivots", str(tmp_path / "none.jsonl")]):  # fmt: skip
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as exit_:
+            main(argv)
+        err = capsys.readouterr().err.strip()
+        assert exit_.value.code == 2 and len(err.splitlines()) == 1 and "error:" in err, err
+    assert log.read_bytes() == before

@@ -20,8 +20,9 @@ from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="capsviz bench explain", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    from capsviz.cli import CommandParser  # bad input: one line, exit 2
+
+    parser = CommandParser(prog="capsviz bench explain", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--samples", type=int, default=32, help="S of the headline run (default 32; target <= 30 s)")
     parser.add_argument("--scaling", type=int, nargs="*", default=[4, 8, 16, 32], help="S values of the S rows")
     parser.add_argument("--episodes", type=int, default=4, help="episodes of different lengths for the length rows")
@@ -44,8 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     policy = load_policy("fork")
     root = Path(tempfile.mkdtemp(prefix="capsviz-bench-explain-"))
+    # the first recording of a process pays one-off costs: time the later ones
     record("fork", policy, preset("greedy"), [0], prepare_run_dir(root / "warm-up", False), method="greedy", policy_name="fork",
-           progress=False, recorder="loop")  # fmt: skip  # the first recording pays one-off costs: time the later ones
+           progress=False, recorder="loop")  # fmt: skip
     failed: list[tuple[Path, float]] = []  # (recording, seconds to record it)
     lengths: dict[int, tuple[Path, float]] = {}  # steps -> a recording of that length (failed or not) and its time
     seed = 0

@@ -84,7 +84,10 @@ def _print_scores(header: str, scores: dict[str, dict[str, Any]]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from capsviz.cli import CommandParser  # bad input: one line, exit 2
+
+    parser = CommandParser(prog="python -m capsviz.explain.drift_study", description=__doc__,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     parser.add_argument("--task", default="fork", choices=("fork", "sequential", "stack"))
     parser.add_argument("--method", default="greedy", choices=("greedy", "sample"), help="the recorded method (default greedy)")
     parser.add_argument("--seeds", type=int, default=400, help="at most seeds 0..N-1 are run (default 400)")
@@ -106,6 +109,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--seeds, --failures, --samples and --batch must be positive (--samples at most 10000)")
     if args.log is not None and args.log.exists():
         parser.error(f"--log {args.log} exists; pass a new file")
+    if args.pivots is not None and not args.pivots.is_file():
+        parser.error(f"--pivots {args.pivots}: no such file")
 
     import collections
 
