@@ -178,3 +178,16 @@ def test_the_explain_panel_shows_the_pivotal_window_figures_and_marks_it_in_the_
     wait_for_pixels(page, lambda px: colour_mask(px, magenta, tol=60).sum() >= 20, what="the pivotal marker on the canvas")
     page.get_by_role("button", name="Jump to pivotal window").click()
     wait_for(lambda: review.step == row["step"], what="the jump to the pivotal window")
+
+
+def test_choosing_another_episode_redraws_its_own_branches_and_explanation(review) -> None:
+    from capsviz.viewer.explain_panel import NO_EXPLANATION
+
+    parent = review.current
+    child = next(i for i, t in enumerate(review.traces) if t.parent_recording_id)
+    review.select_episode(child)  # a branch has no branches of its own and no explanation
+    assert review.overlays[0].children == [] and not review.overlays[0].visible
+    assert review.panel.pivotal.content == NO_EXPLANATION and not review.panel.marker_visible
+    assert "no branch recordings" in review.gui["branches"].content
+    review.select_episode(parent)
+    assert len(review.overlays[0].children) == 4 and review.overlays[0].visible and review.panel.marker_visible
