@@ -57,12 +57,12 @@ def test_a_batch_comes_back_as_the_same_events_in_order(events: list[Event]) -> 
 
 
 def test_fields_that_cannot_be_stacked_keep_their_values() -> None:
-    step = StepTaken(0, 0, 0.1, np.zeros(2, np.float32), np.zeros(5, np.float32), np.zeros(3), np.zeros((3, 3)),
-                     np.zeros((3, 4)), "reach", 0, 0.3, 0.1)  # fmt: skip
+    step = StepTaken(episode=0, step=0, sim_time=0.1, action=np.zeros(2, np.float32), state=np.zeros(5, np.float32), ee_pos=np.zeros(3), body_pos=np.zeros((3, 3)),
+                     body_quat=np.zeros((3, 4)), subgoal="reach", subgoal_index=0, subgoal_distance=0.3, progress=0.1)  # fmt: skip
     with_image = dataclasses.replace(step, image=np.zeros((4, 6, 3), np.uint8))
     other_dtype = dataclasses.replace(step, state=step.state.astype(np.float64))
     scalar_array = dataclasses.replace(step, action=np.float32(0.5) * np.ones((), np.float32))
-    change = ConfigChanged(0, 3, 1, "caps", {"gamma": 1.0, "n_mcmc": 5}, {"gamma": 2.0, "n_mcmc": 5})
+    change = ConfigChanged(episode=0, step=3, chunk=1, method="caps", config={"gamma": 1.0, "n_mcmc": 5}, previous={"gamma": 2.0, "n_mcmc": 5})
     batch = [step, with_image, change, other_dtype, scalar_array, step]
     for a, b in zip(batch, round_trip(batch), strict=True):
         assert_same(a, b)

@@ -140,21 +140,23 @@ def synthetic_trace(advance: np.ndarray, fired: list[bool] | None = None, entrop
     n_chunks = (t + 3) // 4 if fired is None else len(fired)
     fired = fired or [False] * n_chunks
     entropy = entropy or [0.2] * n_chunks
-    start = EpisodeStarted(0, 0, "fork", "", "caps", {"gate": "mean_entropy", "n_mcmc": 2}, "", "", 0.05, ("world", "puck"))
+    start = EpisodeStarted(episode=0, seed=0, task="fork", instruction="", method="caps", config={"gate": "mean_entropy", "n_mcmc": 2}, policy="", scene="", control_dt=0.05, body_names=("world", "puck"))
     trace = EpisodeTrace(start, source="synthetic")
     z3, z2 = np.zeros(3), np.zeros((2, 3))
     for k in range(n_chunks):
         tokens = np.full(8, 16)
         executed = tokens + (1 if fired[k] else 0)  # System 2 changed every chunk it ran on
         n = 2 if fired[k] else 0
-        trace.add(ChunkDecided(0, 4 * k, k, executed, tokens, np.zeros((4, 2), np.float32), np.zeros((4, 2), np.float32),
-                               np.full(8, entropy[k]), entropy[k], fired[k], 1.0, np.zeros((n, 8), np.int64),
-                               np.zeros((n, 4, 2), np.float32), np.zeros(n, np.int64), *[np.zeros(n)] * 5,
-                               np.ones(n, bool), 1.0, 1.0))  # fmt: skip
+        scores = dict.fromkeys(("logp_new", "logp_old", "logq_fwd", "logq_rev", "accept_prob"), np.zeros(n))
+        trace.add(ChunkDecided(episode=0, step=4 * k, chunk=k, tokens=executed, greedy_tokens=tokens,
+                               actions=np.zeros((4, 2), np.float32), greedy_actions=np.zeros((4, 2), np.float32),
+                               entropy=np.full(8, entropy[k]), gate_value=entropy[k], gate_fired=fired[k], gamma=1.0,
+                               proposals=np.zeros((n, 8), np.int64), proposal_actions=np.zeros((n, 4, 2), np.float32),
+                               cut=np.zeros(n, np.int64), **scores, accepted=np.ones(n, bool), system1_ms=1.0, system2_ms=1.0))  # fmt: skip
     for i in range(t):
         distance = 1.0 - advance[i]
-        trace.add(StepTaken(0, i, 0.05 * (i + 1), np.zeros(2, np.float32), np.zeros(5, np.float32), z3, z2, z2,
-                            "reach", 0, float(distance), float(0.5 * (1 - min(distance, 1.0)))))  # fmt: skip
+        trace.add(StepTaken(episode=0, step=i, sim_time=0.05 * (i + 1), action=np.zeros(2, np.float32), state=np.zeros(5, np.float32), ee_pos=z3, body_pos=z2, body_quat=z2,
+                            subgoal="reach", subgoal_index=0, subgoal_distance=float(distance), progress=float(0.5 * (1 - min(distance, 1.0)))))  # fmt: skip
     return trace
 
 

@@ -52,8 +52,8 @@ def synthetic_events(task: str, steps: int, n_mcmc: int = 5, actions_per_chunk: 
     a, n = actions_per_chunk, n_mcmc
     config = asdict(preset("caps_always", n_mcmc=n))
     rng = np.random.default_rng(seed)
-    yield EpisodeStarted(0, seed, task, env.instruction, "caps_always", config, "synthetic", str(env.scene_file),
-                         env.control_dt, names)  # fmt: skip
+    yield EpisodeStarted(episode=0, seed=seed, task=task, instruction=env.instruction, method="caps_always", config=config, policy="synthetic", scene=str(env.scene_file),
+                         control_dt=env.control_dt, body_names=names)  # fmt: skip
     subgoals = getattr(env, "subgoals", ("reach",))
     chunks = (steps + a - 1) // a
     for c in range(chunks):
@@ -63,21 +63,21 @@ def synthetic_events(task: str, steps: int, n_mcmc: int = 5, actions_per_chunk: 
         proposals = rng.integers(0, 33, (n, a * d))
         path = lambda k: rng.normal(0.0, 0.1, (k, a, 3)).astype(np.float32)
         yield ChunkDecided(
-            0, c * a, c, tokens, greedy, (tokens.reshape(a, d) / 16.0 - 1).astype(np.float32),
-            (greedy.reshape(a, d) / 16.0 - 1).astype(np.float32), rng.uniform(0, 3, a * d), float(rng.uniform(0, 3)),
-            True, 1.0, proposals, (proposals.reshape(n, a, d) / 16.0 - 1).astype(np.float32), rng.integers(0, a * d, n),
-            rng.normal(-6, 1, n), rng.normal(-6, 1, n), rng.normal(-6, 1, n), rng.normal(-6, 1, n), rng.uniform(0, 1, n),
-            rng.random(n) < 0.7, 5.0, 10.0, path(n), path(1)[0], path(1)[0],
+            episode=0, step=c * a, chunk=c, tokens=tokens, greedy_tokens=greedy, actions=(tokens.reshape(a, d) / 16.0 - 1).astype(np.float32),
+            greedy_actions=(greedy.reshape(a, d) / 16.0 - 1).astype(np.float32), entropy=rng.uniform(0, 3, a * d), gate_value=float(rng.uniform(0, 3)),
+            gate_fired=True, gamma=1.0, proposals=proposals, proposal_actions=(proposals.reshape(n, a, d) / 16.0 - 1).astype(np.float32), cut=rng.integers(0, a * d, n),
+            logp_new=rng.normal(-6, 1, n), logp_old=rng.normal(-6, 1, n), logq_fwd=rng.normal(-6, 1, n), logq_rev=rng.normal(-6, 1, n), accept_prob=rng.uniform(0, 1, n),
+            accepted=rng.random(n) < 0.7, system1_ms=5.0, system2_ms=10.0, ghost_paths=path(n), executed_path=path(1)[0], greedy_path=path(1)[0],
         )  # fmt: skip
         for i in range(c * a, min(c * a + a, steps)):
             quat = rng.normal(size=(nbody, 4))
             k = min(i * len(subgoals) // steps, len(subgoals) - 1)
             yield StepTaken(
-                0, i, (i + 1) * env.control_dt, rng.uniform(-1, 1, d).astype(np.float32),
-                rng.normal(size=s).astype(np.float32), rng.normal(size=3), rng.normal(size=(nbody, 3)),
-                quat / np.linalg.norm(quat, axis=1, keepdims=True), subgoals[k], k, float(rng.uniform(0, 0.3)), i / steps,
+                episode=0, step=i, sim_time=(i + 1) * env.control_dt, action=rng.uniform(-1, 1, d).astype(np.float32),
+                state=rng.normal(size=s).astype(np.float32), ee_pos=rng.normal(size=3), body_pos=rng.normal(size=(nbody, 3)),
+                body_quat=quat / np.linalg.norm(quat, axis=1, keepdims=True), subgoal=subgoals[k], subgoal_index=k, subgoal_distance=float(rng.uniform(0, 0.3)), progress=i / steps,
             )  # fmt: skip
-    yield EpisodeEnded(0, seed, False, steps, chunks, chunks, chunks * n, 0, chunks // 2, 0.0, 0.0)
+    yield EpisodeEnded(episode=0, seed=seed, success=False, steps=steps, chunks=chunks, gated_chunks=chunks, proposals=chunks * n, accepted=0, changed_chunks=chunks // 2, decision_ms=0.0, wall_seconds=0.0)
     env.close()
 
 

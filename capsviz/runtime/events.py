@@ -14,7 +14,7 @@ import numpy as np
 from capsviz.envs.endings import EndReason, unknown_reason
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class EpisodeStarted:
     episode: int
     """Index of the episode within the run."""
@@ -37,7 +37,7 @@ class EpisodeStarted:
     """``capsviz.sim.model_hash`` of the compiled scene the episode ran in ("" when unknown: schema 2)."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ChunkDecided:
     """One CAPS decision: System 1's greedy chunk, the gate, System 2's trace, the executed chunk."""
 
@@ -103,7 +103,7 @@ class ChunkDecided:
         return 0 if path is None else max(len(path) - len(self.actions), 0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class StepTaken:
     episode: int
     step: int
@@ -128,7 +128,7 @@ class StepTaken:
     """``[H, W, 3]`` uint8 camera image, when cameras are on."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class EpisodeEnded:
     episode: int
     seed: int
@@ -155,7 +155,7 @@ class EpisodeEnded:
         return self.accepted / self.proposals if self.proposals else float("nan")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ConfigChanged:
     """The decoding settings changed mid-episode (a viewer replaced them): they apply from chunk ``chunk``
     (which starts at control step ``step``) on, until the next change. Emitted just before that chunk's

@@ -146,9 +146,9 @@ class ControlLoop:
             fingerprint = model_hash(self.envs[0].model) if self.envs else ""  # every env loads the same scene
             for i, env in enumerate(self.envs):
                 names = tuple(env.model.body(b).name for b in range(env.model.nbody))
-                _send(self.sinks, EpisodeStarted(self.episode_ids[i], self.seeds[i], task, env.instruction, method,
-                                                 asdict(config), policy_name, str(env.scene_file), env.control_dt, names,
-                                                 fingerprint))  # fmt: skip
+                _send(self.sinks, EpisodeStarted(episode=self.episode_ids[i], seed=self.seeds[i], task=task, instruction=env.instruction, method=method,
+                                                 config=asdict(config), policy=policy_name, scene=str(env.scene_file), control_dt=env.control_dt, body_names=names,
+                                                 model_hash=fingerprint))  # fmt: skip
             self.event_seconds += time.perf_counter() - t
 
     @property
@@ -181,10 +181,10 @@ class ControlLoop:
             if self.sinks:
                 t = time.perf_counter()
                 _send(self.sinks, StepTaken(
-                    self.episode_ids[i], s["steps"], float(env.data.time), np.asarray(action, np.float32), state_before,
-                    env.data.site_xpos[env.physics.ee_site].copy(), env.data.xpos.copy(), env.data.xquat.copy(),
-                    info["subgoal"], int(info["subgoal_index"]), float(info["subgoal_distance"]), float(info["progress"]),
-                    self.obs[i].get("image"),
+                    episode=self.episode_ids[i], step=s["steps"], sim_time=float(env.data.time), action=np.asarray(action, np.float32), state=state_before,
+                    ee_pos=env.data.site_xpos[env.physics.ee_site].copy(), body_pos=env.data.xpos.copy(), body_quat=env.data.xquat.copy(),
+                    subgoal=info["subgoal"], subgoal_index=int(info["subgoal_index"]), subgoal_distance=float(info["subgoal_distance"]), progress=float(info["progress"]),
+                    image=self.obs[i].get("image"),
                 ))  # fmt: skip
                 self.event_seconds += time.perf_counter() - t
             s["steps"] += 1
@@ -245,8 +245,8 @@ class ControlLoop:
             t = time.perf_counter()
             if self.sinks and self._announced[i] != (self.method, self.config):
                 previous = self._announced[i][1]
-                _send(self.sinks, ConfigChanged(self.episode_ids[i], s["steps"], s["chunks"], self.method,
-                                                asdict(self.config), asdict(previous)))  # fmt: skip
+                _send(self.sinks, ConfigChanged(episode=self.episode_ids[i], step=s["steps"], chunk=s["chunks"], method=self.method,
+                                                config=asdict(self.config), previous=asdict(previous)))  # fmt: skip
                 self._announced[i] = (self.method, self.config)
             if self.sinks:
                 _send(self.sinks, _chunk_event(self.episode_ids[i], s["steps"], s["chunks"], arrays, j, actions[j], config,
@@ -257,8 +257,8 @@ class ControlLoop:
     def _end(self, i: int) -> EpisodeEnded:
         s = self.stats[i]
         wall = (time.perf_counter() - self._t0) / len(self.envs)
-        end = EpisodeEnded(self.episode_ids[i], self.seeds[i], s["success"], s["steps"], s["chunks"], s["gated"],
-                           s["proposals"], s["accepted"], s["changed"], s["decision_ms"], wall,
+        end = EpisodeEnded(episode=self.episode_ids[i], seed=self.seeds[i], success=s["success"], steps=s["steps"], chunks=s["chunks"], gated_chunks=s["gated"],
+                           proposals=s["proposals"], accepted=s["accepted"], changed_chunks=s["changed"], decision_ms=s["decision_ms"], wall_seconds=wall,
                            reason=self.envs[i].ending or unknown_reason())  # fmt: skip
         if self.sinks:
             t = time.perf_counter()
@@ -338,6 +338,10 @@ class _BinTable:
         return self.values[tokens].reshape(*tokens.shape[:-1], *self.chunk)
 
 
+SYSTEM2_FIELDS = ("proposals", "proposal_actions", "cut", "logp_new", "logp_old", "logq_fwd", "logq_rev", "accept_prob", "accepted")
+"""``ChunkDecided``'s System-2 fields, in the order the decoder's results hold them."""
+
+
 @functools.cache
 def _no_proposals(length: int, chunk: tuple[int, ...]) -> tuple[np.ndarray, ...]:
     """The System-2 fields of a chunk whose gate did not fire, in ``ChunkDecided``'s order: proposals
@@ -363,9 +367,11 @@ def _chunk_event(episode, step, chunk, d: _DecisionArrays, j, actions, config, e
         paths = looker(env.data, chunks, horizon=GHOST_HORIZON).ee_path
         executed, greedy, ghost = paths[0], paths[1], paths[2:]
     return ChunkDecided(
-        episode, step, chunk, d.tokens[j], d.greedy_tokens[j], actions, d.greedy_actions[j], d.entropy[j],
-        d.gate_value[j], fired, float(config.gamma), *system2, d.system1_ms, d.system2_ms, ghost, executed,
-        greedy, integration_state(env.model, env.data) if env is not None else None, seed,
+        episode=episode, step=step, chunk=chunk, tokens=d.tokens[j], greedy_tokens=d.greedy_tokens[j], actions=actions,
+        greedy_actions=d.greedy_actions[j], entropy=d.entropy[j], gate_value=d.gate_value[j], gate_fired=fired,
+        gamma=float(config.gamma), **dict(zip(SYSTEM2_FIELDS, system2, strict=True)), system1_ms=d.system1_ms,
+        system2_ms=d.system2_ms, ghost_paths=ghost, executed_path=executed, greedy_path=greedy,
+        sim_state=integration_state(env.model, env.data) if env is not None else None, decoder_seed=seed,
     )  # fmt: skip
 
 

@@ -70,7 +70,8 @@ def unpack_events(packed: PackedEvents) -> list[Any]:
             rows.append(iter(content))
             continue
         values = [_values(c) for c in content]
-        rows.append(iter([cls(*fields) for fields in zip(*values, strict=True)]))
+        names, _ = _fields(cls)
+        rows.append(iter([cls(**dict(zip(names, fields))) for fields in zip(*values, strict=True)]))
     return [next(rows[k]) for k in packed.order]
 
 

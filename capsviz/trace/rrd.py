@@ -355,9 +355,9 @@ def _started(props: dict[str, Any], paths: set[str], path: Path) -> tuple[Episod
     task, scene = str(p("task", "")), str(p("scene", ""))
     config = json.loads(p("config", "{}") or "{}")
     names, guessed = _body_names(task, scene, paths)
-    started = EpisodeStarted(int(p("episode", 0)), int(p("seed", 0)), task, str(p("instruction", "")), str(p("method", "")),
-                             config, str(p("policy", "")), scene, float(p("control_dt", 0.0)), names,
-                             str(p("model_hash", "")))  # fmt: skip
+    started = EpisodeStarted(episode=int(p("episode", 0)), seed=int(p("seed", 0)), task=task, instruction=str(p("instruction", "")), method=str(p("method", "")),
+                             config=config, policy=str(p("policy", "")), scene=scene, control_dt=float(p("control_dt", 0.0)), body_names=names,
+                             model_hash=str(p("model_hash", "")))  # fmt: skip
     return started, s.body_paths(names), guessed
 
 
@@ -398,9 +398,9 @@ def _ended(props: dict[str, Any], started: EpisodeStarted) -> EpisodeEnded:
     o = lambda name, default=0: _one(props, f"property:outcome:{name}", default)
     reason = {k: o(k, None) for k in ("end_reason", "end_step", "end_text", "end_subject", "end_ended_episode")}
     reason["end_position"] = props.get("property:outcome:end_position")  # the whole [3] list, not its first value
-    return EpisodeEnded(started.episode, started.seed, bool(o("success", False)), int(o("steps")), int(o("chunks")),
-                        int(o("gated_chunks")), int(o("proposals")), int(o("accepted")), int(o("changed_chunks")),
-                        float(o("decision_ms", 0.0)), float(o("wall_seconds", 0.0)),
+    return EpisodeEnded(episode=started.episode, seed=started.seed, success=bool(o("success", False)), steps=int(o("steps")), chunks=int(o("chunks")),
+                        gated_chunks=int(o("gated_chunks")), proposals=int(o("proposals")), accepted=int(o("accepted")), changed_chunks=int(o("changed_chunks")),
+                        decision_ms=float(o("decision_ms", 0.0)), wall_seconds=float(o("wall_seconds", 0.0)),
                         reason=EndReason.from_fields({k: v for k, v in reason.items() if v is not None}))  # fmt: skip
 
 
@@ -478,9 +478,9 @@ def _build_steps(steps: dict[str, Any], started: EpisodeStarted, changes: list[t
         k = int(steps["subgoal"][i]) if np.isfinite(steps["subgoal"][i]) else -1
         j = int(np.searchsorted(change_steps, step, side="right")) - 1
         name = changes[j][2] if j >= 0 and changes[j][1] == k else names.get(k, "")
-        out.append(StepTaken(started.episode, step, (step + 1) * dt, steps["action"][i], steps["state"][i], steps["ee"][i],
-                             steps["pos"][i], steps["quat"][i], name, k, float(steps["distance"][i]),
-                             float(steps["progress"][i])))  # fmt: skip
+        out.append(StepTaken(episode=started.episode, step=step, sim_time=(step + 1) * dt, action=steps["action"][i], state=steps["state"][i], ee_pos=steps["ee"][i],
+                             body_pos=steps["pos"][i], body_quat=steps["quat"][i], subgoal=name, subgoal_index=k, subgoal_distance=float(steps["distance"][i]),
+                             progress=float(steps["progress"][i])))  # fmt: skip
     return out
 
 
@@ -523,11 +523,11 @@ def _read_chunks(store: Any, started: EpisodeStarted, d: int, paths: set[str], t
             if ghost is not None and not len(ghost):
                 ghost = np.zeros((0, a, 3), np.float32)
         out.append(ChunkDecided(
-            started.episode, int(step_ix[i]), k, tokens[i], greedy[i], actions[i].reshape(a, d), greedy_actions[i].reshape(a, d),
-            entropy[i], float(scalar["gate_value"][i]), bool(scalar["gate_fired"][i] > 0.5), float(scalar["gamma"][i]),
-            pr["tokens"], pr["actions"].reshape(-1, a, d), pr["cut"], pr["logp_new"], pr["logp_old"], pr["logq_fwd"],
-            pr["logq_rev"], pr["accept_prob"], pr["accepted"], float(latency[i, 0]), float(latency[i, 1]), ghost, executed,
-            greedy_path, states[i], decoder_seeds[i],
+            episode=started.episode, step=int(step_ix[i]), chunk=k, tokens=tokens[i], greedy_tokens=greedy[i], actions=actions[i].reshape(a, d), greedy_actions=greedy_actions[i].reshape(a, d),
+            entropy=entropy[i], gate_value=float(scalar["gate_value"][i]), gate_fired=bool(scalar["gate_fired"][i] > 0.5), gamma=float(scalar["gamma"][i]),
+            proposals=pr["tokens"], proposal_actions=pr["actions"].reshape(-1, a, d), cut=pr["cut"], logp_new=pr["logp_new"], logp_old=pr["logp_old"], logq_fwd=pr["logq_fwd"],
+            logq_rev=pr["logq_rev"], accept_prob=pr["accept_prob"], accepted=pr["accepted"], system1_ms=float(latency[i, 0]), system2_ms=float(latency[i, 1]), ghost_paths=ghost, executed_path=executed,
+            greedy_path=greedy_path, sim_state=states[i], decoder_seed=decoder_seeds[i],
         ))  # fmt: skip
     return out
 
@@ -619,7 +619,7 @@ def _config_changes(store: Any, started: EpisodeStarted, paths: set[str]) -> lis
     rows.sort(key=lambda r: r[0])
     out, previous = [], started.config
     for index, step, doc in rows:
-        out.append(ConfigChanged(started.episode, step, index, doc["method"], doc["config"], previous))
+        out.append(ConfigChanged(episode=started.episode, step=step, chunk=index, method=doc["method"], config=doc["config"], previous=previous))
         previous = doc["config"]
     return out
 
