@@ -191,3 +191,15 @@ def test_choosing_another_episode_redraws_its_own_branches_and_explanation(revie
     assert "no branch recordings" in review.gui["branches"].content
     review.select_episode(parent)
     assert len(review.overlays[0].children) == 4 and review.overlays[0].visible and review.panel.marker_visible
+
+
+def test_inspect_explain_with_explanations_dir_writes_there_and_not_beside_the_recording(made, capsys) -> None:
+    out = made["root"] / "written-by-inspect"
+    beside = sorted(p.name for p in made["rec"].parent.iterdir())
+    capsys.readouterr()
+    assert main(["inspect", str(made["rec"]), "--explain", "--samples", "2", "--explanations", str(out), "--json", "-"]) == 0
+    [episode] = json.loads(capsys.readouterr().out)["episodes"]
+    assert sorted(p.name for p in out.iterdir()) == ["explain_0000.json", "explain_0000.png", "explain_0000.rrd"]
+    assert sorted(p.name for p in made["rec"].parent.iterdir()) == beside  # nothing written beside the recording
+    doc = json.loads((out / "explain_0000.json").read_text())
+    assert ("pivotal" in {e["kind"] for e in episode["drift_events"]}) == (doc["pivotal"] is not None)
