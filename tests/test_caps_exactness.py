@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from capsviz.caps import CapsConfig, TabularTokenModel, decode_chunk
+from capsviz.caps import CapsConfig, TabularTokenModel, decode_chunk, preset
 from capsviz.caps import mh as mh_module
 from capsviz.caps.tabular import PIVOT_BAD, PIVOT_GOOD
 
@@ -132,3 +132,57 @@ def test_the_sampler_picks_a_good_at_the_predicted_long_run_frequency(alpha: flo
     frequency = float((decision.system2.chain[burn_in:, :, 0] == GOOD).to(torch.float64).mean())
     assert abs(frequency - predicted) < 0.02
     assert abs(first_token_mass(model, alpha, GOOD) - predicted) < 1e-9
+
+
+# -- variable-length chunks (a stop token ends the chunk; MH's cut falls within the current chunk) ----------
+
+def stop_model(vocab: int, length: int, table_seed: int, stop: int) -> TabularTokenModel:
+    return TabularTokenModel.random(vocab, length, torch.Generator().manual_seed(table_seed), stop_token=stop)
+
+
+def test_a_stop_token_model_enumerates_chunks_of_every_length_and_nothing_after_the_stop() -> None:
+    model = stop_model(3, 4, 0, stop=2)
+    power = model.power_distribution(1.0)
+    chunks = model.all_chunks()
+    ended = torch.cumsum(chunks == 2, dim=1) > 0
+    after_stop = torch.cat([torch.zeros(chunks.shape[0], 1, dtype=torch.bool), ended[:, :-1]], dim=1)
+    valid = ~(after_stop & (chunks != 2)).any(1)
+    assert int(valid.sum()) == 1 + 2 + 4 + 8 * 3  # lengths 1, 2, 3 end at the stop; length 4 may end anywhere
+    assert float(power[~valid].sum()) == 0.0 and math.isclose(float(power.sum()), 1.0)
+    lengths = torch.where(ended.any(1), ended.to(torch.int8).argmax(1) + 1, 4)
+    assert all(float(power[valid & (lengths == n)].sum()) > 0.01 for n in range(1, 5))
+
+
+def test_sampling_a_stop_token_model_draws_the_enumerated_chunk_distribution() -> None:
+    model = stop_model(3, 4, 0, stop=2)
+    decision = decode_chunk(model, torch.zeros(20000), preset("sample"), seeds=torch.arange(20000))
+    empirical = torch.bincount(model.chunk_index(decision.tokens), minlength=81).to(torch.float64) / 20000
+    assert tv(empirical, model.power_distribution(1.0)) < 0.02
+
+
+VARIABLE = [(3, 3, 1, 0, 1.0), (3, 3, 1, 0, 2.0), (3, 3, 1, 0, 4.0), (2, 5, 3, 1, 1.0), (2, 5, 3, 1, 2.0), (3, 4, 0, 2, 1.0)]
+
+
+@pytest.mark.parametrize(("vocab", "length", "table_seed", "stop", "alpha"), VARIABLE)
+def test_long_chains_match_the_power_distribution_over_variable_length_chunks(vocab: int, length: int, table_seed: int, stop: int, alpha: float) -> None:
+    model = stop_model(vocab, length, table_seed, stop)
+    empirical = chain_histogram(model, CapsConfig(alpha=alpha, gate="always"), seed=table_seed)
+    assert tv(empirical, model.power_distribution(alpha)) < 0.02
+
+
+def test_a_non_uniform_cut_distribution_keeps_variable_length_chains_exact() -> None:
+    model = stop_model(2, 5, 3, stop=1)
+    config = CapsConfig(alpha=2.0, gate="always", cut_probs=(0.4, 0.3, 0.1, 0.1, 0.1))
+    assert tv(chain_histogram(model, config, seed=3), model.power_distribution(2.0)) < 0.02
+
+
+@pytest.mark.parametrize(("vocab", "length", "table_seed", "stop", "alpha"), [(2, 5, 3, 1, 1.0), (3, 3, 1, 0, 2.0)])
+def test_the_same_check_catches_a_ratio_without_the_cut_term_of_variable_length_chunks(
+    monkeypatch: pytest.MonkeyPatch, vocab: int, length: int, table_seed: int, stop: int, alpha: float
+) -> None:
+    """Drawing the cut within the current chunk makes its probability depend on the chunk's length: without
+    log P(c | n(y)) - log P(c | n(x)) in the ratio, the chain samples another distribution."""
+    monkeypatch.setattr(mh_module, "cut_log_prob", lambda cdf, cut, lengths: torch.zeros(cut.shape, dtype=torch.float64))
+    model = stop_model(vocab, length, table_seed, stop)
+    empirical = chain_histogram(model, CapsConfig(alpha=alpha, gate="always"), seed=table_seed)
+    assert tv(empirical, model.power_distribution(alpha)) > 0.1

@@ -12,6 +12,7 @@ import torch
 
 from capsviz.caps import CapsConfig, TabularTokenModel, decode_chunk
 from capsviz.caps.reference import reference_mh
+from capsviz.caps.stopping import chunk_lengths
 from capsviz.policy import ActionTokenTransformer, TransformerConfig
 
 
@@ -95,6 +96,42 @@ def test_the_comparison_catches_a_chain_that_ignores_the_reverse_proposal(monkey
 
     monkeypatch.setattr(mh_module, "acceptance_log_ratio", lambda alpha, new, old, fwd, rev: alpha * (new - old) - fwd)
     model, config = tabular(0, 3, length=4), CapsConfig(alpha=4.0, gate="always", n_mcmc=12)
+    decision = decode_chunk(model, torch.zeros(24), config, seeds=torch.arange(24) * 7919)
+    failures = 0
+    for b in range(24):
+        try:
+            assert_item_follows_the_reference(model, torch.zeros(24), config, decision, b)
+        except AssertionError:
+            failures += 1
+    assert failures > 0
+
+
+# -- variable-length chunks: a stop token ends the chunk, the cut falls within it --------------------------
+
+VARIABLE_CONFIGS = [
+    CapsConfig(alpha=2.0, gate="always", n_mcmc=12),
+    CapsConfig(alpha=3.0, gate="always", n_mcmc=6, cut_probs=(0.5, 0.3, 0.1, 0.1)),
+    CapsConfig(alpha=2.0, gate="always", n_mcmc=9, prefetch=3, prefetch_depth=2),
+    CapsConfig(alpha=2.0, gate="always", n_mcmc=8, use_prefix_cache=False),
+]
+
+
+@pytest.mark.parametrize("config", VARIABLE_CONFIGS, ids=lambda c: f"a{c.alpha}-n{c.n_mcmc}-cut{c.cut_probs is not None}-pf{c.prefetch}-cache{c.use_prefix_cache}")
+@pytest.mark.parametrize(("table_seed", "vocab", "stop"), [(0, 3, 2), (1, 5, 0)])
+def test_variable_length_chains_make_the_reference_chains_choices(config: CapsConfig, table_seed: int, vocab: int, stop: int) -> None:
+    model = TabularTokenModel.random(vocab, 4, torch.Generator().manual_seed(table_seed), stop_token=stop)
+    decision = decode_chunk(model, torch.zeros(24), config, seeds=torch.arange(24) * 7919 + table_seed)
+    assert chunk_lengths(decision.system2.chain, stop).unique().numel() > 1  # the chains visit chunks of several lengths
+    for b in range(24):
+        assert_item_follows_the_reference(model, torch.zeros(24), config, decision, b)
+
+
+def test_the_comparison_catches_a_variable_length_chain_without_the_cut_term(monkeypatch: pytest.MonkeyPatch) -> None:
+    from capsviz.caps import mh as mh_module
+
+    monkeypatch.setattr(mh_module, "cut_log_prob", lambda cdf, cut, lengths: torch.zeros(cut.shape, dtype=torch.float64))
+    model = TabularTokenModel.random(3, 4, torch.Generator().manual_seed(0), stop_token=2)
+    config = CapsConfig(alpha=2.0, gate="always", n_mcmc=12)
     decision = decode_chunk(model, torch.zeros(24), config, seeds=torch.arange(24) * 7919)
     failures = 0
     for b in range(24):

@@ -136,10 +136,20 @@ class ChunkDecision:
     shared first pass."""
     model_calls: int
     """Calls of start/extend (or next_logits) made for this decision, all phases."""
+    stop_token: int | None = None
+    """The model's stop token (variable-length chunks, ``capsviz.caps.stopping``): a chunk ends at its first
+    stop token and the positions after it hold the stop token again. None: every chunk holds L tokens."""
 
     @property
     def batch_size(self) -> int:
         return int(self.tokens.shape[0])
+
+    @property
+    def lengths(self) -> torch.Tensor:
+        """``[B]`` int64 tokens of each executed chunk, its stop token included (L without a stop token)."""
+        from capsviz.caps.stopping import chunk_lengths
+
+        return chunk_lengths(self.tokens, self.stop_token)
 
     @property
     def changed(self) -> torch.Tensor:

@@ -32,6 +32,7 @@ from capsviz.caps.model import (
 )
 from capsviz.caps.mh import metropolis_hastings
 from capsviz.caps.smc import power_smc
+from capsviz.caps.stopping import stop_token_of, stopping_interface
 
 
 def decode_chunk(
@@ -72,10 +73,16 @@ def decode_chunk(
     rows = _context_rows(context)
     check_system2_memory(config, rows, length, context_device(context))
     where = f"{type(model).__name__}.{'next_logits' if isinstance(iface, UncachedPrefix) else 'start/extend'}"
+    stop = stop_token_of(model)
+    if stop is not None:  # variable-length chunks: a point mass on the stop token after each chunk's end
+        if config.cut_probs is not None and config.cut_probs[0] <= 0:
+            raise CapsInputError("CapsConfig.cut_probs[0] must be > 0 for a model with a stop_token (a chunk of one token has only cut 0)")
+        iface = stopping_interface(iface, stop)
     calls = CallCounter()
 
     t_start = time.perf_counter()
-    if config.method == "caps" and config.gate == "always" and config.n_mcmc > 0:
+    # With a stop token MH's cut depends on the current chunk's length, so the greedy chunk must be known first.
+    if config.method == "caps" and config.gate == "always" and config.n_mcmc > 0 and stop is None:
         # Every item enters System 2, which is known before System 1 runs: System 1 runs inside it.
         seeds, result = _always_on(iface, context, config, generator, seeds, where, calls, rows)
         greedy, base_lp, t_system1 = result.greedy, result.greedy_lp, result.first_pass_end
@@ -123,6 +130,7 @@ def decode_chunk(
         system1_seconds=t_system1 - t_start,
         system2_seconds=t_system2 - t_system1 if ran else 0.0,
         model_calls=calls.count,
+        stop_token=stop,
     )
 
 

@@ -24,6 +24,7 @@ from capsviz.caps.config import CapsConfig
 from capsviz.caps.decision import System2Trace
 from capsviz.caps.model import PrefixCacheModel, UncachedPrefix, check_finite, check_logits, grafting
 from capsviz.caps.prefetch import ProposalTree, prefetch_tree
+from capsviz.caps.stopping import chunk_lengths, stop_token_of
 
 
 def acceptance_log_ratio(
@@ -33,6 +34,14 @@ def acceptance_log_ratio(
     ``alpha * (log p(new suffix) - log p(old suffix)) + log q(old | new) - log q(new | old)``.
     The shared prefix and the (state-independent) cut probability cancel."""
     return alpha * (logp_new - logp_old) + logq_rev - logq_fwd
+
+
+def cut_log_prob(cut_cdf: torch.Tensor, cut: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """log P(cut | the current chunk holds ``lengths`` tokens) for a variable-length chunk: the cut
+    distribution restricted to [0, length) and renormalised. ``cut_cdf`` ``[L]`` float64 cumulative;
+    ``cut``, ``lengths`` ``[R]`` int64 (``cut < lengths``). Returns ``[R]`` float64."""
+    below = torch.where(cut > 0, cut_cdf[(cut - 1).clamp(min=0)], 0.0)
+    return (cut_cdf[cut] - below).log() - cut_cdf[lengths - 1].log()
 
 
 def metropolis_hastings(
@@ -81,11 +90,12 @@ def metropolis_hastings(
 
     u_cut_all, u_accept_all, u_token_all = rng.mh_uniforms(seeds, n_iter, length)  # [G, N], [G, N], [G, N, L]
     grafter = grafting(iface)
+    stop = stop_token_of(iface)
 
     while active.numel() > 0:
         n_active = active.numel()
         # The tree fits the chains still running: the last few get big trees and finish in fewer passes.
-        tree = prefetch_tree(config, n_active)
+        tree = prefetch_tree(config, n_active, from_root_only=stop is not None)
         span, width = tree.child.shape[1], tree.width
         tree_parent, tree_offset, tree_child = (x.to(device) for x in (tree.parent, tree.offset, tree.child))
         local = torch.arange(n_active, device=device)
@@ -96,7 +106,11 @@ def metropolis_hastings(
         row_iter = done[row_chain] + row_node_offset
         is_proposal = (row_node_offset >= 0) & (row_iter < n_iter)
         key = (row_chain, row_iter.clamp(0, n_iter - 1))  # the draws of iteration row_iter (unused rows: any)
-        row_cut = torch.searchsorted(cut_cdf, u_cut_all[key] * cut_cdf[-1], right=True).clamp_(max=length - 1)
+        if stop is None:
+            row_cut = torch.searchsorted(cut_cdf, u_cut_all[key] * cut_cdf[-1], right=True).clamp_(max=length - 1)
+        else:  # the cut falls within the current chunk (every proposal's parent is its root here)
+            n_old = chunk_lengths(chunk[row_chain], stop)  # [R]
+            row_cut = torch.minimum(torch.searchsorted(cut_cdf, u_cut_all[key] * cut_cdf[n_old - 1], right=True), n_old - 1)
         row_cut = torch.where(is_proposal, row_cut, length)  # the root and unused nodes only replay
         row_parent = (base_row.unsqueeze(1) + tree_parent.unsqueeze(0)).reshape(-1)
         u_token = u_token_all[key]  # [R, L]
@@ -182,6 +196,10 @@ def metropolis_hastings(
         logq_fwd = torch.where(suffix, row_lq_tok, zero).sum(-1)
         logp_old = torch.where(suffix, row_lp_tok[row_parent], zero).sum(-1)
         logq_rev = torch.where(suffix, row_lq_tok[row_parent], zero).sum(-1)  # the old chunk's own conditionals
+        if stop is not None:  # the cut's own probability given each chunk's length: the Hastings term of the cut
+            proposed = row_cut.clamp(max=length - 1)
+            logq_fwd = logq_fwd + cut_log_prob(cut_cdf, proposed, n_old)
+            logq_rev = logq_rev + cut_log_prob(cut_cdf, proposed, chunk_lengths(tokens, stop))
         log_ratio = acceptance_log_ratio(alpha, logp_new, logp_old, logq_fwd, logq_rev)
         accept_prob = log_ratio.clamp(max=0.0).exp()
         accepted = (u_accept_all[key].log() < log_ratio) & is_proposal

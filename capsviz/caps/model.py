@@ -19,7 +19,10 @@ Context = torch.Tensor | dict[str, Any]
 
 @runtime_checkable
 class TokenModel(Protocol):
-    """An autoregressive action-token policy over chunks of ``chunk_len`` tokens."""
+    """An autoregressive action-token policy over chunks of ``chunk_len`` tokens.
+
+    Optional attribute ``stop_token`` (an int in [0, V)): chunks end at the first stop token, so they hold
+    1 .. L tokens (``capsviz.caps.stopping``); without it (or None), every chunk holds L tokens."""
 
     vocab_size: int
     """V: number of action tokens."""
@@ -133,6 +136,9 @@ def check_model(model: object) -> None:
             raise CapsInputError(f"{type(model).__name__}.{name} must be a positive int (got {value!r})")
     if not callable(getattr(model, "next_logits", None)):
         raise CapsInputError(f"{type(model).__name__} has no next_logits(context, prefix) method")
+    stop = getattr(model, "stop_token", None)
+    if stop is not None and (isinstance(stop, bool) or not isinstance(stop, int) or not 0 <= stop < model.vocab_size):  # type: ignore[attr-defined]
+        raise CapsInputError(f"{type(model).__name__}.stop_token must be None or a token id in [0, vocab_size) (got {stop!r})")
 
 
 def check_logits(logits: object, batch: int | None, vocab_size: int, where: str) -> torch.Tensor:

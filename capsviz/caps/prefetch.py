@@ -123,13 +123,17 @@ MAX_SPAN = 8
 """Most MH iterations one automatic pass pre-fetches."""
 
 
-def prefetch_tree(config: CapsConfig, chains: int) -> ProposalTree:
+def prefetch_tree(config: CapsConfig, chains: int, *, from_root_only: bool = False) -> ProposalTree:
     """The pre-fetch tree for ``chains`` gated chains.
 
     Automatic (``prefetch`` and ``prefetch_depth`` None): the ``_rows_per_chain`` most likely nodes of
     the next ``min(n_mcmc, MAX_SPAN)`` iterations (``likely_tree``). A set ``prefetch`` K keeps its K, with
-    ``prefetch_depth`` moves or the deepest full tree that fits the row budget."""
+    ``prefetch_depth`` moves or the deepest full tree that fits the row budget. ``from_root_only`` (chunks of
+    variable length, whose cut depends on the chunk a proposal is drawn from): K proposals from the root alone."""
     budget = _rows_per_chain(chains)
+    if from_root_only:  # every proposal drawn from the current chunk (a depth-1 tree), which the pass already knows
+        span = config.prefetch if config.prefetch is not None else max(1, min(config.n_mcmc, MAX_SPAN, budget - 1))
+        return proposal_tree(span, 1)
     if config.prefetch is None and config.prefetch_depth is None:
         return likely_tree(max(1, min(config.n_mcmc, MAX_SPAN)), budget, MOVE_RATE)
     span = config.prefetch if config.prefetch is not None else max(1, min(config.n_mcmc, budget.bit_length() - 1))

@@ -8,6 +8,7 @@ a chain here and the same chain in the fast path must make every choice alike.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -15,6 +16,7 @@ import torch
 from capsviz.caps import rng
 from capsviz.caps.config import CapsConfig
 from capsviz.caps.model import Context, TokenModel
+from capsviz.caps.stopping import stop_token_of, stopped_logits
 
 
 @dataclass(frozen=True)
@@ -36,14 +38,24 @@ class ReferenceChain:
 
 
 def reference_mh(model: TokenModel, context: Context, config: CapsConfig, seed: int) -> ReferenceChain:
-    """System 1 then ``config.n_mcmc`` MH steps for one item (``context`` has batch size 1)."""
+    """System 1 then ``config.n_mcmc`` MH steps for one item (``context`` has batch size 1). With a
+    ``stop_token`` (variable-length chunks), the cut is drawn within the current chunk and q includes it."""
     length, alpha, temp = model.chunk_len, config.alpha, config.temperature
     seeds = torch.tensor([seed], dtype=torch.int64)
     positions = torch.arange(length)
+    stop = stop_token_of(model)
 
     def log_p(chunk: torch.Tensor, t: int) -> torch.Tensor:
-        """``[V]`` float64 log p(token t | context, chunk[:t])."""
-        return torch.log_softmax(model.next_logits(context, chunk[:t].unsqueeze(0))[0].to(torch.float64), dim=-1)
+        """``[V]`` float64 log p(token t | context, chunk[:t]); after a stop token, a point mass on it."""
+        logits = model.next_logits(context, chunk[:t].unsqueeze(0))
+        if stop is not None:
+            logits = stopped_logits(logits, chunk[:t].unsqueeze(0), stop)
+        return torch.log_softmax(logits[0].to(torch.float64), dim=-1)
+
+    def n_tokens(chunk: torch.Tensor) -> int:
+        """The chunk's length: through its first stop token, else L."""
+        ends = (chunk == stop).nonzero() if stop is not None else []
+        return int(ends[0]) + 1 if len(ends) else length
 
     greedy = torch.zeros(length, dtype=torch.int64)
     for t in range(length):
@@ -56,7 +68,8 @@ def reference_mh(model: TokenModel, context: Context, config: CapsConfig, seed: 
     cuts, proposals, probs, accepts, chain = [], [], [], [], []
     for m in range(config.n_mcmc):
         u_cut = rng.uniform(seeds, rng.STREAM_CUT, m)
-        cut = int(torch.searchsorted(cut_cdf, u_cut * cut_cdf[-1], right=True).clamp(max=length - 1))
+        n_x = n_tokens(x)  # with a stop token, the cut falls within the current chunk: [0, n(x))
+        cut = int(torch.searchsorted(cut_cdf, u_cut * cut_cdf[n_x - 1], right=True).clamp(max=n_x - 1))
         y, y_lp = x.clone(), x_lp.clone()
         for t in range(cut, length):  # keep x[:cut], resample the suffix at temperature T
             y_lp[t] = log_p(y, t)
@@ -71,6 +84,9 @@ def reference_mh(model: TokenModel, context: Context, config: CapsConfig, seed: 
         logp_new, logp_old = suffix_sum(y_lp, y), suffix_sum(x_lp, x)
         logq_fwd = suffix_sum(torch.log_softmax(y_lp / temp, dim=-1), y)
         logq_rev = suffix_sum(torch.log_softmax(x_lp / temp, dim=-1), x)  # x's own conditionals
+        if stop is not None:  # q includes the cut's probability, P(c | n) = cut_probs[c] / sum(cut_probs[:n])
+            logq_fwd = logq_fwd + math.log(cut_probs[cut]) - math.log(sum(cut_probs[:n_x]))
+            logq_rev = logq_rev + math.log(cut_probs[cut]) - math.log(sum(cut_probs[: n_tokens(y)]))
         log_ratio = alpha * (logp_new - logp_old) + logq_rev - logq_fwd
         accepted = bool(rng.uniform(seeds, rng.STREAM_ACCEPT, m).log() < log_ratio)
         if accepted:

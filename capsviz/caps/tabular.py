@@ -9,6 +9,7 @@ two paths of the decoder can be compared on it.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import torch
@@ -35,9 +36,11 @@ class TabularTokenModel:
             token t after ``prefix`` (``code`` reads the prefix as a base-V number, first token most
             significant). Build one with ``random`` or ``from_conditionals``.
         chunk_len: L.
+        stop_token: chunks end at this token (variable length, ``capsviz.caps.stopping``); the table's rows of
+            prefixes holding it are never used. None: every chunk holds L tokens.
     """
 
-    def __init__(self, logits: torch.Tensor, chunk_len: int) -> None:
+    def __init__(self, logits: torch.Tensor, chunk_len: int, stop_token: int | None = None) -> None:
         vocab = logits.shape[-1]
         expected = sum(vocab**t for t in range(chunk_len))
         if logits.ndim != 2 or logits.shape[0] != expected:
@@ -45,13 +48,16 @@ class TabularTokenModel:
         self.table = logits
         self.vocab_size = int(vocab)
         self.chunk_len = int(chunk_len)
+        self.stop_token = stop_token
         self._offsets = [sum(vocab**s for s in range(t)) for t in range(chunk_len + 1)]
 
     @classmethod
-    def random(cls, vocab_size: int, chunk_len: int, generator: torch.Generator, scale: float = 1.5) -> TabularTokenModel:
+    def random(
+        cls, vocab_size: int, chunk_len: int, generator: torch.Generator, scale: float = 1.5, *, stop_token: int | None = None
+    ) -> TabularTokenModel:
         """Logits drawn i.i.d. from ``N(0, scale**2)`` for every prefix."""
         rows = sum(vocab_size**t for t in range(chunk_len))
-        return cls(torch.randn(rows, vocab_size, generator=generator, dtype=torch.float64) * scale, chunk_len)
+        return cls(torch.randn(rows, vocab_size, generator=generator, dtype=torch.float64) * scale, chunk_len, stop_token)
 
     @classmethod
     def from_conditionals(cls, vocab_size: int, chunk_len: int, probs: dict[tuple[int, ...], list[float]]) -> TabularTokenModel:
@@ -132,11 +138,20 @@ class TabularTokenModel:
         return torch.tensor(list(itertools.product(range(self.vocab_size), repeat=self.chunk_len)), dtype=torch.int64)
 
     def chunk_log_prob(self, chunks: torch.Tensor) -> torch.Tensor:
-        """``[M, L]`` chunks -> ``[M]`` float64 log p(chunk)."""
+        """``[M, L]`` chunks -> ``[M]`` float64 log p(chunk). With a stop token, the product runs through the
+        first stop token, and a chunk whose positions after it are not all the stop token has probability 0
+        (log -inf): it is not a chunk, only a way of writing one."""
         total = torch.zeros(chunks.shape[0], dtype=torch.float64)
+        ended = torch.zeros(chunks.shape[0], dtype=torch.bool)
         for t in range(self.chunk_len):
             logits = self.next_logits(torch.zeros(chunks.shape[0]), chunks[:, :t]).to(torch.float64)
-            total += torch.log_softmax(logits, -1).gather(-1, chunks[:, t : t + 1]).squeeze(-1)
+            token_lp = torch.log_softmax(logits, -1).gather(-1, chunks[:, t : t + 1]).squeeze(-1)
+            if self.stop_token is None:
+                total += token_lp
+                continue
+            filler = torch.where(chunks[:, t] == self.stop_token, 0.0, -math.inf)
+            total += torch.where(ended, filler, token_lp)
+            ended |= chunks[:, t] == self.stop_token
         return total
 
     def power_distribution(self, alpha: float) -> torch.Tensor:

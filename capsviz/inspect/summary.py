@@ -48,6 +48,9 @@ class EpisodeSummary:
     warnings: tuple[str, ...] = ()
     end_reason: EndReason = field(default_factory=unknown_reason)
     """Why the episode ended (``unknown`` for a recording without one, or without an outcome)."""
+    chunk_tokens: tuple[int, int, float] | None = None
+    """Variable-length chunks (a recording with a ``stop_token``): the fewest, the most and the mean tokens of
+    the executed chunks, stop token included. None for fixed-length chunks."""
 
     @property
     def trigger_rate(self) -> float:
@@ -178,8 +181,21 @@ def summarize(trace: EpisodeTrace, thresholds: DriftThresholds | None = None) ->
         trace.source, s.episode, s.seed, s.task, s.method, trace.success, trace.n_steps, len(chunks), gated, proposals,
         accepted, changed, mode_switches(trace), float(progress[-1]) if progress else 0.0,
         float(max(progress)) if progress else 0.0, tuple(find_drift_events(trace, thresholds, explanation=explanation)), tuple(warnings),
-        end.reason if end is not None else unknown_reason("the recording has no outcome"),
+        end.reason if end is not None else unknown_reason("the recording has no outcome"), _chunk_tokens(trace),
     )  # fmt: skip
+
+
+def _chunk_tokens(trace: EpisodeTrace) -> tuple[int, int, float] | None:
+    """(fewest, most, mean) tokens of the executed chunks when the recording has a stop token."""
+    from capsviz.caps.stopping import chunk_lengths
+
+    stop = trace.started.stop_token
+    if stop is None or not trace.chunks:
+        return None
+    import torch
+
+    lengths = chunk_lengths(torch.as_tensor(np.stack([c.tokens for c in trace.chunks])), stop).tolist()
+    return min(lengths), max(lengths), sum(lengths) / len(lengths)
 
 
 def summarize_run(traces: list[EpisodeTrace], thresholds: DriftThresholds | None = None) -> RunSummary:
@@ -228,6 +244,10 @@ def format_report(run: RunSummary, worst: int = 5) -> str:
         lines.append(f"  {e.episode:>4} {e.seed:>5} {e.outcome:<8} {e.end_reason.short():<18} {e.steps:>5} {e.chunks:>6} {e.gated_chunks:>5} "
                      f"{_pct(e.trigger_rate):>7} {_pct(e.acceptance):>7} {e.mode_switches:>6} {e.changed_chunks:>7} "
                      f"{len(e.drift_events):>5} {e.final_progress:>8.3f}  {e.source}")  # fmt: skip
+    variable = [e for e in run.episodes if e.chunk_tokens is not None]
+    if variable:
+        lines += ["", "variable-length chunks (tokens per executed chunk, stop token included):"]
+        lines += [f"  episode {e.episode}: {e.chunk_tokens[2]:.1f} on average, {e.chunk_tokens[0]} to {e.chunk_tokens[1]}" for e in variable]  # type: ignore[index]
     shown = [e for e in run.worst() if e.success is not True or e.drift_events][:worst]
     if shown:
         lines += ["", "worst episodes first:"]

@@ -35,6 +35,9 @@ class EpisodeStarted:
     """MuJoCo body names, in body id order (``StepTaken.body_pos`` rows)."""
     model_hash: str = ""
     """``capsviz.sim.model_hash`` of the compiled scene the episode ran in ("" when unknown: schema 2)."""
+    stop_token: int | None = None
+    """The policy's stop token when its chunks have variable length (``capsviz.caps.stopping``): a chunk's
+    ``[L]`` tokens end at its first stop token and hold the stop token after it. None: fixed-length chunks."""
 
 
 @dataclass(frozen=True)

@@ -147,7 +147,7 @@ class ControlLoop:
                 names = tuple(env.model.body(b).name for b in range(env.model.nbody))
                 _send(self.sinks, EpisodeStarted(self.episode_ids[i], self.seeds[i], task, env.instruction, method,
                                                  asdict(config), policy_name, str(env.scene_file), env.control_dt, names,
-                                                 fingerprint))  # fmt: skip
+                                                 fingerprint, getattr(policy, "stop_token", None)))  # fmt: skip
             self.event_seconds += time.perf_counter() - t
 
     @property

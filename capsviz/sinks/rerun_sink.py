@@ -495,6 +495,7 @@ class RerunSink:
             "control_dt": e.control_dt,
             "scene": e.scene,
             "model_hash": e.model_hash,
+            **({"stop_token": e.stop_token} if e.stop_token is not None else {}),  # variable-length chunks only
             "package_version": capsviz.__version__,
             "git_commit": git_commit(),
             **self.properties,

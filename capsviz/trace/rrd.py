@@ -355,9 +355,10 @@ def _started(props: dict[str, Any], paths: set[str], path: Path) -> tuple[Episod
     task, scene = str(p("task", "")), str(p("scene", ""))
     config = json.loads(p("config", "{}") or "{}")
     names, guessed = _body_names(task, scene, paths)
+    stop = p("stop_token")  # absent: fixed-length chunks
     started = EpisodeStarted(int(p("episode", 0)), int(p("seed", 0)), task, str(p("instruction", "")), str(p("method", "")),
                              config, str(p("policy", "")), scene, float(p("control_dt", 0.0)), names,
-                             str(p("model_hash", "")))  # fmt: skip
+                             str(p("model_hash", "")), None if stop is None else int(stop))  # fmt: skip
     return started, s.body_paths(names), guessed
 
 
