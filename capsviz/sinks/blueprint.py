@@ -9,6 +9,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 import rerun_bindings
 
+from capsviz.sim import GHOST_HORIZON
 from capsviz.sinks import schema as s
 
 
@@ -18,7 +19,8 @@ def build_blueprint(*, cameras: bool = False) -> rrb.Blueprint:
     Args:
         cameras: add the camera image view (only recordings made with cameras have ``/camera/top``).
     """
-    world = rrb.Spatial3DView(name="World (ghosts: green accepted, red rejected, blue executed, grey greedy)",
+    world = rrb.Spatial3DView(name=f"World (ghosts: green accepted, red rejected, blue executed, grey greedy; each the "
+                                   f"chunk, then its last action held to {GHOST_HORIZON} steps)",
                               origin=s.WORLD, contents=[f"{s.WORLD}/**"])  # fmt: skip
     signals = rrb.Vertical(
         rrb.TimeSeriesView(name="Entropy per token (nats) vs gate and gamma", origin="/caps",
@@ -56,8 +58,8 @@ class DefaultBlueprint:
     blueprint into a fresh in-memory storage of one stream for each recording, through the same SDK
     internals that ``rerun.sinks`` uses (rerun-sdk is pinned to 0.41.0).
 
-    The blueprint's Arrow arrays are made once: each recording replays them (0.5 ms, where building the
-    blueprint again takes 3 ms of the recording process's time per episode).
+    The blueprint's Arrow arrays are made once and each recording replays them: building the blueprint again
+    per episode costs the recording process several times more (``capsviz bench recording`` times a run).
 
     Args:
         blueprint: e.g. ``build_blueprint()``.
