@@ -148,7 +148,7 @@ class ControlLoop:
                 names = tuple(env.model.body(b).name for b in range(env.model.nbody))
                 _send(self.sinks, EpisodeStarted(episode=self.episode_ids[i], seed=self.seeds[i], task=task, instruction=env.instruction, method=method,
                                                  config=asdict(config), policy=policy_name, scene=str(env.scene_file), control_dt=env.control_dt, body_names=names,
-                                                 model_hash=fingerprint))  # fmt: skip
+                                                 model_hash=fingerprint, stop_token=getattr(policy, "stop_token", None)))  # fmt: skip
             self.event_seconds += time.perf_counter() - t
 
     @property
