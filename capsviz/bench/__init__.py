@@ -9,4 +9,5 @@ BENCHMARKS: dict[str, str] = {
     "inspect": "read a 10,000-step .rrd back (index into an EpisodeTrace) and scrub it: seconds and ms per scrub",
     "hf": "transformers adapter (a LlamaForCausalLM): decode cost with its past_key_values cache vs without, batch 1 and batched",
     "explain": "explain of a failed fork episode at S = 32 (target <= 30 s) vs recording it; cost vs S and episode length",
+    "scale": "recording episodes/s: local vs Ray with 1 and 2 workers, Ray's per-episode overhead, projection for W workers; resume check of 1,000 episodes",
 }

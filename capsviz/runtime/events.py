@@ -14,7 +14,7 @@ import numpy as np
 from capsviz.envs.endings import EndReason, unknown_reason
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class EpisodeStarted:
     episode: int
     """Index of the episode within the run."""
@@ -35,9 +35,12 @@ class EpisodeStarted:
     """MuJoCo body names, in body id order (``StepTaken.body_pos`` rows)."""
     model_hash: str = ""
     """``capsviz.sim.model_hash`` of the compiled scene the episode ran in ("" when unknown: schema 2)."""
+    stop_token: int | None = None
+    """The policy's stop token when its chunks have variable length (``capsviz.caps.stopping``): a chunk's
+    ``[L]`` tokens end at its first stop token and hold the stop token after it. None: fixed-length chunks."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ChunkDecided:
     """One CAPS decision: System 1's greedy chunk, the gate, System 2's trace, the executed chunk."""
 
@@ -76,11 +79,13 @@ class ChunkDecided:
     system2_ms: float
     """Wall time of this chunk's batched decision, milliseconds (shared by the episodes decided together)."""
     ghost_paths: np.ndarray | None = None
-    """``[N, A, 3]`` predicted end-effector paths of the proposals (lookahead), when requested."""
+    """``[N, T, 3]`` predicted end-effector paths of the proposals (lookahead), when requested: T >= A control
+    steps, the first A under the chunk's actions, the rest (``horizon_steps``) holding its last action
+    (``capsviz.sim.GHOST_HORIZON``; recordings made before it have T = A)."""
     executed_path: np.ndarray | None = None
-    """``[A, 3]`` predicted end-effector path of the executed chunk, when requested."""
+    """``[T, 3]`` predicted end-effector path of the executed chunk (as ``ghost_paths``), when requested."""
     greedy_path: np.ndarray | None = None
-    """``[A, 3]`` predicted end-effector path of the greedy chunk, when requested."""
+    """``[T, 3]`` predicted end-effector path of the greedy chunk (as ``ghost_paths``), when requested."""
     sim_state: np.ndarray | None = None
     """``[S]`` float64 MuJoCo integration state at the decision, before the chunk's first action
     (``capsviz.sim.integration_state``): what restores the episode here, and what a sink stage rolls the
@@ -92,8 +97,16 @@ class ChunkDecided:
     def changed(self) -> bool:
         return bool((self.tokens != self.greedy_tokens).any())
 
+    @property
+    def horizon_steps(self) -> int:
+        """Control steps of the predicted paths past the chunk's own (its last action held); 0 without paths."""
+        path = self.executed_path
+        if path is None and self.ghost_paths is not None and len(self.ghost_paths):
+            path = self.ghost_paths[0]
+        return 0 if path is None else max(len(path) - len(self.actions), 0)
 
-@dataclass(frozen=True)
+
+@dataclass(frozen=True, kw_only=True)
 class StepTaken:
     episode: int
     step: int
@@ -118,7 +131,7 @@ class StepTaken:
     """``[H, W, 3]`` uint8 camera image, when cameras are on."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class EpisodeEnded:
     episode: int
     seed: int
@@ -145,7 +158,7 @@ class EpisodeEnded:
         return self.accepted / self.proposals if self.proposals else float("nan")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ConfigChanged:
     """The decoding settings changed mid-episode (a viewer replaced them): they apply from chunk ``chunk``
     (which starts at control step ``step``) on, until the next change. Emitted just before that chunk's
