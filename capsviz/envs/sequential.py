@@ -47,7 +47,7 @@ def in_bin(xyz: np.ndarray, bin_name: str, bins: dict[str, np.ndarray] = BINS) -
 class SequentialEnv(TabletopEnv):
     """Two pick-and-places in the order the instruction gives; 120 control steps at most.
 
-    A subclass with other bins and more stages (``sort``) sets ``BINS`` and ``SPECS`` and its scene reset.
+    A task with other bins or more stages subclasses it, setting ``BINS``, ``SPECS`` and its scene reset.
     """
 
     task: ClassVar[str] = "sequential"

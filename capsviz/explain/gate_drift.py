@@ -77,7 +77,7 @@ def summary(method: str, rows: list[dict[str, Any]], gamma: float) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", default="sort")
+    parser.add_argument("--task", required=True, help="a bundled task with a shipped checkpoint")
     parser.add_argument("--seeds", type=int, default=200, help="seeds 0..N-1 are run (default 200)")
     parser.add_argument("--gamma", type=float, default=None, help="gate threshold (default: calibrated as capsviz eval does)")
     parser.add_argument("--methods", nargs="+", default=["greedy", "caps"])
