@@ -45,6 +45,12 @@ def test_compact_instructions_skip_the_words_every_instruction_shares() -> None:
     assert bool((ids > 1).all()) and int(ids[0, 1]) == int(ids[0, 3])
 
 
+def test_compact_instructions_keep_a_word_every_instruction_has_once_but_in_different_places() -> None:
+    # each colour is named once in every instruction; where it is named is the order of the stages
+    assert InstructionTokenizer.common_words(["red then blue", "blue then red"]) == ["then"]
+    assert InstructionTokenizer.common_words(["put red then blue", "put blue then red", "put green then red"]) == ["put", "then"]
+
+
 def test_instructions_become_word_ids_and_unknown_words_are_marked() -> None:
     tokenizer = InstructionTokenizer.from_instructions(["put the red block in the left bin"], max_len=10)
     ids = tokenizer.encode(["put the red block", "put the purple block"])

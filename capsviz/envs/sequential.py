@@ -38,24 +38,35 @@ _SPECS: dict[str, tuple[tuple[int, str], tuple[int, str]]] = {
 }
 
 
-def in_bin(xyz: np.ndarray, bin_name: str) -> bool:
-    """Whether a block centre ``xyz`` (m) lies inside ``bin_name``, resting low."""
-    offset = np.abs(xyz[:2] - BINS[bin_name])
+def in_bin(xyz: np.ndarray, bin_name: str, bins: dict[str, np.ndarray] = BINS) -> bool:
+    """Whether a block centre ``xyz`` (m) lies inside ``bins[bin_name]``, resting low."""
+    offset = np.abs(xyz[:2] - bins[bin_name])
     return bool(offset.max() < BIN_INNER_HALF - 0.005 and xyz[2] < BIN_FLOOR + BLOCK_HALF + 0.015)
 
 
 class SequentialEnv(TabletopEnv):
-    """Two pick-and-places in the order the instruction gives; 120 control steps at most."""
+    """Two pick-and-places in the order the instruction gives; 120 control steps at most.
+
+    A task with other bins or more stages subclasses it, setting ``BINS``, ``SPECS`` and its scene reset.
+    """
 
     task: ClassVar[str] = "sequential"
     scene_name: ClassVar[str] = "sequential"
+    BINS: ClassVar[dict[str, np.ndarray]] = BINS
+    """Bin name -> ``[2]`` centre of its floor (m), as in the scene."""
+    SPECS: ClassVar[dict[str, tuple[tuple[int, str], ...]]] = _SPECS
+    """Instruction -> its stages in order, each ``(block index, bin name)``."""
     INSTRUCTIONS: ClassVar[tuple[str, ...]] = tuple(_SPECS)
     max_steps: ClassVar[int] = 120
 
     @property
-    def spec(self) -> tuple[tuple[int, str], tuple[int, str]]:
-        """The instruction as ``((block index, bin), (block index, bin))``."""
-        return _SPECS[self.instruction]
+    def spec(self) -> tuple[tuple[int, str], ...]:
+        """The instruction as its stages ``((block index, bin), (block index, bin), ...)``."""
+        return self.SPECS[self.instruction]
+
+    def in_bin(self, xyz: np.ndarray, bin_name: str) -> bool:
+        """Whether a block centre ``xyz`` (m) lies inside this task's ``bin_name``, resting low."""
+        return in_bin(xyz, bin_name, self.BINS)
 
     @property
     def subgoals(self) -> tuple[str, ...]:
@@ -81,37 +92,38 @@ class SequentialEnv(TabletopEnv):
         moves = []
         for block, bin_name in self.spec:
             others = np.delete(blocks, block, axis=0)
-            spots = BINS[bin_name] + SLOTS
+            spots = self.BINS[bin_name] + SLOTS
             free = [s for s in spots if np.linalg.norm(others[:, :2] - s, axis=1).min() > 0.03]
             spot = free[0] if free else spots[0]
             moves.append(Move(block, np.array([*spot, BIN_FLOOR + BLOCK_HALF + RELEASE_GAP])))
         return moves
 
     def move_done(self, index: int, move: Move, blocks: np.ndarray, held: int | None) -> bool:
-        return held != move.block and in_bin(blocks[move.block], self.spec[index][1])
+        return held != move.block and self.in_bin(blocks[move.block], self.spec[index][1])
 
     def _placed(self, stage: int) -> bool:
         block, bin_name = self.spec[stage]
-        return self.held() != block and in_bin(self.blocks()[block], bin_name)
+        return self.held() != block and self.in_bin(self.blocks()[block], bin_name)
 
     def is_success(self) -> bool:
-        return all(self._placed(stage) for stage in range(2)) and bool(self.block_speeds().max() < 0.05)
+        return all(self._placed(stage) for stage in range(len(self.spec))) and bool(self.block_speeds().max() < 0.05)
 
     def progress(self) -> Progress:
-        if self._stage == 0 and self._placed(0):
-            self._stage = 1
+        # The stage only moves forward (a block taken out of its bin again does not send it back).
+        while self._stage < len(self.spec) - 1 and self._placed(self._stage):
+            self._stage += 1
         block, bin_name = self.spec[self._stage]
         blocks = self.blocks()
         if self.held() == block or self._placed(self._stage):  # carrying it, or it already lies in its bin
-            target = np.array([*BINS[bin_name], BIN_FLOOR + BLOCK_HALF])
+            target = np.array([*self.BINS[bin_name], BIN_FLOOR + BLOCK_HALF])
             distance = float(np.linalg.norm(blocks[block] - target))
             return Progress.from_distances(2 * self._stage + 1, self.subgoals, distance, reference=0.4)
         distance = float(np.linalg.norm(self.ee() - blocks[block]))
         return Progress.from_distances(2 * self._stage, self.subgoals, distance, reference=0.3)
 
     def _success_text(self) -> str:
-        (a, bin_a), (b, bin_b) = self.spec
-        return f"the {BLOCKS[a]} block is in the {bin_a} bin and the {BLOCKS[b]} block in the {bin_b} bin"
+        parts = [f"the {BLOCKS[block]} block {'is ' if i == 0 else ''}in the {bin_name} bin" for i, (block, bin_name) in enumerate(self.spec)]
+        return f"{', '.join(parts[:-1])} and {parts[-1]}"
 
     def _timeout_reason(self, step: int) -> EndReason:
         # A block put where the instruction puts nothing first (the distractor in a bin, a block in the other
@@ -120,8 +132,8 @@ class SequentialEnv(TabletopEnv):
         asked = {block for block, _ in self.spec}
         for block in range(len(BLOCKS)):
             target = dict(self.spec).get(block)
-            for bin_name in BINS:
-                if bin_name == target or not in_bin(blocks[block], bin_name) or in_bin(self.start_blocks[block], bin_name):
+            for bin_name in self.BINS:
+                if bin_name == target or not self.in_bin(blocks[block], bin_name) or self.in_bin(self.start_blocks[block], bin_name):
                     continue
                 release = self.last("release", block)
                 when, where = (release.step, release.position) if release else (-1, tuple(map(float, blocks[block])))
@@ -134,7 +146,8 @@ class SequentialEnv(TabletopEnv):
         for stage, (block, bin_name) in enumerate(self.spec):
             if not self._placed(stage):
                 return self._unfinished(block, f"in the {bin_name} bin", step, asked)
-        return self.timeout(step, "both blocks lie in their bins but were still moving")
+        every = "both blocks" if len(self.spec) == 2 else f"all {len(self.spec)} blocks"
+        return self.timeout(step, f"{every} lie in their bins but were still moving")
 
     def expert(self, noise: float = 0.0) -> PickPlaceExpert:
         return PickPlaceExpert(self, noise=noise)

@@ -70,12 +70,13 @@ class InstructionTokenizer:
 
     @staticmethod
     def common_words(instructions: Sequence[str]) -> list[str]:
-        """Sorted words that occur the same number of times in every instruction (and in at least one):
-        they tell the instructions nothing apart."""
-        counts = [{w: words(text).count(w) for w in set(words(text))} for text in instructions]
-        if not counts:
+        """Sorted words that occur at the same positions in every instruction (and in at least one): they tell
+        the instructions nothing apart. A word every instruction has once but in different places (each
+        colour in ``sort``'s "red ... then green ... then blue", in any order) says the order, so it stays."""
+        places = [{w: tuple(i for i, x in enumerate(words(text)) if x == w) for w in set(words(text))} for text in instructions]
+        if not places:
             return []
-        return sorted(w for w, c in counts[0].items() if all(other.get(w) == c for other in counts[1:]))
+        return sorted(w for w, at in places[0].items() if all(other.get(w) == at for other in places[1:]))
 
     def words_of(self, text: str) -> list[str]:
         """The words of ``text`` that get encoded (``skip`` dropped)."""

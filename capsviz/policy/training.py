@@ -117,8 +117,8 @@ def train(
     the word of its name, ``red`` for ``red_x``, first occurs in the instruction, when every such word is in
     the vocabulary).
 
-    ``compact_instructions``: drop the words that every instruction of the task has the same number of
-    times (``InstructionTokenizer.common_words``): they carry nothing, and a shorter sequence trains faster."""
+    ``compact_instructions``: drop the words that every instruction of the task has at the same positions
+    (``InstructionTokenizer.common_words``): they carry nothing, and a shorter sequence trains faster."""
     from tqdm import tqdm
 
     from capsviz.envs import TASKS, env_class
