@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproduces the shipped checkpoints in capsviz/policy/checkpoints/<task>/ from scratch (TASKS=sort for one):
 # 600 expert demonstrations per task (seed 0), then training from seed 0.
-# On the 2-core CPU machines of this project each training takes <= 10 minutes (1 torch thread
+# On the 2-core CPU machines of this project each training takes <= 10 minutes when the machine is quiet (1 torch thread
 # is faster than 2 whenever anything else runs on the machine; see the checkpoints' README).
 #
 # fork: the task's scripted expert, 1500 steps, the default policy.
