@@ -3,6 +3,7 @@
 Layers, each importing only the ones before it:
 
 - ``capsviz.caps``: the CAPS decoder (pure torch; no viewer imports).
+- ``capsviz.Recorder`` (``capsviz.apps.instrument``): CAPS and a recording inside your own control loop.
 - ``capsviz.commands`` and ``capsviz.cli``: the ``capsviz`` command line.
 """
 
@@ -14,3 +15,15 @@ try:
     __version__ = version("capsviz")
 except PackageNotFoundError:  # running from a source tree that was never installed
     __version__ = "0.0.0+unknown"
+
+
+__all__ = ["Recorder", "__version__"]
+
+
+def __getattr__(name: str) -> object:
+    """``capsviz.Recorder`` on first use: importing capsviz itself stays cheap (the CLI does, for --help)."""
+    if name == "Recorder":
+        from capsviz.apps.instrument import Recorder
+
+        return Recorder
+    raise AttributeError(f"module 'capsviz' has no attribute {name!r}")

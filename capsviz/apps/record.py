@@ -153,7 +153,7 @@ def episode_row(end: EpisodeEnded, latencies: list[float], file: str, recording_
     return {
         "episode_ix": end.episode,
         "seed": end.seed,
-        "success": bool(end.success),
+        "success": None if end.success is None else bool(end.success),  # None: the env has no success signal
         "steps": end.steps,
         "chunks": end.chunks,
         "gated_chunks": end.gated_chunks,
@@ -179,11 +179,12 @@ def episode_row(end: EpisodeEnded, latencies: list[float], file: str, recording_
 def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Aggregates over the finished episodes (lerobot-eval names where it has one: ``pc_success``)."""
     n = len(rows)
+    known = sum(r["success"] is not None for r in rows)  # pc_success only when every episode reports success
     chunks = sum(r["chunks"] for r in rows)
     proposals = sum(r["proposals"] for r in rows)
     return {
         "n_episodes": n,
-        "pc_success": 100.0 * sum(r["success"] for r in rows) / n if n else None,
+        "pc_success": 100.0 * sum(bool(r["success"]) for r in rows) / n if n and known == n else None,
         "avg_steps": sum(r["steps"] for r in rows) / n if n else None,
         "trigger_rate": sum(r["gated_chunks"] for r in rows) / chunks if chunks else None,
         "acceptance": sum(r["accepted"] for r in rows) / proposals if proposals else None,
@@ -483,14 +484,14 @@ def record(
     from tqdm import tqdm
 
     import capsviz
-    from capsviz.envs import env_class
+    from capsviz.envs import scene_file
     from capsviz.runtime import run_episodes
     from capsviz.sinks import SCHEMA_VERSION
     from capsviz.sinks.provenance import git_commit, new_run_id
 
     run_id = new_run_id()
     info = {
-        "task": task, "scene": str(env_class(task).scene_file_for(scene)),
+        "task": task, "scene": str(scene_file(task, scene)),
         "method": method, "config": asdict(config), "policy": policy_name, "seeds": list(seeds),
         "run_id": run_id, "schema_version": SCHEMA_VERSION, "package_version": capsviz.__version__,
         "git_commit": git_commit(), "cameras": cameras, "lookahead": lookahead, "recorder": recorder, "interrupted": None,

@@ -32,6 +32,12 @@ SCENE_HELP = ("MJCF file to use instead of the task's bundled scene (scenes/<tas
               "named parts (bodies, sites, joints, actuators, welds)")  # fmt: skip
 
 
+ENV_HELP = ("your own MuJoCo environment instead of --task: a registered gymnasium id (e.g. InvertedPendulum-v5) or "
+            "module:factory returning a gymnasium env whose unwrapped holds MuJoCo model and data")  # fmt: skip
+POLICY_HELP = ("checkpoint folder, or module:factory returning your own TokenModel (capsviz.caps.TokenModel; required "
+               "with --env) (default: the task's shipped checkpoint)")  # fmt: skip
+
+
 class OptionError(ValueError):
     """A bad command-line value; the message is the one line the command prints."""
 
@@ -56,10 +62,11 @@ def add_run_options(
 ) -> None:
     """Register the run options on ``parser``; the defaults differ per command, the flags and help do not."""
     if task_default is None:  # "{tasks}" is filled in by the CLI's parser when help is shown
-        parser.add_argument("--task", required=True, metavar="TASK", help="bundled task: {tasks}")
+        parser.add_argument("--task", default=None, metavar="TASK", help="bundled task: {tasks} (this or --env is required)")
     else:
         parser.add_argument("--task", default=task_default, metavar="TASK", help=f"bundled task: {{tasks}} (default {task_default})")
-    parser.add_argument("--policy", default=None, metavar="DIR", help="checkpoint folder (default: the task's shipped checkpoint)")
+    parser.add_argument("--env", default=None, metavar="ENV", help=ENV_HELP)
+    parser.add_argument("--policy", default=None, metavar="DIR|MODULE:FACTORY", help=POLICY_HELP)
     parser.add_argument("--scene", type=Path, default=None, metavar="PATH", help=SCENE_HELP)
     methods = ", ".join(PRESETS)
     if many_methods:
@@ -87,10 +94,7 @@ def add_run_options(
 
 def check_run_options(args: argparse.Namespace) -> None:
     """Validate the run options ``add_run_options`` registered; raises ``OptionError``."""
-    from capsviz.envs.registry import TASKS
-
-    if args.task not in TASKS:
-        raise OptionError(f"unknown task {args.task!r}; valid tasks: {', '.join(TASKS)}")
+    check_env_options(args)
     for method in getattr(args, "methods", None) or [getattr(args, "method", "caps")]:
         if method not in PRESETS:
             raise OptionError(f"unknown method {method!r}; choose from {', '.join(PRESETS)}")
@@ -111,6 +115,31 @@ def check_run_options(args: argparse.Namespace) -> None:
 
         if not torch.cuda.is_available():
             raise OptionError("--device cuda: no CUDA device is available here; use --device cpu")
+
+
+def check_env_options(args: argparse.Namespace) -> None:
+    """``--task`` or ``--env`` (which then becomes the run's task name), with what each allows; raises ``OptionError``."""
+    from capsviz.envs.registry import TASKS
+
+    env = getattr(args, "env", None)
+    if env is None:
+        if args.task is None:
+            raise OptionError(f"give --task (a bundled task: {', '.join(TASKS)}) or --env (your own gymnasium MuJoCo env)")
+        if args.task not in TASKS:
+            raise OptionError(f"unknown task {args.task!r}; valid tasks: {', '.join(TASKS)} (your own env: --env)")
+        return
+    from capsviz.factories import is_factory_spec
+
+    if args.task not in (None, *TASKS) or env in TASKS:
+        raise OptionError(f"--env {env}: a bundled task is run with --task, not --env")
+    if args.policy is None or not is_factory_spec(args.policy):
+        raise OptionError(f"--env {env} needs --policy module:factory (a callable returning your TokenModel); the "
+                          "shipped checkpoints only run the bundled tasks")  # fmt: skip
+    if getattr(args, "scene", None) is not None:
+        raise OptionError("--scene replaces a bundled task's scene; with --env the scene is your env's own")
+    if getattr(args, "cameras", False):
+        raise OptionError(f"--cameras records the bundled tasks' top camera; it is not available with --env {env}")
+    args.task = env
 
 
 def check_episodes(episodes: int | None, seed: int) -> None:
@@ -265,14 +294,26 @@ def build_config(args: argparse.Namespace, method: str):  # -> CapsConfig
 def load_run(args: argparse.Namespace) -> tuple[Path | None, Any]:
     """The checked ``--scene`` (None: the bundled one) and the loaded ``--policy`` for ``--task`` on
     ``--device``; raises ``OptionError`` for a scene or checkpoint that cannot run the task."""
-    from capsviz.envs import check_scene
+    from capsviz.envs import check_scene, env_class, is_external, make_env
+    from capsviz.factories import FactoryError, is_factory_spec, load_token_model
     from capsviz.policy.checkpoints import CheckpointError, load_policy
     from capsviz.sim import SceneError
 
     try:
         scene = None if args.scene is None else check_scene(args.task, args.scene)
-        policy = load_policy(args.policy or args.task, device=args.device, task=args.task)
-    except (SceneError, CheckpointError) as exc:
+        if args.policy is not None and is_factory_spec(args.policy):
+            from capsviz.policy.external import ExternalPolicy
+
+            if is_external(args.task):  # made once here, so that a broken env fails before anything is written
+                env = make_env(args.task)
+                action_dim = env.action_dim
+                env.close()
+            else:
+                action_dim = env_class(args.task).action_dim
+            policy = ExternalPolicy(load_token_model(args.policy), action_dim, name=f"--policy {args.policy}")
+        else:
+            policy = load_policy(args.policy or args.task, device=args.device, task=args.task)
+    except (SceneError, CheckpointError, FactoryError) as exc:
         raise OptionError(str(exc)) from None
     return scene, policy
 

@@ -67,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"capsviz record: error: {exc}", file=sys.stderr)
         return 2 if exc.storage else 1
     agg = results["aggregated"]
-    done = f"{agg['n_episodes']} episode(s), success {agg['pc_success']:.1f}%" if agg["n_episodes"] else "no episode finished"
+    rate = "the env reports no success" if agg["pc_success"] is None else f"success {agg['pc_success']:.1f}%"
+    done = f"{agg['n_episodes']} episode(s), {rate}" if agg["n_episodes"] else "no episode finished"
     if signum is not None:
         print(f"capsviz record: interrupted ({results['info']['interrupted']}); {done}; recordings in {out}", file=sys.stderr)
         return 128 + signum

@@ -9,6 +9,6 @@ from __future__ import annotations
 import capsviz.sim  # noqa: F401  # first: it picks the headless GL backend before mujoco is imported
 
 from capsviz.envs.base import CapsEnv, Expert, Obs, Progress, SceneCheck
-from capsviz.envs.registry import TASKS, UnknownTaskError, check_scene, env_class, make_env
+from capsviz.envs.registry import TASKS, UnknownTaskError, check_scene, env_class, is_external, make_env, scene_file
 
-__all__ = ["TASKS", "CapsEnv", "Expert", "Obs", "Progress", "SceneCheck", "UnknownTaskError", "check_scene", "env_class", "make_env"]
+__all__ = ["TASKS", "CapsEnv", "Expert", "Obs", "Progress", "SceneCheck", "UnknownTaskError", "check_scene", "env_class", "is_external", "make_env", "scene_file"]

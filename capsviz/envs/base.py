@@ -292,6 +292,10 @@ class CapsEnv(gymnasium.Env[Obs, np.ndarray], abc.ABC):
         text = f"the step limit ({self.max_steps} steps) ended the episode at step {step}, in subgoal {progress.subgoal!r}"
         return EndReason(EndCode.TIMEOUT, f"{text}: {why}" if why else text, step)
 
+    def ee_position(self) -> np.ndarray:
+        """``[3]`` end-effector position in the live data, metres."""
+        return self.data.site_xpos[self.physics.ee_site].copy()
+
     def render(self) -> np.ndarray:
         """``[H, W, 3]`` uint8 image of the live data from ``self.camera``."""
         if self._renderer is None:

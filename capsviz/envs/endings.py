@@ -35,6 +35,8 @@ class EndCode(StrEnum):
     """sequential: a block was put into a bin, but not the one the instruction names for it."""
     MISSED_GRASP = "missed_grasp"
     """The gripper closed on nothing (no block within reach) and the block to pick was never picked."""
+    TERMINATED = "terminated"
+    """An environment capsviz did not write ended the episode (gymnasium's ``terminated``) and reported no success."""
     UNKNOWN = "unknown"
     """No end reason is known (a recording made before end reasons existed, or an interrupted episode)."""
 

@@ -30,9 +30,31 @@ def env_class(task: str) -> type[CapsEnv]:
     return getattr(module, class_name)
 
 
+def is_external(task: str) -> bool:
+    """``task`` names an environment capsviz did not write: ``module:factory`` or a registered gymnasium id
+    (``capsviz.envs.external.ExternalEnv``), not a bundled task."""
+    from capsviz.factories import gym_ids, is_factory_spec
+
+    return task not in _REGISTRY and (is_factory_spec(task) or task in gym_ids())
+
+
 def make_env(task: str, **kwargs: Any) -> CapsEnv:
-    """Build the ``task`` environment; ``kwargs`` go to ``CapsEnv.__init__`` (render_camera, camera, image_size, scene)."""
+    """Build the ``task`` environment; ``kwargs`` go to ``CapsEnv.__init__`` (render_camera, camera, image_size, scene).
+    An external ``task`` (``is_external``) is made by ``ExternalEnv`` (which raises ``FactoryError``)."""
+    if is_external(task):
+        from capsviz.envs.external import ExternalEnv
+
+        return ExternalEnv(task, **kwargs)  # type: ignore[return-value]  # the interface the loop drives
     return env_class(task)(**kwargs)
+
+
+def scene_file(task: str, scene: str | Path | None = None) -> Path:
+    """The scene file episodes of ``task`` run in: ``scene``, the bundled scene, or an external env's compiled model."""
+    if is_external(task):
+        env = make_env(task)
+        env.close()
+        return env.scene_file
+    return env_class(task).scene_file_for(scene)
 
 
 def check_scene(task: str, scene: str | Path) -> Path:

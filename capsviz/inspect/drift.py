@@ -171,7 +171,7 @@ def find_drift_events(trace: EpisodeTrace, thresholds: DriftThresholds | None = 
     """Every stall, regress and failure of ``trace``, and with ``explanation`` (``capsviz explain``'s JSON
     for this episode) its pivotal window, by first step (see the module docstring for the rules)."""
     th = thresholds or DriftThresholds()
-    if not trace.steps:
+    if not trace.has_progress:  # no steps, or an env without a progress signal: nothing to drift from
         return []
     advance, progress = advance_signal(trace)
     regress = _regress_spans(advance, progress, th)

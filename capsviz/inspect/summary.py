@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from capsviz.envs.endings import EndReason, unknown_reason
+from capsviz.envs.endings import EndCode, EndReason, unknown_reason
 from capsviz.inspect.drift import DriftEvent, DriftThresholds, find_drift_events
 from capsviz.inspect.sidecar import read_explanation
 from capsviz.trace.episode import EpisodeTrace
@@ -42,8 +42,9 @@ class EpisodeSummary:
     """Chunks whose executed tokens differ from the greedy ones."""
     mode_switches: int
     """Times consecutive chunks switch between System 1 and System 2."""
-    final_progress: float
-    max_progress: float
+    final_progress: float | None
+    """None when the recording has no progress signal (an env capsviz did not write may have none)."""
+    max_progress: float | None
     drift_events: tuple[DriftEvent, ...]
     warnings: tuple[str, ...] = ()
     end_reason: EndReason = field(default_factory=unknown_reason)
@@ -60,8 +61,13 @@ class EpisodeSummary:
         return self.accepted / self.proposals if self.proposals else None
 
     @property
+    def no_success_signal(self) -> bool:
+        """The episode ended, but its environment reports no success (one capsviz did not write)."""
+        return self.success is None and self.end_reason.code != EndCode.UNKNOWN
+
+    @property
     def outcome(self) -> str:
-        return {True: "success", False: "failure", None: "unknown"}[self.success]
+        return "ended" if self.no_success_signal else {True: "success", False: "failure", None: "unknown"}[self.success]
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: every field, the rates, and the drift events as dicts."""
@@ -126,7 +132,7 @@ class RunSummary:
         """Episodes worst first: failures, then unknown outcomes, then successes; within each, more drift
         events first, then lower final progress."""
         rank = {False: 0, None: 1, True: 2}
-        return sorted(self.episodes, key=lambda e: (rank[e.success], -len(e.drift_events), e.final_progress))
+        return sorted(self.episodes, key=lambda e: (rank[e.success], -len(e.drift_events), e.final_progress or 0.0))
 
     def aggregates(self) -> dict[str, Any]:
         return {
@@ -155,12 +161,15 @@ def summarize(trace: EpisodeTrace, thresholds: DriftThresholds | None = None) ->
     """The ``EpisodeSummary`` of one trace (drift events by ``find_drift_events`` with ``thresholds``, and
     with the explanation beside its recording when there is one: ``capsviz.inspect.sidecar``)."""
     chunks = trace.chunks
-    progress = [st.progress for st in trace.steps]
+    progress = [st.progress for st in trace.steps] if trace.has_progress else []
     gated = sum(bool(c.gate_fired) for c in chunks)
     proposals = sum(len(c.cut) for c in chunks)
     accepted = sum(int(np.sum(c.accepted)) for c in chunks)
     changed = sum(c.changed for c in chunks)
     warnings = list(trace.warnings)
+    if trace.steps and not trace.has_progress:
+        warnings.append(f"{trace.source}: no task progress signal recorded (the environment supplies none): "
+                        "progress and drift events are left out")  # fmt: skip
     end = trace.ended
     if end is not None:
         counted = {"steps": trace.n_steps, "chunks": len(chunks), "gated_chunks": gated, "proposals": proposals,
@@ -176,8 +185,8 @@ def summarize(trace: EpisodeTrace, thresholds: DriftThresholds | None = None) ->
     s = trace.started
     return EpisodeSummary(
         trace.source, s.episode, s.seed, s.task, s.method, trace.success, trace.n_steps, len(chunks), gated, proposals,
-        accepted, changed, mode_switches(trace), float(progress[-1]) if progress else 0.0,
-        float(max(progress)) if progress else 0.0, tuple(find_drift_events(trace, thresholds, explanation=explanation)), tuple(warnings),
+        accepted, changed, mode_switches(trace), float(progress[-1]) if progress else None,
+        float(max(progress)) if progress else None, tuple(find_drift_events(trace, thresholds, explanation=explanation)), tuple(warnings),
         end.reason if end is not None else unknown_reason("the recording has no outcome"),
     )  # fmt: skip
 
@@ -213,9 +222,11 @@ def format_report(run: RunSummary, worst: int = 5) -> str:
     agg = run.aggregates()
     tasks = sorted({e.task for e in run.episodes})
     methods = sorted({e.method for e in run.episodes})
+    no_signal = sum(e.no_success_signal for e in run.episodes)
     head = (f"{run.n_episodes} episode(s) of {', '.join(tasks) or '-'} ({', '.join(methods) or '-'}): success "
             f"{run.n_success}/{run.n_known} ({_pct(run.success_rate)})"
-            + (f", {agg['n_unknown']} without outcome" if agg["n_unknown"] else "")
+            + (f", {agg['n_unknown'] - no_signal} without outcome" if agg["n_unknown"] > no_signal else "")
+            + (f", {no_signal} from an env that reports no success" if no_signal else "")
             + f"; trigger rate {_pct(run.trigger_rate)} (mean per episode {_pct(run.mean_trigger_rate)}), "
             f"acceptance {_pct(run.acceptance)}; {run.total_drift_events} drift event(s) "
             f"({agg['drift_events_by_kind']['stall']} stall, {agg['drift_events_by_kind']['regress']} regress, "
@@ -227,13 +238,13 @@ def format_report(run: RunSummary, worst: int = 5) -> str:
     for e in run.episodes:
         lines.append(f"  {e.episode:>4} {e.seed:>5} {e.outcome:<8} {e.end_reason.short():<18} {e.steps:>5} {e.chunks:>6} {e.gated_chunks:>5} "
                      f"{_pct(e.trigger_rate):>7} {_pct(e.acceptance):>7} {e.mode_switches:>6} {e.changed_chunks:>7} "
-                     f"{len(e.drift_events):>5} {e.final_progress:>8.3f}  {e.source}")  # fmt: skip
+                     f"{len(e.drift_events):>5} {_progress(e.final_progress):>8}  {e.source}")  # fmt: skip
     shown = [e for e in run.worst() if e.success is not True or e.drift_events][:worst]
     if shown:
         lines += ["", "worst episodes first:"]
     for e in shown:
         lines.append(f"  episode {e.episode} (seed {e.seed}, {e.source}): {e.outcome} after {e.steps} steps, "
-                     f"final progress {e.final_progress:.3f}, {len(e.drift_events)} drift event(s)")  # fmt: skip
+                     f"final progress {_progress(e.final_progress)}, {len(e.drift_events)} drift event(s)")  # fmt: skip
         lines.append(f"    ended: {e.end_reason.code.value}: {e.end_reason.text}")
         lines += [f"    - {ev.describe()}" for ev in e.drift_events]
     warnings = [w for e in run.episodes for w in e.warnings]
@@ -248,6 +259,10 @@ def _event_dict(e: DriftEvent) -> dict[str, Any]:
     d["high_entropy_chunks"] = list(e.high_entropy_chunks)
     d["chunks_before"] = [asdict(n) for n in e.chunks_before]
     return d
+
+
+def _progress(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f}"
 
 
 def _pct(x: float | None) -> str:

@@ -110,10 +110,14 @@ class StepTaken:
     """``[nbody, 3]`` world positions of every body after the step."""
     body_quat: np.ndarray
     """``[nbody, 4]`` world orientations (w, x, y, z)."""
-    subgoal: str
-    subgoal_index: int
-    subgoal_distance: float
-    progress: float
+    subgoal: str | None = None
+    """Name of the current subgoal. This and the next three are the task's signals: None when the
+    environment has none (one capsviz did not write), and then absent from the recording."""
+    subgoal_index: int | None = None
+    subgoal_distance: float | None = None
+    """Metres still to cover for the current subgoal."""
+    progress: float | None = None
+    """Fraction of the episode done, in [0, 1]."""
     image: np.ndarray | None = None
     """``[H, W, 3]`` uint8 camera image, when cameras are on."""
 
@@ -122,7 +126,8 @@ class StepTaken:
 class EpisodeEnded:
     episode: int
     seed: int
-    success: bool
+    success: bool | None
+    """None when the environment reports no success signal (one capsviz did not write)."""
     steps: int
     chunks: int
     gated_chunks: int

@@ -128,7 +128,7 @@ class ControlLoop:
         if lookahead and self.sinks:
             from capsviz.sim import Lookahead
 
-            self.looker = [Lookahead(env) for env in self.envs]
+            self.looker = [Lookahead(env) if env.physics is not None else None for env in self.envs]  # None: no roll-outs
         self.queue: list[list[np.ndarray]] = [[] for _ in range(n)]
         self._announced = [(method, config)] * n  # the settings each episode's sinks last heard of
         self.finished = [False] * n
@@ -181,15 +181,13 @@ class ControlLoop:
                 t = time.perf_counter()
                 _send(self.sinks, StepTaken(
                     self.episode_ids[i], s["steps"], float(env.data.time), np.asarray(action, np.float32), state_before,
-                    env.data.site_xpos[env.physics.ee_site].copy(), env.data.xpos.copy(), env.data.xquat.copy(),
-                    info["subgoal"], int(info["subgoal_index"]), float(info["subgoal_distance"]), float(info["progress"]),
-                    self.obs[i].get("image"),
+                    env.ee_position(), env.data.xpos.copy(), env.data.xquat.copy(), *_signals(info), self.obs[i].get("image"),
                 ))  # fmt: skip
                 self.event_seconds += time.perf_counter() - t
             s["steps"] += 1
             if terminated or truncated:
                 self.finished[i] = True
-                s["success"] = bool(info["success"])
+                s["success"] = None if info.get("success") is None else bool(info["success"])  # None: the env has no success signal
                 ended.append(self._end(i))
         return ended
 
@@ -325,16 +323,25 @@ class _DecisionArrays:
 
 class _BinTable:
     """``[..., L]`` int64 tokens -> ``[..., A, D]`` float32 actions by table lookup: element for element
-    what ``tokenizer.decode`` gives (the table is made by it)."""
+    what ``tokenizer.decode`` gives (the table is made by it). A tokenizer that is not per-token bins (no
+    ``n_bins``: a user's own) is called on the tokens instead."""
 
-    def __init__(self, tokenizer) -> None:  # ActionTokenizer
-        n, length = tokenizer.n_bins, tokenizer.chunk_len
-        self.values = tokenizer.decode(torch.arange(n).unsqueeze(1).expand(n, length)).reshape(n, length)[:, 0].numpy()
+    def __init__(self, tokenizer) -> None:  # ActionTokenizer, or anything with decode / actions_per_chunk / action_dim
+        self.tokenizer = tokenizer
         self.chunk = (tokenizer.actions_per_chunk, tokenizer.action_dim)
+        self.values = None
+        if isinstance(getattr(tokenizer, "n_bins", None), int):
+            n, length = tokenizer.n_bins, tokenizer.chunk_len
+            self.values = tokenizer.decode(torch.arange(n).unsqueeze(1).expand(n, length)).reshape(n, length)[:, 0].numpy()
 
     def __call__(self, tokens: np.ndarray) -> np.ndarray:
-        """Tokens in ``[0, n_bins)``; a -1 (an iteration that did not run) gives the last bin's value."""
-        return self.values[tokens].reshape(*tokens.shape[:-1], *self.chunk)
+        """Tokens in ``[0, n_bins)``; a -1 (an iteration that did not run) gives the last bin's value (the
+        first token's, through ``decode``): never read."""
+        if self.values is not None:
+            return self.values[tokens].reshape(*tokens.shape[:-1], *self.chunk)
+        flat = torch.from_numpy(np.maximum(tokens, 0).reshape(-1, tokens.shape[-1]))
+        actions = np.asarray(self.tokenizer.decode(flat), np.float32) if len(flat) else np.zeros((0, *self.chunk), np.float32)
+        return actions.reshape(*tokens.shape[:-1], *self.chunk)
 
 
 @functools.cache
@@ -365,6 +372,14 @@ def _chunk_event(episode, step, chunk, d: _DecisionArrays, j, actions, config, e
         d.gate_value[j], fired, float(config.gamma), *system2, d.system1_ms, d.system2_ms, ghost, executed,
         greedy, integration_state(env.model, env.data) if env is not None else None, seed,
     )  # fmt: skip
+
+
+def _signals(info: Mapping) -> tuple[str | None, int | None, float | None, float | None]:
+    """``(subgoal, subgoal_index, subgoal_distance, progress)`` of a step's ``info``; None where the env has
+    no such signal (an environment capsviz did not write)."""
+    index, distance, progress = info.get("subgoal_index"), info.get("subgoal_distance"), info.get("progress")
+    return (info.get("subgoal"), None if index is None else int(index), None if distance is None else float(distance),
+            None if progress is None else float(progress))  # fmt: skip
 
 
 def _send(sinks: Sequence[Sink], event: Event) -> None:

@@ -37,7 +37,7 @@ class Physics(Protocol):
 
     @property
     def ee_site(self) -> int:
-        """Site id of the end effector."""
+        """Site id of the end effector (-1 when it is a body: ``ee_body``)."""
         ...
 
     @property
@@ -125,8 +125,8 @@ class Lookahead:
                 raise ValueError(f"an integration state of this model has {mujoco.mj_stateSize(model, INTEGRATION_STATE)} "
                                  f"values, got shape {state.shape}")  # fmt: skip
             reset = lambda: mujoco.mj_setState(model, self._scratch, state, INTEGRATION_STATE)  # noqa: E731
-        ee_site = self.physics.ee_site
         scratch = self._scratch
+        points, ee = ee_point(self.physics, scratch)  # a view into scratch: read after each step
         ee_path = np.empty((k_count, steps, 3))
         body_pos = np.empty((k_count, steps, model.nbody, 3)) if bodies else None
         final_qpos = np.empty((k_count, model.nq))
@@ -149,7 +149,7 @@ class Lookahead:
                 reset()
             for t in range(shared, steps):
                 self.physics.step(scratch, chunks[k, t])
-                ee_path[k, t] = scratch.site_xpos[ee_site]
+                ee_path[k, t] = points[ee]
                 if body_pos is not None:
                     body_pos[k, t] = scratch.xpos
                 if t + 1 < steps:
@@ -158,6 +158,14 @@ class Lookahead:
             final_mocap[k] = scratch.mocap_pos
             previous = k
         return LookaheadResult(ee_path=ee_path, body_pos=body_pos, final_qpos=final_qpos, final_mocap_pos=final_mocap)
+
+
+def ee_point(physics: Physics, data: mujoco.MjData) -> tuple[np.ndarray, int]:
+    """``(array, row)`` such that ``array[row]`` is the end effector's world position in ``data``: the
+    ``site_xpos`` row of ``physics.ee_site``, or the ``xpos`` row of ``physics.ee_body`` for a physics whose
+    end effector is a body (environments capsviz did not write often name no site)."""
+    body = getattr(physics, "ee_body", None)
+    return (data.xpos, int(body)) if body is not None and body >= 0 else (data.site_xpos, int(physics.ee_site))
 
 
 def lookahead(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import warnings
 from pathlib import Path
 
@@ -18,7 +19,7 @@ class SceneError(ValueError):
 
 
 def load_mjcf(path: str | Path) -> mujoco.MjModel:
-    """Compile the MJCF file at ``path``.
+    """Compile the MJCF file at ``path`` (or load a compiled model, ``.mjb``: ``capsviz.sim.save_compiled``).
 
     Raises:
         SceneError: the file is missing, is not a file, MuJoCo rejects it (XML or model error), or its
@@ -58,8 +59,29 @@ def _compiled(path: str, mtime_ns: int, size: int) -> mujoco.MjModel:
     key = (path, mtime_ns, size)
     model = _CACHE.get(key)
     if model is None:
-        model = _CACHE[key] = mujoco.MjModel.from_xml_path(path)
+        load = mujoco.MjModel.from_binary_path if path.endswith(COMPILED_SUFFIX) else mujoco.MjModel.from_xml_path
+        model = _CACHE[key] = load(path)
     return model
+
+
+COMPILED_SUFFIX = ".mjb"
+"""A compiled MuJoCo model (``mj_saveModel``): meshes and textures inside, no asset paths to resolve."""
+
+
+def save_compiled(model: mujoco.MjModel, directory: str | Path) -> Path:
+    """Write ``model`` as ``<directory>/<model_hash>.mjb`` (once per distinct model) and return the path: the
+    scene file of an environment that was not loaded from an MJCF file capsviz can read back (a user's
+    gymnasium env, an ``MjModel`` built in code), for the sinks and viewers that load scenes by path."""
+    from capsviz.sim.lookahead import model_hash
+
+    directory = Path(directory).expanduser()
+    path = directory / f"{model_hash(model)}{COMPILED_SUFFIX}"
+    if not path.is_file():
+        directory.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp-{os.getpid()}")
+        mujoco.mj_saveModel(model, str(tmp), None)
+        os.replace(tmp, path)
+    return path.resolve()
 
 
 def scene_path(name: str) -> Path:

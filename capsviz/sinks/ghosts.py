@@ -31,13 +31,15 @@ class GhostPaths:
     def __init__(self, sink: Callable[[Event], None]) -> None:
         self.sink = sink
         self._episodes: dict[int, tuple[str, str]] = {}  # episode -> (task, scene file)
-        self._lookers: dict[tuple[str, str], Lookahead] = {}
+        self._lookers: dict[tuple[str, str], Lookahead | None] = {}
 
     def __call__(self, event: Event) -> None:
         if isinstance(event, EpisodeStarted):
             self._episodes[event.episode] = (event.task, event.scene)
         elif isinstance(event, ChunkDecided) and event.sim_state is not None and event.executed_path is None:
-            event = self._with_paths(event)
+            looker = self._looker(event.episode)
+            if looker is not None:
+                event = self._with_paths(event, looker)
         elif isinstance(event, EpisodeEnded):
             self._episodes.pop(event.episode, None)
         self.sink(event)
@@ -46,19 +48,20 @@ class GhostPaths:
         if hasattr(self.sink, "close"):
             self.sink.close(reason)
 
-    def _with_paths(self, e: ChunkDecided) -> ChunkDecided:
+    def _with_paths(self, e: ChunkDecided, looker: Lookahead) -> ChunkDecided:
         chunks = np.concatenate([e.actions[None], e.greedy_actions[None], e.proposal_actions])  # [2 + N, A, D]
-        paths = self._looker(e.episode)(e.sim_state, chunks).ee_path
+        paths = looker(e.sim_state, chunks).ee_path
         return replace(e, executed_path=paths[0], greedy_path=paths[1], ghost_paths=paths[2:])
 
-    def _looker(self, episode: int) -> Lookahead:
+    def _looker(self, episode: int) -> Lookahead | None:
+        """The episode's roll-out; None for an environment whose stepping capsviz does not know (no ``physics``)."""
         key = self._episodes.get(episode)
         if key is None:
             raise ValueError(f"GhostPaths got a decision of episode {episode} before its EpisodeStarted")
-        looker = self._lookers.get(key)
-        if looker is None:
+        if key not in self._lookers:
             from capsviz.envs import make_env
 
-            looker = self._lookers[key] = Lookahead(make_env(key[0], scene=key[1]))
-        return looker
+            env = make_env(key[0], scene=key[1])
+            self._lookers[key] = Lookahead(env) if env.physics is not None else None
+        return self._lookers[key]
 

@@ -289,16 +289,18 @@ class RerunSink:
             return
         step, chunk = max(e.steps - 1, 0), max(e.chunks - 1, 0)
         times = {s.STEP: step, s.CHUNK: chunk, s.SIM_TIME: step * ep.started.control_dt, s.MCMC_ITER: chunk * ep.stride}
-        ep.row(s.SUCCESS, CHUNK_TIMES, _scalars).add(times, v=float(e.success))
-        outcome = "success" if e.success else "failure"
-        level = "INFO" if e.success else "WARN"
+        if e.success is not None:  # an env without a success signal has no /task/success
+            ep.row(s.SUCCESS, CHUNK_TIMES, _scalars).add(times, v=float(e.success))
+        outcome = {True: "success", False: "failure", None: "ended"}[e.success]
+        level = "WARN" if e.success is False else "INFO"
         ep.row(s.EVENTS, CHUNK_TIMES, _text_log).add(times, level=level,
             text=f"episode {e.episode} (seed {e.seed}): {outcome} after {e.steps} steps ({e.reason.code.value}); "
                  f"{e.gated_chunks}/{e.chunks} chunks gated, {e.accepted}/{e.proposals} proposals accepted, "
                  f"{e.changed_chunks} chunks changed")  # fmt: skip
         self._end_reason(ep, e, level)
         ep.rec.send_recording_name(recording_name(ep.started, outcome))
-        ep.rec.send_property("outcome", rr.AnyValues(success=bool(e.success), steps=e.steps, chunks=e.chunks,
+        known = {} if e.success is None else {"success": bool(e.success)}
+        ep.rec.send_property("outcome", rr.AnyValues(**known, steps=e.steps, chunks=e.chunks,
             gated_chunks=e.gated_chunks, proposals=e.proposals, accepted=e.accepted, changed_chunks=e.changed_chunks,
             decision_ms=e.decision_ms, wall_seconds=e.wall_seconds, **e.reason.to_fields()))  # fmt: skip
         ep.close()
@@ -433,16 +435,20 @@ class RerunSink:
         ep.row(s.EE, STEP_TIMES, _points).add(times, p=e.ee_pos)
         ep.row(s.ACTION, STEP_TIMES, _scalars).add(times, v=e.action)
         ep.row(s.STATE, STEP_TIMES, _scalars).add(times, v=e.state)
-        ep.row(s.PROGRESS, STEP_TIMES, _scalars).add(times, v=e.progress)
-        ep.row(s.SUBGOAL_DISTANCE, STEP_TIMES, _scalars).add(times, v=e.subgoal_distance)
-        ep.row(s.SUBGOAL_INDEX, STEP_TIMES, _scalars).add(times, v=float(e.subgoal_index))
+        # Task signals an env does not have (None) are left out of the recording, not written as zeros.
+        if e.progress is not None:
+            ep.row(s.PROGRESS, STEP_TIMES, _scalars).add(times, v=e.progress)
+        if e.subgoal_distance is not None:
+            ep.row(s.SUBGOAL_DISTANCE, STEP_TIMES, _scalars).add(times, v=e.subgoal_distance)
+        if e.subgoal_index is not None:
+            ep.row(s.SUBGOAL_INDEX, STEP_TIMES, _scalars).add(times, v=float(e.subgoal_index))
         if c is not None:
             j = min(max(e.step - c.step, 0), len(ep.chunk_entropy) - 1)
             ep.row(s.ENTROPY, STEP_TIMES, _scalars).add(times, v=ep.chunk_entropy[j])
             ep.row(s.GATE_VALUE, STEP_TIMES, _scalars).add(times, v=c.gate_value)
             ep.row(s.GAMMA, STEP_TIMES, _scalars).add(times, v=c.gamma)
             ep.row(s.GATE_SYSTEM, STEP_TIMES, _scalars).add(times, v=float(c.gate_fired))
-        if e.subgoal != ep.subgoal:
+        if e.subgoal is not None and e.subgoal != ep.subgoal:
             ep.subgoal = e.subgoal
             ep.row(s.EVENTS, CHUNK_TIMES, _text_log).add(times | {s.MCMC_ITER: chunk_index * ep.stride},
                                                          text=f"step {e.step}: subgoal {e.subgoal_index}: {e.subgoal}", level="INFO")  # fmt: skip

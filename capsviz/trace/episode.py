@@ -52,7 +52,8 @@ class EpisodeTrace:
             if self.steps and event.step != self.steps[-1].step + 1:
                 raise ValueError(f"step {event.step} after step {self.steps[-1].step}: events out of order")
             self.steps.append(event)
-            self.subgoals.setdefault(event.subgoal_index, event.subgoal)
+            if event.subgoal_index is not None:  # None: the env has no subgoals
+                self.subgoals.setdefault(event.subgoal_index, event.subgoal)
         elif isinstance(event, EpisodeEnded):
             self.ended = event
         elif isinstance(event, ConfigChanged):
@@ -61,6 +62,11 @@ class EpisodeTrace:
     @property
     def n_steps(self) -> int:
         return len(self.steps)
+
+    @property
+    def has_progress(self) -> bool:
+        """The steps carry the task's progress signal (an environment capsviz did not write may have none)."""
+        return bool(self.steps) and self.steps[0].progress is not None
 
     @property
     def finished(self) -> bool:

@@ -220,9 +220,10 @@ def read_episode(path: str | Path) -> EpisodeTrace:
     trace.steps = _build_steps(steps, started, changes)
     trace.config_changes = _config_changes(store, started, paths)
     for step in trace.steps:
-        trace.subgoals.setdefault(step.subgoal_index, step.subgoal)
+        if step.subgoal_index is not None:
+            trace.subgoals.setdefault(step.subgoal_index, step.subgoal)
 
-    if "property:outcome:success" in props:
+    if "property:outcome:success" in props or "property:outcome:steps" in props:  # no success: an env without the signal
         trace.ended = _ended(props, started)
     elif "property:outcome:interrupted" in props:
         trace.warnings.append(f"{path}: the episode was {_one(props, 'property:outcome:interrupted')} after "
@@ -398,7 +399,8 @@ def _ended(props: dict[str, Any], started: EpisodeStarted) -> EpisodeEnded:
     o = lambda name, default=0: _one(props, f"property:outcome:{name}", default)
     reason = {k: o(k, None) for k in ("end_reason", "end_step", "end_text", "end_subject", "end_ended_episode")}
     reason["end_position"] = props.get("property:outcome:end_position")  # the whole [3] list, not its first value
-    return EpisodeEnded(started.episode, started.seed, bool(o("success", False)), int(o("steps")), int(o("chunks")),
+    success = None if "property:outcome:success" not in props else bool(o("success", False))
+    return EpisodeEnded(started.episode, started.seed, success, int(o("steps")), int(o("chunks")),
                         int(o("gated_chunks")), int(o("proposals")), int(o("accepted")), int(o("changed_chunks")),
                         float(o("decision_ms", 0.0)), float(o("wall_seconds", 0.0)),
                         reason=EndReason.from_fields({k: v for k, v in reason.items() if v is not None}))  # fmt: skip
@@ -434,7 +436,9 @@ def _read_steps(store: Any, started: EpisodeStarted, bodies: list[str], paths: s
     out["state"] = _fixed(_col(table, f"{s.STATE}:Scalars:scalars"), None, np.float32, n)
     out["ee"] = _fixed(_col(table, f"{s.EE}:Points3D:positions"), 3, np.float64, n, depth=2)
     for key, path in (("progress", s.PROGRESS), ("distance", s.SUBGOAL_DISTANCE), ("subgoal", s.SUBGOAL_INDEX)):
-        out[key] = _fixed(_col(table, f"{path}:Scalars:scalars"), 1, np.float64, n)[:, 0]
+        column = _col(table, f"{path}:Scalars:scalars")
+        # a signal the env did not have was not recorded: None in every step, not NaN
+        out[key] = None if column is None else _fixed(column, 1, np.float64, n)[:, 0]
     nbody = len(bodies)
     pos = np.zeros((n, nbody, 3))
     quat = np.zeros((n, nbody, 4))
@@ -473,14 +477,17 @@ def _build_steps(steps: dict[str, Any], started: EpisodeStarted, changes: list[t
     names = {k: name for _, k, name in changes}
     out: list[StepTaken] = []
     dt = started.control_dt
+    subgoals, distance, progress = steps.get("subgoal"), steps.get("distance"), steps.get("progress")
     for i in range(contiguous):
         step = int(index[i])
-        k = int(steps["subgoal"][i]) if np.isfinite(steps["subgoal"][i]) else -1
-        j = int(np.searchsorted(change_steps, step, side="right")) - 1
-        name = changes[j][2] if j >= 0 and changes[j][1] == k else names.get(k, "")
+        k = name = None
+        if subgoals is not None:
+            k = int(subgoals[i]) if np.isfinite(subgoals[i]) else -1
+            j = int(np.searchsorted(change_steps, step, side="right")) - 1
+            name = changes[j][2] if j >= 0 and changes[j][1] == k else names.get(k, "")
         out.append(StepTaken(started.episode, step, (step + 1) * dt, steps["action"][i], steps["state"][i], steps["ee"][i],
-                             steps["pos"][i], steps["quat"][i], name, k, float(steps["distance"][i]),
-                             float(steps["progress"][i])))  # fmt: skip
+                             steps["pos"][i], steps["quat"][i], name, k, None if distance is None else float(distance[i]),
+                             None if progress is None else float(progress[i])))  # fmt: skip
     return out
 
 

@@ -290,7 +290,7 @@ class TraceView:
         if reason is None or reason.position is None or reason.step < 0 or self.step < reason.step:
             self._end.visible = False
             return
-        self._end.color = END_RGB[ended.success]
+        self._end.color = END_RGB[bool(ended.success)]
         self._end.position = tuple(np.asarray(reason.position, np.float32) + self.offset)
         self._end.visible = True
 
@@ -520,11 +520,18 @@ class TraceView:
                          + (", changed" if last.changed else ""))  # fmt: skip
         if self.step >= 0:
             s = trace.steps[self.step]
-            lines.append(f"subgoal {s.subgoal_index}: {s.subgoal} ({s.subgoal_distance:.3f} m to go), progress {s.progress:.0%}")
+            signals = []
+            if s.subgoal_index is not None:
+                to_go = f" ({s.subgoal_distance:.3f} m to go)" if s.subgoal_distance is not None else ""
+                signals.append(f"subgoal {s.subgoal_index}: {s.subgoal}{to_go}")
+            if s.progress is not None:
+                signals.append(f"progress {s.progress:.0%}")
+            lines.append(", ".join(signals) if signals else "*no progress or subgoal signal recorded (the environment supplies none)*")
         if trace.ended is not None:
             r = trace.ended.reason
             here = " ← **this step**" if r.step == self.step else (" (later)" if r.step > self.step else "")
-            lines.append(f"outcome: **{'success' if trace.ended.success else 'failure'}**: "
+            outcome = {True: "success", False: "failure", None: "ended (no success signal)"}[trace.ended.success]
+            lines.append(f"outcome: **{outcome}**: "
                          f"{r.code.value}" + (f" at step {r.step}" if r.step >= 0 else "") + here)  # fmt: skip
             lines.append(f"*{r.text}*")
         return "  \n".join(lines)

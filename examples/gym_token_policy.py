@@ -1,0 +1,47 @@
+"""A small action-token policy for gymnasium's ``InvertedPendulum-v5``, to run through capsviz.
+
+``make_policy`` returns a ``TokenModel`` (``capsviz.caps.TokenModel``): a linear feedback law on the
+observation, read out as a softmax over ``N_BINS`` uniform action bins in [-1, 1] (capsviz's default
+detokenizer; the env scales [-1, 1] to its force range). Each of the chunk's actions is one token; later
+tokens are pulled towards the first (an autoregressive chunk), and ``SPREAD`` sets how wide each
+token's distribution is, so the CAPS gate sees real entropy.
+
+    capsviz record --env InvertedPendulum-v5 --policy examples.gym_token_policy:make_policy --episodes 2 --out runs/pendulum
+"""
+
+from __future__ import annotations
+
+import torch
+
+N_BINS = 21
+"""Action bins (tokens) per action dimension."""
+ACTIONS_PER_CHUNK = 2
+"""Actions per chunk: the chunk is ``ACTIONS_PER_CHUNK`` tokens of the 1-dim action."""
+GAINS = (1.0, 5.0, 0.0, 0.5)
+"""Feedback gains on (cart position, pole angle, cart velocity, pole angular velocity), action units per unit."""
+SPREAD = 1.5
+"""Width (standard deviation, in bins) of each token's distribution around its target, so tokens are not one-hot."""
+
+
+class PendulumTokenPolicy:
+    """A ``TokenModel``: ``next_logits(context [B, 4] float32 observations, prefix [B, t] int64) -> [B, N_BINS]``."""
+
+    vocab_size = N_BINS
+    chunk_len = ACTIONS_PER_CHUNK
+
+    def __init__(self) -> None:
+        self.gains = torch.tensor(GAINS, dtype=torch.float32)
+        self.centres = torch.linspace(-1.0, 1.0, N_BINS)
+
+    def next_logits(self, context: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        target = torch.tanh(context.to(torch.float32) @ self.gains)  # [B] in (-1, 1)
+        if prefix.shape[1]:  # later tokens lean towards the chunk's first action
+            first = self.centres[prefix[:, 0]]
+            target = 0.5 * (target + first)
+        distance = (self.centres[None, :] - target[:, None]) * (N_BINS - 1) / 2.0  # [B, V], in bins
+        return -(distance**2) / (2.0 * SPREAD**2)
+
+
+def make_policy() -> PendulumTokenPolicy:
+    """The factory ``--policy examples.gym_token_policy:make_policy`` names."""
+    return PendulumTokenPolicy()
