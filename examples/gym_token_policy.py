@@ -45,3 +45,29 @@ class PendulumTokenPolicy:
 def make_policy() -> PendulumTokenPolicy:
     """The factory ``--policy examples.gym_token_policy:make_policy`` names."""
     return PendulumTokenPolicy()
+
+
+class ReacherTokenPolicy:
+    """A ``TokenModel`` for ``Reacher-v5`` (10-dim observation, 2-dim action in [-1, 1]): a proportional
+    step of both joints towards the target, read out over ``N_BINS`` bins per dimension, one action a chunk."""
+
+    vocab_size = N_BINS
+    chunk_len = 2
+
+    def __init__(self) -> None:
+        self.centres = torch.linspace(-1.0, 1.0, N_BINS)
+
+    def next_logits(self, context: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        x = context.to(torch.float32)
+        to_target = x[:, 8:10]  # fingertip - target (x, y), metres
+        angles = torch.atan2(x[:, 2:4], x[:, 0:2])  # the two joint angles
+        push = torch.stack([-(to_target[:, 0] * -torch.sin(angles[:, 0]) + to_target[:, 1] * torch.cos(angles[:, 0])),
+                            -(to_target[:, 0] * -torch.sin(angles.sum(1)) + to_target[:, 1] * torch.cos(angles.sum(1)))], 1)
+        target = torch.tanh(10.0 * push[:, prefix.shape[1]])  # [B]: the torque of this token's joint
+        distance = (self.centres[None, :] - target[:, None]) * (N_BINS - 1) / 2.0
+        return -(distance**2) / (2.0 * SPREAD**2)
+
+
+def make_reacher_policy() -> ReacherTokenPolicy:
+    """The factory ``--policy examples.gym_token_policy:make_reacher_policy`` names."""
+    return ReacherTokenPolicy()

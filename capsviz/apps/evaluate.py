@@ -203,7 +203,7 @@ def evaluate_configs(
     results = []
     for name, config in configs.items():
         runs = per_method[name]
-        successes = sum(r.success for r in runs)
+        successes = sum(bool(r.success) for r in runs)  # an env without a success signal (None) has none
         chunks = sum(r.chunks for r in runs)
         proposals = sum(r.proposals for r in runs)
         low, high = wilson_interval(successes, len(runs))
@@ -240,7 +240,7 @@ def eval_document(
         "aggregated": {r.method: {"pc_success": 100.0 * r.success_rate, "n_episodes": r.episodes,
                                   "eval_ep_s": r.seconds_per_episode} for r in results},  # fmt: skip
         "per_episode": [
-            {"method": name, "episode_ix": i, "seed": e.seed, "success": bool(e.success), "steps": e.steps,
+            {"method": name, "episode_ix": i, "seed": e.seed, "success": None if e.success is None else bool(e.success), "steps": e.steps,
              "chunks": e.chunks, "gated_chunks": e.gated_chunks, "wall_seconds": e.wall_seconds}
             for name, runs in per_method.items() for i, e in enumerate(runs)
         ],  # fmt: skip

@@ -198,7 +198,8 @@ def start_live(
 
     def report(event: Event) -> None:
         if isinstance(event, EpisodeEnded):
-            print_fn(f"episode {event.episode} seed {event.seed}: {'success' if event.success else 'failure'} after "
+            outcome = {True: "success", False: "failure", None: "ended"}[event.success]  # None: no success signal
+            print_fn(f"episode {event.episode} seed {event.seed}: {outcome} after "
                      f"{event.steps} steps, {event.gated_chunks}/{event.chunks} chunks gated")  # fmt: skip
             sys.stdout.flush()
 

@@ -1,6 +1,7 @@
 """Cost of full Rerun instrumentation, as ``capsviz record`` runs it, against the un-instrumented loop.
 
-Run: ``capsviz bench recording [--task T ...] [--method caps] [--seconds 60] [--block 4] [--detail]``.
+Run: ``capsviz bench recording [--task T ...] [--method caps] [--seconds 60] [--block 4] [--detail]``;
+``--own-loop`` times ``capsviz.Recorder`` in a user's own gymnasium loop instead (``capsviz.bench.own_loop``).
 
 This machine is shared and noisy: the same episode takes 80 ms or 220 ms from one second to the next, so
 two runs of a few seconds each differ by more than the cost to be measured. So:
@@ -116,6 +117,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="also time where the cost comes from: a recording process that drops the events (the "
                              "hand-over alone), the recorder in the loop's process, and the ghost paths in the loop")  # fmt: skip
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 keeps small-batch timings stable)")
+    parser.add_argument("--own-loop", action="store_true",
+                        help="time capsviz.Recorder in a plain gymnasium loop (Reacher-v5) against the same loop "
+                             "without it, instead of the bundled tasks (unless --task is given too)")  # fmt: skip
     args = parser.parse_args(argv)
     if args.block < 1 or args.seconds <= 0:
         parser.error("--block must be >= 1 and --seconds > 0")
@@ -124,6 +128,12 @@ def main(argv: list[str] | None = None) -> int:
         config = preset(args.method, **({"n_mcmc": args.n_mcmc} if args.n_mcmc is not None else {}))
     except CapsInputError as exc:
         parser.error(str(exc))
+    if args.own_loop:
+        from capsviz.bench.own_loop import bench_own_loop
+
+        bench_own_loop(config, seconds=args.seconds, block=args.block, method=args.method)
+        if not args.task:
+            return 0
     verdicts = [_bench_task(task, config, args) for task in (args.task or TASKS)]
     print(f"target (issue 4): full instrumentation, as `capsviz record` runs it, <= {100 * TARGET:.0f}% of the "
           f"un-instrumented wall time ({os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at the end):")  # fmt: skip

@@ -63,8 +63,9 @@ def add_run_options(
     """Register the run options on ``parser``; the defaults differ per command, the flags and help do not."""
     if task_default is None:  # "{tasks}" is filled in by the CLI's parser when help is shown
         parser.add_argument("--task", default=None, metavar="TASK", help="bundled task: {tasks} (this or --env is required)")
-    else:
-        parser.add_argument("--task", default=task_default, metavar="TASK", help=f"bundled task: {{tasks}} (default {task_default})")
+    else:  # the default is filled in by check_env_options, so that --task given with --env can be told from it
+        parser.add_argument("--task", default=None, metavar="TASK", help=f"bundled task: {{tasks}} (default {task_default})")
+        parser.set_defaults(task_default=task_default)
     parser.add_argument("--env", default=None, metavar="ENV", help=ENV_HELP)
     parser.add_argument("--policy", default=None, metavar="DIR|MODULE:FACTORY", help=POLICY_HELP)
     parser.add_argument("--scene", type=Path, default=None, metavar="PATH", help=SCENE_HELP)
@@ -123,6 +124,7 @@ def check_env_options(args: argparse.Namespace) -> None:
 
     env = getattr(args, "env", None)
     if env is None:
+        args.task = args.task or getattr(args, "task_default", None)
         if args.task is None:
             raise OptionError(f"give --task (a bundled task: {', '.join(TASKS)}) or --env (your own gymnasium MuJoCo env)")
         if args.task not in TASKS:
@@ -130,8 +132,8 @@ def check_env_options(args: argparse.Namespace) -> None:
         return
     from capsviz.factories import is_factory_spec
 
-    if args.task not in (None, *TASKS) or env in TASKS:
-        raise OptionError(f"--env {env}: a bundled task is run with --task, not --env")
+    if args.task is not None or env in TASKS:
+        raise OptionError(f"--env {env}: give --task (a bundled task) or --env (your own env), not both")
     if args.policy is None or not is_factory_spec(args.policy):
         raise OptionError(f"--env {env} needs --policy module:factory (a callable returning your TokenModel); the "
                           "shipped checkpoints only run the bundled tasks")  # fmt: skip
@@ -294,7 +296,7 @@ def build_config(args: argparse.Namespace, method: str):  # -> CapsConfig
 def load_run(args: argparse.Namespace) -> tuple[Path | None, Any]:
     """The checked ``--scene`` (None: the bundled one) and the loaded ``--policy`` for ``--task`` on
     ``--device``; raises ``OptionError`` for a scene or checkpoint that cannot run the task."""
-    from capsviz.envs import check_scene, env_class, is_external, make_env
+    from capsviz.envs import TASKS, check_scene, env_class
     from capsviz.factories import FactoryError, is_factory_spec, load_token_model
     from capsviz.policy.checkpoints import CheckpointError, load_policy
     from capsviz.sim import SceneError
@@ -304,8 +306,10 @@ def load_run(args: argparse.Namespace) -> tuple[Path | None, Any]:
         if args.policy is not None and is_factory_spec(args.policy):
             from capsviz.policy.external import ExternalPolicy
 
-            if is_external(args.task):  # made once here, so that a broken env fails before anything is written
-                env = make_env(args.task)
+            if args.task not in TASKS:  # --env: made once here, so that a broken env fails before anything is written
+                from capsviz.envs.external import ExternalEnv
+
+                env = ExternalEnv(args.task)
                 action_dim = env.action_dim
                 env.close()
             else:

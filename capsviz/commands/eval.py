@@ -50,6 +50,9 @@ def run(args: argparse.Namespace) -> int:
                                         gamma=args.gamma, gate=args.gate, target_rate=args.trigger_rate, seed=args.seed,
                                         scene=scene)  # fmt: skip
     print(format_table(args.task, results, gamma, scene, gate=args.gate))
+    if any(e.success is None for runs in episodes.values() for e in runs):
+        print(f"note: {args.task} reports no success (no info['success'] or info['is_success']): the success columns count "
+              "none; compare the methods on trigger rate, acceptance and time, or add the signal to your env's info")  # fmt: skip
     text = json.dumps(eval_document(args.task, results, gamma, episodes, scene=scene, gate=args.gate), indent=2, allow_nan=False)
     if args.json is not None:
         _write(args.json, text)

@@ -1,4 +1,5 @@
-"""The MuJoCo scene as static Rerun meshes: every visible geom converted with trimesh, logged once.
+"""The MuJoCo scene as static Rerun meshes: every visible geom converted with trimesh, logged once (a
+textured mesh asset or plane with its texture image and coordinates).
 
 Geoms hang under their body's entity (``/world/bodies/<body>/<geom>``) with a static local transform, so
 the per-step body transforms the sink sends move them.
@@ -12,7 +13,7 @@ import mujoco
 import numpy as np
 import rerun as rr
 
-from capsviz.sim.meshes import geom_mesh, geom_rgba, visible_geoms
+from capsviz.sim.meshes import geom_mesh, geom_rgba, geom_texture, visible_geoms
 from capsviz.sinks.schema import WORLD, body_paths, part
 
 
@@ -48,7 +49,8 @@ def _scene_archetypes(model: mujoco.MjModel, paths: tuple[str, ...]) -> list[tup
     out = []
     used: set[str] = set()
     for geom in visible_geoms(model):
-        mesh = geom_mesh(model, geom)
+        textured = geom_texture(model, geom)
+        mesh = textured[0] if textured is not None else geom_mesh(model, geom)
         if mesh is None:
             continue
         body = int(model.geom_bodyid[geom])
@@ -58,11 +60,13 @@ def _scene_archetypes(model: mujoco.MjModel, paths: tuple[str, ...]) -> list[tup
         used.add(path)
         w, x, y, z = model.geom_quat[geom]
         transform = rr.Transform3D(translation=model.geom_pos[geom], quaternion=[x, y, z, w])
+        texture = {} if textured is None else {"vertex_texcoords": textured[1], "albedo_texture": textured[2]}
         archetype = rr.Mesh3D(
             vertex_positions=np.asarray(mesh.vertices, np.float32),
             triangle_indices=np.asarray(mesh.faces, np.uint32),
             vertex_normals=np.asarray(mesh.vertex_normals, np.float32),
-            albedo_factor=geom_rgba(model, geom),
+            albedo_factor=geom_rgba(model, geom) if textured is None else (255, 255, 255, 255),
+            **texture,
         )
         out.append((path, transform, archetype))
     _CACHE[key] = out

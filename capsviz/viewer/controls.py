@@ -166,7 +166,7 @@ class LiveControls:
 
     def summary_markdown(self) -> str:
         results = self.session.results
-        wins = sum(r.success for r in results)
+        wins = sum(bool(r.success) for r in results)  # None (an env without a success signal) is no win
         cfg = self.session.config
         return (f"episodes finished **{len(results)}**, success so far **{wins}/{len(results)}**  \n"
                 f"in force: {self.session.method}, gate {cfg.gate}, alpha {cfg.alpha:g}, gamma {cfg.gamma:g}, N {cfg.n_mcmc}")  # fmt: skip

@@ -11,9 +11,10 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+import trimesh
 import viser
 
-from capsviz.sim.meshes import geom_mesh, geom_rgba, visible_geoms
+from capsviz.sim.meshes import geom_mesh, geom_rgba, geom_texture, visible_geoms
 
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -63,12 +64,18 @@ class MjcfScene:
         meshes: dict[tuple, object] = {}
         for geom in visible_geoms(model):
             key = (int(model.geom_type[geom]), tuple(np.round(model.geom_size[geom], 6)), int(model.geom_dataid[geom]),
-                   tuple(geom_rgba(model, geom)))  # fmt: skip
+                   tuple(geom_rgba(model, geom)), int(model.geom_matid[geom]))  # fmt: skip
             if key not in meshes:
-                mesh = geom_mesh(model, geom)
+                textured = geom_texture(model, geom)
+                mesh = textured[0] if textured is not None else geom_mesh(model, geom)
                 if mesh is None:
                     continue
-                mesh.visual.face_colors = np.tile(geom_rgba(model, geom), (len(mesh.faces), 1))
+                if textured is not None:
+                    from PIL import Image
+
+                    mesh.visual = trimesh.visual.TextureVisuals(uv=textured[1], image=Image.fromarray(textured[2]))
+                else:
+                    mesh.visual.face_colors = np.tile(geom_rgba(model, geom), (len(mesh.faces), 1))
                 meshes[key] = mesh
             groups.setdefault(key, []).append(geom)
         data = mujoco.MjData(model)

@@ -1,0 +1,252 @@
+"""Bring your own env and policy: capsviz records a loop it did not write, on an env it did not write.
+
+The env is gymnasium's own ``Reacher-v5`` / ``InvertedPendulum-v5`` (MuJoCo, from the gymnasium wheel), the
+policy a small ``TokenModel`` from ``tests/byo_factories.py``. What is recorded must match the env's own
+MuJoCo data: every body's pose at every step, the meshes of every visible geom, and the ghost path of each
+executed chunk (rolled out in scratch data) must be where the env really went.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+
+import capsviz
+from capsviz.caps import preset
+from capsviz.policy.tokenizer import ActionTokenizer
+from capsviz.sim import load_mjcf, model_hash
+from capsviz.sim.meshes import geom_mesh, visible_geoms
+from capsviz.trace.rrd import read_episode, read_run
+
+import byo_factories
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = os.environ | {"PYTHONPATH": os.pathsep.join([str(REPO / "tests"), str(REPO)])}
+
+
+def run_reacher(out: Path, *, signals=None, steps: int = 50) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """One Reacher-v5 episode through a ``Recorder`` in a plain gymnasium loop; returns the env's own
+    ``xpos``, ``xquat`` and fingertip position after every step."""
+    env = gymnasium.make("Reacher-v5", max_episode_steps=steps)
+    policy = byo_factories.reacher_policy()
+    bins = ActionTokenizer(policy.vocab_size, action_dim=2, actions_per_chunk=1)
+    data, fingertip = env.unwrapped.data, env.unwrapped.model.body("fingertip").id
+    xpos, xquat, tip = [], [], []
+    with capsviz.Recorder(env, policy, bins.decode, preset("caps_always", n_mcmc=3), out=out, task="Reacher-v5",
+                          signals=signals) as rec:  # fmt: skip
+        obs, info = env.reset(seed=3)
+        rec.start_episode(seed=3, instruction="reach the target", obs=obs)
+        done = terminated = False
+        while not done:
+            for action in rec.decide(torch.as_tensor(obs, dtype=torch.float32)[None]):
+                obs, _, terminated, truncated, info = env.step(action)
+                rec.step(action, obs=obs, info=info)
+                xpos.append(data.xpos.copy()), xquat.append(data.xquat.copy()), tip.append(data.xpos[fingertip].copy())
+                if done := terminated or truncated:
+                    break
+        rec.end_episode(terminated=terminated, info=info)
+    env.close()
+    return xpos, xquat, tip
+
+
+def test_a_recorder_in_your_own_loop_records_the_bodies_where_the_env_had_them(tmp_path: Path) -> None:
+    xpos, xquat, tip = run_reacher(tmp_path)
+    trace = read_episode(tmp_path / "episode_0000.rrd")
+    assert trace.n_steps == len(xpos) == 50 and trace.ended is not None
+    np.testing.assert_allclose(np.stack([s.body_pos for s in trace.steps]), np.stack(xpos), atol=1e-6)
+    np.testing.assert_allclose(np.stack([s.body_quat for s in trace.steps]), np.stack(xquat), atol=1e-6)
+    np.testing.assert_allclose(np.stack([s.ee_pos for s in trace.steps]), np.stack(tip), atol=1e-6)  # the deepest body
+    assert trace.started.body_names == ("world", "body0", "body1", "fingertip", "target")
+
+
+def test_a_recorder_records_every_decision_with_its_proposals_and_true_ghost_paths(tmp_path: Path) -> None:
+    _, _, tip = run_reacher(tmp_path)
+    trace = read_episode(tmp_path / "episode_0000.rrd")
+    assert len(trace.chunks) == 50 and all(c.gate_fired for c in trace.chunks)  # caps_always: System 2 on every chunk
+    assert all(len(c.cut) == 3 and c.entropy.shape == (2,) and np.isfinite(c.gate_value) for c in trace.chunks)
+    assert sum(int(c.accepted.sum()) for c in trace.chunks) > 0
+    for c in trace.chunks:  # the executed chunk's roll-out in scratch data is where the env went
+        assert c.ghost_paths is not None and c.ghost_paths.shape == (3, 1, 3)
+        np.testing.assert_allclose(c.executed_path[0], tip[c.step], atol=1e-5)
+
+
+def test_the_recorded_scene_is_the_envs_own_compiled_model_with_every_visible_mesh(tmp_path: Path) -> None:
+    import rerun.chunk as rc
+
+    run_reacher(tmp_path, steps=5)
+    env = gymnasium.make("Reacher-v5")
+    model = env.unwrapped.model
+    trace = read_episode(tmp_path / "episode_0000.rrd")
+    scene = Path(trace.started.scene)
+    assert scene.parent == tmp_path and model_hash(load_mjcf(scene)) == model_hash(model) == trace.started.model_hash
+    store = rc.RrdReader(tmp_path / "episode_0000.rrd").store().stream().collect()
+    table = store.reader(index=None, contents=["/world/bodies/**"]).to_arrow_table()
+    meshes = {c: table.column(c)[0].as_py() for c in table.column_names if c.endswith(":Mesh3D:vertex_positions")}
+    drawn = [g for g in visible_geoms(model) if geom_mesh(model, g) is not None]
+    assert len(meshes) == len(drawn) > 0
+    counts = sorted(len(v) for v in meshes.values())
+    assert counts == sorted(len(geom_mesh(model, g).vertices) for g in drawn)
+
+
+def test_without_task_signals_the_recording_leaves_them_out_and_inspect_says_so(tmp_path: Path) -> None:
+    from capsviz.inspect.summary import format_report, summarize_run
+
+    run_reacher(tmp_path, steps=5)
+    trace = read_episode(tmp_path / "episode_0000.rrd")
+    assert not trace.has_progress and all(s.progress is None and s.subgoal is None for s in trace.steps)
+    assert trace.ended.success is None and trace.ended.reason.code.value == "timeout"
+    report = format_report(summarize_run([trace]))
+    assert "from an env that reports no success" in report and "no task progress signal recorded" in report
+
+
+def test_task_signals_from_a_callback_are_recorded(tmp_path: Path) -> None:
+    def signals(info: dict) -> dict:
+        distance = float(-info.get("reward_dist", 0.0))
+        return {"progress": max(0.0, 1.0 - distance / 0.4), "subgoal": "reach", "subgoal_index": 0,
+                "subgoal_distance": distance, "success": distance < 0.01}  # fmt: skip
+
+    run_reacher(tmp_path, signals=signals, steps=8)
+    trace = read_episode(tmp_path / "episode_0000.rrd")
+    assert trace.has_progress and trace.steps[3].subgoal == "reach"
+    assert all(0.0 <= s.progress <= 1.0 for s in trace.steps)
+    assert trace.ended.success is False
+
+
+def test_a_recorder_refuses_an_out_directory_that_holds_recordings(tmp_path: Path) -> None:
+    run_reacher(tmp_path, steps=2)
+    before = (tmp_path / "episode_0000.rrd").read_bytes()
+    with pytest.raises(FileExistsError, match="already holds recordings"):
+        run_reacher(tmp_path, steps=2)
+    assert (tmp_path / "episode_0000.rrd").read_bytes() == before
+
+
+def test_capsviz_record_runs_a_registered_gymnasium_env_then_inspect_and_the_viser_review_read_it(tmp_path: Path) -> None:
+    from capsviz.apps.review import serve_traces
+
+    out = tmp_path / "run"
+    record = [sys.executable, "-m", "capsviz", "record", "--env", "Reacher-v5", "--policy", "byo_factories:reacher_policy",
+              "--episodes", "2", "--gamma", "0.5", "--out", str(out), "--quiet"]  # fmt: skip
+    proc = subprocess.run(record, env=ENV, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert "the env reports no success" in proc.stdout
+    summary = subprocess.run([sys.executable, "-m", "capsviz", "inspect", str(out), "--summary"], env=ENV,
+                             capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert summary.returncode == 0, summary.stderr
+    assert "2 episode(s) of Reacher-v5" in summary.stdout and "timeout@49" in summary.stdout
+
+    traces = read_run(out)
+    env = gymnasium.make("Reacher-v5")  # replay the recorded actions in a fresh env: the poses are the env's own
+    for trace in traces:
+        env.reset(seed=trace.started.seed)
+        for st in trace.steps:
+            env.step(st.action)
+            np.testing.assert_allclose(st.body_pos, env.unwrapped.data.xpos, atol=1e-5)
+        assert all(c.executed_path is not None for c in trace.chunks)  # ghost paths, rolled out in the recording process
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    app = serve_traces(traces, port=port, block=False, print_fn=lambda _: None)
+    try:
+        view = app.views[0]
+        assert view._scene is not None and view._scene.node_count > 0
+        app.show(20)
+        assert "step **21**" in view.status.content and "no progress or subgoal signal recorded" in view.status.content
+        np.testing.assert_allclose(np.asarray(view._ee.position), traces[0].steps[20].ee_pos, atol=1e-6)
+    finally:
+        app.server.stop()
+
+
+def test_the_readme_example_of_your_own_loop_runs_as_written(tmp_path: Path) -> None:
+    readme = (REPO / "README.md").read_text()
+    block = re.search(r"<!-- example: own-loop -->\s*```python\n(.*?)```", readme, re.S)
+    assert block is not None, "README.md lost its own-loop example"
+    (tmp_path / "own_loop.py").write_text(block.group(1))
+    proc = subprocess.run([sys.executable, "own_loop.py"], cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    traces = read_run(tmp_path / "runs" / "own-loop")
+    assert len(traces) == 2 and all(t.n_steps > 0 and t.chunks for t in traces)
+
+
+def textured_scene(root: Path) -> Path:
+    """A user's MJCF with its own assets: an OBJ mesh with texture coordinates and a PNG texture, on a hinge
+    driven by a motor."""
+    import cv2
+
+    (root / "assets").mkdir()
+    image = np.zeros((16, 16, 3), np.uint8)
+    image[:8, :, 2] = 255  # a red top half (BGR on disk) and a green bottom half
+    image[8:, :, 1] = 255
+    cv2.imwrite(str(root / "assets" / "paint.png"), image)
+    (root / "assets" / "tile.obj").write_text(  # a square pyramid, its apex in the middle of the texture
+        "v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0.1 0.1 0\nv 0.05 0.05 0.05\nvt 0 0\nvt 1 0\nvt 0 1\nvt 1 1\nvt 0.5 0.5\n"
+        "f 1/1 3/3 2/2\nf 2/2 3/3 4/4\nf 1/1 2/2 5/5\nf 2/2 4/4 5/5\nf 4/4 3/3 5/5\nf 3/3 1/1 5/5\n")
+    scene = root / "scene.xml"
+    scene.write_text("""<mujoco><compiler assetdir="assets"/>
+      <asset><texture name="paint" type="2d" file="paint.png"/><material name="paint" texture="paint"/>
+             <mesh name="tile" file="tile.obj"/></asset>
+      <worldbody><body name="arm"><joint name="hinge" type="hinge" axis="0 0 1"/>
+        <geom type="mesh" mesh="tile" material="paint" mass="0.1"/>
+        <body name="tip" pos="0.1 0 0"><geom type="sphere" size="0.01" mass="0.01"/></body></body></worldbody>
+      <actuator><motor joint="hinge" gear="1"/></actuator></mujoco>""")
+    return scene
+
+
+def test_a_users_textured_mesh_asset_is_recorded_with_its_texture_from_a_bare_mjmodel(tmp_path: Path) -> None:
+    import mujoco
+    import rerun.chunk as rc
+
+    from capsviz.sim.meshes import geom_texture
+
+    model = mujoco.MjModel.from_xml_path(str(textured_scene(tmp_path)))
+    data = mujoco.MjData(model)
+    policy = byo_factories.LinearTokenPolicy(chunk_len=2)
+    bins = ActionTokenizer(policy.vocab_size, action_dim=1, actions_per_chunk=2)
+    out = tmp_path / "run"
+    with capsviz.Recorder(model, policy, bins.decode, preset("greedy"), data=data, out=out, ee="tip") as rec:
+        rec.start_episode(seed=0, obs=data.qpos)
+        for _ in range(3):
+            for action in rec.decide(torch.as_tensor(np.concatenate([data.qpos, data.qvel]), dtype=torch.float32)[None]):
+                data.ctrl[:] = action
+                mujoco.mj_step(model, data, nstep=5)
+                rec.step(action, obs=data.qpos)
+        rec.end_episode()
+    trace = read_episode(out / "episode_0000.rrd")
+    assert trace.n_steps == 6 and all(c.executed_path is None for c in trace.chunks)  # no known stepping: no ghosts
+    np.testing.assert_allclose(trace.steps[-1].ee_pos, data.xpos[model.body("tip").id], atol=1e-6)
+    store = rc.RrdReader(out / "episode_0000.rrd").store().stream().collect()
+    table = store.reader(index=None, contents=["/world/bodies/**"]).to_arrow_table()
+    textures = [c for c in table.column_names if c.endswith(":Mesh3D:albedo_texture_buffer")]
+    uvs = [c for c in table.column_names if c.endswith(":Mesh3D:vertex_texcoords")]
+    assert len(textures) == len(uvs) == 1
+    _, uv, image = geom_texture(model, 0)
+    assert np.asarray(table.column(textures[0])[0].as_py(), np.uint8).tobytes() == image.tobytes()
+    np.testing.assert_allclose(np.asarray(table.column(uvs[0])[0].as_py()), uv)
+
+
+def test_the_viser_scene_draws_a_textured_geom_with_its_texture(tmp_path: Path) -> None:
+    import mujoco
+    import viser
+
+    from capsviz.viewer.scene import MjcfScene
+
+    model = mujoco.MjModel.from_xml_path(str(textured_scene(tmp_path)))
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
+    try:
+        scene = MjcfScene(server, model)
+        assert scene.node_count == 2  # the textured pyramid and the sphere
+        with_image = [b for b in scene._batches if b"image/png" in b.handle.glb_data]  # the GLB embeds the texture
+        assert len(with_image) == 1 and list(with_image[0].geoms) == [0]
+    finally:
+        server.stop()
