@@ -23,7 +23,7 @@ import torch
 import capsviz
 from capsviz.caps import preset
 from capsviz.policy.tokenizer import ActionTokenizer
-from capsviz.sim import load_mjcf, model_hash
+from capsviz.sim import GHOST_HORIZON, load_mjcf, model_hash
 from capsviz.sim.meshes import geom_mesh, visible_geoms
 from capsviz.trace.rrd import read_episode, read_run
 
@@ -75,7 +75,7 @@ def test_a_recorder_records_every_decision_with_its_proposals_and_true_ghost_pat
     assert all(len(c.cut) == 3 and c.entropy.shape == (2,) and np.isfinite(c.gate_value) for c in trace.chunks)
     assert sum(int(c.accepted.sum()) for c in trace.chunks) > 0
     for c in trace.chunks:  # the executed chunk's roll-out in scratch data is where the env went
-        assert c.ghost_paths is not None and c.ghost_paths.shape == (3, 1, 3)
+        assert c.ghost_paths is not None and c.ghost_paths.shape == (3, GHOST_HORIZON, 3)  # the chunk, then its action held
         np.testing.assert_allclose(c.executed_path[0], tip[c.step], atol=1e-5)
 
 
