@@ -2,7 +2,7 @@
 (``module:factory``, a callable returning a ``TokenModel``), loaded and checked in one place.
 
 Every backend that runs a user's episodes (the local control loop, a worker process, a Ray actor) loads them
-through ``load_env`` and ``load_token_model``, so a factory that fails, returns the wrong type, or an env
+through ``load_env`` and ``load_policy_for`` (``load_token_model``), so a factory that fails, returns the wrong type, or an env
 without MuJoCo ``model``/``data`` gets the same one-line ``FactoryError`` everywhere.
 """
 
@@ -121,6 +121,28 @@ def load_token_model(spec: str, **kwargs: Any) -> Any:
     except CapsInputError as exc:
         raise FactoryError(f"--policy {spec}: the factory returned a {type(model).__name__}, not a TokenModel: {exc}") from None
     return model
+
+
+def load_policy_for(task: str, spec: str) -> Any:
+    """The ``TokenModel`` of ``--policy spec`` (``module:factory``) ready for episodes of ``task`` (a bundled task or
+    an ``--env``): an ``ExternalPolicy`` whose tokens decode to that env's actions. The env is made once to learn
+    its action size, so that a broken env fails here, before anything runs or is written.
+
+    Raises:
+        FactoryError: the env or the policy cannot be loaded, or the policy's tokens do not fit the env's actions.
+    """
+    from capsviz.envs import TASKS, env_class
+    from capsviz.policy.external import ExternalPolicy
+
+    if task in TASKS:
+        action_dim = env_class(task).action_dim
+    else:
+        from capsviz.envs.external import ExternalEnv
+
+        env = ExternalEnv(task)
+        action_dim = env.action_dim
+        env.close()
+    return ExternalPolicy(load_token_model(spec), action_dim, name=f"--policy {spec}")
 
 
 def _first_line(exc: BaseException) -> str:

@@ -250,3 +250,25 @@ def test_the_viser_scene_draws_a_textured_geom_with_its_texture(tmp_path: Path) 
         assert len(with_image) == 1 and list(with_image[0].geoms) == [0]
     finally:
         server.stop()
+
+
+def test_a_recorder_with_a_viser_port_shows_the_running_episode_as_it_steps() -> None:
+    env = gymnasium.make("Reacher-v5", max_episode_steps=6)
+    policy = byo_factories.reacher_policy()
+    bins = ActionTokenizer(policy.vocab_size, action_dim=2, actions_per_chunk=1)
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    with capsviz.Recorder(env, policy, bins.decode, preset("caps_always", n_mcmc=2), viser_port=port) as rec:  # no files
+        assert rec.out is None and rec.viser_url is not None
+        obs, _ = env.reset(seed=0)
+        rec.start_episode(seed=0, obs=obs)
+        for _ in range(4):
+            action = rec.decide(torch.as_tensor(obs, dtype=torch.float32)[None])[0]
+            obs, *_ = env.step(action)
+            rec.step(action, obs=obs)
+            assert f"step **{rec._steps}** / {rec._steps} (running)" in rec._view.status.content
+        np.testing.assert_allclose(np.asarray(rec._view._ee.position), env.unwrapped.data.xpos[3], atol=1e-6)
+        rec.end_episode()
+        assert "ended (no success signal)" in rec._view.status.content
+    env.close()

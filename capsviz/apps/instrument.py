@@ -31,7 +31,7 @@ from capsviz.caps.model import Context, TokenModel, check_model, context_batch_s
 from capsviz.envs.external import end_effector, end_reason, gym_physics, scene_cache_dir, task_signals
 from capsviz.factories import FactoryError, mujoco_of
 from capsviz.runtime.events import EpisodeEnded, EpisodeStarted, Event, StepTaken
-from capsviz.runtime.loop import _BinTable, _chunk_event, _DecisionArrays, _signals, chunk_seed
+from capsviz.runtime.loop import BinTable, DecisionArrays, chunk_event, chunk_seed, step_signals
 from capsviz.sim import Lookahead, Physics, model_hash, save_compiled
 
 EPISODE_GLOB = "episode_*.rrd"
@@ -106,7 +106,7 @@ class Recorder:
         check_model(model)
         self.model, self.config = model, config
         self.detokenize = _Detokenize(detokenize, model)
-        self._table = _BinTable(self.detokenize)
+        self._table = BinTable(self.detokenize)
         self.task, self.method, self.policy_name = task, method, policy_name
         self.signals = signals or task_signals
         if physics is None and lookahead and not isinstance(env, mujoco.MjModel):
@@ -172,8 +172,8 @@ class Recorder:
         self._decision_ms += 1e3 * (decision.system1_seconds + decision.system2_seconds)
         if self.sinks:
             t = time.perf_counter()
-            arrays = _DecisionArrays.of(decision, self._table)
-            event = _chunk_event(self.episode, self._steps, self._chunks, arrays, 0, actions, self.config, self._live,
+            arrays = DecisionArrays.of(decision, self._table)
+            event = chunk_event(self.episode, self._steps, self._chunks, arrays, 0, actions, self.config, self._live,
                                  self.looker, seed)  # fmt: skip
             self.event_seconds += time.perf_counter() - t
             self._emit(event)
@@ -192,7 +192,7 @@ class Recorder:
             points, row = self._ee
             d = self.mj_data
             event = StepTaken(self.episode, self._steps, float(d.time), np.asarray(action, np.float32).reshape(-1), self._state,
-                              points[row].copy(), d.xpos.copy(), d.xquat.copy(), *_signals(signals))  # fmt: skip
+                              points[row].copy(), d.xpos.copy(), d.xquat.copy(), *step_signals(signals))  # fmt: skip
             self.event_seconds += time.perf_counter() - t
             self._emit(event)
         self._state = _flat(obs) if obs is not None else self._state

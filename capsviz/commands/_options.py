@@ -296,25 +296,15 @@ def build_config(args: argparse.Namespace, method: str):  # -> CapsConfig
 def load_run(args: argparse.Namespace) -> tuple[Path | None, Any]:
     """The checked ``--scene`` (None: the bundled one) and the loaded ``--policy`` for ``--task`` on
     ``--device``; raises ``OptionError`` for a scene or checkpoint that cannot run the task."""
-    from capsviz.envs import TASKS, check_scene, env_class
-    from capsviz.factories import FactoryError, is_factory_spec, load_token_model
+    from capsviz.envs import check_scene
+    from capsviz.factories import FactoryError, is_factory_spec, load_policy_for
     from capsviz.policy.checkpoints import CheckpointError, load_policy
     from capsviz.sim import SceneError
 
     try:
         scene = None if args.scene is None else check_scene(args.task, args.scene)
         if args.policy is not None and is_factory_spec(args.policy):
-            from capsviz.policy.external import ExternalPolicy
-
-            if args.task not in TASKS:  # --env: made once here, so that a broken env fails before anything is written
-                from capsviz.envs.external import ExternalEnv
-
-                env = ExternalEnv(args.task)
-                action_dim = env.action_dim
-                env.close()
-            else:
-                action_dim = env_class(args.task).action_dim
-            policy = ExternalPolicy(load_token_model(args.policy), action_dim, name=f"--policy {args.policy}")
+            policy = load_policy_for(args.task, args.policy)
         else:
             policy = load_policy(args.policy or args.task, device=args.device, task=args.task)
     except (SceneError, CheckpointError, FactoryError) as exc:

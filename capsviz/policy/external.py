@@ -3,7 +3,8 @@
 The model may bring its own pieces, under the names the built-in policy uses:
 
 - ``context_from_batch(batch) -> Context``: the context of a LeRobot-style batch (``observation.state``
-  ``[B, S]`` float32, ``task`` B instruction strings). Default: ``observation.state`` itself, ``[B, S]``.
+  ``[B, S]`` float32, ``task`` B instruction strings). Default: ``observation.state`` itself, ``[B, S]``, on
+  the model's device when it is a ``torch.nn.Module``.
 - ``action_tokenizer``: an object with ``decode(tokens [B, L] int64) -> [B, A, D]`` actions in [-1, 1] (the
   env scales them to its bounds) and ``actions_per_chunk``, ``action_dim``. Default: OpenVLA-style uniform
   bins, ``ActionTokenizer(n_bins=vocab_size, action_dim=D, actions_per_chunk=chunk_len // D)``.
@@ -53,7 +54,11 @@ class ExternalPolicy:
     def context_from_batch(self, batch: dict[str, Any]) -> Context:
         if callable(self._context):
             return self._context(batch)
-        return torch.as_tensor(batch["observation.state"], dtype=torch.float32)
+        state = torch.as_tensor(batch["observation.state"], dtype=torch.float32)
+        if isinstance(self.model, torch.nn.Module):  # on the model's own device (a CUDA model gets a CUDA context)
+            parameter = next(self.model.parameters(), None)
+            state = state.to(parameter.device) if parameter is not None else state
+        return state
 
     @torch.no_grad()
     def decide(self, batch: dict[str, Any], config: CapsConfig, **kwargs: Any) -> ChunkDecision:

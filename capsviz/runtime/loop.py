@@ -1,7 +1,9 @@
 """The CAPS control loop: B environments stepped together, one batched CAPS decision per chunk boundary.
 
 It knows nothing about viewers: it emits ``capsviz.runtime.events`` to the sinks it is given (any callable
-taking an event). With no sink it builds no events, which keeps evaluation cheap.
+taking an event). With no sink it builds no events, which keeps evaluation cheap. ``capsviz.Recorder`` (a
+user's own loop) builds its events with the same helpers: ``DecisionArrays``, ``BinTable``, ``chunk_event``,
+``step_signals``.
 """
 
 from __future__ import annotations
@@ -125,7 +127,7 @@ class ControlLoop:
         n = len(self.envs)
         self.episode_ids = list(range(first_index, first_index + n))
         self.looker = None
-        self._decode: _BinTable | None = None  # made at the first decision (a fully scripted run needs no policy)
+        self._decode: BinTable | None = None  # made at the first decision (a fully scripted run needs no policy)
         if lookahead and self.sinks:
             from capsviz.sim import Lookahead
 
@@ -182,7 +184,7 @@ class ControlLoop:
                 t = time.perf_counter()
                 _send(self.sinks, StepTaken(
                     self.episode_ids[i], s["steps"], float(env.data.time), np.asarray(action, np.float32), state_before,
-                    env.ee_position(), env.data.xpos.copy(), env.data.xquat.copy(), *_signals(info), self.obs[i].get("image"),
+                    env.ee_position(), env.data.xpos.copy(), env.data.xquat.copy(), *step_signals(info), self.obs[i].get("image"),
                 ))  # fmt: skip
                 self.event_seconds += time.perf_counter() - t
             s["steps"] += 1
@@ -229,8 +231,8 @@ class ControlLoop:
         if self.sinks:
             t = time.perf_counter()
             if self._decode is None:
-                self._decode = _BinTable(tokenizer)
-            arrays = _DecisionArrays.of(decision, self._decode)
+                self._decode = BinTable(tokenizer)
+            arrays = DecisionArrays.of(decision, self._decode)
             self.event_seconds += time.perf_counter() - t
         for j, i in enumerate(need):
             self.queue[i] = list(actions[j])
@@ -247,7 +249,7 @@ class ControlLoop:
                                                 asdict(self.config), asdict(previous)))  # fmt: skip
                 self._announced[i] = (self.method, self.config)
             if self.sinks:
-                _send(self.sinks, _chunk_event(self.episode_ids[i], s["steps"], s["chunks"], arrays, j, actions[j], config,
+                _send(self.sinks, chunk_event(self.episode_ids[i], s["steps"], s["chunks"], arrays, j, actions[j], config,
                                                envs[i], self.looker[i] if self.looker else None, seeds[j]))  # fmt: skip
                 self.event_seconds += time.perf_counter() - t
             s["chunks"] += 1
@@ -273,14 +275,14 @@ def decision_events(policy, decision: ChunkDecision, config: CapsConfig, *, epis
     """One ``ChunkDecided`` per item of a batched ``decision`` (made with ``seeds``), as the loop emits them
     but without a MuJoCo state: the decisions to execute later through ``ControlLoop(scripts=...)``."""
     tokenizer = policy.action_tokenizer
-    arrays = _DecisionArrays.of(decision, _BinTable(tokenizer))
+    arrays = DecisionArrays.of(decision, BinTable(tokenizer))
     actions = tokenizer.decode(decision.tokens).numpy()
-    return [_chunk_event(episode, step, chunk, arrays, j, actions[j], config, None, None, int(seed))
+    return [chunk_event(episode, step, chunk, arrays, j, actions[j], config, None, None, int(seed))
             for j, seed in enumerate(seeds)]  # fmt: skip
 
 
 @dataclass(frozen=True)
-class _DecisionArrays:
+class DecisionArrays:
     """A batched decision as numpy arrays and lists, converted once per decision (per-item events then
     slice them). The System-2 fields are None when no item's gate fired: no event reads them then."""
 
@@ -300,7 +302,7 @@ class _DecisionArrays:
     system2_ms: float
 
     @classmethod
-    def of(cls, decision: ChunkDecision, decode: _BinTable) -> _DecisionArrays:
+    def of(cls, decision: ChunkDecision, decode: BinTable) -> DecisionArrays:
         """The decision's tensors as numpy arrays (the per-item scalars as lists), the greedy chunks and
         the proposals decoded by table lookup.
 
@@ -322,7 +324,7 @@ class _DecisionArrays:
         )  # fmt: skip
 
 
-class _BinTable:
+class BinTable:
     """``[..., L]`` int64 tokens -> ``[..., A, D]`` float32 actions by table lookup: element for element
     what ``tokenizer.decode`` gives (the table is made by it). A tokenizer that is not per-token bins (no
     ``n_bins``: a user's own) is called on the tokens instead."""
@@ -356,7 +358,10 @@ def _no_proposals(length: int, chunk: tuple[int, ...]) -> tuple[np.ndarray, ...]
     return arrays
 
 
-def _chunk_event(episode, step, chunk, d: _DecisionArrays, j, actions, config, env, looker, seed: int) -> ChunkDecided:
+def chunk_event(episode, step, chunk, d: DecisionArrays, j, actions, config, env, looker, seed: int) -> ChunkDecided:
+    """The ``ChunkDecided`` of item ``j`` of a batched decision (``d``), executing ``[A, D]`` ``actions``: with the
+    MuJoCo state of ``env`` (anything with ``model`` and ``data``; None: no state), and ghost paths when
+    ``looker`` (a ``Lookahead``) is given. The loop and ``capsviz.Recorder`` build their events with it."""
     fired = d.gate_fired[j]
     if fired:
         ran = d.ran[:, j]
@@ -376,7 +381,7 @@ def _chunk_event(episode, step, chunk, d: _DecisionArrays, j, actions, config, e
     )  # fmt: skip
 
 
-def _signals(info: Mapping) -> tuple[str | None, int | None, float | None, float | None]:
+def step_signals(info: Mapping) -> tuple[str | None, int | None, float | None, float | None]:
     """``(subgoal, subgoal_index, subgoal_distance, progress)`` of a step's ``info``; None where the env has
     no such signal (an environment capsviz did not write)."""
     index, distance, progress = info.get("subgoal_index"), info.get("subgoal_distance"), info.get("progress")
