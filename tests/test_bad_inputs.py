@@ -178,6 +178,11 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("live-connect-nobody-listens", ["live", "--connect", "rerun+http://127.0.0.1:{free_port}/proxy"]),
     ("live-connect-not-a-url", ["live", "--connect", "http://127.0.0.1:bad/proxy"]),
     ("live-nan-checkpoint", ["live", "--headless", "--policy", "{nan_ckpt}", "--record-dir", "{new}"]),
+    ("live-save-existing-file", ["live", "--headless", "--save", "{run}/episode_0000.rrd"]),
+    ("live-save-not-rrd", ["live", "--headless", "--save", "{file}"]),
+    ("live-save-a-directory", ["live", "--headless", "--save", "{folder}"]),
+    ("live-save-read-only", ["live", "--headless", "--save", "{readonly}/live.rrd"]),
+    ("live-save-immutable", ["live", "--headless", "--save", "{immutable}/live.rrd", "--overwrite"]),
     # inspect
     ("inspect-missing-path", ["inspect", "{new}", "--summary"]),
     ("inspect-worst-negative", ["inspect", "{run}", "--summary", "--worst", "-1"]),
@@ -186,6 +191,9 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("inspect-connect-not-a-url", ["inspect", "{run}", "--connect", "localhost:9876"]),
     ("inspect-review-of-a-deleted-scene", ["inspect", "{orphan}/episode_0000.rrd"]),
     ("inspect-host-not-an-address", ["inspect", "{run}", "--host", "example.invalid"]),
+    ("inspect-explanations-missing", ["inspect", "{run}", "--summary", "--explanations", "{new}"]),
+    ("inspect-explanations-is-file", ["inspect", "{run}", "--summary", "--explanations", "{file}"]),
+    ("inspect-explanations-empty", ["inspect", "{run}", "--summary", "--explanations", "{folder}"]),
     ("inspect-rerun-port-busy", ["inspect", "{run}", "--rerun", "--web-port", "{busy_port}", "--grpc-port", "{free_port}"]),
     # pivotal
     ("pivotal-decisions-0", ["pivotal", "--decisions", "0"]),
@@ -221,6 +229,7 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("demos-unknown-task", ["demos", "--task", "nosuch", "--episodes", "1", "--out", "{new}"]),
     ("demos-out-is-file", ["demos", "--task", "fork", "--episodes", "1", "--out", "{file}"]),
     ("bench-unknown", ["bench", "nosuch"]),
+    ("bench-explain-samples-0", ["bench", "explain", "--samples", "0"]),
     ("unknown-command", ["nosuch"]),
     ("unknown-option", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--bogus"]),
     # --env / --policy: a user's factories (tests/byo_factories.py) that fail, return the wrong type, or lack MuJoCo

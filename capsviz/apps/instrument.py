@@ -151,8 +151,9 @@ class Recorder:
         self._decision_ms, self._t0 = 0.0, time.perf_counter()
         self._state = _flat(obs)
         self._success: bool | None = None
-        self._emit(EpisodeStarted(self.episode, int(seed), self.task, instruction, self.method, asdict(self.config),
-                                  self.policy_name, str(self.scene_file), self.control_dt, self._names, self._hash))  # fmt: skip
+        self._emit(EpisodeStarted(episode=self.episode, seed=int(seed), task=self.task, instruction=instruction, method=self.method,
+                                  config=asdict(self.config), policy=self.policy_name, scene=str(self.scene_file),
+                                  control_dt=self.control_dt, body_names=self._names, model_hash=self._hash))  # fmt: skip
 
     @torch.no_grad()
     def decide(self, context: Context) -> np.ndarray:
@@ -191,8 +192,9 @@ class Recorder:
             t = time.perf_counter()
             points, row = self._ee
             d = self.mj_data
-            event = StepTaken(self.episode, self._steps, float(d.time), np.asarray(action, np.float32).reshape(-1), self._state,
-                              points[row].copy(), d.xpos.copy(), d.xquat.copy(), *step_signals(signals))  # fmt: skip
+            event = StepTaken(episode=self.episode, step=self._steps, sim_time=float(d.time),
+                              action=np.asarray(action, np.float32).reshape(-1), state=self._state, ee_pos=points[row].copy(),
+                              body_pos=d.xpos.copy(), body_quat=d.xquat.copy(), **step_signals(signals))  # fmt: skip
             self.event_seconds += time.perf_counter() - t
             self._emit(event)
         self._state = _flat(obs) if obs is not None else self._state
@@ -206,8 +208,9 @@ class Recorder:
         if success is None:
             success = self.signals(info or {}).get("success", self._success)
         step = max(self._steps - 1, 0)
-        end = EpisodeEnded(self.episode, self._seed, success, self._steps, self._chunks, self._gated, self._proposals,
-                           self._accepted, self._changed, self._decision_ms, time.perf_counter() - self._t0,
+        end = EpisodeEnded(episode=self.episode, seed=self._seed, success=success, steps=self._steps, chunks=self._chunks,
+                           gated_chunks=self._gated, proposals=self._proposals, accepted=self._accepted,
+                           changed_chunks=self._changed, decision_ms=self._decision_ms, wall_seconds=time.perf_counter() - self._t0,
                            reason=end_reason(step, success=success, terminated=terminated))  # fmt: skip
         self._open = False
         self._emit(end)

@@ -148,9 +148,9 @@ class ControlLoop:
             fingerprint = model_hash(self.envs[0].model) if self.envs else ""  # every env loads the same scene
             for i, env in enumerate(self.envs):
                 names = tuple(env.model.body(b).name for b in range(env.model.nbody))
-                _send(self.sinks, EpisodeStarted(self.episode_ids[i], self.seeds[i], task, env.instruction, method,
-                                                 asdict(config), policy_name, str(env.scene_file), env.control_dt, names,
-                                                 fingerprint))  # fmt: skip
+                _send(self.sinks, EpisodeStarted(episode=self.episode_ids[i], seed=self.seeds[i], task=task, instruction=env.instruction, method=method,
+                                                 config=asdict(config), policy=policy_name, scene=str(env.scene_file), control_dt=env.control_dt, body_names=names,
+                                                 model_hash=fingerprint))  # fmt: skip
             self.event_seconds += time.perf_counter() - t
 
     @property
@@ -183,8 +183,9 @@ class ControlLoop:
             if self.sinks:
                 t = time.perf_counter()
                 _send(self.sinks, StepTaken(
-                    self.episode_ids[i], s["steps"], float(env.data.time), np.asarray(action, np.float32), state_before,
-                    env.ee_position(), env.data.xpos.copy(), env.data.xquat.copy(), *step_signals(info), self.obs[i].get("image"),
+                    episode=self.episode_ids[i], step=s["steps"], sim_time=float(env.data.time), action=np.asarray(action, np.float32), state=state_before,
+                    ee_pos=env.ee_position(), body_pos=env.data.xpos.copy(), body_quat=env.data.xquat.copy(),
+                    **step_signals(info), image=self.obs[i].get("image"),
                 ))  # fmt: skip
                 self.event_seconds += time.perf_counter() - t
             s["steps"] += 1
@@ -245,8 +246,8 @@ class ControlLoop:
             t = time.perf_counter()
             if self.sinks and self._announced[i] != (self.method, self.config):
                 previous = self._announced[i][1]
-                _send(self.sinks, ConfigChanged(self.episode_ids[i], s["steps"], s["chunks"], self.method,
-                                                asdict(self.config), asdict(previous)))  # fmt: skip
+                _send(self.sinks, ConfigChanged(episode=self.episode_ids[i], step=s["steps"], chunk=s["chunks"], method=self.method,
+                                                config=asdict(self.config), previous=asdict(previous)))  # fmt: skip
                 self._announced[i] = (self.method, self.config)
             if self.sinks:
                 _send(self.sinks, chunk_event(self.episode_ids[i], s["steps"], s["chunks"], arrays, j, actions[j], config,
@@ -257,8 +258,8 @@ class ControlLoop:
     def _end(self, i: int) -> EpisodeEnded:
         s = self.stats[i]
         wall = (time.perf_counter() - self._t0) / len(self.envs)
-        end = EpisodeEnded(self.episode_ids[i], self.seeds[i], s["success"], s["steps"], s["chunks"], s["gated"],
-                           s["proposals"], s["accepted"], s["changed"], s["decision_ms"], wall,
+        end = EpisodeEnded(episode=self.episode_ids[i], seed=self.seeds[i], success=s["success"], steps=s["steps"], chunks=s["chunks"], gated_chunks=s["gated"],
+                           proposals=s["proposals"], accepted=s["accepted"], changed_chunks=s["changed"], decision_ms=s["decision_ms"], wall_seconds=wall,
                            reason=self.envs[i].ending or unknown_reason())  # fmt: skip
         if self.sinks:
             t = time.perf_counter()
@@ -347,6 +348,10 @@ class BinTable:
         return actions.reshape(*tokens.shape[:-1], *self.chunk)
 
 
+SYSTEM2_FIELDS = ("proposals", "proposal_actions", "cut", "logp_new", "logp_old", "logq_fwd", "logq_rev", "accept_prob", "accepted")
+"""``ChunkDecided``'s System-2 fields, in the order the decoder's results hold them."""
+
+
 @functools.cache
 def _no_proposals(length: int, chunk: tuple[int, ...]) -> tuple[np.ndarray, ...]:
     """The System-2 fields of a chunk whose gate did not fire, in ``ChunkDecided``'s order: proposals
@@ -375,18 +380,21 @@ def chunk_event(episode, step, chunk, d: DecisionArrays, j, actions, config, env
         paths = looker(env.data, chunks, horizon=GHOST_HORIZON).ee_path
         executed, greedy, ghost = paths[0], paths[1], paths[2:]
     return ChunkDecided(
-        episode, step, chunk, d.tokens[j], d.greedy_tokens[j], actions, d.greedy_actions[j], d.entropy[j],
-        d.gate_value[j], fired, float(config.gamma), *system2, d.system1_ms, d.system2_ms, ghost, executed,
-        greedy, integration_state(env.model, env.data) if env is not None else None, seed,
+        episode=episode, step=step, chunk=chunk, tokens=d.tokens[j], greedy_tokens=d.greedy_tokens[j], actions=actions,
+        greedy_actions=d.greedy_actions[j], entropy=d.entropy[j], gate_value=d.gate_value[j], gate_fired=fired,
+        gamma=float(config.gamma), **dict(zip(SYSTEM2_FIELDS, system2, strict=True)), system1_ms=d.system1_ms,
+        system2_ms=d.system2_ms, ghost_paths=ghost, executed_path=executed, greedy_path=greedy,
+        sim_state=integration_state(env.model, env.data) if env is not None else None, decoder_seed=seed,
     )  # fmt: skip
 
 
-def step_signals(info: Mapping) -> tuple[str | None, int | None, float | None, float | None]:
-    """``(subgoal, subgoal_index, subgoal_distance, progress)`` of a step's ``info``; None where the env has
-    no such signal (an environment capsviz did not write)."""
+def step_signals(info: Mapping) -> dict[str, str | int | float | None]:
+    """``StepTaken``'s task-signal fields (``subgoal``, ``subgoal_index``, ``subgoal_distance``, ``progress``) from
+    a step's ``info``; None where the env has no such signal (an environment capsviz did not write)."""
     index, distance, progress = info.get("subgoal_index"), info.get("subgoal_distance"), info.get("progress")
-    return (info.get("subgoal"), None if index is None else int(index), None if distance is None else float(distance),
-            None if progress is None else float(progress))  # fmt: skip
+    return {"subgoal": info.get("subgoal"), "subgoal_index": None if index is None else int(index),
+            "subgoal_distance": None if distance is None else float(distance),
+            "progress": None if progress is None else float(progress)}  # fmt: skip
 
 
 def _send(sinks: Sequence[Sink], event: Event) -> None:
