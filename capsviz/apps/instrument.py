@@ -33,8 +33,7 @@ from capsviz.factories import FactoryError, mujoco_of
 from capsviz.runtime.events import EpisodeEnded, EpisodeStarted, Event, StepTaken
 from capsviz.runtime.loop import BinTable, DecisionArrays, chunk_event, chunk_seed, step_signals
 from capsviz.sim import Lookahead, Physics, model_hash, save_compiled
-
-EPISODE_GLOB = "episode_*.rrd"
+from capsviz.sinks.run_dir import EPISODE_GLOB
 
 Detokenizer = Callable[[torch.Tensor], Any]
 """``[B, L]`` int64 tokens -> ``[B, A, D]`` actions (tensor or array) as your env takes them."""
@@ -279,7 +278,7 @@ def _rerun_sink(out: Path | None, connect: str | None) -> Any:
 
     import rerun as rr
 
-    from capsviz.apps.record import episode_file
+    from capsviz.sinks.run_dir import episode_file
     from capsviz.sinks import APPLICATION_ID, DefaultBlueprint, RerunSink, build_blueprint
 
     if out is not None:
