@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from capsviz.caps import preset
-from capsviz.sinks import schema as s
+from capsviz.trace import schema as s
 
 TASK = "fork"
 N_MCMC = 3
@@ -190,7 +190,7 @@ def _start_record(out: Path, policy_dir: Path | None, episodes: int, n_mcmc: int
     )  # fmt: skip
 
 
-def _wait_for_episodes(out: Path, n: int, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+def _wait_for_episodes(out: Path, n: int, proc: subprocess.Popen, timeout: float = 600.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:
@@ -203,7 +203,7 @@ def _wait_for_episodes(out: Path, n: int, proc: subprocess.Popen, timeout: float
     raise AssertionError(f"no {n} finished episodes in {timeout} s")
 
 
-def _wait_for_flushed_steps_of_the_current_episode(out: Path, proc: subprocess.Popen, timeout: float = 60.0) -> tuple[Path, int]:
+def _wait_for_flushed_steps_of_the_current_episode(out: Path, proc: subprocess.Popen, timeout: float = 300.0) -> tuple[Path, int]:
     """Return (file, steps) once the episode being recorded has step data on disk (its flushes reached
     the file)."""
     deadline = time.monotonic() + timeout

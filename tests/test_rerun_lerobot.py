@@ -20,7 +20,7 @@ CONVERTER = Path(sys.executable).parent / "rerun-lerobot"
 def test_run_directory_converts_to_a_lerobot_dataset(tmp_path: Path) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from capsviz.sinks import schema as s
+    from capsviz.trace import schema as s
 
     run = tmp_path / "run"
     results = record_run(run, [0, 1], n_mcmc=2)

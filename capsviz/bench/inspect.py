@@ -116,7 +116,7 @@ def scrub_by_query(store: Any, step: int) -> tuple[Any, Any, Any]:
     chunk's proposal rows), for comparison with ``scrub`` on the indexed trace."""
     from datafusion import col, lit
 
-    from capsviz.sinks import schema as s
+    from capsviz.trace import schema as s
 
     bodies = [str(p) for p in store.schema().entity_paths() if str(p).startswith(s.BODIES + "/") and str(p).count("/") == 3]
     row = store.reader(index=s.STEP, contents=[s.ACTION, s.STATE, s.EE, s.PROGRESS, *bodies]) \

@@ -296,7 +296,7 @@ def _send_recordings(files: list[Path], grpc_url: str) -> None:
     import rerun as rr
 
     from capsviz.sinks import build_blueprint
-    from capsviz.sinks import schema as s
+    from capsviz.trace import schema as s
     from capsviz.trace.rrd import open_recording
 
     for path in files:

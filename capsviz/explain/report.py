@@ -146,7 +146,7 @@ def write_sidecar(x: Explanation, path: Path) -> Path:
     import numpy as np
     import rerun as rr
 
-    from capsviz.sinks import schema as s
+    from capsviz.trace import schema as s
 
     rec = rr.RecordingStream(s.APPLICATION_ID, recording_id=x.recording_id or None)
     rec.save(str(path))

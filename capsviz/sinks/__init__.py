@@ -12,6 +12,6 @@ from capsviz.sinks.blueprint import DefaultBlueprint, build_blueprint
 from capsviz.sinks.ghosts import GhostPaths
 from capsviz.sinks.process import ProcessSink, SinkProcessError
 from capsviz.sinks.rerun_sink import RerunSink
-from capsviz.sinks.schema import APPLICATION_ID, SCHEMA_VERSION
+from capsviz.trace.schema import APPLICATION_ID, SCHEMA_VERSION
 
 __all__ = ["APPLICATION_ID", "SCHEMA_VERSION", "DefaultBlueprint", "GhostPaths", "ProcessSink", "RerunSink", "SinkProcessError", "build_blueprint"]

@@ -10,7 +10,7 @@ import rerun.blueprint as rrb
 import rerun_bindings
 
 from capsviz.sim import GHOST_HORIZON
-from capsviz.sinks import schema as s
+from capsviz.trace import schema as s
 
 
 def build_blueprint(*, cameras: bool = False) -> rrb.Blueprint:

@@ -3,7 +3,7 @@
 Per-step and per-chunk data are buffered as rows and sent columnar (``send_columns``) every
 ``flush_steps`` steps, at least every ``flush_seconds`` of wall time, and at the end of the episode;
 rare events (the scene, the instruction, properties) use ``rr.log`` once. Paths and timelines are those of
-``capsviz.sinks.schema`` (documented in ``docs/recording-schema.md``).
+``capsviz.trace.schema`` (documented in ``docs/recording-schema.md``).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from capsviz.runtime.events import (
     Event,
     StepTaken,
 )
-from capsviz.sinks import schema as s
+from capsviz.trace import schema as s
 from capsviz.sinks.provenance import git_commit, new_run_id
 from capsviz.sinks.scene import log_scene, scene_model
 
@@ -140,9 +140,13 @@ def _jpeg(f: dict[str, list[Any]]) -> _Columns:
     return rr.EncodedImage.columns(blob=f["jpeg"], media_type=["image/jpeg"] * len(f["jpeg"]))
 
 
-def _dynamic(archetype: str, f: dict[str, list[Any]], lists: dict[str, type], scalars: dict[str, type]) -> _Columns:
-    """Columns of a dynamic archetype: each ``lists`` field a ``[W]`` list per row (W fixed per field), each
-    ``scalars`` field one value per row; ``f`` holds the buffered rows, the dicts map field -> numpy dtype."""
+def _dynamic(path: str, archetype: str, f: dict[str, list[Any]]) -> _Columns:
+    """Columns of a dynamic archetype, field by field as the recording contract declares them (``s.ENTITIES``):
+    a ``dtype[]`` field is a ``[W]`` list per row (W fixed per field), any other one value per row; ``f``
+    holds the buffered rows."""
+    fields = s.entity(path, archetype).fields
+    lists = {name: np.dtype(kind.removesuffix("[]")) for name, kind in fields.items() if kind.endswith("[]")}
+    scalars = {name: np.dtype(kind) for name, kind in fields.items() if not kind.endswith("[]")}
     arrays = {name: np.asarray(f[name], dtype) for name, dtype in lists.items()}
     n = len(next(iter(arrays.values())))
     flat = rr.DynamicArchetype.columns(archetype=archetype, components={k: v.reshape(-1) for k, v in arrays.items()})
@@ -152,22 +156,17 @@ def _dynamic(archetype: str, f: dict[str, list[Any]], lists: dict[str, type], sc
 
 def _proposal(f: dict[str, list[Any]]) -> _Columns:
     """One row per System-2 iteration: tokens ``[L]`` and actions ``[A*D]`` as lists, the rest scalars."""
-    return _dynamic("Proposal", f, {"tokens": np.int64, "actions": np.float32}, {
-        "iteration": np.int64, "cut": np.int64, "logp_new": np.float64, "logp_old": np.float64, "logq_fwd": np.float64,
-        "logq_rev": np.float64, "accept_prob": np.float64, "accepted": np.bool_})  # fmt: skip
+    return _dynamic(s.PROPOSAL, "Proposal", f)
 
 
 def _chunk_decision(f: dict[str, list[Any]]) -> _Columns:
     """One row per chunk: executed and greedy tokens ``[L]``, actions ``[A*D]``, entropy ``[L]``, the gate."""
-    return _dynamic("Chunk", f, {"tokens": np.int64, "greedy_tokens": np.int64, "actions": np.float32,
-                                 "greedy_actions": np.float32, "entropy": np.float64},
-                    {"gate_value": np.float64, "gamma": np.float64, "gate_fired": np.bool_, "changed": np.bool_,
-                     "n_proposals": np.int64})  # fmt: skip
+    return _dynamic(s.CHUNK_DECISION, "Chunk", f)
 
 
 def _sim_state(f: dict[str, list[Any]]) -> _Columns:
     """One row per chunk: the integration state ``[S]`` as a list, the episode's and the decoder's seeds."""
-    return _dynamic("SimState", f, {"state": np.float64}, {"episode_seed": np.int64, "decoder_seed": np.int64})
+    return _dynamic(s.SIM_STATE, "SimState", f)
 
 
 STEP_TIMES = (s.STEP, s.CHUNK, s.SIM_TIME)

@@ -13,7 +13,7 @@ import numpy as np
 import rerun as rr
 
 from capsviz.sim.meshes import geom_mesh, geom_rgba, visible_geoms
-from capsviz.sinks.schema import WORLD, body_paths, part
+from capsviz.trace.schema import WORLD, body_paths, part
 
 
 @functools.cache

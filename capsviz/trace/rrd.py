@@ -30,12 +30,12 @@ import pyarrow.compute as pc
 
 from capsviz.envs.endings import EndReason
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, StepTaken
-from capsviz.sinks import schema as s
+from capsviz.trace import schema as s
 from capsviz.sinks.process import JOURNAL_SUFFIX
 from capsviz.trace.episode import EpisodeTrace
 
 SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset({2, 3})
-"""Recording schema versions this reader understands (``capsviz.sinks.schema.SCHEMA_VERSION`` and older
+"""Recording schema versions this reader understands (``capsviz.trace.schema.SCHEMA_VERSION`` and older
 ones whose layout it still reads)."""
 
 EPISODE_GLOB = "episode_*.rrd"
@@ -426,7 +426,7 @@ def _read_steps(store: Any, started: EpisodeStarted, bodies: list[str], paths: s
     """Per-step arrays, ``[T, ...]`` over the rows that have an action."""
     entities = [s.ACTION, s.STATE, s.EE, s.PROGRESS, s.SUBGOAL_DISTANCE, s.SUBGOAL_INDEX, *bodies[1:]]
     table = _query(store, s.STEP, entities, paths, timelines)
-    action_col = f"{s.ACTION}:Scalars:scalars"
+    action_col = s.column(s.ACTION, "scalars")
     if table is None or action_col not in table.column_names:
         return {"step": np.zeros(0, np.int64)}
     table = table.filter(pc.is_valid(table.column(action_col)))
@@ -434,17 +434,17 @@ def _read_steps(store: Any, started: EpisodeStarted, bodies: list[str], paths: s
     n = len(steps)
     d = _width(table.column(action_col))
     out: dict[str, Any] = {"step": steps, "action": _fixed(table.column(action_col), d, np.float32)}
-    out["state"] = _fixed(_col(table, f"{s.STATE}:Scalars:scalars"), None, np.float32, n)
-    out["ee"] = _fixed(_col(table, f"{s.EE}:Points3D:positions"), 3, np.float64, n, depth=2)
+    out["state"] = _fixed(_col(table, s.column(s.STATE, "scalars")), None, np.float32, n)
+    out["ee"] = _fixed(_col(table, s.column(s.EE, "positions")), 3, np.float64, n, depth=2)
     for key, path in (("progress", s.PROGRESS), ("distance", s.SUBGOAL_DISTANCE), ("subgoal", s.SUBGOAL_INDEX)):
-        out[key] = _fixed(_col(table, f"{path}:Scalars:scalars"), 1, np.float64, n)[:, 0]
+        out[key] = _fixed(_col(table, s.column(path, "scalars")), 1, np.float64, n)[:, 0]
     nbody = len(bodies)
     pos = np.zeros((n, nbody, 3))
     quat = np.zeros((n, nbody, 4))
     quat[:, :, 0] = 1.0  # identity (w, x, y, z): body 0, and any body without a transform
     for b, body in enumerate(bodies[1:], start=1):
-        t = _col(table, f"{body}:Transform3D:translation")
-        q = _col(table, f"{body}:Transform3D:quaternion")
+        t = _col(table, s.column(body, "translation"))
+        q = _col(table, s.column(body, "quaternion"))
         if t is not None:
             pos[:, b] = _fixed(t, 3, np.float64, n, depth=2, fill=0.0)
         if q is not None:
@@ -491,7 +491,7 @@ def _read_chunks(store: Any, started: EpisodeStarted, d: int, paths: set[str], t
     """``ChunkDecided`` events from ``/caps/chunk``, their proposals and ghost paths."""
     ghosts = [s.GHOST_PROPOSALS, s.GHOST_EXECUTED, s.GHOST_GREEDY]
     table = _query(store, s.CHUNK, [s.CHUNK_DECISION, s.LATENCY, s.SIM_STATE, *ghosts], paths, timelines)
-    c = lambda name: f"{s.CHUNK_DECISION}:Chunk:{name}"
+    c = lambda name: s.column(s.CHUNK_DECISION, name)
     if table is None or c("tokens") not in table.column_names:
         return []
     table = table.filter(pc.is_valid(table.column(c("tokens"))))
@@ -505,9 +505,9 @@ def _read_chunks(store: Any, started: EpisodeStarted, d: int, paths: set[str], t
     greedy_actions = _fixed(table.column(c("greedy_actions")), length, np.float32)
     entropy = _fixed(table.column(c("entropy")), None, np.float64, n)
     scalar = {k: _fixed(_col(table, c(k)), 1, np.float64, n)[:, 0] for k in ("gate_value", "gamma", "gate_fired")}
-    latency = _fixed(_col(table, f"{s.LATENCY}:Scalars:scalars"), 2, np.float64, n, fill=0.0)
+    latency = _fixed(_col(table, s.column(s.LATENCY, "scalars")), 2, np.float64, n, fill=0.0)
     lookahead = s.GHOST_EXECUTED in paths
-    strips = {g: _strips(_col(table, f"{g}:LineStrips3D:strips"), n) for g in ghosts} if lookahead else {}
+    strips = {g: _strips(_col(table, s.column(g, "strips")), n) for g in ghosts} if lookahead else {}
     a = max(length // max(d, 1), 1)
     props = _read_proposals(store, length, paths, timelines)
     states, decoder_seeds = _sim_states(table, n)
@@ -538,7 +538,7 @@ def _read_chunks(store: Any, started: EpisodeStarted, d: int, paths: set[str], t
 def _sim_states(table: pa.Table, n: int) -> tuple[list[np.ndarray | None], list[int | None]]:
     """Per chunk row: its ``/sim/state`` integration state ``[S]`` float64 and decoder seed (None where the
     row has none: schema 2, or a row cut short)."""
-    c = lambda name: f"{s.SIM_STATE}:SimState:{name}"
+    c = lambda name: s.column(s.SIM_STATE, name)
     if c("state") not in table.column_names:
         return [None] * n, [None] * n
     column = table.column(c("state")).combine_chunks()
@@ -564,7 +564,7 @@ def _no_proposals(length: int) -> dict[str, np.ndarray]:
 def _read_proposals(store: Any, length: int, paths: set[str], timelines: set[str]) -> dict[int, dict[str, np.ndarray]]:
     """Chunk index -> that chunk's System-2 iterations in ``mcmc_iter`` order (``[N, L]``, ``[N]`` arrays)."""
     table = _query(store, s.MCMC_ITER, [s.PROPOSAL], paths, timelines)
-    p = lambda name: f"{s.PROPOSAL}:Proposal:{name}"
+    p = lambda name: s.column(s.PROPOSAL, name)
     if table is None or p("cut") not in table.column_names:
         return {}
     table = table.filter(pc.is_valid(table.column(p("cut"))))
@@ -593,10 +593,10 @@ def _subgoal_changes(store: Any, paths: set[str]) -> list[tuple[int, int, str]]:
     out: list[tuple[int, int, str]] = []
     for chunk in store.stream().filter(content=s.EVENTS).to_chunks():
         batch = chunk.to_record_batch()
-        if s.STEP not in batch.schema.names or "TextLog:text" not in batch.schema.names:
+        if s.STEP not in batch.schema.names or s.component(s.EVENTS, "text") not in batch.schema.names:
             continue
         steps = batch.column(s.STEP).to_pylist()
-        for step, texts in zip(steps, batch.column("TextLog:text").to_pylist(), strict=True):
+        for step, texts in zip(steps, batch.column(s.component(s.EVENTS, "text")).to_pylist(), strict=True):
             for text in texts or []:
                 m = _SUBGOAL_EVENT.match(text)
                 if m and step is not None:
@@ -613,10 +613,10 @@ def _config_changes(store: Any, started: EpisodeStarted, paths: set[str]) -> lis
     rows: list[tuple[int, int, dict[str, Any]]] = []
     for chunk in store.stream().filter(content=s.CONFIG).to_chunks():
         batch = chunk.to_record_batch()
-        if s.CHUNK not in batch.schema.names or "TextDocument:text" not in batch.schema.names:
+        if s.CHUNK not in batch.schema.names or s.component(s.CONFIG, "text") not in batch.schema.names:
             continue
         for step, index, texts in zip(batch.column(s.STEP).to_pylist(), batch.column(s.CHUNK).to_pylist(),
-                                      batch.column("TextDocument:text").to_pylist(), strict=True):  # fmt: skip
+                                      batch.column(s.component(s.CONFIG, "text")).to_pylist(), strict=True):  # fmt: skip
             for text in texts or []:
                 rows.append((int(index), int(step), json.loads(text)))
     rows.sort(key=lambda r: r[0])
