@@ -336,7 +336,8 @@ class RerunSink:
         self._end_reason(ep, e, level)
         ep.rec.send_recording_name(recording_name(ep.started, outcome))
         ep.rec.send_property("outcome", rr.AnyValues(success=bool(e.success), steps=e.steps, chunks=e.chunks,
-            gated_chunks=e.gated_chunks, proposals=e.proposals, accepted=e.accepted, changed_chunks=e.changed_chunks,
+            gated_chunks=e.gated_chunks, trigger_rate=float(e.trigger_rate), proposals=e.proposals, accepted=e.accepted,
+            changed_chunks=e.changed_chunks,
             decision_ms=e.decision_ms, wall_seconds=e.wall_seconds, **e.reason.to_fields()))  # fmt: skip
         ep.close()
 
@@ -532,6 +533,7 @@ class RerunSink:
             "control_dt": e.control_dt,
             "scene": e.scene,
             "model_hash": e.model_hash,
+            **({"stop_token": e.stop_token} if e.stop_token is not None else {}),  # variable-length chunks only
             "package_version": capsviz.__version__,
             "git_commit": git_commit(),
             **self.properties,
