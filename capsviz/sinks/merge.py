@@ -32,7 +32,7 @@ def merge_recordings(a: Path, b: Path, out: Path) -> dict[str, Any]:
     import rerun as rr
     from rerun.chunk import LazyChunkStream
 
-    from capsviz.sinks import schema as s
+    from capsviz.trace import schema as s
     from capsviz.sinks.blueprint import DefaultBlueprint, build_comparison_blueprint
     from capsviz.trace.rrd import has_footer, open_recording
 
