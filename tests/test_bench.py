@@ -31,6 +31,18 @@ def test_the_recording_bench_prints_each_variant_and_the_verdict(capsys: pytest.
     assert re.search(r"^  fork\s+[+-][\d.]+% \(95% interval .*\)  (met|NOT met)$", out, re.M), out
 
 
+def test_the_recording_bench_times_the_recorder_in_your_own_loop_against_the_bare_loop(capsys: pytest.CaptureFixture[str]) -> None:
+    from capsviz.bench import recording
+
+    assert recording.main(["--own-loop", "--seconds", "0.1", "--block", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "own-loop bench: Reacher-v5 (gymnasium)" in out and "3 rounds of 1 episodes per variant" in out
+    assert re.search(r"bare loop \(decode_chunk \+ detokenize\)\s+[\d.]+\s+1\.00\s", out), out
+    for variant in ("Recorder, .rrd + ghost paths", "Recorder, .rrd, no ghost paths"):
+        assert re.search(rf"{re.escape(variant)}\s+[\d.]+\s+[\d.]+\s+[+-][\d.]+\s+[\d.]+$", out, re.M), variant
+    assert "recording bench: task" not in out  # --own-loop alone skips the bundled tasks
+
+
 def test_the_transformers_adapter_bench_prints_cached_and_uncached_costs_side_by_side(capsys: pytest.CaptureFixture[str]) -> None:
     from capsviz.bench import hf
 
