@@ -1,6 +1,7 @@
 """The transformers adapter: a LlamaForCausalLM (built from a config, trained here on fork demonstrations)
 decides through its own past_key_values exactly as without a cache, follows the paper's MH as written, and
-keeps the seeding rule."""
+keeps the seeding rule; with binned actions (OpenVLA) and with FAST-style variable-length chunks (LeRobot's
+DCT+BPE action tokenizer and a stop token)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import torch
 from capsviz.caps import CapsConfig, CapsInputError, decode_chunk, preset
 from capsviz.caps.model import GraftingPrefixCache, PrefixCacheModel, TokenModel
 from capsviz.caps.reference import reference_mh
+from capsviz.caps.stopping import chunk_lengths
 from capsviz.policy.hf import CausalLMTokenModel
 from capsviz.policy.hf_recipe import LlamaTrainingReport, PromptLayout, llama_token_model, train_llama
 from capsviz.policy.training import load_demonstrations
@@ -207,3 +209,67 @@ def test_action_ids_outside_the_vocabulary_are_refused(trained) -> None:
     model, layout, _ = trained
     with pytest.raises(CapsInputError, match="action_ids must be 33 distinct token ids"):
         CausalLMTokenModel(model, n_bins=33, chunk_len=8, action_ids=range(layout.vocab_size - 32, layout.vocab_size + 1))
+
+
+# -- FAST-style variable-length chunks: LeRobot's DCT+BPE action tokenizer, a stop token ---------------------
+
+
+@pytest.fixture(scope="session")
+def fast_trained(demo_dataset: Path):
+    """A Llama trained for 100 steps on 20 fork episodes' chunks of 8 actions, tokenized by LeRobot's
+    ``UniversalActionProcessor`` (DCT + BPE, fitted here on the same chunks), each followed by a stop token."""
+    import logging
+
+    from lerobot.policies.molmoact2.molmoact2_hf_model.action_tokenizer import UniversalActionProcessor
+
+    from capsviz.policy.hf_recipe import fast_targets
+
+    logging.getLogger("lerobot").setLevel(logging.ERROR)
+    demos = load_demonstrations(demo_dataset, actions_per_chunk=8)
+    processor = UniversalActionProcessor.fit([a.numpy() for a in demos.actions], scale=10, vocab_size=256, time_horizon=8, action_dim=2)
+    targets = fast_targets(demos, processor, 16)
+    model, layout, report = train_llama(demos, fast=targets, steps=100, seed=0)
+    contexts = layout.encode(demos.state[::70], demos.instruction[::70])  # 12 frames across the episodes
+    used = ~targets[1].all(1)
+    lengths = chunk_lengths(targets[0][used], targets[2]).tolist()  # the demonstrations' chunk lengths, stop included
+    return llama_token_model(copy.deepcopy(model).double(), layout), layout, report, processor, contexts, lengths
+
+
+def test_a_fast_llama_learns_chunks_that_end_at_its_stop_token(fast_trained) -> None:
+    model, layout, report, processor, contexts, target_lengths = fast_trained
+    assert layout.stop_token == len(processor.bpe_tokenizer) and model.stop_token == layout.stop_token
+    assert report.val_loss < 0.7 * math.log(layout.action_bins)  # chance: log(257) = 5.5 nats
+    decision = decode_chunk(model, contexts, preset("greedy"), seeds=torch.arange(12))
+    lengths = decision.lengths
+    assert lengths.unique().numel() > 2 and bool((lengths < layout.chunk_len).all())  # several lengths, each ended by the stop token
+    assert max(target_lengths) < layout.chunk_len and len(set(target_lengths)) > 2  # the targets: several lengths, all within L
+    before_stop = torch.arange(layout.chunk_len) < (lengths - 1).unsqueeze(1)
+    assert bool((decision.tokens[before_stop] < layout.stop_token).all())  # BPE ids, then the stop token
+    # The DCT+BPE detokenizer takes them; 100 steps do not teach this model to emit exactly 16 coefficients,
+    # so a chunk may decode to the detokenizer's zeros (the model's quality, not the decoder's).
+    decoded = processor.decode([decision.tokens[b, : int(lengths[b]) - 1].tolist() for b in range(12)], time_horizon=8, action_dim=2)
+    assert decoded.shape == (12, 8, 2)
+
+
+@pytest.mark.parametrize("config", CONFIGS[:3], ids=lambda c: c.method + "-" + c.gate)
+def test_fast_decisions_with_the_models_past_key_values_are_those_without_a_cache(fast_trained, config: CapsConfig) -> None:
+    model, _, _, _, contexts, _ = fast_trained
+    config, seeds = gated_at_the_median(model, contexts, config), torch.arange(12) * 7919
+    cached = decode_chunk(model, contexts, config, seeds=seeds)
+    uncached = decode_chunk(model, contexts, config.with_(use_prefix_cache=False), seeds=seeds)
+    assert same_decision(cached, uncached)
+
+
+def test_fast_chains_make_the_reference_chains_choices_and_keep_the_seeding_rule(fast_trained) -> None:
+    model, _, _, _, contexts, _ = fast_trained
+    config = CapsConfig(alpha=3.0, gate="always", n_mcmc=8)
+    decision = decode_chunk(model, contexts, config, generator=torch.Generator().manual_seed(21))
+    assert int(decision.diagnostics.moves.sum()) > 0
+    assert chunk_lengths(decision.system2.chain, model.stop_token).unique().numel() > 2  # the chains visit several lengths
+    for b in range(0, 12, 2):
+        ref = reference_mh(model, item(contexts, b), config, int(decision.seeds[b]))
+        assert torch.equal(decision.system2.cut[:, b], ref.cut) and torch.equal(decision.system2.proposal[:, b], ref.proposal)
+        assert torch.equal(decision.system2.chain[:, b], ref.chain)
+        torch.testing.assert_close(decision.system2.accept_prob[:, b], ref.accept_prob, rtol=0, atol=1e-9)
+        alone = decode_chunk(model, item(contexts, b), config, seeds=decision.seeds[b : b + 1])
+        assert torch.equal(alone.system2.chain[:, 0], decision.system2.chain[:, b])

@@ -52,10 +52,14 @@ class CausalLMTokenModel:
         n_bins: int,
         chunk_len: int,
         action_ids: Sequence[int] | torch.Tensor | None = None,
+        stop_token: int | None = None,
         device: str | torch.device | None = None,
     ) -> None:
         """``model``: an ``AutoModelForCausalLM`` (moved to ``device`` when given, and set to eval mode).
-        ``action_ids``: ``[n_bins]`` token ids, bin k's at k (default: the last ``n_bins`` output ids, in order)."""
+        ``action_ids``: ``[n_bins]`` token ids, bin k's at k (default: the last ``n_bins`` output ids, in order).
+        ``stop_token``: the action token (an index into ``action_ids``, e.g. the one of the model's end-of-chunk
+        id) that ends a variable-length chunk (FAST-style; ``capsviz.caps.stopping``); None: chunks of
+        ``chunk_len`` tokens."""
         if isinstance(n_bins, bool) or not isinstance(n_bins, int) or n_bins < 2:
             raise CapsInputError(f"CausalLMTokenModel n_bins must be an int >= 2 (got {n_bins!r})")
         if isinstance(chunk_len, bool) or not isinstance(chunk_len, int) or chunk_len < 1:
@@ -67,7 +71,7 @@ class CausalLMTokenModel:
             raise CapsInputError(f"CausalLMTokenModel action_ids must be {n_bins} distinct token ids in [0, {vocab}) (got shape {tuple(ids.shape)})")
         self.model = (model.to(device) if device is not None else model).eval()
         self.device = self.model.device
-        self.vocab_size, self.chunk_len = n_bins, chunk_len
+        self.vocab_size, self.chunk_len, self.stop_token = n_bins, chunk_len, stop_token
         self.action_ids = ids.to(self.device)
         # Only the last position's logits are needed; models whose forward takes logits_to_keep skip the rest.
         self._keep_last = {"logits_to_keep": 1} if "logits_to_keep" in inspect.signature(self.model.forward).parameters else {}

@@ -12,12 +12,14 @@ longest. The chunk then follows, ``actions_per_chunk * action_dim`` action token
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch.nn import functional as F
@@ -45,6 +47,11 @@ class PromptLayout:
     actions_per_chunk: int
     state_bins: int = 64
     action_bins: int = 33
+    """Action ids (the vocabulary's last): bins per dimension, or a FAST tokenizer's BPE ids and a stop token."""
+    stop_token: int | None = None
+    """FAST-style chunks: the action id that ends a chunk (``capsviz.caps.stopping``); None: bins, L per chunk."""
+    max_chunk_tokens: int | None = None
+    """FAST-style chunks: the most tokens a chunk holds, its stop token included (the decoder's L)."""
 
     @property
     def state_dim(self) -> int:
@@ -52,7 +59,7 @@ class PromptLayout:
 
     @property
     def chunk_len(self) -> int:
-        return self.actions_per_chunk * self.action_dim
+        return self.max_chunk_tokens if self.max_chunk_tokens is not None else self.actions_per_chunk * self.action_dim
 
     @property
     def first_state_id(self) -> int:
@@ -133,9 +140,26 @@ def chunk_loss(model: LlamaForCausalLM, layout: PromptLayout, prompt: dict[str, 
     return (loss * keep).sum() / keep.sum().clamp(min=1), action_logits.argmax(-1)
 
 
+def fast_targets(demos: Demonstrations, processor: Any, max_chunk_tokens: int) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """FAST-style targets: each frame's action chunk as the DCT+BPE tokens of ``processor`` (LeRobot's
+    ``UniversalActionProcessor``), then a stop token (id ``len(processor.bpe_tokenizer)``), padded with the
+    stop token to ``max_chunk_tokens``. Returns ``[N, L]`` int64 tokens, ``[N, L]`` bool padding (positions
+    after the stop token, and frames whose chunk runs past the episode's end or does not fit) and the stop id."""
+    stop = len(processor.bpe_tokenizer)
+    encoded = processor(demos.actions.numpy())
+    tokens = torch.full((len(encoded), max_chunk_tokens), stop, dtype=torch.int64)
+    pad = torch.ones((len(encoded), max_chunk_tokens), dtype=torch.bool)
+    for i, ids in enumerate(encoded):
+        if len(ids) < max_chunk_tokens and not bool(demos.pad[i].any()):
+            tokens[i, : len(ids)] = torch.tensor(ids, dtype=torch.int64)
+            pad[i, : len(ids) + 1] = False  # the stop token is a target too
+    return tokens, pad, stop
+
+
 def train_llama(
     demos: Demonstrations,
     *,
+    fast: tuple[torch.Tensor, torch.Tensor, int] | None = None,
     steps: int = 300,
     batch_size: int = 128,
     lr: float = 3e-3,
@@ -144,17 +168,23 @@ def train_llama(
     layers: int = 2,
     val_fraction: float = 0.1,
 ) -> tuple[LlamaForCausalLM, PromptLayout, LlamaTrainingReport]:
-    """Train a ``tiny_llama`` on demonstrations (chunks of ``demos.actions.shape[1]`` actions), from ``seed``."""
+    """Train a ``tiny_llama`` on demonstrations (chunks of ``demos.actions.shape[1]`` actions), from ``seed``:
+    on their binned actions, or with ``fast`` (``fast_targets``) on FAST-style variable-length chunks."""
     layout = layout_for(demos, actions_per_chunk=demos.actions.shape[1])
+    if fast is None:
+        tokens = layout.actions().encode(demos.actions)  # [N, L]
+        pad = demos.pad.repeat_interleave(layout.action_dim, dim=1)  # [N, L]
+    else:
+        tokens, pad, stop = fast
+        layout = dataclasses.replace(layout, action_bins=stop + 1, stop_token=stop, max_chunk_tokens=tokens.shape[1])
     model = tiny_llama(layout, hidden=hidden, layers=layers, seed=seed)
     prompts = layout.encode(demos.state, demos.instruction)
-    tokens = layout.actions().encode(demos.actions)  # [N, L]
-    pad = demos.pad.repeat_interleave(layout.action_dim, dim=1)  # [N, L]
     episodes = demos.episode.unique()
     generator = torch.Generator().manual_seed(seed)
     n_val = max(1, round(val_fraction * episodes.numel())) if episodes.numel() > 1 else 0
     is_val = torch.isin(demos.episode, episodes[torch.randperm(episodes.numel(), generator=generator)[:n_val]])
-    train_idx, val_idx = (~is_val).nonzero().squeeze(1), is_val.nonzero().squeeze(1)
+    usable = ~pad.all(1)  # a FAST target that does not fit has nothing to learn
+    train_idx, val_idx = (~is_val & usable).nonzero().squeeze(1), (is_val & usable).nonzero().squeeze(1)
 
     def rows(index: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
         return {k: v[index] for k, v in prompts.items()}, tokens[index], pad[index]
@@ -184,4 +214,4 @@ def train_llama(
 
 def llama_token_model(model: LlamaForCausalLM, layout: PromptLayout, *, device: str | torch.device | None = None) -> CausalLMTokenModel:
     """The trained model as a CAPS ``TokenModel``: action bins at the layout's last ids."""
-    return CausalLMTokenModel(model, n_bins=layout.action_bins, chunk_len=layout.chunk_len, device=device)
+    return CausalLMTokenModel(model, n_bins=layout.action_bins, chunk_len=layout.chunk_len, stop_token=layout.stop_token, device=device)
