@@ -1,6 +1,7 @@
 """MuJoCo plumbing shared by the environments and the viewers.
 
-- ``load_mjcf`` / ``SceneError`` / ``scene_path``: load a scene file, with one clear error on failure.
+- ``load_mjcf`` / ``SceneError`` / ``scene_path``: load a scene file, with one clear error on failure;
+  ``save_compiled`` writes a model that has no readable scene file as a compiled ``.mjb``.
 - ``Lookahead`` / ``lookahead`` / ``LookaheadResult`` / ``Physics``: roll K candidate action chunks out
   from the current state in scratch ``MjData``, leaving the live data untouched; ``integration_state``
   takes a state to roll out from later, or in another process; ``model_hash`` fingerprints a compiled scene;
@@ -19,12 +20,13 @@ from capsviz.sim.lookahead import (  # noqa: E402
     Lookahead,
     LookaheadResult,
     Physics,
+    ee_point,
     hold_last_action,
     integration_state,
     lookahead,
     model_hash,
 )
-from capsviz.sim.mjcf import SCENES_DIR, SceneError, load_mjcf, scene_path  # noqa: E402
+from capsviz.sim.mjcf import SCENES_DIR, SceneError, load_mjcf, save_compiled, scene_path  # noqa: E402
 
 __all__ = [
     "GHOST_HORIZON",
@@ -33,10 +35,12 @@ __all__ = [
     "LookaheadResult",
     "Physics",
     "SceneError",
+    "ee_point",
     "hold_last_action",
     "integration_state",
     "load_mjcf",
     "lookahead",
     "model_hash",
+    "save_compiled",
     "scene_path",
 ]
