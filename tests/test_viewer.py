@@ -165,7 +165,7 @@ def test_the_default_camera_shows_the_ghost_paths_of_a_gated_chunk(app, page) ->
 
 
 @pytest.mark.parametrize("task", [t for t in TASKS if t != "fork"])  # fork: the test above, on the shared app
-def test_the_default_camera_shows_the_ghost_paths_of_a_gated_chunk_on_every_other_task(task: str) -> None:
+def test_the_default_camera_shows_the_ghost_paths_of_a_gated_chunk_on_every_other_task(task: str, page) -> None:
     from capsviz.apps.live import start_live
     from capsviz.caps import preset
 
@@ -173,10 +173,17 @@ def test_the_default_camera_shows_the_ghost_paths_of_a_gated_chunk_on_every_othe
                       record_dir=None, viser_port=free_port(), paused=True, fast=True, print_fn=lambda _: None)  # fmt: skip
     thread = threading.Thread(target=live.run, daemon=True)
     thread.start()
+    # A browser of its own, from the module's Playwright (its sync API runs one instance per thread at a time;
+    # a second page of the module's browser is not drawn while the first one is in front).
+    browser = page.context.browser.browser_type.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+    other = browser.new_page(viewport={"width": 1280, "height": 900})
     try:
-        with browser_page(live.viser_url, "Step") as page:
-            assert_the_default_camera_shows_the_ghost_paths(live, page)
+        other.goto(live.viser_url)
+        other.wait_for_selector("canvas", timeout=60_000)
+        other.get_by_role("button", name="Step", exact=True).wait_for(timeout=60_000)
+        assert_the_default_camera_shows_the_ghost_paths(live, other)
     finally:
+        browser.close()
         live.stop()
         thread.join(timeout=30)
 

@@ -4,7 +4,7 @@ It reads only an ``EpisodeTrace`` (never the live loop), so the live app and the
 the same code: ``set_trace`` then ``show(step)``. At the step it draws the bodies' poses, the end-effector
 trail so far, the executed chunk's predicted path (blue), the greedy chunk's (grey, when CAPS changed it)
 and, at a gated chunk, every System-2 proposal as a ghost path (green accepted, red rejected; the brighter,
-the higher its log-prob). Each path is drawn thick over its chunk's actions and thin past them, where the
+the higher its log-prob). Each path is a line over its chunk's actions and dotted past them, where the
 lookahead held the chunk's last action up to ``capsviz.sim.GHOST_HORIZON`` control steps (an extrapolation
 under the real physics, not the policy's next chunks; the panel says so). The proposal panel lists the
 chain; selecting an iteration highlights its ghost (yellow), shows its actions against the greedy chunk,
@@ -39,8 +39,9 @@ GHOST_PX = 3.0
 """Screen-space line width of proposal ghost paths, pixels: readable at any camera distance (the executed
 path is drawn wider, the highlighted proposal widest)."""
 EXECUTED_PX, GREEDY_PX, HIGHLIGHT_PX, TRAIL_PX = 5.0, 4.0, 8.0, 2.0
-HORIZON_PX = 2.0
-"""Width of every path past its chunk (the held last action): thinner than any chunk, so the two read apart."""
+HORIZON_DOT = 0.0045
+"""Diameter (metres) of the dots that draw every path past its chunk (the held last action): dotted, so it
+reads apart from the chunk's line as the extrapolation it is."""
 LIFT_MARGIN = 0.01
 """Paths float this far (metres) above the tallest movable object, which would hide them otherwise."""
 CAMERA_DISTANCE, PANEL_SHIFT = 0.42, 0.12
@@ -173,8 +174,9 @@ class TraceView:
         self._greedy = lines("greedy", GREEDY_RGB, GREEDY_PX)
         self._executed = lines("executed", EXECUTED_RGB, EXECUTED_PX)
         self._highlight = lines("highlight", HIGHLIGHT_RGB, HIGHLIGHT_PX)
-        self._horizon = lines("horizon", (0, 0, 0), HORIZON_PX)
-        """Every drawn path past its chunk (the held last action), each in its path's colour."""
+        self._horizon = s.add_point_cloud(f"{root}/horizon", np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8),
+                                          point_size=HORIZON_DOT, point_shape="circle", visible=False)  # fmt: skip
+        """Every drawn path past its chunk (the held last action), a dot per control step in its path's colour."""
         self._ends = s.add_point_cloud(f"{root}/proposal_ends", np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8),
                                        point_size=0.012, point_shape="circle", visible=False)  # fmt: skip
         """Where each proposal leads: a dot at the end of its path, in its colour."""
@@ -372,9 +374,8 @@ class TraceView:
         else:
             self._ghosts.visible = self._ends.visible = False
         if tails:
-            segs = [path_segments(tail, None) for tail, _ in tails]
-            self._horizon.points = np.concatenate(segs)
-            self._horizon.colors = np.concatenate([np.broadcast_to(np.asarray(rgb, np.uint8), seg.shape) for seg, (_, rgb) in zip(segs, tails)])
+            self._horizon.points = np.concatenate([tail[1:] for tail, _ in tails]).astype(np.float32)  # from the chunk's end on
+            self._horizon.colors = np.concatenate([np.tile(np.asarray(rgb, np.uint8), (len(tail) - 1, 1)) for tail, rgb in tails])
             self._horizon.visible = True
         else:
             self._horizon.visible = False
@@ -501,13 +502,13 @@ class TraceView:
 
     @staticmethod
     def path_legend_markdown(c: ChunkDecided) -> str:
-        """What the paths drawn for ``c`` cover: its chunk (thick) and the held last action (thin)."""
+        """What the paths drawn for ``c`` cover: its chunk (a line) and the held last action (dots)."""
         a, held = len(c.actions), c.horizon_steps
         if c.executed_path is None and c.ghost_paths is None:
             return "*no predicted paths (recorded without lookahead)*"
         if not held:
             return f"paths: the chunk's {a} control steps"
-        return (f"paths: **thick** = the chunk's {a} control steps; **thin** = its last action held for {held} more "
+        return (f"paths: **line** = the chunk's {a} control steps; **dots** = its last action held for {held} more "
                 f"(to {a + held} steps): an extrapolation under the physics, not the policy's next chunks")  # fmt: skip
 
     def proposal_markdown(self, c: ChunkDecided) -> str:
