@@ -191,6 +191,9 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("inspect-connect-not-a-url", ["inspect", "{run}", "--connect", "localhost:9876"]),
     ("inspect-review-of-a-deleted-scene", ["inspect", "{orphan}/episode_0000.rrd"]),
     ("inspect-host-not-an-address", ["inspect", "{run}", "--host", "example.invalid"]),
+    ("inspect-explanations-missing", ["inspect", "{run}", "--summary", "--explanations", "{new}"]),
+    ("inspect-explanations-is-file", ["inspect", "{run}", "--summary", "--explanations", "{file}"]),
+    ("inspect-explanations-empty", ["inspect", "{run}", "--summary", "--explanations", "{folder}"]),
     ("inspect-rerun-port-busy", ["inspect", "{run}", "--rerun", "--web-port", "{busy_port}", "--grpc-port", "{free_port}"]),
     # pivotal
     ("pivotal-decisions-0", ["pivotal", "--decisions", "0"]),
@@ -226,6 +229,7 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("demos-unknown-task", ["demos", "--task", "nosuch", "--episodes", "1", "--out", "{new}"]),
     ("demos-out-is-file", ["demos", "--task", "fork", "--episodes", "1", "--out", "{file}"]),
     ("bench-unknown", ["bench", "nosuch"]),
+    ("bench-explain-samples-0", ["bench", "explain", "--samples", "0"]),
     ("unknown-command", ["nosuch"]),
     ("unknown-option", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--bogus"]),
 ]

@@ -40,10 +40,19 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         help="first run capsviz explain on every failed episode that has no explanation yet, writing "
                              "explain_<episode>.json/.png/.rrd beside it; the report (--summary by default) then shows "
                              "each one's pivotal window")  # fmt: skip
+    parser.add_argument("--merge-out", type=Path, default=None, metavar="FILE",
+                        help="with two .rrd files: write one recording holding both, under /a and /b, with a side-by-side "
+                             "blueprint (a world view each, their entropy and gate overlaid on one timeline)")  # fmt: skip
     parser.add_argument("--samples", type=int, default=32, metavar="S", help="explain's branches per chunk with --explain (default 32)")
+    parser.add_argument("--explanations", type=Path, default=None, metavar="DIR",
+                        help="read the episodes' explanations from DIR (what capsviz explain REC --out DIR wrote; matched "
+                             "by recording id) before looking beside each recording; with --explain, write them there")  # fmt: skip
     rerun = parser.add_mutually_exclusive_group()
-    rerun.add_argument("--rerun", "--serve", action="store_true", dest="rerun",
-                       help="serve the recordings in Rerun's web viewer instead (--serve is the same)")  # fmt: skip
+    rerun.add_argument("--rerun", action="store_true", help="serve the recordings in Rerun's web viewer instead")
+    rerun.add_argument("--serve", action="store_true",
+                       help="serve run directories through Rerun's catalog server on --grpc-port (a dataset per directory, "
+                            "a segment per episode, its properties as columns); print deep links to each episode's drift "
+                            "and pivotal events (also in --json FILE) and flag incomplete files; until Ctrl-C")  # fmt: skip
     rerun.add_argument("--connect", nargs="?", const="rerun+http://127.0.0.1:9876/proxy", default=None, metavar="URL",
                        help="send the recordings to a Rerun viewer you already run (default URL "
                             "rerun+http://127.0.0.1:9876/proxy), then exit")  # fmt: skip
@@ -76,6 +85,21 @@ def run(args: argparse.Namespace) -> int:
         args.host = check_host(args.host)
     except OptionError as exc:
         return fail(str(exc))
+    if args.merge_out is not None:
+        return _merge(args)
+    if args.serve:
+        return _serve_catalog(args)
+    explanations = None
+    if args.explanations is not None:
+        if args.explanations.exists() and not args.explanations.is_dir():
+            return fail(f"--explanations {args.explanations}: not a directory; pass the directory given to capsviz explain --out")
+        if not args.explain:
+            from capsviz.inspect.sidecar import explanation_index
+
+            try:
+                explanations = explanation_index(args.explanations)
+            except ValueError as exc:
+                return fail(str(exc))
     if args.port is not None:  # the old name of the one port each view serves its page on
         args.web_port, args.viser_port = (args.port, args.viser_port) if args.rerun else (args.web_port, args.port)
     try:
@@ -84,6 +108,9 @@ def run(args: argparse.Namespace) -> int:
         files = [Path(t.source) for t in traces if t.source.endswith(".rrd")]  # what --rerun serves
     except RecordingError as exc:
         return fail(str(exc))
+    if explanations is not None and not any(t.recording_id in explanations for t in traces):
+        return fail(f"--explanations {args.explanations}: none of its {len(explanations)} explanation(s) is of these "
+                    "recordings (matched by recording id); pass the directory explain --out wrote for them")  # fmt: skip
     for warning in [*problems, *(w for trace in traces for w in trace.warnings)]:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)
     divergence = None
@@ -113,7 +140,15 @@ def run(args: argparse.Namespace) -> int:
         code = _explain(traces, args)
         if code:
             return code
+        if args.explanations is not None and any(args.explanations.glob("explain_*.json")):  # none: nothing failed
+            from capsviz.inspect.sidecar import explanation_index
+
+            try:
+                explanations = explanation_index(args.explanations)
+            except ValueError as exc:
+                return fail(str(exc))
         args.summary = args.summary or (args.json is None and args.plots is None)
+    args.explanation_index = explanations
     if args.rerun:
         return serve_rerun(files, args.host, args.web_port, args.grpc_port)
     if not (args.summary or args.json is not None or args.plots is not None):
@@ -121,12 +156,85 @@ def run(args: argparse.Namespace) -> int:
     return _report(traces, args, divergence)
 
 
+def _serve_catalog(args: argparse.Namespace) -> int:
+    """``--serve``: the run directories through Rerun's catalog server (``capsviz.apps.catalog``), until a signal."""
+    import json
+    import signal
+
+    from capsviz.commands._options import OptionError, check_output_file, check_port
+
+    if bad := [p for p in args.paths if not p.is_dir()]:
+        return fail(f"--serve serves run directories; {bad[0]} is not a directory")
+    try:
+        check_port(args.host, args.grpc_port, "--grpc-port")
+        if args.json is not None and str(args.json) != "-":
+            check_output_file(args.json, "--json")
+    except OptionError as exc:
+        return fail(str(exc))
+    from capsviz.apps.catalog import format_catalog, serve_catalog
+    from capsviz.trace.rrd import RecordingError
+
+    try:
+        catalog = serve_catalog(args.paths, host=args.host, port=args.grpc_port)
+    except RecordingError as exc:
+        return fail(str(exc))
+    try:
+        print(format_catalog(catalog), file=sys.stderr if str(args.json) == "-" else sys.stdout, flush=True)
+        if args.json is not None:
+            text = json.dumps(catalog.to_dict(), indent=2, default=str)
+            if str(args.json) == "-":
+                print(text, flush=True)
+            else:
+                tmp = args.json.with_name(f".{args.json.name}.tmp")
+                tmp.write_text(text + "\n")
+                tmp.replace(args.json)
+        signals = {signal.SIGINT, signal.SIGTERM}
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, signals)  # taken by sigwait, not as an exception mid-print
+        try:
+            print(f"serving until Ctrl-C: {catalog.url}", file=sys.stderr, flush=True)
+            signal.sigwait(signals)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+    finally:
+        catalog.close()
+    return 0
+
+
+def _merge(args: argparse.Namespace) -> int:
+    """``--merge-out``: both recordings in one file (``capsviz.sinks.merge``); checked before anything is read."""
+    from capsviz.commands._options import OptionError, check_output_file
+
+    if len(args.paths) != 2 or not all(p.is_file() and p.suffix == ".rrd" for p in args.paths):
+        return fail(f"--merge-out needs exactly two .rrd files, got {' '.join(map(str, args.paths))}")
+    out = args.merge_out
+    if out.exists() or out.is_symlink():
+        return fail(f"--merge-out {out} exists; give a new file name (it is never overwritten)")
+    if out.suffix != ".rrd":
+        return fail(f"--merge-out {out}: give a file name ending in .rrd")
+    try:
+        check_output_file(out, "--merge-out")
+    except OptionError as exc:
+        return fail(str(exc))
+    from capsviz.sinks.merge import PREFIXES, merge_recordings
+    from capsviz.trace.rrd import RecordingError
+
+    try:
+        sources = merge_recordings(args.paths[0], args.paths[1], out)
+    except RecordingError as exc:
+        return fail(str(exc))
+    except OSError as exc:
+        return fail(f"cannot write --merge-out {out}: {exc.strerror or exc}")
+    a, b = (sources[p.strip("/")] for p in PREFIXES)
+    print(f"{out}: {a['name']} under {PREFIXES[0]}, {b['name']} under {PREFIXES[1]}; open it with: rerun {out}")
+    return 0
+
+
 def _report(traces: list[Any], args: argparse.Namespace, divergence: Any) -> int:
     import json
 
     from capsviz.inspect import format_report, report_dict, summarize_run
 
-    run_summary = summarize_run(traces)
+    run_summary = summarize_run(traces, explanations=args.explanation_index)
     if args.summary:
         print(format_report(run_summary, worst=args.worst), file=sys.stderr if str(args.json) == "-" else sys.stdout)
     if args.json is not None:
@@ -152,21 +260,31 @@ def _report(traces: list[Any], args: argparse.Namespace, divergence: Any) -> int
 
 
 def _explain(traces: list[Any], args: argparse.Namespace) -> int:
-    """``capsviz explain REC --samples S --out <REC's directory>`` for every failed recorded episode without
-    an explanation beside it (``capsviz.inspect.sidecar``); its table goes to stderr when stdout is --json."""
+    """``capsviz explain REC --samples S --out <REC's directory, or --explanations DIR>`` for every failed
+    recorded episode without an explanation there (``capsviz.inspect.sidecar``); its table goes to stderr
+    when stdout is --json."""
     import contextlib
 
     from capsviz.commands import explain
-    from capsviz.inspect.sidecar import explanation_path
+    from capsviz.inspect.sidecar import explanation_index, explanation_path
 
+    have: set[str] = set()
+    if args.explanations is not None and args.explanations.is_dir() and any(args.explanations.glob("explain_*.json")):
+        try:
+            have = set(explanation_index(args.explanations))
+        except ValueError as exc:
+            return fail(str(exc))
+    where = lambda rec: args.explanations if args.explanations is not None else rec.parent  # noqa: E731
     todo = [Path(t.source) for t in traces if t.source.endswith(".rrd") and t.ended is not None and not t.ended.success
-            and not explanation_path(t.source).exists()]  # fmt: skip
+            and t.recording_id not in have
+            and not (where(Path(t.source)) / explanation_path(t.source).name).exists()]  # fmt: skip
     out = sys.stderr if str(args.json) == "-" else sys.stdout
     for rec in todo:
-        print(f"explaining {rec} (S = {args.samples}): capsviz explain {rec} --samples {args.samples} --out {rec.parent}", file=sys.stderr)
+        print(f"explaining {rec} (S = {args.samples}): capsviz explain {rec} --samples {args.samples} --out {where(rec)}",
+              file=sys.stderr)  # fmt: skip
         with contextlib.redirect_stdout(out):
             code = explain.run(argparse.Namespace(target=rec, samples=args.samples, summary=False, json=False,
-                                                  out=rec.parent, all=False, policy=None))  # fmt: skip
+                                                  out=where(rec), all=False, policy=None))  # fmt: skip
         if code:
             return code
     return 0
@@ -187,14 +305,15 @@ def _serve_review(traces: list[Any], args: argparse.Namespace, divergence: Any) 
                         "needs it (--summary, --json, --plots and --rerun do not)")  # fmt: skip
     from capsviz.inspect.sidecar import read_explanation
 
-    drift = []
-    for t in traces:  # the pivotal window of an explained episode (explain_<stem>.json beside it) is one of its events
+    drift, docs = [], []
+    for t in traces:  # the pivotal window of an explained episode (--explanations, or beside it) is one of its events
         try:
-            drift.append(find_drift_events(t, explanation=read_explanation(t)))
+            docs.append(read_explanation(t, index=args.explanation_index))
         except ValueError as exc:
             print(f"{PROG}: warning: {exc}", file=sys.stderr)
-            drift.append(find_drift_events(t))
-    serve_traces(traces, host=args.host, port=args.viser_port, drift=drift, compare=divergence)
+            docs.append(None)
+        drift.append(find_drift_events(t, explanation=docs[-1]))
+    serve_traces(traces, host=args.host, port=args.viser_port, drift=drift, compare=divergence, explanations=docs)
     return 0
 
 
@@ -260,7 +379,7 @@ def _send_recordings(files: list[Path], grpc_url: str) -> None:
     import rerun as rr
 
     from capsviz.sinks import build_blueprint
-    from capsviz.sinks import schema as s
+    from capsviz.trace import schema as s
     from capsviz.trace.rrd import open_recording
 
     for path in files:

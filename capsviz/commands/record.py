@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Any
 
+from capsviz.commands._backend import add_backend_options
 from capsviz.commands._options import add_run_options
 
 
@@ -27,6 +29,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                              "(default; needs a spare core) or the control loop's own process")  # fmt: skip
     parser.add_argument("--overwrite", action="store_true", help="replace the recordings of a non-empty --out")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_backend_options(parser, resume=True)
     parser.set_defaults(run=run)
     return parser
 
@@ -42,8 +45,15 @@ def run(args: argparse.Namespace) -> int:
         with_default_gamma,
     )
 
+    from capsviz.commands._backend import check_backend_options
+
+    backend = check_backend_options(args)
     check_run_options(args)
     config = build_config(args, args.method)
+    if backend is not None:  # Ray workers: keyed, resumable run directory (capsviz.apps.distributed)
+        from capsviz.apps.distributed import record_command
+
+        return record_command(args, backend, config)
     if args.out.is_dir() and any(args.out.iterdir()) and not args.overwrite:
         raise OptionError(f"run directory {args.out} is not empty; pass --overwrite to replace its recordings")
     check_output_dir(args.out, "--out")
@@ -51,7 +61,8 @@ def run(args: argparse.Namespace) -> int:
         check_cameras()
     scene, policy = load_run(args)
     config = with_default_gamma("record", args, policy, config, scene)
-    from capsviz.apps.record import RecordingFailed, RunDirError, prepare_run_dir, record
+    from capsviz.apps.record import RecordingFailed, record
+    from capsviz.sinks.run_dir import RunDirError, prepare_run_dir
 
     try:
         out = prepare_run_dir(args.out, args.overwrite)
@@ -65,6 +76,10 @@ def run(args: argparse.Namespace) -> int:
                                  recorder=args.recorder, scene=scene)  # fmt: skip
     except RecordingFailed as exc:  # a full or read-only disk (2), a recording process that died or stalled (1)
         print(f"capsviz record: error: {exc}", file=sys.stderr)
+        if exc.storage and args.recorder == "loop":  # rerun's exit hook would wait forever for a file writer stopped by a full disk
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(2)
         return 2 if exc.storage else 1
     agg = results["aggregated"]
     done = f"{agg['n_episodes']} episode(s), success {agg['pc_success']:.1f}%" if agg["n_episodes"] else "no episode finished"

@@ -10,7 +10,7 @@ import rerun.blueprint as rrb
 import rerun_bindings
 
 from capsviz.sim import GHOST_HORIZON
-from capsviz.sinks import schema as s
+from capsviz.trace import schema as s
 
 
 def build_blueprint(*, cameras: bool = False) -> rrb.Blueprint:
@@ -58,8 +58,8 @@ class DefaultBlueprint:
     blueprint into a fresh in-memory storage of one stream for each recording, through the same SDK
     internals that ``rerun.sinks`` uses (rerun-sdk is pinned to 0.41.0).
 
-    The blueprint's Arrow arrays are made once: each recording replays them (0.5 ms, where building the
-    blueprint again takes 3 ms of the recording process's time per episode).
+    The blueprint's Arrow arrays are made once and each recording replays them: building the blueprint again
+    per episode costs the recording process several times more (``capsviz bench recording`` times a run).
 
     Args:
         blueprint: e.g. ``build_blueprint()``.
@@ -114,3 +114,25 @@ class _CapturedLogs:
             if array is not None:
                 components.setdefault(batch.component_descriptor(), array)
         self.logs.append((entity_path, components, static))
+
+
+def build_comparison_blueprint(prefixes: tuple[str, str], names: tuple[str, str]) -> rrb.Blueprint:
+    """Two runs side by side in one recording (``capsviz.sinks.merge``): a world view per run (each under its
+    entity prefix) above one time-series view that overlays both runs' entropy, gate value and gate
+    decision on the shared ``step`` timeline.
+
+    Args:
+        prefixes: the two runs' entity prefixes, e.g. ``("/a", "/b")``.
+        names: what the views call each run (file names).
+    """
+    worlds = [rrb.Spatial3DView(name=f"{name}: world", origin=f"{prefix}{s.WORLD}", contents=[f"{prefix}{s.WORLD}/**"])
+              for prefix, name in zip(prefixes, names)]  # fmt: skip
+    overlaid = [path for prefix in prefixes for path in (f"{prefix}{s.ENTROPY}/**", f"{prefix}{s.ENTROPY}",
+                                                          f"{prefix}{s.GATE_VALUE}", f"{prefix}{s.GATE_SYSTEM}")]  # fmt: skip
+    signals = rrb.TimeSeriesView(name=f"Entropy and gate: {names[0]} vs {names[1]}", origin="/", contents=overlaid)
+    logs = [rrb.TextLogView(name=f"{name}: events", origin=f"{prefix}/log") for prefix, name in zip(prefixes, names)]
+    return rrb.Blueprint(
+        rrb.Vertical(rrb.Horizontal(*worlds), signals, rrb.Horizontal(*logs), row_shares=[3, 2, 1]),
+        rrb.TimePanel(timeline=s.STEP),
+        collapse_panels=False,
+    )

@@ -3,16 +3,19 @@
 Per-step and per-chunk data are buffered as rows and sent columnar (``send_columns``) every
 ``flush_steps`` steps, at least every ``flush_seconds`` of wall time, and at the end of the episode;
 rare events (the scene, the instruction, properties) use ``rr.log`` once. Paths and timelines are those of
-``capsviz.sinks.schema`` (documented in ``docs/recording-schema.md``).
+``capsviz.trace.schema`` (documented in ``docs/recording-schema.md``).
 """
 
 from __future__ import annotations
 
 import bisect
+import errno
 import json
+import os
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,7 +31,7 @@ from capsviz.runtime.events import (
     Event,
     StepTaken,
 )
-from capsviz.sinks import schema as s
+from capsviz.trace import schema as s
 from capsviz.sinks.provenance import git_commit, new_run_id
 from capsviz.sinks.scene import log_scene, scene_model
 
@@ -137,9 +140,13 @@ def _jpeg(f: dict[str, list[Any]]) -> _Columns:
     return rr.EncodedImage.columns(blob=f["jpeg"], media_type=["image/jpeg"] * len(f["jpeg"]))
 
 
-def _dynamic(archetype: str, f: dict[str, list[Any]], lists: dict[str, type], scalars: dict[str, type]) -> _Columns:
-    """Columns of a dynamic archetype: each ``lists`` field a ``[W]`` list per row (W fixed per field), each
-    ``scalars`` field one value per row; ``f`` holds the buffered rows, the dicts map field -> numpy dtype."""
+def _dynamic(path: str, archetype: str, f: dict[str, list[Any]]) -> _Columns:
+    """Columns of a dynamic archetype, field by field as the recording contract declares them (``s.ENTITIES``):
+    a ``dtype[]`` field is a ``[W]`` list per row (W fixed per field), any other one value per row; ``f``
+    holds the buffered rows."""
+    fields = s.entity(path, archetype).fields
+    lists = {name: np.dtype(kind.removesuffix("[]")) for name, kind in fields.items() if kind.endswith("[]")}
+    scalars = {name: np.dtype(kind) for name, kind in fields.items() if not kind.endswith("[]")}
     arrays = {name: np.asarray(f[name], dtype) for name, dtype in lists.items()}
     n = len(next(iter(arrays.values())))
     flat = rr.DynamicArchetype.columns(archetype=archetype, components={k: v.reshape(-1) for k, v in arrays.items()})
@@ -149,22 +156,17 @@ def _dynamic(archetype: str, f: dict[str, list[Any]], lists: dict[str, type], sc
 
 def _proposal(f: dict[str, list[Any]]) -> _Columns:
     """One row per System-2 iteration: tokens ``[L]`` and actions ``[A*D]`` as lists, the rest scalars."""
-    return _dynamic("Proposal", f, {"tokens": np.int64, "actions": np.float32}, {
-        "iteration": np.int64, "cut": np.int64, "logp_new": np.float64, "logp_old": np.float64, "logq_fwd": np.float64,
-        "logq_rev": np.float64, "accept_prob": np.float64, "accepted": np.bool_})  # fmt: skip
+    return _dynamic(s.PROPOSAL, "Proposal", f)
 
 
 def _chunk_decision(f: dict[str, list[Any]]) -> _Columns:
     """One row per chunk: executed and greedy tokens ``[L]``, actions ``[A*D]``, entropy ``[L]``, the gate."""
-    return _dynamic("Chunk", f, {"tokens": np.int64, "greedy_tokens": np.int64, "actions": np.float32,
-                                 "greedy_actions": np.float32, "entropy": np.float64},
-                    {"gate_value": np.float64, "gamma": np.float64, "gate_fired": np.bool_, "changed": np.bool_,
-                     "n_proposals": np.int64})  # fmt: skip
+    return _dynamic(s.CHUNK_DECISION, "Chunk", f)
 
 
 def _sim_state(f: dict[str, list[Any]]) -> _Columns:
     """One row per chunk: the integration state ``[S]`` as a list, the episode's and the decoder's seeds."""
-    return _dynamic("SimState", f, {"state": np.float64}, {"episode_seed": np.int64, "decoder_seed": np.int64})
+    return _dynamic(s.SIM_STATE, "SimState", f)
 
 
 STEP_TIMES = (s.STEP, s.CHUNK, s.SIM_TIME)
@@ -172,11 +174,42 @@ CHUNK_TIMES = (s.STEP, s.CHUNK, s.SIM_TIME, s.MCMC_ITER)
 CHAIN_TIMES = (s.MCMC_ITER,)
 
 
+_DISCONNECT_POLL_SECONDS = 1.0
+_FULL_DISK_BYTES = 64 << 10
+"""Free space below which a file system counts as full: what is left after a write failed with ENOSPC."""
+
+
+def _disconnect(rec: rr.RecordingStream, storage: Path | None) -> None:
+    """``rec.disconnect()`` (flush, footer, close); with ``storage``, raise ``OSError(ENOSPC)`` once that file
+    system fills instead of waiting: rerun's file writer stops at ENOSPC, and its flush and disconnect (and
+    its exit hook) then never return, so the caller must also leave the process with ``os._exit``."""
+    if storage is None:
+        rec.disconnect()
+        return
+    done, failed = threading.Event(), []
+
+    def run() -> None:
+        try:
+            rec.disconnect()
+        except BaseException as exc:  # noqa: BLE001 - raised in the caller's thread
+            failed.append(exc)
+        finally:
+            done.set()
+
+    threading.Thread(target=run, name="capsviz-rerun-disconnect", daemon=True).start()
+    while not done.wait(_DISCONNECT_POLL_SECONDS):
+        stat = os.statvfs(storage)
+        if stat.f_bavail * stat.f_frsize < _FULL_DISK_BYTES:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC) + " (a recording could not be completed)", str(storage))
+    if failed:
+        raise failed[0]
+
+
 class _Episode:
     """Buffers of one episode's recording."""
 
-    def __init__(self, rec: rr.RecordingStream, started: EpisodeStarted, body_paths: list[str]) -> None:
-        self.rec, self.started, self.body_paths = rec, started, body_paths
+    def __init__(self, rec: rr.RecordingStream, started: EpisodeStarted, body_paths: list[str], storage: Path | None = None) -> None:
+        self.rec, self.started, self.body_paths, self.storage = rec, started, body_paths, storage
         self.rows: dict[tuple[str, tuple[str, ...]], _Rows] = {}
         self.chunk: ChunkDecided | None = None
         self.chunk_entropy: np.ndarray = np.zeros((1, 1))
@@ -205,7 +238,7 @@ class _Episode:
     def close(self) -> None:
         """Send what is buffered, flush and close the recording (a file gets its footer), and free it."""
         self.send()
-        self.rec.disconnect()
+        _disconnect(self.rec, self.storage)
         del self.rec  # its last reference: the stream is now "orphaned" ...
         # ... and rerun keeps an orphaned stream, with its batcher threads, until a sweep (``rr.init`` runs
         # one; a ``RecordingStream`` per episode never does): without it, every episode of a long run would
@@ -226,6 +259,8 @@ class RerunSink:
         properties: extra entries for the ``capsviz`` recording property.
         background_flush: also flush from a daemon thread when no event came for ``flush_seconds`` (a
             slow decision), so the file on disk is never more than about ``flush_seconds`` behind.
+        storage: the directory the recordings are files in: closing one raises ``OSError(ENOSPC)`` when
+            its file system fills, where rerun would wait forever. None: recordings that are not files.
     """
 
     def __init__(
@@ -238,8 +273,10 @@ class RerunSink:
         jpeg_quality: int = 85,
         properties: dict[str, Any] | None = None,
         background_flush: bool = False,
+        storage: Path | None = None,
     ) -> None:
         self.open_recording = open_recording
+        self.storage = storage
         self.run_id = run_id or new_run_id()
         self.flush_steps = flush_steps
         self.flush_seconds = flush_seconds
@@ -281,7 +318,7 @@ class RerunSink:
         rec.log(s.GATE_VALUE, rr.SeriesLines(colors=[(150, 60, 210)], names=["gate value"], widths=[2.0]), static=True)
         rec.log(s.GATE_SYSTEM, rr.SeriesLines(names=["system (0 = System 1, 1 = System 2)"]), static=True)
         rec.log(s.EE, rr.Points3D.from_fields(radii=[0.008], colors=[EXECUTED_RGBA]), static=True)
-        self._episodes[e.episode] = _Episode(rec, e, body_paths)
+        self._episodes[e.episode] = _Episode(rec, e, body_paths, self.storage)
 
     def _end(self, e: EpisodeEnded) -> None:
         ep = self._episodes.pop(e.episode, None)
@@ -299,7 +336,8 @@ class RerunSink:
         self._end_reason(ep, e, level)
         ep.rec.send_recording_name(recording_name(ep.started, outcome))
         ep.rec.send_property("outcome", rr.AnyValues(success=bool(e.success), steps=e.steps, chunks=e.chunks,
-            gated_chunks=e.gated_chunks, proposals=e.proposals, accepted=e.accepted, changed_chunks=e.changed_chunks,
+            gated_chunks=e.gated_chunks, trigger_rate=float(e.trigger_rate), proposals=e.proposals, accepted=e.accepted,
+            changed_chunks=e.changed_chunks,
             decision_ms=e.decision_ms, wall_seconds=e.wall_seconds, **e.reason.to_fields()))  # fmt: skip
         ep.close()
 
@@ -495,6 +533,7 @@ class RerunSink:
             "control_dt": e.control_dt,
             "scene": e.scene,
             "model_hash": e.model_hash,
+            **({"stop_token": e.stop_token} if e.stop_token is not None else {}),  # variable-length chunks only
             "package_version": capsviz.__version__,
             "git_commit": git_commit(),
             **self.properties,

@@ -30,12 +30,12 @@ import pyarrow.compute as pc
 
 from capsviz.envs.endings import EndReason
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, StepTaken
-from capsviz.sinks import schema as s
+from capsviz.trace import schema as s
 from capsviz.sinks.process import JOURNAL_SUFFIX
 from capsviz.trace.episode import EpisodeTrace
 
 SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset({2, 3})
-"""Recording schema versions this reader understands (``capsviz.sinks.schema.SCHEMA_VERSION`` and older
+"""Recording schema versions this reader understands (``capsviz.trace.schema.SCHEMA_VERSION`` and older
 ones whose layout it still reads)."""
 
 EPISODE_GLOB = "episode_*.rrd"
@@ -209,6 +209,9 @@ def read_episode(path: str | Path) -> EpisodeTrace:
     started, body_entities, guessed = _started(props, paths, path)
     trace = EpisodeTrace(started, source=str(path), recording_id=entry.recording_id,
                          schema_version=int(_one(props, f"property:{s.PROPERTY}:schema_version")))  # fmt: skip
+    branch = lambda name, default: _one(props, f"property:{s.PROPERTY}:{name}", default)  # noqa: E731
+    trace.parent_recording_id, trace.branch_label = str(branch("parent_recording_id", "")), str(branch("branch", ""))
+    trace.branch_chunk, trace.branch_step = int(branch("branch_chunk", -1)), int(branch("branch_step", -1))
     if guessed:
         trace.warnings.append(f"{path}: neither the recorded scene {started.scene or '(none)'} nor the bundled {started.task!r} "
                               "scene matches the recorded bodies; body names and order come from the /world/bodies entities")  # fmt: skip
@@ -355,9 +358,10 @@ def _started(props: dict[str, Any], paths: set[str], path: Path) -> tuple[Episod
     task, scene = str(p("task", "")), str(p("scene", ""))
     config = json.loads(p("config", "{}") or "{}")
     names, guessed = _body_names(task, scene, paths)
-    started = EpisodeStarted(int(p("episode", 0)), int(p("seed", 0)), task, str(p("instruction", "")), str(p("method", "")),
-                             config, str(p("policy", "")), scene, float(p("control_dt", 0.0)), names,
-                             str(p("model_hash", "")))  # fmt: skip
+    stop = p("stop_token")  # absent: fixed-length chunks
+    started = EpisodeStarted(episode=int(p("episode", 0)), seed=int(p("seed", 0)), task=task, instruction=str(p("instruction", "")), method=str(p("method", "")),
+                             config=config, policy=str(p("policy", "")), scene=scene, control_dt=float(p("control_dt", 0.0)), body_names=names,
+                             model_hash=str(p("model_hash", "")), stop_token=None if stop is None else int(stop))  # fmt: skip
     return started, s.body_paths(names), guessed
 
 
@@ -398,9 +402,9 @@ def _ended(props: dict[str, Any], started: EpisodeStarted) -> EpisodeEnded:
     o = lambda name, default=0: _one(props, f"property:outcome:{name}", default)
     reason = {k: o(k, None) for k in ("end_reason", "end_step", "end_text", "end_subject", "end_ended_episode")}
     reason["end_position"] = props.get("property:outcome:end_position")  # the whole [3] list, not its first value
-    return EpisodeEnded(started.episode, started.seed, bool(o("success", False)), int(o("steps")), int(o("chunks")),
-                        int(o("gated_chunks")), int(o("proposals")), int(o("accepted")), int(o("changed_chunks")),
-                        float(o("decision_ms", 0.0)), float(o("wall_seconds", 0.0)),
+    return EpisodeEnded(episode=started.episode, seed=started.seed, success=bool(o("success", False)), steps=int(o("steps")), chunks=int(o("chunks")),
+                        gated_chunks=int(o("gated_chunks")), proposals=int(o("proposals")), accepted=int(o("accepted")), changed_chunks=int(o("changed_chunks")),
+                        decision_ms=float(o("decision_ms", 0.0)), wall_seconds=float(o("wall_seconds", 0.0)),
                         reason=EndReason.from_fields({k: v for k, v in reason.items() if v is not None}))  # fmt: skip
 
 
@@ -423,7 +427,7 @@ def _read_steps(store: Any, started: EpisodeStarted, bodies: list[str], paths: s
     """Per-step arrays, ``[T, ...]`` over the rows that have an action."""
     entities = [s.ACTION, s.STATE, s.EE, s.PROGRESS, s.SUBGOAL_DISTANCE, s.SUBGOAL_INDEX, *bodies[1:]]
     table = _query(store, s.STEP, entities, paths, timelines)
-    action_col = f"{s.ACTION}:Scalars:scalars"
+    action_col = s.column(s.ACTION, "scalars")
     if table is None or action_col not in table.column_names:
         return {"step": np.zeros(0, np.int64)}
     table = table.filter(pc.is_valid(table.column(action_col)))
@@ -431,17 +435,17 @@ def _read_steps(store: Any, started: EpisodeStarted, bodies: list[str], paths: s
     n = len(steps)
     d = _width(table.column(action_col))
     out: dict[str, Any] = {"step": steps, "action": _fixed(table.column(action_col), d, np.float32)}
-    out["state"] = _fixed(_col(table, f"{s.STATE}:Scalars:scalars"), None, np.float32, n)
-    out["ee"] = _fixed(_col(table, f"{s.EE}:Points3D:positions"), 3, np.float64, n, depth=2)
+    out["state"] = _fixed(_col(table, s.column(s.STATE, "scalars")), None, np.float32, n)
+    out["ee"] = _fixed(_col(table, s.column(s.EE, "positions")), 3, np.float64, n, depth=2)
     for key, path in (("progress", s.PROGRESS), ("distance", s.SUBGOAL_DISTANCE), ("subgoal", s.SUBGOAL_INDEX)):
-        out[key] = _fixed(_col(table, f"{path}:Scalars:scalars"), 1, np.float64, n)[:, 0]
+        out[key] = _fixed(_col(table, s.column(path, "scalars")), 1, np.float64, n)[:, 0]
     nbody = len(bodies)
     pos = np.zeros((n, nbody, 3))
     quat = np.zeros((n, nbody, 4))
     quat[:, :, 0] = 1.0  # identity (w, x, y, z): body 0, and any body without a transform
     for b, body in enumerate(bodies[1:], start=1):
-        t = _col(table, f"{body}:Transform3D:translation")
-        q = _col(table, f"{body}:Transform3D:quaternion")
+        t = _col(table, s.column(body, "translation"))
+        q = _col(table, s.column(body, "quaternion"))
         if t is not None:
             pos[:, b] = _fixed(t, 3, np.float64, n, depth=2, fill=0.0)
         if q is not None:
@@ -478,9 +482,9 @@ def _build_steps(steps: dict[str, Any], started: EpisodeStarted, changes: list[t
         k = int(steps["subgoal"][i]) if np.isfinite(steps["subgoal"][i]) else -1
         j = int(np.searchsorted(change_steps, step, side="right")) - 1
         name = changes[j][2] if j >= 0 and changes[j][1] == k else names.get(k, "")
-        out.append(StepTaken(started.episode, step, (step + 1) * dt, steps["action"][i], steps["state"][i], steps["ee"][i],
-                             steps["pos"][i], steps["quat"][i], name, k, float(steps["distance"][i]),
-                             float(steps["progress"][i])))  # fmt: skip
+        out.append(StepTaken(episode=started.episode, step=step, sim_time=(step + 1) * dt, action=steps["action"][i], state=steps["state"][i], ee_pos=steps["ee"][i],
+                             body_pos=steps["pos"][i], body_quat=steps["quat"][i], subgoal=name, subgoal_index=k, subgoal_distance=float(steps["distance"][i]),
+                             progress=float(steps["progress"][i])))  # fmt: skip
     return out
 
 
@@ -488,7 +492,7 @@ def _read_chunks(store: Any, started: EpisodeStarted, d: int, paths: set[str], t
     """``ChunkDecided`` events from ``/caps/chunk``, their proposals and ghost paths."""
     ghosts = [s.GHOST_PROPOSALS, s.GHOST_EXECUTED, s.GHOST_GREEDY]
     table = _query(store, s.CHUNK, [s.CHUNK_DECISION, s.LATENCY, s.SIM_STATE, *ghosts], paths, timelines)
-    c = lambda name: f"{s.CHUNK_DECISION}:Chunk:{name}"
+    c = lambda name: s.column(s.CHUNK_DECISION, name)
     if table is None or c("tokens") not in table.column_names:
         return []
     table = table.filter(pc.is_valid(table.column(c("tokens"))))
@@ -502,9 +506,9 @@ def _read_chunks(store: Any, started: EpisodeStarted, d: int, paths: set[str], t
     greedy_actions = _fixed(table.column(c("greedy_actions")), length, np.float32)
     entropy = _fixed(table.column(c("entropy")), None, np.float64, n)
     scalar = {k: _fixed(_col(table, c(k)), 1, np.float64, n)[:, 0] for k in ("gate_value", "gamma", "gate_fired")}
-    latency = _fixed(_col(table, f"{s.LATENCY}:Scalars:scalars"), 2, np.float64, n, fill=0.0)
+    latency = _fixed(_col(table, s.column(s.LATENCY, "scalars")), 2, np.float64, n, fill=0.0)
     lookahead = s.GHOST_EXECUTED in paths
-    strips = {g: _strips(_col(table, f"{g}:LineStrips3D:strips"), n) for g in ghosts} if lookahead else {}
+    strips = {g: _strips(_col(table, s.column(g, "strips")), n) for g in ghosts} if lookahead else {}
     a = max(length // max(d, 1), 1)
     props = _read_proposals(store, length, paths, timelines)
     states, decoder_seeds = _sim_states(table, n)
@@ -523,11 +527,11 @@ def _read_chunks(store: Any, started: EpisodeStarted, d: int, paths: set[str], t
             if ghost is not None and not len(ghost):
                 ghost = np.zeros((0, a, 3), np.float32)
         out.append(ChunkDecided(
-            started.episode, int(step_ix[i]), k, tokens[i], greedy[i], actions[i].reshape(a, d), greedy_actions[i].reshape(a, d),
-            entropy[i], float(scalar["gate_value"][i]), bool(scalar["gate_fired"][i] > 0.5), float(scalar["gamma"][i]),
-            pr["tokens"], pr["actions"].reshape(-1, a, d), pr["cut"], pr["logp_new"], pr["logp_old"], pr["logq_fwd"],
-            pr["logq_rev"], pr["accept_prob"], pr["accepted"], float(latency[i, 0]), float(latency[i, 1]), ghost, executed,
-            greedy_path, states[i], decoder_seeds[i],
+            episode=started.episode, step=int(step_ix[i]), chunk=k, tokens=tokens[i], greedy_tokens=greedy[i], actions=actions[i].reshape(a, d), greedy_actions=greedy_actions[i].reshape(a, d),
+            entropy=entropy[i], gate_value=float(scalar["gate_value"][i]), gate_fired=bool(scalar["gate_fired"][i] > 0.5), gamma=float(scalar["gamma"][i]),
+            proposals=pr["tokens"], proposal_actions=pr["actions"].reshape(-1, a, d), cut=pr["cut"], logp_new=pr["logp_new"], logp_old=pr["logp_old"], logq_fwd=pr["logq_fwd"],
+            logq_rev=pr["logq_rev"], accept_prob=pr["accept_prob"], accepted=pr["accepted"], system1_ms=float(latency[i, 0]), system2_ms=float(latency[i, 1]), ghost_paths=ghost, executed_path=executed,
+            greedy_path=greedy_path, sim_state=states[i], decoder_seed=decoder_seeds[i],
         ))  # fmt: skip
     return out
 
@@ -535,7 +539,7 @@ def _read_chunks(store: Any, started: EpisodeStarted, d: int, paths: set[str], t
 def _sim_states(table: pa.Table, n: int) -> tuple[list[np.ndarray | None], list[int | None]]:
     """Per chunk row: its ``/sim/state`` integration state ``[S]`` float64 and decoder seed (None where the
     row has none: schema 2, or a row cut short)."""
-    c = lambda name: f"{s.SIM_STATE}:SimState:{name}"
+    c = lambda name: s.column(s.SIM_STATE, name)
     if c("state") not in table.column_names:
         return [None] * n, [None] * n
     column = table.column(c("state")).combine_chunks()
@@ -561,7 +565,7 @@ def _no_proposals(length: int) -> dict[str, np.ndarray]:
 def _read_proposals(store: Any, length: int, paths: set[str], timelines: set[str]) -> dict[int, dict[str, np.ndarray]]:
     """Chunk index -> that chunk's System-2 iterations in ``mcmc_iter`` order (``[N, L]``, ``[N]`` arrays)."""
     table = _query(store, s.MCMC_ITER, [s.PROPOSAL], paths, timelines)
-    p = lambda name: f"{s.PROPOSAL}:Proposal:{name}"
+    p = lambda name: s.column(s.PROPOSAL, name)
     if table is None or p("cut") not in table.column_names:
         return {}
     table = table.filter(pc.is_valid(table.column(p("cut"))))
@@ -590,10 +594,10 @@ def _subgoal_changes(store: Any, paths: set[str]) -> list[tuple[int, int, str]]:
     out: list[tuple[int, int, str]] = []
     for chunk in store.stream().filter(content=s.EVENTS).to_chunks():
         batch = chunk.to_record_batch()
-        if s.STEP not in batch.schema.names or "TextLog:text" not in batch.schema.names:
+        if s.STEP not in batch.schema.names or s.component(s.EVENTS, "text") not in batch.schema.names:
             continue
         steps = batch.column(s.STEP).to_pylist()
-        for step, texts in zip(steps, batch.column("TextLog:text").to_pylist(), strict=True):
+        for step, texts in zip(steps, batch.column(s.component(s.EVENTS, "text")).to_pylist(), strict=True):
             for text in texts or []:
                 m = _SUBGOAL_EVENT.match(text)
                 if m and step is not None:
@@ -610,16 +614,16 @@ def _config_changes(store: Any, started: EpisodeStarted, paths: set[str]) -> lis
     rows: list[tuple[int, int, dict[str, Any]]] = []
     for chunk in store.stream().filter(content=s.CONFIG).to_chunks():
         batch = chunk.to_record_batch()
-        if s.CHUNK not in batch.schema.names or "TextDocument:text" not in batch.schema.names:
+        if s.CHUNK not in batch.schema.names or s.component(s.CONFIG, "text") not in batch.schema.names:
             continue
         for step, index, texts in zip(batch.column(s.STEP).to_pylist(), batch.column(s.CHUNK).to_pylist(),
-                                      batch.column("TextDocument:text").to_pylist(), strict=True):  # fmt: skip
+                                      batch.column(s.component(s.CONFIG, "text")).to_pylist(), strict=True):  # fmt: skip
             for text in texts or []:
                 rows.append((int(index), int(step), json.loads(text)))
     rows.sort(key=lambda r: r[0])
     out, previous = [], started.config
     for index, step, doc in rows:
-        out.append(ConfigChanged(started.episode, step, index, doc["method"], doc["config"], previous))
+        out.append(ConfigChanged(episode=started.episode, step=step, chunk=index, method=doc["method"], config=doc["config"], previous=previous))
         previous = doc["config"]
     return out
 
