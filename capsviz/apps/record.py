@@ -97,14 +97,14 @@ def record(
     from tqdm import tqdm
 
     import capsviz
-    from capsviz.envs import env_class
+    from capsviz.envs import scene_file
     from capsviz.runtime import run_episodes
     from capsviz.sinks import SCHEMA_VERSION
     from capsviz.sinks.provenance import git_commit, new_run_id
 
     run_id = new_run_id()
     info = {
-        "task": task, "scene": str(env_class(task).scene_file_for(scene)),
+        "task": task, "scene": str(scene_file(task, scene)),
         "method": method, "config": asdict(config), "policy": policy_name, "seeds": list(seeds),
         "run_id": run_id, "schema_version": SCHEMA_VERSION, "package_version": capsviz.__version__,
         "git_commit": git_commit(), "cameras": cameras, "lookahead": lookahead, "recorder": recorder, "interrupted": None,
