@@ -277,19 +277,20 @@ def test_a_recorder_with_a_viser_port_shows_the_running_episode_as_it_steps() ->
 @pytest.mark.browser
 def test_the_viser_review_of_a_recording_of_your_own_loop_scrubs_in_a_real_browser(tmp_path: Path) -> None:
     from helpers import CHROMIUM, free_port
-    from test_viewer import browser_page, set_slider, wait_for
+    from test_viewer import browser_page, wait_for
 
     from capsviz.apps.review import serve_traces
 
     if not os.path.exists(CHROMIUM):
         pytest.skip("needs Debian's chromium (apt-get install -y chromium)")
-    _, _, tip = run_reacher(tmp_path, steps=20)
+    _, _, tip = run_reacher(tmp_path, steps=8)
     app = serve_traces(read_run(tmp_path), port=free_port(), block=False, print_fn=lambda _: None)
     try:
-        with browser_page(app.url, "Next gated chunk") as page:
-            set_slider(page, "Step", 12)
-            wait_for(lambda: app.step == 12, what="the server to follow the slider")
-            np.testing.assert_allclose(np.asarray(app.views[0]._ee.position), tip[12], atol=1e-5)  # the env's own fingertip
+        with browser_page(app.url, "Next step") as page:
+            for step in (1, 2, 3):  # the page's own button, clicked in the browser
+                page.get_by_role("button", name="Next step", exact=True).click(timeout=120_000)
+                wait_for(lambda: app.step == step, timeout=120.0, what="the server to follow the button")
+            np.testing.assert_allclose(np.asarray(app.views[0]._ee.position), tip[3], atol=1e-5)  # the env's own fingertip
             page.get_by_text("no progress or subgoal signal recorded", exact=False).first.wait_for(timeout=60_000)
     finally:
         app.server.stop()
