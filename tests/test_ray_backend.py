@@ -4,7 +4,8 @@ when a worker or the driver dies, when the driver is interrupted, or when two dr
 One local Ray instance serves the whole test session (``ray_address``; it takes 10-20 s to start here):
 two CPUs, a small object store, no dashboard, token authentication off. The drivers under fault run as
 real subprocesses (``python -m capsviz record --backend ray --address ...``) joined to it; faults are
-injected when a condition on disk holds (a row written, a ``.partial`` open), never after a fixed time.
+injected when a condition on disk holds (a row written, a ``.partial`` open), never after a fixed time,
+on this machine's load (other jobs); ``CAPSVIZ_RAY_FAULT_TRIALS=N`` repeats each fault N times.
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ EPISODES = 6
 RUN = ["record", "--task", "fork", "--method", "caps", "--gamma", "1.2", "--episodes", str(EPISODES), "--no-lookahead"]
 """A gated run whose gate fires on some chunks and not others (System 2 decisions are compared too)."""
 COMPARED = ("seed", "success", "steps", "chunks", "gated_chunks", "proposals", "accepted", "changed_chunks", "end_reason", "end_step")
+TRIALS = int(os.environ.get("CAPSVIZ_RAY_FAULT_TRIALS", "1"))
+"""Trials per fault (the fault tests are parametrised by trial; each injects its fault on a condition on disk)."""
 DEADLINE = 900.0
 """Seconds a condition is waited for (a loaded 2-core machine starts a worker in 20-60 s)."""
 
@@ -158,7 +161,8 @@ def _session_hint() -> str:
     return ray._private.worker.global_worker.node.get_session_dir_path()
 
 
-def test_a_killed_worker_is_replaced_and_its_unfinished_episodes_are_run_again(ray_address: str, local_run: dict, tmp_path: Path) -> None:
+@pytest.mark.parametrize("trial", range(TRIALS))
+def test_a_killed_worker_is_replaced_and_its_unfinished_episodes_are_run_again(ray_address: str, local_run: dict, tmp_path: Path, trial: int) -> None:
     out, log = tmp_path / "run", tmp_path / "driver.log"
     driver = _driver(out, ray_address, log)
     hint = _session_hint()
@@ -168,10 +172,10 @@ def test_a_killed_worker_is_replaced_and_its_unfinished_episodes_are_run_again(r
     assert driver.wait(timeout=DEADLINE) == 0, log.read_text()
     table = _check_complete_run(out, local_run)
     assert table["info"]["worker_restarts"] >= 1
-    assert "restarts=" in log.read_text() or table["info"]["worker_restarts"] >= 1
 
 
-def test_a_killed_driver_resumes_skipping_every_complete_episode(ray_address: str, local_run: dict, tmp_path: Path) -> None:
+@pytest.mark.parametrize("trial", range(TRIALS))
+def test_a_killed_driver_resumes_skipping_every_complete_episode(ray_address: str, local_run: dict, tmp_path: Path, trial: int) -> None:
     out, log = tmp_path / "run", tmp_path / "driver.log"
     driver = _driver(out, ray_address, log)
     _wait(lambda: _rows_on_disk(out) >= 2, "two complete episodes", driver)
@@ -187,12 +191,13 @@ def test_a_killed_driver_resumes_skipping_every_complete_episode(ray_address: st
     skipped = int(re.search(r"\((\d+) already complete, skipped\)", resumed.stdout).group(1))
     assert skipped >= len(complete)
     _check_complete_run(out, local_run)
-    for i, inode in kept.items():  # complete episodes are not redone (a late write of the killed run's workers may remain)
-        assert (out / complete[i]["file"]).stat().st_ino == inode or skipped > len(complete)
+    for i, inode in kept.items():  # the episodes complete at the kill were skipped, not written again
+        assert (out / complete[i]["file"]).stat().st_ino == inode
 
 
+@pytest.mark.parametrize("trial", range(TRIALS))
 def test_sigint_stops_the_workers_leaving_complete_files_and_partials_that_resume_redoes(ray_address: str, local_run: dict,
-                                                                                         tmp_path: Path) -> None:  # fmt: skip
+                                                                                         tmp_path: Path, trial: int) -> None:  # fmt: skip
     out, log = tmp_path / "run", tmp_path / "driver.log"
     driver = _driver(out, ray_address, log)
     _wait(lambda: _rows_on_disk(out) >= 1 and bool(_partials(out)), "a row and an open episode", driver)
