@@ -46,5 +46,5 @@ def test_the_scale_bench_prints_the_resume_check_against_a_full_read(capsys: pyt
 
     assert scale.main(["--episodes", "1", "--skip-ray", "--resume-episodes", "20"]) == 0
     out = capsys.readouterr().out
-    assert re.search(r"local \(recorder in the loop's process\)\s+[\d.]+\s+[\d.]+", out), out
+    assert re.search(r"local backend \(record: 1 episode at a time\)\s+[\d.]+\s+[\d.]+", out), out
     assert re.search(r"resume of 20 episodes, 18 complete .*\(18 found complete; .*read every file in full", out), out
