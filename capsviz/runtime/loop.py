@@ -1,7 +1,9 @@
 """The CAPS control loop: B environments stepped together, one batched CAPS decision per chunk boundary.
 
 It knows nothing about viewers: it emits ``capsviz.runtime.events`` to the sinks it is given (any callable
-taking an event). With no sink it builds no events, which keeps evaluation cheap.
+taking an event). With no sink it builds no events, which keeps evaluation cheap. ``capsviz.Recorder`` (a
+user's own loop) builds its events with the same helpers: ``DecisionArrays``, ``BinTable``, ``chunk_event``,
+``step_signals``.
 """
 
 from __future__ import annotations
@@ -125,11 +127,11 @@ class ControlLoop:
         n = len(self.envs)
         self.episode_ids = list(range(first_index, first_index + n))
         self.looker = None
-        self._decode: _BinTable | None = None  # made at the first decision (a fully scripted run needs no policy)
+        self._decode: BinTable | None = None  # made at the first decision (a fully scripted run needs no policy)
         if lookahead and self.sinks:
             from capsviz.sim import Lookahead
 
-            self.looker = [Lookahead(env) for env in self.envs]
+            self.looker = [Lookahead(env) if env.physics is not None else None for env in self.envs]  # None: no roll-outs
         self.queue: list[list[np.ndarray]] = [[] for _ in range(n)]
         self._announced = [(method, config)] * n  # the settings each episode's sinks last heard of
         self.finished = [False] * n
@@ -182,15 +184,14 @@ class ControlLoop:
                 t = time.perf_counter()
                 _send(self.sinks, StepTaken(
                     episode=self.episode_ids[i], step=s["steps"], sim_time=float(env.data.time), action=np.asarray(action, np.float32), state=state_before,
-                    ee_pos=env.data.site_xpos[env.physics.ee_site].copy(), body_pos=env.data.xpos.copy(), body_quat=env.data.xquat.copy(),
-                    subgoal=info["subgoal"], subgoal_index=int(info["subgoal_index"]), subgoal_distance=float(info["subgoal_distance"]), progress=float(info["progress"]),
-                    image=self.obs[i].get("image"),
+                    ee_pos=env.ee_position(), body_pos=env.data.xpos.copy(), body_quat=env.data.xquat.copy(),
+                    **step_signals(info), image=self.obs[i].get("image"),
                 ))  # fmt: skip
                 self.event_seconds += time.perf_counter() - t
             s["steps"] += 1
             if terminated or truncated:
                 self.finished[i] = True
-                s["success"] = bool(info["success"])
+                s["success"] = None if info.get("success") is None else bool(info["success"])  # None: the env has no success signal
                 ended.append(self._end(i))
         return ended
 
@@ -231,8 +232,8 @@ class ControlLoop:
         if self.sinks:
             t = time.perf_counter()
             if self._decode is None:
-                self._decode = _BinTable(tokenizer)
-            arrays = _DecisionArrays.of(decision, self._decode)
+                self._decode = BinTable(tokenizer)
+            arrays = DecisionArrays.of(decision, self._decode)
             self.event_seconds += time.perf_counter() - t
         for j, i in enumerate(need):
             self.queue[i] = list(actions[j])
@@ -249,7 +250,7 @@ class ControlLoop:
                                                 config=asdict(self.config), previous=asdict(previous)))  # fmt: skip
                 self._announced[i] = (self.method, self.config)
             if self.sinks:
-                _send(self.sinks, _chunk_event(self.episode_ids[i], s["steps"], s["chunks"], arrays, j, actions[j], config,
+                _send(self.sinks, chunk_event(self.episode_ids[i], s["steps"], s["chunks"], arrays, j, actions[j], config,
                                                envs[i], self.looker[i] if self.looker else None, seeds[j]))  # fmt: skip
                 self.event_seconds += time.perf_counter() - t
             s["chunks"] += 1
@@ -275,14 +276,14 @@ def decision_events(policy, decision: ChunkDecision, config: CapsConfig, *, epis
     """One ``ChunkDecided`` per item of a batched ``decision`` (made with ``seeds``), as the loop emits them
     but without a MuJoCo state: the decisions to execute later through ``ControlLoop(scripts=...)``."""
     tokenizer = policy.action_tokenizer
-    arrays = _DecisionArrays.of(decision, _BinTable(tokenizer))
+    arrays = DecisionArrays.of(decision, BinTable(tokenizer))
     actions = tokenizer.decode(decision.tokens).numpy()
-    return [_chunk_event(episode, step, chunk, arrays, j, actions[j], config, None, None, int(seed))
+    return [chunk_event(episode, step, chunk, arrays, j, actions[j], config, None, None, int(seed))
             for j, seed in enumerate(seeds)]  # fmt: skip
 
 
 @dataclass(frozen=True)
-class _DecisionArrays:
+class DecisionArrays:
     """A batched decision as numpy arrays and lists, converted once per decision (per-item events then
     slice them). The System-2 fields are None when no item's gate fired: no event reads them then."""
 
@@ -302,7 +303,7 @@ class _DecisionArrays:
     system2_ms: float
 
     @classmethod
-    def of(cls, decision: ChunkDecision, decode: _BinTable) -> _DecisionArrays:
+    def of(cls, decision: ChunkDecision, decode: BinTable) -> DecisionArrays:
         """The decision's tensors as numpy arrays (the per-item scalars as lists), the greedy chunks and
         the proposals decoded by table lookup.
 
@@ -324,18 +325,27 @@ class _DecisionArrays:
         )  # fmt: skip
 
 
-class _BinTable:
+class BinTable:
     """``[..., L]`` int64 tokens -> ``[..., A, D]`` float32 actions by table lookup: element for element
-    what ``tokenizer.decode`` gives (the table is made by it)."""
+    what ``tokenizer.decode`` gives (the table is made by it). A tokenizer that is not per-token bins (no
+    ``n_bins``: a user's own) is called on the tokens instead."""
 
-    def __init__(self, tokenizer) -> None:  # ActionTokenizer
-        n, length = tokenizer.n_bins, tokenizer.chunk_len
-        self.values = tokenizer.decode(torch.arange(n).unsqueeze(1).expand(n, length)).reshape(n, length)[:, 0].numpy()
+    def __init__(self, tokenizer) -> None:  # ActionTokenizer, or anything with decode / actions_per_chunk / action_dim
+        self.tokenizer = tokenizer
         self.chunk = (tokenizer.actions_per_chunk, tokenizer.action_dim)
+        self.values = None
+        if isinstance(getattr(tokenizer, "n_bins", None), int):
+            n, length = tokenizer.n_bins, tokenizer.chunk_len
+            self.values = tokenizer.decode(torch.arange(n).unsqueeze(1).expand(n, length)).reshape(n, length)[:, 0].numpy()
 
     def __call__(self, tokens: np.ndarray) -> np.ndarray:
-        """Tokens in ``[0, n_bins)``; a -1 (an iteration that did not run) gives the last bin's value."""
-        return self.values[tokens].reshape(*tokens.shape[:-1], *self.chunk)
+        """Tokens in ``[0, n_bins)``; a -1 (an iteration that did not run) gives the last bin's value (the
+        first token's, through ``decode``): never read."""
+        if self.values is not None:
+            return self.values[tokens].reshape(*tokens.shape[:-1], *self.chunk)
+        flat = torch.from_numpy(np.maximum(tokens, 0).reshape(-1, tokens.shape[-1]))
+        actions = np.asarray(self.tokenizer.decode(flat), np.float32) if len(flat) else np.zeros((0, *self.chunk), np.float32)
+        return actions.reshape(*tokens.shape[:-1], *self.chunk)
 
 
 SYSTEM2_FIELDS = ("proposals", "proposal_actions", "cut", "logp_new", "logp_old", "logq_fwd", "logq_rev", "accept_prob", "accepted")
@@ -353,7 +363,10 @@ def _no_proposals(length: int, chunk: tuple[int, ...]) -> tuple[np.ndarray, ...]
     return arrays
 
 
-def _chunk_event(episode, step, chunk, d: _DecisionArrays, j, actions, config, env, looker, seed: int) -> ChunkDecided:
+def chunk_event(episode, step, chunk, d: DecisionArrays, j, actions, config, env, looker, seed: int) -> ChunkDecided:
+    """The ``ChunkDecided`` of item ``j`` of a batched decision (``d``), executing ``[A, D]`` ``actions``: with the
+    MuJoCo state of ``env`` (anything with ``model`` and ``data``; None: no state), and ghost paths when
+    ``looker`` (a ``Lookahead``) is given. The loop and ``capsviz.Recorder`` build their events with it."""
     fired = d.gate_fired[j]
     if fired:
         ran = d.ran[:, j]
@@ -373,6 +386,15 @@ def _chunk_event(episode, step, chunk, d: _DecisionArrays, j, actions, config, e
         system2_ms=d.system2_ms, ghost_paths=ghost, executed_path=executed, greedy_path=greedy,
         sim_state=integration_state(env.model, env.data) if env is not None else None, decoder_seed=seed,
     )  # fmt: skip
+
+
+def step_signals(info: Mapping) -> dict[str, str | int | float | None]:
+    """``StepTaken``'s task-signal fields (``subgoal``, ``subgoal_index``, ``subgoal_distance``, ``progress``) from
+    a step's ``info``; None where the env has no such signal (an environment capsviz did not write)."""
+    index, distance, progress = info.get("subgoal_index"), info.get("subgoal_distance"), info.get("progress")
+    return {"subgoal": info.get("subgoal"), "subgoal_index": None if index is None else int(index),
+            "subgoal_distance": None if distance is None else float(distance),
+            "progress": None if progress is None else float(progress)}  # fmt: skip
 
 
 def _send(sinks: Sequence[Sink], event: Event) -> None:
