@@ -294,3 +294,45 @@ def test_the_viser_review_of_a_recording_of_your_own_loop_scrubs_in_a_real_brows
             page.get_by_text("no progress or subgoal signal recorded", exact=False).first.wait_for(timeout=60_000)
     finally:
         app.server.stop()
+
+
+def test_a_recorder_with_connect_streams_the_episode_to_a_running_rerun_viewer(tmp_path: Path) -> None:
+    import signal
+
+    from helpers import free_port, wait_for
+
+    from capsviz.apps.rerun_web import listening
+
+    port, saved = free_port(), tmp_path / "received.rrd"
+    # A native Rerun "viewer" that listens for the SDK and writes what it receives to a file (no display needed).
+    viewer = subprocess.Popen([str(Path(sys.executable).with_name("rerun")), "--save", str(saved), "--port", str(port)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    try:
+        wait_for(lambda: listening("127.0.0.1", port), timeout=120.0, what="the Rerun viewer to listen")
+        env = gymnasium.make("Reacher-v5", max_episode_steps=6)
+        policy = byo_factories.reacher_policy()
+        bins = ActionTokenizer(policy.vocab_size, action_dim=2, actions_per_chunk=1)
+        with capsviz.Recorder(env, policy, bins.decode, preset("caps_always", n_mcmc=2), task="Reacher-v5",
+                              connect=f"rerun+http://127.0.0.1:{port}/proxy") as rec:  # fmt: skip
+            obs, _ = env.reset(seed=1)
+            rec.start_episode(seed=1, obs=obs)
+            done = False
+            while not done:
+                action = rec.decide(torch.as_tensor(obs, dtype=torch.float32)[None])[0]
+                obs, _, terminated, truncated, info = env.step(action)
+                rec.step(action, obs=obs, info=info)
+                done = terminated or truncated
+            rec.end_episode(info=info)
+
+        def received() -> bool:
+            try:
+                trace = read_episode(saved)
+            except Exception:  # noqa: BLE001 - not written (completely) yet
+                return False
+            return trace.n_steps == 6 and trace.ended is not None
+
+        wait_for(received, timeout=120.0, what="the viewer to have the whole episode")
+        assert len(read_episode(saved).chunks) == 6
+    finally:
+        os.killpg(viewer.pid, signal.SIGTERM)  # the wrapper and the viewer it started
+        viewer.wait(timeout=60)
