@@ -20,13 +20,14 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("ray")
 
 from capsviz.apps.episode_store import MANIFEST, complete_rows, episode_keys  # noqa: E402
 from capsviz.cli import main  # noqa: E402
-from capsviz.trace.rrd import has_footer  # noqa: E402
+from capsviz.trace.rrd import has_footer, read_episode  # noqa: E402
 
 CAPSVIZ = [sys.executable, "-m", "capsviz"]
 RERUN = str(Path(sys.executable).parent / "rerun")
@@ -99,7 +100,7 @@ def local_run(tmp_path_factory: pytest.TempPathFactory) -> dict[int, dict]:
     """The local backend's rows of the same seeds, by seed."""
     out = tmp_path_factory.mktemp("local") / "run"
     assert main([*RUN, "--out", str(out), "--recorder", "loop", "--quiet"]) == 0
-    return {r["seed"]: r for r in json.loads((out / "results.json").read_text())["per_episode"]}
+    return {r["seed"]: r | {"path": str(out / r["file"])} for r in json.loads((out / "results.json").read_text())["per_episode"]}
 
 
 def test_ray_recording_gives_the_local_backends_episodes_and_deterministic_ids(ray_address: str, local_run: dict, tmp_path: Path) -> None:
@@ -107,6 +108,14 @@ def test_ray_recording_gives_the_local_backends_episodes_and_deterministic_ids(r
     assert main([*RUN, "--out", str(out), "--backend", "ray", "--address", ray_address, "--workers", "2", "--quiet"]) == 0
     table = _check_complete_run(out, local_run)
     assert not _partials(out)
+    # every decision: the executed and greedy tokens of every chunk and the gate; the gate's value to float32
+    # rounding (the workers batch up to 8 episodes, the local recorder runs one: the matmuls round differently)
+    for row in table["per_episode"]:
+        ray, local = read_episode(out / row["file"]), read_episode(local_run[row["seed"]]["path"])
+        assert len(ray.chunks) == len(local.chunks) and len(ray.steps) == len(local.steps)
+        for a, b in zip(ray.chunks, local.chunks):
+            assert np.array_equal(a.tokens, b.tokens) and np.array_equal(a.greedy_tokens, b.greedy_tokens)
+            assert a.gate_fired == b.gate_fired and a.gate_value == pytest.approx(b.gate_value, rel=1e-5)
     ids = [r["recording_id"] for r in table["per_episode"]]
     assert len(set(ids)) == EPISODES
     # the same command in another directory gives the same run id, files and recording ids
