@@ -31,6 +31,18 @@ def test_the_recording_bench_prints_each_variant_and_the_verdict(capsys: pytest.
     assert re.search(r"^  fork\s+[+-][\d.]+% \(95% interval .*\)  (met|NOT met)$", out, re.M), out
 
 
+def test_the_recording_bench_times_the_recorder_in_your_own_loop_against_the_bare_loop(capsys: pytest.CaptureFixture[str]) -> None:
+    from capsviz.bench import recording
+
+    assert recording.main(["--own-loop", "--seconds", "0.1", "--block", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "own-loop bench: Reacher-v5 (gymnasium)" in out and "3 rounds of 1 episodes per variant" in out
+    assert re.search(r"bare loop \(decode_chunk \+ detokenize\)\s+[\d.]+\s+1\.00\s", out), out
+    for variant in ("Recorder, .rrd + ghost paths", "Recorder, .rrd, no ghost paths"):
+        assert re.search(rf"{re.escape(variant)}\s+[\d.]+\s+[\d.]+\s+[+-][\d.]+\s+[\d.]+$", out, re.M), variant
+    assert "recording bench: task" not in out  # --own-loop alone skips the bundled tasks
+
+
 def test_the_transformers_adapter_bench_prints_cached_and_uncached_costs_side_by_side(capsys: pytest.CaptureFixture[str]) -> None:
     from capsviz.bench import hf
 
@@ -46,5 +58,5 @@ def test_the_scale_bench_prints_the_resume_check_against_a_full_read(capsys: pyt
 
     assert scale.main(["--episodes", "1", "--skip-ray", "--resume-episodes", "20"]) == 0
     out = capsys.readouterr().out
-    assert re.search(r"local \(recorder in the loop's process\)\s+[\d.]+\s+[\d.]+", out), out
+    assert re.search(r"local backend \(record: 1 episode at a time\)\s+[\d.]+\s+[\d.]+", out), out
     assert re.search(r"resume of 20 episodes, 18 complete .*\(18 found complete; .*read every file in full", out), out

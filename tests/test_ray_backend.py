@@ -4,7 +4,8 @@ when a worker or the driver dies, when the driver is interrupted, or when two dr
 One local Ray instance serves the whole test session (``ray_address``; it takes 10-20 s to start here):
 two CPUs, a small object store, no dashboard, token authentication off. The drivers under fault run as
 real subprocesses (``python -m capsviz record --backend ray --address ...``) joined to it; faults are
-injected when a condition on disk holds (a row written, a ``.partial`` open), never after a fixed time.
+injected when a condition on disk holds (a row written, a ``.partial`` open), never after a fixed time,
+on this machine's load (other jobs); ``CAPSVIZ_RAY_FAULT_TRIALS=N`` repeats each fault N times.
 """
 
 from __future__ import annotations
@@ -19,13 +20,14 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("ray")
 
 from capsviz.apps.episode_store import MANIFEST, complete_rows, episode_keys  # noqa: E402
 from capsviz.cli import main  # noqa: E402
-from capsviz.trace.rrd import has_footer  # noqa: E402
+from capsviz.trace.rrd import has_footer, read_episode  # noqa: E402
 
 CAPSVIZ = [sys.executable, "-m", "capsviz"]
 RERUN = str(Path(sys.executable).parent / "rerun")
@@ -33,6 +35,8 @@ EPISODES = 6
 RUN = ["record", "--task", "fork", "--method", "caps", "--gamma", "1.2", "--episodes", str(EPISODES), "--no-lookahead"]
 """A gated run whose gate fires on some chunks and not others (System 2 decisions are compared too)."""
 COMPARED = ("seed", "success", "steps", "chunks", "gated_chunks", "proposals", "accepted", "changed_chunks", "end_reason", "end_step")
+TRIALS = int(os.environ.get("CAPSVIZ_RAY_FAULT_TRIALS", "1"))
+"""Trials per fault (the fault tests are parametrised by trial; each injects its fault on a condition on disk)."""
 DEADLINE = 900.0
 """Seconds a condition is waited for (a loaded 2-core machine starts a worker in 20-60 s)."""
 
@@ -96,7 +100,7 @@ def local_run(tmp_path_factory: pytest.TempPathFactory) -> dict[int, dict]:
     """The local backend's rows of the same seeds, by seed."""
     out = tmp_path_factory.mktemp("local") / "run"
     assert main([*RUN, "--out", str(out), "--recorder", "loop", "--quiet"]) == 0
-    return {r["seed"]: r for r in json.loads((out / "results.json").read_text())["per_episode"]}
+    return {r["seed"]: r | {"path": str(out / r["file"])} for r in json.loads((out / "results.json").read_text())["per_episode"]}
 
 
 def test_ray_recording_gives_the_local_backends_episodes_and_deterministic_ids(ray_address: str, local_run: dict, tmp_path: Path) -> None:
@@ -104,6 +108,14 @@ def test_ray_recording_gives_the_local_backends_episodes_and_deterministic_ids(r
     assert main([*RUN, "--out", str(out), "--backend", "ray", "--address", ray_address, "--workers", "2", "--quiet"]) == 0
     table = _check_complete_run(out, local_run)
     assert not _partials(out)
+    # every decision: the executed and greedy tokens of every chunk and the gate; the gate's value to float32
+    # rounding (the workers batch up to 8 episodes, the local recorder runs one: the matmuls round differently)
+    for row in table["per_episode"]:
+        ray, local = read_episode(out / row["file"]), read_episode(local_run[row["seed"]]["path"])
+        assert len(ray.chunks) == len(local.chunks) and len(ray.steps) == len(local.steps)
+        for a, b in zip(ray.chunks, local.chunks):
+            assert np.array_equal(a.tokens, b.tokens) and np.array_equal(a.greedy_tokens, b.greedy_tokens)
+            assert a.gate_fired == b.gate_fired and a.gate_value == pytest.approx(b.gate_value, rel=1e-5)
     ids = [r["recording_id"] for r in table["per_episode"]]
     assert len(set(ids)) == EPISODES
     # the same command in another directory gives the same run id, files and recording ids
@@ -158,7 +170,8 @@ def _session_hint() -> str:
     return ray._private.worker.global_worker.node.get_session_dir_path()
 
 
-def test_a_killed_worker_is_replaced_and_its_unfinished_episodes_are_run_again(ray_address: str, local_run: dict, tmp_path: Path) -> None:
+@pytest.mark.parametrize("trial", range(TRIALS))
+def test_a_killed_worker_is_replaced_and_its_unfinished_episodes_are_run_again(ray_address: str, local_run: dict, tmp_path: Path, trial: int) -> None:
     out, log = tmp_path / "run", tmp_path / "driver.log"
     driver = _driver(out, ray_address, log)
     hint = _session_hint()
@@ -168,10 +181,10 @@ def test_a_killed_worker_is_replaced_and_its_unfinished_episodes_are_run_again(r
     assert driver.wait(timeout=DEADLINE) == 0, log.read_text()
     table = _check_complete_run(out, local_run)
     assert table["info"]["worker_restarts"] >= 1
-    assert "restarts=" in log.read_text() or table["info"]["worker_restarts"] >= 1
 
 
-def test_a_killed_driver_resumes_skipping_every_complete_episode(ray_address: str, local_run: dict, tmp_path: Path) -> None:
+@pytest.mark.parametrize("trial", range(TRIALS))
+def test_a_killed_driver_resumes_skipping_every_complete_episode(ray_address: str, local_run: dict, tmp_path: Path, trial: int) -> None:
     out, log = tmp_path / "run", tmp_path / "driver.log"
     driver = _driver(out, ray_address, log)
     _wait(lambda: _rows_on_disk(out) >= 2, "two complete episodes", driver)
@@ -187,12 +200,13 @@ def test_a_killed_driver_resumes_skipping_every_complete_episode(ray_address: st
     skipped = int(re.search(r"\((\d+) already complete, skipped\)", resumed.stdout).group(1))
     assert skipped >= len(complete)
     _check_complete_run(out, local_run)
-    for i, inode in kept.items():  # complete episodes are not redone (a late write of the killed run's workers may remain)
-        assert (out / complete[i]["file"]).stat().st_ino == inode or skipped > len(complete)
+    for i, inode in kept.items():  # the episodes complete at the kill were skipped, not written again
+        assert (out / complete[i]["file"]).stat().st_ino == inode
 
 
+@pytest.mark.parametrize("trial", range(TRIALS))
 def test_sigint_stops_the_workers_leaving_complete_files_and_partials_that_resume_redoes(ray_address: str, local_run: dict,
-                                                                                         tmp_path: Path) -> None:  # fmt: skip
+                                                                                         tmp_path: Path, trial: int) -> None:  # fmt: skip
     out, log = tmp_path / "run", tmp_path / "driver.log"
     driver = _driver(out, ray_address, log)
     _wait(lambda: _rows_on_disk(out) >= 1 and bool(_partials(out)), "a row and an open episode", driver)

@@ -496,7 +496,7 @@ def record_command(args: argparse.Namespace, backend: Backend, config: Any) -> i
     """``capsviz record --backend ray``: checks, then ``record_distributed``; returns the exit code."""
     from capsviz.sinks.run_dir import RunDirError
     from capsviz.commands._options import OptionError, check_cameras, check_output_dir, load_run, with_default_gamma
-    from capsviz.envs import env_class
+    from capsviz.envs import scene_file
 
     check_output_dir(args.out, "--out")
     if args.cameras:
@@ -517,7 +517,7 @@ def record_command(args: argparse.Namespace, backend: Backend, config: Any) -> i
         config = with_default_gamma("record", args, policy, config, scene)
     seeds = list(range(args.seed, args.seed + args.episodes))
     manifest = record_manifest(args.task, args.method, config, policy_name=str(args.policy or args.task),
-                               scene=str(env_class(args.task).scene_file_for(scene)), seeds=seeds,
+                               scene=str(scene_file(args.task, scene)), seeds=seeds,
                                lookahead=not args.no_lookahead, cameras=args.cameras)  # fmt: skip
     keys = episode_keys(manifest)
     finished = existing is not None and existing.get("run_id") == manifest["run_id"] and existing.get("episodes") == len(keys) \

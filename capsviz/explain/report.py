@@ -134,7 +134,8 @@ def plot(x: Explanation, path: Path) -> Path:
         top.annotate(f"pivotal: chunk {x.pivotal_chunk.chunk}", (x.pivotal_chunk.step, 1.0), color="tab:red")
     top.legend(loc="upper right", fontsize=8)
     bottom.legend(loc="upper right", fontsize=8)
-    top.set_title(f"{x.task} seed {x.seed} ({x.method}): explain, {x.samples} samples per chunk")
+    top.set_title(f"{x.task} seed {x.seed} ({x.method}): explain, {x.samples} samples per chunk, "
+                  f"{len(x.chunks)} of {x.total_chunks} chunks probed")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -146,7 +147,7 @@ def write_sidecar(x: Explanation, path: Path) -> Path:
     import numpy as np
     import rerun as rr
 
-    from capsviz.sinks import schema as s
+    from capsviz.trace import schema as s
 
     rec = rr.RecordingStream(s.APPLICATION_ID, recording_id=x.recording_id or None)
     rec.save(str(path))
