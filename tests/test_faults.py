@@ -368,14 +368,20 @@ os._exit(0)
 """
 
 
-def test_closing_a_recording_whose_disk_filled_raises_enospc_instead_of_waiting_forever(tmp_path: Path) -> None:
-    """rerun's file writer stops at ENOSPC; its disconnect then never returns (nor does its exit hook)."""
+@pytest.mark.parametrize("trial", range(TRIALS))
+def test_closing_a_recording_whose_disk_filled_returns_instead_of_waiting_forever(tmp_path: Path, trial: int) -> None:
+    """rerun's file writer stops at ENOSPC; its disconnect then may never return (nor its exit hook): closing
+    raises ENOSPC then, or returns with the file cut short (which the footer check reports)."""
     disk = tmp_path / "tiny"
     _mount_tmpfs(disk, "size=300k")  # less than the points logged
     try:
         proc = subprocess.Popen([sys.executable, "-c", _FILL_AND_CLOSE, str(disk)], stdout=subprocess.PIPE,
                                 stderr=subprocess.DEVNULL, text=True, start_new_session=True)  # fmt: skip
         _wait_or_kill(proc, 300)
-        assert proc.stdout.read().strip() == "errno ENOSPC"
+        outcome = proc.stdout.read().strip()
+        assert outcome in ("errno ENOSPC", "closed"), outcome
+        free = os.statvfs(disk)
+        assert free.f_bavail * free.f_frsize < 64 << 10, "the points logged filled the disk"
+        print("fault-trial", json.dumps({"fault": "disk fills under an open recording", "trial": trial, "outcome": outcome}))
     finally:
         subprocess.run(["umount", "-l", str(disk)], check=False)

@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     from capsviz.apps.evaluate import DEFAULT_METHODS, eval_document, evaluate, format_table
 
     methods = methods or DEFAULT_METHODS
-    run_configs, failed = None, ()
+    run_configs, failed = None, ()  # type: tuple[Any, tuple[type[Exception], ...]]
     if backend is not None:  # the episodes on Ray workers (gamma is still calibrated here)
         from capsviz.apps.distributed import WorkerFailed, evaluate_configs_distributed, load_args_of
 

@@ -85,10 +85,11 @@ def _print_scores(header: str, scores: dict[str, dict[str, Any]]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     from capsviz.cli import CommandParser  # bad input: one line, exit 2
+    from capsviz.envs import TASKS
 
     parser = CommandParser(prog="python -m capsviz.explain.drift_study", description=__doc__,
                            formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    parser.add_argument("--task", default="fork", choices=("fork", "sequential", "stack"))
+    parser.add_argument("--task", default="fork", choices=TASKS)
     parser.add_argument("--method", default="greedy", choices=("greedy", "sample"), help="the recorded method (default greedy)")
     parser.add_argument("--seeds", type=int, default=400, help="at most seeds 0..N-1 are run (default 400)")
     parser.add_argument("--failures", type=int, default=None, help="stop once this many episodes failed (default: all seeds)")

@@ -131,7 +131,8 @@ def _restore_by_copy(loop: ControlLoop, rec: Recorded, chunks: list[int]) -> Non
             stats["proposals"] += len(c.cut)
             stats["accepted"] += int(c.accepted.sum())
             stats["changed"] += c.changed
-        if not np.array_equal(integration_state(env.model, env.data), rec.chunks[chunk].sim_state):
+        recorded_state = rec.chunks[chunk].sim_state
+        if recorded_state is None or not np.array_equal(integration_state(env.model, env.data), recorded_state):
             raise ReplayError(f"{rec.path}: restoring chunk {chunk} did not reach the recorded MuJoCo state; check the "
                               f"recording with `capsviz replay {rec.path} --verify`")  # fmt: skip
         bookkeeping = {k: v for k, v in vars(env).items() if k not in _OWN_ATTRIBUTES}

@@ -74,16 +74,18 @@ def _compare_run(rec: Recorded, replayed, report: VerifyReport) -> None:
         note(f"instruction: replayed {replayed.started.instruction!r}, recorded {recorded.started.instruction!r}")
     for a, b in zip(replayed.chunks, recorded.chunks):
         report.chunks += 1
-        if not np.array_equal(a.sim_state, b.sim_state):
+        if a.sim_state is None or b.sim_state is None:
+            note(f"chunk {b.chunk} (step {b.step}): no MuJoCo state {'replayed' if a.sim_state is None else 'recorded'}")
+        elif not np.array_equal(a.sim_state, b.sim_state):
             diff = np.abs(a.sim_state - b.sim_state)
             note(f"chunk {b.chunk} (step {b.step}): MuJoCo state differs ({int((diff > 0).sum())} of {diff.size} values, "
                  f"up to {diff.max():.3g})")  # fmt: skip
         if a.step != b.step:
             note(f"chunk {b.chunk}: starts at step {a.step} in the replay, {b.step} in the recording")
-    for a, b in zip(replayed.steps, recorded.steps):
+    for x, y in zip(replayed.steps, recorded.steps):
         report.steps += 1
-        for what in _step_differences(a, b):
-            note(f"step {b.step}: {what}")
+        for what in _step_differences(x, y):
+            note(f"step {y.step}: {what}")
         if len(report.mismatches) >= MAX_MISMATCHES:
             return
     if replayed.n_steps != recorded.n_steps:

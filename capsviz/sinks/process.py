@@ -345,7 +345,7 @@ class ProcessSink:
         """The child died or stalled: kill it, finish the journaled episodes in this process, raise."""
         self._closed = True
         if self._process.is_alive():
-            os.kill(self._process.pid, signal.SIGKILL)  # a stopped process dies of SIGKILL too
+            self._process.kill()  # SIGKILL: a stopped process dies of it too
             self._process.join(timeout=10)
             why += "; killed it"
         for fd in self._open.values():
@@ -498,7 +498,7 @@ def _serve(factory: SinkFactory, conn: Any, directory: Path) -> None:
     reports = _Reports(conn)
     threading.Thread(target=reports.heartbeat, name="capsviz-heartbeat", daemon=True).start()
     journal = _Journals(directory)
-    sink = None
+    sink: Any = None
     unread = 0  # batches read since the last "read" reply
 
     def handle(events: list[Event]) -> None:

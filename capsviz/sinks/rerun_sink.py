@@ -439,7 +439,7 @@ class RerunSink:
                 accept.add(t, v=e.accept_prob[k])
                 logp.add(t, v=[e.logp_new[k], e.logp_old[k]])
                 accepted.add(t, v=float(e.accepted[k]))
-                if chain is not None:
+                if chain is not None and ghosts is not None:
                     chain.add(t, strips=[ghosts[k]], colors=[colors[k]])
         # The world at the decision, on the mcmc_iter timeline, so scrubbing a chain keeps the scene in place.
         if ep.last_step is not None:
@@ -449,7 +449,7 @@ class RerunSink:
         self._maybe_flush(ep)
 
     def _chain_world(self, ep: _Episode, step: StepTaken, mcmc_iter: int) -> None:
-        t = {s.MCMC_ITER: mcmc_iter}
+        t: dict[str, float | int] = {s.MCMC_ITER: mcmc_iter}
         for b, path in enumerate(ep.body_paths[1:], start=1):
             w, x, y, z = step.body_quat[b]
             ep.row(path, CHAIN_TIMES, _transforms).add(t, t=step.body_pos[b], q=(x, y, z, w))

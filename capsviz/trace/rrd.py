@@ -157,9 +157,8 @@ def recover_run(paths: str | Path | Iterable[str | Path]) -> tuple[list[EpisodeT
             continue
         seen.add(key)
         if path.suffix == JOURNAL_SUFFIX:
-            recorded = path.with_name(path.name.split(".")[0] + ".rrd")
-            if (recorded.resolve(), True) not in {(p.resolve(), d) for p, d in sources[i + 1 :]}:
-                recorded = None
+            cut = path.with_name(path.name.split(".")[0] + ".rrd")
+            recorded = cut if (cut.resolve(), True) in {(p.resolve(), d) for p, d in sources[i + 1 :]} else None
             try:
                 trace = read_episode(recorded) if recorded is not None else None
             except RecordingError:
