@@ -30,6 +30,7 @@ so a successful demonstration yields no event, while a policy that freezes, dith
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Any, Literal
@@ -272,14 +273,19 @@ def _stall_spans(adv: np.ndarray, prog: np.ndarray, regress: list[tuple[int, int
     return spans
 
 
+def _or(value: float | int | None, absent: float | int) -> float | int:
+    """``value``, or ``absent`` where the environment gives no such signal."""
+    return absent if value is None else value
+
+
 def _event(trace: EpisodeTrace, kind: DriftKind, a: int, b: int, adv: np.ndarray, prog: np.ndarray,
            th: DriftThresholds) -> DriftEvent:  # fmt: skip
     first = max(a - 1, 0) if kind == "regress" else a
     notes = _chunks_before(trace, a, th.lookback_steps)
     start = trace.steps[a]
     return DriftEvent(
-        kind, trace.steps[a].step, trace.steps[b].step, start.subgoal, start.subgoal_index, float(prog[first]),
-        float(prog[b]), float(trace.steps[first].subgoal_distance), float(trace.steps[b].subgoal_distance),
+        kind, trace.steps[a].step, trace.steps[b].step, start.subgoal or "", int(_or(start.subgoal_index, -1)), float(prog[first]),
+        float(prog[b]), _or(trace.steps[first].subgoal_distance, math.nan), _or(trace.steps[b].subgoal_distance, math.nan),
         float(max(adv[first] - adv[b], 0.0)), notes, any(n.gate_fired for n in notes),
         any(n.gate_fired and n.changed for n in notes),
     )  # fmt: skip

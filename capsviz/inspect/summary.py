@@ -168,7 +168,7 @@ def summarize(trace: EpisodeTrace, thresholds: DriftThresholds | None = None, *,
     with its explanation when there is one, from ``explanations`` or beside its recording:
     ``capsviz.inspect.sidecar``)."""
     chunks = trace.chunks
-    progress = [st.progress for st in trace.steps] if trace.has_progress else []
+    progress = [float(st.progress) for st in trace.steps if st.progress is not None] if trace.has_progress else []
     gated = sum(bool(c.gate_fired) for c in chunks)
     proposals = sum(len(c.cut) for c in chunks)
     accepted = sum(int(np.sum(c.accepted)) for c in chunks)

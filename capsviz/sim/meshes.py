@@ -84,6 +84,8 @@ def geom_texture(model: mujoco.MjModel, geom: int) -> tuple[trimesh.Trimesh, np.
         uv = model.mesh_texcoord[t0 + model.mesh_facetexcoord[f0 : f0 + nf].reshape(-1)]
     elif kind == mujoco.mjtGeom.mjGEOM_PLANE:
         plane = geom_mesh(model, geom)
+        if plane is None:
+            return None
         corners = np.asarray(plane.vertices)[np.asarray(plane.faces).reshape(-1)]
         half = np.maximum(np.abs(corners[:, :2]).max(axis=0), 1e-9)
         uv = (corners[:, :2] / half + 1.0) * 0.5 * model.mat_texrepeat[mat]  # the texture repeated texrepeat times

@@ -392,7 +392,7 @@ class ProcessSink:
         if event.episode not in self._finalised:
             self._finalised.add(event.episode)
             if self._on_finalised is not None:
-                self._on_finalised(event.episode, event.success)
+                self._on_finalised(event.episode, bool(event.success))
 
     def _abandon(self) -> None:
         """At interpreter exit without ``close``: close the pipe, so that the child finalises and exits."""

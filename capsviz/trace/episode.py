@@ -61,7 +61,7 @@ class EpisodeTrace:
                 raise ValueError(f"step {event.step} after step {self.steps[-1].step}: events out of order")
             self.steps.append(event)
             if event.subgoal_index is not None:  # None: the env has no subgoals
-                self.subgoals.setdefault(event.subgoal_index, event.subgoal)
+                self.subgoals.setdefault(event.subgoal_index, event.subgoal or "")
         elif isinstance(event, EpisodeEnded):
             self.ended = event
         elif isinstance(event, ConfigChanged):

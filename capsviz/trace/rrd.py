@@ -223,7 +223,7 @@ def read_episode(path: str | Path) -> EpisodeTrace:
     trace.config_changes = _config_changes(store, started, paths)
     for step in trace.steps:
         if step.subgoal_index is not None:
-            trace.subgoals.setdefault(step.subgoal_index, step.subgoal)
+            trace.subgoals.setdefault(step.subgoal_index, step.subgoal or "")
 
     if "property:outcome:success" in props or "property:outcome:steps" in props:  # no success: an env without the signal
         trace.ended = _ended(props, started)
