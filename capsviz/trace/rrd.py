@@ -157,9 +157,8 @@ def recover_run(paths: str | Path | Iterable[str | Path]) -> tuple[list[EpisodeT
             continue
         seen.add(key)
         if path.suffix == JOURNAL_SUFFIX:
-            recorded = path.with_name(path.name.split(".")[0] + ".rrd")
-            if (recorded.resolve(), True) not in {(p.resolve(), d) for p, d in sources[i + 1 :]}:
-                recorded = None
+            cut = path.with_name(path.name.split(".")[0] + ".rrd")
+            recorded = cut if (cut.resolve(), True) in {(p.resolve(), d) for p, d in sources[i + 1 :]} else None
             try:
                 trace = read_episode(recorded) if recorded is not None else None
             except RecordingError:
@@ -224,7 +223,7 @@ def read_episode(path: str | Path) -> EpisodeTrace:
     trace.config_changes = _config_changes(store, started, paths)
     for step in trace.steps:
         if step.subgoal_index is not None:
-            trace.subgoals.setdefault(step.subgoal_index, step.subgoal)
+            trace.subgoals.setdefault(step.subgoal_index, step.subgoal or "")
 
     if "property:outcome:success" in props or "property:outcome:steps" in props:  # no success: an env without the signal
         trace.ended = _ended(props, started)
