@@ -33,7 +33,7 @@ from capsviz.factories import FactoryError, mujoco_of
 from capsviz.runtime.events import EpisodeEnded, EpisodeStarted, Event, StepTaken
 from capsviz.runtime.loop import BinTable, DecisionArrays, chunk_event, chunk_seed, step_signals
 from capsviz.sim import Lookahead, Physics, model_hash, save_compiled
-from capsviz.sinks.run_dir import EPISODE_GLOB
+from capsviz.trace.schema import EPISODE_GLOB
 
 Detokenizer = Callable[[torch.Tensor], Any]
 """``[B, L]`` int64 tokens -> ``[B, A, D]`` actions (tensor or array) as your env takes them."""

@@ -50,6 +50,7 @@ from typing import Any, NoReturn
 
 from capsviz.runtime.events import EpisodeEnded, Event
 from capsviz.sinks.batches import pack_events, unpack_events
+from capsviz.trace.schema import JOURNAL_GLOB, JOURNAL_SUFFIX
 
 SinkFactory = Callable[[], Any]
 """A picklable callable (a module-level class instance) that makes the real sink inside the child."""
@@ -68,7 +69,6 @@ MAX_BEHIND = 200
 """Default ``max_behind``: batches the child may have unread (one batch per ``_BATCH_SECONDS`` at most). The
 journal keeps them safe whatever the backlog; the bound keeps ``close``'s wait for it, and the pipe, small."""
 
-JOURNAL_SUFFIX = ".journal"
 _FRAME = struct.Struct("<Q")
 """Each journal frame: payload length (little-endian u64), then the pickled ``PackedEvents``."""
 
@@ -103,7 +103,7 @@ def read_journal(path: Path, offset: int = 0, size: int | None = None) -> tuple[
 
 def journals(directory: Path) -> list[Path]:
     """The journal files in ``directory``, in episode order."""
-    return sorted(directory.glob(f"episode_*{JOURNAL_SUFFIX}"), key=journal_episode)
+    return sorted(directory.glob(JOURNAL_GLOB), key=journal_episode)
 
 
 class SinkProcessError(RuntimeError):

@@ -23,6 +23,7 @@ import rerun as rr
 import rerun_bindings
 
 import capsviz
+from capsviz import palette
 from capsviz.runtime.events import (
     ConfigChanged,
     ChunkDecided,
@@ -38,12 +39,12 @@ from capsviz.sinks.scene import log_scene, scene_model
 OpenRecording = Callable[[EpisodeStarted], rr.RecordingStream]
 """Makes the recording stream of one episode, its sinks (file, gRPC) already set."""
 
-ACCEPTED_RGBA = (60, 200, 90, 255)
-REJECTED_RGBA = (230, 60, 60, 160)
-EXECUTED_RGBA = (40, 120, 255, 255)
-GREEDY_RGBA = (170, 170, 170, 255)
-SUCCESS_RGBA = (60, 200, 90, 255)
-FAILURE_RGBA = (255, 40, 40, 255)
+ACCEPTED_RGBA = palette.rgba(palette.ACCEPTED)
+REJECTED_RGBA = palette.rgba(palette.REJECTED, 160)
+EXECUTED_RGBA = palette.rgba(palette.EXECUTED)
+GREEDY_RGBA = palette.rgba(palette.GREEDY)
+SUCCESS_RGBA = palette.rgba(palette.SUCCESS)
+FAILURE_RGBA = palette.rgba(palette.FAILURE)
 END_RADIUS = 0.012
 """Radius of the end-reason marker, metres."""
 GHOST_RADIUS = 0.005

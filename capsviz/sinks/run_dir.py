@@ -21,17 +21,11 @@ from typing import Any
 import numpy as np
 
 from capsviz.runtime.events import ChunkDecided, EpisodeEnded, EpisodeStarted, Event, StepTaken
+from capsviz.trace.schema import EPISODE_GLOB, JOURNAL_GLOB, episode_file
 
 RESULTS_JSON = "results.json"
 RESULTS_PARQUET = "results.parquet"
 PROGRESS_LOG = "progress.log"
-EPISODE_GLOB = "episode_*.rrd"
-JOURNAL_GLOB = "episode_*.journal"  # capsviz.sinks.process.journal_file: ProcessSink's hand-over journals
-
-
-def episode_file(index: int) -> str:
-    """File name of episode ``index`` in a run directory."""
-    return f"episode_{index:04d}.rrd"
 
 
 def recording_id(run_id: str, episode: int) -> str:

@@ -31,18 +31,13 @@ import pyarrow.compute as pc
 from capsviz.envs.endings import EndReason
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, StepTaken
 from capsviz.trace import schema as s
-from capsviz.sinks.process import JOURNAL_SUFFIX
+from capsviz.trace.schema import EPISODE_GLOB, JOURNAL_GLOB, JOURNAL_SUFFIX
 from capsviz.trace.episode import EpisodeTrace
 
 SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset({2, 3})
 """Recording schema versions this reader understands (``capsviz.trace.schema.SCHEMA_VERSION`` and older
 ones whose layout it still reads)."""
 
-EPISODE_GLOB = "episode_*.rrd"
-"""Episode files of a run directory (``capsviz record`` and ``capsviz live`` both name them so)."""
-JOURNAL_GLOB = f"episode_*{JOURNAL_SUFFIX}"
-"""Hand-over journals ``capsviz record`` leaves in a run directory when its recording process was killed
-(``capsviz.sinks.process``; read by ``capsviz.trace.journal``)."""
 
 _MAGIC = b"RRF2"
 """FourCC every Rerun 0.41 ``.rrd`` starts with."""

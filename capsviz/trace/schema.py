@@ -13,6 +13,19 @@ SCHEMA_VERSION = 3
 """Bumped whenever a path, timeline, archetype or unit below changes meaning. Stored in the
 ``capsviz`` recording property as ``schema_version``."""
 
+EPISODE_GLOB = "episode_*.rrd"
+"""Episode files of a run directory (``capsviz record`` and ``capsviz live`` both name them ``episode_file``)."""
+JOURNAL_SUFFIX = ".journal"
+JOURNAL_GLOB = f"episode_*{JOURNAL_SUFFIX}"
+"""Hand-over journals ``capsviz record`` leaves in a run directory while an episode's file is not complete
+(``capsviz.sinks.process`` writes them, ``capsviz.trace.journal`` reads them)."""
+
+
+def episode_file(index: int) -> str:
+    """File name of episode ``index`` in a run directory."""
+    return f"episode_{index:04d}.rrd"
+
+
 APPLICATION_ID = "capsviz"
 """Every capsviz recording shares this application id; each episode is its own recording id."""
 

@@ -22,16 +22,17 @@ import numpy as np
 import viser
 import viser.uplot
 
+from capsviz import palette
 from capsviz.runtime.events import ChunkDecided
 from capsviz.sinks.scene import scene_model
 from capsviz.trace import EpisodeTrace
 from capsviz.viewer.scene import MjcfScene
 
-ACCEPTED_RGB = np.array([60, 200, 90])
-REJECTED_RGB = np.array([230, 60, 60])
-EXECUTED_RGB = (40, 120, 255)
-GREEDY_RGB = (150, 150, 150)
-HIGHLIGHT_RGB = (255, 200, 0)
+ACCEPTED_RGB = np.array(palette.ACCEPTED)
+REJECTED_RGB = np.array(palette.REJECTED)
+EXECUTED_RGB = palette.EXECUTED
+GREEDY_RGB = palette.GREEDY
+HIGHLIGHT_RGB = palette.HIGHLIGHT
 TRAIL_RGB = (20, 60, 160)
 DIM_COLORS = ("#2563eb", "#dc2626", "#059669", "#d97706")
 """Line colour per action dimension in the actions plot (greedy dashed, the selected proposal solid)."""
