@@ -49,6 +49,7 @@ def test_compact_instructions_keep_a_word_every_instruction_has_once_but_in_diff
     # each colour is named once in every instruction; where it is named is the order of the stages
     assert InstructionTokenizer.common_words(["red then blue", "blue then red"]) == ["then"]
     assert InstructionTokenizer.common_words(["put red then blue", "put blue then red", "put green then red"]) == ["put", "then"]
+    assert InstructionTokenizer.common_words(env_class("sort").INSTRUCTIONS) == ["bin", "block", "in", "put", "the", "then"]
 
 
 def test_instructions_become_word_ids_and_unknown_words_are_marked() -> None:
