@@ -164,3 +164,26 @@ def test_eval_command_refuses_a_scene_without_the_tasks_parts(tmp_path, capsys) 
     assert main(["eval", "--task", "fork", "--scene", str(plane), "--episodes", "1"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("capsviz eval: ") and str(plane) in err and "it has no body 'puck'" in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("horizon", [None, GHOST_HORIZON])
+def test_the_recording_stage_rolls_ghost_paths_out_to_the_horizon_asked_the_chunk_alone_by_default(fork_policy, horizon) -> None:
+    """``capsviz record`` rolls the paths out in its recording process (``GhostPaths``); the loop's own
+    lookahead, as ``live`` uses it, covers ``GHOST_HORIZON``: the recording stage matches it when asked to."""
+    from capsviz.sinks import GhostPaths
+
+    config = preset("caps", gamma=0.0, n_mcmc=2)
+    bare, looked = [], []
+    run_episodes("fork", fork_policy, config, [0], sinks=[bare.append])
+    run_episodes("fork", fork_policy, config, [0], sinks=[looked.append], lookahead=True)
+    staged: list = []
+    stage = GhostPaths(staged.append, horizon)
+    for event in bare:
+        stage(event)
+    chunks = [e for e in staged if isinstance(e, ChunkDecided)]
+    loop_paths = [e for e in looked if isinstance(e, ChunkDecided)]
+    assert chunks and len(chunks) == len(loop_paths)
+    for c, l in zip(chunks, loop_paths):
+        steps = c.actions.shape[0] if horizon is None else max(c.actions.shape[0], horizon)
+        assert c.ghost_paths.shape == (2, steps, 3) and c.executed_path.shape == (steps, 3)
+        np.testing.assert_array_equal(c.executed_path, l.executed_path[:steps])  # the loop's own roll-out, cut to it

@@ -72,6 +72,7 @@ def record(
     policy_name: str = "",
     cameras: bool = False,
     lookahead: bool = True,
+    ghost_horizon: int | None = None,
     progress: bool = True,
     on_event: Callable[[Event], None] | None = None,
     recorder: str = "process",
@@ -107,7 +108,7 @@ def record(
         "task": task, "scene": str(scene_file(task, scene)),
         "method": method, "config": asdict(config), "policy": policy_name, "seeds": list(seeds),
         "run_id": run_id, "schema_version": SCHEMA_VERSION, "package_version": capsviz.__version__,
-        "git_commit": git_commit(), "cameras": cameras, "lookahead": lookahead, "recorder": recorder, "interrupted": None,
+        "git_commit": git_commit(), "cameras": cameras, "lookahead": lookahead, "ghost_horizon": ghost_horizon, "recorder": recorder, "interrupted": None,
     }  # fmt: skip
     successes = [0]
 
@@ -119,7 +120,7 @@ def record(
     from capsviz.sinks import SinkProcessError
 
     try:
-        run = RecordingRun(RunRecorder(out, run_id, cameras, ghosts=lookahead, results=info), recorder,
+        run = RecordingRun(RunRecorder(out, run_id, cameras, ghosts=lookahead, ghost_horizon=ghost_horizon, results=info), recorder,
                            on_finalised=on_finalised, on_event=on_event, stall_seconds=_stall_seconds())  # fmt: skip
     except SinkProcessError as exc:
         raise RecordingFailed(str(exc), storage=exc.storage, signum=None) from None

@@ -24,6 +24,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, required=True, help="run directory (created; must be empty unless --overwrite)")
     parser.add_argument("--cameras", action="store_true", help="also record the top camera (JPEG; needs MUJOCO_GL=egl)")
     parser.add_argument("--no-lookahead", action="store_true", help="skip the ghost paths (no proposal rollouts)")
+    parser.add_argument("--ghost-horizon", type=int, default=None, metavar="STEPS",
+                        help="ghost paths cover this many control steps: the chunk, then its last action held "
+                             "(live uses capsviz.sim.GHOST_HORIZON; default: the chunk alone, the cheapest to record)")  # fmt: skip
     parser.add_argument("--recorder", default="process", choices=("process", "loop"),
                         help="where the recordings are built and written: a child process beside the control loop "
                              "(default; needs a spare core) or the control loop's own process")  # fmt: skip
@@ -49,6 +52,10 @@ def run(args: argparse.Namespace) -> int:
 
     backend = check_backend_options(args)
     check_run_options(args)
+    if args.ghost_horizon is not None and args.ghost_horizon < 1:
+        raise OptionError(f"--ghost-horizon must be at least 1 control step, got {args.ghost_horizon}")
+    if args.ghost_horizon is not None and backend is not None:
+        raise OptionError("--ghost-horizon applies to the local backend only; drop it with --backend ray (its ghost paths cover the chunk)")
     config = build_config(args, args.method)
     if backend is not None:  # Ray workers: keyed, resumable run directory (capsviz.apps.distributed)
         from capsviz.apps.distributed import record_command
@@ -72,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         results, signum = record(args.task, policy, config, list(seeds), out, method=args.method,
                                  policy_name=str(args.policy or args.task), cameras=args.cameras,
-                                 lookahead=not args.no_lookahead, progress=not args.quiet,
+                                 lookahead=not args.no_lookahead, ghost_horizon=args.ghost_horizon, progress=not args.quiet,
                                  recorder=args.recorder, scene=scene)  # fmt: skip
     except RecordingFailed as exc:  # a full or read-only disk (2), a recording process that died or stalled (1)
         print(f"capsviz record: error: {exc}", file=sys.stderr)

@@ -4,8 +4,8 @@ The control loop can attach the MuJoCo state of every decision to its ``ChunkDec
 (``ChunkDecided.sim_state``, always there when the loop has sinks) instead of rolling the chunks out itself. This stage, placed
 in front of a sink (in ``capsviz record``: in the recording process), rolls the executed, greedy and
 proposed chunks out from that state in its own copy of the episode's environment, fills in the
-event's paths (``GHOST_HORIZON`` control steps each: the chunk, then its last action held) and passes it
-on. The paths are the ones the loop's ``Lookahead`` would have computed:
+event's paths (the chunk, or ``horizon`` control steps: the chunk, then its last action held) and passes
+it on. The paths are the ones the loop's ``Lookahead`` would have computed:
 the physics reads only the state, which ``mj_setState`` restores exactly.
 """
 
@@ -17,7 +17,7 @@ from dataclasses import replace
 import numpy as np
 
 from capsviz.runtime.events import ChunkDecided, EpisodeEnded, EpisodeStarted, Event
-from capsviz.sim import GHOST_HORIZON, Lookahead
+from capsviz.sim import Lookahead
 
 
 class GhostPaths:
@@ -27,10 +27,14 @@ class GhostPaths:
 
     Args:
         sink: the next sink (e.g. a ``RerunSink``); ``close`` is passed on to it.
+        horizon: control steps each path covers (the chunk, then its last action held, as the live view's
+            ``GHOST_HORIZON``); None or one no longer than the chunk: the chunk alone, which costs the
+            recording process several times less (``capsviz bench lookahead``).
     """
 
-    def __init__(self, sink: Callable[[Event], None]) -> None:
+    def __init__(self, sink: Callable[[Event], None], horizon: int | None = None) -> None:
         self.sink = sink
+        self.horizon = horizon
         self._episodes: dict[int, tuple[str, str]] = {}  # episode -> (task, scene file)
         self._lookers: dict[tuple[str, str], Lookahead | None] = {}
 
@@ -51,7 +55,7 @@ class GhostPaths:
 
     def _with_paths(self, e: ChunkDecided, looker: Lookahead) -> ChunkDecided:
         chunks = np.concatenate([e.actions[None], e.greedy_actions[None], e.proposal_actions])  # [2 + N, A, D]
-        paths = looker(e.sim_state, chunks, horizon=GHOST_HORIZON).ee_path  # [2 + N, T, 3]
+        paths = looker(e.sim_state, chunks, horizon=self.horizon).ee_path  # [2 + N, T, 3]
         return replace(e, executed_path=paths[0], greedy_path=paths[1], ghost_paths=paths[2:])
 
     def _looker(self, episode: int) -> Lookahead | None:

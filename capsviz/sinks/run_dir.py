@@ -47,6 +47,8 @@ class RunRecorder:
     results: dict[str, Any] | None = None
     """The ``info`` of the run's results table: with it, the recorder also keeps ``results.json`` (a
     ``ResultsTable`` stage behind the ``RerunSink``), so the table is written where the files are made."""
+    ghost_horizon: int | None = None
+    """Control steps the ghost paths cover (``GhostPaths``); None: the chunk alone."""
     properties: dict[str, Any] | None = None
     """Extra entries of every recording's ``capsviz`` property (``capsviz branch`` names the parent here)."""
 
@@ -67,7 +69,7 @@ class RunRecorder:
         if self.results is not None:  # go on with the table on disk (made again after a recording process died)
             table = ResultsFile.read(self.out) if (self.out / RESULTS_JSON).is_file() else ResultsFile(self.out, dict(self.results))
             sink = ResultsTable(sink, table)
-        return GhostPaths(sink) if self.ghosts else sink
+        return GhostPaths(sink, self.ghost_horizon) if self.ghosts else sink
 
 
 class RunDirError(OSError):
