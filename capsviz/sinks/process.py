@@ -50,6 +50,7 @@ from typing import Any, NoReturn
 
 from capsviz.runtime.events import EpisodeEnded, Event
 from capsviz.sinks.batches import pack_events, unpack_events
+from capsviz.trace.schema import JOURNAL_GLOB, JOURNAL_SUFFIX
 
 SinkFactory = Callable[[], Any]
 """A picklable callable (a module-level class instance) that makes the real sink inside the child."""
@@ -68,7 +69,6 @@ MAX_BEHIND = 200
 """Default ``max_behind``: batches the child may have unread (one batch per ``_BATCH_SECONDS`` at most). The
 journal keeps them safe whatever the backlog; the bound keeps ``close``'s wait for it, and the pipe, small."""
 
-JOURNAL_SUFFIX = ".journal"
 _FRAME = struct.Struct("<Q")
 """Each journal frame: payload length (little-endian u64), then the pickled ``PackedEvents``."""
 
@@ -103,7 +103,7 @@ def read_journal(path: Path, offset: int = 0, size: int | None = None) -> tuple[
 
 def journals(directory: Path) -> list[Path]:
     """The journal files in ``directory``, in episode order."""
-    return sorted(directory.glob(f"episode_*{JOURNAL_SUFFIX}"), key=journal_episode)
+    return sorted(directory.glob(JOURNAL_GLOB), key=journal_episode)
 
 
 class SinkProcessError(RuntimeError):
@@ -345,7 +345,7 @@ class ProcessSink:
         """The child died or stalled: kill it, finish the journaled episodes in this process, raise."""
         self._closed = True
         if self._process.is_alive():
-            os.kill(self._process.pid, signal.SIGKILL)  # a stopped process dies of SIGKILL too
+            self._process.kill()  # SIGKILL: a stopped process dies of it too
             self._process.join(timeout=10)
             why += "; killed it"
         for fd in self._open.values():
@@ -392,7 +392,7 @@ class ProcessSink:
         if event.episode not in self._finalised:
             self._finalised.add(event.episode)
             if self._on_finalised is not None:
-                self._on_finalised(event.episode, event.success)
+                self._on_finalised(event.episode, bool(event.success))
 
     def _abandon(self) -> None:
         """At interpreter exit without ``close``: close the pipe, so that the child finalises and exits."""
@@ -498,7 +498,7 @@ def _serve(factory: SinkFactory, conn: Any, directory: Path) -> None:
     reports = _Reports(conn)
     threading.Thread(target=reports.heartbeat, name="capsviz-heartbeat", daemon=True).start()
     journal = _Journals(directory)
-    sink = None
+    sink: Any = None
     unread = 0  # batches read since the last "read" reply
 
     def handle(events: list[Event]) -> None:

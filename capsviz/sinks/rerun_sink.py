@@ -23,6 +23,7 @@ import rerun as rr
 import rerun_bindings
 
 import capsviz
+from capsviz import palette
 from capsviz.runtime.events import (
     ConfigChanged,
     ChunkDecided,
@@ -38,12 +39,12 @@ from capsviz.sinks.scene import log_scene, scene_model
 OpenRecording = Callable[[EpisodeStarted], rr.RecordingStream]
 """Makes the recording stream of one episode, its sinks (file, gRPC) already set."""
 
-ACCEPTED_RGBA = (60, 200, 90, 255)
-REJECTED_RGBA = (230, 60, 60, 160)
-EXECUTED_RGBA = (40, 120, 255, 255)
-GREEDY_RGBA = (170, 170, 170, 255)
-SUCCESS_RGBA = (60, 200, 90, 255)
-FAILURE_RGBA = (255, 40, 40, 255)
+ACCEPTED_RGBA = palette.rgba(palette.ACCEPTED)
+REJECTED_RGBA = palette.rgba(palette.REJECTED, 160)
+EXECUTED_RGBA = palette.rgba(palette.EXECUTED)
+GREEDY_RGBA = palette.rgba(palette.GREEDY)
+SUCCESS_RGBA = palette.rgba(palette.SUCCESS)
+FAILURE_RGBA = palette.rgba(palette.FAILURE)
 END_RADIUS = 0.012
 """Radius of the end-reason marker, metres."""
 GHOST_RADIUS = 0.005
@@ -441,7 +442,7 @@ class RerunSink:
                 accept.add(t, v=e.accept_prob[k])
                 logp.add(t, v=[e.logp_new[k], e.logp_old[k]])
                 accepted.add(t, v=float(e.accepted[k]))
-                if chain is not None:
+                if chain is not None and ghosts is not None:
                     chain.add(t, strips=[ghosts[k]], colors=[colors[k]])
         # The world at the decision, on the mcmc_iter timeline, so scrubbing a chain keeps the scene in place.
         if ep.last_step is not None:
@@ -451,7 +452,7 @@ class RerunSink:
         self._maybe_flush(ep)
 
     def _chain_world(self, ep: _Episode, step: StepTaken, mcmc_iter: int) -> None:
-        t = {s.MCMC_ITER: mcmc_iter}
+        t: dict[str, float | int] = {s.MCMC_ITER: mcmc_iter}
         for b, path in enumerate(ep.body_paths[1:], start=1):
             w, x, y, z = step.body_quat[b]
             ep.row(path, CHAIN_TIMES, _transforms).add(t, t=step.body_pos[b], q=(x, y, z, w))

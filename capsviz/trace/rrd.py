@@ -31,18 +31,13 @@ import pyarrow.compute as pc
 from capsviz.envs.endings import EndReason
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, StepTaken
 from capsviz.trace import schema as s
-from capsviz.sinks.process import JOURNAL_SUFFIX
+from capsviz.trace.schema import EPISODE_GLOB, JOURNAL_GLOB, JOURNAL_SUFFIX
 from capsviz.trace.episode import EpisodeTrace
 
 SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset({2, 3})
 """Recording schema versions this reader understands (``capsviz.trace.schema.SCHEMA_VERSION`` and older
 ones whose layout it still reads)."""
 
-EPISODE_GLOB = "episode_*.rrd"
-"""Episode files of a run directory (``capsviz record`` and ``capsviz live`` both name them so)."""
-JOURNAL_GLOB = f"episode_*{JOURNAL_SUFFIX}"
-"""Hand-over journals ``capsviz record`` leaves in a run directory when its recording process was killed
-(``capsviz.sinks.process``; read by ``capsviz.trace.journal``)."""
 
 _MAGIC = b"RRF2"
 """FourCC every Rerun 0.41 ``.rrd`` starts with."""
@@ -157,9 +152,8 @@ def recover_run(paths: str | Path | Iterable[str | Path]) -> tuple[list[EpisodeT
             continue
         seen.add(key)
         if path.suffix == JOURNAL_SUFFIX:
-            recorded = path.with_name(path.name.split(".")[0] + ".rrd")
-            if (recorded.resolve(), True) not in {(p.resolve(), d) for p, d in sources[i + 1 :]}:
-                recorded = None
+            cut = path.with_name(path.name.split(".")[0] + ".rrd")
+            recorded = cut if (cut.resolve(), True) in {(p.resolve(), d) for p, d in sources[i + 1 :]} else None
             try:
                 trace = read_episode(recorded) if recorded is not None else None
             except RecordingError:
@@ -224,7 +218,7 @@ def read_episode(path: str | Path) -> EpisodeTrace:
     trace.config_changes = _config_changes(store, started, paths)
     for step in trace.steps:
         if step.subgoal_index is not None:
-            trace.subgoals.setdefault(step.subgoal_index, step.subgoal)
+            trace.subgoals.setdefault(step.subgoal_index, step.subgoal or "")
 
     if "property:outcome:success" in props or "property:outcome:steps" in props:  # no success: an env without the signal
         trace.ended = _ended(props, started)
