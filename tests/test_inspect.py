@@ -208,7 +208,7 @@ def test_the_drift_of_a_deliberately_failing_recorded_episode_is_found_where_it_
 
 # -- end reasons --------------------------------------------------------------------------------------------
 
-GOLDEN_SCHEMA_2 = Path(__file__).parent / "artifacts" / "schema2_fork_greedy_seed0.rrd"
+GOLDEN_SCHEMA_2 = Path(__file__).parent / "artifacts" / "schema2_fork_greedy.rrd"
 """A fork greedy episode recorded by capsviz before end reasons existed (schema 2, no ``end_*`` outcome fields)."""
 
 
