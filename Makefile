@@ -16,12 +16,14 @@ demo: $(STAMP)
 test: $(STAMP)
 	bash scripts/install-test-deps.sh
 	$(PY) -m ruff check capsviz tests scripts app.py
+	$(PY) -m ruff format --check capsviz tests scripts app.py
 	$(PY) -m mypy
 	$(PY) -m pytest -q $(ARGS)
 
 # The suite without its browser and whole-demo tests (`make test` still runs everything).
 test-fast: $(STAMP)
 	$(PY) -m ruff check capsviz tests scripts app.py
+	$(PY) -m ruff format --check capsviz tests scripts app.py
 	$(PY) -m mypy
 	$(PY) -m pytest -q -m "not slow and not browser" $(ARGS)
 

@@ -31,8 +31,7 @@ def figures(evaluation_md: str, docs: Path) -> dict:
             task = m[1]
             tasks[task] = {"episodes": int(m[2]), "gamma": float(m[3]), "gamma_gate": m[4], "methods": {}}
         elif task is not None and (m := ROW.match(line.strip())) and m[1] != "method":
-            tasks[task]["methods"][m[1]] = {"success": round(float(m[2]) / 100, 4),
-                                           "ci": [round(float(m[3]) / 100, 4), round(float(m[4]) / 100, 4)]}
+            tasks[task]["methods"][m[1]] = {"success": round(float(m[2]) / 100, 4), "ci": [round(float(m[3]) / 100, 4), round(float(m[4]) / 100, 4)]}
         elif line.startswith("```") and task is not None and tasks[task]["methods"]:
             task = None
     for name, table in tasks.items():

@@ -40,8 +40,7 @@ def golden_episodes(tasks: tuple[str, ...] = TASKS) -> dict:
 
             def collect(event, chunks=chunks) -> None:
                 if isinstance(event, ChunkDecided):
-                    chunks.setdefault(event.episode, []).append(
-                        {"tokens": event.tokens.tolist(), "gate_fired": bool(event.gate_fired), "gate_value": round(float(event.gate_value), 9)})
+                    chunks.setdefault(event.episode, []).append({"tokens": event.tokens.tolist(), "gate_fired": bool(event.gate_fired), "gate_value": round(float(event.gate_value), 9)})
 
             ended = run_episodes(task, policy, preset(method, **overrides), list(SEEDS), sinks=[collect], method=method, batch_size=len(SEEDS))
             doc["episodes"][f"{task}/{method}"] = [
@@ -55,8 +54,7 @@ def golden_episodes(tasks: tuple[str, ...] = TASKS) -> dict:
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description="Regenerate tests/artifacts/golden_episodes.json.")
-    parser.add_argument("--task", action="append", choices=TASKS,
-                        help="regenerate only this task's entries (repeatable); the other tasks' entries are kept as they are")
+    parser.add_argument("--task", action="append", choices=TASKS, help="regenerate only this task's entries (repeatable); the other tasks' entries are kept as they are")
     args = parser.parse_args()
     ARTIFACT.parent.mkdir(parents=True, exist_ok=True)
     doc = golden_episodes(tuple(args.task) if args.task else TASKS)

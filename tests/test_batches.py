@@ -84,4 +84,3 @@ def test_a_class_of_one_field_comes_back_too() -> None:
 def test_packing_pickles_fewer_bytes_than_the_list(events: list[Event]) -> None:
     batch = events[:64]
     assert len(pickle.dumps(pack_events(batch))) < len(pickle.dumps(batch))
-

@@ -91,9 +91,7 @@ def test_sampled_branches_differ_in_their_seeds_and_each_gets_a_recording(greedy
 
 
 @pytest.mark.parametrize("case", ["chunk_high", "chunk_negative", "no_proposal", "truncated", "out_not_empty", "method"])
-def test_bad_input_prints_one_line_exits_2_and_writes_nothing(
-    case: str, greedy_rec: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_bad_input_prints_one_line_exits_2_and_writes_nothing(case: str, greedy_rec: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from capsviz.trace.rrd import read_episode
 
     n = len(read_episode(greedy_rec).chunks)

@@ -188,7 +188,8 @@ def textured_scene(root: Path) -> Path:
     cv2.imwrite(str(root / "assets" / "paint.png"), image)
     (root / "assets" / "tile.obj").write_text(  # a square pyramid, its apex in the middle of the texture
         "v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0.1 0.1 0\nv 0.05 0.05 0.05\nvt 0 0\nvt 1 0\nvt 0 1\nvt 1 1\nvt 0.5 0.5\n"
-        "f 1/1 3/3 2/2\nf 2/2 3/3 4/4\nf 1/1 2/2 5/5\nf 2/2 4/4 5/5\nf 4/4 3/3 5/5\nf 3/3 1/1 5/5\n")
+        "f 1/1 3/3 2/2\nf 2/2 3/3 4/4\nf 1/1 2/2 5/5\nf 2/2 4/4 5/5\nf 4/4 3/3 5/5\nf 3/3 1/1 5/5\n"
+    )
     scene = root / "scene.xml"
     scene.write_text("""<mujoco><compiler assetdir="assets"/>
       <asset><texture name="paint" type="2d" file="paint.png"/><material name="paint" texture="paint"/>

@@ -45,7 +45,8 @@ class Recorder:
 
 def same_decision(a, b) -> bool:
     trace_equal = all(
-        torch.equal(getattr(a.system2, f), getattr(b.system2, f)) if getattr(a.system2, f).dtype in (torch.int64, torch.bool)
+        torch.equal(getattr(a.system2, f), getattr(b.system2, f))
+        if getattr(a.system2, f).dtype in (torch.int64, torch.bool)
         else torch.allclose(getattr(a.system2, f), getattr(b.system2, f), equal_nan=True, atol=1e-9)
         for f in ("cut", "proposal", "accepted", "chain", "logp_new", "logq_rev", "accept_prob")
     )
@@ -81,10 +82,7 @@ def test_prefetching_changes_speed_not_decisions() -> None:
     model = tabular(1)
     seeds = torch.arange(64)
     settings = [(1, 1), (3, 1), (3, 3), (20, 1), (20, 2), (8, None)]
-    decisions = [
-        decode_chunk(model, torch.zeros(64), CapsConfig(gate="always", n_mcmc=20, prefetch=k, prefetch_depth=d), seeds=seeds)
-        for k, d in settings
-    ]
+    decisions = [decode_chunk(model, torch.zeros(64), CapsConfig(gate="always", n_mcmc=20, prefetch=k, prefetch_depth=d), seeds=seeds) for k, d in settings]
     assert all(same_decision(decisions[0], d) for d in decisions[1:])
     assert decisions[4].model_calls < decisions[3].model_calls < decisions[0].model_calls
 
@@ -364,7 +362,7 @@ def test_the_trace_is_consistent_with_the_decision() -> None:
     assert bool((diag.distinct_chunks[~gated] == 1).all()) and bool((diag.distinct_chunks[gated] >= 1).all())
     accepted_rate = t.accepted[:, gated].double().mean(0)
     assert torch.allclose(diag.acceptance_rate[gated], accepted_rate) and bool(diag.acceptance_rate[~gated].isnan().all())
-    changed_first = ((torch.cat([d.greedy_tokens[None], t.chain])[..., 0] != d.greedy_tokens[:, 0])).any(0)
+    changed_first = (torch.cat([d.greedy_tokens[None], t.chain])[..., 0] != d.greedy_tokens[:, 0]).any(0)
     assert torch.equal(diag.first_token_changed, changed_first)
     previous_differs = (t.proposal != previous).any(-1)
     assert torch.equal(diag.moves, (t.accepted & previous_differs).sum(0))

@@ -136,6 +136,7 @@ def test_the_sampler_picks_a_good_at_the_predicted_long_run_frequency(alpha: flo
 
 # -- variable-length chunks (a stop token ends the chunk; MH's cut falls within the current chunk) ----------
 
+
 def stop_model(vocab: int, length: int, table_seed: int, stop: int) -> TabularTokenModel:
     return TabularTokenModel.random(vocab, length, torch.Generator().manual_seed(table_seed), stop_token=stop)
 
@@ -177,9 +178,7 @@ def test_a_non_uniform_cut_distribution_keeps_variable_length_chains_exact() -> 
 
 
 @pytest.mark.parametrize(("vocab", "length", "table_seed", "stop", "alpha"), [(2, 5, 3, 1, 1.0), (3, 3, 1, 0, 2.0)])
-def test_the_same_check_catches_a_ratio_without_the_cut_term_of_variable_length_chunks(
-    monkeypatch: pytest.MonkeyPatch, vocab: int, length: int, table_seed: int, stop: int, alpha: float
-) -> None:
+def test_the_same_check_catches_a_ratio_without_the_cut_term_of_variable_length_chunks(monkeypatch: pytest.MonkeyPatch, vocab: int, length: int, table_seed: int, stop: int, alpha: float) -> None:
     """Drawing the cut within the current chunk makes its probability depend on the chunk's length: without
     log P(c | n(y)) - log P(c | n(x)) in the ratio, the chain samples another distribution."""
     monkeypatch.setattr(mh_module, "cut_log_prob", lambda cdf, cut, lengths: torch.zeros(cut.shape, dtype=torch.float64))

@@ -70,9 +70,7 @@ def test_the_detector_read_from_before_failure_events_finds_the_same_progress_ev
     assert sum(e[0] == "failure" for e in today) == 1 and all(e[0] != "failure" for e in old)
 
 
-def test_inspect_explain_writes_the_explanation_beside_the_recording_and_the_summary_shows_its_pivotal_window(
-    tmp_path: Path, capsys
-) -> None:
+def test_inspect_explain_writes_the_explanation_beside_the_recording_and_the_summary_shows_its_pivotal_window(tmp_path: Path, capsys) -> None:
     from capsviz.apps.record import record
     from capsviz.sinks.run_dir import prepare_run_dir
     from capsviz.policy.checkpoints import load_policy

@@ -234,8 +234,7 @@ def test_sort_expert_walks_all_six_subgoals_in_order_and_succeeds() -> None:
             break
     assert info["success"] and env.steps < env.max_steps
     assert seen == sorted(seen) and set(seen) == set(range(6)), "the subgoals advance one by one, never back"
-    assert env.ending is not None and env.ending.text.startswith(
-        "the blue block is in the middle bin, the red block in the middle bin and the green block in the right bin at step")
+    assert env.ending is not None and env.ending.text.startswith("the blue block is in the middle bin, the red block in the middle bin and the green block in the right bin at step")
 
 
 def test_sort_sometimes_starts_with_a_block_already_in_a_bin() -> None:

@@ -194,7 +194,7 @@ def test_a_model_with_sliding_window_layers_is_told_to_decode_without_the_cache(
 @pytest.mark.parametrize(
     ("context", "message"),
     [
-        (torch.zeros(2, 3, dtype=torch.int64), "must be a dict with \"input_ids\""),
+        (torch.zeros(2, 3, dtype=torch.int64), 'must be a dict with "input_ids"'),
         ({"input_ids": torch.zeros(2, 3)}, "integer tensor"),
         ({"input_ids": torch.ones(2, 3, dtype=torch.int64), "attention_mask": torch.ones(2, 4)}, "attention_mask has shape"),
         ({"input_ids": torch.ones(2, 3, dtype=torch.int64), "attention_mask": torch.tensor([[1, 1, 0], [1, 1, 1]])}, "left-padded"),

@@ -140,7 +140,9 @@ def synthetic_trace(advance: np.ndarray, fired: list[bool] | None = None, entrop
     n_chunks = (t + 3) // 4 if fired is None else len(fired)
     fired = fired or [False] * n_chunks
     entropy = entropy or [0.2] * n_chunks
-    start = EpisodeStarted(episode=0, seed=0, task="fork", instruction="", method="caps", config={"gate": "mean_entropy", "n_mcmc": 2}, policy="", scene="", control_dt=0.05, body_names=("world", "puck"))
+    start = EpisodeStarted(
+        episode=0, seed=0, task="fork", instruction="", method="caps", config={"gate": "mean_entropy", "n_mcmc": 2}, policy="", scene="", control_dt=0.05, body_names=("world", "puck")
+    )
     trace = EpisodeTrace(start, source="synthetic")
     z3, z2 = np.zeros(3), np.zeros((2, 3))
     for k in range(n_chunks):
@@ -244,8 +246,7 @@ def test_the_end_reason_round_trips_through_the_rrd_to_inspect_json(run: str, ru
     assert done.returncode == 0, done.stderr
     (episode,) = json.loads(report.read_text())["episodes"]
     got = episode["end_reason"]
-    assert (got["code"], got["step"], got["text"], got["subject"], got["ended_episode"]) == (
-        reason.code.value, reason.step, reason.text, reason.subject, reason.ended_episode)
+    assert (got["code"], got["step"], got["text"], got["subject"], got["ended_episode"]) == (reason.code.value, reason.step, reason.text, reason.subject, reason.ended_episode)
     assert got["position"] == (None if reason.position is None else pytest.approx(list(reason.position)))
     assert (reason.step, f"step {reason.step}: end reason {reason.code.value}: {reason.text}") in event_lines(runs[run] / row["file"])
 
@@ -461,8 +462,6 @@ def test_plain_inspect_hands_the_traces_to_the_browser_view(runs: dict[str, Path
     calls.clear()
     assert main(["inspect", files[0]]) == 0  # one file: one trace at a time
     assert calls[0][1]["compare"] is None
-
-
 
 
 def test_rerun_flag_serves_the_recordings_in_the_rerun_web_viewer(runs: dict[str, Path]) -> None:

@@ -18,11 +18,6 @@ from rerun_web import hook, wait_for_state
 from test_record import TASK, make_policy
 
 
-
-
-
-
-
 @pytest.mark.browser
 @pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")
 def test_live_serves_the_viewer_and_records(tmp_path: Path) -> None:

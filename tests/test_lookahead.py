@@ -26,10 +26,9 @@ def _expert_actions(task: str, seed: int, count: int) -> list[np.ndarray]:
 
 def _snapshot(env: CapsEnv) -> dict[str, np.ndarray]:
     d = env.data
-    return {
-        name: np.array(getattr(d, name), copy=True)
-        for name in ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "eq_active", "userdata", "xfrc_applied", "site_xpos")
-    } | {"time": np.array(d.time)}
+    return {name: np.array(getattr(d, name), copy=True) for name in ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "eq_active", "userdata", "xfrc_applied", "site_xpos")} | {
+        "time": np.array(d.time)
+    }
 
 
 def _window_start(task: str, actions: list[np.ndarray]) -> int:
@@ -122,8 +121,7 @@ def test_a_lookahead_from_a_saved_integration_state_predicts_what_one_from_the_l
     """What a recording process does: roll out from the state vector the loop attached to a decision,
     in its own environment, and get the loop's own prediction, bit for bit."""
     env, actions, start = _env_at_window(task, seed=7, count=60)
-    chunks = np.concatenate([np.stack(actions[start : start + 6])[None],
-                             np.random.default_rng(3).uniform(-1, 1, (4, len(actions[start : start + 6]), env.action_dim))])
+    chunks = np.concatenate([np.stack(actions[start : start + 6])[None], np.random.default_rng(3).uniform(-1, 1, (4, len(actions[start : start + 6]), env.action_dim))])
     state = integration_state(env.model, env.data)
     live = Lookahead(env)(env.data, chunks, bodies=True)
     elsewhere = Lookahead(make_env(task))(state, chunks, bodies=True)  # a fresh env, as in another process

@@ -57,8 +57,7 @@ CONFIGS = [
 ]
 
 
-@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"a{c.alpha}-n{c.n_mcmc}-cut{c.cut_probs is not None}"
-                         f"-T{c.proposal_temperature}-pf{c.prefetch}-cache{c.use_prefix_cache}")
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"a{c.alpha}-n{c.n_mcmc}-cut{c.cut_probs is not None}-T{c.proposal_temperature}-pf{c.prefetch}-cache{c.use_prefix_cache}")
 @pytest.mark.parametrize(("table_seed", "vocab"), [(0, 3), (1, 5)])
 def test_every_item_of_a_batch_makes_the_reference_chains_choices(config: CapsConfig, table_seed: int, vocab: int) -> None:
     model = tabular(table_seed, vocab, length=4)

@@ -126,7 +126,6 @@ def test_a_parent_killed_mid_episode_leaves_a_finalised_file(tmp_path: Path) -> 
     assert any("interrupted" in w for w in trace.warnings)
 
 
-
 def test_the_recording_process_runs_without_torch(tmp_path: Path) -> None:
     """What the recording process imports to make and run the recorder (ghost paths rolled out from the
     loop's MuJoCo states, results table) leaves torch out: it starts in about half the time."""

@@ -266,7 +266,7 @@ def test_kill_9_keeps_every_episode_the_loop_ended_and_the_handed_over_part(tmp_
         handed = [e["step"] for e in progress if e["event"] == "step" and e["episode"] == partial.started.episode
                   and e["time"] <= progress[-1]["time"] - 0.15]  # fmt: skip
         assert partial.n_steps > max(handed, default=-1)
-    filed = {int(f.name[len("episode_"):-len(".rrd")]) for f in files}
+    filed = {int(f.name[len("episode_") : -len(".rrd")]) for f in files}
     for e in progress:  # an episode the loop began without a file yet: begun within the last 0.15 s
         if e["event"] == "step" and e["episode"] not in filed:
             assert e["time"] > progress[-1]["time"] - 0.15, e

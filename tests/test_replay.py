@@ -108,9 +108,7 @@ def test_the_reader_still_reads_schema_2_recordings_which_have_no_states() -> No
 
 
 @pytest.mark.parametrize("task", ["fork", "sequential", "stack", "sort"])
-def test_replay_verify_reproduces_every_pose_and_decision_of_a_recording_of_each_task(
-    task: str, recordings, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_replay_verify_reproduces_every_pose_and_decision_of_a_recording_of_each_task(task: str, recordings, capsys: pytest.CaptureFixture[str]) -> None:
     from capsviz.trace.rrd import read_episode
 
     path = recordings[task]
@@ -146,9 +144,7 @@ def test_a_schema_2_recording_is_refused_with_one_line_and_exit_2(capsys: pytest
     assert _digest(SCHEMA2) == before
 
 
-def test_a_recording_whose_scene_changed_or_vanished_is_refused_with_one_line_and_exit_2(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_a_recording_whose_scene_changed_or_vanished_is_refused_with_one_line_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     scene = _fork_scene(tmp_path / "fork.xml")
     [path] = _record("fork", tmp_path / "run", [0], scene=scene, method="greedy")
     assert main(["replay", str(path), "--verify", "--no-decisions"]) == 0
@@ -166,9 +162,7 @@ def test_a_recording_whose_scene_changed_or_vanished_is_refused_with_one_line_an
 
 
 @pytest.mark.parametrize("content", [b"", b"not an rrd at all", None])
-def test_a_foreign_empty_or_truncated_file_is_refused_with_one_line_and_exit_2(
-    content: bytes | None, recordings, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_a_foreign_empty_or_truncated_file_is_refused_with_one_line_and_exit_2(content: bytes | None, recordings, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "bad.rrd"
     if content is None:  # cut inside its first messages
         path.write_bytes(recordings["fork"].read_bytes()[:400])

@@ -15,8 +15,7 @@ from helpers import CHROMIUM, free_port
 from test_record import record_run
 from test_viewer import browser_page, set_slider, wait_for
 
-pytestmark = [pytest.mark.browser,
-              pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")]
+pytestmark = [pytest.mark.browser, pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")]
 
 
 @pytest.fixture(scope="module")

@@ -17,6 +17,7 @@ from test_viewer import browser_page, colour_mask, wait_for, wait_for_pixels
 
 from capsviz.cli import main
 
+
 def hue_mask(pixels: np.ndarray, rgb: tuple[int, int, int], degrees: float = 15.0) -> np.ndarray:
     """``[H, W]`` bool: saturated pixels of ``rgb``'s hue (lines render lighter than their colour, same hue)."""
     import colorsys

@@ -70,10 +70,7 @@ def test_scene_error_is_a_value_error() -> None:
 
 TASK_NAMES = ("fork", "sequential", "stack", "sort")
 DECOR_BOX = '<geom name="decor_box" type="box" pos="0.3 0.2 0.03" size="0.02 0.02 0.03" rgba="0.9 0.2 0.9 1"/>'
-PLANE_AND_BOX = (
-    '<mujoco><worldbody><geom name="floor" type="plane" size="1 1 0.1"/>'
-    '<body name="box" pos="0 0 0.1"><freejoint/><geom type="box" size="0.05 0.05 0.05"/></body></worldbody></mujoco>'
-)
+PLANE_AND_BOX = '<mujoco><worldbody><geom name="floor" type="plane" size="1 1 0.1"/><body name="box" pos="0 0 0.1"><freejoint/><geom type="box" size="0.05 0.05 0.05"/></body></worldbody></mujoco>'
 
 
 def users_copy(task: str, folder: Path, edit: Callable[[str], str]) -> Path:

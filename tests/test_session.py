@@ -15,8 +15,6 @@ from capsviz.apps.session import LiveSession
 from capsviz.caps import CapsInputError, preset
 
 
-
-
 @pytest.fixture(scope="module")
 def policy():
     return make_policy()

@@ -27,9 +27,7 @@ def tv(p: torch.Tensor, q: torch.Tensor) -> float:
 
 @pytest.mark.parametrize("alpha", [2.0, 4.0])
 @pytest.mark.parametrize(("vocab", "length", "table_seed"), [(3, 3, 0), (4, 2, 1)])
-def test_the_picked_chunk_converges_to_the_power_distribution_as_particles_grow(
-    alpha: float, vocab: int, length: int, table_seed: int
-) -> None:
+def test_the_picked_chunk_converges_to_the_power_distribution_as_particles_grow(alpha: float, vocab: int, length: int, table_seed: int) -> None:
     model = TabularTokenModel.random(vocab, length, torch.Generator().manual_seed(table_seed))
     target = model.power_distribution(alpha)
     distance = {k: tv(picked_distribution(model, preset("smc_always", alpha=alpha, n_mcmc=k)), target) for k in (1, 4, 64)}

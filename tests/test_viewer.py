@@ -22,10 +22,7 @@ from test_record import make_policy
 
 from capsviz.envs import TASKS
 
-pytestmark = [pytest.mark.browser,
-              pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")]
-
-
+pytestmark = [pytest.mark.browser, pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")]
 
 
 @pytest.fixture(scope="module")

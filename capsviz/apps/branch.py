@@ -60,5 +60,4 @@ def branch(
     sink.results.write(parquet=True)
     wins = sum(e.success for e in ended)
     recorded = "unknown" if rec.trace.ended is None else ("success" if rec.trace.ended.success else "failure")
-    return (f"{out}: {samples} branch(es) of {rec.path.name} at chunk {chunk} (step {c.step}) executing {label}, then {then}: "
-            f"{wins}/{samples} succeeded (the recorded episode: {recorded})")
+    return f"{out}: {samples} branch(es) of {rec.path.name} at chunk {chunk} (step {c.step}) executing {label}, then {then}: {wins}/{samples} succeeded (the recorded episode: {recorded})"

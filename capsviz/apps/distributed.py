@@ -456,7 +456,7 @@ def evaluate_configs_distributed(backend: Backend, load_args: dict[str, Any]) ->
         block_size = min(batch_size, JOB_EPISODES, max(MIN_BLOCK, math.ceil(episodes / MIN_ROUNDS)))
         jobs = []
         for block, start in enumerate(range(0, episodes, block_size)):
-            for name in names[block % len(names):] + names[: block % len(names)]:
+            for name in names[block % len(names) :] + names[: block % len(names)]:
                 jobs.append(Job(name, configs[name], tuple(seeds[start : start + block_size]), start, task, "",
                                 None if scene is None else str(scene), warmup=warmup))  # fmt: skip
         per_method: dict[str, dict[int, EpisodeEnded]] = {name: {} for name in names}
@@ -510,8 +510,9 @@ def record_command(args: argparse.Namespace, backend: Backend, config: Any) -> i
     except RunDirError as exc:
         raise OptionError(str(exc)) from None
     scene, policy = load_run(args)
-    if existing is not None and args.gamma is None and existing.get("config", {}).get("gamma") is not None \
-            and existing.get("method") == args.method:  # resuming: the run's calibrated gamma, not a new calibration
+    if (
+        existing is not None and args.gamma is None and existing.get("config", {}).get("gamma") is not None and existing.get("method") == args.method
+    ):  # resuming: the run's calibrated gamma, not a new calibration
         config = replace(config, gamma=float(existing["config"]["gamma"]))
     else:
         config = with_default_gamma("record", args, policy, config, scene)
@@ -520,8 +521,9 @@ def record_command(args: argparse.Namespace, backend: Backend, config: Any) -> i
                                scene=str(scene_file(args.task, scene)), seeds=seeds,
                                lookahead=not args.no_lookahead, cameras=args.cameras)  # fmt: skip
     keys = episode_keys(manifest)
-    finished = existing is not None and existing.get("run_id") == manifest["run_id"] and existing.get("episodes") == len(keys) \
-        and len(complete_rows(args.out, keys)) == len(keys)  # a complete run: nothing to run, no cluster needed
+    finished = (
+        existing is not None and existing.get("run_id") == manifest["run_id"] and existing.get("episodes") == len(keys) and len(complete_rows(args.out, keys)) == len(keys)
+    )  # a complete run: nothing to run, no cluster needed
     if not finished:
         try:  # before anything is written: a bad --address leaves nothing behind
             connect(backend)

@@ -71,9 +71,7 @@ def method_config(name: str, n_mcmc: int, alpha: float, gamma: float, gate: str 
     return preset(name, **overrides)
 
 
-def calibration_values(
-    task: str, policy, episodes: int, gate: str = "mean_entropy", scene: str | Path | None = None
-) -> tuple[list[float], list[float]]:
+def calibration_values(task: str, policy, episodes: int, gate: str = "mean_entropy", scene: str | Path | None = None) -> tuple[list[float], list[float]]:
     """The gate values of every chunk of greedy rollouts on the calibration seeds (in ``scene``, an MJCF file
     instead of the task's bundled scene, when given), and those of the episodes' first chunks."""
     values: list[float] = []
@@ -90,9 +88,7 @@ def calibration_values(
     return values, first
 
 
-def calibrate(
-    task: str, policy, episodes: int, target_rate: float, gate: str = "mean_entropy", scene: str | Path | None = None
-) -> tuple[float, list[float]]:
+def calibrate(task: str, policy, episodes: int, target_rate: float, gate: str = "mean_entropy", scene: str | Path | None = None) -> tuple[float, list[float]]:
     """gamma at ``target_rate`` over every chunk of ``calibration_values``; also returns the gate values of the
     episodes' first chunks."""
     values, first = calibration_values(task, policy, episodes, gate, scene)
@@ -103,9 +99,7 @@ CALIBRATION_EPISODES, TARGET_RATE = 50, 0.25
 """How ``capsviz eval``, ``record`` and ``live`` calibrate gamma when none is given."""
 
 
-def with_calibrated_gamma(
-    task: str, policy, config: CapsConfig, scene: str | Path | None = None, *, target_rate: float = TARGET_RATE
-) -> tuple[CapsConfig, bool]:
+def with_calibrated_gamma(task: str, policy, config: CapsConfig, scene: str | Path | None = None, *, target_rate: float = TARGET_RATE) -> tuple[CapsConfig, bool]:
     """``config`` with gamma calibrated (``target_rate`` of the chunks of ``CALIBRATION_EPISODES`` greedy
     episodes) when its method is gated on a threshold; returns (config, whether gamma was calibrated)."""
     if config.method == "greedy" or config.gate not in THRESHOLDED_GATES:
@@ -192,7 +186,7 @@ def evaluate_configs(
     block_size = min(batch_size, max(MIN_BLOCK, math.ceil(episodes / MIN_ROUNDS)))  # several rounds, each method in turn
     for block, start in enumerate(range(0, episodes, block_size)):
         block_seeds = seeds[start : start + block_size]
-        for name in names[block % len(names):] + names[: block % len(names)]:
+        for name in names[block % len(names) :] + names[: block % len(names)]:
             bar.set_postfix(method=name)
 
             def first_chunk(event, fired=first_fired[name]) -> None:
@@ -251,15 +245,22 @@ def eval_document(
         "scene": str(scene) if scene else None,
         "gamma": gamma,
         "gate": gate or "mean_entropy",
-        "timing": f"per method: {WARMUP_EPISODES} untimed warm-up episodes, then blocks of seeds run by every method "
-                  "in turn; seconds_per_step is the cost compared",
+        "timing": f"per method: {WARMUP_EPISODES} untimed warm-up episodes, then blocks of seeds run by every method in turn; seconds_per_step is the cost compared",
         "results": [asdict(r) | {"success_rate": r.success_rate} for r in results],
-        "aggregated": {r.method: {"pc_success": 100.0 * r.success_rate, "n_episodes": r.episodes,
-                                  "eval_ep_s": r.seconds_per_episode} for r in results},  # fmt: skip
+        "aggregated": {r.method: {"pc_success": 100.0 * r.success_rate, "n_episodes": r.episodes, "eval_ep_s": r.seconds_per_episode} for r in results},  # fmt: skip
         "per_episode": [
-            {"method": name, "episode_ix": i, "seed": e.seed, "success": None if e.success is None else bool(e.success), "steps": e.steps,
-             "chunks": e.chunks, "gated_chunks": e.gated_chunks, "wall_seconds": e.wall_seconds}
-            for name, runs in per_method.items() for i, e in enumerate(runs)
+            {
+                "method": name,
+                "episode_ix": i,
+                "seed": e.seed,
+                "success": None if e.success is None else bool(e.success),
+                "steps": e.steps,
+                "chunks": e.chunks,
+                "gated_chunks": e.gated_chunks,
+                "wall_seconds": e.wall_seconds,
+            }
+            for name, runs in per_method.items()
+            for i, e in enumerate(runs)
         ],  # fmt: skip
     }
     return _without_nan(doc)
@@ -276,17 +277,13 @@ def _without_nan(value):
     return value
 
 
-def format_table(
-    task: str, results: list[MethodResult], gamma: float, scene: str | Path | None = None, *, gate: str | None = None
-) -> str:
+def format_table(task: str, results: list[MethodResult], gamma: float, scene: str | Path | None = None, *, gate: str | None = None) -> str:
     """The results as a text table; its header names ``scene`` when the task ran in a user's MJCF."""
     greedy_time = next((r.seconds_per_step for r in results if r.method == "greedy"), math.nan)
     lines = [
-        f"task {task}: {results[0].episodes} paired seeds; gated CAPS gamma = {gamma:.3f} ({gate or 'mean_entropy'})"
-        f"{f'; scene {scene}' if scene else ''}",
+        f"task {task}: {results[0].episodes} paired seeds; gated CAPS gamma = {gamma:.3f} ({gate or 'mean_entropy'}){f'; scene {scene}' if scene else ''}",
         "times after a warm-up, the methods interleaved block by block; x greedy: time per control step against greedy's",
-        f"{'method':<12} {'success':>8} {'95% CI':>15} {'vs greedy +/-':>14} {'trigger':>8} {'1st-chunk':>9} "
-        f"{'accept':>7} {'changed':>8} {'time/ep':>9} {'x greedy':>9}",
+        f"{'method':<12} {'success':>8} {'95% CI':>15} {'vs greedy +/-':>14} {'trigger':>8} {'1st-chunk':>9} {'accept':>7} {'changed':>8} {'time/ep':>9} {'x greedy':>9}",
     ]
     for r in results:
         accept = f"{r.acceptance:7.2f}" if not math.isnan(r.acceptance) else f"{'-':>7}"

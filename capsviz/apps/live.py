@@ -228,6 +228,7 @@ def start_live(
                           first_seed=first_seed, episodes=episodes, lookahead=lookahead, speed=0.0 if fast else 1.0,
                           interrupt=sink.interrupt, scene=scene, gammas=known_gammas(config))  # fmt: skip
     session.playing = not paused
+
     def describe_config() -> str:
         return evaluated_line(task, session.method, session.config, shipped_policy=policy_name in ("", task),
                               bundled_scene=scene is None)  # fmt: skip

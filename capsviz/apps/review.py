@@ -102,8 +102,10 @@ class ReviewApp:
         for view, overlay, trace in zip(self.views, self.overlays, self.shown()):
             overlay.show(children_of(trace, self.traces), offset=view.path_offset)
         if "branches" in self.gui:
-            self.gui["branches"].content = "  \n".join(filter(None, (branch_legend(o.children) for o in self.overlays))) or \
-                "*no branch recordings of this episode opened (`capsviz branch REC --chunk K --out DIR`, then open REC and DIR together)*"
+            self.gui["branches"].content = (
+                "  \n".join(filter(None, (branch_legend(o.children) for o in self.overlays)))
+                or "*no branch recordings of this episode opened (`capsviz branch REC --chunk K --out DIR`, then open REC and DIR together)*"
+            )
         if self.panel is not None:
             first = self.shown()[0]
             doc = self.explanations[self.traces.index(first)] if self.explanations else None
@@ -258,4 +260,3 @@ def serve_traces(
         except KeyboardInterrupt:
             pass
     return app
-

@@ -168,8 +168,9 @@ def alpha_sweep(ctx: StudyContext) -> Study:
     falling = all(x >= y for x, y in zip(rates, rates[1:]))
     ours = ", ".join(f"{r:.0%}" for r in rates)
     paper = ", ".join(f"{PAPER_ACCEPTANCE[a]:.0%}" for a in ALPHAS)
-    study.verdicts = [Verdict("MH acceptance falls as alpha grows", "reproduces" if falling else "does not reproduce",
-                              f"acceptance at alpha {', '.join(f'{a:g}' for a in ALPHAS)}: {ours} (paper: {paper})")]
+    study.verdicts = [
+        Verdict("MH acceptance falls as alpha grows", "reproduces" if falling else "does not reproduce", f"acceptance at alpha {', '.join(f'{a:g}' for a in ALPHAS)}: {ours} (paper: {paper})")
+    ]
     best = max(ALPHAS[1:], key=lambda a: study.result(f"alpha={a:g}").success_rate)
     study.verdicts.append(compare(study, f"alpha={best:g}", "alpha=1", f"sharpening helps: the best alpha ({best:g}) beats alpha = 1"))
     return study

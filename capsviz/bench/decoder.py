@@ -107,17 +107,17 @@ def interleaved(
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="capsviz bench decoder", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--model", default="fork",
-                        help="a shipped policy's task (fork: L=8, sequential/stack/sort: L=16; contexts from its own greedy "
-                             "rollouts) or 'random' (random weights, contexts and --chunk-len/--vocab; default fork)")
+    parser.add_argument(
+        "--model",
+        default="fork",
+        help="a shipped policy's task (fork: L=8, sequential/stack/sort: L=16; contexts from its own greedy rollouts) or 'random' (random weights, contexts and --chunk-len/--vocab; default fork)",
+    )
     parser.add_argument("--chunk-len", type=int, default=8, help="L of the random model (default 8)")
     parser.add_argument("--vocab", type=int, default=33, help="action tokens of the random model (default 33 bins)")
     parser.add_argument("--contexts", type=int, default=50, help="batch-1 contexts timed per setting (default 50)")
-    parser.add_argument("--repeats", type=int, default=5,
-                        help="timed rounds (each times every batch-64 setting once per block of 10 contexts); the median is kept (default 5)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed rounds (each times every batch-64 setting once per block of 10 contexts); the median is kept (default 5)")
     parser.add_argument("--trigger-rate", type=float, default=0.2, help="gated CAPS target trigger rate (default 0.2)")
-    parser.add_argument("--logit-scale", type=float, default=6.0,
-                        help="scale of the random model's output layer, so that its token distributions are peaked like a trained policy's (default 6)")
+    parser.add_argument("--logit-scale", type=float, default=6.0, help="scale of the random model's output layer, so that its token distributions are peaked like a trained policy's (default 6)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
     args = parser.parse_args(argv)
     if args.threads:
@@ -144,10 +144,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     gate_values = decode_chunk(model, timed, CapsConfig(method="greedy"), seeds=torch.arange(len(contexts))).gate_value
     gamma = calibrate_gamma(gate_values, args.trigger_rate)
 
-    print(f"model: {described}, L={model.chunk_len}, V={model.vocab_size}; torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads")
-    print(f"greedy-chunk mean entropy over {gate_values.numel()} contexts: median {float(gate_values.median()):.3f} nats; "
-          f"gamma for a {args.trigger_rate:.0%} trigger rate: {gamma:.3f}")
+    print(f"model: {described}, L={model.chunk_len}, V={model.vocab_size}; torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(f"greedy-chunk mean entropy over {gate_values.numel()} contexts: median {float(gate_values.median()):.3f} nats; gamma for a {args.trigger_rate:.0%} trigger rate: {gamma:.3f}")
     print()
     settings = [
         ("greedy", CapsConfig(method="greedy")),
@@ -181,8 +179,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("batch 64 vs batch 1 (prefix reuse), per item (64 other contexts from the same rollouts):")
     for name, _ in batched:
         single, per_item = per_chunk[f"{name}|True"], seconds[f"{name}|batch64"] / 64
-        print(f"  {name:<32} batch 1 {single * 1e3:8.2f} ms   batch 64 {per_item * 1e3:8.3f} ms/item   "
-              f"({per_item / single:.3f} of batch 1; trigger {fired64[name]:.0%} at batch 64)")
+        print(f"  {name:<32} batch 1 {single * 1e3:8.2f} ms   batch 64 {per_item * 1e3:8.3f} ms/item   ({per_item / single:.3f} of batch 1; trigger {fired64[name]:.0%} at batch 64)")
     greedy = per_chunk["greedy|True"]
     always, gated = per_chunk[f"{settings[1][0]}|True"] / greedy, per_chunk[f"{settings[3][0]}|True"] / greedy
     rate = fired[f"{settings[3][0]}|True"]

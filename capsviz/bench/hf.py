@@ -70,9 +70,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name, config in settings for cache in (True, False)
     }  # fmt: skip
     parameters = sum(p.numel() for p in llama.parameters())
-    print(f"model: LlamaForCausalLM from a config, {parameters:,} parameters ({args.layers} layers, hidden {args.hidden}), random weights "
-          f"(logit scale {args.logit_scale}); prompt {args.prompt_len} tokens, L={args.chunk_len}, {args.bins} action bins of {args.vocab} ids; "
-          f"device {model.device}; torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(
+        f"model: LlamaForCausalLM from a config, {parameters:,} parameters ({args.layers} layers, hidden {args.hidden}), random weights "
+        f"(logit scale {args.logit_scale}); prompt {args.prompt_len} tokens, L={args.chunk_len}, {args.bins} action bins of {args.vocab} ids; "
+        f"device {model.device}; torch {torch.__version__}, {torch.get_num_threads()} threads"
+    )
     seconds, _, batched = interleaved(model, contexts, configs, runs, args.repeats)
     print()
     header = f"{'per chunk':<24} {'batch':>5} {'with cache':>12} {'without':>12} {'without / with':>15}"
@@ -86,8 +88,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{name:<24} {args.batch:>5} {with_ * 1e3:>9.2f} ms {without * 1e3:>9.2f} ms {without / with_:>14.2f}x")
     greedy = seconds["greedy|True"]
     print()
-    print("CAPS cost against greedy, with the cache (batch 1): "
-          + ", ".join(f"{name} {seconds[f'{name}|True'] / greedy:.2f}x" for name, _ in settings[1:]))
+    print("CAPS cost against greedy, with the cache (batch 1): " + ", ".join(f"{name} {seconds[f'{name}|True'] / greedy:.2f}x" for name, _ in settings[1:]))
     return 0
 
 

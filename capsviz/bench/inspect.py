@@ -77,7 +77,9 @@ def synthetic_events(task: str, steps: int, n_mcmc: int = 5, actions_per_chunk: 
                 state=rng.normal(size=s).astype(np.float32), ee_pos=rng.normal(size=3), body_pos=rng.normal(size=(nbody, 3)),
                 body_quat=quat / np.linalg.norm(quat, axis=1, keepdims=True), subgoal=subgoals[k], subgoal_index=k, subgoal_distance=float(rng.uniform(0, 0.3)), progress=i / steps,
             )  # fmt: skip
-    yield EpisodeEnded(episode=0, seed=seed, success=False, steps=steps, chunks=chunks, gated_chunks=chunks, proposals=chunks * n, accepted=0, changed_chunks=chunks // 2, decision_ms=0.0, wall_seconds=0.0)
+    yield EpisodeEnded(
+        episode=0, seed=seed, success=False, steps=steps, chunks=chunks, gated_chunks=chunks, proposals=chunks * n, accepted=0, changed_chunks=chunks // 2, decision_ms=0.0, wall_seconds=0.0
+    )
     env.close()
 
 

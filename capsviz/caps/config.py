@@ -102,9 +102,7 @@ class CapsConfig:
             probs = self.cut_probs
             if (isinstance(probs, (str, bytes)) or not hasattr(probs, "__iter__") or not (probs := tuple(probs))
                     or not all(_is_number(p) and p >= 0 for p in probs) or abs(sum(probs) - 1.0) > 1e-6):  # fmt: skip
-                raise CapsInputError(
-                    f"CapsConfig.cut_probs must be a sequence of non-negative numbers summing to 1 (got {self.cut_probs!r})"
-                )
+                raise CapsInputError(f"CapsConfig.cut_probs must be a sequence of non-negative numbers summing to 1 (got {self.cut_probs!r})")
             object.__setattr__(self, "cut_probs", tuple(float(p) for p in probs))
         p = self.prefetch
         if p is not None and not (_is_int(p) and p >= 1):

@@ -67,9 +67,7 @@ def decode_chunk(
     iface = prefix_interface(model, config.use_prefix_cache)
     vocab, length = model.vocab_size, model.chunk_len
     if config.cut_probs is not None and len(config.cut_probs) != length:
-        raise CapsInputError(
-            f"CapsConfig.cut_probs has {len(config.cut_probs)} entries; the model's chunk_len is {length}"
-        )
+        raise CapsInputError(f"CapsConfig.cut_probs has {len(config.cut_probs)} entries; the model's chunk_len is {length}")
     rows = _context_rows(context)
     check_system2_memory(config, rows, length, context_device(context))
     where = f"{type(model).__name__}.{'next_logits' if isinstance(iface, UncachedPrefix) else 'start/extend'}"
@@ -160,9 +158,7 @@ def _always_on(
     return seeds, metropolis_hastings(iface, state, None, first_lp, seeds, config, where, calls, decode_greedy=True)
 
 
-def _gate(
-    config: CapsConfig, base_lp: torch.Tensor, greedy: torch.Tensor, seeds: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def _gate(config: CapsConfig, base_lp: torch.Tensor, greedy: torch.Tensor, seeds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The gate on the greedy chunks: ``[B, L]`` per-token entropy and greedy log-probs, ``[B]`` gate
     value and ``[B]`` bool fired, from ``[B, L, V]`` base log-probs and ``[B, L]`` greedy tokens."""
     entropy = token_entropy(base_lp)
@@ -369,9 +365,7 @@ def _available_bytes(device: torch.device) -> int | None:
         return None
 
 
-def _resolve_seeds(
-    seeds: torch.Tensor | None, generator: torch.Generator | None, batch: int, device: torch.device
-) -> torch.Tensor:
+def _resolve_seeds(seeds: torch.Tensor | None, generator: torch.Generator | None, batch: int, device: torch.device) -> torch.Tensor:
     if seeds is None:
         return rng.draw_seeds(batch, generator, device)
     if generator is not None:

@@ -44,9 +44,7 @@ def _spec(metric: str) -> GateSpec:
     return GATES[metric]
 
 
-def calibrate_gamma(
-    gate_values: torch.Tensor | Sequence[float], target_rate: float, gate: GateMetric = "mean_entropy"
-) -> float:
+def calibrate_gamma(gate_values: torch.Tensor | Sequence[float], target_rate: float, gate: GateMetric = "mean_entropy") -> float:
     """The threshold gamma at which the gate fires on ``target_rate`` of the observed chunks.
 
     Args:
@@ -71,9 +69,7 @@ def calibrate_gamma(
     try:
         values = torch.as_tensor(gate_values, dtype=torch.float64).flatten()
     except (TypeError, ValueError, RuntimeError) as exc:
-        raise CapsInputError(
-            f"calibrate_gamma gate_values must be a tensor or a sequence of numbers (got {type(gate_values).__name__}: {exc})"
-        ) from None
+        raise CapsInputError(f"calibrate_gamma gate_values must be a tensor or a sequence of numbers (got {type(gate_values).__name__}: {exc})") from None
     if values.numel() == 0 or not bool(torch.isfinite(values).all()):
         raise CapsInputError("calibrate_gamma needs at least one gate value, all finite")
     ordered = values.sort().values

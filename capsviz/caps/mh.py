@@ -27,9 +27,7 @@ from capsviz.caps.prefetch import ProposalTree, prefetch_tree
 from capsviz.caps.stopping import chunk_lengths, stop_token_of
 
 
-def acceptance_log_ratio(
-    alpha: float, logp_new: torch.Tensor, logp_old: torch.Tensor, logq_fwd: torch.Tensor, logq_rev: torch.Tensor
-) -> torch.Tensor:
+def acceptance_log_ratio(alpha: float, logp_new: torch.Tensor, logp_old: torch.Tensor, logq_fwd: torch.Tensor, logq_rev: torch.Tensor) -> torch.Tensor:
     """log of the Metropolis-Hastings ratio for the target ``p(tau)^alpha``:
     ``alpha * (log p(new suffix) - log p(old suffix)) + log q(old | new) - log q(new | old)``.
     The shared prefix and the (state-independent) cut probability cancel."""

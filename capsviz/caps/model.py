@@ -197,9 +197,7 @@ class UncachedPrefix:
         rows = rows.to(state.prefix.device)
         return _UncachedState(index_context(state.context, rows), state.prefix[rows, :length])
 
-    def graft(
-        self, state: _UncachedState | None, rows: torch.Tensor, donor: _UncachedState, donor_rows: torch.Tensor, length: int
-    ) -> _UncachedState:
+    def graft(self, state: _UncachedState | None, rows: torch.Tensor, donor: _UncachedState, donor_rows: torch.Tensor, length: int) -> _UncachedState:
         grafted = self.fork(donor, donor_rows, length)
         if state is None:
             return grafted

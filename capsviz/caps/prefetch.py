@@ -89,6 +89,7 @@ def likely_tree(span: int, rows: int, move_rate: float) -> ProposalTree:
     ``span`` iterations, if it moves at each iteration with probability ``move_rate``: node ``(k, moved)``
     is needed with probability ``move_rate**|moved| * (1 - move_rate)**(k - |moved|)``. A node's parent
     is strictly more likely than the node, so the most likely nodes form a tree."""
+
     def likelihood(node: tuple[int, int]) -> float:
         k, moved = node
         return move_rate ** moved.bit_count() * (1.0 - move_rate) ** (k - moved.bit_count())

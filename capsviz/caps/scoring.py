@@ -24,9 +24,7 @@ def score_chunk(model: TokenModel, context: Context, tokens: torch.Tensor) -> tu
     if tokens.dtype not in (torch.int64, torch.int32, torch.int16, torch.uint8) or tokens.ndim != 2 or tokens.shape[1] != length:
         raise CapsInputError(f"score_chunk tokens must be an integer tensor [B, {length}] (got {tokens.dtype} {tuple(tokens.shape)})")
     if tokens.numel() and (int(tokens.min()) < 0 or int(tokens.max()) >= vocab):
-        raise CapsInputError(
-            f"score_chunk tokens out of range: values span [{int(tokens.min())}, {int(tokens.max())}], vocab_size is {vocab}"
-        )
+        raise CapsInputError(f"score_chunk tokens out of range: values span [{int(tokens.min())}, {int(tokens.max())}], vocab_size is {vocab}")
     where = f"{type(model).__name__} (score_chunk)"
     state, logits = iface.start(context)
     batch = tokens.shape[0]

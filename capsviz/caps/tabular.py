@@ -52,9 +52,7 @@ class TabularTokenModel:
         self._offsets = [sum(vocab**s for s in range(t)) for t in range(chunk_len + 1)]
 
     @classmethod
-    def random(
-        cls, vocab_size: int, chunk_len: int, generator: torch.Generator, scale: float = 1.5, *, stop_token: int | None = None
-    ) -> TabularTokenModel:
+    def random(cls, vocab_size: int, chunk_len: int, generator: torch.Generator, scale: float = 1.5, *, stop_token: int | None = None) -> TabularTokenModel:
         """Logits drawn i.i.d. from ``N(0, scale**2)`` for every prefix."""
         rows = sum(vocab_size**t for t in range(chunk_len))
         return cls(torch.randn(rows, vocab_size, generator=generator, dtype=torch.float64) * scale, chunk_len, stop_token)
@@ -80,9 +78,7 @@ class TabularTokenModel:
         ``eps**a / (eps**a + n_futures**(1 - a) * eps_bad**a)`` on a_good.
         """
         if not (0 < eps < 1 and 0 < eps_bad < 1 and abs(eps + eps_bad - 1) < 1e-9 and n_futures >= 2):
-            raise CapsInputError(
-                f"pivotal_window needs eps + eps_bad = 1, both in (0, 1), and n_futures >= 2 (got {eps}, {eps_bad}, {n_futures})"
-            )
+            raise CapsInputError(f"pivotal_window needs eps + eps_bad = 1, both in (0, 1), and n_futures >= 2 (got {eps}, {eps_bad}, {n_futures})")
         vocab = n_futures
         certain = [1.0] + [0.0] * (vocab - 1)
         probs: dict[tuple[int, ...], list[float]] = {(): [eps, eps_bad] + [0.0] * (vocab - 2)}
@@ -125,9 +121,7 @@ class TabularTokenModel:
         code = code // self.vocab_size ** (state.length - length)  # drop the last tokens
         return _TableState(self._offsets[length] + code, length)
 
-    def graft(
-        self, state: _TableState | None, rows: torch.Tensor, donor: _TableState, donor_rows: torch.Tensor, length: int
-    ) -> _TableState:
+    def graft(self, state: _TableState | None, rows: torch.Tensor, donor: _TableState, donor_rows: torch.Tensor, length: int) -> _TableState:
         grafted = self.fork(donor, donor_rows, length).rows
         kept = self.fork(state, rows, length).rows if state is not None else grafted[:0]
         return _TableState(torch.cat([kept, grafted]), length)

@@ -14,8 +14,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
         "bench",
         help=f"run a benchmark ({', '.join(BENCHMARKS)})",
-        description=f"Run a benchmark; it prints costs and ratios measured side by side in one run.\n\n{lines}\n\n"
-        "Arguments after NAME go to the benchmark: 'capsviz bench decoder --help'.",
+        description=f"Run a benchmark; it prints costs and ratios measured side by side in one run.\n\n{lines}\n\nArguments after NAME go to the benchmark: 'capsviz bench decoder --help'.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("name", choices=sorted(BENCHMARKS), metavar="NAME", help=", ".join(sorted(BENCHMARKS)))

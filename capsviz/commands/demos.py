@@ -20,11 +20,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, required=True, help="dataset directory (created)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first attempt; attempt i uses seed + i")
     parser.add_argument("--noise", type=float, default=0.05, help="std of the expert's action noise (actions in [-1, 1])")
-    parser.add_argument("--expert", choices=("scripted", "reactive"), default="scripted",
-                        help="scripted: the task's expert, recording its noisy actions (default); reactive (tabletop "
-                        "tasks): a memoryless expert that records its clean actions while executing noisy ones")
-    parser.add_argument("--perturb", type=float, default=0.0,
-                        help="reactive expert: per-step probability of a burst of random actions it then recovers from")
+    parser.add_argument(
+        "--expert",
+        choices=("scripted", "reactive"),
+        default="scripted",
+        help="scripted: the task's expert, recording its noisy actions (default); reactive (tabletop tasks): a memoryless expert that records its clean actions while executing noisy ones",
+    )
+    parser.add_argument("--perturb", type=float, default=0.0, help="reactive expert: per-step probability of a burst of random actions it then recovers from")
     parser.add_argument("--images", action="store_true", help="also store the top camera as observation.images.top")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists and is not empty")
     parser.set_defaults(run=run)

@@ -62,18 +62,16 @@ def run(args: argparse.Namespace) -> int:
     eps, eps_bad, n_futures = args.eps, 1.0 - args.eps, args.futures
     try:
         model = TabularTokenModel.pivotal_window(eps, eps_bad, n_futures)
-        methods = [
-            ("greedy", preset("greedy"), 0.0),
-            ("sample (T = 1)", preset("sample"), eps),
-            (f"best-of-N (N = {args.n_mcmc})", preset("best_of_n", n_mcmc=args.n_mcmc), None),
-            (f"MH alpha = 1 (N = {args.n_mcmc})", preset("mh_alpha1", n_mcmc=args.n_mcmc), eps),
-        ] + [
-            (f"CAPS alpha = {a:g} (N = {args.n_mcmc})", preset("caps_always", alpha=a, n_mcmc=args.n_mcmc), None)
-            for a in args.alphas
-        ] + [
-            (f"SMC alpha = {a:g} (K = {args.n_mcmc})", preset("smc_always", alpha=a, n_mcmc=args.n_mcmc), None)
-            for a in args.alphas
-        ]
+        methods = (
+            [
+                ("greedy", preset("greedy"), 0.0),
+                ("sample (T = 1)", preset("sample"), eps),
+                (f"best-of-N (N = {args.n_mcmc})", preset("best_of_n", n_mcmc=args.n_mcmc), None),
+                (f"MH alpha = 1 (N = {args.n_mcmc})", preset("mh_alpha1", n_mcmc=args.n_mcmc), eps),
+            ]
+            + [(f"CAPS alpha = {a:g} (N = {args.n_mcmc})", preset("caps_always", alpha=a, n_mcmc=args.n_mcmc), None) for a in args.alphas]
+            + [(f"SMC alpha = {a:g} (K = {args.n_mcmc})", preset("smc_always", alpha=a, n_mcmc=args.n_mcmc), None) for a in args.alphas]
+        )
         for _, config, _ in methods:  # refuse a budget beyond the memory before any output
             check_system2_memory(config, args.decisions, model.chunk_len, torch.device("cpu"))
     except CapsInputError as exc:
@@ -102,20 +100,29 @@ def run(args: argparse.Namespace) -> int:
             exact = 1 - (1 - eps) ** config.n_mcmc  # any a_good sample wins
         diag = decision.diagnostics
         mh = config.method == "caps"
-        rows.append((name, good, exact, float(diag.acceptance_rate.mean()) if mh else None,
-                     float(diag.moves.double().mean()) if mh else None,
-                     float(diag.distinct_chunks.double().mean()), seconds / args.decisions * 1e6,
-                     decision.model_calls))
-    print(f"{'method':<28} {'executes a_good':>15} {'exact':>7} {'acceptance':>11} {'moves':>6} {'distinct chunks':>16} "
-          f"{'us/decision':>12} {'model calls':>12}")
+        rows.append(
+            (
+                name,
+                good,
+                exact,
+                float(diag.acceptance_rate.mean()) if mh else None,
+                float(diag.moves.double().mean()) if mh else None,
+                float(diag.distinct_chunks.double().mean()),
+                seconds / args.decisions * 1e6,
+                decision.model_calls,
+            )
+        )
+    print(f"{'method':<28} {'executes a_good':>15} {'exact':>7} {'acceptance':>11} {'moves':>6} {'distinct chunks':>16} {'us/decision':>12} {'model calls':>12}")
     for name, good, exact, accept, moves, distinct, us, calls in rows:
         exact_s = f"{exact:7.3f}" if exact is not None else f"{'-':>7}"
         accept_s = f"{accept:11.2f}" if accept is not None else f"{'-':>11}"
         moves_s = f"{moves:6.2f}" if moves is not None else f"{'-':>6}"
         print(f"{name:<28} {good:15.3f} {exact_s} {accept_s} {moves_s} {distinct:16.2f} {us:12.1f} {calls:12d}")
-    print(f"\n'exact' is the long-run (stationary) probability for MH/CAPS; with N = {args.n_mcmc} steps from the greedy "
-          "warm start the chain may not have forgotten a_bad yet (the paper's finite-N sampling bias). "
-          "Raise --n-mcmc to watch it converge. Acceptance counts accepted re-proposals of the same chunk; "
-          "moves counts only the accepted proposals that changed it. SMC's 'exact' is its limit as K grows. "
-          "Model calls are batched calls per batch of decisions (each System-2 method's cost in calls).")
+    print(
+        f"\n'exact' is the long-run (stationary) probability for MH/CAPS; with N = {args.n_mcmc} steps from the greedy "
+        "warm start the chain may not have forgotten a_bad yet (the paper's finite-N sampling bias). "
+        "Raise --n-mcmc to watch it converge. Acceptance counts accepted re-proposals of the same chunk; "
+        "moves counts only the accepted proposals that changed it. SMC's 'exact' is its limit as K grows. "
+        "Model calls are batched calls per batch of decisions (each System-2 method's cost in calls)."
+    )
     return 0

@@ -17,8 +17,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
         "record",
         help="record episodes under CAPS as Rerun .rrd files (one per episode) plus results.json",
-        description="Run a policy under a decoding method and record every decision: one .rrd per episode "
-        "(see docs/recording-schema.md) and a results table (results.json, results.parquet) in --out.",
+        description="Run a policy under a decoding method and record every decision: one .rrd per episode (see docs/recording-schema.md) and a results table (results.json, results.parquet) in --out.",
     )
     add_run_options(parser, episodes_required=True)
     parser.add_argument("--out", type=Path, required=True, help="run directory (created; must be empty unless --overwrite)")

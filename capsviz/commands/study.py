@@ -19,8 +19,10 @@ from pathlib import Path
 from typing import Any
 
 QUICK_EPISODES, FULL_EPISODES = 40, 200
-QUICK_TIME = ("--quick on fork took 1.4 min on the 2-core CPU machine at load average 1 (29 arms of 40 seeds, plus 150 "
-              "greedy calibration episodes); the full run is 5x the seeds; sequential, stack and sort episodes are longer.")
+QUICK_TIME = (
+    "--quick on fork took 1.4 min on the 2-core CPU machine at load average 1 (29 arms of 40 seeds, plus 150 "
+    "greedy calibration episodes); the full run is 5x the seeds; sequential, stack and sort episodes are longer."
+)
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:

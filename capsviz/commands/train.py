@@ -25,12 +25,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3, cosine to 10%%)")
     parser.add_argument("--d-model", type=int, default=96, help="transformer width (default 96)")
     parser.add_argument("--layers", type=int, default=3, help="transformer layers (default 3)")
-    parser.add_argument("--object-absolute", action="store_true",
-                        help="object tokens also carry each object's own position, not only its offset from the end effector")
-    parser.add_argument("--object-words", action="store_true",
-                        help="object tokens also tell where the word naming the object (red for red_x) first occurs in the instruction")
-    parser.add_argument("--compact-instructions", action="store_true",
-                        help="drop the words every instruction of the task shares (a shorter sequence trains faster)")
+    parser.add_argument("--object-absolute", action="store_true", help="object tokens also carry each object's own position, not only its offset from the end effector")
+    parser.add_argument("--object-words", action="store_true", help="object tokens also tell where the word naming the object (red for red_x) first occurs in the instruction")
+    parser.add_argument("--compact-instructions", action="store_true", help="drop the words every instruction of the task shares (a shorter sequence trains faster)")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it already holds a checkpoint")
     parser.set_defaults(run=run)
     return parser
@@ -66,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
     except FileNotFoundError as exc:
         print(f"capsviz train: {exc}", file=sys.stderr)
         return 2
-    print(f"trained {report.steps} steps in {report.seconds:.0f} s: train loss {report.train_loss:.4f}, "
-          f"validation loss {report.val_loss:.4f}, validation token accuracy {report.val_token_accuracy:.3f}")
+    print(
+        f"trained {report.steps} steps in {report.seconds:.0f} s: train loss {report.train_loss:.4f}, validation loss {report.val_loss:.4f}, validation token accuracy {report.val_token_accuracy:.3f}"
+    )
     print(report.path)
     return 0

@@ -60,10 +60,7 @@ class SceneCheck:
         problems = ([f"it has no {', '.join(self.missing)}"] if self.missing else []) + self.wrong
         if not problems:
             return None
-        return SceneError(
-            f"scene {scene_file} cannot run task {task!r}: {'; '.join(problems)} "
-            f"(a task's scene must keep the bundled scene's named parts; see {bundled})"
-        )
+        return SceneError(f"scene {scene_file} cannot run task {task!r}: {'; '.join(problems)} (a task's scene must keep the bundled scene's named parts; see {bundled})")
 
 
 @dataclass(frozen=True)
@@ -160,9 +157,7 @@ class CapsEnv(gymnasium.Env[Obs, np.ndarray], abc.ABC):
         self.ending: EndReason | None = None
         """Why the current episode ended; None while it runs (also in the last step's ``info["end_reason"]``)."""
         self._renderer: mujoco.Renderer | None = None
-        spaces: dict[str, gymnasium.spaces.Space[Any]] = {
-            "state": gymnasium.spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32)
-        }
+        spaces: dict[str, gymnasium.spaces.Space[Any]] = {"state": gymnasium.spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32)}
         if render_camera:
             spaces["image"] = gymnasium.spaces.Box(0, 255, (*image_size, 3), np.uint8)
         self.observation_space = gymnasium.spaces.Dict(spaces)

@@ -32,9 +32,7 @@ def _instruction(first: tuple[str, str], second: tuple[str, str]) -> str:
 
 # instruction -> ((block index, bin name), (block index, bin name)), in order
 _SPECS: dict[str, tuple[tuple[int, str], tuple[int, str]]] = {
-    _instruction((BLOCKS[a], bin_a), (BLOCKS[b], bin_b)): ((a, bin_a), (b, bin_b))
-    for a, b in itertools.permutations(range(len(BLOCKS)), 2)
-    for bin_a, bin_b in itertools.product(BINS, repeat=2)
+    _instruction((BLOCKS[a], bin_a), (BLOCKS[b], bin_b)): ((a, bin_a), (b, bin_b)) for a, b in itertools.permutations(range(len(BLOCKS)), 2) for bin_a, bin_b in itertools.product(BINS, repeat=2)
 }
 
 
@@ -70,11 +68,7 @@ class SequentialEnv(TabletopEnv):
 
     @property
     def subgoals(self) -> tuple[str, ...]:
-        return tuple(
-            name
-            for block, bin_name in self.spec
-            for name in (f"grasp {BLOCKS[block]}", f"put {BLOCKS[block]} in {bin_name} bin")
-        )
+        return tuple(name for block, bin_name in self.spec for name in (f"grasp {BLOCKS[block]}", f"put {BLOCKS[block]} in {bin_name} bin"))
 
     def _reset_scene(self, rng: np.random.Generator) -> None:
         self._place_gripper(rng)

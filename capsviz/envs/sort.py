@@ -35,10 +35,7 @@ def _instruction(stages: tuple[tuple[int, str], ...]) -> str:
 
 # instruction -> ((block index, bin name), ...), three stages in order
 _SPECS: dict[str, tuple[tuple[int, str], ...]] = {
-    _instruction(stages): stages
-    for order in itertools.permutations(range(len(BLOCKS)))
-    for bins in itertools.product(BINS, repeat=len(BLOCKS))
-    for stages in [tuple(zip(order, bins, strict=True))]
+    _instruction(stages): stages for order in itertools.permutations(range(len(BLOCKS))) for bins in itertools.product(BINS, repeat=len(BLOCKS)) for stages in [tuple(zip(order, bins, strict=True))]
 }
 
 

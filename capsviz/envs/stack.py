@@ -19,10 +19,7 @@ TIPPED_COS = float(np.cos(np.radians(20.0)))  # a block whose up axis leans more
 PUSHED_M = 0.02  # m the bottom block may be pushed from where it started before the tower counts as knocked
 
 # instruction -> (top block index, bottom block index)
-_SPECS: dict[str, tuple[int, int]] = {
-    f"stack the {BLOCKS[top]} block on the {BLOCKS[bottom]} block": (top, bottom)
-    for top, bottom in itertools.permutations(range(len(BLOCKS)), 2)
-}
+_SPECS: dict[str, tuple[int, int]] = {f"stack the {BLOCKS[top]} block on the {BLOCKS[bottom]} block": (top, bottom) for top, bottom in itertools.permutations(range(len(BLOCKS)), 2)}
 
 
 class StackEnv(TabletopEnv):

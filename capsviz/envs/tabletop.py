@@ -103,9 +103,7 @@ def _xyz(v: np.ndarray) -> tuple[float, float, float]:
     return (float(v[0]), float(v[1]), float(v[2]))
 
 
-def sample_block_xy(
-    rng: np.random.Generator, low: tuple[float, float], high: tuple[float, float], count: int, spacing: float
-) -> np.ndarray:
+def sample_block_xy(rng: np.random.Generator, low: tuple[float, float], high: tuple[float, float], count: int, spacing: float) -> np.ndarray:
     """``[count, 2]`` positions (m) uniform in the box ``low..high``, pairwise at least ``spacing`` apart."""
     while True:
         xy = rng.uniform(low, high, (count, 2))

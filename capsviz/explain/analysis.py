@@ -291,8 +291,7 @@ def _system2_config(method: str, config: CapsConfig) -> tuple[CapsConfig, str]:
     return config.with_(gate="always"), f"{method} with the gate forced open"
 
 
-def _decide_at(policy, rec: Recorded, chunks: list[ChunkDecided], states: np.ndarray, config: CapsConfig, samples: int,
-               salt: str, batch_size: int) -> list[list[ChunkDecided]]:
+def _decide_at(policy, rec: Recorded, chunks: list[ChunkDecided], states: np.ndarray, config: CapsConfig, samples: int, salt: str, batch_size: int) -> list[list[ChunkDecided]]:
     """Per chunk, ``samples`` decisions of ``config`` at its recorded observation, seeded per branch."""
     rows = [(pos, i) for pos in range(len(chunks)) for i in range(samples)]
     out: list[list[ChunkDecided]] = [[] for _ in chunks]
@@ -311,9 +310,7 @@ def _distinct_alternatives(c: ChunkDecided) -> dict[str, tuple[np.ndarray, Chunk
     """The greedy chunk and the recorded proposals that differ from the executed chunk and from each other."""
     seen = {c.tokens.tobytes()}
     out: dict[str, tuple[np.ndarray, ChunkDecided]] = {}
-    for label, tokens, make in [("greedy", c.greedy_tokens, lambda: greedy_chunk(c))] + [
-        (f"proposal {i}", c.proposals[i], lambda i=i: proposal_chunk(c, i)) for i in range(len(c.cut))
-    ]:
+    for label, tokens, make in [("greedy", c.greedy_tokens, lambda: greedy_chunk(c))] + [(f"proposal {i}", c.proposals[i], lambda i=i: proposal_chunk(c, i)) for i in range(len(c.cut))]:
         if tokens.tobytes() not in seen:
             seen.add(tokens.tobytes())
             out[label] = (tokens, make())

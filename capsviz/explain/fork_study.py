@@ -93,8 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
         print(json.dumps(row), file=log or sys.stderr, flush=True)
     places = Counter(r.get("place", "none") for r in rows)
-    print(f"{len(rows)} failed {args.method} fork episodes (seeds 0..{seed}), S = {args.samples}, "
-          f"{time.perf_counter() - start:.0f} s")
+    print(f"{len(rows)} failed {args.method} fork episodes (seeds 0..{seed}), S = {args.samples}, {time.perf_counter() - start:.0f} s")
     for place, n in places.most_common():
         at = [r for r in rows if r.get("place", "none") == place]
         fires = sum(bool(r.get("gate_fires")) for r in at)

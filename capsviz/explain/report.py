@@ -134,8 +134,7 @@ def plot(x: Explanation, path: Path) -> Path:
         top.annotate(f"pivotal: chunk {x.pivotal_chunk.chunk}", (x.pivotal_chunk.step, 1.0), color="tab:red")
     top.legend(loc="upper right", fontsize=8)
     bottom.legend(loc="upper right", fontsize=8)
-    top.set_title(f"{x.task} seed {x.seed} ({x.method}): explain, {x.samples} samples per chunk, "
-                  f"{len(x.chunks)} of {x.total_chunks} chunks probed")
+    top.set_title(f"{x.task} seed {x.seed} ({x.method}): explain, {x.samples} samples per chunk, {len(x.chunks)} of {x.total_chunks} chunks probed")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

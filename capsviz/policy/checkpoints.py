@@ -97,14 +97,8 @@ def check_policy_task(policy, task: str, folder: str | Path) -> None:  # policy:
     if config.task != task:
         raise CheckpointTaskError(f"checkpoint {folder} was trained for task {config.task!r}, not {task!r}; {fix}")
     if (config.state_dim, config.action_dim) != (env.state_dim, env.action_dim):
-        raise CheckpointTaskError(
-            f"checkpoint {folder} takes {config.state_dim} state and {config.action_dim} action dimensions, task "
-            f"{task!r} has {env.state_dim} and {env.action_dim}; {fix}"
-        )
+        raise CheckpointTaskError(f"checkpoint {folder} takes {config.state_dim} state and {config.action_dim} action dimensions, task {task!r} has {env.state_dim} and {env.action_dim}; {fix}")
     tokenizer = policy.instruction_tokenizer
     longest = max(env.INSTRUCTIONS, key=lambda text: len(tokenizer.words_of(text)))
     if len(tokenizer.words_of(longest)) > tokenizer.max_len:
-        raise CheckpointTaskError(
-            f"checkpoint {folder} reads instructions of at most {tokenizer.max_len} words, task {task!r} has "
-            f"{longest!r}; {fix}"
-        )
+        raise CheckpointTaskError(f"checkpoint {folder} reads instructions of at most {tokenizer.max_len} words, task {task!r} has {longest!r}; {fix}")

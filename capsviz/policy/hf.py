@@ -142,9 +142,7 @@ class CausalLMTokenModel:
         kept = self.fork(state, rows, length)
         if kept.prompt_mask.shape[1] != grafted.prompt_mask.shape[1]:
             raise CapsInputError("CausalLMTokenModel.graft: the two states hold prompts of different widths")
-        layers = [
-            (torch.cat([a.keys, b.keys]), torch.cat([a.values, b.values])) for a, b in zip(kept.past.layers, grafted.past.layers, strict=True)
-        ]
+        layers = [(torch.cat([a.keys, b.keys]), torch.cat([a.values, b.values])) for a, b in zip(kept.past.layers, grafted.past.layers, strict=True)]
         return CausalLMCache(
             DynamicCache(layers), torch.cat([kept.prompt_mask, grafted.prompt_mask]),
             torch.cat([kept.next_position, grafted.next_position]), length,
@@ -161,7 +159,4 @@ def _check_full_attention(past: object) -> None:
     layers = getattr(past, "layers", None)
     if not isinstance(past, DynamicCache) or not layers or any(type(layer) is not DynamicLayer for layer in layers):
         kinds = sorted({type(layer).__name__ for layer in layers or []}) or [type(past).__name__]
-        raise CapsInputError(
-            f"CausalLMTokenModel's prefix cache needs a DynamicCache of full-attention layers (the model returned {', '.join(kinds)}); "
-            "decode with CapsConfig(use_prefix_cache=False)"
-        )
+        raise CapsInputError(f"CausalLMTokenModel's prefix cache needs a DynamicCache of full-attention layers (the model returned {', '.join(kinds)}); decode with CapsConfig(use_prefix_cache=False)")

@@ -93,9 +93,7 @@ class _Block(nn.Module):
         b, t, d = x.shape
         return x.view(b, t, self.n_heads, d // self.n_heads).transpose(1, 2)
 
-    def forward(
-        self, x: torch.Tensor, past: tuple[torch.Tensor, torch.Tensor, int] | None, attn_mask: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, past: tuple[torch.Tensor, torch.Tensor, int] | None, attn_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """x: ``[B, T, D]`` new positions; past: cached ``(k, v, n)`` buffers with n positions filled, to
         which the new keys and values are written in place; attn_mask: ``[B, 1, T, n + T]``, bool (True =
         may attend) or an additive float bias. Returns the output and the keys and values so far."""
@@ -173,9 +171,7 @@ class ActionTokenTransformer(nn.Module):
             prev = self.token_emb(tokens)
         return prev + self.chunk_pos[start : start + t]
 
-    def _run(
-        self, x: torch.Tensor, pad: torch.Tensor, past: KVCache | None
-    ) -> tuple[torch.Tensor, list[torch.Tensor], list[torch.Tensor]]:
+    def _run(self, x: torch.Tensor, pad: torch.Tensor, past: KVCache | None) -> tuple[torch.Tensor, list[torch.Tensor], list[torch.Tensor]]:
         """Run new positions ``x`` ``[B, T, D]`` after ``past`` (or from scratch); causal, padding masked."""
         b, t, _ = x.shape
         if past is not None and t == 1:  # one new query attends every cached position: padding only

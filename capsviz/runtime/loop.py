@@ -271,8 +271,7 @@ class ControlLoop:
         return end
 
 
-def decision_events(policy, decision: ChunkDecision, config: CapsConfig, *, episode: int, step: int, chunk: int,
-                    seeds: Sequence[int]) -> list[ChunkDecided]:  # policy: CapsTokenPolicy
+def decision_events(policy, decision: ChunkDecision, config: CapsConfig, *, episode: int, step: int, chunk: int, seeds: Sequence[int]) -> list[ChunkDecided]:  # policy: CapsTokenPolicy
     """One ``ChunkDecided`` per item of a batched ``decision`` (made with ``seeds``), as the loop emits them
     but without a MuJoCo state: the decisions to execute later through ``ControlLoop(scripts=...)``."""
     tokenizer = policy.action_tokenizer

@@ -193,7 +193,11 @@ def ee_point(physics: Physics, data: mujoco.MjData) -> tuple[np.ndarray, int]:
 
 
 def lookahead(
-    physics: Physics | _HasPhysics, data: mujoco.MjData, chunks: np.ndarray, *, bodies: bool = False,
+    physics: Physics | _HasPhysics,
+    data: mujoco.MjData,
+    chunks: np.ndarray,
+    *,
+    bodies: bool = False,
     horizon: int | None = None,
 ) -> LookaheadResult:
     """One-off ``Lookahead(physics)(data, chunks, ...)``; keep a ``Lookahead`` to reuse its scratch."""

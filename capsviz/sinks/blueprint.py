@@ -23,15 +23,13 @@ def build_blueprint(*, cameras: bool = False) -> rrb.Blueprint:
                                    f"chunk, then its last action held to {GHOST_HORIZON} steps)",
                               origin=s.WORLD, contents=[f"{s.WORLD}/**"])  # fmt: skip
     signals = rrb.Vertical(
-        rrb.TimeSeriesView(name="Entropy per token (nats) vs gate and gamma", origin="/caps",
-                           contents=[f"{s.ENTROPY}/**", s.ENTROPY, s.GATE_VALUE, s.GAMMA]),  # fmt: skip
+        rrb.TimeSeriesView(name="Entropy per token (nats) vs gate and gamma", origin="/caps", contents=[f"{s.ENTROPY}/**", s.ENTROPY, s.GATE_VALUE, s.GAMMA]),  # fmt: skip
         rrb.TimeSeriesView(name="Gate decision (0 = System 1, 1 = System 2)", origin=s.GATE_SYSTEM),
         rrb.TimeSeriesView(name="Task progress", origin="/task", contents=[s.PROGRESS, s.SUBGOAL_DISTANCE, s.SUCCESS]),
         name="Decisions",
     )
     system2 = rrb.Vertical(
-        rrb.TimeSeriesView(name="System 2: acceptance probability, log-probs",
-                           origin="/caps/system2", contents=[s.ACCEPT_PROB, s.LOGP, s.ACCEPTED]),  # fmt: skip
+        rrb.TimeSeriesView(name="System 2: acceptance probability, log-probs", origin="/caps/system2", contents=[s.ACCEPT_PROB, s.LOGP, s.ACCEPTED]),  # fmt: skip
         rrb.DataframeView(name="System 2 proposals", origin=s.PROPOSAL),
         name="System 2",
     )

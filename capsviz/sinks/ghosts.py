@@ -69,4 +69,3 @@ class GhostPaths:
             env = make_env(key[0], scene=key[1])
             self._lookers[key] = Lookahead(env) if env.physics is not None else None
         return self._lookers[key]
-

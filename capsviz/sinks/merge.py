@@ -69,6 +69,7 @@ def merge_recordings(a: Path, b: Path, out: Path) -> dict[str, Any]:
 
 def _prefixed(stream: Any, prefix: str) -> Any:
     """``stream`` without its properties (the merged recording has its own), every entity under ``prefix``."""
+
     def move(chunk: Any) -> list[Any]:
         path = chunk.entity_path
         if path.startswith(PROPERTIES_PREFIX) or path.startswith("/__"):

@@ -200,11 +200,7 @@ class ProcessSink:
 
     def __call__(self, event: Event) -> None:
         self._pending.append(event)
-        if (
-            isinstance(event, EpisodeEnded)
-            or len(self._pending) >= self._batch_events
-            or time.monotonic() - self._last_send >= _BATCH_SECONDS
-        ):
+        if isinstance(event, EpisodeEnded) or len(self._pending) >= self._batch_events or time.monotonic() - self._last_send >= _BATCH_SECONDS:
             self._send_pending()
 
     def close(self, reason: str = "interrupted") -> None:

@@ -64,8 +64,7 @@ class RunRecorder:
             blueprint.save(rec, self.out / episode_file(e.episode))
             return rec
 
-        sink: Any = RerunSink(open_recording, run_id=self.run_id, flush_seconds=1.0, background_flush=True,
-                              properties=self.properties, storage=self.out)
+        sink: Any = RerunSink(open_recording, run_id=self.run_id, flush_seconds=1.0, background_flush=True, properties=self.properties, storage=self.out)
         if self.results is not None:  # go on with the table on disk (made again after a recording process died)
             table = ResultsFile.read(self.out) if (self.out / RESULTS_JSON).is_file() else ResultsFile(self.out, dict(self.results))
             sink = ResultsTable(sink, table)

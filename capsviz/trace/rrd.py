@@ -288,8 +288,7 @@ def _read_prefix(path: Path, error: Exception) -> tuple[list[Any], Any]:
             reader = RrdReader(tmp)
             return reader.recordings(), reader.stream().collect()
         except (RuntimeError, ValueError) as exc:
-            raise RecordingError(f"{path}: cut short before any recording data was flushed ({_first_line(exc)}); "
-                                 "nothing to recover") from None
+            raise RecordingError(f"{path}: cut short before any recording data was flushed ({_first_line(exc)}); nothing to recover") from None
     finally:
         os.unlink(tmp)
 

@@ -166,6 +166,7 @@ class TraceView:
         self.on_change: list[Callable[[], None]] = []
         """Called after every ``show`` (the apps refresh their own panels)."""
         s = server.scene
+
         def lines(name: str, color: tuple[int, int, int], px: float) -> viser.LineSegmentsHandle:
             return s.add_line_segments(f"{root}/{name}", np.zeros((1, 2, 3)), color, thickness=px, thickness_units="screen",
                                        visible=False)  # fmt: skip
@@ -556,7 +557,8 @@ class TraceView:
         last = chunks[-1] if chunks else None
         method, _ = self.method_at(None)
         lines = [
-            f"**{st.task}** · {method} · seed {st.seed}" + (f" (started as {st.method})" if method != st.method else "")
+            f"**{st.task}** · {method} · seed {st.seed}"
+            + (f" (started as {st.method})" if method != st.method else "")
             + (f" · **{self.pending_method}** from the next chunk" if self.pending_method not in (None, method) and not trace.finished else ""),
             f"*{st.instruction}*",
             f"step **{self.step + 1}** / {trace.n_steps}" + ("" if trace.finished else " (running)"),
