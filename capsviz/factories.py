@@ -9,7 +9,9 @@ without MuJoCo ``model``/``data`` gets the same one-line ``FactoryError`` everyw
 from __future__ import annotations
 
 import importlib
+import os
 import re
+import sys
 from collections.abc import Callable
 from typing import Any
 
@@ -30,11 +32,13 @@ def resolve_factory(spec: str, flag: str) -> Callable[[], Any]:
     if not is_factory_spec(spec):
         raise FactoryError(f"{flag} {spec!r} is not of the form module:factory (e.g. my_robot.envs:make_env)")
     module_name, attribute = spec.split(":")
+    if "" not in sys.path and os.getcwd() not in sys.path:  # the console script lacks it; `python -m` has it
+        sys.path.insert(0, os.getcwd())
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as exc:
         missing = f"module {exc.name!r} is not installed" if exc.name != module_name else f"no module {module_name!r}"
-        raise FactoryError(f"{flag} {spec}: {missing} on the Python path; install it or run from its directory") from None
+        raise FactoryError(f"{flag} {spec}: {missing} on the Python path or in {os.getcwd()}; install it, or run from the directory that holds it") from None
     except Exception as exc:  # noqa: BLE001 - the user's module raised while importing: say what, in one line
         raise FactoryError(f"{flag} {spec}: importing {module_name} failed: {_first_line(exc)}") from None
     target: Any = module

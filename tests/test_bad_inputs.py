@@ -134,6 +134,8 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("record-episodes-0", ["record", "--task", "fork", "--episodes", "0", "--out", "{new}"]),
     ("record-episodes-huge", ["record", "--task", "fork", "--episodes", BIG, "--out", "{new}"]),
     ("record-seed-negative", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--seed", "-1"]),
+    ("record-threads-0", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--threads", "0"]),
+    ("record-ghost-horizon-no-lookahead", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--ghost-horizon", "16", "--no-lookahead"]),
     ("record-ghost-horizon-0", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--ghost-horizon", "0"]),
     ("record-ghost-horizon-with-ray", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--ghost-horizon", "16", "--backend", "ray"]),
     ("record-seed-overflows", ["record", "--task", "fork", "--episodes", "2", "--out", "{new}", "--seed", INT64_MAX]),

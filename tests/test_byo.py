@@ -337,3 +337,17 @@ def test_a_recorder_with_connect_streams_the_episode_to_a_running_rerun_viewer(t
     finally:
         os.killpg(viewer.pid, signal.SIGTERM)  # the wrapper and the viewer it started
         viewer.wait(timeout=60)
+
+
+def test_the_readme_command_finds_a_factory_in_the_current_directory_through_the_console_script(tmp_path: Path) -> None:
+    """``capsviz record --env ... --policy examples.gym_token_policy:...`` from the repository root, as the README
+    runs it: the console script (unlike ``python -m``) does not put the current directory on the path itself."""
+    script = Path(sys.executable).parent / "capsviz"
+    if not script.exists():
+        pytest.skip("no capsviz console script beside this Python")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"OMP_NUM_THREADS": "1"}
+    done = subprocess.run([str(script), "record", "--env", "Reacher-v5", "--policy", "examples.gym_token_policy:make_reacher_policy",
+                           "--episodes", "1", "--gamma", "0.5", "--out", str(tmp_path / "reacher"), "--quiet"],
+                          cwd=REPO, env=env, capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert len(read_run(tmp_path / "reacher")) == 1

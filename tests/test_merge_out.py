@@ -48,7 +48,7 @@ def _views(path: Path) -> list[tuple[str, str, list[str]]]:
 
 def test_merge_out_holds_both_runs_under_prefixes_with_a_side_by_side_blueprint(two_runs: tuple[Path, Path], tmp_path: Path) -> None:
     a, b = two_runs
-    out = tmp_path / "compare.rrd"
+    out = tmp_path / "new folder" / "compare.rrd"  # a folder that does not exist yet is made
     assert main(["inspect", str(a), str(b), "--merge-out", str(out)]) == 0
     assert subprocess.run([RERUN, "rrd", "verify", str(out)], capture_output=True).returncode == 0
     merged = _entity_paths(out)
@@ -69,7 +69,7 @@ def test_merge_out_holds_both_runs_under_prefixes_with_a_side_by_side_blueprint(
     assert sources["a"]["method"] == "greedy" and sources["b"]["method"] == "caps"
 
 
-@pytest.mark.parametrize("case", ["three-paths", "exists", "not-rrd-name"])
+@pytest.mark.parametrize("case", ["three-paths", "exists", "not-rrd-name", "missing-input"])
 def test_merge_out_refuses_bad_inputs_with_one_line(two_runs: tuple[Path, Path], tmp_path: Path, case: str,
                                                      capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
     a, b = two_runs
@@ -77,7 +77,11 @@ def test_merge_out_refuses_bad_inputs_with_one_line(two_runs: tuple[Path, Path],
     if case == "exists":
         out.write_bytes(b"earlier")
     paths = [str(a), str(b), str(a)] if case == "three-paths" else [str(a), str(b)]
+    if case == "missing-input":
+        paths[1] = str(tmp_path / "nope.rrd")
     assert main(["inspect", *paths, "--merge-out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--merge-out" in err[0]
+    if case == "missing-input":
+        assert "nope.rrd does not exist" in err[0]
     assert (out.read_bytes() == b"earlier") if case == "exists" else not out.exists()

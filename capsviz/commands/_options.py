@@ -91,6 +91,9 @@ def add_run_options(
     parser.add_argument("--trigger-rate", type=float, default=0.25, metavar="RATE",
                         help="target trigger rate of the gamma calibration, in (0, 1) (default 0.25)")  # fmt: skip
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="policy device (default cpu)")
+    parser.add_argument("--threads", type=int, default=1, metavar="N",
+                        help="torch threads of the policy on the CPU (default 1: the policies are small, and more threads "
+                             "contend with the recording process and other jobs)")  # fmt: skip
 
 
 def check_run_options(args: argparse.Namespace) -> None:
@@ -102,6 +105,8 @@ def check_run_options(args: argparse.Namespace) -> None:
     if args.gate is not None and args.gate not in GATE_METRICS:
         raise OptionError(f"unknown gate {args.gate!r}; choose from {', '.join(GATE_METRICS)}")
     check_episodes(args.episodes, args.seed)
+    if not 1 <= getattr(args, "threads", 1) <= (os.cpu_count() or 1) * 4:
+        raise OptionError(f"--threads must be in 1..{(os.cpu_count() or 1) * 4} (this machine has {os.cpu_count()} CPUs), got {args.threads}")
     if args.n_mcmc is not None and not 0 <= args.n_mcmc <= MAX_N_MCMC:
         raise OptionError(f"--n-mcmc must be in 0..{MAX_N_MCMC:,} (System 2 keeps every iteration of every gated "
                           f"chunk in memory), got {args.n_mcmc}")  # fmt: skip
@@ -312,6 +317,9 @@ def load_run(args: argparse.Namespace) -> tuple[Path | None, Any]:
     from capsviz.policy.checkpoints import CheckpointError, load_policy
     from capsviz.sim import SceneError
 
+    import torch
+
+    torch.set_num_threads(getattr(args, "threads", 1))
     try:
         scene = None if args.scene is None else check_scene(args.task, args.scene)
         if args.policy is not None and is_factory_spec(args.policy):

@@ -204,8 +204,10 @@ def _merge(args: argparse.Namespace) -> int:
     """``--merge-out``: both recordings in one file (``capsviz.sinks.merge``); checked before anything is read."""
     from capsviz.commands._options import OptionError, check_output_file
 
-    if len(args.paths) != 2 or not all(p.is_file() and p.suffix == ".rrd" for p in args.paths):
-        return fail(f"--merge-out needs exactly two .rrd files, got {' '.join(map(str, args.paths))}")
+    if len(args.paths) != 2 or not all(p.suffix == ".rrd" and not p.is_dir() for p in args.paths):
+        return fail(f"--merge-out needs exactly two .rrd files (one episode each), got {' '.join(map(str, args.paths))}")
+    if missing := [p for p in args.paths if not p.is_file()]:
+        return fail(f"--merge-out: {missing[0]} does not exist")
     out = args.merge_out
     if out.exists() or out.is_symlink():
         return fail(f"--merge-out {out} exists; give a new file name (it is never overwritten)")
@@ -219,11 +221,14 @@ def _merge(args: argparse.Namespace) -> int:
     from capsviz.trace.rrd import RecordingError
 
     try:
+        out.parent.mkdir(parents=True, exist_ok=True)
         sources = merge_recordings(args.paths[0], args.paths[1], out)
     except RecordingError as exc:
         return fail(str(exc))
     except OSError as exc:
         return fail(f"cannot write --merge-out {out}: {exc.strerror or exc}")
+    except RuntimeError as exc:  # rerun's file sink: the file could not be made
+        return fail(f"cannot write --merge-out {out}: {str(exc).splitlines()[0]}")
     a, b = (sources[p.strip("/")] for p in PREFIXES)
     print(f"{out}: {a['name']} under {PREFIXES[0]}, {b['name']} under {PREFIXES[1]}; open it with: rerun {out}")
     return 0

@@ -53,6 +53,8 @@ def run(args: argparse.Namespace) -> int:
     check_run_options(args)
     if args.ghost_horizon is not None and args.ghost_horizon < 1:
         raise OptionError(f"--ghost-horizon must be at least 1 control step, got {args.ghost_horizon}")
+    if args.ghost_horizon is not None and args.no_lookahead:
+        raise OptionError("--ghost-horizon with --no-lookahead: there are no ghost paths to extend; drop one of them")
     if args.ghost_horizon is not None and backend is not None:
         raise OptionError("--ghost-horizon applies to the local backend only; drop it with --backend ray (its ghost paths cover the chunk)")
     config = build_config(args, args.method)
