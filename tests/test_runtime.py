@@ -67,7 +67,7 @@ def test_a_chunk_whose_gate_did_not_fire_has_empty_system2_fields_of_the_same_dt
 
 
 def test_ghost_paths_rolled_out_from_the_attached_states_are_the_loops_own(fork_policy) -> None:
-    """A sink stage (in the recording process) computes the same ghost paths as the loop itself."""
+    """A sink stage (in the recording process) computes the same ghost paths as the loop itself, at the same horizon."""
     import numpy as np
 
     from capsviz.sinks import GhostPaths
@@ -75,7 +75,7 @@ def test_ghost_paths_rolled_out_from_the_attached_states_are_the_loops_own(fork_
     config = preset("caps", gamma=0.0, n_mcmc=3)
     in_loop, staged, raw = [], [], []
     run_episodes("fork", fork_policy, config, [2], sinks=[in_loop.append], lookahead=True)
-    run_episodes("fork", fork_policy, config, [2], sinks=[raw.append, GhostPaths(staged.append)])
+    run_episodes("fork", fork_policy, config, [2], sinks=[raw.append, GhostPaths(staged.append, GHOST_HORIZON)])
     ours = [e for e in in_loop if isinstance(e, ChunkDecided)]
     theirs = [e for e in staged if isinstance(e, ChunkDecided)]
     assert len(ours) == len(theirs) > 0
