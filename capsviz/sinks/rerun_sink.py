@@ -197,11 +197,13 @@ def _disconnect(rec: rr.RecordingStream, storage: Path | None) -> None:
         finally:
             done.set()
 
-    threading.Thread(target=run, name="capsviz-rerun-disconnect", daemon=True).start()
+    closer = threading.Thread(target=run, name="capsviz-rerun-disconnect", daemon=True)
+    closer.start()
     while not done.wait(_DISCONNECT_POLL_SECONDS):
         stat = os.statvfs(storage)
         if stat.f_bavail * stat.f_frsize < _FULL_DISK_BYTES:
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC) + " (a recording could not be completed)", str(storage))
+    closer.join()  # gone before the caller counts threads: a finished episode leaves none behind
     if failed:
         raise failed[0]
 
