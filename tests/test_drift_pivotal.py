@@ -151,3 +151,22 @@ def test_the_drift_study_scores_its_log_again_and_refuses_bad_options_with_one_l
         err = capsys.readouterr().err.strip()
         assert exit_.value.code == 2 and len(err.splitlines()) == 1 and "error:" in err, err
     assert log.read_bytes() == before
+
+
+def test_the_drift_study_resumed_from_a_cut_log_ends_where_one_uninterrupted_run_ends(tmp_path: Path, capsys) -> None:
+    from capsviz.explain.drift_study import main
+
+    pivots = tmp_path / "pivots.jsonl"
+    pivots.write_text("".join(json.dumps({"seed": s, "pivotal": 0}) + "\n" for s in range(12)))
+    common = ["--task", "fork", "--seeds", "12", "--batch", "4", "--pivots", str(pivots)]
+    whole, cut = tmp_path / "whole.jsonl", tmp_path / "cut.jsonl"
+    assert main([*common, "--failures", "3", "--log", str(whole)]) == 0
+    assert main([*common, "--failures", "1", "--log", str(cut)]) == 0
+    capsys.readouterr()
+    assert main([*common, "--failures", "3", "--log", str(cut), "--resume"]) == 0
+    out = capsys.readouterr()
+    assert cut.read_text() == whole.read_text() and len(whole.read_text().splitlines()) == 3
+    assert "--resume: 1 failed episodes" in out.err and "3 failed episodes" in out.out
+    with pytest.raises(SystemExit) as exit_:
+        main([*common, "--resume", "--log", str(tmp_path / "none.jsonl")])
+    assert exit_.value.code == 2 and "--resume continues a --log file" in capsys.readouterr().err

@@ -17,7 +17,7 @@ An event **hits** when its first step is within ``WINDOW_STEPS`` steps of the pi
 Precision: hitting events / all events, over the episodes that have a pivotal window. Recall: those
 episodes with at least one hitting event / all of them. ``--log`` writes one JSON line per failed episode
 (seed, end reason, pivotal step, each detector's event steps); ``--score LOG`` scores such a file again
-(also one cut short).
+(also one cut short); ``--resume`` continues one cut short, from the seed after its last episode.
 """
 
 from __future__ import annotations
@@ -98,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch", type=int, default=50)
     parser.add_argument("--log", type=Path, default=None, help="write one JSON line per failed episode here")
     parser.add_argument("--score", type=Path, default=None, metavar="LOG", help="only score a --log file again")
+    parser.add_argument("--resume", action="store_true", help="continue the --log file: its episodes count, seeds start after its last one")
     args = parser.parse_args(argv)
     if args.score is not None:
         if not args.score.is_file():
@@ -108,8 +109,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.seeds < 1 or (args.failures is not None and args.failures < 1) or not 1 <= args.samples <= 10_000 or args.batch < 1:
         parser.error("--seeds, --failures, --samples and --batch must be positive (--samples at most 10000)")
-    if args.log is not None and args.log.exists():
-        parser.error(f"--log {args.log} exists; pass a new file")
+    if args.resume and (args.log is None or not args.log.is_file()):
+        parser.error("--resume continues a --log file: pass --log FILE of an earlier run")
+    if args.log is not None and args.log.exists() and not args.resume:
+        parser.error(f"--log {args.log} exists; pass a new file, or --resume to continue it")
     if args.pivots is not None and not args.pivots.is_file():
         parser.error(f"--pivots {args.pivots}: no such file")
 
@@ -135,10 +138,20 @@ def main(argv: list[str] | None = None) -> int:
     policy = load_policy(args.task)
     scene = make_env(args.task).scene_file
     wanted = args.failures or args.seeds
-    log = args.log.open("w") if args.log is not None else None
     rows: dict[str, list[tuple[int, list[int]]]] = {name: [] for name in DETECTORS}
-    unexplained, failed, reasons, ran = [], 0, collections.Counter(), 0
-    for first in range(0, args.seeds, args.batch):
+    unexplained, failed, reasons, ran, start = [], 0, collections.Counter(), 0, 0
+    if args.resume:
+        # The log holds the first failures in seed order, so the seeds after its last one are all still to run.
+        earlier = [json.loads(line) for line in args.log.read_text().splitlines() if line.strip()]
+        for row in earlier:
+            reasons[row["end_reason"].split("@")[0]] += 1
+            for name in DETECTORS if row.get("pivotal_step") is not None else ():
+                rows[name].append((row["pivotal_step"], row[name]))
+        failed, start = len(earlier), max((row["seed"] for row in earlier), default=-1) + 1
+        ran = start
+        print(f"--resume: {failed} failed episodes in {args.log}; running seeds from {start}", file=sys.stderr)
+    log = args.log.open("a" if args.resume else "w") if args.log is not None else None
+    for first in range(start, args.seeds, args.batch):
         if failed >= wanted:
             break
         seeds = list(range(first, min(first + args.batch, args.seeds)))
