@@ -1,10 +1,12 @@
-"""``capsviz.sinks.batches``: a batch of trace events crosses ``ProcessSink``'s pipe as columns and comes
-back as the same events, in the same order, with the same types, shapes and dtypes."""
+"""``capsviz.trace.batches``: a batch of trace events crosses ``ProcessSink``'s pipe as columns and comes
+back as the same events, in the same order, with the same types, shapes and dtypes; ``capsviz.trace.journal``
+gives back the complete frames of a journal."""
 
 from __future__ import annotations
 
 import dataclasses
 import pickle
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -13,7 +15,8 @@ import torch
 
 from capsviz.caps import preset
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, Event, StepTaken
-from capsviz.sinks.batches import pack_events, unpack_events
+from capsviz.trace.batches import pack_events, unpack_events
+from capsviz.trace.journal import journal_frame, read_journal
 
 
 @pytest.fixture(scope="module")
@@ -84,3 +87,26 @@ def test_a_class_of_one_field_comes_back_too() -> None:
 def test_packing_pickles_fewer_bytes_than_the_list(events: list[Event]) -> None:
     batch = events[:64]
     assert len(pickle.dumps(pack_events(batch))) < len(pickle.dumps(batch))
+
+
+def test_a_journal_gives_back_its_complete_frames_and_leaves_out_a_cut_one(events: list[Event], tmp_path: Path) -> None:
+    frames = [journal_frame(events[:40]), journal_frame(events[40:80])]
+    path = tmp_path / "episode_0000.journal"
+    path.write_bytes(frames[0] + frames[1][:-1])  # the second frame cut by a crash
+    back, end = read_journal(path)
+    assert end == len(frames[0]) and len(back) == 40
+    for a, b in zip(events[:40], back, strict=True):
+        assert_same(a, b)
+    path.write_bytes(frames[0] + frames[1])
+    more, end = read_journal(path, offset=end)
+    assert end == path.stat().st_size and len(more) == 40
+
+
+def test_a_journal_written_when_the_batches_were_a_sink_module_is_still_read(events: list[Event], tmp_path: Path) -> None:
+    frame = journal_frame(events[:40])
+    old = frame.replace(b"capsviz.trace.batches", b"capsviz.sinks.batches")  # same length: the frame's size holds
+    assert old != frame
+    path = tmp_path / "episode_0000.journal"
+    path.write_bytes(old)
+    back, end = read_journal(path)
+    assert end == len(old) and len(back) == 40

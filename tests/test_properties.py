@@ -14,7 +14,7 @@ from hypothesis.extra import numpy as hnp
 
 from capsviz.caps import CapsConfig, calibrate_gamma
 from capsviz.caps.gate import gate_fires
-from capsviz.sinks.batches import pack_events, unpack_events
+from capsviz.trace.batches import pack_events, unpack_events
 
 
 @dataclasses.dataclass(frozen=True)

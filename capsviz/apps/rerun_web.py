@@ -73,8 +73,7 @@ def reachable_address(*, ipv6: bool = False) -> str:
     except OSError:
         pass
     try:
-        address = socket.getaddrinfo(socket.gethostname(), None, family)[0][4][0]
-        return address
+        return str(socket.getaddrinfo(socket.gethostname(), None, family)[0][4][0])  # an IP address for AF_INET/AF_INET6
     except (OSError, IndexError):
         return loopback
 

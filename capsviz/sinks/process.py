@@ -2,8 +2,8 @@
 beside the control loop instead of inside it.
 
 The hand-over is durable. The control loop's process packs each batch of events into columns
-(``capsviz.sinks.batches``), appends it to the episode's journal file (``episode_NNNN.journal`` in the
-journal directory, one length-prefixed pickle per batch) and only then tells the child, over a pipe, how
+(``capsviz.trace.batches``), appends it to the episode's journal file (``episode_NNNN.journal`` in the
+journal directory, one length-prefixed pickle per batch: ``capsviz.trace.journal``) and only then tells the child, over a pipe, how
 many bytes to read. Once a ``write`` returned, a ``kill -9`` of either process, or of both, cannot lose
 the batch: the child, or whoever reads the journal later (``capsviz.trace.journal``), has it. The child
 deletes an episode's journal once the episode's file is complete (its sink handled ``EpisodeEnded``).
@@ -35,10 +35,8 @@ import atexit
 import errno
 import multiprocessing
 import os
-import pickle
 import shutil
 import signal
-import struct
 import sys
 import tempfile
 import threading
@@ -49,7 +47,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from capsviz.runtime.events import EpisodeEnded, Event
-from capsviz.sinks.batches import pack_events, unpack_events
+from capsviz.trace.journal import journal_frame, read_journal
 from capsviz.trace.schema import JOURNAL_GLOB, JOURNAL_SUFFIX
 
 SinkFactory = Callable[[], Any]
@@ -69,9 +67,6 @@ MAX_BEHIND = 200
 """Default ``max_behind``: batches the child may have unread (one batch per ``_BATCH_SECONDS`` at most). The
 journal keeps them safe whatever the backlog; the bound keeps ``close``'s wait for it, and the pipe, small."""
 
-_FRAME = struct.Struct("<Q")
-"""Each journal frame: payload length (little-endian u64), then the pickled ``PackedEvents``."""
-
 
 def journal_file(directory: Path, episode: int) -> Path:
     """The journal of episode ``episode`` in ``directory``."""
@@ -81,24 +76,6 @@ def journal_file(directory: Path, episode: int) -> Path:
 def journal_episode(path: Path) -> int:
     """The episode index of a journal file."""
     return int(path.name.removeprefix("episode_").removesuffix(JOURNAL_SUFFIX))
-
-
-def read_journal(path: Path, offset: int = 0, size: int | None = None) -> tuple[list[Event], int]:
-    """The events of the complete frames of ``path`` from byte ``offset`` (at most ``size`` bytes), and
-    the offset after the last complete frame (a frame cut by a crash is left out)."""
-    events: list[Event] = []
-    with path.open("rb") as f:
-        f.seek(offset)
-        data = f.read() if size is None else f.read(size)
-    at = 0
-    while at + _FRAME.size <= len(data):
-        (length,) = _FRAME.unpack_from(data, at)
-        end = at + _FRAME.size + length
-        if end > len(data):
-            break
-        events += unpack_events(pickle.loads(data[at + _FRAME.size : end]))
-        at = end
-    return events, offset + at
 
 
 def journals(directory: Path) -> list[Path]:
@@ -315,8 +292,7 @@ class ProcessSink:
 
     def _journal(self, episode: int, events: list[Event]) -> int:
         """Append one frame of ``events`` to the episode's journal; returns its size in bytes."""
-        data = pickle.dumps(pack_events(events), protocol=pickle.HIGHEST_PROTOCOL)
-        frame = _FRAME.pack(len(data)) + data
+        frame = journal_frame(events)
         path = journal_file(self.journal, episode)
         try:
             fd = self._open.get(episode)
