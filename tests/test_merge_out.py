@@ -69,6 +69,16 @@ def test_merge_out_holds_both_runs_under_prefixes_with_a_side_by_side_blueprint(
     assert sources["a"]["method"] == "greedy" and sources["b"]["method"] == "caps"
 
 
+def test_inspect_of_a_comparison_says_what_it_is_and_how_to_open_it(two_runs: tuple[Path, Path], tmp_path: Path,
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    out = tmp_path / "compare.rrd"
+    assert main(["inspect", *map(str, two_runs), "--merge-out", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["inspect", str(out), "--summary"]) == 2
+    [line] = capsys.readouterr().err.strip().splitlines()
+    assert "a comparison of two runs written by `capsviz inspect --merge-out`" in line and f"rerun {out}" in line
+
+
 @pytest.mark.parametrize("case", ["three-paths", "exists", "not-rrd-name", "missing-input"])
 def test_merge_out_refuses_bad_inputs_with_one_line(two_runs: tuple[Path, Path], tmp_path: Path, case: str,
                                                      capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip

@@ -16,9 +16,6 @@ from pathlib import Path
 from typing import Any
 
 PREFIXES = ("/a", "/b")
-COMPARE_APPLICATION_ID = "capsviz-compare"
-"""Its own application id: the viewer applies blueprints per application id, and the episode blueprint must
-not replace the side-by-side one (or the reverse)."""
 PROPERTIES_PREFIX = "/__properties"
 
 
@@ -45,10 +42,10 @@ def merge_recordings(a: Path, b: Path, out: Path) -> dict[str, Any]:
         fields = {k: (props.get(f"property:{s.PROPERTY}:{k}") or [None])[0] for k in ("run_id", "episode", "seed", "task", "method")}
         sources[prefix.strip("/")] = {"file": str(path), "name": name, "recording_id": opened.recording_id, **fields}
     recording_id = str(uuid.uuid5(uuid.NAMESPACE_URL, f"capsviz/compare/{a.resolve()}/{b.resolve()}"))
-    rec = rr.RecordingStream(COMPARE_APPLICATION_ID, recording_id=recording_id)
+    rec = rr.RecordingStream(s.COMPARE_APPLICATION_ID, recording_id=recording_id)
     tmp = out.with_name(f"{out.name}.{uuid.uuid4().hex[:12]}.partial")
     try:
-        DefaultBlueprint(build_comparison_blueprint(PREFIXES, names), COMPARE_APPLICATION_ID).save(rec, tmp)
+        DefaultBlueprint(build_comparison_blueprint(PREFIXES, names), s.COMPARE_APPLICATION_ID).save(rec, tmp)
         streams = [_prefixed(opened.store.stream(), prefix) for prefix, opened in zip(PREFIXES, stores)]
         rr.send_chunks(LazyChunkStream.merge(*streams), recording=rec)
         for prefix, name in zip(PREFIXES, names):  # tell the overlaid series apart (later static data wins)

@@ -313,6 +313,9 @@ def _check_recording(path: Path, entries: list[Any]) -> Any:
     if not entries:
         raise RecordingError(f"{path}: the .rrd holds no recording")
     ids = {e.application_id for e in entries}
+    if ids == {s.COMPARE_APPLICATION_ID}:
+        raise RecordingError(f"{path}: a comparison of two runs written by `capsviz inspect --merge-out`; open it with "
+                             f"`rerun {path}`, or inspect the recordings it was made from")  # fmt: skip
     if s.APPLICATION_ID not in ids:
         raise RecordingError(f"{path}: a foreign Rerun recording (application id {', '.join(sorted(map(repr, ids)))}), "
                              f"not one of capsviz ({s.APPLICATION_ID!r}); open it in the Rerun viewer instead")  # fmt: skip

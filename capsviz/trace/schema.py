@@ -28,6 +28,9 @@ def episode_file(index: int) -> str:
 
 APPLICATION_ID = "capsviz"
 """Every capsviz recording shares this application id; each episode is its own recording id."""
+COMPARE_APPLICATION_ID = "capsviz-compare"
+"""The comparison of ``inspect --merge-out``. Its own application id: the viewer applies blueprints per
+application id, and the episode blueprint must not replace the side-by-side one (or the reverse)."""
 
 PROPERTY = "capsviz"
 """Name of the recording property holding run metadata (``/__properties/capsviz``)."""
