@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from capsviz.sinks.run_dir import RESULTS_JSON, ResultsFile, RunDirError, RunExistsError, episode_file, run_files
+from capsviz.sinks.run_dir import RESULTS_JSON, ResultsFile, RunDirError, RunExistsError, episode_file, make_writable, run_files
 
 MANIFEST = "run.json"
 LOCK = ".capsviz-driver.lock"
@@ -220,13 +220,7 @@ def open_run_dir(out: Path, manifest: dict[str, Any], *, overwrite: bool, resume
         raise RunDirError(f"--resume: {out} holds no run to resume ({MANIFEST} is missing); drop --resume to start one")
     elif out.is_dir() and [p for p in out.iterdir() if p.name != LOCK] and not overwrite:
         raise RunExistsError(f"run directory {out} is not empty; pass --overwrite to replace its recordings")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / f".capsviz-write-test-{os.getpid()}"
-        probe.write_bytes(b"x")
-        probe.unlink()
-    except OSError as exc:
-        raise RunDirError(f"cannot write in run directory {out}: {exc.strerror or exc}") from None
+    make_writable(out)
     lock = DriverLock(out)
     lock.acquire()
     try:

@@ -85,6 +85,22 @@ def run_files(out: Path) -> list[Path]:
     return [*sorted(out.glob(EPISODE_GLOB)), *sorted(out.glob(JOURNAL_GLOB)), *(p for p in named if p.exists() or p.is_symlink())]
 
 
+def make_writable(out: Path) -> None:
+    """Create the run directory ``out`` (and its parents) and check that this process can write in it (a
+    file is made and removed there).
+
+    Raises:
+        RunDirError: ``out`` cannot be created or written.
+    """
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".capsviz-write-test-{os.getpid()}"
+        probe.write_bytes(b"x")
+        probe.unlink()
+    except OSError as exc:
+        raise RunDirError(f"cannot write in run directory {out}: {exc.strerror or exc}") from None
+
+
 def prepare_run_dir(out: Path, overwrite: bool) -> Path:
     """Create ``out``; refuse a non-empty one unless ``overwrite``, which removes only what a run writes.
 
@@ -97,13 +113,7 @@ def prepare_run_dir(out: Path, overwrite: bool) -> Path:
     """
     if out.exists() and not out.is_dir():
         raise RunExistsError(f"{out} exists and is not a directory")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / f".capsviz-write-test-{os.getpid()}"
-        probe.write_bytes(b"x")
-        probe.unlink()
-    except OSError as exc:
-        raise RunDirError(f"cannot write in run directory {out}: {exc.strerror or exc}") from None
+    make_writable(out)
     existing = run_files(out)
     if any(out.iterdir()) and not overwrite:
         raise RunExistsError(f"run directory {out} is not empty; pass --overwrite to replace its recordings")
