@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 from capsviz.caps.errors import CapsInputError
 from capsviz.caps.gate_metrics import GATES
@@ -118,12 +118,12 @@ class CapsConfig:
         """The MH proposal temperature actually used (``proposal_temperature`` or ``1 / alpha``)."""
         return self.proposal_temperature if self.proposal_temperature is not None else 1.0 / self.alpha
 
-    def with_(self, **changes: object) -> CapsConfig:
+    def with_(self, **changes: Any) -> CapsConfig:
         """A copy with some fields changed (validated again)."""
-        return replace(self, **changes)  # type: ignore[arg-type]
+        return replace(self, **changes)
 
 
-PRESETS: dict[str, dict[str, object]] = {
+PRESETS: dict[str, dict[str, Any]] = {
     "greedy": {"method": "greedy"},
     "sample": {"method": "sample", "gate": "always"},
     "best_of_n": {"method": "best_of_n", "gate": "always"},
@@ -142,13 +142,13 @@ PAPER_METHODS: tuple[str, ...] = ("greedy", "sample", "best_of_n", "mh_alpha1", 
 """The presets of the paper's comparison (``capsviz eval``'s default)."""
 
 
-def preset(name: str, **overrides: object) -> CapsConfig:
+def preset(name: str, **overrides: Any) -> CapsConfig:
     """``CapsConfig`` for one of ``PRESETS`` (e.g. ``preset("caps", gamma=0.8, n_mcmc=10)``)."""
     if name not in PRESETS:
         raise CapsInputError(f"unknown method preset {name!r}; choose one of {', '.join(PRESETS)}")
     fields = dict(PRESETS[name])
     fields.update(overrides)
-    return CapsConfig(**fields)  # type: ignore[arg-type]
+    return CapsConfig(**fields)
 
 
 __all__ = ["CapsConfig", "GateMetric", "Method", "GATE_METRICS", "MAX_ALPHA", "METHODS", "PAPER_METHODS", "PRESETS", "preset"]

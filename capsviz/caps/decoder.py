@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from typing import Any
 
 import torch
 
@@ -21,7 +22,7 @@ from capsviz.caps.errors import CapsInputError
 from capsviz.caps.gate import gate_fires, gate_value, token_entropy
 from capsviz.caps.model import (
     Context,
-    PrefixCacheModel,
+    PrefixInterface,
     TokenModel,
     UncachedPrefix,
     check_finite,
@@ -84,6 +85,7 @@ def decode_chunk(
         # Every item enters System 2, which is known before System 1 runs: System 1 runs inside it.
         seeds, result = _always_on(iface, context, config, generator, seeds, where, calls, rows)
         greedy, base_lp, t_system1 = result.greedy, result.greedy_lp, result.first_pass_end
+        assert greedy is not None and base_lp is not None  # decode_greedy returns them
         batch, device = greedy.shape[0], greedy.device
         entropy, greedy_logp, value, fired = _gate(config, base_lp, greedy, seeds)
         tokens, tokens_logp, trace, ran = result.tokens, result.tokens_logp, result.trace, True
@@ -133,7 +135,7 @@ def decode_chunk(
 
 
 def _always_on(
-    iface: PrefixCacheModel | UncachedPrefix,
+    iface: PrefixInterface,
     context: Context,
     config: CapsConfig,
     generator: torch.Generator | None,
@@ -168,7 +170,7 @@ def _gate(config: CapsConfig, base_lp: torch.Tensor, greedy: torch.Tensor, seeds
 
 
 def _system1(
-    iface: PrefixCacheModel | UncachedPrefix, context: Context, vocab: int, length: int, where: str, calls: CallCounter,
+    iface: PrefixInterface, context: Context, vocab: int, length: int, where: str, calls: CallCounter,
     rows: int,
 ) -> tuple[object, torch.Tensor, torch.Tensor]:  # fmt: skip
     """Greedy decode of the context's ``rows`` items. Returns the cache state (prefix length L - 1), ``[B, L, V]``
@@ -193,8 +195,8 @@ def _system1(
 
 
 def _sample_chunks(
-    iface: PrefixCacheModel | UncachedPrefix,
-    state: object,
+    iface: PrefixInterface,
+    state: Any,
     base_lp: torch.Tensor,
     seeds: torch.Tensor,
     n_samples: int,

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import time
+from typing import Any
 
 import torch
 
@@ -22,7 +23,7 @@ from capsviz.caps import rng
 from capsviz.caps._buffers import CallCounter, System2Result
 from capsviz.caps.config import CapsConfig
 from capsviz.caps.decision import System2Trace
-from capsviz.caps.model import PrefixCacheModel, UncachedPrefix, check_finite, check_logits, grafting
+from capsviz.caps.model import PrefixInterface, check_finite, check_logits, grafting
 from capsviz.caps.prefetch import ProposalTree, prefetch_tree
 from capsviz.caps.stopping import chunk_lengths, stop_token_of
 
@@ -43,8 +44,8 @@ def cut_log_prob(cut_cdf: torch.Tensor, cut: torch.Tensor, lengths: torch.Tensor
 
 
 def metropolis_hastings(
-    iface: PrefixCacheModel | UncachedPrefix,
-    state: object,
+    iface: PrefixInterface,
+    state: Any,
     chunk: torch.Tensor | None,
     base_lp: torch.Tensor,
     seeds: torch.Tensor,
@@ -155,7 +156,7 @@ def metropolis_hastings(
             if upto > before and p < length - 1:  # rows joining at p (at L - 1 nothing is extended)
                 joining = order[before:upto]
                 kept = torch.arange(n_base + before, device=device)
-                if root_free:
+                if root_free and grafter is not None:
                     held = upto - before - grafted[p]  # the first `held` of them fork from a proposal
                     holder = source[joining[:held], p - 1]
                     pass_state = grafter.graft(pass_state, torch.cat([kept, slot[holder]]), state, row_root[joining[held:]] // width, p)
@@ -240,7 +241,7 @@ def metropolis_hastings(
         keep = (done[active] < n_iter).nonzero().squeeze(1)
         if keep.numel() > 0:  # a chunk's cache is that of its source at L - 2 (same first L - 1 tokens)
             holder = source[final_row[keep], length - 2] if length > 1 else row_root[final_row[keep]]
-            if root_free:  # chains whose holder is their root keep their cache from `state`: put them last
+            if root_free and grafter is not None:  # chains whose holder is their root keep their cache from `state`: put them last
                 by_root = torch.argsort((holder == row_root[final_row[keep]]).to(torch.int8), stable=True)
                 keep, holder = keep[by_root], holder[by_root]
                 held = int((slot[holder] >= 0).sum())

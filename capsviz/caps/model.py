@@ -8,13 +8,13 @@ dim 0, e.g. to run System 2 on the gated items alone.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, TypeAlias, cast, runtime_checkable
 
 import torch
 
 from capsviz.caps.errors import CapsInputError
 
-Context = torch.Tensor | dict[str, Any]
+Context: TypeAlias = torch.Tensor | dict[str, Any]
 
 
 @runtime_checkable
@@ -78,6 +78,26 @@ class GraftingPrefixCache(PrefixCacheModel, Protocol):
         ...
 
 
+class PrefixInterface(Protocol):
+    """What the decoder drives: ``PrefixCacheModel``'s incremental path (a model's own cache, ``UncachedPrefix``
+    or ``capsviz.caps.stopping.StoppingPrefix`` around either). States are opaque to the decoder."""
+
+    vocab_size: int
+    chunk_len: int
+
+    def start(self, context: Context) -> tuple[Any, torch.Tensor]: ...
+
+    def extend(self, state: Any, tokens: torch.Tensor) -> tuple[Any, torch.Tensor]: ...
+
+    def fork(self, state: Any, rows: torch.Tensor, length: int) -> Any: ...
+
+
+class GraftingInterface(PrefixInterface, Protocol):
+    """A ``PrefixInterface`` with ``GraftingPrefixCache.graft``."""
+
+    def graft(self, state: Any | None, rows: torch.Tensor, donor: Any, donor_rows: torch.Tensor, length: int) -> Any: ...
+
+
 def context_batch_size(context: Context) -> int:
     """B: the leading dimension shared by every tensor in the context."""
     if any(leaf.ndim == 0 for leaf in _leaves(context)):
@@ -109,15 +129,15 @@ def index_context(context: Context, rows: torch.Tensor) -> Context:
 def concat_context(first: Context, second: Context) -> Context:
     """The rows of ``first`` followed by those of ``second`` (two contexts of the same structure)."""
     if isinstance(first, torch.Tensor):
-        return torch.cat([first, second.to(first.device)])  # type: ignore[union-attr]
+        return torch.cat([first, cast(torch.Tensor, second).to(first.device)])
     if isinstance(first, dict):
-        return {key: concat_context(value, second[key]) for key, value in first.items()}  # type: ignore[index]
+        return {key: concat_context(value, second[key]) for key, value in first.items()}
     return first
 
 
-def grafting(iface: object) -> GraftingPrefixCache | None:
+def grafting(iface: PrefixInterface) -> GraftingInterface | None:
     """``iface`` when it has ``graft`` (``GraftingPrefixCache``), else None."""
-    return iface if callable(getattr(iface, "graft", None)) else None  # type: ignore[return-value]
+    return cast(GraftingInterface, iface) if callable(getattr(iface, "graft", None)) else None
 
 
 def _leaves(context: Context) -> list[torch.Tensor]:
@@ -136,8 +156,8 @@ def check_model(model: object) -> None:
             raise CapsInputError(f"{type(model).__name__}.{name} must be a positive int (got {value!r})")
     if not callable(getattr(model, "next_logits", None)):
         raise CapsInputError(f"{type(model).__name__} has no next_logits(context, prefix) method")
-    stop = getattr(model, "stop_token", None)
-    if stop is not None and (isinstance(stop, bool) or not isinstance(stop, int) or not 0 <= stop < model.vocab_size):  # type: ignore[attr-defined]
+    stop, vocab = getattr(model, "stop_token", None), getattr(model, "vocab_size")
+    if stop is not None and (isinstance(stop, bool) or not isinstance(stop, int) or not 0 <= stop < vocab):
         raise CapsInputError(f"{type(model).__name__}.stop_token must be None or a token id in [0, vocab_size) (got {stop!r})")
 
 
@@ -205,8 +225,8 @@ class UncachedPrefix:
         return _UncachedState(concat_context(kept.context, grafted.context), torch.cat([kept.prefix, grafted.prefix]))
 
 
-def prefix_interface(model: TokenModel, use_cache: bool) -> PrefixCacheModel | UncachedPrefix:
+def prefix_interface(model: TokenModel, use_cache: bool) -> PrefixInterface:
     """The model itself when it has a prefix cache and ``use_cache``; otherwise an ``UncachedPrefix``."""
     check_model(model)
     has_cache = all(callable(getattr(model, name, None)) for name in ("start", "extend", "fork"))
-    return model if (use_cache and has_cache) else UncachedPrefix(model)  # type: ignore[return-value]
+    return cast(PrefixCacheModel, model) if (use_cache and has_cache) else UncachedPrefix(model)

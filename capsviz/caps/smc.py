@@ -17,13 +17,15 @@ marks the one picked.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 
 from capsviz.caps import rng
 from capsviz.caps._buffers import CallCounter, System2Result
 from capsviz.caps.config import CapsConfig
 from capsviz.caps.decision import System2Trace
-from capsviz.caps.model import PrefixCacheModel, UncachedPrefix, check_finite, check_logits
+from capsviz.caps.model import PrefixInterface, check_finite, check_logits
 
 RESAMPLE_ESS = 0.5
 """Resample an item's particles when their effective sample size is below this fraction of K (a common
@@ -31,8 +33,8 @@ default: resampling every step would add noise, never resampling would let a few
 
 
 def power_smc(
-    iface: PrefixCacheModel | UncachedPrefix,
-    state: object,
+    iface: PrefixInterface,
+    state: Any,
     base_lp: torch.Tensor,
     seeds: torch.Tensor,
     config: CapsConfig,

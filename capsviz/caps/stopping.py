@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from capsviz.caps.model import Context, PrefixCacheModel, UncachedPrefix
+from capsviz.caps.model import Context, GraftingInterface, PrefixInterface, grafting
 
 MASKED_LOGIT = -1.0e4
 """Logit of every token but the stop token after a chunk's end: finite (the ``TokenModel`` contract), and
@@ -70,7 +70,7 @@ class StoppingPrefix:
     """The prefix-cache interface of a stop-token model (its own cache, or ``UncachedPrefix``), with the
     point mass after each row's end. Has ``graft`` when the interface it wraps has it (``StoppingGraft``)."""
 
-    def __init__(self, inner: PrefixCacheModel | UncachedPrefix, stop_token: int) -> None:
+    def __init__(self, inner: PrefixInterface, stop_token: int) -> None:
         self.inner, self.stop_token = inner, stop_token
         self.vocab_size, self.chunk_len = inner.vocab_size, inner.chunk_len
 
@@ -92,8 +92,12 @@ class StoppingPrefix:
 
 
 class StoppingGraft(StoppingPrefix):
+    def __init__(self, inner: GraftingInterface, stop_token: int) -> None:
+        super().__init__(inner, stop_token)
+        self.grafter = inner
+
     def graft(self, state: _StopState | None, rows: torch.Tensor, donor: _StopState, donor_rows: torch.Tensor, length: int) -> _StopState:
-        inner = self.inner.graft(None if state is None else state.inner, rows, donor.inner, donor_rows, length)  # type: ignore[union-attr]
+        inner = self.grafter.graft(None if state is None else state.inner, rows, donor.inner, donor_rows, length)
         parts = [donor.stop_at[donor_rows.to(donor.stop_at.device)]]
         if state is not None:
             parts.insert(0, state.stop_at[rows.to(state.stop_at.device)])
@@ -101,5 +105,6 @@ class StoppingGraft(StoppingPrefix):
         return _StopState(inner, torch.where(stop_at < length, stop_at, NO_STOP), length)
 
 
-def stopping_interface(iface: PrefixCacheModel | UncachedPrefix, stop_token: int) -> StoppingPrefix:
-    return StoppingGraft(iface, stop_token) if callable(getattr(iface, "graft", None)) else StoppingPrefix(iface, stop_token)
+def stopping_interface(iface: PrefixInterface, stop_token: int) -> StoppingPrefix:
+    grafter = grafting(iface)
+    return StoppingGraft(grafter, stop_token) if grafter is not None else StoppingPrefix(iface, stop_token)
