@@ -10,12 +10,15 @@ on this machine's load (other jobs); ``CAPSVIZ_RAY_FAULT_TRIALS=N`` repeats each
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -25,6 +28,7 @@ import pytest
 
 pytest.importorskip("ray")
 
+from capsviz.apps.distributed import PROBE_SECONDS  # noqa: E402
 from capsviz.apps.episode_store import MANIFEST, complete_rows, episode_keys  # noqa: E402
 from capsviz.cli import main  # noqa: E402
 from capsviz.trace.rrd import has_footer, read_episode  # noqa: E402
@@ -255,6 +259,45 @@ def test_bad_backend_options_get_one_line_and_exit_2(tmp_path: Path, capsys: pyt
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
     assert not (tmp_path / "run").exists()
+
+
+@pytest.fixture
+def not_ray() -> Iterator[str]:
+    """``HOST:PORT`` of a listener that accepts connections and never answers (a port where no Ray head
+    node runs but something else listens, or a head node that hangs): Ray itself retries there for minutes,
+    logging each attempt from C++ on stderr."""
+    server = socket.create_server(("127.0.0.1", 0))
+    held: list[socket.socket] = []
+
+    def accept() -> None:
+        with contextlib.suppress(OSError):
+            while True:
+                held.append(server.accept()[0])
+
+    threading.Thread(target=accept, daemon=True).start()
+    yield f"127.0.0.1:{server.getsockname()[1]}"
+    server.close()
+    for conn in held:
+        conn.close()
+
+
+@pytest.mark.parametrize("command", [
+    [*RUN, "--workers", "1"],
+    ["eval", "--task", "fork", "--methods", "greedy", "--episodes", "2", "--gamma", "1.2"],
+])  # fmt: skip
+def test_an_address_where_no_ray_cluster_answers_gets_one_line_quickly_and_writes_nothing(not_ray: str, tmp_path: Path,
+                                                                                           command: list[str]) -> None:  # fmt: skip
+    out = tmp_path / "out"
+    where = ["--out", str(out)] if command[0] == "record" else ["--output-dir", str(out), "--json", str(tmp_path / "eval.json")]
+    began = time.monotonic()
+    done = subprocess.run([*CAPSVIZ, *command, *where, "--backend", "ray", "--address", not_ray], capture_output=True, text=True,
+                          timeout=DEADLINE)  # fmt: skip
+    seconds = time.monotonic() - began
+    err = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(err) == 1, done.stderr  # no line of Ray's own
+    assert f"--address {not_ray}: no Ray cluster to join there" in err[0] and "ray start --head" in err[0], err
+    assert not out.exists() and not (tmp_path / "eval.json").exists()
+    assert seconds < PROBE_SECONDS, f"{seconds:.1f} s"  # Ray alone retries for minutes
 
 
 def test_a_ray_run_refuses_a_local_run_directory_and_leaves_it_unchanged(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -308,6 +308,42 @@ class Pool:
                 pass
 
 
+PROBE_ENV = {"RAY_gcs_server_port_wait_time_s": "1", "RAY_gcs_rpc_server_connect_timeout_s": "2", "RAY_py_gcs_connect_timeout_s": "4"}
+"""The probe's connection budget: one attempt, short timeouts (Ray's own defaults retry for minutes)."""
+PROBE_SECONDS = 60.0
+"""The probe's wall-clock limit, whatever Ray does."""
+_PROBE = """
+import logging, sys
+import ray
+try:
+    ray.init(address=sys.argv[1], include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR)
+except Exception as exc:
+    print(" ".join(f"{type(exc).__name__}: {exc}".split())[:300])
+    sys.exit(1)
+ray.shutdown()
+"""
+
+
+def probe(address: str) -> str | None:
+    """Whether a driver can join the Ray cluster at ``address``: None if it can, else Ray's reason in one line.
+
+    Joined in a child process with a short connection budget (``PROBE_ENV``) and its stderr discarded: Ray
+    logs every failed attempt from C++ straight to the process's stderr (``logging_level`` and
+    ``RAY_BACKEND_LOG_LEVEL`` do not reach those lines), and the timeouts it is given there would stay
+    with this process's connection for the whole run."""
+    import subprocess
+
+    try:
+        done = subprocess.run([sys.executable, "-c", _PROBE, address], capture_output=True, text=True, timeout=PROBE_SECONDS,
+                              env=os.environ | PROBE_ENV)  # fmt: skip
+    except subprocess.TimeoutExpired:
+        return f"no answer within {PROBE_SECONDS:.0f} s"
+    if done.returncode == 0:
+        return None
+    lines = done.stdout.strip().splitlines()
+    return lines[-1] if lines else f"the probe ended with exit {done.returncode}"
+
+
 def connect(backend: Backend) -> None:
     """Join the Ray cluster at ``backend.address``, or start a local instance (no dashboard)."""
     import logging

@@ -55,7 +55,11 @@ def check_backend_options(args: argparse.Namespace) -> Any:  # Backend | None
         raise OptionError("--recorder is for --backend local; Ray workers record in their own process")
     if importlib.util.find_spec("ray") is None:
         raise OptionError("--backend ray needs the ray package: pip install 'ray==2.60.0'")
-    from capsviz.apps.distributed import Backend
+    from capsviz.apps.distributed import Backend, probe
+
+    if args.address is not None and (reason := probe(args.address)) is not None:  # before the policy loads or anything is written
+        raise OptionError(f"--address {args.address}: no Ray cluster to join there ({reason}); start one there "
+                          "(ray start --head) or fix the address")  # fmt: skip
 
     backend = Backend(address=args.address, workers=workers, gpus_per_worker=gpus, device=args.device)
     args.device = "cpu"
