@@ -43,7 +43,8 @@ class _Detokenize:
     """A detokenizer callable (or an object with ``decode``) behind what the loop's event helpers call."""
 
     def __init__(self, detokenize: Detokenizer | Any, model: TokenModel) -> None:
-        self.decode = detokenize.decode if callable(getattr(detokenize, "decode", None)) else detokenize
+        method = getattr(detokenize, "decode", None)
+        self.decode: Detokenizer = method if callable(method) else detokenize
         if not callable(self.decode):
             raise CapsInputError(f"detokenize must be callable (tokens [B, L] -> actions [B, A, D]), got {type(detokenize).__name__}")
         probe = np.asarray(self.decode(torch.zeros((1, model.chunk_len), dtype=torch.int64)), np.float32)

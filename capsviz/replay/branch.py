@@ -142,4 +142,4 @@ def _restore_by_copy(loop: ControlLoop, rec: Recorded, chunks: list[int]) -> Non
             for k, v in bookkeeping.items():
                 setattr(other, k, copy.deepcopy(v))
             loop.obs[i] = copy.deepcopy(loop.obs[leader])
-            loop.stats[i] = dict(stats)
+            loop.stats[i] = stats.copy()

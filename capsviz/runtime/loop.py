@@ -13,6 +13,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Any, TypedDict
 
 import numpy as np
 import torch
@@ -20,10 +21,32 @@ import torch
 from capsviz.caps import CapsConfig, ChunkDecision
 from capsviz.envs import CapsEnv, make_env
 from capsviz.envs.endings import unknown_reason
-from capsviz.sim import GHOST_HORIZON, integration_state, model_hash
+from capsviz.sim import GHOST_HORIZON, Lookahead, integration_state, model_hash
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, Event, StepTaken
 
 Sink = Callable[[Event], None]
+
+
+class EpisodeStats(TypedDict):
+    """What ``ControlLoop`` counts of one running episode (``EpisodeEnded``'s totals)."""
+
+    steps: int
+    chunks: int
+    gated: int
+    proposals: int
+    accepted: int
+    changed: int
+    decision_ms: float
+    success: bool | None
+
+
+class StepSignals(TypedDict):
+    """``StepTaken``'s task-signal fields (``step_signals``)."""
+
+    subgoal: str | None
+    subgoal_index: int | None
+    subgoal_distance: float | None
+    progress: float | None
 
 
 def chunk_seed(episode_seed: int, chunk: int) -> int:
@@ -126,16 +149,14 @@ class ControlLoop:
         self.obs = [env.reset(seed=seed)[0] for env, seed in zip(self.envs, self.seeds)]
         n = len(self.envs)
         self.episode_ids = list(range(first_index, first_index + n))
-        self.looker = None
+        self.looker: list[Lookahead | None] | None = None
         self._decode: BinTable | None = None  # made at the first decision (a fully scripted run needs no policy)
         if lookahead and self.sinks:
-            from capsviz.sim import Lookahead
-
             self.looker = [Lookahead(env) if env.physics is not None else None for env in self.envs]  # None: no roll-outs
         self.queue: list[list[np.ndarray]] = [[] for _ in range(n)]
         self._announced = [(method, config)] * n  # the settings each episode's sinks last heard of
         self.finished = [False] * n
-        self.stats = [dict(steps=0, chunks=0, gated=0, proposals=0, accepted=0, changed=0, decision_ms=0.0, success=False)
+        self.stats = [EpisodeStats(steps=0, chunks=0, gated=0, proposals=0, accepted=0, changed=0, decision_ms=0.0, success=False)
                       for _ in range(n)]  # fmt: skip
         self.results: list[EpisodeEnded] = []
         """Summaries of the finished episodes, in the order they finished."""
@@ -249,7 +270,7 @@ class ControlLoop:
                 _send(self.sinks, ConfigChanged(episode=self.episode_ids[i], step=s["steps"], chunk=s["chunks"], method=self.method,
                                                 config=asdict(self.config), previous=asdict(previous)))  # fmt: skip
                 self._announced[i] = (self.method, self.config)
-            if self.sinks:
+            if arrays is not None:  # made when there are sinks
                 _send(self.sinks, chunk_event(self.episode_ids[i], s["steps"], s["chunks"], arrays, j, actions[j], config,
                                                envs[i], self.looker[i] if self.looker else None, seeds[j]))  # fmt: skip
                 self.event_seconds += time.perf_counter() - t
@@ -282,9 +303,21 @@ def decision_events(policy, decision: ChunkDecision, config: CapsConfig, *, epis
 
 
 @dataclass(frozen=True)
+class System2Arrays:
+    """The System-2 trace of a batched decision as numpy arrays."""
+
+    ran: np.ndarray  # [N, B] bool: the System-2 iteration ran
+    proposals: np.ndarray  # [N, B, L]
+    proposal_actions: np.ndarray  # [N, B, A, D]
+    scores: tuple[np.ndarray, ...]  # 5 x [N, B]: logp_new, logp_old, logq_fwd, logq_rev, accept_prob
+    cut: np.ndarray  # [N, B]
+    accepted: np.ndarray  # [N, B]
+
+
+@dataclass(frozen=True)
 class DecisionArrays:
     """A batched decision as numpy arrays and lists, converted once per decision (per-item events then
-    slice them). The System-2 fields are None when no item's gate fired: no event reads them then."""
+    slice them). ``system2`` is None when no item's gate fired: no event reads it then."""
 
     tokens: np.ndarray  # [B, L]
     greedy_tokens: np.ndarray  # [B, L]
@@ -292,12 +325,7 @@ class DecisionArrays:
     entropy: np.ndarray  # [B, L]
     gate_value: list[float]  # [B]
     gate_fired: list[bool]  # [B]
-    ran: np.ndarray | None  # [N, B] bool: the System-2 iteration ran
-    proposals: np.ndarray | None  # [N, B, L]
-    proposal_actions: np.ndarray | None  # [N, B, A, D]
-    scores: tuple[np.ndarray, ...] | None  # 5 x [N, B]: logp_new, logp_old, logq_fwd, logq_rev, accept_prob
-    cut: np.ndarray | None  # [N, B]
-    accepted: np.ndarray | None  # [N, B]
+    system2: System2Arrays | None
     system1_ms: float
     system2_ms: float
 
@@ -317,10 +345,10 @@ class DecisionArrays:
             proposal = trace.proposal.numpy()  # -1 where the iteration did not run: decoded, never read
             scores = (trace.logp_new.numpy(), trace.logp_old.numpy(), trace.logq_fwd.numpy(), trace.logq_rev.numpy(),
                       trace.accept_prob.numpy())  # fmt: skip
-            system2 = (cut >= 0, proposal, decode(proposal), scores, cut, trace.accepted.numpy())
+            system2 = System2Arrays(cut >= 0, proposal, decode(proposal), scores, cut, trace.accepted.numpy())
         return cls(
             decision.tokens.numpy(), greedy, decode(greedy), decision.entropy.numpy(), decision.gate_value.tolist(),
-            fired, *(system2 or (None,) * 6), 1e3 * decision.system1_seconds, 1e3 * decision.system2_seconds,
+            fired, system2, 1e3 * decision.system1_seconds, 1e3 * decision.system2_seconds,
         )  # fmt: skip
 
 
@@ -355,22 +383,23 @@ SYSTEM2_FIELDS = ("proposals", "proposal_actions", "cut", "logp_new", "logp_old"
 def _no_proposals(length: int, chunk: tuple[int, ...]) -> tuple[np.ndarray, ...]:
     """The System-2 fields of a chunk whose gate did not fire, in ``ChunkDecided``'s order: proposals
     ``[0, L]``, their actions ``[0, A, D]``, cut, the five scores, accepted; empty, read-only, shared."""
-    arrays = (np.zeros((0, length), np.int64), np.zeros((0, *chunk), np.float32), np.zeros(0, np.int64),
+    arrays: tuple[np.ndarray, ...] = (np.zeros((0, length), np.int64), np.zeros((0, *chunk), np.float32), np.zeros(0, np.int64),
               *(np.zeros(0, np.float64) for _ in range(5)), np.zeros(0, np.bool_))  # fmt: skip
     for a in arrays:
         a.flags.writeable = False
     return arrays
 
 
-def chunk_event(episode, step, chunk, d: DecisionArrays, j, actions, config, env, looker, seed: int) -> ChunkDecided:
+def chunk_event(episode: int, step: int, chunk: int, d: DecisionArrays, j: int, actions: np.ndarray, config: CapsConfig, env: Any,
+                looker: Lookahead | None, seed: int) -> ChunkDecided:  # fmt: skip
     """The ``ChunkDecided`` of item ``j`` of a batched decision (``d``), executing ``[A, D]`` ``actions``: with the
     MuJoCo state of ``env`` (anything with ``model`` and ``data``; None: no state), and ghost paths when
     ``looker`` (a ``Lookahead``) is given. The loop and ``capsviz.Recorder`` build their events with it."""
-    fired = d.gate_fired[j]
-    if fired:
-        ran = d.ran[:, j]
-        system2 = (d.proposals[ran, j], d.proposal_actions[ran, j], d.cut[ran, j], *(x[ran, j] for x in d.scores),
-                   d.accepted[ran, j])  # fmt: skip
+    fired, s2 = d.gate_fired[j], d.system2
+    if fired and s2 is not None:  # some item's gate fired: the System-2 arrays are there
+        ran = s2.ran[:, j]
+        system2 = (s2.proposals[ran, j], s2.proposal_actions[ran, j], s2.cut[ran, j], *(x[ran, j] for x in s2.scores),
+                   s2.accepted[ran, j])  # fmt: skip
     else:
         system2 = _no_proposals(d.tokens.shape[1], d.greedy_actions.shape[1:])
     ghost = executed = greedy = None
@@ -387,13 +416,13 @@ def chunk_event(episode, step, chunk, d: DecisionArrays, j, actions, config, env
     )  # fmt: skip
 
 
-def step_signals(info: Mapping) -> dict[str, str | int | float | None]:
+def step_signals(info: Mapping[str, Any]) -> StepSignals:
     """``StepTaken``'s task-signal fields (``subgoal``, ``subgoal_index``, ``subgoal_distance``, ``progress``) from
     a step's ``info``; None where the env has no such signal (an environment capsviz did not write)."""
     index, distance, progress = info.get("subgoal_index"), info.get("subgoal_distance"), info.get("progress")
-    return {"subgoal": info.get("subgoal"), "subgoal_index": None if index is None else int(index),
-            "subgoal_distance": None if distance is None else float(distance),
-            "progress": None if progress is None else float(progress)}  # fmt: skip
+    return StepSignals(subgoal=info.get("subgoal"), subgoal_index=None if index is None else int(index),
+                       subgoal_distance=None if distance is None else float(distance),
+                       progress=None if progress is None else float(progress))  # fmt: skip
 
 
 def _send(sinks: Sequence[Sink], event: Event) -> None:
