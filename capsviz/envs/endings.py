@@ -85,13 +85,18 @@ class EndReason:
             return unknown_reason("no end reason recorded" if code is None else f"end reason {code!r} unknown to this capsviz")
         position = fields.get("end_position")
         return cls(EndCode(code), str(fields.get("end_text") or ""), int(fields.get("end_step", -1)),
-                   None if position is None else (float(position[0]), float(position[1]), float(position[2])),
+                   None if position is None else point(position),
                    str(fields.get("end_subject") or ""), bool(fields.get("end_ended_episode", True)))  # fmt: skip
 
 
 def unknown_reason(text: str = "no end reason recorded") -> EndReason:
     """The reason of an episode whose end is not known (an older recording, an interrupted episode)."""
     return EndReason(EndCode.UNKNOWN, text, -1)
+
+
+def point(position: Any) -> tuple[float, float, float]:
+    """A ``[3]`` position (m) as ``EndReason.position`` holds it."""
+    return (float(position[0]), float(position[1]), float(position[2]))
 
 
 def at(position: Any) -> str:

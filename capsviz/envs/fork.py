@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 
 from capsviz.envs.base import CapsEnv, Expert, Obs, Progress, SceneCheck
-from capsviz.envs.endings import EndCode, EndReason, at
+from capsviz.envs.endings import EndCode, EndReason, at, point
 
 MAX_SPEED = 0.4  # m/s at |action| = 1
 START = np.array([0.0, -0.2])
@@ -127,6 +127,7 @@ class ForkEnv(CapsEnv):
     action_dim: ClassVar[int] = 2
     state_dim: ClassVar[int] = 5
     has_gripper: ClassVar[bool] = False
+    physics: PuckPhysics
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
@@ -182,7 +183,7 @@ class ForkEnv(CapsEnv):
 
     def _failure_reason(self, step: int) -> EndReason:
         if self.contact is None:  # the wall flag came with the state (a restored episode): no contact seen
-            pos = tuple(float(v) for v in self.data.site_xpos[self.physics.ee_site])
+            pos = point(self.data.site_xpos[self.physics.ee_site])
             return EndReason(EndCode.WALL_CONTACT, f"the puck touched a wall by step {step} {at(pos)}", step, pos)
         c = self.contact
         wall = describe_wall(c.geom, c.position)

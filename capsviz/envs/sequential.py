@@ -9,12 +9,13 @@ others: only the instruction tells what comes next. The state holds positions on
 from __future__ import annotations
 
 import itertools
+from collections.abc import Mapping
 from typing import ClassVar
 
 import numpy as np
 
 from capsviz.envs.base import Progress
-from capsviz.envs.endings import EndCode, EndReason, at
+from capsviz.envs.endings import EndCode, EndReason, at, point
 from capsviz.envs.tabletop import BLOCK_HALF, BLOCKS, Move, PickPlaceExpert, TabletopEnv, sample_block_xy
 
 BINS: dict[str, np.ndarray] = {"left": np.array([-0.2, 0.15]), "right": np.array([0.2, 0.15])}
@@ -52,7 +53,7 @@ class SequentialEnv(TabletopEnv):
     scene_name: ClassVar[str] = "sequential"
     BINS: ClassVar[dict[str, np.ndarray]] = BINS
     """Bin name -> ``[2]`` centre of its floor (m), as in the scene."""
-    SPECS: ClassVar[dict[str, tuple[tuple[int, str], ...]]] = _SPECS
+    SPECS: ClassVar[Mapping[str, tuple[tuple[int, str], ...]]] = _SPECS
     """Instruction -> its stages in order, each ``(block index, bin name)``."""
     INSTRUCTIONS: ClassVar[tuple[str, ...]] = tuple(_SPECS)
     max_steps: ClassVar[int] = 120
@@ -130,7 +131,7 @@ class SequentialEnv(TabletopEnv):
                 if bin_name == target or not self.in_bin(blocks[block], bin_name) or self.in_bin(self.start_blocks[block], bin_name):
                     continue
                 release = self.last("release", block)
-                when, where = (release.step, release.position) if release else (-1, tuple(map(float, blocks[block])))
+                when, where = (release.step, release.position) if release else (-1, point(blocks[block]))
                 name = BLOCKS[block]
                 if target is None:
                     return EndReason(EndCode.WRONG_BLOCK, f"the {name} block, which the instruction does not name, was put "

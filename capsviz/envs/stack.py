@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 
 from capsviz.envs.base import Progress
-from capsviz.envs.endings import EndCode, EndReason, at
+from capsviz.envs.endings import EndCode, EndReason, at, point
 from capsviz.envs.tabletop import BLOCK_HALF, BLOCKS, Move, PickPlaceExpert, TabletopEnv, sample_block_xy
 
 TOLERANCE = 0.01  # m, largest horizontal offset of the top block's centre from the bottom block's
@@ -94,7 +94,7 @@ class StackEnv(TabletopEnv):
         step, (top, bottom), blocks = self.steps - 1, self.spec, self.blocks()
         up = self.data.xmat[self.physics.model.jnt_bodyid[self._bottom_joint]].reshape(3, 3)[2, 2]
         pushed = float(np.linalg.norm(blocks[bottom][:2] - self.start_blocks[bottom][:2]))
-        name, where = BLOCKS[bottom], tuple(map(float, blocks[bottom]))
+        name, where = BLOCKS[bottom], point(blocks[bottom])
         carried = any(h.kind == "grasp" and h.block == bottom for h in self.handled)  # moved on purpose: a wrong block
         if carried:
             return
@@ -103,7 +103,7 @@ class StackEnv(TabletopEnv):
         elif pushed > PUSHED_M and self.held() != bottom:
             text = f"the {name} block (the bottom) was pushed {pushed * 100:.1f} cm from where it stood, by step {step} {at(where)}"
         elif self._stood and not self._on_bottom() and self.held() != top:
-            name, where = BLOCKS[top], tuple(map(float, blocks[top]))
+            name, where = BLOCKS[top], point(blocks[top])
             text = f"the {name} block fell off the {BLOCKS[bottom]} block at step {step} {at(where)}"
         else:
             self._stood = self._stood or self._on_bottom()

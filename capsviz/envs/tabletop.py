@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from capsviz.envs.base import CapsEnv, Expert, Obs, SceneCheck
-from capsviz.envs.endings import EndCode, EndReason, at
+from capsviz.envs.endings import EndCode, EndReason, at, point
 
 BLOCKS: tuple[str, ...] = ("red", "green", "blue")
 BLOCK_HALF = 0.02  # m, half edge of every block
@@ -97,10 +97,6 @@ def held_block(physics: GripperPhysics, data: mujoco.MjData) -> int | None:
     """Index in ``BLOCKS`` of the block whose weld is on, if any."""
     active = np.flatnonzero(data.eq_active[physics.welds])
     return int(active[0]) if active.size else None
-
-
-def _xyz(v: np.ndarray) -> tuple[float, float, float]:
-    return (float(v[0]), float(v[1]), float(v[2]))
 
 
 def sample_block_xy(rng: np.random.Generator, low: tuple[float, float], high: tuple[float, float], count: int, spacing: float) -> np.ndarray:
@@ -228,11 +224,12 @@ class TabletopEnv(CapsEnv):
         step, held, closed = self.steps - 1, self.held(), self._gripper_closed()
         if held != self._held_before:
             blocks = self.blocks()
-            for kind, block in (("release", self._held_before), ("grasp", held)):
+            changes: tuple[tuple[Literal["release", "grasp"], int | None], ...] = (("release", self._held_before), ("grasp", held))
+            for kind, block in changes:
                 if block is not None:
-                    self.handled.append(Handling(kind, block, step, _xyz(blocks[block])))  # type: ignore[arg-type]
+                    self.handled.append(Handling(kind, block, step, point(blocks[block])))
         if closed and not self._closed_before and held is None:
-            self.handled.append(Handling("miss", -1, step, _xyz(self.ee())))
+            self.handled.append(Handling("miss", -1, step, point(self.ee())))
         self._held_before, self._closed_before = held, closed
 
     def last(self, kind: str, block: int | None = None) -> Handling | None:
@@ -318,7 +315,7 @@ class PickPlaceExpert(Expert):
                 self._plan_move(state)
             kind, waypoint, tolerance = self._legs[0]
         grip = 1.0 if state[3] > 0.5 else -1.0
-        move = np.zeros(3)
+        move: np.ndarray = np.zeros(3)
         if kind == "go" and waypoint is not None:
             move = np.clip((waypoint - ee) / MAX_STEP, -1.0, 1.0)
         else:
@@ -362,7 +359,7 @@ class ReactivePickPlaceExpert(Expert):
         self.label = np.zeros(4, dtype=np.float32)
         self.deviated = False
         self._burst = 0
-        self._burst_move = np.zeros(3)
+        self._burst_move: np.ndarray = np.zeros(3)
 
     def reset(self, seed: int | None = None) -> None:
         self.rng = np.random.default_rng(seed)
@@ -408,7 +405,7 @@ class ReactivePickPlaceExpert(Expert):
             self._burst -= 1
             grip = 1.0 if state[3] > 0.5 else -1.0
             return np.array([*self._burst_move, grip], dtype=np.float32)
-        move = self.label[:3].astype(np.float64)
+        move: np.ndarray = self.label[:3].astype(np.float64)
         if self.noise > 0:
             move = move + self.rng.normal(0.0, self.noise, 3)
         return np.clip(np.array([*move, self.label[3]]), -1.0, 1.0).astype(np.float32)
