@@ -1,14 +1,17 @@
 """What several test modules share: free ports, waiting on a condition, headless Chromium, reading a
-process's output. Tests wait on conditions, never on fixed times."""
+process's output, loading every core. Tests wait on conditions, never on fixed times."""
 
 from __future__ import annotations
 
+import contextlib
+import os
 import select
 import shutil
 import socket
 import subprocess
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -53,3 +56,15 @@ def read_line_with(proc: subprocess.Popen, needle: str, timeout: float, seen: li
                 return line
         assert proc.poll() is None, f"exited {proc.returncode}; stdout:\n{''.join(seen)}\nstderr:\n{stderr.read_text()[-3000:]}"
     raise AssertionError(f"no line with {needle!r} within {timeout} s; stdout:\n{''.join(seen)}\nstderr:\n{stderr.read_text()[-3000:]}")
+
+
+@contextlib.contextmanager
+def cpu_load() -> Iterator[None]:
+    """A busy-loop process on every core for as long as the block runs (fault trials run under load)."""
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 2)]
+    try:
+        yield
+    finally:
+        for spinner in spinners:
+            spinner.kill()
+            spinner.wait()

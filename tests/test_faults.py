@@ -29,6 +29,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from helpers import cpu_load as busy_cores
 
 from capsviz.sinks.run_dir import read_progress
 
@@ -44,11 +45,8 @@ STALL_SECONDS = 3.0
 @pytest.fixture(scope="module", autouse=True)
 def cpu_load() -> Iterator[None]:
     """A busy-loop process on every core for as long as the module's trials run."""
-    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 2)]
-    yield
-    for spinner in spinners:
-        spinner.kill()
-        spinner.wait()
+    with busy_cores():
+        yield
 
 
 # -- running and watching a recording --------------------------------------------------------------------

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import cpu_load
 
 pytest.importorskip("ray")
 
@@ -58,6 +59,14 @@ def ray_address(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     ray.shutdown()
 
 
+@pytest.fixture
+def loaded() -> Iterator[None]:
+    """A busy loop on every core while a fault test runs (as ``tests/test_faults.py`` runs its trials): the
+    faults land while workers and driver compete for the cores."""
+    with cpu_load():
+        yield
+
+
 def _wait(condition: Callable[[], bool], what: str, proc: subprocess.Popen | None = None) -> None:
     deadline = time.monotonic() + DEADLINE
     while not condition():
@@ -80,6 +89,16 @@ def _rows_on_disk(out: Path) -> int:
 
 def _partials(out: Path) -> list[Path]:
     return sorted(out.glob("episode_*.rrd.*.partial"))
+
+
+def _final_bar(stderr: str) -> dict[str, int]:
+    """The last state of the run's progress bar in ``stderr``: done, total, success, failed (tqdm redraws it
+    after carriage returns; the other lines and the bar's width do not matter)."""
+    states = [seg for seg in re.split(r"[\r\n]", stderr) if re.search(r"\d+/\d+ \[", seg) and "success=" in seg]
+    assert states, f"no progress bar in:\n{stderr[-2000:]}"
+    last = states[-1]
+    done, total = map(int, re.search(r"(\d+)/(\d+) \[", last).groups())
+    return {"done": done, "total": total, **{k: int(re.search(rf"\b{k}=(\d+)", last).group(1)) for k in ("success", "failed")}}
 
 
 def _check_complete_run(out: Path, reference: dict[int, dict]) -> dict:
@@ -175,7 +194,7 @@ def _session_hint() -> str:
 
 
 @pytest.mark.parametrize("trial", range(TRIALS))
-def test_a_killed_worker_is_replaced_and_its_unfinished_episodes_are_run_again(ray_address: str, local_run: dict, tmp_path: Path, trial: int) -> None:
+def test_a_killed_worker_is_replaced_and_its_unfinished_episodes_are_run_again(ray_address: str, loaded: None, local_run: dict, tmp_path: Path, trial: int) -> None:
     out, log = tmp_path / "run", tmp_path / "driver.log"
     driver = _driver(out, ray_address, log)
     hint = _session_hint()
@@ -188,7 +207,7 @@ def test_a_killed_worker_is_replaced_and_its_unfinished_episodes_are_run_again(r
 
 
 @pytest.mark.parametrize("trial", range(TRIALS))
-def test_a_killed_driver_resumes_skipping_every_complete_episode(ray_address: str, local_run: dict, tmp_path: Path, trial: int) -> None:
+def test_a_killed_driver_resumes_skipping_every_complete_episode(ray_address: str, loaded: None, local_run: dict, tmp_path: Path, trial: int) -> None:
     out, log = tmp_path / "run", tmp_path / "driver.log"
     driver = _driver(out, ray_address, log)
     _wait(lambda: _rows_on_disk(out) >= 2, "two complete episodes", driver)
@@ -198,18 +217,21 @@ def test_a_killed_driver_resumes_skipping_every_complete_episode(ray_address: st
     complete = complete_rows(out, episode_keys(manifest))
     assert complete, "the episodes complete at the kill"
     kept = {i: (out / r["file"]).stat().st_ino for i, r in complete.items()}
-    resumed = subprocess.run([*CAPSVIZ, *RUN, "--out", str(out), "--backend", "ray", "--address", ray_address, "--quiet"],
-                             capture_output=True, text=True, timeout=DEADLINE)  # fmt: skip
+    resumed = subprocess.run([*CAPSVIZ, *RUN, "--out", str(out), "--backend", "ray", "--address", ray_address],
+                             capture_output=True, text=True, timeout=DEADLINE, env=os.environ | {"COLUMNS": "100"})  # fmt: skip
     assert resumed.returncode == 0, resumed.stderr
     skipped = int(re.search(r"\((\d+) already complete, skipped\)", resumed.stdout).group(1))
     assert skipped >= len(complete)
-    _check_complete_run(out, local_run)
+    table = _check_complete_run(out, local_run)
+    # the one progress bar ends at the whole run's counts, the skipped episodes included
+    successes = sum(bool(r["success"]) for r in table["per_episode"])
+    assert _final_bar(resumed.stderr) == {"done": EPISODES, "total": EPISODES, "success": successes, "failed": EPISODES - successes}
     for i, inode in kept.items():  # the episodes complete at the kill were skipped, not written again
         assert (out / complete[i]["file"]).stat().st_ino == inode
 
 
 @pytest.mark.parametrize("trial", range(TRIALS))
-def test_sigint_stops_the_workers_leaving_complete_files_and_partials_that_resume_redoes(ray_address: str, local_run: dict,
+def test_sigint_stops_the_workers_leaving_complete_files_and_partials_that_resume_redoes(ray_address: str, loaded: None, local_run: dict,
                                                                                          tmp_path: Path, trial: int) -> None:  # fmt: skip
     out, log = tmp_path / "run", tmp_path / "driver.log"
     driver = _driver(out, ray_address, log)
@@ -228,7 +250,62 @@ def test_sigint_stops_the_workers_leaving_complete_files_and_partials_that_resum
     _check_complete_run(out, local_run)
 
 
-def test_a_second_driver_on_the_same_run_directory_is_refused(ray_address: str, local_run: dict, tmp_path: Path,
+EVAL = ["eval", "--task", "fork", "--methods", "greedy", "caps", "--episodes", "8", "--gamma", "1.2"]
+TIMING = ("seconds_per_episode", "seconds_per_step", "decision_ms_per_chunk", "eval_ep_s", "wall_seconds")
+"""The columns of an evaluation that are times (never equal from run to run)."""
+
+
+def _untimed(value: object) -> object:
+    if isinstance(value, dict):
+        return {k: _untimed(v) for k, v in value.items() if k not in TIMING}
+    if isinstance(value, list):
+        return [_untimed(v) for v in value]
+    return value
+
+
+@pytest.fixture(scope="module")
+def local_eval(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """The local backend's ``eval --json`` document of ``EVAL``."""
+    out = tmp_path_factory.mktemp("local-eval") / "eval.json"
+    assert main([*EVAL, "--json", str(out)]) == 0
+    return json.loads(out.read_text())
+
+
+def _eval_rows(out: Path) -> list[Path]:
+    return sorted(out.glob("eval_rows/*/*.*.json"))
+
+
+@pytest.mark.parametrize("trial", range(TRIALS))
+def test_a_killed_eval_driver_resumes_skipping_every_complete_episode(ray_address: str, loaded: None, local_eval: dict, tmp_path: Path, trial: int) -> None:
+    out, log = tmp_path / "eval", tmp_path / "driver.log"
+    command = [*CAPSVIZ, *EVAL, "--output-dir", str(out), "--backend", "ray", "--address", ray_address, "--workers", "2"]
+    total = len(local_eval["per_episode"])
+    driver = subprocess.Popen(command, stdout=log.open("w"), stderr=subprocess.STDOUT, env=os.environ | {"PYTHONUNBUFFERED": "1"})
+    _wait(lambda: len(_eval_rows(out)) >= 2, "two evaluated episodes", driver)
+    driver.kill()
+    driver.wait()
+    kept = {p.name: p.stat().st_ino for p in _eval_rows(out)}
+    assert 2 <= len(kept) < total, "the kill left episodes to run"
+    assert not (out / "eval_info.json").exists()
+    resumed = subprocess.run(command, capture_output=True, text=True, timeout=DEADLINE, env=os.environ | {"COLUMNS": "100"})
+    assert resumed.returncode == 0, resumed.stderr
+    skipped = int(re.search(rf"(\d+) of {total} episode\(s\) already complete, skipped", resumed.stderr).group(1))
+    assert skipped == len(kept), "the driver writes the rows: every row on disk at the kill is skipped, no other"
+    assert {p.name: p.stat().st_ino for p in _eval_rows(out) if p.name in kept} == kept, "and not written again"
+    assert len(_eval_rows(out)) == total
+    doc = json.loads((out / "eval_info.json").read_text())
+    pairs = [(r["method"], r["seed"]) for r in doc["per_episode"]]
+    assert len(set(pairs)) == len(pairs) == total, "each (method, seed) exactly once"
+    assert _untimed(doc) == _untimed(local_eval), "the results of a clean (local) run"
+    successes = sum(bool(r["success"]) for r in doc["per_episode"])
+    assert _final_bar(resumed.stderr) == {"done": total, "total": total, "success": successes, "failed": total - successes}
+    # a complete evaluation run again runs nothing and gives the same results
+    again = subprocess.run([*command, "--resume"], capture_output=True, text=True, timeout=DEADLINE)
+    assert again.returncode == 0 and f"{total} of {total} episode(s) already complete" in again.stderr, again.stderr
+    assert _untimed(json.loads((out / "eval_info.json").read_text())) == _untimed(local_eval)
+
+
+def test_a_second_driver_on_the_same_run_directory_is_refused(ray_address: str, loaded: None, local_run: dict, tmp_path: Path,
                                                               capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
     out, log = tmp_path / "run", tmp_path / "driver.log"
     first = _driver(out, ray_address, log)
@@ -300,6 +377,20 @@ def test_an_address_where_no_ray_cluster_answers_gets_one_line_quickly_and_write
     assert seconds < PROBE_SECONDS, f"{seconds:.1f} s"  # Ray alone retries for minutes
 
 
+@pytest.mark.parametrize("extra, message", [
+    (("--backend", "ray", "--resume"), "--resume needs --output-dir"),
+    (("--resume", "--output-dir", "{out}"), "--resume needs --backend ray"),
+    (("--backend", "ray", "--resume", "--output-dir", "{out}"), "holds no rows of this evaluation to resume"),
+])  # fmt: skip
+def test_bad_eval_resume_options_get_one_line_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: tuple[str, ...],
+                                                        message: str) -> None:  # fmt: skip
+    out = tmp_path / "eval"
+    assert main([*EVAL, *(a.replace("{out}", str(out)) for a in extra)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not out.exists()
+
+
 def test_a_ray_run_refuses_a_local_run_directory_and_leaves_it_unchanged(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "local"
     out.mkdir()
@@ -309,3 +400,23 @@ def test_a_ray_run_refuses_a_local_run_directory_and_leaves_it_unchanged(tmp_pat
     assert main([*RUN, "--out", str(out), "--backend", "ray", "--quiet"]) == 2
     assert "is not empty; pass --overwrite" in capsys.readouterr().err
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def test_an_eval_row_counts_only_when_whole_and_of_its_own_run_method_and_seed(tmp_path: Path) -> None:
+    from capsviz.apps.eval_store import EvalRow, EvalStore
+    from capsviz.envs.endings import EndCode, EndReason
+    from capsviz.runtime.events import EpisodeEnded
+
+    store = EvalStore(tmp_path, {"task": "fork", "episodes": 2})
+    store.open()
+    end = EpisodeEnded(episode=1, seed=7, success=False, steps=40, chunks=5, gated_chunks=2, proposals=20, accepted=3, changed_chunks=1,
+                       decision_ms=12.5, wall_seconds=0.4, reason=EndReason(EndCode.TIMEOUT, "ran out of steps", 39))  # fmt: skip
+    store.write("caps", EvalRow(end, True, 0.25))
+    assert store.read("caps", 1, 7) == EvalRow(end, True, 0.25)
+    assert store.read("caps", 1, 8) is None and store.read("greedy", 1, 7) is None  # another seed, another method
+    assert EvalStore(tmp_path, {"task": "fork", "episodes": 3}).read("caps", 1, 7) is None  # another run
+    text = store.path("caps", 1).read_text()
+    store.path("caps", 1).write_text(text[: len(text) // 2])  # a half-written row (never left by write_atomic)
+    assert store.read("caps", 1, 7) is None
+    assert not list(store.root.glob("*.partial"))
+    store.close()

@@ -12,7 +12,8 @@ another) and assembles the results table from the rows, in seed order.
 Faults: a dead worker loses nothing but its running episodes' ``.partial`` files, which are never listed;
 a killed driver leaves complete episodes that the same command (or ``--resume``) skips; SIGINT / SIGTERM
 stop the workers (``ray.kill``) and write the table of what is complete. The run directory must be on
-storage every node reaches, at the same path, and capsviz must be installed on every node.
+storage every node reaches, at the same path, and capsviz must be installed on every node. An eval with an
+output directory resumes the same way from the rows its driver writes (``capsviz.apps.eval_store``).
 """
 
 from __future__ import annotations
@@ -108,6 +109,9 @@ class EpisodeDone:
     ended: EpisodeEnded
     first_chunk_fired: bool | None
     row: dict[str, Any] | None = None
+    seconds: float = 0.0
+    """Wall seconds of its job since the job's previous episode ended (or the job began): a job's episodes'
+    seconds add up to the job's timed time."""
 
 
 @dataclass(frozen=True)
@@ -203,13 +207,15 @@ class EpisodeWorker:
 
             files = EpisodeFiles(job)
             sinks.insert(0, GhostPaths(files) if job.lookahead else files)
-        began = time.perf_counter()
+        began = last = time.perf_counter()
         loop = ControlLoop(job.task, self.policy, job.config, job.seeds, first_index=job.first_index, sinks=sinks,
                            method=job.label, policy_name=job.policy_name, cameras=job.cameras, scene=job.scene)  # fmt: skip
         try:
             while not loop.done:
                 for end in loop.step():
-                    yield EpisodeDone(end.episode, end, first.get(end.episode), files.rows.get(end.episode) if files else None)
+                    now = time.perf_counter()
+                    yield EpisodeDone(end.episode, end, first.get(end.episode), files.rows.get(end.episode) if files else None, now - last)
+                    last = now
             seconds = time.perf_counter() - began
         finally:
             if files is not None:
@@ -477,10 +483,21 @@ def record_distributed(
     return table.table(), signum, skipped
 
 
-def evaluate_configs_distributed(backend: Backend, load_args: dict[str, Any]) -> Callable[..., Any]:
+class NothingToResume(ValueError):
+    """``eval --resume`` where ``--output-dir`` holds no rows of this run."""
+
+
+def evaluate_configs_distributed(backend: Backend, load_args: dict[str, Any], *, output_dir: Path | None = None, resume: bool = False,
+                                 identity: dict[str, Any] | None = None) -> Callable[..., Any]:  # fmt: skip
     """An ``evaluate_configs`` (same arguments and result) that runs the episodes on Ray workers: the same
     seeds in the same blocks, each worker warming each method up once; a dead worker's unfinished episodes
-    are run again. ``policy`` (the driver's copy) is not used: each worker loads its own."""
+    are run again. ``policy`` (the driver's copy) is not used: each worker loads its own.
+
+    With ``output_dir``, every episode's row is written there as it arrives (``capsviz.apps.eval_store``,
+    the run keyed by ``identity`` (policy, env, scene), the task, configurations and seeds), and the episodes
+    whose rows are complete are not run again: the same command resumes a killed run (``resume``: and
+    raises ``NothingToResume`` where there is no run to resume). The timed seconds are the episodes' shares
+    of their jobs' seconds, so a resumed run's times count every episode once."""
 
     def run_configs(task: str, policy: Any, configs: dict[str, Any], episodes: int, *, seed: int = 0, batch_size: int = 64,
                     progress: bool = True, scene: str | Path | None = None, desc: str | None = None) -> Any:  # fmt: skip
@@ -497,28 +514,62 @@ def evaluate_configs_distributed(backend: Backend, load_args: dict[str, Any]) ->
                                 None if scene is None else str(scene), warmup=warmup))  # fmt: skip
         per_method: dict[str, dict[int, EpisodeEnded]] = {name: {} for name in names}
         fired: dict[str, dict[int, bool]] = {name: {} for name in names}
-        bar = _Bar(episodes * len(names), 0, 0, desc or f"eval {task} (ray)", progress)
-        stopped, previous = _on_signals()
-        pool = Pool(backend, load_args)
+        seconds: dict[str, float] = dict.fromkeys(names, 0.0)
+        store = None
+        if output_dir is not None:
+            from capsviz.apps.eval_store import EvalRow, EvalStore
 
-        def on_episode(job: Job, done: EpisodeDone) -> None:
-            per_method[job.label][done.ended.seed] = done.ended
-            if done.first_chunk_fired is not None:
-                fired[job.label][done.ended.seed] = done.first_chunk_fired
-            bar.episode(bool(done.ended.success))
+            manifest = {**(identity or {}), "task": task, "scene": None if scene is None else str(scene), "first_seed": seed,
+                        "episodes": episodes, "configs": {n: json.loads(json.dumps(asdict(c), default=str)) for n, c in configs.items()}}  # fmt: skip
+            store = EvalStore(output_dir, manifest)
+            if resume and not store.exists():
+                raise NothingToResume(f"--resume: {output_dir} holds no rows of this evaluation to resume; drop --resume to start it")
+            store.open()
+
+        def keep(name: str, end: EpisodeEnded, first_fired: bool | None, share: float) -> None:
+            per_method[name][end.seed] = end
+            if first_fired is not None:
+                fired[name][end.seed] = first_fired
+            seconds[name] += share
 
         try:
-            connect(backend)
-            pool.start()
-            seconds = pool.run(jobs, on_episode, on_restart=bar.restart)
+            if store is not None:
+                for job in list(jobs):
+                    for i, s in enumerate(job.seeds):
+                        if (row := store.read(job.label, job.first_index + i, s)) is not None:
+                            keep(job.label, row.end, row.first_chunk_fired, row.seconds)
+                jobs = [j for job in jobs for j in job.without({e.episode for e in per_method[job.label].values()})]
+            skipped = sum(len(v) for v in per_method.values())
+            if store is not None and skipped:
+                print(f"capsviz eval: resuming {store.root}: {skipped} of {episodes * len(names)} episode(s) already complete, skipped",
+                      file=sys.stderr)  # fmt: skip
+            successes = sum(bool(e.success) for v in per_method.values() for e in v.values())
+            bar = _Bar(episodes * len(names), skipped, successes, desc or f"eval {task} (ray)", progress)
+            stopped, previous = _on_signals()
+            pool = Pool(backend, load_args)
+
+            def on_episode(job: Job, done: EpisodeDone) -> None:
+                if store is not None:  # the row first: what the bar counts is on disk
+                    store.write(job.label, EvalRow(done.ended, done.first_chunk_fired, done.seconds))
+                keep(job.label, done.ended, done.first_chunk_fired, done.seconds)
+                bar.episode(bool(done.ended.success))
+
+            try:
+                if jobs:
+                    connect(backend)
+                    pool.start()
+                    pool.run(jobs, on_episode, on_restart=bar.restart)
+            finally:
+                pool.stop()
+                bar.close()
+                for sig, handler in previous.items():
+                    signal.signal(sig, handler)
         finally:
-            pool.stop()
-            bar.close()
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
+            if store is not None:
+                store.close()
         runs = {name: [per_method[name][s] for s in sorted(per_method[name])] for name in names}
         firsts = {name: list(fired[name].values()) for name in names}
-        return method_results(configs, runs, firsts, {n: seconds.get(n, 0.0) for n in names}, episodes), runs
+        return method_results(configs, runs, firsts, seconds, episodes), runs
 
     return run_configs
 

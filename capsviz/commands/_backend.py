@@ -14,8 +14,9 @@ from capsviz.commands._options import OptionError
 MAX_WORKERS = 4096
 
 
-def add_backend_options(parser: argparse.ArgumentParser, *, resume: bool = False) -> None:
-    """Register ``--backend``, ``--address``, ``--workers``, ``--gpus-per-worker`` (and ``--resume``)."""
+def add_backend_options(parser: argparse.ArgumentParser, *, resume: str = "") -> None:
+    """Register ``--backend``, ``--address``, ``--workers``, ``--gpus-per-worker`` (and ``--resume``, where
+    ``resume`` names the option of the directory it goes on with)."""
     parser.add_argument("--backend", default="local", choices=("local", "ray"),
                         help="where the episodes run: this process (default) or Ray workers (one actor per worker, "
                              "each holding the policy; the run directory must be on storage every node reaches)")  # fmt: skip
@@ -26,7 +27,7 @@ def add_backend_options(parser: argparse.ArgumentParser, *, resume: bool = False
                         help="with --backend ray: GPUs each worker reserves, fractions allowed (default 1 with --device cuda, else 0)")  # fmt: skip
     if resume:
         parser.add_argument("--resume", action="store_true",
-                            help="with --backend ray: go on with the run in --out, skipping its complete episodes "
+                            help=f"with --backend ray: go on with the run in {resume}, skipping its complete episodes "
                                  "(running the same command again does the same)")  # fmt: skip
 
 

@@ -27,18 +27,21 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                     n_mcmc_default=10, alpha_default=2.0)  # fmt: skip
     parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the results to this JSON file")
     parser.add_argument("--output-dir", type=Path, default=None, metavar="DIR",
-                        help=f"also write the results to DIR/{EVAL_INFO}, as lerobot-eval does (created)")  # fmt: skip
-    add_backend_options(parser)
+                        help=f"also write the results to DIR/{EVAL_INFO}, as lerobot-eval does (created); with --backend ray "
+                             "also every episode's row as it ends, so that the same command resumes a killed run")  # fmt: skip
+    add_backend_options(parser, resume="--output-dir")
     parser.set_defaults(run=run)
     return parser
 
 
 def run(args: argparse.Namespace) -> int:
-    from capsviz.commands._options import build_config, check_output_dir, check_output_file, check_run_options, load_run
+    from capsviz.commands._options import OptionError, build_config, check_output_dir, check_output_file, check_run_options, load_run
 
     from capsviz.commands._backend import check_backend_options
 
     backend = check_backend_options(args)
+    if args.resume and args.output_dir is None:
+        raise OptionError("--resume needs --output-dir (the directory of the evaluation to go on with)")
     check_run_options(args)
     methods = tuple(dict.fromkeys(args.methods)) if args.methods else None
     for method in methods or ():
@@ -52,11 +55,18 @@ def run(args: argparse.Namespace) -> int:
     from capsviz.apps.evaluate import DEFAULT_METHODS, eval_document, evaluate, format_table
 
     methods = methods or DEFAULT_METHODS
-    run_configs, failed = None, ()  # type: tuple[Any, tuple[type[Exception], ...]]
+    run_configs: Any = None
+    failed: tuple[type[Exception], ...]
+    refused: tuple[type[Exception], ...]
     if backend is not None:  # the episodes on Ray workers (gamma is still calibrated here)
-        from capsviz.apps.distributed import WorkerFailed, evaluate_configs_distributed, load_args_of
+        from capsviz.apps.distributed import NothingToResume, WorkerFailed, evaluate_configs_distributed, load_args_of
+        from capsviz.sinks.run_dir import RunDirError
 
-        run_configs, failed = evaluate_configs_distributed(backend, load_args_of(args)), (WorkerFailed,)
+        identity = {"policy": str(args.policy or args.task), "env": args.env}
+        run_configs = evaluate_configs_distributed(backend, load_args_of(args), output_dir=args.output_dir, resume=args.resume, identity=identity)
+        failed, refused = (WorkerFailed,), (NothingToResume, RunDirError)
+    else:
+        failed, refused = (), ()
     try:
         results, gamma, episodes = evaluate(args.task, policy, methods, args.episodes, n_mcmc=args.n_mcmc, alpha=args.alpha,
                                             gamma=args.gamma, gate=args.gate, target_rate=args.trigger_rate, seed=args.seed,
@@ -64,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
     except failed as exc:  # a Ray worker failed: one line
         print(f"capsviz eval: error: {exc}", file=sys.stderr)
         return 1
+    except refused as exc:  # another driver runs this evaluation, nothing to resume, --output-dir not writable
+        raise OptionError(" ".join(str(exc).split())) from None
     print(format_table(args.task, results, gamma, scene, gate=args.gate))
     if any(e.success is None for runs in episodes.values() for e in runs):
         print(f"note: {args.task} reports no success (no info['success'] or info['is_success']): the success columns count "

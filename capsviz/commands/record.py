@@ -31,7 +31,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                              "(default; needs a spare core) or the control loop's own process")  # fmt: skip
     parser.add_argument("--overwrite", action="store_true", help="replace the recordings of a non-empty --out")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_backend_options(parser, resume=True)
+    add_backend_options(parser, resume="--out")
     parser.set_defaults(run=run)
     return parser
 
