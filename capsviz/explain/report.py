@@ -11,6 +11,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+from capsviz import palette
 from capsviz.explain.analysis import ChunkValue, Explanation
 
 # Sidecar entity paths.
@@ -25,7 +26,7 @@ PIVOTAL = "/explain/pivotal"
 SUMMARY = "/explain/summary"
 
 
-def _f(x: float, digits: int = 2) -> str:
+def _f(x: float | None, digits: int = 2) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
 
@@ -114,24 +115,24 @@ def plot(x: Explanation, path: Path) -> Path:
     band = np.array([c.own.interval for c in x.chunks])
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(9, 6), sharex=True, height_ratios=[2, 1])
     # only the probed chunks have values: points joined by lines, not steps held until the next chunk
-    top.fill_between(steps, band[:, 0], band[:, 1], alpha=0.2, color="tab:blue")
-    top.plot(steps, own, ".-", color="tab:blue", label="own sampling (95% CI)")
-    top.plot(steps, [c.method.p for c in x.chunks], ".--", color="tab:orange", label=f"recorded method ({x.method})")
-    top.plot(steps, [c.executed.value.p for c in x.chunks], "o", color="black", label="executed chunk")
-    top.plot(steps, [c.best.value.p for c in x.chunks], "^", color="tab:green", label="best alternative")
+    top.fill_between(steps, band[:, 0], band[:, 1], alpha=0.2, color=palette.css(palette.EXPLAIN_OWN))
+    top.plot(steps, own, ".-", color=palette.css(palette.EXPLAIN_OWN), label="own sampling (95% CI)")
+    top.plot(steps, [c.method.p for c in x.chunks], ".--", color=palette.css(palette.EXPLAIN_METHOD), label=f"recorded method ({x.method})")
+    top.plot(steps, [c.executed.value.p for c in x.chunks], "o", color=palette.css(palette.EXPLAIN_EXECUTED), label="executed chunk")
+    top.plot(steps, [c.best.value.p for c in x.chunks], "^", color=palette.css(palette.EXPLAIN_BEST), label="best alternative")
     top.set_ylim(-0.05, 1.05)
     top.set_ylabel("success probability")
-    bottom.step(steps, [c.gate_value for c in x.chunks], where="post", color="tab:purple", label="gate value")
-    bottom.step(steps, [c.gamma for c in x.chunks], where="post", color="tab:orange", linestyle="--", label="gamma")
+    bottom.step(steps, [c.gate_value for c in x.chunks], where="post", color=palette.css(palette.EXPLAIN_GATE_VALUE), label="gate value")
+    bottom.step(steps, [c.gamma for c in x.chunks], where="post", color=palette.css(palette.EXPLAIN_METHOD), linestyle="--", label="gamma")
     fired = [c.step for c in x.chunks if c.gate_fired]
     if fired:
-        bottom.plot(fired, [c.gate_value for c in x.chunks if c.gate_fired], "s", color="tab:red", label="System 2 ran")
+        bottom.plot(fired, [c.gate_value for c in x.chunks if c.gate_fired], "s", color=palette.css(palette.EXPLAIN_PIVOTAL), label="System 2 ran")
     bottom.set_xlabel("step")
     bottom.set_ylabel("gate")
     if x.pivotal_chunk is not None:
         for ax in (top, bottom):
-            ax.axvline(x.pivotal_chunk.step, color="tab:red", alpha=0.6)
-        top.annotate(f"pivotal: chunk {x.pivotal_chunk.chunk}", (x.pivotal_chunk.step, 1.0), color="tab:red")
+            ax.axvline(x.pivotal_chunk.step, color=palette.css(palette.EXPLAIN_PIVOTAL), alpha=0.6)
+        top.annotate(f"pivotal: chunk {x.pivotal_chunk.chunk}", (x.pivotal_chunk.step, 1.0), color=palette.css(palette.EXPLAIN_PIVOTAL))
     top.legend(loc="upper right", fontsize=8)
     bottom.legend(loc="upper right", fontsize=8)
     top.set_title(f"{x.task} seed {x.seed} ({x.method}): explain, {x.samples} samples per chunk, {len(x.chunks)} of {x.total_chunks} chunks probed")
@@ -159,8 +160,8 @@ def write_sidecar(x: Explanation, path: Path) -> Path:
     for entity, values in series.items():
         rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64)))
     for entity, low_high in ((f"{OWN}/low", 0), (f"{OWN}/high", 1)):
-        values = np.asarray([c.own.interval[low_high] for c in x.chunks], np.float64)
-        rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=values))
+        bound = np.asarray([c.own.interval[low_high] for c in x.chunks], np.float64)
+        rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=bound))
     rec.log(SUMMARY, rr.TextDocument(summary_table(x)), static=True)
     if x.pivotal_chunk is not None:
         c = x.pivotal_chunk

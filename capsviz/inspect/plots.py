@@ -13,14 +13,15 @@ from pathlib import Path
 
 import numpy as np
 
+from capsviz import palette
 from capsviz.envs.endings import EndCode
 from capsviz.inspect.drift import DriftEvent
 from capsviz.inspect.summary import EpisodeSummary
 from capsviz.trace.episode import EpisodeTrace
 
-DRIFT_COLORS = {"stall": "#f0a030", "regress": "#e04040", "failure": "#800000", "pivotal": "#6030c0"}
+DRIFT_COLORS = {kind: palette.css(rgb) for kind, rgb in palette.FIGURE_DRIFT.items()}
 """Shading of drift events by kind."""
-END_COLORS = {True: "#208040", False: "#c00000"}
+END_COLORS = {success: palette.css(rgb) for success, rgb in palette.FIGURE_END.items()}
 """The end reason's step line: success, any other reason."""
 DPI = 110
 
@@ -53,25 +54,25 @@ def plot_episode(trace: EpisodeTrace, events: Sequence[DriftEvent], path: Path) 
     plt = _pyplot()
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(10, 6), sharex=True, gridspec_kw={"height_ratios": [3, 2]})
     steps, entropy = step_entropy(trace)
-    top.plot(steps, entropy, color="#3060c0", lw=1.2, label="token entropy (mean per step, nats)")
+    top.plot(steps, entropy, color=palette.css(palette.FIGURE_ENTROPY), lw=1.2, label="token entropy (mean per step, nats)")
     if trace.chunks:
         starts = np.asarray([c.step for c in trace.chunks])
         gate = np.asarray([c.gate_value for c in trace.chunks])
         gamma = np.asarray([c.gamma for c in trace.chunks])
         end = int(steps[-1]) + 1 if len(steps) else int(starts[-1]) + 1
         edges = np.append(starts, max(end, int(starts[-1]) + 1))
-        top.stairs(gate, edges, baseline=None, color="#9040c0", lw=1.2, label="gate value (per chunk)")
-        top.stairs(gamma, edges, baseline=None, color="#ff9900", lw=1.5, ls="--", label="gamma")
+        top.stairs(gate, edges, baseline=None, color=palette.css(palette.FIGURE_GATE_VALUE), lw=1.2, label="gate value (per chunk)")
+        top.stairs(gamma, edges, baseline=None, color=palette.css(palette.FIGURE_GAMMA), lw=1.5, ls="--", label="gamma")
         fired = np.asarray([c.gate_fired for c in trace.chunks], bool)
         changed = np.asarray([c.changed for c in trace.chunks], bool)
-        for mask, color, label in ((fired & ~changed, "#40a060", "System 2 (kept greedy)"),
-                                   (fired & changed, "#d02020", "System 2 (changed chunk)")):  # fmt: skip
+        for mask, color, label in ((fired & ~changed, palette.css(palette.FIGURE_KEPT), "System 2 (kept greedy)"),
+                                   (fired & changed, palette.css(palette.FIGURE_CHANGED), "System 2 (changed chunk)")):  # fmt: skip
             if mask.any():
                 top.scatter(starts[mask], gate[mask], marker="^", color=color, zorder=3, label=label)
     progress = [st.progress for st in trace.steps]
     distance = [st.subgoal_distance for st in trace.steps]
-    bottom.plot(steps, progress, color="#208040", label="progress")
-    bottom.plot(steps, distance, color="#806020", lw=1.0, label="subgoal distance (m)")
+    bottom.plot(steps, progress, color=palette.css(palette.FIGURE_PROGRESS), label="progress")
+    bottom.plot(steps, distance, color=palette.css(palette.FIGURE_DISTANCE), lw=1.0, label="subgoal distance (m)")
     reason = trace.ended.reason if trace.ended is not None else None
     for ax in (top, bottom):
         for e in events:
@@ -102,7 +103,7 @@ def plot_trigger_histogram(summaries: Sequence[EpisodeSummary], path: Path) -> P
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.5))
     bins = np.linspace(0.0, 1.0, 21)
-    groups = [("success", "#40a060", True), ("failure", "#d04040", False), ("no outcome", "#999999", None)]
+    groups = [(name, palette.css(palette.FIGURE_OUTCOME[success]), success) for name, success in (("success", True), ("failure", False), ("no outcome", None))]
     data = [[e.trigger_rate for e in summaries if e.success is flag] for _, _, flag in groups]
     ax.hist(data, bins=bins, stacked=True, color=[c for _, c, _ in groups], label=[n for n, _, _ in groups])
     ax.set_xlabel("trigger rate (gated chunks / chunks)")

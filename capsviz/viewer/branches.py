@@ -12,25 +12,15 @@ from collections.abc import Sequence
 import numpy as np
 import viser
 
+from capsviz import palette
 from capsviz.envs.endings import EndCode
 from capsviz.trace import EpisodeTrace
 
-OUTCOME_RGB: dict[str, tuple[int, int, int]] = {
-    EndCode.SUCCESS.value: (30, 190, 80),
-    EndCode.TIMEOUT.value: (245, 158, 11),
-    EndCode.WALL_CONTACT.value: (235, 30, 30),
-    EndCode.BLOCK_DROPPED.value: (200, 30, 200),
-    EndCode.MISALIGNED.value: (250, 110, 20),
-    EndCode.TOPPLED.value: (130, 60, 220),
-    EndCode.WRONG_BLOCK.value: (140, 80, 30),
-    EndCode.WRONG_BIN.value: (240, 90, 160),
-    EndCode.MISSED_GRASP.value: (20, 190, 210),
-    EndCode.UNKNOWN.value: (120, 120, 120),
-}
+OUTCOME_RGB = palette.OUTCOME
 """Branch path colour per end reason (a branch cut short, with no outcome, is drawn as ``unknown``)."""
 BRANCH_PX = 3.0
 """Screen-space width of a branch path, pixels."""
-POINT_RGB = (255, 255, 255)
+POINT_RGB = palette.BRANCH_START
 
 
 def outcome_of(trace: EpisodeTrace) -> str:

@@ -15,10 +15,10 @@ import numpy as np
 import viser
 import viser.uplot
 
+from capsviz import palette
 from capsviz.trace import EpisodeTrace
 
-PIVOTAL_RGB = (255, 0, 200)
-"""The pivotal chunk's marker (magenta: no path, proposal or outcome colour uses it)."""
+PIVOTAL_RGB = palette.PIVOTAL
 NO_EXPLANATION = "*no explanation for this episode: run `capsviz explain REC --out DIR` (or `capsviz inspect REC --explain`)*"
 
 
@@ -97,9 +97,9 @@ class ExplainPanel:
                 data=(np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2)),
                 series=(
                     viser.uplot.Series(label="step"),
-                    viser.uplot.Series(label="own success", stroke="#2563eb", width=2),
-                    viser.uplot.Series(label="95% low", stroke="#93c5fd", width=1, dash=[4, 4]),
-                    viser.uplot.Series(label="95% high", stroke="#93c5fd", width=1, dash=[4, 4]),
+                    viser.uplot.Series(label="own success", stroke=palette.css(palette.OWN_SUCCESS_PLOT), width=2),
+                    viser.uplot.Series(label="95% low", stroke=palette.css(palette.OWN_INTERVAL_PLOT), width=1, dash=[4, 4]),
+                    viser.uplot.Series(label="95% high", stroke=palette.css(palette.OWN_INTERVAL_PLOT), width=1, dash=[4, 4]),
                 ),
                 scales={"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(range=(0.0, 1.0))},
                 legend=viser.uplot.Legend(show=True),

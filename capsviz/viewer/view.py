@@ -33,8 +33,8 @@ REJECTED_RGB = np.array(palette.REJECTED)
 EXECUTED_RGB = palette.EXECUTED
 GREEDY_RGB = palette.GREEDY
 HIGHLIGHT_RGB = palette.HIGHLIGHT
-TRAIL_RGB = (20, 60, 160)
-DIM_COLORS = ("#2563eb", "#dc2626", "#059669", "#d97706")
+TRAIL_RGB = palette.TRAIL
+DIM_COLORS = tuple(palette.css(rgb) for rgb in palette.DIMENSION_PLOT)
 """Line colour per action dimension in the actions plot (greedy dashed, the selected proposal solid)."""
 GHOST_PX = 3.0
 """Screen-space line width of proposal ghost paths, pixels: readable at any camera distance (the executed
@@ -47,7 +47,7 @@ LIFT_MARGIN = 0.01
 """Paths float this far (metres) above the tallest movable object, which would hide them otherwise."""
 CAMERA_DISTANCE, PANEL_SHIFT = 0.42, 0.12
 """Default camera distance, and how far right of the workspace's centre it aims, in workspace diagonals."""
-END_RGB = {True: (60, 200, 90), False: (255, 40, 40)}
+END_RGB = {True: palette.SUCCESS, False: palette.FAILURE}
 """The end-reason marker: success, any other reason."""
 NONE = "none"
 """Proposal dropdown entry when nothing is selected."""
@@ -118,7 +118,7 @@ def action_plot_data(greedy: np.ndarray, proposal: np.ndarray, first_step: int) 
     """uPlot columns for ``[A, D]`` greedy and proposal chunks: control steps ``first_step .. + A - 1``, then
     for each dimension d the proposal line and the greedy line (``1 + 2 D`` arrays of A values)."""
     steps = np.arange(first_step, first_step + len(greedy), dtype=np.float64)
-    columns = [steps]
+    columns: list[np.ndarray] = [steps]
     for d in range(greedy.shape[1]):
         columns += [proposal[:, d].astype(np.float64), greedy[:, d].astype(np.float64)]
     return tuple(columns)
@@ -184,7 +184,7 @@ class TraceView:
         """Where each proposal leads: a dot at the end of its path, in its colour."""
         self._ee = s.add_icosphere(f"{root}/ee", radius=0.012, color=EXECUTED_RGB, visible=False)
         self._ghost_ee = s.add_icosphere(f"{root}/ghost_ee", radius=0.016, color=HIGHLIGHT_RGB, visible=False)
-        self._lift = np.zeros(3, np.float32)
+        self._lift: np.ndarray = np.zeros(3, np.float32)
         """Added to every drawn path and the ghost end effector (``LIFT_MARGIN`` above the tallest movable object)."""
         self._end = s.add_icosphere(f"{root}/end_reason", radius=0.016, color=END_RGB[False], visible=False)
 
@@ -195,9 +195,9 @@ class TraceView:
                 data=(np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2)),
                 series=(
                     viser.uplot.Series(label="step"),
-                    viser.uplot.Series(label="mean entropy (nats)", stroke="#3b82f6", width=2),
-                    viser.uplot.Series(label="gate value", stroke="#8b5cf6", width=2),
-                    viser.uplot.Series(label="gamma", stroke="#f59e0b", width=2, dash=[6, 4]),
+                    viser.uplot.Series(label="mean entropy (nats)", stroke=palette.css(palette.ENTROPY_PLOT), width=2),
+                    viser.uplot.Series(label="gate value", stroke=palette.css(palette.GATE_VALUE_PLOT), width=2),
+                    viser.uplot.Series(label="gamma", stroke=palette.css(palette.GAMMA_PLOT), width=2, dash=[6, 4]),
                 ),
                 scales={"x": viser.uplot.Scale(time=False, auto=True)},
                 legend=viser.uplot.Legend(show=True),
@@ -307,7 +307,7 @@ class TraceView:
         """The end reason's place, from its step on (where it has one)."""
         ended = self.trace.ended if self.trace is not None else None
         reason = ended.reason if ended is not None else None
-        if reason is None or reason.position is None or reason.step < 0 or self.step < reason.step:
+        if ended is None or reason is None or reason.position is None or reason.step < 0 or self.step < reason.step:
             self._end.visible = False
             return
         self._end.color = END_RGB[bool(ended.success)]
@@ -455,7 +455,7 @@ class TraceView:
             color = DIM_COLORS[d % len(DIM_COLORS)]
             # the greedy line dashed and on top: where the two coincide, the selected one shows through its gaps
             series.append(viser.uplot.Series(label=f"selected a[{d}]", stroke=color, width=3))
-            series.append(viser.uplot.Series(label=f"greedy a[{d}]", stroke="#111827", width=2, dash=[5, 5]))
+            series.append(viser.uplot.Series(label=f"greedy a[{d}]", stroke=palette.css(palette.GREEDY_PLOT), width=2, dash=[5, 5]))
         with self._proposal_folder:
             self.actions_plot = self.server.gui.add_uplot(
                 data=tuple(np.zeros(2) for _ in series), series=tuple(series),
