@@ -71,3 +71,34 @@ class ReacherTokenPolicy:
 def make_reacher_policy() -> ReacherTokenPolicy:
     """The factory ``--policy examples.gym_token_policy:make_reacher_policy`` names."""
     return ReacherTokenPolicy()
+
+
+
+STOP = N_BINS
+"""The stop token of ``StopTokenReacherPolicy``: the id after the bins."""
+
+
+class StopTokenReacherPolicy(ReacherTokenPolicy):
+    """``ReacherTokenPolicy`` with variable-length chunks (FAST-style, ``docs/variable-length-chunks.md``): up
+    to 4 two-dim actions (8 tokens) a chunk, ended by the stop token ``STOP`` (id ``N_BINS``) after a whole
+    action, more likely the longer the chunk, so chunks of 1 to 4 actions occur. capsviz's default bins for
+    a stop-token model read the other ids as the bins; a chunk's steps after its end hold its last action.
+
+        capsviz record --env Reacher-v5 --policy examples.gym_token_policy:make_stop_token_policy --out runs/reacher-varlen
+    """
+
+    vocab_size = N_BINS + 1
+    chunk_len = 8
+    stop_token = STOP
+
+    def next_logits(self, context: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        joint = prefix[:, : prefix.shape[1] % 2]  # the token's joint: the policy's two-token chunk, one action at a time
+        bins = super().next_logits(context, joint)
+        t = prefix.shape[1]
+        stop = -2.0 + 0.7 * t if t and t % 2 == 0 else -30.0  # only after a whole action, never an empty chunk
+        return torch.cat([bins, torch.full((bins.shape[0], 1), stop)], 1)
+
+
+def make_stop_token_policy() -> StopTokenReacherPolicy:
+    """The factory ``--policy examples.gym_token_policy:make_stop_token_policy`` names."""
+    return StopTokenReacherPolicy()

@@ -165,15 +165,36 @@ def test_capsviz_record_runs_a_registered_gymnasium_env_then_inspect_and_the_vis
         app.server.stop()
 
 
-def test_the_readme_example_of_your_own_loop_runs_as_written(tmp_path: Path) -> None:
+def test_the_readme_example_of_your_own_loop_is_the_example_file_and_says_what_it_wrote(tmp_path: Path) -> None:
     readme = (REPO / "README.md").read_text()
     block = re.search(r"<!-- example: own-loop -->\s*```python\n(.*?)```", readme, re.S)
     assert block is not None, "README.md lost its own-loop example"
-    (tmp_path / "own_loop.py").write_text(block.group(1))
-    proc = subprocess.run([sys.executable, "own_loop.py"], cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=600)
+    assert block.group(1) in (REPO / "examples" / "own_loop.py").read_text(), "README's own-loop example is not examples/own_loop.py"
+    proc = subprocess.run([sys.executable, "-m", "examples.own_loop"], cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
-    traces = read_run(tmp_path / "runs" / "own-loop")
+    out = Path("runs") / "own-loop"
+    traces = read_run(tmp_path / out)
     assert len(traces) == 2 and all(t.n_steps > 0 and t.chunks for t in traces)
+    lines = proc.stdout.splitlines()
+    assert lines[0].startswith(f"capsviz.Recorder wrote 2 episode(s) to {out}/: episode_0000.rrd, episode_0001.rrd (scene: ")
+    assert f"rerun {out / 'episode_0000.rrd'}" in lines[1] and f"capsviz inspect {out} --summary" in lines[2]
+    assert lines[3].endswith(f"capsviz inspect {out}")
+    scene = lines[0].split("(scene: ")[1].rstrip(")")
+    assert (tmp_path / out / scene).is_file() and all((tmp_path / out / f"episode_000{i}.rrd").is_file() for i in range(2))
+    # the commands it prints work on what it wrote
+    summary = subprocess.run([sys.executable, "-m", "capsviz", "inspect", str(out), "--summary"], cwd=tmp_path, env=ENV,
+                             capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert summary.returncode == 0 and "2 episode(s) of InvertedPendulum-v5" in summary.stdout, summary.stderr
+
+
+def test_the_recorders_report_without_files_says_so() -> None:
+    env = gymnasium.make("InvertedPendulum-v5", max_episode_steps=2)
+    policy = byo_factories.pendulum_policy()
+    bins = ActionTokenizer(policy.vocab_size, action_dim=1, actions_per_chunk=policy.chunk_len)
+    with capsviz.Recorder(env, policy, bins.decode, preset("greedy")) as rec:
+        assert rec.report() == "capsviz.Recorder: 0 episode(s), nothing (no out, no connect)"
+        assert rec.recordings == []
+    env.close()
 
 
 def textured_scene(root: Path) -> Path:

@@ -28,12 +28,13 @@ import torch
 from capsviz.caps import CapsConfig, decode_chunk
 from capsviz.caps.errors import CapsInputError
 from capsviz.caps.model import Context, TokenModel, check_model, context_batch_size
+from capsviz.caps.stopping import stop_token_of
 from capsviz.envs.external import end_effector, end_reason, gym_physics, scene_cache_dir, task_signals
 from capsviz.factories import FactoryError, mujoco_of
 from capsviz.runtime.events import EpisodeEnded, EpisodeStarted, Event, StepTaken
 from capsviz.runtime.loop import BinTable, DecisionArrays, chunk_event, chunk_seed, step_signals
 from capsviz.sim import Lookahead, Physics, model_hash, save_compiled
-from capsviz.trace.schema import EPISODE_GLOB
+from capsviz.trace.schema import EPISODE_GLOB, episode_file
 
 Detokenizer = Callable[[torch.Tensor], Any]
 """``[B, L]`` int64 tokens -> ``[B, A, D]`` actions (tensor or array) as your env takes them."""
@@ -52,6 +53,9 @@ class _Detokenize:
             raise CapsInputError(f"detokenize must return [B, A, D] actions; for [1, {model.chunk_len}] tokens it returned shape {probe.shape}")
         self.actions_per_chunk, self.action_dim = int(probe.shape[1]), int(probe.shape[2])
         self.chunk_len = model.chunk_len
+        owner = getattr(self.decode, "__self__", detokenize)  # ``bins.decode`` -> ``bins``
+        self.tokens_per_action: int | None = getattr(owner, "tokens_per_action", None)
+        """Tokens of one action, for a tokenizer that has them (bins); None: a chunk's actions are all its own."""
 
 
 class Recorder:
@@ -106,6 +110,7 @@ class Recorder:
         check_model(model)
         self.model, self.config = model, config
         self.detokenize = _Detokenize(detokenize, model)
+        self._stop = stop_token_of(model)
         self._table = BinTable(self.detokenize)
         self.task, self.method, self.policy_name = task, method, policy_name
         self.signals = signals or task_signals
@@ -136,6 +141,8 @@ class Recorder:
             self._start_viser(viser_port)
         self.episode = -1
         self._open = False
+        self.recordings: list[Path] = []
+        """The ``.rrd`` file of every episode started so far (none without ``out``), in order."""
         self.event_seconds = 0.0
         """Wall seconds spent building events and in the sinks (``capsviz bench recording`` reports it per step)."""
 
@@ -151,9 +158,12 @@ class Recorder:
         self._decision_ms, self._t0 = 0.0, time.perf_counter()
         self._state = _flat(obs)
         self._success: bool | None = None
+        if self.out is not None:
+            self.recordings.append(self.out / episode_file(self.episode))
         self._emit(EpisodeStarted(episode=self.episode, seed=int(seed), task=self.task, instruction=instruction, method=self.method,
                                   config=asdict(self.config), policy=self.policy_name, scene=str(self.scene_file),
-                                  control_dt=self.control_dt, body_names=self._names, model_hash=self._hash))  # fmt: skip
+                                  control_dt=self.control_dt, body_names=self._names, model_hash=self._hash,
+                                  stop_token=self._stop, tokens_per_action=self.detokenize.tokens_per_action if self._stop is not None else None))  # fmt: skip
 
     @torch.no_grad()
     def decide(self, context: Context) -> np.ndarray:
@@ -224,6 +234,20 @@ class Recorder:
         if self._server is not None:
             self._server.stop()
             self._server = None
+
+    def report(self) -> str:
+        """What the recorder wrote and the commands that open it, in a few lines (for your loop to print)."""
+        if not self.recordings:
+            where = "streamed to the Rerun viewer, no files (out=None)" if self._rerun is not None else "nothing (no out, no connect)"
+            return f"capsviz.Recorder: {self.episode + 1} episode(s), {where}"
+        out, first = self.recordings[0].parent, self.recordings[0]
+        names = ", ".join(p.name for p in self.recordings[:3]) + (f", ... ({len(self.recordings)} files)" if len(self.recordings) > 3 else "")
+        return "\n".join([
+            f"capsviz.Recorder wrote {len(self.recordings)} episode(s) to {out}/: {names} (scene: {self.scene_file.name})",
+            f"  in Rerun:         rerun {first}",
+            f"  summary:          capsviz inspect {out} --summary",
+            f"  viser review:     capsviz inspect {out}",
+        ])  # fmt: skip
 
     def __enter__(self) -> Recorder:
         return self

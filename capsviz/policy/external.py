@@ -7,7 +7,8 @@ The model may bring its own pieces, under the names the built-in policy uses:
   the model's device when it is a ``torch.nn.Module``.
 - ``action_tokenizer``: an object with ``decode(tokens [B, L] int64) -> [B, A, D]`` actions in [-1, 1] (the
   env scales them to its bounds) and ``actions_per_chunk``, ``action_dim``. Default: OpenVLA-style uniform
-  bins, ``ActionTokenizer(n_bins=vocab_size, action_dim=D, actions_per_chunk=chunk_len // D)``.
+  bins, ``ActionTokenizer(n_bins=vocab_size, action_dim=D, actions_per_chunk=chunk_len // D)`` (with a
+  ``stop_token``: the other ``vocab_size - 1`` ids are the bins, and a chunk's actions after its end hold its last).
 """
 
 from __future__ import annotations
@@ -18,20 +19,25 @@ import torch
 
 from capsviz.caps import CapsConfig, ChunkDecision, decode_chunk
 from capsviz.caps.model import Context, TokenModel
+from capsviz.caps.stopping import stop_token_of
 from capsviz.factories import FactoryError
 from capsviz.policy.tokenizer import ActionTokenizer
 
 
 def bin_tokenizer(model: TokenModel, action_dim: int, name: str = "the policy") -> ActionTokenizer:
-    """Uniform bins over [-1, 1], one token per action dimension, ``chunk_len // action_dim`` actions a chunk.
+    """Uniform bins over [-1, 1], one token per action dimension, ``chunk_len // action_dim`` actions a chunk;
+    for a model with a ``stop_token``, the bins are the other ``vocab_size - 1`` ids (variable-length chunks).
 
     Raises:
         FactoryError: ``chunk_len`` is not a multiple of ``action_dim``, or fewer than 2 bins.
     """
-    if model.chunk_len % action_dim or model.vocab_size < 2:
+    if model.chunk_len % action_dim or model.vocab_size < 2 + (stop_token_of(model) is not None):
         raise FactoryError(f"{name}: chunk_len {model.chunk_len} with vocab_size {model.vocab_size} cannot be read as bins "
                            f"of a {action_dim}-dim action (chunk_len must be a multiple of {action_dim}, vocab_size >= 2); "
                            "or give the model an action_tokenizer")  # fmt: skip
+    stop = stop_token_of(model)
+    if stop is not None:
+        return ActionTokenizer(model.vocab_size - 1, action_dim, model.chunk_len // action_dim, stop_token=stop)
     return ActionTokenizer(model.vocab_size, action_dim, model.chunk_len // action_dim)
 
 
@@ -44,6 +50,8 @@ class ExternalPolicy:
 
     def __init__(self, model: TokenModel, action_dim: int, *, name: str = "the policy") -> None:
         self.model = model
+        self.stop_token = stop_token_of(model)
+        """The model's stop token (variable-length chunks; recorded with each episode), or None."""
         tokenizer = getattr(model, "action_tokenizer", None)
         self.action_tokenizer: Any = tokenizer if tokenizer is not None else bin_tokenizer(model, action_dim, name)
         dim = getattr(self.action_tokenizer, "action_dim", action_dim)

@@ -18,16 +18,30 @@ class ActionTokenizer:
 
     A chunk of ``actions_per_chunk`` actions of ``action_dim`` dims is ``L = actions_per_chunk * action_dim``
     tokens, action-major (token ``a * action_dim + d`` is dimension d of action a).
+
+    With ``stop_token`` (variable-length chunks, ``docs/variable-length-chunks.md``) the vocabulary is the
+    ``n_bins`` bins plus the stop token, which takes id ``stop_token`` (the bins above it move up by one).
+    A chunk's own actions are its tokens before the stop (``tokens_per_action`` = ``action_dim`` tokens an
+    action); ``decode`` still returns ``actions_per_chunk`` actions, each position after the chunk's end
+    holding its dimension's last own value (0, the bins' centre, where the chunk has none).
     """
 
-    def __init__(self, n_bins: int, action_dim: int, actions_per_chunk: int) -> None:
+    def __init__(self, n_bins: int, action_dim: int, actions_per_chunk: int, *, stop_token: int | None = None) -> None:
         if n_bins < 2:
             raise CapsInputError(f"ActionTokenizer n_bins must be >= 2 (got {n_bins})")
+        if stop_token is not None and not 0 <= stop_token <= n_bins:
+            raise CapsInputError(f"ActionTokenizer stop_token must be in [0, n_bins] = [0, {n_bins}] (got {stop_token})")
         self.n_bins, self.action_dim, self.actions_per_chunk = n_bins, action_dim, actions_per_chunk
+        self.stop_token = stop_token
 
     @property
     def chunk_len(self) -> int:
         return self.action_dim * self.actions_per_chunk
+
+    @property
+    def tokens_per_action(self) -> int:
+        """Tokens of one action: a variable-length chunk of n own tokens has ``ceil(n / tokens_per_action)`` own actions."""
+        return self.action_dim
 
     def centers(self) -> torch.Tensor:
         """``[n_bins]`` float32 bin centres in [-1, 1]."""
@@ -36,14 +50,31 @@ class ActionTokenizer:
     def encode(self, actions: torch.Tensor) -> torch.Tensor:
         """``[B, A, D]`` float actions (clipped to [-1, 1]) -> ``[B, A * D]`` int64 tokens (nearest bin)."""
         scaled = (actions.clamp(-1.0, 1.0) + 1.0) * 0.5 * (self.n_bins - 1)
-        return scaled.round().to(torch.int64).reshape(actions.shape[0], -1)
+        bins = scaled.round().to(torch.int64).reshape(actions.shape[0], -1)
+        return bins if self.stop_token is None else bins + (bins >= self.stop_token).to(torch.int64)
 
     def decode(self, tokens: torch.Tensor) -> torch.Tensor:
-        """``[B, L]`` int64 tokens -> ``[B, A, D]`` float32 actions at the bin centres."""
-        if int(tokens.min()) < 0 or int(tokens.max()) >= self.n_bins:
-            raise CapsInputError(f"action tokens must be in [0, {self.n_bins}) (got [{int(tokens.min())}, {int(tokens.max())}])")
-        actions = tokens.to(torch.float32) * (2.0 / (self.n_bins - 1)) - 1.0
+        """``[B, L]`` int64 tokens -> ``[B, A, D]`` float32 actions at the bin centres (with a stop token: its
+        positions and those after it hold the chunk's last own action, see the class docstring)."""
+        vocab = self.n_bins + (self.stop_token is not None)
+        if int(tokens.min()) < 0 or int(tokens.max()) >= vocab:
+            raise CapsInputError(f"action tokens must be in [0, {vocab}) (got [{int(tokens.min())}, {int(tokens.max())}])")
+        bins = tokens if self.stop_token is None else tokens - (tokens > self.stop_token).to(torch.int64)
+        actions = bins.to(torch.float32) * (2.0 / (self.n_bins - 1)) - 1.0
+        if self.stop_token is not None:
+            actions = _hold_after_stop(actions, tokens == self.stop_token, self.action_dim)
         return actions.reshape(tokens.shape[0], self.actions_per_chunk, self.action_dim)
+
+
+def _hold_after_stop(values: torch.Tensor, is_stop: torch.Tensor, dims: int) -> torch.Tensor:
+    """``[B, L]`` per-token action values with every position from the first stop on replaced by the value of
+    the last own position of the same dimension (``dims`` tokens an action), 0 where there is none."""
+    own = (is_stop.cumsum(1) == 0).sum(1, keepdim=True)  # [B, 1] tokens before the first stop
+    pos = torch.arange(values.shape[1], device=values.device).unsqueeze(0)
+    back = torch.div(pos - own, dims, rounding_mode="floor") + 1  # whole actions to step back to an own position
+    src = torch.where(pos < own, pos, pos - back * dims)
+    held = values.gather(1, src.clamp(min=0))
+    return torch.where(src >= 0, held, torch.zeros_like(held))
 
 
 def words(text: str) -> list[str]:

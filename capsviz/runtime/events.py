@@ -38,6 +38,10 @@ class EpisodeStarted:
     stop_token: int | None = None
     """The policy's stop token when its chunks have variable length (``capsviz.caps.stopping``): a chunk's
     ``[L]`` tokens end at its first stop token and hold the stop token after it. None: fixed-length chunks."""
+    tokens_per_action: int | None = None
+    """With ``stop_token``: a chunk's own actions are its tokens before the stop, this many an action (a bin
+    tokenizer's ``action_dim``), and its later actions hold its last one (``capsviz.trace.lengths``). None:
+    the detokenizer makes all of a chunk's actions from its tokens (FAST), or fixed-length chunks."""
 
 
 @dataclass(frozen=True, kw_only=True)

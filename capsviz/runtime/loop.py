@@ -171,7 +171,7 @@ class ControlLoop:
                 names = tuple(env.model.body(b).name for b in range(env.model.nbody))
                 _send(self.sinks, EpisodeStarted(episode=self.episode_ids[i], seed=self.seeds[i], task=task, instruction=env.instruction, method=method,
                                                  config=asdict(config), policy=policy_name, scene=str(env.scene_file), control_dt=env.control_dt, body_names=names,
-                                                 model_hash=fingerprint, stop_token=getattr(policy, "stop_token", None)))  # fmt: skip
+                                                 model_hash=fingerprint, **chunk_layout(policy)))  # fmt: skip
             self.event_seconds += time.perf_counter() - t
 
     @property
@@ -355,13 +355,14 @@ class DecisionArrays:
 class BinTable:
     """``[..., L]`` int64 tokens -> ``[..., A, D]`` float32 actions by table lookup: element for element
     what ``tokenizer.decode`` gives (the table is made by it). A tokenizer that is not per-token bins (no
-    ``n_bins``: a user's own) is called on the tokens instead."""
+    ``n_bins``: a user's own), or one whose actions depend on where the chunk ends (a ``stop_token``), is
+    called on the tokens instead."""
 
     def __init__(self, tokenizer) -> None:  # ActionTokenizer, or anything with decode / actions_per_chunk / action_dim
         self.tokenizer = tokenizer
         self.chunk = (tokenizer.actions_per_chunk, tokenizer.action_dim)
         self.values = None
-        if isinstance(getattr(tokenizer, "n_bins", None), int):
+        if isinstance(getattr(tokenizer, "n_bins", None), int) and getattr(tokenizer, "stop_token", None) is None:
             n, length = tokenizer.n_bins, tokenizer.chunk_len
             self.values = tokenizer.decode(torch.arange(n).unsqueeze(1).expand(n, length)).reshape(n, length)[:, 0].numpy()
 
@@ -414,6 +415,20 @@ def chunk_event(episode: int, step: int, chunk: int, d: DecisionArrays, j: int, 
         system2_ms=d.system2_ms, ghost_paths=ghost, executed_path=executed, greedy_path=greedy,
         sim_state=integration_state(env.model, env.data) if env is not None else None, decoder_seed=seed,
     )  # fmt: skip
+
+
+class ChunkLayout(TypedDict):
+    """``EpisodeStarted``'s chunk-length fields (``docs/variable-length-chunks.md``)."""
+
+    stop_token: int | None
+    tokens_per_action: int | None
+
+
+def chunk_layout(policy: Any) -> ChunkLayout:  # CapsTokenPolicy, ExternalPolicy, or None (a scripted run)
+    """``EpisodeStarted``'s ``stop_token`` and ``tokens_per_action`` for ``policy`` (both None: fixed-length chunks)."""
+    stop = getattr(policy, "stop_token", None)
+    per_action = getattr(getattr(policy, "action_tokenizer", None), "tokens_per_action", None) if stop is not None else None
+    return ChunkLayout(stop_token=stop, tokens_per_action=per_action)
 
 
 def step_signals(info: Mapping[str, Any]) -> StepSignals:

@@ -543,6 +543,7 @@ class RerunSink:
             "scene": e.scene,
             "model_hash": e.model_hash,
             **({"stop_token": e.stop_token} if e.stop_token is not None else {}),  # variable-length chunks only
+            **({"tokens_per_action": e.tokens_per_action} if e.stop_token is not None and e.tokens_per_action is not None else {}),
             "package_version": capsviz.__version__,
             "git_commit": git_commit(),
             **self.properties,

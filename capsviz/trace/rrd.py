@@ -355,10 +355,11 @@ def _started(props: dict[str, Any], paths: set[str], path: Path) -> tuple[Episod
     task, scene = str(p("task", "")), str(p("scene", ""))
     config = json.loads(p("config", "{}") or "{}")
     names, guessed = _body_names(task, scene, paths)
-    stop = p("stop_token")  # absent: fixed-length chunks
+    stop, per_action = p("stop_token"), p("tokens_per_action")  # absent: fixed-length chunks; all of a chunk's actions its own
     started = EpisodeStarted(episode=int(p("episode", 0)), seed=int(p("seed", 0)), task=task, instruction=str(p("instruction", "")), method=str(p("method", "")),
                              config=config, policy=str(p("policy", "")), scene=scene, control_dt=float(p("control_dt", 0.0)), body_names=names,
-                             model_hash=str(p("model_hash", "")), stop_token=None if stop is None else int(stop))  # fmt: skip
+                             model_hash=str(p("model_hash", "")), stop_token=None if stop is None else int(stop),
+                             tokens_per_action=None if per_action is None else int(per_action))  # fmt: skip
     return started, s.body_paths(names), guessed
 
 

@@ -26,6 +26,7 @@ from capsviz import palette
 from capsviz.runtime.events import ChunkDecided
 from capsviz.sinks.scene import scene_model
 from capsviz.trace import EpisodeTrace
+from capsviz.trace.lengths import own_actions, token_lengths
 from capsviz.viewer.scene import MjcfScene
 
 ACCEPTED_RGB = np.array(palette.ACCEPTED)
@@ -243,6 +244,26 @@ class TraceView:
             return None
         return self.trace.chunk_at(max(self.step, 0))
 
+    @property
+    def variable_length(self) -> bool:
+        """The trace's chunks end at a stop token (``EpisodeStarted.stop_token``)."""
+        return self.trace is not None and self.trace.started.stop_token is not None
+
+    def token_lengths(self, c: ChunkDecided) -> dict[str, np.ndarray]:
+        """Tokens of ``c``'s executed and greedy chunks (``[]`` int64) and of each proposal (``[N]``)."""
+        stop = self.trace.started.stop_token if self.trace is not None else None
+        return {"executed": token_lengths(c.tokens, stop), "greedy": token_lengths(c.greedy_tokens, stop),
+                "proposals": token_lengths(c.proposals, stop)}  # fmt: skip
+
+    def own_actions(self, c: ChunkDecided) -> dict[str, np.ndarray]:
+        """How many of ``c``'s actions are its own (drawn as its line), for its executed and greedy chunks
+        and each proposal (``capsviz.trace.lengths.own_actions``): all of them for fixed-length chunks."""
+        st = self.trace.started if self.trace is not None else None
+        stop, per_action = (st.stop_token, st.tokens_per_action) if st is not None else (None, None)
+        a = len(c.actions)
+        return {"executed": own_actions(c.tokens, stop, per_action, a), "greedy": own_actions(c.greedy_tokens, stop, per_action, a),
+                "proposals": own_actions(c.proposals, stop, per_action, a)}  # fmt: skip
+
     def set_trace(self, trace: EpisodeTrace) -> None:
         """Show ``trace`` from now on (loads its scene when it differs from the one shown)."""
         self.trace = trace
@@ -337,24 +358,31 @@ class TraceView:
             self.proposal_select.options = (NONE,)
             return
         start = self._decision_ee(c)
-        a = len(c.actions)
+        own = self.own_actions(c)
         tails: list[tuple[np.ndarray, np.ndarray]] = []  # (held part [P, 3], rgb [3]) of every path drawn
 
-        def chunk_part(path: np.ndarray, rgb: np.ndarray) -> np.ndarray:
-            """Segments of ``path``'s chunk; its held part goes to ``tails``."""
-            head, tail = split_path(path + self.path_offset, a)
+        def chunk_part(path: np.ndarray, rgb: np.ndarray, actions: int) -> np.ndarray:
+            """Segments of ``path`` over its chunk's own ``actions``; its held part goes to ``tails``."""
+            path = path + self.path_offset
+            if actions < 1:  # a chunk that ends at its first token: all of it is held
+                tails.append((path if start is None else np.concatenate([start[None], path]), rgb))
+                return np.zeros((0, 2, 3), np.float32)
+            head, tail = split_path(path, actions)
             if tail is not None:
                 tails.append((tail, rgb))
             return path_segments(head, start)
 
+        def draw(handle: viser.LineSegmentsHandle, segments: np.ndarray) -> None:
+            handle.visible = len(segments) > 0
+            if len(segments):
+                handle.points = segments
+
         if c.executed_path is not None:
-            self._executed.points = chunk_part(c.executed_path, np.array(EXECUTED_RGB))
-            self._executed.visible = True
+            draw(self._executed, chunk_part(c.executed_path, np.array(EXECUTED_RGB), int(own["executed"])))
         else:
             self._executed.visible = False
         if c.changed and c.greedy_path is not None:
-            self._greedy.points = chunk_part(c.greedy_path, np.array(GREEDY_RGB))
-            self._greedy.visible = True
+            draw(self._greedy, chunk_part(c.greedy_path, np.array(GREEDY_RGB), int(own["greedy"])))
         else:
             self._greedy.visible = False
         n = len(c.cut)
@@ -364,15 +392,16 @@ class TraceView:
             for k in range(n):
                 base = ACCEPTED_RGB if c.accepted[k] else REJECTED_RGB
                 rgb = (base * (0.55 + 0.45 * weights[k])).clip(0, 255).astype(np.uint8)  # darker, never washed out
-                seg = chunk_part(c.ghost_paths[k], rgb)
+                seg = chunk_part(c.ghost_paths[k], rgb, int(own["proposals"][k]))
                 segs.append(seg)
                 colors.append(np.broadcast_to(rgb, seg.shape).copy())
                 ends.append(rgb)
-            self._ghosts.points = np.concatenate(segs)
-            self._ghosts.colors = np.concatenate(colors)
+            draw(self._ghosts, np.concatenate(segs))
+            if self._ghosts.visible:
+                self._ghosts.colors = np.concatenate(colors)
             self._ends.points = (c.ghost_paths[:, -1] + self.path_offset).astype(np.float32)
             self._ends.colors = np.stack(ends)
-            self._ghosts.visible = self._ends.visible = True
+            self._ends.visible = True
         else:
             self._ghosts.visible = self._ends.visible = False
         if tails:
@@ -502,24 +531,37 @@ class TraceView:
 
     # -- text ---------------------------------------------------------------------------------------
 
-    @staticmethod
-    def path_legend_markdown(c: ChunkDecided) -> str:
+    def path_legend_markdown(self, c: ChunkDecided) -> str:
         """What the paths drawn for ``c`` cover: its chunk (a line) and the held last action (dots)."""
         a, held = len(c.actions), c.horizon_steps
         if c.executed_path is None and c.ghost_paths is None:
             return "*no predicted paths (recorded without lookahead)*"
+        if self.variable_length:
+            n, own = int(self.token_lengths(c)["executed"]), int(self.own_actions(c)["executed"])
+            return (f"variable-length chunks: the executed chunk is {n} tokens, {own} of its {a} control steps its own; "
+                    f"each path's **line** = its own chunk's actions, **dots** = its last action held (to {a + held} "
+                    "steps; past the chunk: an extrapolation under the physics, not the policy's next chunks)")  # fmt: skip
         if not held:
             return f"paths: the chunk's {a} control steps"
         return (f"paths: **line** = the chunk's {a} control steps; **dots** = its last action held for {held} more "
                 f"(to {a + held} steps): an extrapolation under the physics, not the policy's next chunks")  # fmt: skip
 
     def proposal_markdown(self, c: ChunkDecided) -> str:
-        rows = [(f"**chunk {c.chunk}** (step {c.step}): gate {c.gate_value:.3f} vs gamma {c.gamma:.3f}; "
-                f"{int(c.accepted.sum())}/{len(c.cut)} accepted; {'changed' if c.changed else 'kept'} the greedy chunk"),
-                "", "| iter | cut | log p new | log p old | p accept | accepted |", "|---:|---:|---:|---:|---:|:---:|"]  # fmt: skip
+        head = (f"**chunk {c.chunk}** (step {c.step}): gate {c.gate_value:.3f} vs gamma {c.gamma:.3f}; "
+                f"{int(c.accepted.sum())}/{len(c.cut)} accepted; {'changed' if c.changed else 'kept'} the greedy chunk")  # fmt: skip
+        if not self.variable_length:
+            rows = [head, "", "| iter | cut | log p new | log p old | p accept | accepted |", "|---:|---:|---:|---:|---:|:---:|"]
+            for k in range(len(c.cut)):
+                rows.append(f"| {k} | {int(c.cut[k])} | {c.logp_new[k]:.2f} | {c.logp_old[k]:.2f} | {c.accept_prob[k]:.2f} | "
+                            f"{'yes' if c.accepted[k] else 'no'} |")  # fmt: skip
+            return "\n".join(rows)
+        n, own = self.token_lengths(c), self.own_actions(c)
+        head += f"; executed {int(n['executed'])} tokens, greedy {int(n['greedy'])}"
+        rows = [head, "", "| iter | cut | tokens | own steps | log p new | log p old | p accept | accepted |",
+                "|---:|---:|---:|---:|---:|---:|---:|:---:|"]  # fmt: skip
         for k in range(len(c.cut)):
-            rows.append(f"| {k} | {int(c.cut[k])} | {c.logp_new[k]:.2f} | {c.logp_old[k]:.2f} | {c.accept_prob[k]:.2f} | "
-                        f"{'yes' if c.accepted[k] else 'no'} |")  # fmt: skip
+            rows.append(f"| {k} | {int(c.cut[k])} | {int(n['proposals'][k])} | {int(own['proposals'][k])} | {c.logp_new[k]:.2f} | "
+                        f"{c.logp_old[k]:.2f} | {c.accept_prob[k]:.2f} | {'yes' if c.accepted[k] else 'no'} |")  # fmt: skip
         return "\n".join(rows)
 
     def method_at(self, c: ChunkDecided | None) -> tuple[str, dict]:
