@@ -14,7 +14,7 @@ repos:
         language: system
         types: [python]
       - id: mypy
-        name: mypy (the packages in pyproject's [tool.mypy] files)
+        name: mypy (capsviz, as pyproject's [tool.mypy] says)
         entry: .venv/bin/mypy
         language: system
         pass_filenames: false

@@ -10,6 +10,10 @@ Layers, each importing only the ones before it:
 from __future__ import annotations
 
 from importlib.metadata import PackageNotFoundError, version
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from capsviz.apps.instrument import Recorder
 
 try:
     __version__ = version("capsviz")
@@ -20,7 +24,7 @@ except PackageNotFoundError:  # running from a source tree that was never instal
 __all__ = ["Recorder", "__version__"]
 
 
-def __getattr__(name: str) -> object:
+def __getattr__(name: str) -> Any:
     """``capsviz.Recorder`` on first use: importing capsviz itself stays cheap (the CLI does, for --help)."""
     if name == "Recorder":
         from capsviz.apps.instrument import Recorder

@@ -58,6 +58,6 @@ def branch(
     finally:
         sink.close("branch run ended")
     sink.results.write(parquet=True)
-    wins = sum(e.success for e in ended)
+    wins = sum(bool(e.success) for e in ended)  # an env without a success signal (None) has none
     recorded = "unknown" if rec.trace.ended is None else ("success" if rec.trace.ended.success else "failure")
     return f"{out}: {samples} branch(es) of {rec.path.name} at chunk {chunk} (step {c.step}) executing {label}, then {then}: {wins}/{samples} succeeded (the recorded episode: {recorded})"

@@ -104,7 +104,7 @@ def serve_catalog(dirs: list[Path], *, host: str = "127.0.0.1", port: int | None
                 props = {k: _first(row.get(f"property:{p}")) for k, p in _PROPERTY.items()}
                 if props["trigger_rate"] is None and _first(row.get("property:outcome:chunks")):  # older recordings
                     props["trigger_rate"] = _first(row["property:outcome:gated_chunks"]) / _first(row["property:outcome:chunks"])
-                links = [EventLink(str(e.kind.value if hasattr(e.kind, "value") else e.kind), e.step, e.end_step,
+                links = [EventLink(str(e.kind), e.step, e.end_step,
                                    dataset.segment_url(seg, "step", max(0, e.step - LINK_BEFORE), e.end_step + LINK_AFTER))
                          for e in events.get(str(Path(file).resolve()), ())]  # fmt: skip
                 segments.append(Segment(name, seg, file, props, has_footer(file), dataset.segment_url(seg), links))

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from capsviz.caps import PRESETS, CapsConfig, calibrate_gamma, preset
-from capsviz.caps.config import PAPER_METHODS
+from capsviz.caps.config import PAPER_METHODS, GateMetric
 from capsviz.caps.gate_metrics import THRESHOLDED_GATES
 from capsviz.runtime import EpisodeEnded, run_episodes
 from capsviz.runtime.events import ChunkDecided
@@ -59,7 +59,7 @@ class MethodResult:
         return self.successes / self.episodes if self.episodes else math.nan
 
 
-def method_config(name: str, n_mcmc: int, alpha: float, gamma: float, gate: str | None = None) -> CapsConfig:
+def method_config(name: str, n_mcmc: int, alpha: float, gamma: float, gate: GateMetric | None = None) -> CapsConfig:
     """The preset ``name`` with the run's N and gamma; its alpha where it samples p^alpha and does not fix
     alpha (mh_alpha1 keeps 1), and ``gate`` where it gates on one (the others fix theirs)."""
     fixed = PRESETS[name]
@@ -71,7 +71,7 @@ def method_config(name: str, n_mcmc: int, alpha: float, gamma: float, gate: str 
     return preset(name, **overrides)
 
 
-def calibration_values(task: str, policy, episodes: int, gate: str = "mean_entropy", scene: str | Path | None = None) -> tuple[list[float], list[float]]:
+def calibration_values(task: str, policy, episodes: int, gate: GateMetric = "mean_entropy", scene: str | Path | None = None) -> tuple[list[float], list[float]]:
     """The gate values of every chunk of greedy rollouts on the calibration seeds (in ``scene``, an MJCF file
     instead of the task's bundled scene, when given), and those of the episodes' first chunks."""
     values: list[float] = []
@@ -88,7 +88,7 @@ def calibration_values(task: str, policy, episodes: int, gate: str = "mean_entro
     return values, first
 
 
-def calibrate(task: str, policy, episodes: int, target_rate: float, gate: str = "mean_entropy", scene: str | Path | None = None) -> tuple[float, list[float]]:
+def calibrate(task: str, policy, episodes: int, target_rate: float, gate: GateMetric = "mean_entropy", scene: str | Path | None = None) -> tuple[float, list[float]]:
     """gamma at ``target_rate`` over every chunk of ``calibration_values``; also returns the gate values of the
     episodes' first chunks."""
     values, first = calibration_values(task, policy, episodes, gate, scene)
@@ -124,7 +124,7 @@ def evaluate(
     n_mcmc: int = 10,
     alpha: float = 2.0,
     gamma: float | None = None,
-    gate: str | None = None,
+    gate: GateMetric | None = None,
     target_rate: float = TARGET_RATE,
     calibration_episodes: int = CALIBRATION_EPISODES,
     seed: int = 0,
@@ -235,7 +235,7 @@ def method_results(
 
 def eval_document(
     task: str, results: list[MethodResult], gamma: float, per_method: dict[str, list[EpisodeEnded]], *,
-    scene: str | Path | None = None, gate: str | None = None,
+    scene: str | Path | None = None, gate: GateMetric | None = None,
 ) -> dict:  # fmt: skip
     """The evaluation as one JSON-ready document (``capsviz eval --json``, ``eval_info.json``): the run, one
     row per method, and lerobot-eval's ``per_episode`` rows (with the method) and per-method ``aggregated``
@@ -277,7 +277,7 @@ def _without_nan(value):
     return value
 
 
-def format_table(task: str, results: list[MethodResult], gamma: float, scene: str | Path | None = None, *, gate: str | None = None) -> str:
+def format_table(task: str, results: list[MethodResult], gamma: float, scene: str | Path | None = None, *, gate: GateMetric | None = None) -> str:
     """The results as a text table; its header names ``scene`` when the task ran in a user's MJCF."""
     greedy_time = next((r.seconds_per_step for r in results if r.method == "greedy"), math.nan)
     lines = [

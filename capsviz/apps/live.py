@@ -213,7 +213,7 @@ def start_live(
     # few chunks per frame: sending every 2 s (not 4 times a second) keeps that history short.
     sink = RerunSink(open_recording, flush_steps=100, flush_seconds=2.0, background_flush=True,
                      properties={"mode": "live"})  # fmt: skip
-    rerun_sinks = [sink] if target is not None or episode_dir is not None else []
+    rerun_sinks: list[Callable[[Event], None]] = [sink] if target is not None or episode_dir is not None else []
     if saved is not None:
         rerun_sinks.append(saved)  # after the sink: an episode's file is final when its EpisodeEnded gets here
 

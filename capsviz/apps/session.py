@@ -126,7 +126,7 @@ class LiveSession:
         thresholded gate metric without a new gamma gets the gamma calibrated for it (gammas are in the
         metric's units: nats or a probability)."""
         with self.lock:
-            config = replace(self.config, **changes)  # type: ignore[arg-type]
+            config = self.config.with_(**changes)
             self.calibration_note = ""
             if "gate" in changes and "gamma" not in changes and config.gate != self.config.gate:
                 config = self._with_gamma_for_gate(config)
@@ -147,7 +147,7 @@ class LiveSession:
 
     def needs_calibration(self, *, method: str | None = None, gate: str | None = None) -> bool:
         """Whether switching to ``method`` (a preset) or to ``gate`` would run a calibration first."""
-        config = preset(method) if method is not None else replace(self.config, gate=gate or self.config.gate)
+        config = preset(method) if method is not None else self.config.with_(gate=gate or self.config.gate)
         return config.method != "greedy" and config.gate in THRESHOLDED_GATES and config.gate not in self.gammas
 
     def _with_gamma_for_gate(self, config: CapsConfig) -> CapsConfig:

@@ -24,6 +24,7 @@ from capsviz.apps.evaluate import (
     wilson_interval,
 )
 from capsviz.caps import CapsConfig, calibrate_gamma, preset
+from capsviz.caps.config import GateMetric
 from capsviz.caps.gate_metrics import THRESHOLDED_GATES
 from capsviz.runtime import EpisodeEnded
 
@@ -33,7 +34,7 @@ PAPER_ACCEPTANCE = {1.0: 0.85, 2.0: 0.42, 3.0: 0.31, 5.0: 0.18, 10.0: 0.05}
 N_VALUES = (1, 5, 10, 20)
 PAPER_COST = {1: 1.2, 20: 5.8}
 """CAPS's cost relative to greedy the paper reports at N = 1 and N = 20."""
-METRICS = ("mean_entropy", "max_entropy", "min_prob", "random")
+METRICS: tuple[GateMetric, ...] = ("mean_entropy", "max_entropy", "min_prob", "random")
 TRIGGER_RATES = (0.10, 0.15, 0.20, 0.25, 0.30, 0.40)
 PAPER_THRESHOLD_BAND = 0.015
 """The paper: success stays within +-1.5 points for trigger rates of 15% to 30%."""
@@ -116,7 +117,7 @@ class StudyContext:
     progress: bool
     gate_values: dict[str, list[float]] = field(default_factory=dict)
 
-    def gamma(self, gate: str, rate: float) -> float:
+    def gamma(self, gate: GateMetric, rate: float) -> float:
         """gamma of ``gate`` at trigger ``rate``, from one set of greedy calibration rollouts per metric."""
         if gate not in self.gate_values:
             self.gate_values[gate], _ = calibration_values(self.task, self.policy, CALIBRATION_EPISODES, gate, self.scene)
@@ -192,7 +193,7 @@ def n_sweep(ctx: StudyContext) -> Study:
 
 
 def metric_sweep(ctx: StudyContext) -> Study:
-    configs = {}
+    configs: dict[str, CapsConfig] = {}
     for metric in METRICS:
         if metric in THRESHOLDED_GATES:
             configs[metric] = preset("caps", gate=metric, n_mcmc=ctx.n_mcmc, alpha=ctx.alpha, gamma=ctx.gamma(metric, TARGET_RATE))

@@ -159,7 +159,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     runs: dict[str, Callable[[], object]] = {}
     fired64: dict[str, float] = {}
     for name, config in batched:
-        runs[f"{name}|batch64"] = lambda config=config: decode_chunk(model, batch64, config, seeds=torch.arange(64))
+
+        def run(config: CapsConfig = config) -> object:
+            return decode_chunk(model, batch64, config, seeds=torch.arange(64))
+
+        runs[f"{name}|batch64"] = run
         fired64[name] = float(decode_chunk(model, batch64, config, seeds=torch.arange(64)).gate_fired.double().mean())
     seconds, fired, seconds64 = interleaved(model, contexts, configs, runs, args.repeats)
     seconds |= seconds64

@@ -83,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         path, rec_s = lengths[steps]
         r = load_recorded(path)
         y = explain_episode(r, policy, samples=n)
+        assert r.trace.ended is not None  # a recording made to its end
         outcome = "success" if r.trace.ended.success else "failure"
         log_t = max(math.log2(max(y.total_chunks, 2)), 1.0)
         t_rows.append(f"{r.seed:>4} {r.trace.n_steps:>5} {y.total_chunks:>6} {len(y.chunks):>6} {outcome:>7} {rec_s:>8.2f} "

@@ -65,10 +65,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("CAPS always-on N=10", CapsConfig(gate="always", n_mcmc=10)),
     ]
     configs = {f"{name}|{cache}": config.with_(use_prefix_cache=cache) for name, config in settings for cache in (True, False)}
-    runs: dict[str, Callable[[], object]] = {
-        f"{name}|{cache}|batch": (lambda config=config, cache=cache: decode_chunk(model, batch, config.with_(use_prefix_cache=cache), seeds=torch.arange(args.batch)))
-        for name, config in settings for cache in (True, False)
-    }  # fmt: skip
+
+    def run(config: CapsConfig, cache: bool) -> Callable[[], object]:
+        return lambda: decode_chunk(model, batch, config.with_(use_prefix_cache=cache), seeds=torch.arange(args.batch))
+
+    runs = {f"{name}|{cache}|batch": run(config, cache) for name, config in settings for cache in (True, False)}
     parameters = sum(p.numel() for p in llama.parameters())
     print(
         f"model: LlamaForCausalLM from a config, {parameters:,} parameters ({args.layers} layers, hidden {args.hidden}), random weights "

@@ -26,6 +26,11 @@ import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from capsviz.apps.distributed import Job
+    from capsviz.apps.episode_store import DriverLock
 
 
 def _local(task: str, method: str, seeds: list[int], out: Path) -> float:
@@ -45,7 +50,7 @@ def _local(task: str, method: str, seeds: list[int], out: Path) -> float:
     return time.perf_counter() - began
 
 
-def _jobs(task: str, method: str, seeds: list[int], out: Path, workers: int) -> tuple[list, list, dict, object]:
+def _jobs(task: str, method: str, seeds: list[int], out: Path, workers: int) -> tuple[list[Job], list[Job], dict[str, Any], DriverLock]:
     """The jobs ``record --backend ray`` makes for ``seeds`` (and one untimed warm-up job per worker), the
     run's manifest, and the held lock of the prepared run directory ``out``."""
     from capsviz.apps.distributed import JOB_EPISODES, Job, record_manifest
@@ -153,15 +158,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"scale: {args.task} {args.method}, {args.episodes} episodes per variant, recorded (.rrd + row); "
               f"{cores} cores, load average {os.getloadavg()[0]:.1f}")  # fmt: skip
         local = _local(args.task, args.method, seeds, work / "local")
-        rows = [("local backend (record: 1 episode at a time)", local, None, None)]
+        rows: list[tuple[str, float, float | None, float | None]] = [("local backend (record: 1 episode at a time)", local, None, None)]
         if not args.skip_ray:
             rows.append(("Ray's jobs in this process, no Ray", _in_process(args.task, args.method, seeds, work / "inproc"), None, None))
             for workers in (1, 2):
                 seconds, started, cpu = _ray(args.task, args.method, seeds, work / f"ray{workers}", workers)
                 rows.append((f"ray, {workers} worker(s)", seconds, started, cpu))
         print(f"  {'backend':<40} {'episodes/s':>10} {'s/episode':>10} {'vs local':>9} {'worker start':>13}")
-        for name, seconds, started, _ in rows:
-            start = "-" if started is None else f"{started:.1f} s"
+        for name, seconds, took, _ in rows:
+            start = "-" if took is None else f"{took:.1f} s"
             print(f"  {name:<40} {args.episodes / seconds:10.2f} {seconds / args.episodes:10.3f} {local / seconds:8.2f}x {start:>13}")
         if not args.skip_ray:
             base, one, cpu1 = rows[1][1], rows[2][1], rows[2][3]
@@ -174,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  file bytes per episode: {sum(p.stat().st_size for p in (work / 'ray1').glob('episode_*.rrd')) / args.episodes / 1e3:.0f} kB")
             for w in (1, 2, 4, 8, 16, 64):
                 limits = {"workers": w * rate1, "driver CPU": driver_limit, f"{cores} cores here": cores * rate1}
-                what = min(limits, key=limits.get)
+                what = min(limits, key=limits.__getitem__)
                 print(f"  projected, {w:>3} workers: {limits[what]:8.1f} episodes/s (limited by {what}; on a cluster with a "
                       f"core per worker: {min(w * rate1, driver_limit):.1f})")  # fmt: skip
         sample = next((work / "local").glob("episode_*.rrd"))

@@ -30,12 +30,13 @@ def _connect_clients(port: int, n: int) -> list[int]:
     returns a one-element list counting the clients that received their first message."""
     import viser
     import websockets
+    from websockets.typing import Subprotocol
 
     receiving = [0]
 
     async def client() -> None:
         try:
-            async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None) as ws:
+            async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[Subprotocol(f"viser-v{viser.__version__}")], max_size=None) as ws:
                 await ws.recv()
                 receiving[0] += 1
                 while True:

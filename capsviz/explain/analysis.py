@@ -152,14 +152,14 @@ def explain_episode(
 
     own: dict[int, Estimate] = {}  # chunk position -> own(K)
 
-    def probe(pos: int) -> None:
+    def probe(pos: int) -> float:
         branches = [Branch(recorded[pos].chunk, None, branch_key(rec.seed, recorded[pos].chunk, i, "own"), "own")
                     for i in range(samples)]  # fmt: skip
         ended = run_branches(rec, policy, preset("sample"), branches, method="sample", batch_size=batch_size, pool=pool)
-        own[pos] = _estimate([int(e.success) for e in ended])
+        own[pos] = _estimate([int(bool(e.success)) for e in ended])  # None (no success signal): as the outcome, a failure
+        return own[pos].p
 
-    located = locate_drop(len(recorded), probe=lambda pos: (probe(pos), own[pos].p)[1], outcome=float(bool(success)),
-                          progress=say)  # fmt: skip
+    located = locate_drop(len(recorded), probe=probe, outcome=float(bool(success)), progress=say)
     positions = sorted(own)
     chunks = [recorded[pos] for pos in positions]
     states = np.stack([rec.trace.steps[c.step].state for c in chunks]) if chunks else np.zeros((0, 0))  # [P, S] observations
@@ -196,7 +196,7 @@ def explain_episode(
 
     wins: dict[tuple[int, str, int], list[int]] = {}
     for key, e in zip(plan, ended, strict=True):
-        wins.setdefault(key, []).append(int(e.success))
+        wins.setdefault(key, []).append(int(bool(e.success)))
     logps = _chunk_log_probs(policy, rec, chunks, states, distinct, sampled)
 
     out = Explanation(str(rec.path), rec.trace.recording_id, rec.task, rec.seed, method, success, rec.trace.n_steps,
@@ -204,18 +204,18 @@ def explain_episode(
                       total_chunks=len(recorded))  # fmt: skip
     for pos, c in enumerate(chunks):
         est = lambda option, index=0: _estimate(wins.get((pos, option, index), []))  # noqa: E731
-        executed = Option("executed", est("executed"), logps[pos]["executed"])
-        options = [Option(label, est(label), logps[pos][label]) for label in distinct[pos]]
+        executed = Option("executed", est("executed"), logps[pos].of["executed"])
+        options = [Option(label, est(label), logps[pos].of[label]) for label in distinct[pos]]
         sample_values = [est("sample", i) for i in range(samples)]
         if deterministic:
-            options += [Option(f"sample {i}", v, logps[pos][f"sample {i}"]) for i, v in enumerate(sample_values)]
+            options += [Option(f"sample {i}", v, logps[pos].of[f"sample {i}"]) for i, v in enumerate(sample_values)]
         else:
             options.append(Option("sampled chunk (T=1)", _pool(sample_values)))
         forced_value = _pool([est("system2", i) for i in range(samples)])
         options.append(Option("System 2 forced", forced_value))
         method_value = executed.value if deterministic else est("method")
-        ranked = sorted({round(v, 9) for v in logps[pos]["distinct"]}, reverse=True)
-        rank = 1 + sum(v > round(executed.logp, 9) for v in ranked)
+        ranked = sorted({round(v, 9) for v in logps[pos].distinct}, reverse=True)
+        rank = 1 + sum(v > round(logps[pos].of["executed"], 9) for v in ranked)
         out.chunks.append(ChunkValue(c.chunk, c.step, c.gate_value, c.gamma, c.gate_fired, own[positions[pos]], method_value,
                                      executed, options, forced_value, rank, len(ranked)))  # fmt: skip
     out.located = None if located is None else positions.index(located)
@@ -317,9 +317,18 @@ def _distinct_alternatives(c: ChunkDecided) -> dict[str, tuple[np.ndarray, Chunk
     return out
 
 
-def _chunk_log_probs(policy, rec: Recorded, chunks, states, distinct, sampled) -> list[dict[str, object]]:
-    """Per chunk: label -> base log-probability of that candidate, and ``distinct``: those of every distinct
-    candidate chunk (for the executed chunk's rank)."""
+@dataclass(frozen=True)
+class _LogProbs:
+    """The base log-probabilities of a probed chunk's candidates."""
+
+    of: dict[str, float]
+    """Label (``executed``, a distinct alternative's, ``sample I``) -> its log-probability."""
+    distinct: list[float]
+    """Those of every distinct candidate chunk (for the executed chunk's rank)."""
+
+
+def _chunk_log_probs(policy, rec: Recorded, chunks, states, distinct, sampled) -> list[_LogProbs]:
+    """Per chunk: the base log-probability of each candidate, and those of the distinct candidates."""
     from capsviz.caps.scoring import score_chunk
 
     instruction = rec.trace.started.instruction
@@ -332,12 +341,10 @@ def _chunk_log_probs(policy, rec: Recorded, chunks, states, distinct, sampled) -
                  "task": [instruction] * len(labelled)}  # fmt: skip
         with torch.no_grad():
             logp = score_chunk(policy, policy.context_from_batch(batch), tokens)[0].sum(1).tolist()
-        values: dict[str, object] = dict(zip([k for k, _ in labelled], logp, strict=True))
         unique: dict[bytes, float] = {}
         for (_, t), lp in zip(labelled, logp, strict=True):
             unique.setdefault(np.asarray(t).tobytes(), lp)
-        values["distinct"] = list(unique.values())
-        out.append(values)
+        out.append(_LogProbs(dict(zip([k for k, _ in labelled], logp, strict=True)), list(unique.values())))
     return out
 
 

@@ -55,9 +55,10 @@ def load_detector_at(commit: str) -> Callable[..., list[Any]]:
     path = Path(tempfile.mkdtemp()) / f"drift_{commit}.py"
     path.write_text(source)
     spec = importlib.util.spec_from_file_location(f"drift_{commit}", path)
-    module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
-    sys.modules[spec.name] = module  # type: ignore[union-attr]  # dataclasses look their module up
-    spec.loader.exec_module(module)  # type: ignore[union-attr]
+    assert spec is not None and spec.loader is not None  # a .py file always has a loader
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
     return module.find_drift_events
 
 
@@ -103,8 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.score is not None:
         if not args.score.is_file():
             parser.error(f"--score {args.score}: no such file")
-        rows = [json.loads(line) for line in args.score.read_text().splitlines() if line.strip()]
-        _print_scores(f"{args.score}: {len(rows)} failed episodes, {sum(r.get('pivotal_step') is not None for r in rows)} with a "
+        logged = [json.loads(line) for line in args.score.read_text().splitlines() if line.strip()]
+        _print_scores(f"{args.score}: {len(logged)} failed episodes, {sum(r.get('pivotal_step') is not None for r in logged)} with a "
                       f"pivotal window; a drift event within {WINDOW_STEPS} steps of its first step:", score_log(args.score))  # fmt: skip
         return 0
     if args.seeds < 1 or (args.failures is not None and args.failures < 1) or not 1 <= args.samples <= 10_000 or args.batch < 1:
@@ -139,7 +140,9 @@ def main(argv: list[str] | None = None) -> int:
     scene = make_env(args.task).scene_file
     wanted = args.failures or args.seeds
     rows: dict[str, list[tuple[int, list[int]]]] = {name: [] for name in DETECTORS}
-    unexplained, failed, reasons, ran, start = [], 0, collections.Counter(), 0, 0
+    unexplained: list[int] = []
+    reasons: collections.Counter[str] = collections.Counter()
+    failed, ran, start = 0, 0, 0
     if args.resume:
         # The log holds the first failures in seed order, so the seeds after its last one are all still to run.
         earlier = [json.loads(line) for line in args.log.read_text().splitlines() if line.strip()]
@@ -161,27 +164,29 @@ def main(argv: list[str] | None = None) -> int:
             loop.step()
         ran = seeds[-1] + 1
         for i, seed in enumerate(seeds):
-            trace = collector.traces[i]
-            if trace.ended.success or failed >= wanted:
+            trace, ended = collector.traces[i], collector.traces[i].ended
+            assert ended is not None  # the loop ran every episode to its end
+            if ended.success or failed >= wanted:
                 continue
             failed += 1
-            reasons[trace.ended.reason.code.value] += 1
+            reasons[ended.reason.code.value] += 1
             if pivots is not None:
                 if seed not in pivots:
                     unexplained.append(seed)
                     continue
                 chunk = pivots[seed]
-                doc = None if chunk is None else {"recording_id": trace.recording_id,
+                doc: dict[str, Any] | None = None if chunk is None else {"recording_id": trace.recording_id,
                                                    "pivotal": {"chunk": chunk, "step": trace.chunks[chunk].step, "regret": None},
                                                    "chunks": []}  # fmt: skip
             else:
                 x = explain_episode(Recorded(Path(f"{args.task}-seed-{seed}"), trace, scene), policy, samples=args.samples)
                 doc = as_json(x)
-            pivot = None if doc is None or doc["pivotal"] is None else doc["pivotal"]["step"]
+            pivotal = None if doc is None else doc["pivotal"]
+            pivot = None if pivotal is None else pivotal["step"]
             events = {"before": [e.step for e in before(trace)], "today": [e.step for e in find_drift_events(trace)],
                       "with explain": [e.step for e in find_drift_events(trace, explanation=doc)]}  # fmt: skip
-            line = {"seed": seed, "steps": trace.n_steps, "end_reason": trace.ended.reason.short(), "pivotal_step": pivot,
-                    "pivotal_chunk": None if pivot is None else doc["pivotal"]["chunk"],
+            line = {"seed": seed, "steps": trace.n_steps, "end_reason": ended.reason.short(), "pivotal_step": pivot,
+                    "pivotal_chunk": None if pivotal is None else pivotal["chunk"],
                     "seconds": None if pivots is not None else round(x.seconds, 2)} | events  # fmt: skip
             print(json.dumps(line), file=log or sys.stderr, flush=True)
             if pivot is None:

@@ -21,6 +21,7 @@ import sys
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 
 def _place(x: float, y: float) -> str:
@@ -65,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"fork, {args.method}, calibrated gamma {gamma:.4f}; explaining {args.failures} failures with S = {args.samples}",
           file=sys.stderr)  # fmt: skip
     log = args.log.open("w") if args.log else None
-    rows = []
+    rows: list[dict[str, Any]] = []
     start = time.perf_counter()
     for seed in range(args.max_seeds):
         if len(rows) >= args.failures:
@@ -75,11 +76,12 @@ def main(argv: list[str] | None = None) -> int:
         while not loop.done:
             loop.step()
         trace = collector.traces[0]
+        assert trace.ended is not None  # the loop ran the episode to its end
         if trace.ended.success:
             continue
         x = explain_episode(Recorded(Path(f"fork-seed-{seed}"), trace, scene), policy, samples=args.samples)
         pivot = x.pivotal_chunk
-        row = {"seed": seed, "steps": trace.n_steps, "chunks": len(trace.chunks), "seconds": x.seconds,
+        row: dict[str, Any] = {"seed": seed, "steps": trace.n_steps, "chunks": len(trace.chunks), "seconds": x.seconds,
                "pivotal": None if pivot is None else pivot.chunk}  # fmt: skip
         if pivot is not None:
             px, py = (float(v) for v in trace.steps[pivot.step].state[:2])

@@ -177,8 +177,8 @@ def find_drift_events(trace: EpisodeTrace, thresholds: DriftThresholds | None = 
     advance, progress = advance_signal(trace)
     regress = _regress_spans(advance, progress, th)
     stalls = _stall_spans(advance, progress, regress, th)
-    spans = sorted([("regress", a, b) for a, b in regress] + [("stall", a, b) for a, b in stalls], key=lambda e: e[1])
-    events = [_event(trace, kind, a, b, advance, progress, th) for kind, a, b in spans]  # type: ignore[arg-type]
+    spans: list[tuple[DriftKind, int, int]] = sorted([("regress", a, b) for a, b in regress] + [("stall", a, b) for a, b in stalls], key=lambda e: e[1])
+    events = [_event(trace, kind, a, b, advance, progress, th) for kind, a, b in spans]
     reason = trace.ended.reason if trace.ended is not None else None
     if reason is not None and reason.failure and reason.code != EndCode.TIMEOUT and 0 <= reason.step < len(trace.steps):
         failure = _event(trace, "failure", reason.step, reason.step, advance, progress, th)

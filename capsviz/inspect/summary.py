@@ -261,10 +261,10 @@ def format_report(run: RunSummary, worst: int = 5) -> str:
         lines.append(f"  {e.episode:>4} {e.seed:>5} {e.outcome:<8} {e.end_reason.short():<18} {e.steps:>5} {e.chunks:>6} {e.gated_chunks:>5} "
                      f"{_pct(e.trigger_rate):>7} {_pct(e.acceptance):>7} {e.mode_switches:>6} {e.changed_chunks:>7} "
                      f"{len(e.drift_events):>5} {_progress(e.final_progress):>8}  {e.source}")  # fmt: skip
-    variable = [e for e in run.episodes if e.chunk_tokens is not None]
+    variable = [(e.episode, tokens) for e in run.episodes if (tokens := e.chunk_tokens) is not None]
     if variable:
         lines += ["", "variable-length chunks (tokens per executed chunk, stop token included):"]
-        lines += [f"  episode {e.episode}: {e.chunk_tokens[2]:.1f} on average, {e.chunk_tokens[0]} to {e.chunk_tokens[1]}" for e in variable]  # type: ignore[index]
+        lines += [f"  episode {episode}: {tokens[2]:.1f} on average, {tokens[0]} to {tokens[1]}" for episode, tokens in variable]
     shown = [e for e in run.worst() if e.success is not True or e.drift_events][:worst]
     if shown:
         lines += ["", "worst episodes first:"]

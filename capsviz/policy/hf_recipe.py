@@ -96,8 +96,8 @@ class PromptLayout:
 
     @classmethod
     def load(cls, folder: str | Path) -> PromptLayout:
-        fields = json.loads((Path(folder) / LAYOUT_FILE).read_text())
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+        fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads((Path(folder) / LAYOUT_FILE).read_text()).items()}
+        return cls(**fields)
 
 
 def tiny_llama(layout: PromptLayout, *, hidden: int = 64, layers: int = 2, heads: int = 4, seed: int = 0) -> LlamaForCausalLM:
