@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import atexit
 import errno
+import itertools
 import multiprocessing
 import os
 import shutil
@@ -330,16 +331,8 @@ class ProcessSink:
         try:
             sink = self._factory()
             open_episodes: set[int] = set()
-            for path in journals(self.journal):
-                events, _ = read_journal(path)
-                for event in events:
-                    sink(event)
-                    open_episodes.add(event.episode)
-                    if isinstance(event, EpisodeEnded):
-                        open_episodes.discard(event.episode)
-                        finished.append(event.episode)
-                        self._report_finalised(event)
-            for event in pending:
+            journaled = (event for path in journals(self.journal) for event in read_journal(path)[0])  # one journal at a time
+            for event in itertools.chain(journaled, pending):
                 sink(event)
                 open_episodes.add(event.episode)
                 if isinstance(event, EpisodeEnded):
