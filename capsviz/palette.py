@@ -82,6 +82,15 @@ EXPLAIN_GATE_VALUE: RGB = (148, 103, 189)
 EXPLAIN_PIVOTAL: RGB = (214, 39, 40)
 """The pivotal chunk, and the chunks where System 2 ran."""
 
+STUDY_BAR: RGB = (31, 119, 180)
+"""``capsviz study``'s figures (white background): a method's success bar."""
+STUDY_GREEDY: RGB = (153, 153, 153)
+"""Greedy's success bar."""
+STUDY_GREEDY_BAND: RGB = (217, 217, 217)
+"""Greedy's 95 % interval behind a sweep."""
+STUDY_SECOND_AXIS: RGB = (214, 39, 40)
+"""A sweep's second axis: MH acceptance or cost against greedy."""
+
 
 def rgba(rgb: RGB, alpha: int = 255) -> tuple[int, int, int, int]:
     """``rgb`` with an alpha channel (0-255)."""

@@ -6,6 +6,7 @@ import json
 import math
 from pathlib import Path
 
+from capsviz import palette
 from capsviz.apps.study import Study, StudyContext, study_document
 
 
@@ -64,21 +65,21 @@ def _plot(path: Path, ctx: StudyContext, study: Study) -> Path:
         ys = [r.success_rate for r in arms]
         err = [[y - r.ci_low for y, r in zip(ys, arms)], [r.ci_high - y for y, r in zip(ys, arms)]]
         ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label="success (95% CI)")
-        ax.axhspan(greedy.ci_low, greedy.ci_high, color="0.85", label=f"greedy {greedy.success_rate:.0%}")
+        ax.axhspan(greedy.ci_low, greedy.ci_high, color=palette.css(palette.STUDY_GREEDY_BAND), label=f"greedy {greedy.success_rate:.0%}")
         ax.set_xlabel(next(iter(study.parameter)).split("=")[0])
         twin = ax.twinx()
         if study.name == "alpha":
-            twin.plot(xs, [r.acceptance for r in arms], "s--", color="tab:red", label="MH acceptance")
+            twin.plot(xs, [r.acceptance for r in arms], "s--", color=palette.css(palette.STUDY_SECOND_AXIS), label="MH acceptance")
             twin.set_ylabel("acceptance")
         else:
-            twin.plot(xs, [study.cost(r.method) for r in arms], "s--", color="tab:red", label="cost vs greedy")
+            twin.plot(xs, [study.cost(r.method) for r in arms], "s--", color=palette.css(palette.STUDY_SECOND_AXIS), label="cost vs greedy")
             twin.set_ylabel("cost (x greedy)")
         twin.legend(loc="lower right", fontsize=8)
     else:
         names = [r.method for r in arms]
         ys = [r.success_rate for r in arms]
         err = [[y - r.ci_low for y, r in zip(ys, arms)], [r.ci_high - y for y, r in zip(ys, arms)]]
-        ax.bar(names, ys, yerr=err, capsize=3, color=["0.6" if n == "greedy" else "tab:blue" for n in names])
+        ax.bar(names, ys, yerr=err, capsize=3, color=[palette.css(palette.STUDY_GREEDY if n == "greedy" else palette.STUDY_BAR) for n in names])
         ax.tick_params(axis="x", labelrotation=30, labelsize=8)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success")
