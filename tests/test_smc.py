@@ -87,3 +87,66 @@ def test_on_the_negative_pivotal_window_many_particles_reach_the_power_distribut
     from capsviz.caps.tabular import PIVOT_GOOD
 
     assert abs(float((decision.tokens[:, 0] == PIVOT_GOOD).double().mean()) - exact) < 0.03
+
+
+# -- variable-length chunks (a stop token ends the chunk; docs/variable-length-chunks.md) ------------------------
+# SMC runs on the padded model (``capsviz.caps.stopping``): past a particle's stop every position is a point mass
+# on the stop token, whose weight increment is exactly 0, so the weights hold the stop token's own factor and
+# nothing after it, and the picked chunk's distribution converges to p(tau)^alpha over variable-length chunks.
+
+
+def stop_model(vocab: int, length: int, table_seed: int, stop: int) -> TabularTokenModel:
+    return TabularTokenModel.random(vocab, length, torch.Generator().manual_seed(table_seed), stop_token=stop)
+
+
+@pytest.mark.parametrize(("vocab", "length", "table_seed", "stop", "alpha"), [(3, 3, 0, 2, 2.0), (4, 3, 1, 0, 2.0), (4, 3, 1, 0, 4.0)])
+def test_on_variable_length_chunks_the_picked_chunk_converges_to_the_power_distribution(vocab: int, length: int, table_seed: int,
+                                                                                         stop: int, alpha: float) -> None:  # fmt: skip
+    from capsviz.caps.stopping import chunk_lengths
+
+    model = stop_model(vocab, length, table_seed, stop)
+    target = model.power_distribution(alpha)
+    assert chunk_lengths(model.all_chunks()[target > 0.05], stop).unique().numel() >= 2  # much mass on several lengths
+    distance = {k: tv(picked_distribution(model, preset("smc_always", alpha=alpha, n_mcmc=k)), target) for k in (1, 64)}
+    assert distance[64] < 0.03, distance
+    assert distance[64] < distance[1], distance
+
+
+def test_on_variable_length_chunks_a_proposal_at_temperature_1_is_reweighted_to_the_same_target() -> None:
+    model = stop_model(3, 3, 0, 2)  # p^4 puts 62% of its mass on one-token chunks, which T = 1/4 rarely proposes
+    config = preset("smc_always", alpha=4.0, n_mcmc=64, proposal_temperature=1.0)
+    assert tv(picked_distribution(model, config), model.power_distribution(4.0)) < 0.03
+
+
+@pytest.mark.parametrize(("vocab", "length", "table_seed", "stop"), [(3, 3, 0, 2), (4, 3, 1, 0)])
+def test_the_same_check_catches_weights_without_the_stop_tokens_factor(monkeypatch: pytest.MonkeyPatch, vocab: int, length: int,
+                                                                        table_seed: int, stop: int) -> None:  # fmt: skip
+    """A sampler whose particles stop for free: the increment of the token that ends a chunk is dropped (the
+    tokens just drawn are seen through the sampler's own draw)."""
+    from capsviz.caps import rng
+
+    model = stop_model(vocab, length, table_seed, stop)
+    drawn: dict[str, torch.Tensor] = {}
+    draw = rng.sample_categorical
+
+    def remember(log_probs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        drawn["tokens"] = draw(log_probs, u)
+        return drawn["tokens"]
+
+    monkeypatch.setattr(rng, "sample_categorical", remember)
+    monkeypatch.setattr(smc_module, "incremental_log_weight", lambda alpha, lp, lq: torch.where(drawn["tokens"] == stop, 0.0, alpha * lp - lq))
+    assert tv(picked_distribution(model, preset("smc_always", alpha=2.0, n_mcmc=64)), model.power_distribution(2.0)) > 0.08
+
+
+def test_on_variable_length_chunks_the_trace_scores_each_particle_by_its_own_length() -> None:
+    from capsviz.caps.stopping import chunk_lengths
+
+    model = stop_model(4, 3, 1, 0)
+    decision = decode_chunk(model, torch.zeros(8), preset("smc_always", n_mcmc=10), seeds=torch.arange(8))
+    particles = decision.system2.proposal
+    assert chunk_lengths(particles, 0).unique().numel() > 1
+    after = torch.arange(3) >= chunk_lengths(particles, 0).unsqueeze(-1)
+    assert bool((particles[after] == 0).all())  # filled with the stop token after each particle's end
+    expected = model.chunk_log_prob(particles.reshape(-1, 3)).view(10, 8).to(torch.float64)
+    torch.testing.assert_close(decision.system2.logp_new, expected)
+    assert bool(torch.isfinite(expected).all())

@@ -13,6 +13,10 @@ It costs the model calls of one chunk, L - 1 extends of G * K rows, like best-of
 (``capsviz.caps.rng``) by the item's seed and the draw's coordinates (particle, position), so an item
 decides alike in any batch. The trace holds the K final particles as the proposals (cut 0); ``accepted``
 marks the one picked.
+
+Variable-length chunks (a ``stop_token``) need nothing here: the decoder hands it a ``StoppingPrefix``, whose
+point mass after a particle's stop gives increments of exactly 0, so each weight covers the particle's own
+length, the stop token's factor included (``docs/variable-length-chunks.md``).
 """
 
 from __future__ import annotations
