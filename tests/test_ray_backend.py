@@ -3,9 +3,11 @@ when a worker or the driver dies, when the driver is interrupted, or when two dr
 
 One local Ray instance serves the whole test session (``ray_address``; it takes 10-20 s to start here):
 two CPUs, a small object store, no dashboard, token authentication off. The drivers under fault run as
-real subprocesses (``python -m capsviz record --backend ray --address ...``) joined to it; faults are
+real subprocesses (``python -m capsviz record|eval --backend ray --address ...``) joined to it; faults are
 injected when a condition on disk holds (a row written, a ``.partial`` open), never after a fixed time,
-on this machine's load (other jobs); ``CAPSVIZ_RAY_FAULT_TRIALS=N`` repeats each fault N times.
+while a busy loop spins on every core (``loaded``, as in ``tests/test_faults.py``);
+``CAPSVIZ_RAY_FAULT_TRIALS=N`` repeats each fault N times, and each checked run prints one
+``ray-fault-trial`` line (episodes, lost, duplicated, partial taken for complete; ``pytest -s``).
 """
 
 from __future__ import annotations
@@ -101,12 +103,23 @@ def _final_bar(stderr: str) -> dict[str, int]:
     return {"done": done, "total": total, **{k: int(re.search(rf"\b{k}=(\d+)", last).group(1)) for k in ("success", "failed")}}
 
 
+def _trial_line(**figures: object) -> None:
+    """One ``ray-fault-trial`` line per checked run (``pytest -s`` shows them; docs/distributed.md tabulates them)."""
+    test = os.environ.get("PYTEST_CURRENT_TEST", "?").split(" ")[0].split("::")[-1]
+    print("ray-fault-trial", test, " ".join(f"{k}={v}" for k, v in figures.items()), flush=True)
+
+
 def _check_complete_run(out: Path, reference: dict[int, dict]) -> dict:
     """The run in ``out`` is complete: every seed once, in seed order, each file verified, the decisions the
     local backend made; returns the table."""
     table = json.loads((out / "results.json").read_text())
     rows = table["per_episode"]
-    assert [r["seed"] for r in rows] == list(range(EPISODES)), "each seed exactly once, in seed order"
+    seeds = [r["seed"] for r in rows]
+    unverified = [r for r in rows if r["file"].endswith(".partial") or not has_footer(out / r["file"])
+                  or (out / r["file"]).stat().st_size != r["file_bytes"]]  # fmt: skip
+    _trial_line(episodes=len(set(seeds)), lost=len(set(range(EPISODES)) - set(seeds)), duplicated=len(seeds) - len(set(seeds)),
+                partial_as_complete=len(unverified), restarts=table["info"].get("worker_restarts"))  # fmt: skip
+    assert seeds == list(range(EPISODES)), "each seed exactly once, in seed order"
     for row in rows:
         assert not row["file"].endswith(".partial")
         assert has_footer(out / row["file"]) and (out / row["file"]).stat().st_size == row["file_bytes"]
@@ -295,6 +308,11 @@ def test_a_killed_eval_driver_resumes_skipping_every_complete_episode(ray_addres
     assert len(_eval_rows(out)) == total
     doc = json.loads((out / "eval_info.json").read_text())
     pairs = [(r["method"], r["seed"]) for r in doc["per_episode"]]
+    expected = {(r["method"], r["seed"]) for r in local_eval["per_episode"]}
+    clean = {(r["method"], r["seed"]): _untimed(r) for r in local_eval["per_episode"]}
+    _trial_line(episodes=len(set(pairs)), lost=len(expected - set(pairs)), duplicated=len(pairs) - len(set(pairs)),
+                partial_as_complete=sum(_untimed(r) != clean.get((r["method"], r["seed"])) for r in doc["per_episode"]),
+                skipped=skipped)  # fmt: skip
     assert len(set(pairs)) == len(pairs) == total, "each (method, seed) exactly once"
     assert _untimed(doc) == _untimed(local_eval), "the results of a clean (local) run"
     successes = sum(bool(r["success"]) for r in doc["per_episode"])
