@@ -37,6 +37,7 @@ def test_the_recording_bench_times_the_recorder_in_your_own_loop_against_the_bar
     assert recording.main(["--own-loop", "--seconds", "0.1", "--block", "1"]) == 0
     out = capsys.readouterr().out
     assert "own-loop bench: Reacher-v5 (gymnasium)" in out and "3 rounds of 1 episodes per variant" in out
+    assert re.search(r"cores, load average [\d.]+ at the start, [\d.]+ at the end", out), out
     assert re.search(r"bare loop \(decode_chunk \+ detokenize\)\s+[\d.]+\s+1\.00\s", out), out
     for variant in ("Recorder, .rrd + ghost paths", "Recorder, .rrd, no ghost paths"):
         assert re.search(rf"{re.escape(variant)}\s+[\d.]+\s+[\d.]+\s+[+-][\d.]+\s+[\d.]+$", out, re.M), variant

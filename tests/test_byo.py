@@ -372,3 +372,29 @@ def test_the_readme_command_finds_a_factory_in_the_current_directory_through_the
                           cwd=REPO, env=env, capture_output=True, text=True, timeout=600)  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert len(read_run(tmp_path / "reacher")) == 1
+
+
+def test_the_recorders_event_arrays_are_those_of_the_detokenizer_called_on_every_chunk() -> None:
+    """The Recorder decodes a bound ``ActionTokenizer.decode`` by table lookup and reuses the executed actions
+    for a greedy chunk it kept; what its events hold is element for element the detokenizer's own output."""
+    from capsviz.apps.instrument import _Detokenize
+    from capsviz.caps import decode_chunk
+    from capsviz.runtime.loop import BinTable, DecisionArrays
+
+    policy = byo_factories.reacher_policy()
+    bins = ActionTokenizer(policy.vocab_size, action_dim=2, actions_per_chunk=1)
+    scaled = lambda tokens: 0.5 * bins.decode(tokens)  # noqa: E731 - a user's own detokenizer: no table
+    assert BinTable(_Detokenize(bins.decode, policy)).values is not None and BinTable(_Detokenize(scaled, policy)).values is None
+    contexts = torch.randn(32, 10, generator=torch.Generator().manual_seed(0))
+    decision = decode_chunk(policy, contexts, preset("caps_always", n_mcmc=4), seeds=torch.arange(32))
+    changed = decision.changed
+    assert bool(changed.any()) and not bool(changed.all())  # both kinds of item in the batch
+    for detokenize in (bins.decode, scaled):
+        table = BinTable(_Detokenize(detokenize, policy))
+        executed = np.asarray(detokenize(decision.tokens), np.float32)
+        arrays = DecisionArrays.of(decision, table, executed)
+        np.testing.assert_array_equal(arrays.greedy_actions, np.asarray(detokenize(decision.greedy_tokens), np.float32))
+        np.testing.assert_array_equal(table(decision.tokens.numpy()), executed)
+        assert arrays.system2 is not None
+        np.testing.assert_array_equal(arrays.system2.proposal_actions[arrays.system2.ran],
+                                      np.asarray(detokenize(decision.system2.proposal[torch.from_numpy(arrays.system2.ran)]), np.float32))  # fmt: skip

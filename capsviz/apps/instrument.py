@@ -56,6 +56,9 @@ class _Detokenize:
         owner = getattr(self.decode, "__self__", detokenize)  # ``bins.decode`` -> ``bins``
         self.tokens_per_action: int | None = getattr(owner, "tokens_per_action", None)
         """Tokens of one action, for a tokenizer that has them (bins); None: a chunk's actions are all its own."""
+        bins = getattr(owner, "n_bins", None)
+        if isinstance(bins, int) and getattr(owner, "stop_token", None) is None and self.decode == getattr(owner, "decode", None):
+            self.n_bins = bins  # per-token bins as they are: ``BinTable`` decodes them by table lookup
 
 
 class Recorder:
@@ -175,7 +178,8 @@ class Recorder:
             raise CapsInputError(f"Recorder.decide takes the context of one state (batch 1), got batch {context_batch_size(context)}")
         seed = chunk_seed(self._seed, self._chunks)
         decision = decode_chunk(self.model, context, self.config, seeds=torch.tensor([seed], dtype=torch.int64))
-        actions = np.asarray(self.detokenize.decode(decision.tokens), np.float32)[0]
+        chunks = self._table(decision.tokens.numpy()) if self._table.values is not None else self.detokenize.decode(decision.tokens)
+        actions = np.asarray(chunks, np.float32)[0]
         self._gated += bool(decision.gate_fired[0])
         self._proposals += int((decision.system2.cut[:, 0] >= 0).sum())
         self._accepted += int(decision.system2.accepted[:, 0].sum())
@@ -183,7 +187,7 @@ class Recorder:
         self._decision_ms += 1e3 * (decision.system1_seconds + decision.system2_seconds)
         if self.sinks:
             t = time.perf_counter()
-            arrays = DecisionArrays.of(decision, self._table)
+            arrays = DecisionArrays.of(decision, self._table, actions[None])
             event = chunk_event(self.episode, self._steps, self._chunks, arrays, 0, actions, self.config, self._live,
                                  self.looker, seed)  # fmt: skip
             self.event_seconds += time.perf_counter() - t

@@ -11,6 +11,7 @@ seeds, the order rotating each round, for ``--seconds``; the figures are per con
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -93,6 +94,7 @@ def bench_own_loop(config: CapsConfig, *, seconds: float, block: int, method: st
     import capsviz
     from capsviz.policy.tokenizer import ActionTokenizer
 
+    load = os.getloadavg()[0]
     env = gymnasium.make(ENV_ID)
     policy = _BinPolicy(int(env.observation_space.shape[0]))
     decode = ActionTokenizer(N_BINS, action_dim=2, actions_per_chunk=1).decode
@@ -127,7 +129,8 @@ def bench_own_loop(config: CapsConfig, *, seconds: float, block: int, method: st
     base = names[0]
     per_step = {n: 1e6 * wall[n] / steps[n] for n in names}
     print(f"own-loop bench: {ENV_ID} (gymnasium), method {method} (gamma {config.gamma:.4g}, N {config.n_mcmc}), "
-          f"{rounds} rounds of {block} episodes per variant, {steps[base]} steps each, batch 1")  # fmt: skip
+          f"{rounds} rounds of {block} episodes per variant, {steps[base]} steps each, batch 1; {os.cpu_count()} cores, "
+          f"load average {load:.2f} at the start, {os.getloadavg()[0]:.2f} at the end")  # fmt: skip
     print(f"  {'variant':<40} {'us/step':>9} {'x bare':>7} {'+us/step':>9} {'events+sinks us/step':>21}")
     for n in names:
         extra = per_step[n] - per_step[base]

@@ -254,7 +254,7 @@ class ControlLoop:
             t = time.perf_counter()
             if self._decode is None:
                 self._decode = BinTable(tokenizer)
-            arrays = DecisionArrays.of(decision, self._decode)
+            arrays = DecisionArrays.of(decision, self._decode, actions)
             self.event_seconds += time.perf_counter() - t
         for j, i in enumerate(need):
             self.queue[i] = list(actions[j])
@@ -296,8 +296,8 @@ def decision_events(policy, decision: ChunkDecision, config: CapsConfig, *, epis
     """One ``ChunkDecided`` per item of a batched ``decision`` (made with ``seeds``), as the loop emits them
     but without a MuJoCo state: the decisions to execute later through ``ControlLoop(scripts=...)``."""
     tokenizer = policy.action_tokenizer
-    arrays = DecisionArrays.of(decision, BinTable(tokenizer))
     actions = tokenizer.decode(decision.tokens).numpy()
+    arrays = DecisionArrays.of(decision, BinTable(tokenizer), actions)
     return [chunk_event(episode, step, chunk, arrays, j, actions[j], config, None, None, int(seed))
             for j, seed in enumerate(seeds)]  # fmt: skip
 
@@ -330,13 +330,22 @@ class DecisionArrays:
     system2_ms: float
 
     @classmethod
-    def of(cls, decision: ChunkDecision, decode: BinTable) -> DecisionArrays:
+    def of(cls, decision: ChunkDecision, decode: BinTable, actions: np.ndarray | None = None) -> DecisionArrays:
         """The decision's tensors as numpy arrays (the per-item scalars as lists), the greedy chunks and
-        the proposals decoded by table lookup.
+        the proposals decoded by table lookup. ``actions``: the executed chunks' ``[B, A, D]`` actions when
+        the caller has decoded them already; an item whose greedy chunk is the executed one reuses them.
 
         It runs right after the decision, with the caches cold, once per chunk: hence lists rather than
         numpy calls for the scalars, and no System-2 field when no gate fired."""
-        greedy = decision.greedy_tokens.numpy()
+        tokens, greedy = decision.tokens.numpy(), decision.greedy_tokens.numpy()
+        if actions is None:
+            greedy_actions = decode(greedy)
+        else:  # most chunks keep the greedy chunk: decoding it again (a user's detokenizer, often) is wasted
+            same = (greedy == tokens).all(-1)
+            greedy_actions = np.asarray(actions, np.float32)
+            if not same.all():
+                greedy_actions = greedy_actions.copy()
+                greedy_actions[~same] = decode(greedy[~same])
         fired = decision.gate_fired.tolist()
         system2 = None
         if True in fired:
@@ -347,7 +356,7 @@ class DecisionArrays:
                       trace.accept_prob.numpy())  # fmt: skip
             system2 = System2Arrays(cut >= 0, proposal, decode(proposal), scores, cut, trace.accepted.numpy())
         return cls(
-            decision.tokens.numpy(), greedy, decode(greedy), decision.entropy.numpy(), decision.gate_value.tolist(),
+            tokens, greedy, greedy_actions, decision.entropy.numpy(), decision.gate_value.tolist(),
             fired, system2, 1e3 * decision.system1_seconds, 1e3 * decision.system2_seconds,
         )  # fmt: skip
 
