@@ -67,6 +67,34 @@ def test_the_child_writes_the_same_recordings_as_an_in_process_sink(events: list
     assert done.returncode == 0, done.stderr
 
 
+class _AnswerBeforeHandOverEnds:
+    """The parent's end of the pipe, made to wait after sending "close" until the child has answered and
+    exited: the child's "closed" is then read by the hand-over's own reading of replies, as happens when the
+    child is quick or the parent is descheduled."""
+
+    def __init__(self, conn, process) -> None:
+        self._conn, self._process = conn, process
+
+    def send(self, message) -> None:
+        self._conn.send(message)
+        if message[0] == "close":
+            self._process.join(timeout=120)
+
+    def __getattr__(self, name: str):
+        return getattr(self._conn, name)
+
+
+def test_closing_succeeds_when_the_child_answered_while_the_last_events_were_handed_over(events: list[Event], tmp_path: Path) -> None:
+    sink = ProcessSink(RunRecorder(tmp_path, "run-a"))
+    sink.wait_ready()
+    sink._conn = _AnswerBeforeHandOverEnds(sink._conn, sink._process)
+    for event in events:
+        sink(event)
+    sink.close("run ended")  # raised "the recording process died (exit code 0)" when that answer was read first
+    assert sink._process.exitcode == 0
+    assert [read_episode(tmp_path / episode_file(i)).ended is not None for i in (0, 1)] == [True, True]
+
+
 class FailingRecorder:
     """A sink factory whose sink fails on the first episode start (a full disk, say)."""
 

@@ -145,6 +145,7 @@ class ProcessSink:
         self._last_send = time.monotonic()
         self._last_heard = time.monotonic()
         self._closed = False
+        self._child_closed = False  # the child answered "close": every recording is complete, it is exiting
         self._ready = False
         self._on_finalised = on_finalised
         self._finalised: set[int] = set()
@@ -191,8 +192,8 @@ class ProcessSink:
         try:
             self._send_pending(then=("close", reason))
             self._closed = True
-            while self._await(reason) != "closed":
-                pass
+            while not self._child_closed:  # its "closed" may already have been read while handing over
+                self._await(reason)
             closed = True
         finally:
             self._closed = True
@@ -239,6 +240,8 @@ class ProcessSink:
             self._finalised.add(episode)
             if self._on_finalised is not None:
                 self._on_finalised(episode, success)
+        elif kind == "closed":
+            self._child_closed = True
         elif kind == "error":
             text, storage = payload
             self._closed = True
@@ -284,9 +287,9 @@ class ProcessSink:
         if gone is not None:
             self._take_over(str(gone), then[1] if then else None)
         try:
-            while self._conn.poll():  # the child is ready, has read, finalised an episode, or failed
+            while not self._child_closed and self._conn.poll():  # the child is ready, has read, finalised an episode, failed, or closed
                 self._receive()
-            while self._sent - self._read > self._max_behind:  # back-pressure
+            while not self._child_closed and self._sent - self._read > self._max_behind:  # back-pressure
                 self._receive(timeout=self._silence_limit())
         except _ChildGone as exc:
             self._take_over(str(exc), then[1] if then else None)
