@@ -21,7 +21,9 @@ from typing import Any
 QUICK_EPISODES, FULL_EPISODES = 40, 200
 QUICK_TIME = (
     "--quick on fork took 1.4 min on the 2-core CPU machine at load average 1 (29 arms of 40 seeds, plus 150 "
-    "greedy calibration episodes); the full run is 5x the seeds; sequential, stack and sort episodes are longer."
+    "greedy calibration episodes); the full run on fork took 3.1 min at load 1. Sort's episodes run up to 180 steps (fork's about 30): its "
+    "ablation alone (1,600 episodes) took 79 min at load 8-17, so run a long task's full study one study at a time "
+    "(--studies ablation, then alpha, ...), each into its own DIR."
 )
 
 
