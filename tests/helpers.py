@@ -59,9 +59,11 @@ def read_line_with(proc: subprocess.Popen, needle: str, timeout: float, seen: li
 
 
 @contextlib.contextmanager
-def cpu_load() -> Iterator[None]:
-    """A busy-loop process on every core for as long as the block runs (fault trials run under load)."""
-    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 2)]
+def cpu_load(nice: int = 0) -> Iterator[None]:
+    """A busy-loop process on every core for as long as the block runs (fault trials run under load), at
+    niceness ``nice``: the niceness of the processes under test, so that they compete on equal terms."""
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=lambda: os.nice(nice))
+                for _ in range(os.cpu_count() or 2)]  # fmt: skip
     try:
         yield
     finally:

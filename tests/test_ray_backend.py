@@ -61,11 +61,16 @@ def ray_address(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     ray.shutdown()
 
 
+RAY_WORKER_NICENESS = 15
+"""Ray starts its workers at this niceness (its ``worker_niceness``): busy loops at nice 0 would leave them
+almost no CPU on a 2-core machine and a fault trial would crawl, not compete."""
+
+
 @pytest.fixture
 def loaded() -> Iterator[None]:
     """A busy loop on every core while a fault test runs (as ``tests/test_faults.py`` runs its trials): the
     faults land while workers and driver compete for the cores."""
-    with cpu_load():
+    with cpu_load(nice=RAY_WORKER_NICENESS):
         yield
 
 
