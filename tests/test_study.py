@@ -85,3 +85,52 @@ def test_bad_options_are_one_line_and_exit_2(tmp_path: Path, capsys: pytest.Capt
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("capsviz study: ")
     assert not (tmp_path / "r").exists()
+
+
+def test_a_run_cut_short_keeps_its_finished_studies_and_resume_runs_only_the_rest(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                                capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    from capsviz.apps import study as study_module
+
+    out = tmp_path / "report"
+    argv = ["study", "--task", "fork", "--out", str(out), "--episodes", "3", "--n-mcmc", "2", "--studies", "alpha", "threshold"]
+
+    def preempted(ctx: object) -> Study:
+        raise KeyboardInterrupt
+
+    monkeypatch.setitem(study_module.STUDIES, "threshold", preempted)
+    assert main(argv) == 130, "an interrupted run exits as interrupted"
+    kept = json.loads((out / "study.json").read_text())
+    assert [s["name"] for s in kept["studies"]] == ["alpha"]
+    assert "**Not finished**: threshold" in (out / "report.md").read_text()
+    assert main(argv) == 2 and "--resume" in capsys.readouterr().err, "a report is not replaced without being asked"
+
+    def not_again(ctx: object) -> Study:
+        raise AssertionError("--resume ran a study the report had finished")
+
+    monkeypatch.setitem(study_module.STUDIES, "threshold", study_module.threshold_sweep)
+    monkeypatch.setitem(study_module.STUDIES, "alpha", not_again)
+    assert main([*argv, "--resume"]) == 0
+    doc = json.loads((out / "study.json").read_text())
+    assert [s["name"] for s in doc["studies"]] == ["alpha", "threshold"]
+    assert doc["studies"][0] == kept["studies"][0], "the finished study is kept as it was"
+    assert doc["seconds"] > kept["seconds"]
+    assert "Not finished" not in (out / "report.md").read_text()
+    assert {p.name for p in out.iterdir()} == {"report.md", "study.json", "alpha.png", "threshold.png"}
+
+
+def test_resume_refuses_a_report_run_with_other_options(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "report"
+    assert main(["study", "--task", "fork", "--out", str(out), "--episodes", "3", "--n-mcmc", "2", "--studies", "alpha"]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    capsys.readouterr()
+    assert main(["study", "--task", "fork", "--out", str(out), "--episodes", "4", "--n-mcmc", "2", "--resume"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "episodes 3 (now 4)" in err[0]
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    doc = json.loads((out / "study.json").read_text())
+    for s in doc["studies"]:
+        del s["per_episode"]
+    (out / "study.json").write_text(json.dumps(doc))
+    assert main(["study", "--task", "fork", "--out", str(out), "--episodes", "3", "--n-mcmc", "2", "--resume"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot be extended" in err[0] and "--overwrite" in err[0]

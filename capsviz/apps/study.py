@@ -9,9 +9,10 @@ Each study ends in a verdict per claim of the paper: *reproduces*, *does not rep
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -230,8 +231,49 @@ STUDIES: dict[str, Callable[[StudyContext], Study]] = {
 """Every study by name, in report order."""
 
 
-def run_studies(ctx: StudyContext, names: tuple[str, ...] = tuple(STUDIES)) -> list[Study]:
-    return [STUDIES[name](ctx) for name in names]
+def run_studies(ctx: StudyContext, names: tuple[str, ...] = tuple(STUDIES), done: list[Study] | None = None, on_finished: Callable[[list[Study]], None] | None = None) -> list[Study]:
+    """Run the studies ``names`` that ``done`` (finished earlier, e.g. read back by ``studies_from_document``)
+    does not hold; after each one, ``on_finished`` gets every finished study so far, in report order, so that a
+    run cut short keeps what it finished."""
+    finished = {s.name: s for s in done or []}
+    for name in names:
+        if name in finished:
+            continue
+        finished[name] = STUDIES[name](ctx)
+        if on_finished is not None:
+            on_finished(in_report_order(finished.values()))
+    return in_report_order(finished.values())
+
+
+def in_report_order(studies: Iterable[Study]) -> list[Study]:
+    order = list(STUDIES)
+    return sorted(studies, key=lambda s: order.index(s.name))
+
+
+RUN_KEYS = ("task", "episodes", "seed", "n_mcmc", "alpha", "scene")
+"""What a continued run must share with the run it continues."""
+
+
+def run_parameters(ctx: StudyContext) -> dict:
+    return {"task": ctx.task, "episodes": ctx.episodes, "seed": ctx.seed, "n_mcmc": ctx.n_mcmc, "alpha": ctx.alpha,
+            "scene": str(ctx.scene) if ctx.scene else None}  # fmt: skip
+
+
+def studies_from_document(doc: dict) -> list[Study]:
+    """The studies of a ``study_document`` (a report's study.json), as they were run."""
+    import dataclasses
+
+    fields = {f.name for f in dataclasses.fields(MethodResult)}
+    nan = float("nan")
+    studies = []
+    for s in doc["studies"]:
+        if "per_episode" not in s:
+            raise ValueError("it was written before reports kept each seed's outcome, so its verdicts cannot be extended")
+        kept: list[dict[str, Any]] = [{k: (nan if v is None else v) for k, v in r.items() if k in fields} for r in s["results"]]
+        results = [MethodResult(**r) for r in kept]
+        verdicts = [Verdict(**v) for v in s["verdicts"]]
+        studies.append(Study(s["name"], s["title"], results, s["parameter"], verdicts, s["per_episode"]))
+    return studies
 
 
 def study_document(ctx: StudyContext, studies: list[Study], seconds: float) -> dict:
@@ -239,12 +281,12 @@ def study_document(ctx: StudyContext, studies: list[Study], seconds: float) -> d
     from capsviz.apps.evaluate import _without_nan
 
     return _without_nan({
-        "task": ctx.task, "episodes": ctx.episodes, "seed": ctx.seed, "n_mcmc": ctx.n_mcmc, "alpha": ctx.alpha,
-        "scene": str(ctx.scene) if ctx.scene else None, "seconds": seconds,
+        **run_parameters(ctx), "seconds": seconds,
         "studies": [{
             "name": s.name, "title": s.title,
             "results": [asdict(r) | {"success_rate": r.success_rate, "cost_vs_greedy": s.cost(r.method)} for r in s.results],
             "parameter": s.parameter,
             "verdicts": [asdict(v) for v in s.verdicts],
+            "per_episode": s.per_episode,
         } for s in studies],
     })  # fmt: skip

@@ -10,14 +10,15 @@ from capsviz import palette
 from capsviz.apps.study import Study, StudyContext, study_document
 
 
-def write_report(out: Path, ctx: StudyContext, studies: list[Study], seconds: float) -> list[Path]:
+def write_report(out: Path, ctx: StudyContext, studies: list[Study], seconds: float, pending: tuple[str, ...] = ()) -> list[Path]:
     """Write the report into ``out`` (created); returns the files written. Each file is written whole or not
-    at all (a temporary name, then renamed)."""
+    at all (a temporary name, then renamed). ``pending`` names the studies still to run, which the report
+    lists with the command that continues it."""
     out.mkdir(parents=True, exist_ok=True)
     written = [_write(out / "study.json", json.dumps(study_document(ctx, studies, seconds), indent=2, allow_nan=False) + "\n")]
     for study in studies:
         written.append(_plot(out / f"{study.name}.png", ctx, study))
-    written.append(_write(out / "report.md", markdown(ctx, studies, seconds)))
+    written.append(_write(out / "report.md", markdown(ctx, studies, seconds, pending)))
     return written
 
 
@@ -26,7 +27,7 @@ def verdict_lines(task: str, studies: list[Study]) -> list[str]:
     return [f"[{task}] {v.outcome.upper()}: {v.claim} ({v.evidence})" for s in studies for v in s.verdicts]
 
 
-def markdown(ctx: StudyContext, studies: list[Study], seconds: float) -> str:
+def markdown(ctx: StudyContext, studies: list[Study], seconds: float, pending: tuple[str, ...] = ()) -> str:
     lines = [
         f"# The paper's studies on `{ctx.task}`",
         "",
@@ -34,8 +35,9 @@ def markdown(ctx: StudyContext, studies: list[Study], seconds: float) -> str:
         f"alpha = {ctx.alpha:g} unless swept; gamma calibrated on greedy rollouts of separate seeds. Costs are seconds "
         f"per control step relative to greedy in the same study (methods interleaved after a warm-up). 95% intervals: "
         f"Wilson for a success rate, Newcombe's score interval for paired proportions (his method 10) for a comparison. "
-        f"The whole run took {seconds / 60:.1f} min.",
+        f"Running them took {seconds / 60:.1f} min (summed over the runs a `--resume` continued).",
         "",
+        *([f"**Not finished**: {', '.join(pending)} still to run; `capsviz study` with the same options and `--resume` runs them and keeps the studies below.", ""] if pending else []),
         "## What reproduces",
         "",
         *(f"- **{v.outcome}**: {v.claim}. {v.evidence}." for s in studies for v in s.verdicts),

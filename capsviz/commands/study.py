@@ -7,7 +7,8 @@ Runs, each as one paired evaluation with greedy alongside (the same seeds for ev
   metric     gated CAPS gated by mean entropy, max entropy, min probability and at random, at equal trigger rate
   threshold  gated CAPS at trigger rates 10% to 40%
 and prints which of the paper's claims reproduce on this task, in plain words. DIR gets report.md, study.json
-and one PNG per study, and report.md records how long the run took. Time: QUICK_TIME
+and one PNG per study, and report.md records how long the run took. The report is rewritten as each study
+finishes, so a run cut short keeps the studies it finished; --resume continues it. Time: QUICK_TIME
 """
 
 from __future__ import annotations
@@ -22,8 +23,7 @@ QUICK_EPISODES, FULL_EPISODES = 40, 200
 QUICK_TIME = (
     "--quick on fork took 1.4 min on the 2-core CPU machine at load average 1 (29 arms of 40 seeds, plus 150 "
     "greedy calibration episodes); the full run on fork took 3.1 min at load 1. Sort's episodes run up to 180 steps (fork's about 30): its "
-    "ablation alone (1,600 episodes) took 79 min at load 8-17, so run a long task's full study one study at a time "
-    "(--studies ablation, then alpha, ...), each into its own DIR."
+    "ablation alone (1,600 episodes) took 79 min at load 8-17; a cut run continues with --resume."
 )
 
 
@@ -50,6 +50,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--scene", type=Path, default=None, metavar="PATH", help=SCENE_HELP)
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="policy device (default cpu)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing report in DIR")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the report in DIR: keep its finished studies, run the rest (the same options)")  # fmt: skip
     parser.set_defaults(run=run)
     return parser
 
@@ -74,20 +76,55 @@ def run(args: argparse.Namespace) -> int:
         raise OptionError(f"--n-mcmc must be in 1..{MAX_N_MCMC:,}, got {args.n_mcmc}")
     if not 1.0 <= args.alpha <= MAX_ALPHA:  # also refuses NaN
         raise OptionError(f"--alpha must be in [1, {MAX_ALPHA:g}], got {args.alpha}")
+    if args.resume and args.overwrite:
+        raise OptionError("--resume keeps the report in --out and --overwrite replaces it: pass one of them")
     check_output_dir(args.out, "--out")
-    if (args.out / "report.md").exists() and not args.overwrite:
-        raise OptionError(f"--out {args.out} already holds a report; pass --overwrite to replace it, or choose another DIR")
+    if (args.out / "report.md").exists() and not (args.overwrite or args.resume):
+        raise OptionError(f"--out {args.out} already holds a report; pass --resume to continue it, --overwrite to replace it, "
+                          f"or choose another DIR")  # fmt: skip
     scene, policy = load_run(args)
 
     from capsviz.apps.study import StudyContext, run_studies
     from capsviz.apps.study_report import verdict_lines, write_report
 
-    began = time.perf_counter()
     ctx = StudyContext(args.task, policy, episodes, args.seed, args.n_mcmc, args.alpha, scene, progress=True)
-    results = run_studies(ctx, studies)
-    seconds = time.perf_counter() - began
+    done, earlier = _finished(args.out, ctx) if args.resume else ([], 0.0)
+    if done:
+        print(f"capsviz study: --resume keeps {', '.join(s.name for s in done)} from {args.out / 'study.json'}", file=sys.stderr)
+    began = time.perf_counter()
+
+    def save(finished: list) -> None:
+        names = {s.name for s in finished}
+        write_report(args.out, ctx, finished, earlier + time.perf_counter() - began, tuple(s for s in studies if s not in names))
+
+    results = run_studies(ctx, studies, done, on_finished=save)
+    seconds = earlier + time.perf_counter() - began
     for line in verdict_lines(args.task, results):
         print(line)
     written = write_report(args.out, ctx, results, seconds)
     print(f"capsviz study: {len(written)} files in {args.out} ({seconds / 60:.1f} min)", file=sys.stderr)
     return 0
+
+
+def _finished(out: Path, ctx: Any) -> tuple[list, float]:
+    """The studies a report in ``out`` finished and the minutes they took, for --resume; one clear error when
+    its study.json is missing, unreadable, or was run with other options."""
+    import json
+
+    from capsviz.apps.study import RUN_KEYS, run_parameters, studies_from_document
+    from capsviz.commands._options import OptionError
+
+    path = out / "study.json"
+    if not path.exists():
+        return [], 0.0
+    try:
+        doc = json.loads(path.read_text())
+        studies = studies_from_document(doc)
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise OptionError(f"--resume: {path} is not a study report capsviz can read ({error}); pass --overwrite to start again") from None
+    ours = run_parameters(ctx)
+    differ = [f"{k} {doc.get(k)!r} (now {ours[k]!r})" for k in RUN_KEYS if doc.get(k) != ours[k]]
+    if differ:
+        raise OptionError(f"--resume: {path} was run with other options: {', '.join(differ)}; pass the same options, "
+                          f"or --overwrite to start again")  # fmt: skip
+    return studies, float(doc.get("seconds") or 0.0)
