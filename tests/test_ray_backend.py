@@ -293,6 +293,22 @@ def _eval_rows(out: Path) -> list[Path]:
     return sorted(out.glob("eval_rows/*/*.*.json"))
 
 
+def test_a_terminated_eval_driver_exits_with_the_signal_and_says_how_to_resume(ray_address: str, tmp_path: Path) -> None:
+    out, log = tmp_path / "eval", tmp_path / "driver.log"
+    command = [*CAPSVIZ, *EVAL[:-4], "--episodes", "40", "--gamma", "1.2", "--output-dir", str(out), "--backend", "ray",
+               "--address", ray_address, "--workers", "2"]  # fmt: skip
+    driver = subprocess.Popen(command, stdout=log.open("w"), stderr=subprocess.STDOUT, env=os.environ | {"PYTHONUNBUFFERED": "1"})
+    _wait(lambda: len(_eval_rows(out)) >= 1, "an evaluated episode", driver)
+    driver.send_signal(signal.SIGTERM)
+    assert driver.wait(timeout=DEADLINE) == 128 + signal.SIGTERM, "as record exits on SIGTERM"
+    said = [line for line in log.read_text().splitlines() if line.startswith("capsviz")]
+    assert said and "interrupted by SIGTERM" in said[-1] and "the same command continues" in said[-1], log.read_text()[-2000:]
+    assert "Traceback" not in log.read_text()
+    kept = len(_eval_rows(out))
+    assert f"after {kept} of 80 episode(s)" in said[-1], "it counts the rows it kept"
+    assert not (out / "eval_info.json").exists(), "no results of an unfinished evaluation"
+
+
 @pytest.mark.parametrize("trial", range(TRIALS))
 def test_a_killed_eval_driver_resumes_skipping_every_complete_episode(ray_address: str, loaded: None, local_eval: dict, tmp_path: Path, trial: int) -> None:
     out, log = tmp_path / "eval", tmp_path / "driver.log"

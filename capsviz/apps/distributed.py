@@ -23,6 +23,7 @@ import json
 import math
 import os
 import signal
+import threading
 import sys
 import time
 from collections import deque
@@ -362,7 +363,10 @@ def connect(backend: Backend) -> None:
                                   configure_logging=True)  # fmt: skip
     if backend.address is None:
         kwargs.update(num_cpus=backend.local_cpus or backend.workers)
+    ours = signal.getsignal(signal.SIGTERM)
     ray.init(address=backend.address, **kwargs)
+    if threading.current_thread() is threading.main_thread():  # ray.init makes SIGTERM a bare sys.exit: keep ours
+        signal.signal(signal.SIGTERM, ours)
 
 
 class _Bar:
@@ -487,6 +491,15 @@ class NothingToResume(ValueError):
     """``eval --resume`` where ``--output-dir`` holds no rows of this run."""
 
 
+class EvalInterrupted(Exception):
+    """SIGINT or SIGTERM stopped a distributed evaluation; the rows of its finished episodes are kept."""
+
+    def __init__(self, signum: int, kept: int, total: int, output_dir: Path | None) -> None:
+        self.signum, self.kept, self.total, self.output_dir = signum, kept, total, output_dir
+        where = f"their rows are in {output_dir}, and the same command continues from them" if output_dir else "no --output-dir kept them"
+        super().__init__(f"interrupted by {signal.Signals(signum).name} after {kept} of {total} episode(s); {where}")
+
+
 def evaluate_configs_distributed(backend: Backend, load_args: dict[str, Any], *, output_dir: Path | None = None, resume: bool = False,
                                  identity: dict[str, Any] | None = None) -> Callable[..., Any]:  # fmt: skip
     """An ``evaluate_configs`` (same arguments and result) that runs the episodes on Ray workers: the same
@@ -559,6 +572,11 @@ def evaluate_configs_distributed(backend: Backend, load_args: dict[str, Any], *,
                     connect(backend)
                     pool.start()
                     pool.run(jobs, on_episode, on_restart=bar.restart)
+            except KeyboardInterrupt:
+                if not stopped:
+                    raise
+                done = sum(len(v) for v in per_method.values())
+                raise EvalInterrupted(stopped[0], done, episodes * len(names), output_dir) from None
             finally:
                 pool.stop()
                 bar.close()

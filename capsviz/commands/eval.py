@@ -6,10 +6,13 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from capsviz.commands._backend import add_backend_options
 from capsviz.commands._options import add_run_options
+
+if TYPE_CHECKING:
+    from capsviz.apps.distributed import EvalInterrupted
 
 EVAL_INFO = "eval_info.json"
 """The file ``--output-dir`` writes (lerobot-eval's name)."""
@@ -58,15 +61,16 @@ def run(args: argparse.Namespace) -> int:
     run_configs: Any = None
     failed: tuple[type[Exception], ...]
     refused: tuple[type[Exception], ...]
+    interrupted: tuple[type[EvalInterrupted], ...]
     if backend is not None:  # the episodes on Ray workers (gamma is still calibrated here)
-        from capsviz.apps.distributed import NothingToResume, WorkerFailed, evaluate_configs_distributed, load_args_of
+        from capsviz.apps.distributed import EvalInterrupted, NothingToResume, WorkerFailed, evaluate_configs_distributed, load_args_of
         from capsviz.sinks.run_dir import RunDirError
 
         identity = {"policy": str(args.policy or args.task), "env": args.env}
         run_configs = evaluate_configs_distributed(backend, load_args_of(args), output_dir=args.output_dir, resume=args.resume, identity=identity)
-        failed, refused = (WorkerFailed,), (NothingToResume, RunDirError)
+        failed, refused, interrupted = (WorkerFailed,), (NothingToResume, RunDirError), (EvalInterrupted,)
     else:
-        failed, refused = (), ()
+        failed, refused, interrupted = (), (), ()
     try:
         results, gamma, episodes = evaluate(args.task, policy, methods, args.episodes, n_mcmc=args.n_mcmc, alpha=args.alpha,
                                             gamma=args.gamma, gate=args.gate, target_rate=args.trigger_rate, seed=args.seed,
@@ -74,6 +78,9 @@ def run(args: argparse.Namespace) -> int:
     except failed as exc:  # a Ray worker failed: one line
         print(f"capsviz eval: error: {exc}", file=sys.stderr)
         return 1
+    except interrupted as exc:  # as record does: the signal's exit status, the finished rows kept
+        print(f"capsviz eval: {exc}", file=sys.stderr)
+        return 128 + exc.signum
     except refused as exc:  # another driver runs this evaluation, nothing to resume, --output-dir not writable
         raise OptionError(" ".join(str(exc).split())) from None
     print(format_table(args.task, results, gamma, scene, gate=args.gate))
