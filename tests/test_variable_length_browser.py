@@ -15,7 +15,7 @@ import pytest
 from helpers import CHROMIUM, free_port, wait_for
 from test_variable_length_chunks import record
 from test_variable_length_view import DIMS, ENV_ID, STOP, loop_events
-from test_viewer import browser_page, colour_mask, wait_for_pixels
+from test_viewer import browser_page, colour_mask, path_pixels
 
 from capsviz.caps import preset
 from capsviz.policy.external import ExternalPolicy
@@ -29,23 +29,10 @@ pytestmark = [pytest.mark.browser, pytest.mark.skipif(not os.path.exists(CHROMIU
 
 def assert_the_canvas_draws_the_paths(server, view: TraceView, page) -> None:
     """Pixels of the executed and ghost paths' colours that go away when the server hides those paths."""
-    from capsviz.viewer.view import ACCEPTED_RGB, EXECUTED_RGB, REJECTED_RGB
+    from capsviz.viewer.view import EXECUTED_RGB
 
-    shades = [np.asarray(base) * w for base in (ACCEPTED_RGB, REJECTED_RGB) for w in np.linspace(0.55, 1.0, 6)]
+    shown, hidden, shades = path_pixels(server, view, page)
     colours = np.array([*shades, EXECUTED_RGB])
-    shown = wait_for_pixels(page, lambda px: colour_mask(px, colours).sum() > 0, what="path colours on the canvas")
-    handles = (view._ghosts, view._ends, view._executed, view._horizon)
-    visible = [h.visible for h in handles]
-    with server.atomic():
-        for handle in handles:
-            handle.visible = False
-    try:
-        hidden = wait_for_pixels(page, lambda px: colour_mask(px, colours).sum() < colour_mask(shown, colours).sum(),
-                                 what="the canvas without the paths")  # fmt: skip
-    finally:
-        with server.atomic():
-            for handle, was in zip(handles, visible, strict=True):
-                handle.visible = was
     drawn = colour_mask(shown, colours) & ~colour_mask(hidden, colours)
     assert drawn.sum() >= 30, f"only {drawn.sum()} path pixels on the canvas"
 

@@ -98,6 +98,31 @@ def wait_for_pixels(page, condition: Callable[[np.ndarray], bool], timeout: floa
             raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
+def path_pixels(server, view, page, what: str = "the paths") -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """``(with_paths, without_paths, shades)``: the canvas with the view's paths drawn, and again once the
+    server hid them (shown again after), so the pixels of the path colours that go away are the paths' own, not
+    the scene's. ``shades``: the ghost colours as drawn, each proposal's base colour (accepted 6, then rejected
+    6) darkened by its log-prob weight (0.55 .. 1); the executed path is ``EXECUTED_RGB``."""
+    from capsviz.viewer.view import ACCEPTED_RGB, EXECUTED_RGB, REJECTED_RGB
+
+    shades = [np.asarray(base) * w for base in (ACCEPTED_RGB, REJECTED_RGB) for w in np.linspace(0.55, 1.0, 6)]
+    colours = np.array([*shades, EXECUTED_RGB])
+    shown = wait_for_pixels(page, lambda px: colour_mask(px, colours).sum() > 0, what=f"the colours of {what} on the canvas")
+    handles = (view._ghosts, view._ends, view._executed, view._horizon)
+    visible = [h.visible for h in handles]
+    with server.atomic():
+        for handle in handles:
+            handle.visible = False
+    try:
+        hidden = wait_for_pixels(page, lambda px: colour_mask(px, colours).sum() < colour_mask(shown, colours).sum(),
+                                 what=f"the canvas without {what}")  # fmt: skip
+    finally:
+        with server.atomic():
+            for handle, was in zip(handles, visible, strict=True):
+                handle.visible = was
+    return shown, hidden, shades
+
+
 def test_the_page_loads_and_the_canvas_is_not_blank(app, page) -> None:
     page.get_by_role("button", name="Step", exact=True).click()  # one step: the scene and the first chunk's ghosts
     wait_for(lambda: app.session.step_count >= 1, what="the first step")
@@ -118,7 +143,7 @@ def assert_the_default_camera_shows_the_ghost_paths(app, page) -> None:
     """The gated chunk on screen draws its proposals' ghost paths (green / red) and the executed path in
     pixels of their colours, past the chunk too (the held last action), at the camera the page opened with."""
     from capsviz.sim import GHOST_HORIZON
-    from capsviz.viewer.view import ACCEPTED_RGB, EXECUTED_RGB, REJECTED_RGB
+    from capsviz.viewer.view import EXECUTED_RGB
 
     view = app.view
     if app.session.step_count == 0:  # run alone: one step, so that a chunk is on screen (gated under caps_always)
@@ -127,22 +152,8 @@ def assert_the_default_camera_shows_the_ghost_paths(app, page) -> None:
     chunk = view.chunk
     assert chunk.ghost_paths.shape[1] == GHOST_HORIZON and view._horizon.visible  # the paths run on past the chunk
     assert "held for" in view.path_legend.content  # and the panel says what that part is
-    # The ghost colours as drawn: each proposal's base colour darkened by its log-prob weight (0.55 .. 1).
-    shades = [np.asarray(base) * w for base in (ACCEPTED_RGB, REJECTED_RGB) for w in np.linspace(0.55, 1.0, 6)]
+    with_ghosts, without, shades = path_pixels(app.server, view, page, "the ghosts")
     colours = np.array([*shades, EXECUTED_RGB])
-    with_ghosts = wait_for_pixels(page, lambda px: colour_mask(px, colours).sum() > 0, what="ghost colours on the canvas")
-    # Hide them (server side): the pixels of those colours that go away are the ghosts' own, not the scene's.
-    handles = (view._ghosts, view._ends, view._executed, view._horizon)
-    with app.server.atomic():
-        for handle in handles:
-            handle.visible = False
-    try:
-        without = wait_for_pixels(page, lambda px: colour_mask(px, colours).sum() < colour_mask(with_ghosts, colours).sum(),
-                                  what="the canvas without the ghosts")  # fmt: skip
-    finally:
-        with app.server.atomic():
-            for handle in handles:
-                handle.visible = True
     ghost_pixels = colour_mask(with_ghosts, colours) & ~colour_mask(without, colours)
     assert ghost_pixels.sum() >= 150, f"only {ghost_pixels.sum()} ghost pixels at the default camera"
     green = colour_mask(with_ghosts, np.array(shades[:6])) & ~colour_mask(without, np.array(shades[:6]))
