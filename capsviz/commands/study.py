@@ -8,13 +8,16 @@ Runs, each as one paired evaluation with greedy alongside (the same seeds for ev
   threshold  gated CAPS at trigger rates 10% to 40%
 and prints which of the paper's claims reproduce on this task, in plain words. DIR gets report.md, study.json
 and one PNG per study, and report.md records how long the run took. The report is rewritten as each study
-finishes, so a run cut short keeps the studies it finished; --resume continues it. Time: QUICK_TIME
+finishes, so a run cut short keeps the studies it finished; --resume continues it.
+
+QUICK_TIME
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import textwrap
 import time
 from pathlib import Path
 from typing import Any
@@ -22,8 +25,9 @@ from typing import Any
 QUICK_EPISODES, FULL_EPISODES = 40, 200
 QUICK_TIME = (
     "--quick on fork took 1.4 min on the 2-core CPU machine at load average 1 (29 arms of 40 seeds, plus 150 "
-    "greedy calibration episodes); the full run on fork took 3.1 min at load 1. Sort's episodes run up to 180 steps (fork's about 30): its "
-    "ablation alone (1,600 episodes) took 79 min at load 8-17; a cut run continues with --resume."
+    "greedy calibration episodes). The full run (200 seeds per arm) took 3.1 min on fork at load 1, and at load 2-6 "
+    "13.4 min on fork, 14.2 on stack, 36.9 on sequential and 99.5 on sort, whose episodes run up to 180 steps "
+    "(fork's about 30); a cut run continues with --resume."
 )
 
 
@@ -33,7 +37,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
         "study",
         help="the paper's ablation, alpha / N / metric sweeps and threshold sensitivity on a bundled task",
-        description=__doc__.replace("QUICK_TIME", QUICK_TIME),
+        description=__doc__.replace("QUICK_TIME", textwrap.fill(f"Time: {QUICK_TIME}", 110)),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--task", required=True, metavar="TASK", help="bundled task: {tasks}")
