@@ -250,11 +250,8 @@ def in_report_order(studies: Iterable[Study]) -> list[Study]:
     return sorted(studies, key=lambda s: order.index(s.name))
 
 
-RUN_KEYS = ("task", "episodes", "seed", "n_mcmc", "alpha", "scene")
-"""What a continued run must share with the run it continues."""
-
-
 def run_parameters(ctx: StudyContext) -> dict:
+    """What a report records of its run, and what a continued run must share with the run it continues."""
     return {"task": ctx.task, "episodes": ctx.episodes, "seed": ctx.seed, "n_mcmc": ctx.n_mcmc, "alpha": ctx.alpha,
             "scene": str(ctx.scene) if ctx.scene else None}  # fmt: skip
 

@@ -20,7 +20,10 @@ import sys
 import textwrap
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from capsviz.apps.study import Study, StudyContext
 
 QUICK_EPISODES, FULL_EPISODES = 40, 200
 QUICK_TIME = (
@@ -97,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"capsviz study: --resume keeps {', '.join(s.name for s in done)} from {args.out / 'study.json'}", file=sys.stderr)
     began = time.perf_counter()
 
-    def save(finished: list) -> None:
+    def save(finished: list[Study]) -> None:
         names = {s.name for s in finished}
         write_report(args.out, ctx, finished, earlier + time.perf_counter() - began, tuple(s for s in studies if s not in names))
 
@@ -110,12 +113,12 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _finished(out: Path, ctx: Any) -> tuple[list, float]:
-    """The studies a report in ``out`` finished and the minutes they took, for --resume; one clear error when
-    its study.json is missing, unreadable, or was run with other options."""
+def _finished(out: Path, ctx: StudyContext) -> tuple[list[Study], float]:
+    """The studies a report in ``out`` finished and the seconds they took, for --resume (none without a
+    study.json); one clear error when its study.json is unreadable or was run with other options."""
     import json
 
-    from capsviz.apps.study import RUN_KEYS, run_parameters, studies_from_document
+    from capsviz.apps.study import run_parameters, studies_from_document
     from capsviz.commands._options import OptionError
 
     path = out / "study.json"
@@ -127,7 +130,7 @@ def _finished(out: Path, ctx: Any) -> tuple[list, float]:
     except (OSError, ValueError, KeyError, TypeError) as error:
         raise OptionError(f"--resume: {path} is not a study report capsviz can read ({error}); pass --overwrite to start again") from None
     ours = run_parameters(ctx)
-    differ = [f"{k} {doc.get(k)!r} (now {ours[k]!r})" for k in RUN_KEYS if doc.get(k) != ours[k]]
+    differ = [f"{k} {doc.get(k)!r} (now {ours[k]!r})" for k in ours if doc.get(k) != ours[k]]
     if differ:
         raise OptionError(f"--resume: {path} was run with other options: {', '.join(differ)}; pass the same options, "
                           f"or --overwrite to start again")  # fmt: skip
