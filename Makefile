@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.capsviz-installed
 
-.PHONY: demo test test-fast bench clean-venv
+.PHONY: demo test test-fast soak bench clean-venv
 
 $(STAMP): pyproject.toml scripts/bootstrap.sh
 	bash scripts/bootstrap.sh $(VENV)
@@ -13,19 +13,20 @@ $(STAMP): pyproject.toml scripts/bootstrap.sh
 demo: $(STAMP)
 	$(PY) app.py $(ARGS)
 
+# The tiers (scripts/run-tests.sh): each prints its wall time and its 15 slowest tests at the end.
+# test: everything, one trial per fault (CI; at most 25 min alone on 2 cores).
 test: $(STAMP)
 	bash scripts/install-test-deps.sh
-	$(PY) -m ruff check capsviz tests scripts app.py
-	$(PY) -m ruff format --check capsviz tests scripts app.py
-	$(PY) -m mypy
-	$(PY) -m pytest -q $(ARGS)
+	bash scripts/run-tests.sh full $(ARGS)
 
-# The suite without its browser and whole-demo tests (`make test` still runs everything).
+# test-fast: no browser, demo, fault-injection, Ray, study or long statistical tests (at most 5 min).
 test-fast: $(STAMP)
-	$(PY) -m ruff check capsviz tests scripts app.py
-	$(PY) -m ruff format --check capsviz tests scripts app.py
-	$(PY) -m mypy
-	$(PY) -m pytest -q -m "not slow and not browser" $(ARGS)
+	bash scripts/run-tests.sh fast $(ARGS)
+
+# soak: the fault-injection and Ray fault tests with repeated trials, under CPU load (docs/reliability.md).
+soak: $(STAMP)
+	bash scripts/install-test-deps.sh
+	bash scripts/run-tests.sh soak $(ARGS)
 
 bench: $(STAMP)
 	$(PY) -m capsviz bench decoder $(ARGS)

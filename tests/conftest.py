@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -13,9 +14,11 @@ def demo_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return record_demos("fork", 20, tmp_path_factory.mktemp("demos") / "fork", seed=0, progress=False)
 
 
-def pytest_configure(config: pytest.Config) -> None:
-    # One torch thread: on a small machine with anything else running, threads contend badly, and the
-    # suite's models are small.
-    import torch
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    # The one chromium check of the suite: every browser test drives Debian's chromium (make test installs it).
+    if item.get_closest_marker("browser") is not None:
+        from helpers import CHROMIUM
 
-    torch.set_num_threads(1)
+        if not os.path.exists(CHROMIUM):
+            pytest.skip("needs Debian's chromium (apt-get install -y chromium; make test installs it)")

@@ -11,7 +11,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-import torch
 
 from capsviz.caps import preset
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, Event, StepTaken
@@ -26,7 +25,6 @@ def events() -> list[Event]:
     from capsviz.policy.checkpoints import load_policy
     from capsviz.runtime import run_episodes
 
-    torch.set_num_threads(1)
     captured: list[Event] = []
     run_episodes("fork", load_policy("fork"), preset("caps", gamma=1.6), [0, 5], sinks=[captured.append], method="caps",
                  batch_size=2, lookahead=True)  # fmt: skip

@@ -298,13 +298,11 @@ def test_a_recorder_with_a_viser_port_shows_the_running_episode_as_it_steps() ->
 
 @pytest.mark.browser
 def test_the_viser_review_of_a_recording_of_your_own_loop_scrubs_in_a_real_browser(tmp_path: Path) -> None:
-    from helpers import CHROMIUM, free_port
+    from helpers import free_port
     from test_viewer import browser_page, wait_for
 
     from capsviz.apps.review import serve_traces
 
-    if not os.path.exists(CHROMIUM):
-        pytest.skip("needs Debian's chromium (apt-get install -y chromium)")
     _, _, tip = run_reacher(tmp_path, steps=8)
     app = serve_traces(read_run(tmp_path), port=free_port(), block=False, print_fn=lambda _: None)
     try:
@@ -366,7 +364,7 @@ def test_the_readme_command_finds_a_factory_in_the_current_directory_through_the
     script = Path(sys.executable).parent / "capsviz"
     if not script.exists():
         pytest.skip("no capsviz console script beside this Python")
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"OMP_NUM_THREADS": "1"}
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     done = subprocess.run([str(script), "record", "--env", "Reacher-v5", "--policy", "examples.gym_token_policy:make_reacher_policy",
                            "--episodes", "1", "--gamma", "0.5", "--out", str(tmp_path / "reacher"), "--quiet"],
                           cwd=REPO, env=env, capture_output=True, text=True, timeout=600)  # fmt: skip

@@ -20,7 +20,6 @@ ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [
     pytest.mark.slow,
     pytest.mark.browser,
-    pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)"),
 ]
 
 
@@ -33,7 +32,7 @@ def test_a_web_viewer_opened_after_the_demo_shows_the_first_and_last_episodes_st
     proc = subprocess.Popen(
         [sys.executable, str(ROOT / "app.py"), "--fast", "--web-port", str(web), "--grpc-port", str(grpc),
          "--viser-port", str(viser), "--record-dir", str(tmp_path / "recordings")],
-        cwd=ROOT, env=os.environ | {"OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}, stdout=subprocess.PIPE,
+        cwd=ROOT, env=os.environ | {"PYTHONUNBUFFERED": "1"}, stdout=subprocess.PIPE,
         stderr=stderr, text=True,
     )  # fmt: skip
     seen: list[str] = []

@@ -59,7 +59,7 @@ def _start(out: Path, *, episodes: int = 40, env: dict[str, str] | None = None, 
     return subprocess.Popen(
         [*CAPSVIZ, "record", "--task", "fork", "--method", "greedy", "--episodes", str(episodes), "--out", str(out),
          "--quiet", *extra],
-        env=os.environ | {"OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"} | (env or {}),
+        env=os.environ | {"PYTHONUNBUFFERED": "1"} | (env or {}),
         stdout=subprocess.DEVNULL, stderr=err, start_new_session=True,
     )  # fmt: skip
 

@@ -66,7 +66,6 @@ def record_run(out: Path, method: str, seeds: list[int], policy=None, **override
     from capsviz.apps.record import record
     from capsviz.sinks.run_dir import prepare_run_dir
 
-    torch.set_num_threads(1)
     config = preset(method, **overrides)
     _, signum = record(TASK, policy or make_policy(), config, seeds, prepare_run_dir(out, False), method=method,
                        policy_name="test", progress=False)  # fmt: skip

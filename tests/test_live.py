@@ -19,7 +19,6 @@ from test_record import TASK, make_policy
 
 
 @pytest.mark.browser
-@pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")
 def test_live_serves_the_viewer_and_records(tmp_path: Path) -> None:
     from playwright.sync_api import sync_playwright
     from PIL import Image
@@ -32,7 +31,7 @@ def test_live_serves_the_viewer_and_records(tmp_path: Path) -> None:
         [sys.executable, "-m", "capsviz", "live", "--task", TASK, "--policy", str(policy_dir), "--episodes", "1", "--fast",
          "--web-port", str(web), "--grpc-port", str(grpc), "--viser-port", str(viser), "--record-dir", str(tmp_path / "recordings"),
          "--n-mcmc", "3", "--gate", "always"],
-        env=os.environ | {"OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}, stdout=subprocess.PIPE, stderr=stderr,
+        env=os.environ | {"PYTHONUNBUFFERED": "1"}, stdout=subprocess.PIPE, stderr=stderr,
         text=True,
     )  # fmt: skip
     seen: list[str] = []

@@ -13,7 +13,6 @@ import time
 from pathlib import Path
 
 import pytest
-import torch
 
 from capsviz.sinks.run_dir import RunRecorder, episode_file
 from capsviz.caps import preset
@@ -30,7 +29,6 @@ def events() -> list[Event]:
     from capsviz.policy.checkpoints import load_policy
     from capsviz.runtime import run_episodes
 
-    torch.set_num_threads(1)
     captured: list[Event] = []
     run_episodes("fork", load_policy("fork"), preset("caps_always", n_mcmc=4), [0, 1], sinks=[captured.append],
                  method="caps_always", batch_size=1, lookahead=True)  # fmt: skip
@@ -127,7 +125,6 @@ def test_a_parent_killed_mid_episode_leaves_a_finalised_file(tmp_path: Path) -> 
         from capsviz.sinks import ProcessSink
 
         if __name__ == "__main__":
-            torch.set_num_threads(1)
             sink = ProcessSink(RunRecorder(Path({str(tmp_path)!r}), "run-killed"))
             sink.wait_ready()
 
@@ -139,7 +136,7 @@ def test_a_parent_killed_mid_episode_leaves_a_finalised_file(tmp_path: Path) -> 
             run_episodes("fork", load_policy("fork"), preset("greedy"), [0], sinks=[sink, die_at_step_12], method="greedy", batch_size=1)
     """)
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300,
-                          env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+                          env=dict(os.environ))  # fmt: skip
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
     path = tmp_path / episode_file(0)
     deadline = time.monotonic() + 60  # the orphaned child finalises on its own

@@ -54,7 +54,6 @@ def ray_address(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     import ray
 
     os.environ.setdefault("RAY_AUTH_MODE", "disabled")
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     ray.init(num_cpus=2, include_dashboard=False, object_store_memory=100 * 1024 * 1024, log_to_driver=False,
              _temp_dir=str(tmp_path_factory.mktemp("ray")))  # fmt: skip
     yield ray.get_runtime_context().gcs_address
@@ -157,6 +156,14 @@ def test_ray_recording_gives_the_local_backends_episodes_and_deterministic_ids(r
         for a, b in zip(ray.chunks, local.chunks):
             assert np.array_equal(a.tokens, b.tokens) and np.array_equal(a.greedy_tokens, b.greedy_tokens)
             assert a.gate_fired == b.gate_fired and a.gate_value == pytest.approx(b.gate_value, rel=1e-5)
+        assert ray.started.decided_with is not None and ray.started.decided_with.batch > 1
+    # replayed locally, as a user would (a fresh process): the batch it was decided in is said in one line, and the
+    # decisions are decided again with their tokens bit for bit
+    replay = subprocess.run([*CAPSVIZ, "replay", str(out / table["per_episode"][0]["file"]), "--verify"], capture_output=True, text=True,
+                            timeout=900)  # fmt: skip
+    assert replay.returncode == 0, replay.stdout + replay.stderr
+    assert "reproduced" in replay.stdout and "floats within" in replay.stdout, replay.stdout
+    assert "batches of up to" in replay.stderr and len(replay.stderr.strip().splitlines()) == 1, replay.stderr
     ids = [r["recording_id"] for r in table["per_episode"]]
     assert len(set(ids)) == EPISODES
     # the same command in another directory gives the same run id, files and recording ids

@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from capsviz.caps import preset
 from capsviz.trace import schema as s
@@ -45,7 +44,6 @@ def record_run(out: Path, seeds: list[int], n_mcmc: int = N_MCMC) -> dict:
     from capsviz.apps.record import record
     from capsviz.sinks.run_dir import prepare_run_dir
 
-    torch.set_num_threads(1)
     config = preset("caps", gate="always", n_mcmc=n_mcmc)
     results, signum = record(TASK, make_policy(), config, seeds, prepare_run_dir(out, False), method="caps",
                              policy_name="test", progress=False)  # fmt: skip
@@ -181,7 +179,7 @@ def test_files_verify(run_dir: Path) -> None:
 
 
 def _start_record(out: Path, policy_dir: Path | None, episodes: int, n_mcmc: int, task: str = TASK) -> subprocess.Popen:
-    env = os.environ | {"OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    env = os.environ | {"PYTHONUNBUFFERED": "1"}
     policy = ["--policy", str(policy_dir)] if policy_dir is not None else []  # default: the task's shipped one
     return subprocess.Popen(
         [*CAPSVIZ, "record", "--task", task, "--episodes", str(episodes), "--out", str(out), *policy,
@@ -311,7 +309,6 @@ def test_refuses_to_overwrite_and_rejects_bad_input(run_dir: Path, policy_dir: P
 def _record_main(args: list[str]) -> int:
     from capsviz.cli import main
 
-    torch.set_num_threads(1)
     return main(["record", "--quiet", *args])
 
 
@@ -345,7 +342,6 @@ def test_the_progress_bar_counts_every_episode_before_it_closes(tmp_path: Path, 
     from capsviz.apps.record import record
     from capsviz.sinks.run_dir import prepare_run_dir
 
-    torch.set_num_threads(1)
     record(TASK, make_policy(), preset("greedy"), [0, 1, 2], prepare_run_dir(tmp_path / "bar", False), method="greedy",
            lookahead=False)  # fmt: skip
     assert "3/3" in capsys.readouterr().err.splitlines()[-1]

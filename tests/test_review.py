@@ -4,18 +4,17 @@ jump lands on the next gated chunk; two recordings side by side jump to their fi
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import CHROMIUM, free_port
+from helpers import free_port
 from test_record import record_run
 from test_viewer import browser_page, set_slider, wait_for
 
-pytestmark = [pytest.mark.browser, pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")]
+pytestmark = pytest.mark.browser
 
 
 @pytest.fixture(scope="module")

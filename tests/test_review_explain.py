@@ -6,13 +6,12 @@ finds explanations written with ``explain --out DIR`` elsewhere (``--explanation
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-from test_live import CHROMIUM, free_port
+from test_live import free_port
 from test_viewer import browser_page, colour_mask, wait_for, wait_for_pixels
 
 from capsviz.cli import main
@@ -32,21 +31,16 @@ def hue_mask(pixels: np.ndarray, rgb: tuple[int, int, int], degrees: float = 15.
     return (off < degrees) & ((mx - mn) / np.maximum(mx, 1e-6) > 0.2) & (mx - mn > 0.1)
 
 
-browser = pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")
-
-
 @pytest.fixture(scope="module")
 def made(tmp_path_factory) -> dict[str, Path]:
     """A failed greedy fork episode (seed 0), its explanation in another directory, and 4 branches at chunk 0
     under the policy's own sampling."""
-    import torch
 
     from capsviz.apps.record import record
     from capsviz.sinks.run_dir import prepare_run_dir
     from capsviz.caps import preset
     from capsviz.policy.checkpoints import load_policy
 
-    torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("review-explain")
     run = prepare_run_dir(root / "run", False)
     results, _ = record("fork", load_policy("fork"), preset("greedy"), [0], run, method="greedy", policy_name="fork",
@@ -112,7 +106,6 @@ def page(review) -> Iterator[object]:
         yield page
 
 
-@browser
 @pytest.mark.browser
 def test_branches_opened_with_their_parent_are_drawn_from_the_branch_point_in_their_outcome_colours(review, page) -> None:
     from capsviz.viewer.branches import OUTCOME_RGB, outcome_of
@@ -148,7 +141,6 @@ def test_branches_opened_with_their_parent_are_drawn_from_the_branch_point_in_th
     wait_for(lambda: overlay.visible, what="the branch paths shown again")
 
 
-@browser
 @pytest.mark.browser
 def test_the_explain_panel_shows_the_pivotal_window_figures_and_marks_it_in_the_scene(review, page, made) -> None:
     from capsviz.viewer.explain_panel import PIVOTAL_RGB

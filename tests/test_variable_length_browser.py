@@ -6,13 +6,12 @@ tests/test_variable_length_view.py."""
 
 from __future__ import annotations
 
-import os
 import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import CHROMIUM, free_port, wait_for
+from helpers import free_port, wait_for
 from test_variable_length_chunks import record
 from test_variable_length_view import DIMS, ENV_ID, STOP, loop_events
 from test_viewer import browser_page, colour_mask, path_pixels
@@ -24,7 +23,7 @@ from capsviz.trace.rrd import read_run
 from capsviz.viewer import TraceView
 from examples.gym_token_policy import make_stop_token_policy
 
-pytestmark = [pytest.mark.browser, pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")]
+pytestmark = pytest.mark.browser
 
 
 def assert_the_canvas_draws_the_paths(server, view: TraceView, page) -> None:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import os
 import re
 import threading
 import time
@@ -22,7 +21,7 @@ from test_record import make_policy
 
 from capsviz.envs import TASKS
 
-pytestmark = [pytest.mark.browser, pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install -y chromium)")]
+pytestmark = pytest.mark.browser
 
 
 @pytest.fixture(scope="module")

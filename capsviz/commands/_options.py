@@ -91,9 +91,39 @@ def add_run_options(
     parser.add_argument("--trigger-rate", type=float, default=0.25, metavar="RATE",
                         help="target trigger rate of the gamma calibration, in (0, 1) (default 0.25)")  # fmt: skip
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="policy device (default cpu)")
-    parser.add_argument("--threads", type=int, default=1, metavar="N",
-                        help="torch threads of the policy on the CPU (default 1: the policies are small, and more threads "
-                             "contend with the recording process and other jobs)")  # fmt: skip
+    parser.add_argument("--threads", type=int, default=1, metavar="N", help=THREADS_HELP)
+
+
+THREADS_HELP = ("torch threads of the policy on the CPU (default 1: the policies are small, and more threads contend with the "
+                "recording process and other jobs; recorded in each recording, since the decisions' floats depend on it)")  # fmt: skip
+
+
+def add_redecide_options(parser: argparse.ArgumentParser) -> None:
+    """``--threads`` and ``--device`` of a command that decides recorded chunks again (replay, branch, explain):
+    the run options' flags, defaulting to what the recording was decided with."""
+    parser.add_argument("--threads", type=int, default=None, metavar="N",
+                        help="torch threads (default: the recording's, so that its decisions are decided again bit for bit)")  # fmt: skip
+    parser.add_argument("--device", default=None, choices=("cpu", "cuda"), help="policy device (default: the recording's, where available)")
+
+
+def restore_decided_with(command: str, args: argparse.Namespace, recorded: Any, *, compared: bool = True) -> tuple[str, bool]:
+    """Decide as ``recorded`` (a ``DecisionSettings`` or None) did, except where ``--threads`` / ``--device``
+    say otherwise: sets torch's threads, prints one line on stderr per setting that differs, and returns the
+    device and whether decisions decided again must equal their recording bit for bit (``compared``: the
+    command compares them, as replay does). Raises ``OptionError``."""
+    from capsviz.caps import CapsInputError
+    from capsviz.runtime.determinism import exact, restore
+
+    threads = getattr(args, "threads", None)
+    if threads is not None:
+        check_threads(threads)
+    try:
+        device, notes = restore(recorded, threads=threads, device=getattr(args, "device", None), compared=compared)
+    except CapsInputError as exc:
+        raise OptionError(str(exc)) from None
+    for note in notes:
+        print(f"capsviz {command}: {note}", file=sys.stderr)
+    return device, exact(recorded, notes)
 
 
 def check_run_options(args: argparse.Namespace) -> None:
@@ -105,8 +135,7 @@ def check_run_options(args: argparse.Namespace) -> None:
     if args.gate is not None and args.gate not in GATE_METRICS:
         raise OptionError(f"unknown gate {args.gate!r}; choose from {', '.join(GATE_METRICS)}")
     check_episodes(args.episodes, args.seed)
-    if not 1 <= getattr(args, "threads", 1) <= (os.cpu_count() or 1) * 4:
-        raise OptionError(f"--threads must be in 1..{(os.cpu_count() or 1) * 4} (this machine has {os.cpu_count()} CPUs), got {args.threads}")
+    check_threads(getattr(args, "threads", 1))
     if args.n_mcmc is not None and not 0 <= args.n_mcmc <= MAX_N_MCMC:
         raise OptionError(f"--n-mcmc must be in 0..{MAX_N_MCMC:,} (System 2 keeps every iteration of every gated "
                           f"chunk in memory), got {args.n_mcmc}")  # fmt: skip
@@ -121,6 +150,12 @@ def check_run_options(args: argparse.Namespace) -> None:
 
         if not torch.cuda.is_available():
             raise OptionError("--device cuda: no CUDA device is available here; use --device cpu")
+
+
+def check_threads(threads: int) -> None:
+    """``--threads`` in 1..4 x this machine's CPUs; raises ``OptionError``."""
+    if not 1 <= threads <= (os.cpu_count() or 1) * 4:
+        raise OptionError(f"--threads must be in 1..{(os.cpu_count() or 1) * 4} (this machine has {os.cpu_count()} CPUs), got {threads}")
 
 
 def check_env_options(args: argparse.Namespace) -> None:

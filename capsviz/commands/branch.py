@@ -14,6 +14,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from capsviz.commands._options import add_redecide_options
+
 
 MAX_SAMPLES = 10_000
 
@@ -38,12 +40,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--samples", type=int, default=1, metavar="S", help="branches to run (default 1); they differ in their decoder seeds")
     parser.add_argument("--out", type=Path, required=True, help="directory for the child recordings (created; must not hold files)")
     parser.add_argument("--policy", default=None, help="checkpoint (default: the one the recording names)")
+    add_redecide_options(parser)
     parser.set_defaults(run=run)
     return parser
 
 
 def run(args: argparse.Namespace) -> int:
-    from capsviz.commands._options import OptionError  # one line, exit 2 (capsviz.cli)
+    from capsviz.commands._options import OptionError, restore_decided_with  # one line, exit 2 (capsviz.cli)
 
     if not 1 <= args.samples <= MAX_SAMPLES:  # every sample is an environment stepped at once
         raise OptionError(f"--samples must be in 1..{MAX_SAMPLES:,}, got {args.samples}")
@@ -70,8 +73,9 @@ def run(args: argparse.Namespace) -> int:
     from capsviz.policy.checkpoints import CheckpointError, load_policy
 
     policy_name = args.policy or rec.trace.started.policy or rec.task
+    device, _ = restore_decided_with("branch", args, rec.trace.started.decided_with, compared=False)
     try:
-        policy = load_policy(policy_name, task=rec.task)
+        policy = load_policy(policy_name, task=rec.task, device=device)
     except CheckpointError as exc:
         raise OptionError(str(exc))
     from capsviz.apps.branch import branch

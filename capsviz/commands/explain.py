@@ -16,6 +16,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from capsviz.commands._options import add_redecide_options
+
 
 MAX_SAMPLES = 10_000
 
@@ -35,12 +37,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, default=None, help="write explain_<episode>.json/.png/.rrd into this directory")
     parser.add_argument("--all", action="store_true", help="with a run directory: explain successful episodes too")
     parser.add_argument("--policy", default=None, help="checkpoint (default: the one each recording names)")
+    add_redecide_options(parser)
     parser.set_defaults(run=run)
     return parser
 
 
 def run(args: argparse.Namespace) -> int:
-    from capsviz.commands._options import OptionError  # one line, exit 2 (capsviz.cli)
+    from capsviz.commands._options import OptionError, restore_decided_with  # one line, exit 2 (capsviz.cli)
 
     if not 1 <= args.samples <= MAX_SAMPLES:  # every sample is an environment stepped at once
         raise OptionError(f"--samples must be in 1..{MAX_SAMPLES:,}, got {args.samples}")
@@ -64,12 +67,13 @@ def run(args: argparse.Namespace) -> int:
             raise OptionError(f"{taken[0]} exists; pass a new --out directory (explain never overwrites)")
     from capsviz.policy.checkpoints import CheckpointError, load_policy
 
+    device, _ = restore_decided_with("explain", args, recs[0].trace.started.decided_with, compared=False)  # a run's episodes share them
     policies: dict[str, Any] = {}
     for r in recs:
         name = args.policy or r.trace.started.policy or r.task
         try:
             with contextlib.redirect_stdout(sys.stderr):  # lerobot prints on loading; stdout may be --json
-                policies.setdefault(name, load_policy(name, task=r.task))
+                policies.setdefault(name, load_policy(name, task=r.task, device=device))
         except CheckpointError as exc:
             raise OptionError(str(exc))
     from capsviz.explain import explain_episode

@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from capsviz.commands._options import add_redecide_options
+
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``replay``; cheap (no rerun, torch or mujoco import)."""
@@ -23,35 +25,39 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--policy", default=None,
                         help="checkpoint to decide every chunk again with (default: the one the recording names)")  # fmt: skip
     parser.add_argument("--no-decisions", action="store_true", help="compare the physics only; do not decide the chunks again")
+    add_redecide_options(parser)
     parser.set_defaults(run=run)
     return parser
 
 
 def run(args: argparse.Namespace) -> int:
-    from capsviz.commands._options import OptionError  # one line, exit 2 (capsviz.cli)
+    from capsviz.commands._options import OptionError, restore_decided_with  # one line, exit 2 (capsviz.cli)
 
     if not args.verify:
         raise OptionError("pass --verify (re-run the recording and compare it; the only mode of replay)")
     from capsviz.replay import ReplayError, load_recorded
-    from capsviz.replay.verify import verify
+    from capsviz.replay.verify import FLOAT_TOLERANCE, verify
 
     try:
         rec = load_recorded(args.recording)
     except ReplayError as exc:
         raise OptionError(str(exc))
-    policy, named = None, args.policy or rec.trace.started.policy or rec.task
+    policy, named, exact = None, args.policy or rec.trace.started.policy or rec.task, True
     if not args.no_decisions:
         from capsviz.policy.checkpoints import CheckpointError, load_policy
 
+        device, exact = restore_decided_with("replay", args, rec.trace.started.decided_with)
         try:
-            policy = load_policy(named, task=rec.task)
+            policy = load_policy(named, task=rec.task, device=device)
         except CheckpointError as exc:
             if args.policy is not None:
                 raise OptionError(str(exc))
             print(f"capsviz replay: decisions not decided again: the recorded policy {named!r} is not available ({exc})",
                   file=sys.stderr)  # fmt: skip
-    report = verify(rec, policy=policy)
+    report = verify(rec, policy=policy, exact=exact)
     decided = f", {report.decisions} decisions decided again with {named}" if policy is not None else ""
+    if not exact and policy is not None:
+        decided += f" (tokens and gate verdicts bit for bit, floats within {FLOAT_TOLERANCE:g}: see the line above)"
     if report.ok:
         print(f"{rec.path}: reproduced bit for bit: {report.steps} steps (body poses, end effector, actions, "
               f"observations), {report.chunks} MuJoCo states{decided}")  # fmt: skip

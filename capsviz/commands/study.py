@@ -35,7 +35,7 @@ QUICK_TIME = (
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    from capsviz.commands._options import SCENE_HELP
+    from capsviz.commands._options import SCENE_HELP, THREADS_HELP
 
     parser = subparsers.add_parser(
         "study",
@@ -56,6 +56,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--policy", default=None, help="checkpoint folder (default: the task's shipped checkpoint)")
     parser.add_argument("--scene", type=Path, default=None, metavar="PATH", help=SCENE_HELP)
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="policy device (default cpu)")
+    parser.add_argument("--threads", type=int, default=1, metavar="N", help=THREADS_HELP)
     parser.add_argument("--overwrite", action="store_true", help="replace an existing report in DIR")
     parser.add_argument("--resume", action="store_true",
                         help="continue the report in DIR: keep its finished studies, run the rest (the same options)")  # fmt: skip
@@ -65,7 +66,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from capsviz.caps.config import MAX_ALPHA
-    from capsviz.commands._options import MAX_N_MCMC, OptionError, check_episodes, check_output_dir, load_run
+    from capsviz.commands._options import MAX_N_MCMC, OptionError, check_episodes, check_output_dir, check_threads, load_run
     from capsviz.envs.registry import TASKS
 
     names = ("ablation", "alpha", "n", "metric", "threshold")
@@ -77,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
         raise OptionError(f"unknown study {unknown[0]!r}; choose from {', '.join(names)}")
     episodes = args.episodes if args.episodes is not None else QUICK_EPISODES if args.quick else FULL_EPISODES
     check_episodes(episodes, args.seed)
+    check_threads(args.threads)
     if episodes < 2:
         raise OptionError("--episodes must be at least 2 (paired intervals need two seeds)")
     if not 1 <= args.n_mcmc <= MAX_N_MCMC:

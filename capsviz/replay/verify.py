@@ -5,7 +5,8 @@ chunk the MuJoCo integration state must equal the recorded one, and after every 
 end effector, the action and the observation must equal the recorded values (as the recording stores them:
 float32 poses). With the policy, every chunk is also decided again from its recorded observation with its
 recorded decoder seed and settings, and the decision (executed and greedy tokens, gate, System 2's
-proposals and verdicts) must be the recorded one.
+proposals and verdicts) must be the recorded one: bit for bit when it is decided with the settings the
+recording stores (``capsviz.runtime.determinism``), its floats within ``FLOAT_TOLERANCE`` otherwise.
 """
 
 from __future__ import annotations
@@ -38,15 +39,19 @@ class VerifyReport:
 
 
 MAX_MISMATCHES = 10
+FLOAT_TOLERANCE = 1e-5
+"""Largest difference of a decision's floats (entropies, gate value, log-probabilities) decided again under
+other settings than the recording's (thread count, batch size, device), absolute and relative."""
 
 
-def verify(rec: Recorded, *, policy=None) -> VerifyReport:  # policy: CapsTokenPolicy | None
-    """Re-run ``rec`` with its recorded decisions (and decide them again when ``policy`` is given)."""
+def verify(rec: Recorded, *, policy=None, exact: bool = True) -> VerifyReport:  # policy: CapsTokenPolicy | None
+    """Re-run ``rec`` with its recorded decisions (and decide them again when ``policy`` is given: their
+    floats bit for bit when ``exact``, within ``FLOAT_TOLERANCE`` otherwise)."""
     report = VerifyReport()
     replayed = _replay(rec)
     _compare_run(rec, replayed, report)
     if policy is not None:
-        _compare_decisions(rec, policy, report)
+        _compare_decisions(rec, policy, report, exact)
     return report
 
 
@@ -115,7 +120,7 @@ def _step_differences(a: StepTaken, b: StepTaken) -> list[str]:
     return out
 
 
-def _compare_decisions(rec: Recorded, policy, report: VerifyReport) -> None:
+def _compare_decisions(rec: Recorded, policy, report: VerifyReport, exact: bool) -> None:
     import torch
 
     note = report.mismatches.append
@@ -127,28 +132,31 @@ def _compare_decisions(rec: Recorded, policy, report: VerifyReport) -> None:
         batch = {"observation.state": torch.as_tensor(steps[c.step].state[None]), "task": [rec.trace.started.instruction]}
         decision = policy.decide(batch, config, seeds=torch.tensor([c.decoder_seed], dtype=torch.int64))
         report.decisions += 1
-        for what in _decision_differences(decision, c):
+        for what in _decision_differences(decision, c, exact):
             note(f"chunk {c.chunk}: decided again, {what}")
         if len(report.mismatches) >= MAX_MISMATCHES:
             break
     del report.mismatches[MAX_MISMATCHES:]
 
 
-def _decision_differences(d, c: ChunkDecided) -> list[str]:  # d: ChunkDecision of one item
+def _decision_differences(d, c: ChunkDecided, exact: bool = True) -> list[str]:  # d: ChunkDecision of one item
+    def same(a: object, b: object) -> bool:
+        return bool(np.array_equal(a, b) if exact else np.allclose(a, b, rtol=FLOAT_TOLERANCE, atol=FLOAT_TOLERANCE))  # type: ignore[arg-type]
+
     out = []
     if not np.array_equal(d.tokens[0].numpy(), c.tokens):
         out.append("the executed chunk differs")
     if not np.array_equal(d.greedy_tokens[0].numpy(), c.greedy_tokens):
         out.append("the greedy chunk differs")
-    if float(d.gate_value[0]) != c.gate_value or bool(d.gate_fired[0]) != c.gate_fired:
+    if not same(float(d.gate_value[0]), c.gate_value) or bool(d.gate_fired[0]) != c.gate_fired:
         out.append(f"gate {float(d.gate_value[0])!r} (fired {bool(d.gate_fired[0])}), recorded {c.gate_value!r} (fired {c.gate_fired})")
-    if not np.array_equal(d.entropy[0].numpy(), c.entropy):
+    if not same(d.entropy[0].numpy(), c.entropy):
         out.append("the per-token entropies differ")
     if c.gate_fired:
         trace = d.system2
         ran = (trace.cut[:, 0] >= 0).numpy()
         if not (np.array_equal(trace.proposal[ran, 0].numpy(), c.proposals) and np.array_equal(trace.cut[ran, 0].numpy(), c.cut)
                 and np.array_equal(trace.accepted[ran, 0].numpy(), c.accepted)
-                and np.array_equal(trace.logp_new[ran, 0].numpy(), c.logp_new)):  # fmt: skip
+                and same(trace.logp_new[ran, 0].numpy(), c.logp_new)):  # fmt: skip
             out.append("System 2's proposals, cuts, verdicts or log-probabilities differ")
     return out

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from capsviz.envs.endings import EndReason, unknown_reason
+from capsviz.runtime.determinism import DecisionSettings
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -42,6 +43,9 @@ class EpisodeStarted:
     """With ``stop_token``: a chunk's own actions are its tokens before the stop, this many an action (a bin
     tokenizer's ``action_dim``), and its later actions hold its last one (``capsviz.trace.lengths``). None:
     the detokenizer makes all of a chunk's actions from its tokens (FAST), or fixed-length chunks."""
+    decided_with: DecisionSettings | None = None
+    """What the decisions' floats depend on (``capsviz.runtime.determinism``); None when nothing was decided
+    (a scripted or replayed run, a user's own loop) or for a recording made before they were stored."""
 
 
 @dataclass(frozen=True, kw_only=True)

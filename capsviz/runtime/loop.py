@@ -22,6 +22,7 @@ from capsviz.caps import CapsConfig, ChunkDecision
 from capsviz.envs import CapsEnv, make_env
 from capsviz.envs.endings import unknown_reason
 from capsviz.sim import GHOST_HORIZON, Lookahead, integration_state, model_hash
+from capsviz.runtime.determinism import DecisionSettings
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, Event, StepTaken
 
 Sink = Callable[[Event], None]
@@ -167,11 +168,12 @@ class ControlLoop:
         if self.sinks:
             t = time.perf_counter()
             fingerprint = model_hash(self.envs[0].model) if self.envs else ""  # every env loads the same scene
+            decided_with = None if policy is None else DecisionSettings.current(policy, len(self.envs))
             for i, env in enumerate(self.envs):
                 names = tuple(env.model.body(b).name for b in range(env.model.nbody))
                 _send(self.sinks, EpisodeStarted(episode=self.episode_ids[i], seed=self.seeds[i], task=task, instruction=env.instruction, method=method,
                                                  config=asdict(config), policy=policy_name, scene=str(env.scene_file), control_dt=env.control_dt, body_names=names,
-                                                 model_hash=fingerprint, **chunk_layout(policy)))  # fmt: skip
+                                                 model_hash=fingerprint, decided_with=decided_with, **chunk_layout(policy)))  # fmt: skip
             self.event_seconds += time.perf_counter() - t
 
     @property

@@ -544,6 +544,7 @@ class RerunSink:
             "model_hash": e.model_hash,
             **({"stop_token": e.stop_token} if e.stop_token is not None else {}),  # variable-length chunks only
             **({"tokens_per_action": e.tokens_per_action} if e.stop_token is not None and e.tokens_per_action is not None else {}),
+            **(e.decided_with.as_properties() if e.decided_with is not None else {}),  # the determinism contract
             "package_version": capsviz.__version__,
             "git_commit": git_commit(),
             **self.properties,

@@ -29,6 +29,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from capsviz.envs.endings import EndReason
+from capsviz.runtime.determinism import DecisionSettings
 from capsviz.runtime.events import ChunkDecided, ConfigChanged, EpisodeEnded, EpisodeStarted, StepTaken
 from capsviz.trace import schema as s
 from capsviz.trace.schema import EPISODE_GLOB, JOURNAL_GLOB, JOURNAL_SUFFIX
@@ -359,7 +360,8 @@ def _started(props: dict[str, Any], paths: set[str], path: Path) -> tuple[Episod
     started = EpisodeStarted(episode=int(p("episode", 0)), seed=int(p("seed", 0)), task=task, instruction=str(p("instruction", "")), method=str(p("method", "")),
                              config=config, policy=str(p("policy", "")), scene=scene, control_dt=float(p("control_dt", 0.0)), body_names=names,
                              model_hash=str(p("model_hash", "")), stop_token=None if stop is None else int(stop),
-                             tokens_per_action=None if per_action is None else int(per_action))  # fmt: skip
+                             tokens_per_action=None if per_action is None else int(per_action),
+                             decided_with=DecisionSettings.from_properties(p))  # fmt: skip
     return started, s.body_paths(names), guessed
 
 
