@@ -11,8 +11,9 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 """Debian's chromium, which Playwright drives (software WebGL through SwiftShader)."""
@@ -70,3 +71,12 @@ def cpu_load(nice: int = 0) -> Iterator[None]:
         for spinner in spinners:
             spinner.kill()
             spinner.wait()
+
+
+def sweep(values: Sequence[Any]) -> list[Any]:
+    """A parametrisation for both tiers: its first value runs in ``make test-fast``, the others (marked slow) in
+    ``make test`` only, so the fast tier checks each property once and the full tier the whole sweep. A tuple
+    value holds one argument per name."""
+    import pytest
+
+    return [v if i == 0 else pytest.param(*(v if isinstance(v, tuple) else (v,)), marks=pytest.mark.slow) for i, v in enumerate(values)]

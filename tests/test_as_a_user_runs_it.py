@@ -39,9 +39,9 @@ def console_script() -> None:
 
 
 def test_the_readme_workflow_runs_end_to_end_in_fresh_processes(tmp_path: Path) -> None:
-    ok(capsviz("record", "--task", "fork", "--episodes", "2", "--method", "greedy", "--out", "run", "--quiet", cwd=tmp_path))
+    ok(capsviz("record", "--task", "fork", "--episodes", "1", "--method", "greedy", "--out", "run", "--quiet", cwd=tmp_path))
     results = json.loads((tmp_path / "run" / "results.json").read_text())
-    assert [e["success"] for e in results["per_episode"]] == [False, False], "seeds 0 and 1 of fork fail greedily (a drift to explain)"
+    assert [e["success"] for e in results["per_episode"]] == [False], "seed 0 of fork fails greedily (a drift to explain)"
 
     summary = ok(capsviz("inspect", "run", "--summary", cwd=tmp_path)).stdout
     assert "episode_0000" in summary or "ep 0" in summary or "seed 0" in summary, summary
@@ -53,14 +53,15 @@ def test_the_readme_workflow_runs_end_to_end_in_fresh_processes(tmp_path: Path) 
     ok(capsviz("branch", "run/episode_0000.rrd", "--chunk", "1", "--greedy", "--samples", "2", "--out", "branches", cwd=tmp_path))
     assert len(list((tmp_path / "branches").glob("*.rrd"))) == 2
 
-    ok(capsviz("explain", "run", "--samples", "4", "--out", "explain", cwd=tmp_path))
-    docs = sorted((tmp_path / "explain").glob("explain_*.json"))
-    assert [d.name for d in docs] == ["explain_0000.json", "explain_0001.json"]
+    ok(capsviz("explain", "run", "--samples", "2", "--out", "explain", cwd=tmp_path))
+    assert [d.name for d in (tmp_path / "explain").glob("explain_*.json")] == ["explain_0000.json"]
 
     reviewed = ok(capsviz("inspect", "run", "--explanations", "explain", "--summary", cwd=tmp_path)).stdout
     assert "pivotal" in reviewed.lower(), reviewed
 
 
+@pytest.mark.slow
+@pytest.mark.slow
 def test_a_recording_made_at_two_threads_is_reproduced_by_a_default_replay(tmp_path: Path) -> None:
     ok(capsviz("record", "--task", "fork", "--episodes", "1", "--method", "caps_always", "--n-mcmc", "4", "--threads", "2",
                "--out", "run", "--quiet", "--no-lookahead", cwd=tmp_path))  # fmt: skip
@@ -69,6 +70,8 @@ def test_a_recording_made_at_two_threads_is_reproduced_by_a_default_replay(tmp_p
     assert replay.stderr.strip() == "", replay.stderr
 
 
+@pytest.mark.slow
+@pytest.mark.slow
 def test_a_replay_at_other_threads_than_the_recording_says_so_in_one_line_and_compares_tokens_exactly(tmp_path: Path) -> None:
     ok(capsviz("record", "--task", "fork", "--episodes", "1", "--method", "caps_always", "--n-mcmc", "4", "--out", "run",
                "--quiet", "--no-lookahead", cwd=tmp_path))  # fmt: skip

@@ -311,6 +311,7 @@ def test_a_bad_command_line_gets_one_line_exit_2_and_changes_nothing(
     assert snapshot(work["tmp"]) == before, f"{case}: the work directory changed"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("case", "argv", "env"), SUBPROCESS_CASES, ids=[c for c, _, _ in SUBPROCESS_CASES])
 def test_a_bad_command_line_fails_the_same_in_a_real_process(case: str, argv: list[str], env: dict[str, str], work: dict[str, Path], ports: dict[str, str]) -> None:
     before = snapshot(work["tmp"])

@@ -9,6 +9,8 @@ import pytest
 
 from capsviz.bench import decoder
 
+pytestmark = pytest.mark.slow  # the benchmark scripts: `make test` only
+
 
 def test_the_decoder_bench_prints_every_ratio_and_a_verdict_per_target(capsys: pytest.CaptureFixture[str]) -> None:
     assert decoder.main(["--model", "random", "--contexts", "10", "--repeats", "1", "--threads", "1"]) == 0

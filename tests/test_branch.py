@@ -59,6 +59,7 @@ def test_a_greedy_branch_of_a_greedy_episode_is_its_parent_again_and_names_it(gr
     assert table["info"]["parent_recording_id"] == parent.recording_id and len(table["per_episode"]) == 1
 
 
+@pytest.mark.slow
 def test_a_proposal_branch_executes_that_proposal_at_the_branch_chunk(caps_rec: Path, tmp_path: Path) -> None:
     from capsviz.trace.rrd import read_episode
 
@@ -79,6 +80,7 @@ def test_a_proposal_branch_executes_that_proposal_at_the_branch_chunk(caps_rec: 
     assert len(json.loads((out / "results.json").read_text())["per_episode"]) == 2
 
 
+@pytest.mark.slow
 def test_sampled_branches_differ_in_their_seeds_and_each_gets_a_recording(greedy_rec: Path, tmp_path: Path) -> None:
     from capsviz.trace.rrd import read_episode
 
@@ -123,6 +125,7 @@ def test_bad_input_prints_one_line_exits_2_and_writes_nothing(case: str, greedy_
         assert not out.exists()
 
 
+@pytest.mark.slow
 def test_branches_restored_by_copying_one_restored_env_end_as_branches_that_replay_their_prefix(greedy_rec: Path) -> None:
     """Without sinks (explain), each chunk is restored once and copied; with sinks (branch), every branch
     executes its prefix: the same branches must end the same way, step for step."""

@@ -129,6 +129,7 @@ def test_a_recorder_refuses_an_out_directory_that_holds_recordings(tmp_path: Pat
     assert (tmp_path / "episode_0000.rrd").read_bytes() == before
 
 
+@pytest.mark.slow
 def test_capsviz_record_runs_a_registered_gymnasium_env_then_inspect_and_the_viser_review_read_it(tmp_path: Path) -> None:
     from capsviz.apps.review import serve_traces
 
@@ -165,6 +166,7 @@ def test_capsviz_record_runs_a_registered_gymnasium_env_then_inspect_and_the_vis
         app.server.stop()
 
 
+@pytest.mark.slow
 def test_the_readme_example_of_your_own_loop_is_the_example_file_and_says_what_it_wrote(tmp_path: Path) -> None:
     readme = (REPO / "README.md").read_text()
     block = re.search(r"<!-- example: own-loop -->\s*```python\n(.*?)```", readme, re.S)
@@ -358,6 +360,7 @@ def test_a_recorder_with_connect_streams_the_episode_to_a_running_rerun_viewer(t
         viewer.wait(timeout=60)
 
 
+@pytest.mark.slow
 def test_the_readme_command_finds_a_factory_in_the_current_directory_through_the_console_script(tmp_path: Path) -> None:
     """``capsviz record --env ... --policy examples.gym_token_policy:...`` from the repository root, as the README
     runs it: the console script (unlike ``python -m``) does not put the current directory on the path itself."""

@@ -68,6 +68,7 @@ def test_cached_and_uncached_paths_decide_identically(config: CapsConfig) -> Non
         assert same_decision(cached, uncached)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("config", CONFIGS, ids=lambda c: c.method + "-" + c.gate)
 def test_a_batch_decides_as_its_items_alone_with_the_matching_seeds(config: CapsConfig) -> None:
     model, context = transformer()
@@ -78,6 +79,7 @@ def test_a_batch_decides_as_its_items_alone_with_the_matching_seeds(config: Caps
         assert torch.equal(single.system2.chain[:, 0], batch.system2.chain[:, b])
 
 
+@pytest.mark.slow
 def test_prefetching_changes_speed_not_decisions() -> None:
     model = tabular(1)
     seeds = torch.arange(64)
@@ -200,6 +202,7 @@ class Grafting(WithoutGraft):
         return self.model.graft(state, rows, donor, donor_rows, length)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("config", [preset("caps_always", n_mcmc=12), preset("caps", gate="random", gate_rate=0.5, n_mcmc=9),
                                     preset("caps", gate="random", gate_rate=0.5, n_mcmc=9, prefetch=2)], ids=str)  # fmt: skip
 def test_a_cache_without_graft_re_runs_the_current_chunks_and_decides_the_same(config: CapsConfig) -> None:

@@ -10,6 +10,7 @@ import torch
 from capsviz.caps import CapsConfig, TabularTokenModel, decode_chunk, preset
 from capsviz.caps import mh as mh_module
 from capsviz.caps.tabular import PIVOT_BAD, PIVOT_GOOD
+from helpers import sweep
 
 CHAINS, STEPS, BURN_IN = 4000, 60, 10
 # A sharper target mixes more slowly from the greedy warm start (it must first leave the greedy mode).
@@ -34,8 +35,8 @@ def tv(p: torch.Tensor, q: torch.Tensor) -> float:
     return 0.5 * float((p - q).abs().sum())
 
 
-@pytest.mark.parametrize("alpha", [1.0, 2.0, 4.0])
-@pytest.mark.parametrize(("vocab", "length", "table_seed"), [(3, 3, 0), (4, 2, 1), (2, 4, 2)])
+@pytest.mark.parametrize("alpha", sweep([2.0, 1.0, 4.0]))
+@pytest.mark.parametrize(("vocab", "length", "table_seed"), sweep([(3, 3, 0), (4, 2, 1), (2, 4, 2)]))
 def test_long_chains_match_the_power_distribution(alpha: float, vocab: int, length: int, table_seed: int) -> None:
     model = TabularTokenModel.random(vocab, length, torch.Generator().manual_seed(table_seed))
     config = CapsConfig(alpha=alpha, gate="always")
@@ -55,6 +56,7 @@ def test_the_same_check_catches_a_sampler_without_the_hastings_term(monkeypatch:
     assert tv(empirical, model.power_distribution(alpha)) > 0.1
 
 
+@pytest.mark.slow
 def test_a_non_uniform_cut_distribution_keeps_the_chain_exact() -> None:
     model = TabularTokenModel.random(3, 3, torch.Generator().manual_seed(3))
     config = CapsConfig(alpha=2.0, gate="always", cut_probs=(0.6, 0.3, 0.1))
@@ -104,7 +106,7 @@ def test_greedy_takes_the_locally_likely_but_dispersed_action() -> None:
     assert int(decision.tokens[0, 0]) == BAD
 
 
-@pytest.mark.parametrize(("eps", "eps_bad", "n_futures"), [(0.4, 0.6, 4), (0.3, 0.7, 4), (0.45, 0.55, 3)])
+@pytest.mark.parametrize(("eps", "eps_bad", "n_futures"), sweep([(0.4, 0.6, 4), (0.3, 0.7, 4), (0.45, 0.55, 3)]))
 def test_the_power_distribution_prefers_a_good_exactly_above_the_critical_alpha(eps: float, eps_bad: float, n_futures: int) -> None:
     """eps^a > N^(1-a) eps'^a  <=>  a > log N / (log N - log(eps'/eps)), solved exactly."""
     model = pivotal_window(eps, eps_bad, n_futures)
@@ -122,7 +124,7 @@ def test_the_papers_closed_form_threshold_is_only_a_first_order_approximation() 
     assert first_token_mass(pivotal_window(eps, eps_bad, n_futures), (papers + exact) / 2, GOOD) < 0.5
 
 
-@pytest.mark.parametrize("alpha", [1.0, 2.0, 4.0])
+@pytest.mark.parametrize("alpha", sweep([4.0, 1.0, 2.0]))
 def test_the_sampler_picks_a_good_at_the_predicted_long_run_frequency(alpha: float) -> None:
     eps, eps_bad, n_futures = 0.4, 0.6, 4
     model = pivotal_window(eps, eps_bad, n_futures)
@@ -164,20 +166,23 @@ def test_sampling_a_stop_token_model_draws_the_enumerated_chunk_distribution() -
 VARIABLE = [(3, 3, 1, 0, 1.0), (3, 3, 1, 0, 2.0), (3, 3, 1, 0, 4.0), (2, 5, 3, 1, 1.0), (2, 5, 3, 1, 2.0), (3, 4, 0, 2, 1.0)]
 
 
-@pytest.mark.parametrize(("vocab", "length", "table_seed", "stop", "alpha"), VARIABLE)
+@pytest.mark.slow
+@pytest.mark.parametrize(("vocab", "length", "table_seed", "stop", "alpha"), sweep(VARIABLE))
 def test_long_chains_match_the_power_distribution_over_variable_length_chunks(vocab: int, length: int, table_seed: int, stop: int, alpha: float) -> None:
     model = stop_model(vocab, length, table_seed, stop)
     empirical = chain_histogram(model, CapsConfig(alpha=alpha, gate="always"), seed=table_seed)
     assert tv(empirical, model.power_distribution(alpha)) < 0.02
 
 
+@pytest.mark.slow
 def test_a_non_uniform_cut_distribution_keeps_variable_length_chains_exact() -> None:
     model = stop_model(2, 5, 3, stop=1)
     config = CapsConfig(alpha=2.0, gate="always", cut_probs=(0.4, 0.3, 0.1, 0.1, 0.1))
     assert tv(chain_histogram(model, config, seed=3), model.power_distribution(2.0)) < 0.02
 
 
-@pytest.mark.parametrize(("vocab", "length", "table_seed", "stop", "alpha"), [(2, 5, 3, 1, 1.0), (3, 3, 1, 0, 2.0)])
+@pytest.mark.slow
+@pytest.mark.parametrize(("vocab", "length", "table_seed", "stop", "alpha"), sweep([(2, 5, 3, 1, 1.0), (3, 3, 1, 0, 2.0)]))
 def test_the_same_check_catches_a_ratio_without_the_cut_term_of_variable_length_chunks(monkeypatch: pytest.MonkeyPatch, vocab: int, length: int, table_seed: int, stop: int, alpha: float) -> None:
     """Drawing the cut within the current chunk makes its probability depend on the chunk's length: without
     log P(c | n(y)) - log P(c | n(x)) in the ratio, the chain samples another distribution."""

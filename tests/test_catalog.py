@@ -39,6 +39,7 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_serve_lists_every_episode_as_a_segment_with_properties_links_and_flags(run_dir: Path, tmp_path: Path) -> None:
     port, summary = _free_port(), tmp_path / "catalog.json"
     proc = subprocess.Popen([sys.executable, "-m", "capsviz", "inspect", "--serve", str(run_dir), "--grpc-port", str(port),
@@ -76,6 +77,7 @@ def test_serve_lists_every_episode_as_a_segment_with_properties_links_and_flags(
         assert proc.wait(timeout=60) == 0
 
 
+@pytest.mark.slow
 def test_serve_refuses_a_file_with_one_line(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["inspect", "--serve", str(run_dir / "episode_0000.rrd")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -18,6 +18,7 @@ from helpers import CHROMIUM, CHROMIUM_ARGS, free_port, read_line_with
 ROOT = Path(__file__).resolve().parents[1]
 
 pytestmark = [
+    pytest.mark.timeout(1500),
     pytest.mark.slow,
     pytest.mark.browser,
 ]

@@ -37,6 +37,7 @@ def _read(root: Path):
     return LeRobotDataset("local/x", root=root)
 
 
+@pytest.mark.slow
 def test_recorded_dataset_reads_back_with_frames_shapes_and_instructions(tmp_path: Path) -> None:
     root = record_demos("sequential", 3, tmp_path / "ds", seed=10, noise=0.05, progress=False)
     dataset = _read(root)
@@ -57,6 +58,7 @@ def test_recorded_dataset_reads_back_with_frames_shapes_and_instructions(tmp_pat
         assert float(frame["action"].abs().max()) <= 1.0
 
 
+@pytest.mark.slow
 def test_only_successful_episodes_are_kept(tmp_path: Path) -> None:
     # noise 0.4 wrecks most channel runs of the fork expert, so some attempts fail and are skipped
     root = record_demos("fork", 4, tmp_path / "ds", seed=0, noise=0.4, progress=False)
@@ -108,6 +110,7 @@ def test_command_records_and_refuses_to_overwrite(tmp_path: Path, capsys: pytest
     assert "--overwrite" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_reactive_demos_record_clean_actions_and_mark_perturbed_steps(tmp_path: Path) -> None:
     import torch
 

@@ -70,6 +70,7 @@ def test_the_detector_read_from_before_failure_events_finds_the_same_progress_ev
     assert sum(e[0] == "failure" for e in today) == 1 and all(e[0] != "failure" for e in old)
 
 
+@pytest.mark.slow
 def test_inspect_explain_writes_the_explanation_beside_the_recording_and_the_summary_shows_its_pivotal_window(tmp_path: Path, capsys) -> None:
     from capsviz.apps.record import record
     from capsviz.sinks.run_dir import prepare_run_dir
@@ -153,6 +154,7 @@ def test_the_drift_study_scores_its_log_again_and_refuses_bad_options_with_one_l
     assert log.read_bytes() == before
 
 
+@pytest.mark.slow
 def test_the_drift_study_resumed_from_a_cut_log_ends_where_one_uninterrupted_run_ends(tmp_path: Path, capsys) -> None:
     from capsviz.explain.drift_study import main
 

@@ -60,6 +60,7 @@ def test_spaces_and_attributes(task: str) -> None:
         env.step(np.zeros(env.action_dim + 1))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", TASKS)
 def test_expert_succeeds_on_at_least_95_percent_of_seeds(task: str) -> None:
     env = make_env(task)
@@ -260,6 +261,7 @@ def test_sort_names_the_block_put_into_the_wrong_bin() -> None:
     assert reason.code == EndCode.WRONG_BIN and reason.subject == "red" and "right bin" in reason.text and "not the left bin" in reason.text
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ["sequential", "stack", "sort"])
 def test_reactive_expert_succeeds_and_recovers_from_perturbations(task: str) -> None:
     from capsviz.envs.tabletop import ReactivePickPlaceExpert

@@ -23,6 +23,7 @@ def _strict_load(text: str) -> dict:
     return json.loads(text, parse_constant=refuse)
 
 
+@pytest.mark.slow
 def test_eval_writes_json_and_eval_info_with_null_for_nan(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from capsviz.cli import main
 
@@ -38,6 +39,7 @@ def test_eval_writes_json_and_eval_info_with_null_for_nan(tmp_path: Path, capsys
     assert "x greedy" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_methods_are_timed_after_a_warm_up_and_interleaved_block_by_block(monkeypatch: pytest.MonkeyPatch, fork_policy) -> None:
     """Every method runs untimed warm-up episodes on seeds outside the evaluation first; then each block of
     seeds is run by every method before the next block, the order rotating, so greedy (first) does not

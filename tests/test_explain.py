@@ -113,6 +113,7 @@ def test_the_pivotal_window_is_the_chunk_where_the_planted_losing_branch_was_tak
             assert c.regret == 0.0, f"chunk {c.chunk}: regret {c.regret} (the policy is deterministic there)"
 
 
+@pytest.mark.slow
 def test_explain_writes_the_table_json_plot_and_a_sidecar_on_the_episodes_timelines(tmp_path: Path, capsys) -> None:
     from capsviz.explain import explain_episode
     from capsviz.explain.report import PIVOTAL, REGRET, as_json, plot, summary_table, write_sidecar
@@ -148,6 +149,7 @@ def test_explain_refuses_bad_input_with_one_line_and_exit_2(tmp_path: Path, caps
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_explain_of_a_recorded_fork_episode_prints_json_and_writes_its_outputs_without_touching_it(tmp_path: Path, capsys) -> None:
     from capsviz.apps.record import record
     from capsviz.sinks.run_dir import prepare_run_dir

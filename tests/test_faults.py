@@ -33,6 +33,8 @@ from helpers import cpu_load as busy_cores
 
 from capsviz.sinks.run_dir import read_progress
 
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]  # fault injection under CPU load: `make test` only
+
 TRIALS = int(os.environ.get("CAPSVIZ_FAULT_TRIALS", "1"))
 SEED = int(os.environ.get("CAPSVIZ_FAULT_SEED", "0"))
 CAPSVIZ = [sys.executable, "-m", "capsviz"]

@@ -20,6 +20,8 @@ from capsviz.policy.hf import CausalLMTokenModel
 from capsviz.policy.hf_recipe import LlamaTrainingReport, PromptLayout, llama_token_model, train_llama
 from capsviz.policy.training import load_demonstrations
 
+pytestmark = pytest.mark.slow  # trains and decodes a Llama: `make test` only
+
 
 @pytest.fixture(scope="session")
 def trained(demo_dataset: Path) -> tuple[torch.nn.Module, PromptLayout, LlamaTrainingReport]:

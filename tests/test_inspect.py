@@ -68,7 +68,7 @@ def record_run(out: Path, method: str, seeds: list[int], policy=None, **override
 
     config = preset(method, **overrides)
     _, signum = record(TASK, policy or make_policy(), config, seeds, prepare_run_dir(out, False), method=method,
-                       policy_name="test", progress=False)  # fmt: skip
+                       policy_name="test", progress=False, recorder="loop")  # fmt: skip
     assert signum is None
     return out
 
@@ -99,6 +99,7 @@ def results(run: Path) -> dict:
 # -- the summary --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_summary_counts_equal_the_results_table(runs: dict[str, Path], tmp_path: Path) -> None:
     table = results(runs["caps"])
     run = summarize_run(read_run(runs["caps"]))
@@ -187,6 +188,7 @@ def test_steady_progress_and_short_pauses_are_not_drift() -> None:
     assert find_drift_events(synthetic_trace(wobble)) == []
 
 
+@pytest.mark.slow
 def test_the_drift_of_a_deliberately_failing_recorded_episode_is_found_where_it_is(runs: dict[str, Path]) -> None:
     (row,) = results(runs["failing"])["per_episode"]
     assert not row["success"] and row["steps"] == 80  # truncated: it never got past the barrier
@@ -225,6 +227,7 @@ def event_lines(path: Path) -> list[tuple[int, str]]:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("run", ["greedy", "failing"])
 def test_the_end_reason_round_trips_through_the_rrd_to_inspect_json(run: str, runs: dict[str, Path], tmp_path: Path) -> None:
     from capsviz.runtime import run_episodes
@@ -253,6 +256,7 @@ def test_the_end_reason_round_trips_through_the_rrd_to_inspect_json(run: str, ru
     assert f"{reason.code.value}@{reason.step}" in summary.stdout and f"ended: {reason.code.value}: {reason.text}" in summary.stdout
 
 
+@pytest.mark.slow
 def test_a_recording_made_before_end_reasons_still_reads_and_reports_unknown(tmp_path: Path) -> None:
     trace = read_episode(GOLDEN_SCHEMA_2)
     assert trace.ended is not None and trace.n_steps == trace.ended.steps > 0
@@ -286,6 +290,7 @@ def test_a_failure_that_ends_the_episode_at_once_is_a_drift_event_at_its_step_na
 # -- bad and damaged input -----------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_foreign_rrd_exits_2_with_one_clear_line(tmp_path: Path) -> None:
     import rerun as rr
 
@@ -434,6 +439,7 @@ def test_events_read_back_equal_the_events_collected_live(tmp_path: Path) -> Non
 # -- outputs and servers ------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_plots_are_written_as_png(runs: dict[str, Path], tmp_path: Path) -> None:
     from capsviz.cli import main
 
@@ -463,6 +469,7 @@ def test_plain_inspect_hands_the_traces_to_the_browser_view(runs: dict[str, Path
     assert calls[0][1]["compare"] is None
 
 
+@pytest.mark.slow
 def test_rerun_flag_serves_the_recordings_in_the_rerun_web_viewer(runs: dict[str, Path]) -> None:
     web, grpc = free_port(), free_port()
     proc = subprocess.Popen([*CAPSVIZ, "inspect", str(runs["caps"]), "--rerun", "--port", str(web), "--grpc-port", str(grpc)],

@@ -17,6 +17,8 @@ from helpers import CHROMIUM, CHROMIUM_ARGS, free_port, read_line_with
 from rerun_web import hook, wait_for_state
 from test_record import TASK, make_policy
 
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]  # the whole demo: `make test` only
+
 
 @pytest.mark.browser
 def test_live_serves_the_viewer_and_records(tmp_path: Path) -> None:

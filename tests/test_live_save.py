@@ -8,6 +8,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import pytest
+
 from test_live import free_port
 from test_record import make_policy
 
@@ -35,6 +37,7 @@ def saved_recordings(path: Path) -> dict[str, tuple[int, dict]]:
     return out
 
 
+@pytest.mark.slow
 def test_live_save_holds_every_finished_episode_while_running_and_the_interrupted_one_at_the_end(tmp_path: Path) -> None:
     from capsviz.apps.live import episode_recording_id, start_live
     from capsviz.caps import preset

@@ -10,7 +10,11 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from helpers import free_port, read_line_with
+
+pytestmark = pytest.mark.slow  # the live demo's servers: `make test` only
 
 CAPSVIZ = [sys.executable, "-m", "capsviz"]
 

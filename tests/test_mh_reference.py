@@ -14,6 +14,7 @@ from capsviz.caps import CapsConfig, TabularTokenModel, decode_chunk
 from capsviz.caps.reference import reference_mh
 from capsviz.caps.stopping import chunk_lengths
 from capsviz.policy import ActionTokenTransformer, TransformerConfig
+from helpers import sweep
 
 
 def tabular(seed: int, vocab: int, length: int) -> TabularTokenModel:
@@ -58,7 +59,7 @@ CONFIGS = [
 
 
 @pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"a{c.alpha}-n{c.n_mcmc}-cut{c.cut_probs is not None}-T{c.proposal_temperature}-pf{c.prefetch}-cache{c.use_prefix_cache}")
-@pytest.mark.parametrize(("table_seed", "vocab"), [(0, 3), (1, 5)])
+@pytest.mark.parametrize(("table_seed", "vocab"), sweep([(0, 3), (1, 5)]))
 def test_every_item_of_a_batch_makes_the_reference_chains_choices(config: CapsConfig, table_seed: int, vocab: int) -> None:
     model = tabular(table_seed, vocab, length=4)
     context = torch.zeros(24)
@@ -82,6 +83,7 @@ def test_gated_items_follow_the_reference_and_the_others_keep_their_greedy_chunk
             assert torch.equal(decision.tokens[b], decision.greedy_tokens[b])
 
 
+@pytest.mark.slow
 def test_a_neural_policy_with_its_prefix_cache_makes_the_reference_chains_choices() -> None:
     model, context = transformer(batch=10)
     config = CapsConfig(alpha=2.0, gate="always", n_mcmc=10)
@@ -115,8 +117,9 @@ VARIABLE_CONFIGS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("config", VARIABLE_CONFIGS, ids=lambda c: f"a{c.alpha}-n{c.n_mcmc}-cut{c.cut_probs is not None}-pf{c.prefetch}-cache{c.use_prefix_cache}")
-@pytest.mark.parametrize(("table_seed", "vocab", "stop"), [(0, 3, 2), (1, 5, 0)])
+@pytest.mark.parametrize(("table_seed", "vocab", "stop"), sweep([(0, 3, 2), (1, 5, 0)]))
 def test_variable_length_chains_make_the_reference_chains_choices(config: CapsConfig, table_seed: int, vocab: int, stop: int) -> None:
     model = TabularTokenModel.random(vocab, 4, torch.Generator().manual_seed(table_seed), stop_token=stop)
     decision = decode_chunk(model, torch.zeros(24), config, seeds=torch.arange(24) * 7919 + table_seed)
@@ -125,6 +128,7 @@ def test_variable_length_chains_make_the_reference_chains_choices(config: CapsCo
         assert_item_follows_the_reference(model, torch.zeros(24), config, decision, b)
 
 
+@pytest.mark.slow
 def test_the_comparison_catches_a_variable_length_chain_without_the_cut_term(monkeypatch: pytest.MonkeyPatch) -> None:
     from capsviz.caps import mh as mh_module
 

@@ -59,6 +59,7 @@ def test_instructions_become_word_ids_and_unknown_words_are_marked() -> None:
     assert int(ids[1, 2]) == 1  # "purple" is unknown
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("objects", "absolute"), [(None, False), ([4, 7, 10], False), ([4, 7, 10], True)], ids=["state token", "object tokens", "object tokens with positions and mentions"])
 def test_the_policy_is_a_token_model_whose_cache_matches_full_recompute(objects: list[int] | None, absolute: bool) -> None:
     policy = untrained("sequential", objects, absolute).double()
@@ -80,6 +81,7 @@ def test_the_policy_is_a_token_model_whose_cache_matches_full_recompute(objects:
     assert cached.tokens.shape == (6, policy.config.chunk_len)
 
 
+@pytest.mark.slow
 def test_a_few_training_steps_lower_the_loss(demo_dataset: Path, tmp_path: Path) -> None:
     torch.manual_seed(0)
     demos = load_demonstrations(demo_dataset, 4)

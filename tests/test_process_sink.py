@@ -20,6 +20,8 @@ from capsviz.runtime.events import EpisodeStarted, Event
 from capsviz.sinks import ProcessSink, SinkProcessError
 from capsviz.trace.rrd import read_episode
 
+pytestmark = pytest.mark.slow  # the recording process, killed parents: `make test` only
+
 RERUN = str(Path(sys.executable).parent / "rerun")
 
 

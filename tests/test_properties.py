@@ -7,6 +7,7 @@ import dataclasses
 import pickle
 
 import numpy as np
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -54,6 +55,7 @@ def assert_same(a: object, b: object) -> None:
             assert type(x) is type(y) and x == y, f.name
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None)
 @given(st.lists(EVENTS, max_size=24))
 def test_any_batch_of_events_comes_back_the_same_and_in_order(events: list[object]) -> None:

@@ -36,6 +36,8 @@ from capsviz.apps.episode_store import MANIFEST, complete_rows, episode_keys  # 
 from capsviz.cli import main  # noqa: E402
 from capsviz.trace.rrd import has_footer, read_episode  # noqa: E402
 
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]  # Ray clusters, fault injection under CPU load: `make test` only
+
 CAPSVIZ = [sys.executable, "-m", "capsviz"]
 RERUN = str(Path(sys.executable).parent / "rerun")
 EPISODES = 6

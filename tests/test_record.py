@@ -220,6 +220,7 @@ def _wait_for_flushed_steps_of_the_current_episode(out: Path, proc: subprocess.P
     raise AssertionError(f"the current episode flushed no step within {timeout} s")
 
 
+@pytest.mark.slow
 def test_kill_9_keeps_every_episode_the_loop_ended_and_the_handed_over_part(tmp_path: Path, policy_dir: Path) -> None:
     # One quiet trial; tests/test_faults.py repeats this (and kills of the recorder and of the whole run)
     # under CPU load.
@@ -271,6 +272,7 @@ def test_kill_9_keeps_every_episode_the_loop_ended_and_the_handed_over_part(tmp_
     assert read_episode(seen).n_steps >= seen_steps  # the steps seen on disk before the kill come back
 
 
+@pytest.mark.slow
 def test_sigint_finalises_the_current_file_and_exits_non_zero(tmp_path: Path, policy_dir: Path) -> None:
     out = tmp_path / "interrupted"
     proc = _start_record(out, policy_dir, episodes=20, n_mcmc=24)
@@ -290,6 +292,7 @@ def test_sigint_finalises_the_current_file_and_exits_non_zero(tmp_path: Path, po
     assert len(results["per_episode"]) == len(files) - 1
 
 
+@pytest.mark.slow
 def test_refuses_to_overwrite_and_rejects_bad_input(run_dir: Path, policy_dir: Path, tmp_path: Path) -> None:
     before = {p.name: p.stat().st_mtime_ns for p in run_dir.iterdir()}
     cases = [
@@ -323,6 +326,7 @@ def test_a_checkpoint_for_another_task_prints_one_line_and_exits_2(tmp_path: Pat
     assert not out.exists(), "nothing is written before the checks pass"
 
 
+@pytest.mark.slow
 def test_gated_caps_without_gamma_calibrates_it_as_eval_does(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from capsviz.apps.evaluate import CALIBRATION_EPISODES, TARGET_RATE, calibrate
     from capsviz.policy.checkpoints import load_policy
@@ -338,6 +342,7 @@ def test_gated_caps_without_gamma_calibrates_it_as_eval_does(tmp_path: Path, cap
     assert json.loads((tmp_path / "given" / "results.json").read_text())["info"]["config"]["gamma"] == 0.5
 
 
+@pytest.mark.slow
 def test_the_progress_bar_counts_every_episode_before_it_closes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from capsviz.apps.record import record
     from capsviz.sinks.run_dir import prepare_run_dir
@@ -347,8 +352,13 @@ def test_the_progress_bar_counts_every_episode_before_it_closes(tmp_path: Path, 
     assert "3/3" in capsys.readouterr().err.splitlines()[-1]
 
 
-def _recording_threads() -> int:
-    """Threads of this process that rerun starts per recording stream (its chunk batcher and its sender)."""
+RECORDING_THREADS = """
+import os, sys
+from pathlib import Path
+from capsviz.cli import main
+
+def recording_threads():
+    # threads rerun starts per recording stream (its chunk batcher and its sender)
     names = []
     for tid in os.listdir("/proc/self/task"):
         try:
@@ -357,18 +367,24 @@ def _recording_threads() -> int:
             continue
     return sum(name.startswith(("ChunkBatcher", "RecordingStream")) for name in names)
 
+out, policy = Path(sys.argv[1]), sys.argv[2]
+for episodes in (1, 4):
+    before = recording_threads()
+    code = main(["record", "--quiet", "--task", "fork", "--episodes", str(episodes), "--out", str(out / f"run{episodes}"),
+                 "--policy", policy, "--method", "greedy", "--no-lookahead", "--recorder", "loop"])
+    assert code == 0, code
+    print("threads-after", episodes, recording_threads() - before, flush=True)
+"""
+
 
 def test_a_finished_episode_leaves_no_recording_threads_behind(tmp_path: Path, policy_dir: Path) -> None:
     # Every episode used to leave two streams running (its own and its blueprint's), two threads each:
     # 4 threads per episode, which rerun frees neither way without help. Now a run keeps one blueprint
-    # stream, whatever its length.
-    def threads_after(episodes: int) -> int:
-        before = _recording_threads()
-        assert _record_main(["--task", TASK, "--episodes", str(episodes), "--out", str(tmp_path / f"run{episodes}"),
-                             "--policy", str(policy_dir), "--method", "greedy", "--no-lookahead", "--recorder", "loop"]) == 0  # fmt: skip
-        return _recording_threads() - before
-
-    assert threads_after(1) == threads_after(4) <= 2
+    # stream, whatever its length. A process of its own: the threads of other tests' streams do not count.
+    done = subprocess.run([sys.executable, "-c", RECORDING_THREADS, str(tmp_path), str(policy_dir)], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    after = {int(e): int(n) for _, e, n in (line.split() for line in done.stdout.splitlines() if line.startswith("threads-after"))}
+    assert after[1] == after[4] <= 2, after
 
 
 def test_scene_runs_the_task_in_a_users_mjcf_and_the_recordings_name_it(tmp_path: Path, policy_dir: Path) -> None:

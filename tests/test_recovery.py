@@ -18,7 +18,7 @@ def base(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A run of two greedy fork episodes."""
     out = tmp_path_factory.mktemp("recovery") / "base"
     assert main(["record", "--quiet", "--task", "fork", "--episodes", "2", "--out", str(out), "--method", "greedy",
-                 "--no-lookahead"]) == 0  # fmt: skip
+                 "--no-lookahead", "--recorder", "loop"]) == 0  # fmt: skip
     return out
 
 
@@ -29,6 +29,7 @@ def _summary_episodes(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[i
     return code, len(json.loads(captured.out)["episodes"]) if code == 0 else 0, captured.err
 
 
+@pytest.mark.slow
 def test_a_file_named_twice_is_counted_once(base: Path, capsys: pytest.CaptureFixture[str]) -> None:
     code, episodes, _ = _summary_episodes(capsys, str(base), str(base / "episode_0000.rrd"), str(base / ".." / base.name))
     assert (code, episodes) == (0, 2)

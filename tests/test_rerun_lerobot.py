@@ -13,6 +13,8 @@ import pytest
 
 from test_record import read, record_run, table
 
+pytestmark = pytest.mark.slow  # a dataset conversion: `make test` only
+
 CONVERTER = Path(sys.executable).parent / "rerun-lerobot"
 
 

@@ -52,6 +52,7 @@ def made(tmp_path_factory) -> dict[str, Path]:
     return {"rec": rec, "why": root / "why", "branches": root / "branches", "root": root}
 
 
+@pytest.mark.slow
 def test_inspect_finds_explanations_written_elsewhere_with_explanations_dir(made, capsys) -> None:
     capsys.readouterr()
     assert main(["inspect", str(made["rec"]), "--json", "-"]) == 0
@@ -186,6 +187,7 @@ def test_choosing_another_episode_redraws_its_own_branches_and_explanation(revie
     assert len(review.overlays[0].children) == 4 and review.overlays[0].visible and review.panel.marker_visible
 
 
+@pytest.mark.slow
 def test_inspect_explain_with_explanations_dir_writes_there_and_not_beside_the_recording(made, capsys) -> None:
     out = made["root"] / "written-by-inspect"
     beside = sorted(p.name for p in made["rec"].parent.iterdir())

@@ -20,6 +20,7 @@ def fork_policy():
     return load_policy(bundled_checkpoint("fork"))
 
 
+@pytest.mark.slow
 def test_an_episode_decides_the_same_alone_or_in_a_batch(fork_policy) -> None:
     config = preset("caps_always", n_mcmc=3)
     batched = run_episodes("fork", fork_policy, config, [3, 4, 5], batch_size=3)
@@ -121,6 +122,7 @@ def test_wilson_interval_brackets_the_proportion() -> None:
     assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
 
 
+@pytest.mark.slow
 def test_evaluation_pairs_methods_by_seed_and_counts_wins_and_losses(fork_policy) -> None:
     from capsviz.apps.evaluate import evaluate
 
@@ -166,6 +168,7 @@ def test_eval_command_refuses_a_scene_without_the_tasks_parts(tmp_path, capsys) 
     assert err.startswith("capsviz eval: ") and str(plane) in err and "it has no body 'puck'" in err and err.count("\n") == 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("horizon", [None, GHOST_HORIZON])
 def test_the_recording_stage_rolls_ghost_paths_out_to_the_horizon_asked_the_chunk_alone_by_default(fork_policy, horizon) -> None:
     """``capsviz record`` rolls the paths out in its recording process (``GhostPaths``); the loop's own

@@ -102,6 +102,7 @@ def test_method_switch_keeps_gamma_and_n(running) -> None:
     assert (cfg.method, cfg.gate, cfg.gamma, cfg.n_mcmc) == ("best_of_n", "always", 0.7, 6)
 
 
+@pytest.mark.slow
 def test_switching_to_gated_caps_calibrates_gamma_as_record_and_live_do(running, policy) -> None:
     from capsviz.apps.evaluate import with_calibrated_gamma
 

@@ -11,6 +11,7 @@ import torch
 
 from capsviz.caps import CapsConfig, TabularTokenModel, decode_chunk, preset
 from capsviz.caps import smc as smc_module
+from helpers import sweep
 
 DRAWS = 20000
 
@@ -25,8 +26,8 @@ def tv(p: torch.Tensor, q: torch.Tensor) -> float:
     return 0.5 * float((p - q).abs().sum())
 
 
-@pytest.mark.parametrize("alpha", [2.0, 4.0])
-@pytest.mark.parametrize(("vocab", "length", "table_seed"), [(3, 3, 0), (4, 2, 1)])
+@pytest.mark.parametrize("alpha", sweep([2.0, 4.0]))
+@pytest.mark.parametrize(("vocab", "length", "table_seed"), sweep([(3, 3, 0), (4, 2, 1)]))
 def test_the_picked_chunk_converges_to_the_power_distribution_as_particles_grow(alpha: float, vocab: int, length: int, table_seed: int) -> None:
     model = TabularTokenModel.random(vocab, length, torch.Generator().manual_seed(table_seed))
     target = model.power_distribution(alpha)
@@ -35,6 +36,7 @@ def test_the_picked_chunk_converges_to_the_power_distribution_as_particles_grow(
     assert distance[64] < distance[1], distance  # one particle is plain sampling at temperature 1 / alpha
 
 
+@pytest.mark.slow
 def test_a_proposal_at_temperature_1_is_reweighted_to_the_same_target() -> None:
     model = TabularTokenModel.random(3, 3, torch.Generator().manual_seed(2))
     config = preset("smc_always", alpha=3.0, n_mcmc=64, proposal_temperature=1.0)
@@ -79,6 +81,7 @@ def test_gated_smc_runs_only_where_the_gate_fires() -> None:
     assert torch.equal(decision.tokens, decision.greedy_tokens)
 
 
+@pytest.mark.slow
 def test_on_the_negative_pivotal_window_many_particles_reach_the_power_distributions_first_action() -> None:
     eps, eps_bad, futures, alpha = 0.4, 0.6, 4, 4.0
     model = TabularTokenModel.pivotal_window(eps, eps_bad, futures)
@@ -99,7 +102,8 @@ def stop_model(vocab: int, length: int, table_seed: int, stop: int) -> TabularTo
     return TabularTokenModel.random(vocab, length, torch.Generator().manual_seed(table_seed), stop_token=stop)
 
 
-@pytest.mark.parametrize(("vocab", "length", "table_seed", "stop", "alpha"), [(3, 3, 0, 2, 2.0), (4, 3, 1, 0, 2.0), (4, 3, 1, 0, 4.0)])
+@pytest.mark.slow
+@pytest.mark.parametrize(("vocab", "length", "table_seed", "stop", "alpha"), sweep([(3, 3, 0, 2, 2.0), (4, 3, 1, 0, 2.0), (4, 3, 1, 0, 4.0)]))
 def test_on_variable_length_chunks_the_picked_chunk_converges_to_the_power_distribution(vocab: int, length: int, table_seed: int,
                                                                                          stop: int, alpha: float) -> None:  # fmt: skip
     from capsviz.caps.stopping import chunk_lengths
@@ -112,13 +116,15 @@ def test_on_variable_length_chunks_the_picked_chunk_converges_to_the_power_distr
     assert distance[64] < distance[1], distance
 
 
+@pytest.mark.slow
 def test_on_variable_length_chunks_a_proposal_at_temperature_1_is_reweighted_to_the_same_target() -> None:
     model = stop_model(3, 3, 0, 2)  # p^4 puts 62% of its mass on one-token chunks, which T = 1/4 rarely proposes
     config = preset("smc_always", alpha=4.0, n_mcmc=64, proposal_temperature=1.0)
     assert tv(picked_distribution(model, config), model.power_distribution(4.0)) < 0.03
 
 
-@pytest.mark.parametrize(("vocab", "length", "table_seed", "stop"), [(3, 3, 0, 2), (4, 3, 1, 0)])
+@pytest.mark.slow
+@pytest.mark.parametrize(("vocab", "length", "table_seed", "stop"), sweep([(3, 3, 0, 2), (4, 3, 1, 0)]))
 def test_the_same_check_catches_weights_without_the_stop_tokens_factor(monkeypatch: pytest.MonkeyPatch, vocab: int, length: int,
                                                                         table_seed: int, stop: int) -> None:  # fmt: skip
     """A sampler whose particles stop for free: the increment of the token that ends a chunk is dropped (the

@@ -11,6 +11,8 @@ from capsviz.apps.study import Study, compare, paired_difference
 from capsviz.apps.evaluate import MethodResult
 from capsviz.cli import main
 
+pytestmark = pytest.mark.slow  # studies: `make test` only
+
 
 def result(label: str, successes: list[bool], seconds: float = 1.0) -> MethodResult:
     return MethodResult(method=label, config={}, episodes=len(successes), successes=sum(successes), ci_low=0.0, ci_high=1.0,

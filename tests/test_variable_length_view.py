@@ -180,6 +180,7 @@ def test_a_recorder_with_the_bins_records_the_stop_token_and_its_view_draws_own_
     assert_each_chunk_executes_its_own_actions_then_holds_the_last(trace)
 
 
+@pytest.mark.slow
 def test_record_and_inspect_summary_report_the_chunk_lengths_of_a_policy_with_a_stop_token(tmp_path: Path) -> None:
     env = os.environ | {"PYTHONPATH": str(REPO)}
     run = lambda *args: subprocess.run([sys.executable, "-m", "capsviz", *args], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)  # noqa: E731
