@@ -88,6 +88,7 @@ def _planted_recording(k: int, out: Path) -> tuple[Path, PlantedForkPolicy]:
 @pytest.mark.parametrize("k", [1, 2])
 def test_the_pivotal_window_is_the_chunk_where_the_planted_losing_branch_was_taken(k: int, tmp_path: Path) -> None:
     from capsviz.explain import explain_episode
+    from capsviz.explain.analysis import VALUED_DROPS
     from capsviz.replay import load_recorded
 
     path, policy = _planted_recording(k, tmp_path)
@@ -101,16 +102,18 @@ def test_the_pivotal_window_is_the_chunk_where_the_planted_losing_branch_was_tak
     x = explain_episode(rec, policy, samples=16)
     assert x.deterministic and x.pivotal_chunk is not None
     assert x.pivotal_chunk.chunk == k
-    assert x.chunks[x.located].chunk == k  # bisection on own success probability located it
-    assert x.total_chunks == len(starts) and len(x.chunks) <= 1 + int(np.ceil(np.log2(x.total_chunks)))
+    assert x.chunks[x.located].chunk == k  # the largest drop of own success probability is across it
+    assert x.total_chunks == len(starts) == len(x.profile) and len(x.chunks) <= VALUED_DROPS
     pivot = x.pivotal_chunk
     assert pivot.executed.value.p == 0.0 and pivot.best.value.p == 1.0 and pivot.regret == 1.0
+    # a chunk sampled there goes left about 30 % of the time, and left then greedy succeeds: the expected regret
+    assert 0.0 < pivot.expected_regret == pivot.expected.p < 1.0 and pivot.expected.trials == 16
     assert pivot.best.label.startswith("sample")  # a sampled "left" chunk
     assert 0.0 < pivot.own.p < 1.0  # the policy's own sampling goes left about 30 % of the time
     assert pivot.executed_rank == 1  # the losing chunk was the most likely one: the paper's trap
     for c in x.chunks:
         if c.chunk != k:
-            assert c.regret == 0.0, f"chunk {c.chunk}: regret {c.regret} (the policy is deterministic there)"
+            assert c.regret == 0.0 and c.expected_regret == 0.0, f"chunk {c.chunk}: regret {c.regret} (the policy is deterministic there)"
 
 
 @pytest.mark.slow
@@ -173,26 +176,29 @@ def test_explain_of_a_recorded_fork_episode_prints_json_and_writes_its_outputs_w
 
 
 @pytest.mark.parametrize("chunks", [1, 2, 5, 7, 20, 30, 64, 100])
-def test_bisection_locates_a_planted_drop_with_one_plus_log2_chunks_probes(chunks: int) -> None:
-    import math
-
+def test_the_scan_locates_a_planted_drop_at_any_chunk(chunks: int) -> None:
     from capsviz.explain.analysis import locate_drop
 
     for k in sorted({0, chunks // 3, chunks - 1}):
-        probed: list[int] = []
-
-        def probe(pos: int) -> float:
-            probed.append(pos)
-            return 0.4 if pos <= k else 0.0  # success still possible up to chunk k, lost after it
-
-        assert locate_drop(chunks, probe=probe, outcome=0.0) == k
-        assert len(probed) == len(set(probed)) <= 1 + math.ceil(math.log2(chunks)) if chunks > 1 else probed == [0]
+        profile = [0.4 if pos <= k else 0.0 for pos in range(chunks)]  # success still possible up to chunk k, lost after it
+        assert locate_drop(profile, outcome=0.0) == k
 
 
-def test_bisection_follows_the_larger_drop_and_finds_a_late_loss_of_a_success_recording() -> None:
+@pytest.mark.parametrize(("profile", "located"), [
+    ([0.5, 0.5, 0.0, 0.4, 0.4, 0.4, 0.4, 0.4], 1),  # a bisection followed the later fall to chunk 7
+    ([1.0, 1.0, 0.6, 0.6, 0.6, 0.35, 0.35, 0.1], 1),  # a bisection located chunk 6
+])  # fmt: skip
+def test_the_largest_drop_is_located_where_a_later_rise_or_fall_would_have_misled_a_bisection(profile: list[float], located: int) -> None:
+    from capsviz.explain.analysis import largest_drops, locate_drop
+
+    assert locate_drop(profile, outcome=0.0) == located
+    assert located in largest_drops(profile, outcome=0.0, count=3)
+
+
+def test_a_late_loss_of_a_certain_episode_is_its_last_chunk_and_no_chunks_locate_nothing() -> None:
     from capsviz.explain.analysis import locate_drop
 
-    values = [0.9, 0.9, 0.5, 0.5, 0.5, 0.45, 0.45, 0.45]  # the big drop is across chunk 1
-    assert locate_drop(len(values), probe=values.__getitem__, outcome=0.4) == 1
-    assert locate_drop(4, probe=lambda pos: 1.0, outcome=0.0) == 3  # certain until the last chunk failed
-    assert locate_drop(0, probe=lambda pos: 1.0, outcome=0.0) is None
+    assert locate_drop([1.0] * 4, outcome=0.0) == 3  # certain until the last chunk failed
+    assert locate_drop([0.9, 0.9, 0.5, 0.5], outcome=0.4) == 1  # a success's own loss
+    assert locate_drop([], outcome=0.0) is None
+    assert locate_drop([float("nan"), 0.5, 0.0], outcome=0.0) == 1  # an estimate without trials never wins

@@ -36,6 +36,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--json", action="store_true", help="print the explanation as JSON instead of the table")
     parser.add_argument("--out", type=Path, default=None, help="write explain_<episode>.json/.png/.rrd into this directory")
     parser.add_argument("--all", action="store_true", help="with a run directory: explain successful episodes too")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar (episodes done, the phase of the current one)")
     parser.add_argument("--policy", default=None, help="checkpoint (default: the one each recording names)")
     add_redecide_options(parser)
     parser.set_defaults(run=run)
@@ -79,19 +80,26 @@ def run(args: argparse.Namespace) -> int:
     from capsviz.explain import explain_episode
     from capsviz.explain.report import as_json, plot, summary_table, write_sidecar
 
+    from tqdm import tqdm
+
     docs = []
+    bar = tqdm(total=len(recs), unit="episode", desc="explain", file=sys.stderr, disable=args.quiet, dynamic_ncols=True)
     for r in recs:
-        x = explain_episode(r, policies[args.policy or r.trace.started.policy or r.task], samples=args.samples)
+        bar.set_postfix_str(f"{r.path.name}: loading", refresh=True)
+        say = lambda line, name=r.path.name: bar.set_postfix_str(f"{name}: {line}", refresh=True)  # noqa: E731
+        x = explain_episode(r, policies[args.policy or r.trace.started.policy or r.task], samples=args.samples, progress=say)
+        bar.update(1)
         doc = as_json(x)
         docs.append(doc)
         if not args.json:
-            print(summary_table(x), flush=True)
+            tqdm.write(summary_table(x), file=sys.stdout)
         if args.out is not None:
             args.out.mkdir(parents=True, exist_ok=True)
             data, png, sidecar = _outputs(args.out, r.path)
             data.write_text(json.dumps(doc, indent=2))
             plot(x, png)
             write_sidecar(x, sidecar)
+    bar.close()
     if args.json:
         print(json.dumps(docs[0] if len(docs) == 1 and not args.target.is_dir() else docs, indent=2))
     return 0

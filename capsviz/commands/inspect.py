@@ -289,7 +289,7 @@ def _explain(traces: list[Any], args: argparse.Namespace) -> int:
               file=sys.stderr)  # fmt: skip
         with contextlib.redirect_stdout(out):
             code = explain.run(argparse.Namespace(target=rec, samples=args.samples, summary=False, json=False,
-                                                  out=where(rec), all=False, policy=None))  # fmt: skip
+                                                  out=where(rec), all=False, policy=None, quiet=False))  # fmt: skip
         if code:
             return code
     return 0

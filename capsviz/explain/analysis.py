@@ -1,14 +1,18 @@
 """``explain_episode``: the value of the recorded decisions of an episode, measured by branching, and its
-pivotal window, at a cost linear in S and O(T log T) in the episode's T chunks.
+pivotal window.
 
-**Locating** (bisection on success probability): own(K), the success probability from the recorded state s_K
+**Locating** (a scan of the success profile): own(K), the success probability from the recorded state s_K
 under the policy's own sampling (S branches at temperature 1 from K to the episode's end), is estimated at
-chunk 0; own after the last chunk is the recorded outcome. With [lo, hi] = [0, T], explain probes
-m = (lo + hi) // 2 and keeps the half across which own dropped more (the later half on a tie) until
-hi = lo + 1: chunk lo, the **located chunk**, is one across which own dropped. That probes
-1 + ceil(log2 T) chunks instead of all T.
+every chunk K, all T x S branches stepped together; own after the last chunk is the recorded outcome. The
+**located chunk** is the one across which own dropped most (own(K) - own(K + 1), the latest on a tie). A scan
+has no search misses: a bisection on own (what capsviz did before) assumes own falls monotonically and loses
+a drop that a later rise hides (on [0.5, 0.5, 0, 0.4, ...] it follows the later fall); here the only error is
+the estimates' own noise (each own(K) from S branches). The cost is T x S branches instead of
+(1 + log2 T) x S, in one batch, so it grows with the episode's steps rather than with the number of probes.
 
-**Valuing** (at every probed chunk K, all batched together, each branch to the episode's end):
+**Valued chunks**: the located chunk and the chunks of the next largest drops (``VALUED_DROPS`` in all).
+
+**Valuing** (at every valued chunk K, all batched together, each branch to the episode's end):
 
 - **method**: S branches under the recorded method with fresh decoder seeds (when that method is random;
   for a deterministic one it is the executed chunk's value);
@@ -23,18 +27,21 @@ recorded method is deterministic each sampled chunk is an alternative of its own
 otherwise the sampled chunks are pooled into one ("a chunk sampled at T = 1"), so that one lucky branch
 does not count as a better chunk. System 2 forced is pooled always.
 
-**Regret** at K: the best alternative's value minus the executed chunk's (0 when none is better). The
-**pivotal window** is the probed chunk of largest regret; among probed chunks tied at that regret, the
-located chunk, then the one across which own dropped most to the next probed chunk (own(K) - own(next),
-with own after the last chunk the recorded outcome), then the latest. No pivotal window when no probed
-chunk has a positive regret. Chunks not probed have no values (``Explanation.chunks`` lists the probed ones).
+**Regret** at K, two of them: the **best-of-S regret**, the best alternative's value minus the executed
+chunk's (0 when none is better), grows with S (with a deterministic continuation each sampled chunk is worth
+exactly 0 or 1, so one success among S gives 1); the **expected regret**, the mean value of the chunks sampled
+from the policy at K (each followed by the recorded method) minus the executed chunk's, is what deciding
+differently at K gains on average, and does not grow with S. The **pivotal window** is the valued chunk of
+largest expected regret; among ties, the located chunk, then the one across which own dropped most, then the
+latest. No pivotal window when no valued chunk has a positive expected regret. ``Explanation.profile`` holds
+own at every chunk; ``Explanation.chunks`` the valued ones.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -92,8 +99,18 @@ class ChunkValue:
 
     @property
     def regret(self) -> float:
-        """Best alternative's success probability minus the executed chunk's, at least 0."""
+        """Best-of-S regret: best alternative's success probability minus the executed chunk's, at least 0."""
         return max(0.0, self.best.value.p - self.executed.value.p)
+
+    @property
+    def expected(self) -> Estimate:
+        """Success of the chunks sampled from the policy here (T = 1), each followed by the recorded method, pooled."""
+        return _pool([o.value for o in self.options if o.label.startswith(("sample ", "sampled chunk"))])
+
+    @property
+    def expected_regret(self) -> float:
+        """Mean value of a sampled alternative minus the executed chunk's (negative: the executed chunk was better)."""
+        return self.expected.p - self.executed.value.p
 
 
 @dataclass
@@ -115,16 +132,18 @@ class Explanation:
     system2_method: str
     """What "System 2 forced" ran: the recorded settings with the gate open, or ``caps_always``."""
     chunks: list[ChunkValue] = field(default_factory=list)
-    """The probed chunks, in chunk order."""
+    """The valued chunks, in chunk order."""
+    profile: list[tuple[int, int, Estimate]] = field(default_factory=list)
+    """``(chunk, step, own)`` at every chunk the episode decided: the success profile the chunks were located on."""
     pivotal: int | None = None
     """Index into ``chunks`` of the pivotal window (None: no decision lost anything)."""
     branches: int = 0
     """Branches run in all (under a deterministic method, equal chunks at one chunk index run once)."""
     seconds: float = 0.0
     total_chunks: int = 0
-    """Chunks the episode decided (``chunks`` holds the probed ones)."""
+    """Chunks the episode decided (``profile`` holds own at each; ``chunks`` the valued ones)."""
     located: int | None = None
-    """Index into ``chunks`` of the chunk the bisection located (None without chunks)."""
+    """Index into ``chunks`` of the located chunk, across which own dropped most (None without chunks)."""
 
     @property
     def pivotal_chunk(self) -> ChunkValue | None:
@@ -139,7 +158,8 @@ def explain_episode(
     batch_size: int = 512,
     progress: Callable[[str], None] | None = None,
 ) -> Explanation:
-    """Locate by bisection and value the probed chunks of ``rec`` (the module docstring); name its pivotal window."""
+    """Scan own success at every chunk of ``rec``, value the chunks of the largest drops (the module docstring);
+    name its pivotal window. ``progress`` hears one line per phase."""
     start = time.perf_counter()
     method, config = rec.config_at(0)
     deterministic = config.method == "greedy" or config.gate == "never"
@@ -150,17 +170,14 @@ def explain_episode(
     say = progress or (lambda _: None)
     pool: list = []  # environments shared by every batch of branches
 
-    own: dict[int, Estimate] = {}  # chunk position -> own(K)
-
-    def probe(pos: int) -> float:
-        branches = [Branch(recorded[pos].chunk, None, branch_key(rec.seed, recorded[pos].chunk, i, "own"), "own")
-                    for i in range(samples)]  # fmt: skip
-        ended = run_branches(rec, policy, preset("sample"), branches, method="sample", batch_size=batch_size, pool=pool)
-        own[pos] = _estimate([int(bool(e.success)) for e in ended])  # None (no success signal): as the outcome, a failure
-        return own[pos].p
-
-    located = locate_drop(len(recorded), probe=probe, outcome=float(bool(success)), progress=say)
-    positions = sorted(own)
+    say(f"own success at each of {len(recorded)} chunks: {len(recorded) * samples} branches under sampling")
+    scan = [Branch(c.chunk, None, branch_key(rec.seed, c.chunk, i, "own"), "own") for c in recorded for i in range(samples)]
+    scanned = run_branches(rec, policy, preset("sample"), scan, method="sample", batch_size=batch_size, pool=pool) if scan else []
+    own = [_estimate([int(bool(e.success)) for e in scanned[pos * samples : (pos + 1) * samples]])  # no success signal: a failure
+           for pos in range(len(recorded))]  # fmt: skip
+    outcome = float(bool(success))
+    located = locate_drop([o.p for o in own], outcome=outcome)
+    positions = largest_drops([o.p for o in own], outcome=outcome, count=VALUED_DROPS)
     chunks = [recorded[pos] for pos in positions]
     states = np.stack([rec.trace.steps[c.step].state for c in chunks]) if chunks else np.zeros((0, 0))  # [P, S] observations
 
@@ -190,7 +207,7 @@ def explain_episode(
             add(pos, "sample", sampled[pos][i], 1, i)
             add(pos, "system2", system2[pos][i], 1, i)
     unique, where = _unique_branches(branches, deterministic)
-    say(f"running {len(unique)} branches under {method} at {len(chunks)} probed chunks ({len(branches)} before merging equal ones)")
+    say(f"running {len(unique)} branches under {method} at {len(chunks)} valued chunks ({len(branches)} before merging equal ones)")
     ended = run_branches(rec, policy, config, unique, method=method, batch_size=batch_size, pool=pool) if unique else []
     ended = [ended[k] for k in where]
 
@@ -200,8 +217,8 @@ def explain_episode(
     logps = _chunk_log_probs(policy, rec, chunks, states, distinct, sampled)
 
     out = Explanation(str(rec.path), rec.trace.recording_id, rec.task, rec.seed, method, success, rec.trace.n_steps,
-                      samples, repeats, deterministic, forced_name, branches=len(unique) + samples * len(chunks),
-                      total_chunks=len(recorded))  # fmt: skip
+                      samples, repeats, deterministic, forced_name, branches=len(unique) + len(scan),
+                      total_chunks=len(recorded), profile=[(c.chunk, c.step, o) for c, o in zip(recorded, own, strict=True)])  # fmt: skip
     for pos, c in enumerate(chunks):
         est = lambda option, index=0: _estimate(wins.get((pos, option, index), []))  # noqa: E731
         executed = Option("executed", est("executed"), logps[pos].of["executed"])
@@ -219,45 +236,52 @@ def explain_episode(
         out.chunks.append(ChunkValue(c.chunk, c.step, c.gate_value, c.gamma, c.gate_fired, own[positions[pos]], method_value,
                                      executed, options, forced_value, rank, len(ranked)))  # fmt: skip
     out.located = None if located is None else positions.index(located)
-    out.pivotal = pivotal_window(out.chunks, success, located=out.located)
+    out.pivotal = pivotal_window(out.chunks, [own[pos].p for pos in positions], [_next_own(own, pos, outcome) for pos in positions],
+                                 located=out.located)  # fmt: skip
     out.seconds = time.perf_counter() - start
     return out
 
 
-def locate_drop(chunks: int, *, probe: Callable[[int], float], outcome: float,
-                progress: Callable[[str], None] | None = None) -> int | None:  # fmt: skip
-    """Bisection for a chunk across which the success probability dropped: ``probe(K)`` estimates it at chunk
-    K (called once per probed chunk), ``outcome`` is its value after the last chunk (the recorded outcome).
-    Probes chunk 0 and then ``m = (lo + hi) // 2`` of [lo, hi] = [0, ``chunks``], keeping the half across
-    which it dropped more (the later one on a tie), until hi = lo + 1; returns lo (None without chunks).
-    1 + ceil(log2 ``chunks``) probes."""
-    if chunks <= 0:
-        return None
-    say = progress or (lambda _: None)
-    values = {0: probe(0), chunks: outcome}
-    lo, hi = 0, chunks
-    while hi - lo > 1:
-        m = (lo + hi) // 2
-        say(f"bisection: probing chunk {m} of [{lo}, {hi}]")
-        values[m] = probe(m)
-        left, right = _drop(values[lo], values[m]), _drop(values[m], values[hi])
-        lo, hi = (m, hi) if right >= left else (lo, m)
-    return lo
+VALUED_DROPS = 3
+"""Chunks valued with alternatives: the located chunk and those of the next largest drops of own."""
+
+
+def locate_drop(profile: Sequence[float], *, outcome: float) -> int | None:
+    """The chunk across which the success profile dropped most: ``profile[K]`` estimates the success
+    probability at chunk K, ``outcome`` is its value after the last chunk (the recorded outcome). The latest
+    chunk on a tie; a NaN never wins; None without chunks."""
+    drops = _drops(profile, outcome)
+    return None if not drops else max(range(len(drops)), key=lambda k: (drops[k], k))
+
+
+def largest_drops(profile: Sequence[float], *, outcome: float, count: int) -> list[int]:
+    """The ``count`` chunks of largest drop (``locate_drop``'s first), in chunk order."""
+    drops = _drops(profile, outcome)
+    return sorted(sorted(range(len(drops)), key=lambda k: (drops[k], k), reverse=True)[:count])
+
+
+def _drops(profile: Sequence[float], outcome: float) -> list[float]:
+    after = list(profile[1:]) + [outcome]
+    return [_drop(before, a) for before, a in zip(profile, after)]
+
+
+def _next_own(own: list[Estimate], pos: int, outcome: float) -> float:
+    return own[pos + 1].p if pos + 1 < len(own) else outcome
 
 
 def _drop(before: float, after: float) -> float:
     return -math.inf if math.isnan(before) or math.isnan(after) else before - after
 
 
-def pivotal_window(chunks: list[ChunkValue], success: bool | None, *, located: int | None = None) -> int | None:
-    """Index of the pivotal window among ``chunks`` (the probed chunks, in order; the module docstring's rule),
-    None without regret. ``located``: index of the chunk the bisection located, first among ties."""
-    regrets = [c.regret for c in chunks]
-    if not regrets or max(regrets) <= 0:
+def pivotal_window(chunks: list[ChunkValue], own: Sequence[float], after: Sequence[float], *, located: int | None = None) -> int | None:
+    """Index of the pivotal window among ``chunks`` (the valued chunks, in order; the module docstring's rule),
+    None without a positive expected regret. ``own`` / ``after``: own success at each and at the chunk after it
+    (the recorded outcome after the last); ``located``: index of the located chunk, first among ties."""
+    regrets = [c.expected_regret for c in chunks]
+    if not regrets or not any(r > 0 for r in regrets):
         return None
-    top = max(regrets)
-    after = [c.own.p for c in chunks[1:]] + [float(bool(success))]
-    drops = [_drop(c.own.p, a) for c, a in zip(chunks, after)]
+    top = max(r for r in regrets if not math.isnan(r))
+    drops = [_drop(o, a) for o, a in zip(own, after)]
     tied = [i for i, r in enumerate(regrets) if r >= top - 1e-12]
     return max(tied, key=lambda i: (i == located, drops[i], i))
 

@@ -13,6 +13,7 @@ from typing import Any
 
 from capsviz import palette
 from capsviz.explain.analysis import ChunkValue, Explanation
+from capsviz.explain.estimate import Estimate
 
 # Sidecar entity paths.
 EXPLAIN = "/explain"
@@ -30,24 +31,50 @@ def _f(x: float | None, digits: int = 2) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
 
+TABLE_LEGEND = (
+    "own: success from this chunk on under the policy's own sampling (S branches; 95% Wilson interval); method: "
+    "the recorded method decided again here; executed: the recorded chunk, then the recorded method (1 roll-out "
+    "when the method is deterministic); expected: a chunk sampled from the policy here, then the recorded method "
+    "(pooled over S); exp.regret: expected minus executed (ranks the pivotal window); best alternative / best "
+    "regret: the best of the alternatives tried (grows with S: one lucky roll-out gives 1); S2 forced: System 2 "
+    "forced open here; logp / rank: the executed chunk's log-probability and rank among the candidates; gate / "
+    "gamma / S2: the recorded gate, its threshold and whether System 2 ran"
+)
+
+
 def summary_table(x: Explanation) -> str:
-    """One line per chunk, the pivotal window marked ``<<``, and a closing line naming it."""
+    """One line per valued chunk, the pivotal window marked ``<<``, a closing line naming it and the legend."""
     outcome = "unknown" if x.success is None else ("success" if x.success else "failure")
+    greedy = x.method == "greedy"
     lines = [f"{x.source}: {x.task} seed {x.seed}, {x.method}, {outcome} after {x.steps} steps; "
-             f"{x.samples} samples per chunk, {len(x.chunks)} of {x.total_chunks} chunks probed by bisection, "
+             f"{x.samples} samples per chunk, own success at all {x.total_chunks} chunks, {len(x.chunks)} valued (the largest drops), "
              f"{x.branches} branches, {x.seconds:.1f} s",
-             f"{'chunk':>5} {'step':>4} {'own [95% CI]':>17} {'method':>6} {'executed':>8} {'best alternative':>26} "
-             f"{'regret':>6} {'S2 forced':>9} {'logp':>7} {'rank':>7} {'gate':>6} {'gamma':>6} {'S2':>3}"]  # fmt: skip
+             f"{'chunk':>5} {'step':>4} {'own [95% CI]':>17} {'method':>6} {'executed':>8} {'expected':>8} {'exp.regret':>10} "
+             f"{'best alternative':>26} {'best regret':>11} {'S2 forced':>9} {'logp':>7} {'rank':>7} {'gate':>6} {'gamma':>6} {'S2':>3}"]  # fmt: skip
     for i, c in enumerate(x.chunks):
         low, high = c.own.interval
         best = c.best
         mark = (" <<" if i == x.pivotal else "") + (" (located)" if i == x.located else "")
+        gate = f"{'greedy: no System 2':>21}" if greedy else f"{_f(c.gate_value, 3):>6} {_f(c.gamma, 3):>6} {'yes' if c.gate_fired else 'no':>3}"
         lines.append(f"{c.chunk:>5} {c.step:>4} {_f(c.own.p):>5} [{_f(low)}, {_f(high)}] {_f(c.method.p):>6} "
-                     f"{_f(c.executed.value.p):>8} {best.label[:19]:>19} {_f(best.value.p):>6} {_f(c.regret):>6} "
-                     f"{_f(c.system2.p):>9} {_f(c.executed.logp):>7} {f'{c.executed_rank}/{c.candidates}':>7} "
-                     f"{_f(c.gate_value, 3):>6} {_f(c.gamma, 3):>6} {'yes' if c.gate_fired else 'no':>3}{mark}")  # fmt: skip
+                     f"{_f(c.executed.value.p):>8} {_f(c.expected.p):>8} {_signed(c.expected_regret):>10} {best.label[:19]:>19} "
+                     f"{_f(best.value.p):>6} {_f(c.regret):>11} {_f(c.system2.p):>9} {_f(c.executed.logp):>7} "
+                     f"{f'{c.executed_rank}/{c.candidates}':>7} {gate}{mark}")  # fmt: skip
     lines.append(pivotal_sentence(x))
+    lines.append(f"columns: {TABLE_LEGEND}")
     return "\n".join(lines)
+
+
+def _signed(x: float) -> str:
+    return "-" if math.isnan(x) else f"{x:+.2f}"
+
+
+def _rollouts(value: Estimate) -> str:
+    """A value with what it rests on: its interval, or "1 roll-out" where an interval would carry no information."""
+    if value.trials == 1:
+        return f"{_f(value.p)} (1 roll-out)"
+    low, high = value.interval
+    return f"{_f(value.p)} [{_f(low)}, {_f(high)}] ({value.trials} roll-outs)"
 
 
 def pivotal_sentence(x: Explanation) -> str:
@@ -55,12 +82,13 @@ def pivotal_sentence(x: Explanation) -> str:
     c = x.pivotal_chunk
     if c is None:
         return "pivotal window: none (no alternative at any chunk did better than the executed chunk)"
-    fired = "fired" if c.gate_fired else "did not fire"
-    return (f"pivotal window: chunk {c.chunk} (step {c.step}): executed chunk success {_f(c.executed.value.p)}, best "
-            f"alternative ({c.best.label}) {_f(c.best.value.p)}, regret {_f(c.regret)}; executed log-prob "
-            f"{_f(c.executed.logp)} (rank {c.executed_rank} of {c.candidates}); gate {_f(c.gate_value, 3)} vs gamma "
-            f"{_f(c.gamma, 3)}: System 2 {fired}; System 2 forced there ({x.system2_method}): success {_f(c.system2.p)} "
-            f"against {_f(c.executed.value.p)}")  # fmt: skip
+    gate = ("greedy: no System 2" if x.method == "greedy"
+            else f"gate {_f(c.gate_value, 3)} vs gamma {_f(c.gamma, 3)}: System 2 {'fired' if c.gate_fired else 'did not fire'}")  # fmt: skip
+    return (f"pivotal window: chunk {c.chunk} (step {c.step}): executed chunk success {_rollouts(c.executed.value)}, a chunk "
+            f"sampled there {_rollouts(c.expected)}: expected regret {_signed(c.expected_regret)}; best alternative "
+            f"({c.best.label}) {_rollouts(c.best.value)}, best-of-{x.samples} regret {_f(c.regret)}; executed log-prob "
+            f"{_f(c.executed.logp)} (rank {c.executed_rank} of {c.candidates}); {gate}; System 2 forced there "
+            f"({x.system2_method}): success {_f(c.system2.p)} against {_f(c.executed.value.p)}")  # fmt: skip
 
 
 def _chunk_dict(c: ChunkValue) -> dict[str, Any]:
@@ -71,7 +99,8 @@ def _chunk_dict(c: ChunkValue) -> dict[str, Any]:
                      "candidates": c.candidates},
         "alternatives": [{"label": o.label, "value": o.value.as_dict(), "logp": o.logp} for o in c.options],
         "best": {"label": c.best.label, "value": c.best.value.as_dict()},
-        "regret": c.regret, "system2_forced": c.system2.as_dict(),
+        "regret": c.regret, "expected": c.expected.as_dict(), "expected_regret": c.expected_regret,
+        "system2_forced": c.system2.as_dict(),
     }  # fmt: skip
 
 
@@ -85,8 +114,9 @@ def as_json(x: Explanation) -> dict[str, Any]:
         "seconds": x.seconds, "total_chunks": x.total_chunks,
         "located": None if x.located is None else x.chunks[x.located].chunk,
         "pivotal": None if pivotal is None else {"chunk": pivotal.chunk, "step": pivotal.step, "regret": pivotal.regret,
-                                                 "sentence": pivotal_sentence(x)},
+                                                 "expected_regret": pivotal.expected_regret, "sentence": pivotal_sentence(x)},
         "chunks": [_chunk_dict(c) for c in x.chunks],
+        "profile": [{"chunk": k, "step": step, "own": own.as_dict()} for k, step, own in x.profile],
     }  # fmt: skip
     return _clean(doc)
 
@@ -111,12 +141,14 @@ def plot(x: Explanation, path: Path) -> Path:
     import numpy as np
 
     steps = np.array([c.step for c in x.chunks])
-    own = np.array([c.own.p for c in x.chunks])
-    band = np.array([c.own.interval for c in x.chunks])
+    profile = x.profile or [(c.chunk, c.step, c.own) for c in x.chunks]
+    profile_steps = np.array([step for _, step, _ in profile])
+    own = np.array([o.p for _, _, o in profile])
+    band = np.array([o.interval for _, _, o in profile]).reshape(-1, 2)
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(9, 6), sharex=True, height_ratios=[2, 1])
-    # only the probed chunks have values: points joined by lines, not steps held until the next chunk
-    top.fill_between(steps, band[:, 0], band[:, 1], alpha=0.2, color=palette.css(palette.EXPLAIN_OWN))
-    top.plot(steps, own, ".-", color=palette.css(palette.EXPLAIN_OWN), label="own sampling (95% CI)")
+    # values at chunk starts: points joined by lines, not steps held until the next chunk
+    top.fill_between(profile_steps, band[:, 0], band[:, 1], alpha=0.2, color=palette.css(palette.EXPLAIN_OWN))
+    top.plot(profile_steps, own, ".-", color=palette.css(palette.EXPLAIN_OWN), label="own sampling (95% CI)")
     top.plot(steps, [c.method.p for c in x.chunks], ".--", color=palette.css(palette.EXPLAIN_METHOD), label=f"recorded method ({x.method})")
     top.plot(steps, [c.executed.value.p for c in x.chunks], "o", color=palette.css(palette.EXPLAIN_EXECUTED), label="executed chunk")
     top.plot(steps, [c.best.value.p for c in x.chunks], "^", color=palette.css(palette.EXPLAIN_BEST), label="best alternative")
@@ -135,7 +167,7 @@ def plot(x: Explanation, path: Path) -> Path:
         top.annotate(f"pivotal: chunk {x.pivotal_chunk.chunk}", (x.pivotal_chunk.step, 1.0), color=palette.css(palette.EXPLAIN_PIVOTAL))
     top.legend(loc="upper right", fontsize=8)
     bottom.legend(loc="upper right", fontsize=8)
-    top.set_title(f"{x.task} seed {x.seed} ({x.method}): explain, {x.samples} samples per chunk, {len(x.chunks)} of {x.total_chunks} chunks probed")
+    top.set_title(f"{x.task} seed {x.seed} ({x.method}): explain, {x.samples} samples per chunk, {len(x.chunks)} of {x.total_chunks} chunks valued")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -26,10 +26,16 @@ def _f(x: Any, digits: int = 2) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
 
+def _signed(x: Any) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:+.2f}"
+
+
 def _p(estimate: dict[str, Any] | None) -> str:
     """``0.31 [0.17, 0.49]`` from an ``Estimate.as_dict``."""
     if not estimate or estimate.get("p") is None:
         return "-"
+    if estimate.get("trials") == 1:  # an interval of one roll-out carries no information
+        return f"{_f(estimate['p'])} (1 roll-out)"
     return f"{_f(estimate['p'])} [{_f(estimate.get('low'))}, {_f(estimate.get('high'))}]"
 
 
@@ -50,9 +56,11 @@ def pivotal_markdown(doc: dict[str, Any]) -> str:
     change = "-" if executed is None or forced is None else f"{forced - executed:+.2f}"
     return "  \n".join([
         f"**pivotal window: chunk {c['chunk']}** (step {c['step']})",
-        f"regret **{_f(c['regret'])}**: best alternative ({c['best']['label']}) {_p(c['best']['value'])} against the "
+        f"expected regret **{_signed(c.get('expected_regret'))}**: a chunk sampled there {_p(c.get('expected') or {})} against the "
         f"executed chunk's {_p(c['executed']['value'])}",
+        f"best of {doc.get('samples', '')} alternatives ({c['best']['label']}) {_p(c['best']['value'])}: regret {_f(c['regret'])}",
         f"executed chunk: log-prob {_f(c['executed']['logp'])}, rank {c['executed']['rank']} of {c['executed']['candidates']}",
+        "greedy: no System 2" if doc.get("method") == "greedy" else
         f"gate {_f(c['gate_value'], 3)} vs gamma {_f(c['gamma'], 3)}: System 2 **{'fired' if c['gate_fired'] else 'did not fire'}**",
         f"System 2 forced there ({doc.get('system2_method', '')}): success {_p(c['system2_forced'])}, {change} against executed",
         f"own success from here {_p(c['own'])}",
