@@ -3,7 +3,8 @@
 # and (pytest's --durations) the 15 slowest tests at the end.
 #   full  `make test`:      every test, one trial per fault (what .ci/run runs; budget 25 min alone on 2 cores)
 #   fast  `make test-fast`: no browser, demo, fault-injection, Ray, study or long statistical tests (budget 5 min)
-#   soak  `make soak`:      the fault tests with repeated trials (CAPSVIZ_FAULT_TRIALS, CAPSVIZ_RAY_FAULT_TRIALS)
+#   soak  `make soak`:      the fault tests under CPU load (CAPSVIZ_FAULT_LOAD=1: a busy loop on every core) with
+#                           repeated trials (CAPSVIZ_FAULT_TRIALS, CAPSVIZ_RAY_FAULT_TRIALS)
 set -uo pipefail
 tier=${1:?usage: run-tests.sh full|fast|soak [pytest args...]}
 shift
@@ -18,7 +19,7 @@ fi
 case "$tier" in
   full) "$py" -m pytest -q --durations=15 "$@" || status=1 ;;
   fast) "$py" -m pytest -q --durations=15 -m "not slow and not browser" "$@" || status=1 ;;
-  soak) CAPSVIZ_FAULT_TRIALS=${CAPSVIZ_FAULT_TRIALS:-5} CAPSVIZ_RAY_FAULT_TRIALS=${CAPSVIZ_RAY_FAULT_TRIALS:-3} \
+  soak) CAPSVIZ_FAULT_LOAD=1 CAPSVIZ_FAULT_TRIALS=${CAPSVIZ_FAULT_TRIALS:-5} CAPSVIZ_RAY_FAULT_TRIALS=${CAPSVIZ_RAY_FAULT_TRIALS:-3} \
           "$py" -m pytest -q -s --durations=15 tests/test_faults.py tests/test_ray_backend.py "$@" || status=1 ;;
   *) echo "run-tests.sh: unknown tier $tier (full, fast or soak)" >&2; exit 2 ;;
 esac

@@ -21,6 +21,10 @@ CHROMIUM_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "-
                  "--disable-background-networking", "--disable-component-update", "--no-first-run", "--disable-sync"]  # fmt: skip
 
 
+FAULT_LOAD = os.environ.get("CAPSVIZ_FAULT_LOAD", "0") not in ("", "0")
+"""``CAPSVIZ_FAULT_LOAD=1``: the fault trials run beside a busy loop on every core (``cpu_load``)."""
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that nobody listened on a moment ago."""
     with socket.socket() as sock:
@@ -61,8 +65,12 @@ def read_line_with(proc: subprocess.Popen, needle: str, timeout: float, seen: li
 
 @contextlib.contextmanager
 def cpu_load(nice: int = 0) -> Iterator[None]:
-    """A busy-loop process on every core for as long as the block runs (fault trials run under load), at
-    niceness ``nice``: the niceness of the processes under test, so that they compete on equal terms."""
+    """A busy-loop process on every core for as long as the block runs, at niceness ``nice``: the niceness of the
+    processes under test, so that they compete on equal terms. Only with ``FAULT_LOAD`` set (``make soak`` sets
+    it, with repeated trials); ``make test`` runs each fault trial once on the machine as it is."""
+    if not FAULT_LOAD:
+        yield
+        return
     spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=lambda: os.nice(nice))
                 for _ in range(os.cpu_count() or 2)]  # fmt: skip
     try:

@@ -4,7 +4,8 @@ Every command here is the installed console script in a fresh process with the d
 ``OMP_NUM_THREADS``, nothing the CLI does not set itself). A recording stores the settings its decisions
 were made with (torch threads, device, dtype, decision batch, versions: ``capsviz.runtime.determinism``);
 ``replay`` decides again with them by default, so a recording made with any ``--threads`` is reproduced bit
-for bit by a plain ``replay --verify``, and an override is said in one line.
+for bit by a plain ``replay --verify``, and an override is said in one line. (Every bundled task's recording
+replays bit for bit in-process too: ``tests/test_replay.py``.)
 """
 
 from __future__ import annotations
@@ -62,29 +63,15 @@ def test_the_readme_workflow_runs_end_to_end_in_fresh_processes(tmp_path: Path) 
 
 @pytest.mark.slow
 @pytest.mark.slow
-def test_a_recording_made_at_two_threads_is_reproduced_by_a_default_replay(tmp_path: Path) -> None:
+def test_a_recording_is_decided_again_with_its_own_thread_count_and_an_override_is_said_in_one_line(tmp_path: Path) -> None:
     ok(capsviz("record", "--task", "fork", "--episodes", "1", "--method", "caps_always", "--n-mcmc", "4", "--threads", "2",
                "--out", "run", "--quiet", "--no-lookahead", cwd=tmp_path))  # fmt: skip
+    # a default replay decides with the recorded 2 threads: bit for bit, nothing said
     replay = ok(capsviz("replay", "run/episode_0000.rrd", "--verify", cwd=tmp_path))
     assert "reproduced bit for bit" in replay.stdout and "within" not in replay.stdout, replay.stdout
     assert replay.stderr.strip() == "", replay.stderr
-
-
-@pytest.mark.slow
-@pytest.mark.slow
-def test_a_replay_at_other_threads_than_the_recording_says_so_in_one_line_and_compares_tokens_exactly(tmp_path: Path) -> None:
-    ok(capsviz("record", "--task", "fork", "--episodes", "1", "--method", "caps_always", "--n-mcmc", "4", "--out", "run",
-               "--quiet", "--no-lookahead", cwd=tmp_path))  # fmt: skip
-    replay = ok(capsviz("replay", "run/episode_0000.rrd", "--verify", "--threads", "2", cwd=tmp_path))
+    # at 1 thread the floats round differently: one line says so, the tokens are still compared exactly
+    replay = ok(capsviz("replay", "run/episode_0000.rrd", "--verify", "--threads", "1", cwd=tmp_path))
     assert replay.stderr.strip().splitlines() == [replay.stderr.strip()], replay.stderr
-    assert "deciding at 2 torch thread(s), the recording at 1" in replay.stderr
+    assert "deciding at 1 torch thread(s), the recording at 2" in replay.stderr
     assert "reproduced" in replay.stdout and "floats within" in replay.stdout, replay.stdout
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("task", ["fork", "sequential", "stack", "sort"])
-def test_a_fresh_recording_of_every_bundled_task_is_reproduced_bit_for_bit_by_a_default_replay(task: str, tmp_path: Path) -> None:
-    ok(capsviz("record", "--task", task, "--episodes", "1", "--seed", "3", "--gamma", "0.3", "--n-mcmc", "3", "--out", "run",
-               "--quiet", "--no-lookahead", cwd=tmp_path))  # fmt: skip
-    replay = ok(capsviz("replay", "run/episode_0000.rrd", "--verify", cwd=tmp_path))
-    assert "reproduced bit for bit" in replay.stdout and "within" not in replay.stdout, replay.stdout

@@ -1,7 +1,7 @@
 """Fault injection into ``capsviz record`` under CPU load: what the control loop finished is never lost.
 
-Every trial runs ``capsviz record`` (default recorder: a recording process beside the loop) while a
-busy-loop process spins on every core, injects one fault at a seeded random point, and then compares
+Every trial runs ``capsviz record`` (default recorder: a recording process beside the loop), with a
+busy-loop process on every core under ``make soak`` (``CAPSVIZ_FAULT_LOAD=1``), injects one fault at a seeded random point, and then compares
 what the loop did (its ``progress.log``) with what is on disk:
 
 - no episode the loop ended is lost: each one comes back, with its outcome and every step, from its
@@ -33,7 +33,7 @@ from helpers import cpu_load as busy_cores
 
 from capsviz.sinks.run_dir import read_progress
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]  # fault injection under CPU load: `make test` only
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]  # fault injection: `make test` once, `make soak` under load
 
 TRIALS = int(os.environ.get("CAPSVIZ_FAULT_TRIALS", "1"))
 SEED = int(os.environ.get("CAPSVIZ_FAULT_SEED", "0"))
@@ -46,7 +46,7 @@ STALL_SECONDS = 3.0
 
 @pytest.fixture(scope="module", autouse=True)
 def cpu_load() -> Iterator[None]:
-    """A busy-loop process on every core for as long as the module's trials run."""
+    """A busy-loop process on every core for as long as the module's trials run (``CAPSVIZ_FAULT_LOAD=1``)."""
     with busy_cores():
         yield
 

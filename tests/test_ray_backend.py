@@ -1,11 +1,11 @@
 """``--backend ray``: the same episodes as the local backend, and no episode lost, duplicated or half-listed
 when a worker or the driver dies, when the driver is interrupted, or when two drivers share a run directory.
 
-One local Ray instance serves the whole test session (``ray_address``; it takes 10-20 s to start here):
+One local Ray instance serves the whole module (``ray_address``; it takes 10-20 s to start here):
 two CPUs, a small object store, no dashboard, token authentication off. The drivers under fault run as
 real subprocesses (``python -m capsviz record|eval --backend ray --address ...``) joined to it; faults are
 injected when a condition on disk holds (a row written, a ``.partial`` open), never after a fixed time,
-while a busy loop spins on every core (``loaded``, as in ``tests/test_faults.py``);
+beside a busy loop on every core under ``make soak`` (``loaded``, ``CAPSVIZ_FAULT_LOAD=1``, as in ``tests/test_faults.py``);
 ``CAPSVIZ_RAY_FAULT_TRIALS=N`` repeats each fault N times, and each checked run prints one
 ``ray-fault-trial`` line (episodes, lost, duplicated, partial taken for complete; ``pytest -s``).
 """
@@ -50,9 +50,10 @@ DEADLINE = 900.0
 """Seconds a condition is waited for (a loaded 2-core machine starts a worker in 20-60 s)."""
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def ray_address(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """The address of the session's local Ray instance (this process is its first driver)."""
+    """The address of the module's local Ray instance (this process is its first driver; shut down after the
+    module, so that its servers do not share the cores with the rest of the suite)."""
     import ray
 
     os.environ.setdefault("RAY_AUTH_MODE", "disabled")

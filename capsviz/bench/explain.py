@@ -5,9 +5,10 @@ Records greedy fork episodes (seeds 0 .. --seeds - 1, and on until one failed) o
 timing each (after one untimed warm-up recording), then explains them from the files. Prints:
 explain of the first failed episode at ``--samples`` (seconds, and the ratio to recording it, target <= 30 s);
 then side by side the cost as S grows (same episode) and as the episode grows (same S, successful episodes
-too). Explain probes 1 + ceil(log2 T) of an episode's T chunks by bisection and runs every branch to the
-episode's end, so its cost should grow linearly in S and as T log T in length: the ratio to recording (which
-is linear in length) should then grow no faster than log2 T.
+too). Explain scans own success at every one of an episode's T chunks (S branches each, stepped together) and
+values the three chunks of largest drop, every branch running to the episode's end, so its cost grows linearly
+in S and as T^2 in steps simulated (in T decisions batched over every running branch); the last column divides
+the ratio to recording (linear in length) by log2 T, as it did for the bisection before, to show the growth.
 """
 
 from __future__ import annotations

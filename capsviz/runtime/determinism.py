@@ -50,8 +50,9 @@ class DecisionSettings:
         first = next(iter(params()), None) if callable(params) else None
         if first is not None:
             device, dtype = first.device.type, str(first.dtype).removeprefix("torch.")
-        return cls(threads=torch.get_num_threads(), device=device, dtype=dtype, batch=int(batch), torch=torch.__version__,
-                   mujoco=mujoco.__version__, numpy=np.__version__, capsviz=capsviz.__version__)  # fmt: skip
+        # plain str: torch.__version__ is a TorchVersion, which would import torch wherever the event is unpickled
+        return cls(threads=torch.get_num_threads(), device=device, dtype=dtype, batch=int(batch), torch=str(torch.__version__),
+                   mujoco=str(mujoco.__version__), numpy=str(np.__version__), capsviz=str(capsviz.__version__))  # fmt: skip
 
     def as_properties(self) -> dict[str, Any]:
         """The fields as ``capsviz`` recording-property entries (``PROPERTY_PREFIX`` + field name)."""
