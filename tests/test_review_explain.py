@@ -151,10 +151,10 @@ def test_the_explain_panel_shows_the_pivotal_window_figures_and_marks_it_in_the_
     assert doc is not None and doc["pivotal"] is not None
     row = next(c for c in doc["chunks"] if c["chunk"] == doc["pivotal"]["chunk"])
     text = panel.pivotal.content
-    for figure in (f"pivotal window: chunk {row['chunk']}", f"regret **{row['regret']:.2f}**",
+    assert doc["method"] == "greedy"  # no gate was applied: the panel says so rather than compare it with gamma
+    for figure in (f"pivotal window: chunk {row['chunk']}", f"expected regret **{row['expected_regret']:+.2f}**",
+                   f"regret {row['regret']:.2f}", "greedy: no System 2",
                    f"log-prob {row['executed']['logp']:.2f}, rank {row['executed']['rank']} of {row['executed']['candidates']}",
-                   f"gate {row['gate_value']:.3f} vs gamma {row['gamma']:.3f}",
-                   f"System 2 **{'fired' if row['gate_fired'] else 'did not fire'}**",
                    f"success {row['system2_forced']['p']:.2f} [{row['system2_forced']['low']:.2f}, {row['system2_forced']['high']:.2f}]"):  # fmt: skip
         assert figure in text, figure
     for c in doc["chunks"]:  # every probed chunk's success with its interval
