@@ -81,7 +81,7 @@ def pivotal_sentence(x: Explanation) -> str:
     """The pivotal window in one sentence."""
     c = x.pivotal_chunk
     if c is None:
-        return "pivotal window: none (no alternative at any chunk did better than the executed chunk)"
+        return "pivotal window: none (at no valued chunk did a chunk sampled from the policy do better, on average, than the executed chunk)"
     gate = ("greedy: no System 2" if x.method == "greedy"
             else f"gate {_f(c.gate_value, 3)} vs gamma {_f(c.gamma, 3)}: System 2 {'fired' if c.gate_fired else 'did not fire'}")  # fmt: skip
     return (f"pivotal window: chunk {c.chunk} (step {c.step}): executed chunk success {_rollouts(c.executed.value)}, a chunk "

@@ -1,7 +1,7 @@
 """``ExplainPanel``: an episode's explanation (``capsviz explain``'s JSON document) as a GUI panel, with a
 marker in the scene where the pivotal chunk was decided.
 
-The panel shows the success probability at every probed chunk with its 95 % interval (a plot and a table),
+The panel shows the success probability at every valued chunk with its 95 % interval (a plot and a table),
 and for the pivotal window its regret, the executed chunk's value, log-probability and rank, the gate against
 gamma, whether System 2 fired, and what System 2 forced there would have changed.
 """
@@ -51,7 +51,7 @@ def pivotal_markdown(doc: dict[str, Any]) -> str:
     """The pivotal window's figures, one per line."""
     c = pivotal_row(doc)
     if c is None:
-        return "**pivotal window: none**: no alternative at any probed chunk did better than the executed chunk"
+        return "**pivotal window: none**: at no valued chunk did a chunk sampled from the policy do better, on average, than the executed chunk"
     executed, forced = c["executed"]["value"].get("p"), c["system2_forced"].get("p")
     change = "-" if executed is None or forced is None else f"{forced - executed:+.2f}"
     return "  \n".join([
@@ -68,10 +68,10 @@ def pivotal_markdown(doc: dict[str, Any]) -> str:
 
 
 def chunks_markdown(doc: dict[str, Any]) -> str:
-    """One table row per probed chunk; the pivotal one in bold."""
+    """One table row per valued chunk; the pivotal one in bold."""
     pivot = (doc.get("pivotal") or {}).get("chunk")
     rows = [f"{doc.get('task', '')} seed {doc.get('seed', '')}, {doc.get('method', '')}: {len(doc.get('chunks', []))} of "
-            f"{doc.get('total_chunks') or len(doc.get('chunks', []))} chunks probed, S = {doc.get('samples', '')}", "",
+            f"{doc.get('total_chunks') or len(doc.get('chunks', []))} chunks valued, S = {doc.get('samples', '')}", "",
             "| chunk | step | own success [95% CI] | executed | best | regret | log p (rank) | gate / gamma | S2 |",
             "|---:|---:|:---|---:|---:|---:|---:|---:|:---:|"]  # fmt: skip
     for c in doc.get("chunks", []):
@@ -84,7 +84,7 @@ def chunks_markdown(doc: dict[str, Any]) -> str:
 
 
 def success_plot_data(doc: dict[str, Any]) -> tuple[np.ndarray, ...]:
-    """uPlot columns: step, own success, its low and high 95 % bounds, at each probed chunk (NaN as 0 trials)."""
+    """uPlot columns: step, own success, its low and high 95 % bounds, at each valued chunk (NaN as 0 trials)."""
     chunks = doc.get("chunks", [])
     value = lambda c, k: np.nan if c["own"].get(k) is None else float(c["own"][k])  # noqa: E731
     steps = np.array([float(c["step"]) for c in chunks], np.float64)
@@ -111,7 +111,7 @@ class ExplainPanel:
                 ),
                 scales={"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(range=(0.0, 1.0))},
                 legend=viser.uplot.Legend(show=True),
-                title="success probability at the probed chunks",
+                title="success probability at the valued chunks",
                 aspect=1.6,
                 visible=False,
             )
