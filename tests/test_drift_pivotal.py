@@ -47,6 +47,15 @@ def test_an_explanation_adds_a_pivotal_event_at_its_chunk_naming_regret_gate_and
     assert [e for e in events if e.kind != "pivotal"] == plain  # the progress and failure events are unchanged
 
 
+def test_the_pivotal_event_of_a_greedy_explanation_names_its_expected_regret_and_no_gate() -> None:
+    trace = _wall_crash()
+    explanation = _explanation(trace, 1) | {"method": "greedy"}
+    explanation["pivotal"] |= {"expected_regret": 0.25}
+    [pivotal] = [e for e in find_drift_events(trace, explanation=explanation) if e.kind == "pivotal"]
+    assert "chunk 1, expected regret +0.25, regret 0.75" in pivotal.cause
+    assert "greedy: no System 2" in pivotal.cause and "gamma" not in pivotal.cause
+
+
 def test_an_explanation_of_another_recording_or_without_a_pivotal_window_adds_nothing() -> None:
     trace = _wall_crash()
     trace.recording_id = "this-one"

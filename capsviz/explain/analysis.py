@@ -90,6 +90,8 @@ class ChunkValue:
     """Rank of the executed chunk's log-probability among the distinct candidate chunks (1 = most likely)."""
     candidates: int
     """Distinct candidate chunks ranked (executed, greedy, proposals, samples)."""
+    expected: Estimate
+    """Success of the chunks sampled from the policy here (T = 1), each followed by the recorded method, pooled."""
 
     @property
     def best(self) -> Option:
@@ -101,11 +103,6 @@ class ChunkValue:
     def regret(self) -> float:
         """Best-of-S regret: best alternative's success probability minus the executed chunk's, at least 0."""
         return max(0.0, self.best.value.p - self.executed.value.p)
-
-    @property
-    def expected(self) -> Estimate:
-        """Success of the chunks sampled from the policy here (T = 1), each followed by the recorded method, pooled."""
-        return _pool([o.value for o in self.options if o.label.startswith(("sample ", "sampled chunk"))])
 
     @property
     def expected_regret(self) -> float:
@@ -175,9 +172,9 @@ def explain_episode(
     scanned = run_branches(rec, policy, preset("sample"), scan, method="sample", batch_size=batch_size, pool=pool) if scan else []
     own = [_estimate([int(bool(e.success)) for e in scanned[pos * samples : (pos + 1) * samples]])  # no success signal: a failure
            for pos in range(len(recorded))]  # fmt: skip
-    outcome = float(bool(success))
-    located = locate_drop([o.p for o in own], outcome=outcome)
-    positions = largest_drops([o.p for o in own], outcome=outcome, count=VALUED_DROPS)
+    drops = _drops([o.p for o in own], float(bool(success)))
+    located = _largest(drops, 1)[0] if drops else None
+    positions = sorted(_largest(drops, VALUED_DROPS))
     chunks = [recorded[pos] for pos in positions]
     states = np.stack([rec.trace.steps[c.step].state for c in chunks]) if chunks else np.zeros((0, 0))  # [P, S] observations
 
@@ -224,20 +221,20 @@ def explain_episode(
         executed = Option("executed", est("executed"), logps[pos].of["executed"])
         options = [Option(label, est(label), logps[pos].of[label]) for label in distinct[pos]]
         sample_values = [est("sample", i) for i in range(samples)]
+        sampled_value = _pool(sample_values)
         if deterministic:
             options += [Option(f"sample {i}", v, logps[pos].of[f"sample {i}"]) for i, v in enumerate(sample_values)]
         else:
-            options.append(Option("sampled chunk (T=1)", _pool(sample_values)))
+            options.append(Option("sampled chunk (T=1)", sampled_value))
         forced_value = _pool([est("system2", i) for i in range(samples)])
         options.append(Option("System 2 forced", forced_value))
         method_value = executed.value if deterministic else est("method")
         ranked = sorted({round(v, 9) for v in logps[pos].distinct}, reverse=True)
         rank = 1 + sum(v > round(logps[pos].of["executed"], 9) for v in ranked)
         out.chunks.append(ChunkValue(c.chunk, c.step, c.gate_value, c.gamma, c.gate_fired, own[positions[pos]], method_value,
-                                     executed, options, forced_value, rank, len(ranked)))  # fmt: skip
+                                     executed, options, forced_value, rank, len(ranked), sampled_value))  # fmt: skip
     out.located = None if located is None else positions.index(located)
-    out.pivotal = pivotal_window(out.chunks, [own[pos].p for pos in positions], [_next_own(own, pos, outcome) for pos in positions],
-                                 located=out.located)  # fmt: skip
+    out.pivotal = pivotal_window(out.chunks, [drops[pos] for pos in positions], located=out.located)
     out.seconds = time.perf_counter() - start
     return out
 
@@ -251,37 +248,37 @@ def locate_drop(profile: Sequence[float], *, outcome: float) -> int | None:
     probability at chunk K, ``outcome`` is its value after the last chunk (the recorded outcome). The latest
     chunk on a tie; a NaN never wins; None without chunks."""
     drops = _drops(profile, outcome)
-    return None if not drops else max(range(len(drops)), key=lambda k: (drops[k], k))
+    return _largest(drops, 1)[0] if drops else None
 
 
 def largest_drops(profile: Sequence[float], *, outcome: float, count: int) -> list[int]:
     """The ``count`` chunks of largest drop (``locate_drop``'s first), in chunk order."""
-    drops = _drops(profile, outcome)
-    return sorted(sorted(range(len(drops)), key=lambda k: (drops[k], k), reverse=True)[:count])
+    return sorted(_largest(_drops(profile, outcome), count))
 
 
 def _drops(profile: Sequence[float], outcome: float) -> list[float]:
+    """own(K) - own(K + 1) at every chunk K, own after the last chunk being ``outcome``."""
     after = list(profile[1:]) + [outcome]
     return [_drop(before, a) for before, a in zip(profile, after)]
 
 
-def _next_own(own: list[Estimate], pos: int, outcome: float) -> float:
-    return own[pos + 1].p if pos + 1 < len(own) else outcome
+def _largest(drops: list[float], count: int) -> list[int]:
+    """The chunks of the ``count`` largest drops, largest first (the later chunk on a tie)."""
+    return sorted(range(len(drops)), key=lambda k: (drops[k], k), reverse=True)[:count]
 
 
 def _drop(before: float, after: float) -> float:
     return -math.inf if math.isnan(before) or math.isnan(after) else before - after
 
 
-def pivotal_window(chunks: list[ChunkValue], own: Sequence[float], after: Sequence[float], *, located: int | None = None) -> int | None:
+def pivotal_window(chunks: list[ChunkValue], drops: Sequence[float], *, located: int | None = None) -> int | None:
     """Index of the pivotal window among ``chunks`` (the valued chunks, in order; the module docstring's rule),
-    None without a positive expected regret. ``own`` / ``after``: own success at each and at the chunk after it
-    (the recorded outcome after the last); ``located``: index of the located chunk, first among ties."""
+    None without a positive expected regret. ``drops``: own's drop across each; ``located``: index of the
+    located chunk, first among ties."""
     regrets = [c.expected_regret for c in chunks]
     if not regrets or not any(r > 0 for r in regrets):
         return None
     top = max(r for r in regrets if not math.isnan(r))
-    drops = [_drop(o, a) for o, a in zip(own, after)]
     tied = [i for i, r in enumerate(regrets) if r >= top - 1e-12]
     return max(tied, key=lambda i: (i == located, drops[i], i))
 

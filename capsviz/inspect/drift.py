@@ -201,15 +201,19 @@ def pivotal_event(trace: EpisodeTrace, explanation: Mapping[str, Any], threshold
     if not positions:
         return None
     chunk = next((c for c in explanation.get("chunks", ()) if c.get("chunk") == pivot["chunk"]), None)
-    regret = pivot.get("regret")
-    text = f"chunk {pivot['chunk']}" + (f", regret {regret:.2f}" if regret is not None else "")
+    regret, expected = pivot.get("regret"), pivot.get("expected_regret")
+    text = f"chunk {pivot['chunk']}" + (f", expected regret {expected:+.2f}" if expected is not None else "")
+    text += f", regret {regret:.2f}" if regret is not None else ""
     if chunk is not None:
         best = chunk.get("best") or {}
         executed = ((chunk.get("executed") or {}).get("value") or {}).get("p")
         if executed is not None and best.get("value", {}).get("p") is not None:
             text += f" (executed chunk {executed:.2f} against {best.get('label')} {best['value']['p']:.2f})"
-        fired = "fired" if chunk.get("gate_fired") else "did not fire"
-        text += f"; gate {chunk['gate_value']:.3f} vs gamma {chunk['gamma']:.3f}: System 2 {fired}"
+        if explanation.get("method") == "greedy":  # no gate was applied: nothing to compare with gamma
+            text += "; greedy: no System 2"
+        else:
+            fired = "fired" if chunk.get("gate_fired") else "did not fire"
+            text += f"; gate {chunk['gate_value']:.3f} vs gamma {chunk['gamma']:.3f}: System 2 {fired}"
     advance, progress = advance_signal(trace)
     return replace(_event(trace, "pivotal", positions[0], positions[0], advance, progress, th), cause=text)
 
