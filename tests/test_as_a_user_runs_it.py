@@ -45,7 +45,7 @@ def test_the_readme_workflow_runs_end_to_end_in_fresh_processes(tmp_path: Path) 
     assert [e["success"] for e in results["per_episode"]] == [False], "seed 0 of fork fails greedily (a drift to explain)"
 
     summary = ok(capsviz("inspect", "run", "--summary", cwd=tmp_path)).stdout
-    assert "episode_0000" in summary or "ep 0" in summary or "seed 0" in summary, summary
+    assert summary.startswith("1 episode(s) of fork (greedy): success 0/1") and "run/episode_0000.rrd" in summary, summary
 
     replay = ok(capsviz("replay", "run/episode_0000.rrd", "--verify", cwd=tmp_path))
     assert "reproduced bit for bit" in replay.stdout and "decisions decided again" in replay.stdout, replay.stdout
@@ -58,7 +58,8 @@ def test_the_readme_workflow_runs_end_to_end_in_fresh_processes(tmp_path: Path) 
     assert [d.name for d in (tmp_path / "explain").glob("explain_*.json")] == ["explain_0000.json"]
 
     reviewed = ok(capsviz("inspect", "run", "--explanations", "explain", "--summary", cwd=tmp_path)).stdout
-    assert "pivotal" in reviewed.lower(), reviewed
+    # exit 0: the explanation matched its recording (one that matches none is refused with exit 2)
+    assert reviewed.startswith("1 episode(s) of fork (greedy)") and " pivotal)" in reviewed, reviewed
 
 
 @pytest.mark.slow
