@@ -5,6 +5,8 @@
 #   fast  `make test-fast`: no browser, demo, fault-injection, Ray, study or long statistical tests (budget 5 min)
 #   soak  `make soak`:      the fault tests under CPU load (CAPSVIZ_FAULT_LOAD=1: a busy loop on every core) with
 #                           repeated trials (CAPSVIZ_FAULT_TRIALS, CAPSVIZ_RAY_FAULT_TRIALS)
+#   Each tier runs on two pytest-xdist workers that take whole modules (module-scoped recordings and the Ray
+#   instance are made once), the modules with a slow or browser test first (tests/conftest.py).
 set -uo pipefail
 tier=${1:?usage: run-tests.sh full|fast|soak [pytest args...]}
 shift
@@ -16,9 +18,10 @@ if [ "$tier" != soak ]; then
   "$py" -m ruff format --check capsviz tests scripts app.py || status=1
   "$py" -m mypy || status=1
 fi
+parallel=(-n 2 --dist loadfile --no-loadscope-reorder)
 case "$tier" in
-  full) "$py" -m pytest -q --durations=15 "$@" || status=1 ;;
-  fast) "$py" -m pytest -q --durations=15 -m "not slow and not browser" "$@" || status=1 ;;
+  full) "$py" -m pytest -q "${parallel[@]}" --durations=15 "$@" || status=1 ;;
+  fast) "$py" -m pytest -q "${parallel[@]}" --durations=15 -m "not slow and not browser" "$@" || status=1 ;;
   soak) CAPSVIZ_FAULT_LOAD=1 CAPSVIZ_FAULT_TRIALS=${CAPSVIZ_FAULT_TRIALS:-5} CAPSVIZ_RAY_FAULT_TRIALS=${CAPSVIZ_RAY_FAULT_TRIALS:-3} \
           "$py" -m pytest -q -s --durations=15 tests/test_faults.py tests/test_ray_backend.py "$@" || status=1 ;;
   *) echo "run-tests.sh: unknown tier $tier (full, fast or soak)" >&2; exit 2 ;;

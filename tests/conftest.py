@@ -14,6 +14,14 @@ def demo_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return record_demos("fork", 20, tmp_path_factory.mktemp("demos") / "fork", seed=0, progress=False)
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The modules with a slow or browser test first, each module's tests kept together and in order: the tiers run
+    on two workers that take whole modules (``-n 2 --dist loadfile``), and a long module left for the end would
+    leave one of them idle while it runs."""
+    heavy = {item.path for item in items if item.get_closest_marker("slow") or item.get_closest_marker("browser")}
+    items.sort(key=lambda item: item.path not in heavy)
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_runtest_setup(item: pytest.Item) -> None:
     # The one chromium check of the suite: every browser test drives Debian's chromium (make test installs it).
