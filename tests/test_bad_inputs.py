@@ -113,6 +113,8 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("eval-alpha-nan", ["eval", "--task", "fork", "--alpha", "nan"]),
     ("eval-alpha-huge", ["eval", "--task", "fork", "--alpha", "1e308"]),
     ("eval-alpha-below-1", ["eval", "--task", "fork", "--alpha", "0.5"]),
+    ("eval-proposal-temp-word", ["eval", "--task", "fork", "--proposal-temp", "hot"]),
+    ("record-proposal-temp-zero", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--proposal-temp", "0"]),
     ("eval-gamma-nan", ["eval", "--task", "fork", "--gamma", "nan"]),
     ("eval-gamma-inf", ["eval", "--task", "fork", "--gamma", "inf"]),
     ("eval-n-mcmc-negative", ["eval", "--task", "fork", "--n-mcmc", "-1"]),

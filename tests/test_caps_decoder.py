@@ -427,6 +427,13 @@ def test_a_model_breaking_the_contract_gets_a_clear_error(fault: str, message: s
         decode_chunk(Broken(fault), torch.zeros(2), CapsConfig(gate="always"))
 
 
+def test_the_proposal_temperature_is_named_after_the_papers_two_readings() -> None:
+    assert CapsConfig(alpha=4.0).proposal_temperature == "1/alpha" and CapsConfig(alpha=4.0).temperature == 0.25  # the text
+    assert CapsConfig(alpha=4.0, proposal_temperature="alpha").temperature == 4.0  # Algorithm 1
+    assert CapsConfig(alpha=4.0, proposal_temperature=0.7).temperature == 0.7
+    assert CapsConfig(alpha=4.0, proposal_temperature="alpha").with_(alpha=2.0).temperature == 2.0  # a name follows alpha
+
+
 @pytest.mark.parametrize(
     ("fields", "message"),
     [
@@ -436,6 +443,8 @@ def test_a_model_breaking_the_contract_gets_a_clear_error(fault: str, message: s
         ({"gate": "entropy"}, "gate must be one of"),
         ({"method": "beam"}, "method must be one of"),
         ({"proposal_temperature": 0.0}, "proposal_temperature"),
+        ({"proposal_temperature": "alpha/2"}, r"proposal_temperature must be '1/alpha' or 'alpha' or a finite number > 0 \(got 'alpha/2'\)"),
+        ({"proposal_temperature": None}, "proposal_temperature"),
         ({"cut_probs": (0.5, 0.6)}, "cut_probs"),
         ({"gate_rate": 2.0}, "gate_rate"),
         ({"prefetch": 0}, "prefetch"),

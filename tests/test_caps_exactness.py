@@ -56,6 +56,29 @@ def test_the_same_check_catches_a_sampler_without_the_hastings_term(monkeypatch:
     assert tv(empirical, model.power_distribution(alpha)) > 0.1
 
 
+@pytest.mark.parametrize("alpha", sweep([2.0, 4.0]))
+@pytest.mark.parametrize(("vocab", "length", "table_seed"), sweep([(3, 3, 0), (4, 2, 1)]))
+def test_algorithm_1s_exploring_proposal_keeps_the_chain_exact(alpha: float, vocab: int, length: int, table_seed: int) -> None:
+    """The paper's Algorithm 1 resamples "with high temperature" (T = alpha, q ∝ p^(1/alpha)): another
+    kernel, the same target, since the Hastings ratio uses q at the temperature the suffix was drawn at."""
+    model = TabularTokenModel.random(vocab, length, torch.Generator().manual_seed(table_seed))
+    config = CapsConfig(alpha=alpha, gate="always", proposal_temperature="alpha")
+    assert config.temperature == alpha
+    assert tv(chain_histogram(model, config, seed=table_seed), model.power_distribution(alpha)) < 0.02
+
+
+@pytest.mark.parametrize(("drawn_at", "ratio_at"), [("alpha", "1/alpha"), ("1/alpha", "alpha")])
+def test_the_same_check_catches_a_ratio_at_another_temperature_than_the_draws(monkeypatch: pytest.MonkeyPatch, drawn_at: str, ratio_at: str) -> None:
+    """The suffixes drawn at one reading of the paper, the Hastings ratio's q at the other: not p^alpha."""
+    alpha = 4.0
+    model = TabularTokenModel.random(3, 3, torch.Generator().manual_seed(0))
+    config = CapsConfig(alpha=alpha, gate="always", proposal_temperature=ratio_at)
+    rescale = config.temperature / CapsConfig(alpha=alpha, proposal_temperature=drawn_at).temperature
+    draw = mh_module.rng.sample_categorical  # called with log p / T at the ratio's T: rescaled to the draw's
+    monkeypatch.setattr(mh_module.rng, "sample_categorical", lambda logits, u: draw(logits * rescale, u))
+    assert tv(chain_histogram(model, config, seed=0), model.power_distribution(alpha)) > 0.1
+
+
 @pytest.mark.slow
 def test_a_non_uniform_cut_distribution_keeps_the_chain_exact() -> None:
     model = TabularTokenModel.random(3, 3, torch.Generator().manual_seed(3))
@@ -172,6 +195,14 @@ def test_long_chains_match_the_power_distribution_over_variable_length_chunks(vo
     model = stop_model(vocab, length, table_seed, stop)
     empirical = chain_histogram(model, CapsConfig(alpha=alpha, gate="always"), seed=table_seed)
     assert tv(empirical, model.power_distribution(alpha)) < 0.02
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("vocab", "length", "table_seed", "stop", "alpha"), [(3, 3, 1, 0, 2.0), (2, 5, 3, 1, 4.0)])
+def test_algorithm_1s_exploring_proposal_keeps_variable_length_chains_exact(vocab: int, length: int, table_seed: int, stop: int, alpha: float) -> None:
+    model = stop_model(vocab, length, table_seed, stop)
+    config = CapsConfig(alpha=alpha, gate="always", proposal_temperature="alpha")
+    assert tv(chain_histogram(model, config, seed=table_seed), model.power_distribution(alpha)) < 0.02
 
 
 @pytest.mark.slow

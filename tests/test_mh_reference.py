@@ -55,6 +55,8 @@ CONFIGS = [
     CapsConfig(alpha=2.0, gate="always", n_mcmc=6, proposal_temperature=1.0),
     CapsConfig(alpha=2.0, gate="always", n_mcmc=9, prefetch=3, prefetch_depth=2),
     CapsConfig(alpha=2.0, gate="always", n_mcmc=8, use_prefix_cache=False),
+    CapsConfig(alpha=3.0, gate="always", n_mcmc=8, proposal_temperature="alpha"),  # the paper's Algorithm 1
+    CapsConfig(alpha=3.0, gate="always", n_mcmc=8, proposal_temperature="alpha", use_prefix_cache=False),
 ]
 
 
@@ -114,11 +116,13 @@ VARIABLE_CONFIGS = [
     CapsConfig(alpha=3.0, gate="always", n_mcmc=6, cut_probs=(0.5, 0.3, 0.1, 0.1)),
     CapsConfig(alpha=2.0, gate="always", n_mcmc=9, prefetch=3, prefetch_depth=2),
     CapsConfig(alpha=2.0, gate="always", n_mcmc=8, use_prefix_cache=False),
+    CapsConfig(alpha=3.0, gate="always", n_mcmc=8, proposal_temperature="alpha"),
+    CapsConfig(alpha=3.0, gate="always", n_mcmc=8, proposal_temperature="alpha", use_prefix_cache=False),
 ]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("config", VARIABLE_CONFIGS, ids=lambda c: f"a{c.alpha}-n{c.n_mcmc}-cut{c.cut_probs is not None}-pf{c.prefetch}-cache{c.use_prefix_cache}")
+@pytest.mark.parametrize("config", VARIABLE_CONFIGS, ids=lambda c: f"a{c.alpha}-n{c.n_mcmc}-cut{c.cut_probs is not None}-T{c.proposal_temperature}-pf{c.prefetch}-cache{c.use_prefix_cache}")
 @pytest.mark.parametrize(("table_seed", "vocab", "stop"), sweep([(0, 3, 2), (1, 5, 0)]))
 def test_variable_length_chains_make_the_reference_chains_choices(config: CapsConfig, table_seed: int, vocab: int, stop: int) -> None:
     model = TabularTokenModel.random(vocab, 4, torch.Generator().manual_seed(table_seed), stop_token=stop)

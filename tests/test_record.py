@@ -170,6 +170,24 @@ def test_the_results_file_is_the_table_as_json_at_every_rewrite(run_dir: Path, t
     assert json.loads((empty / "results.json").read_text())["per_episode"] == []
 
 
+def test_the_proposal_temperature_is_a_run_option_recorded_in_every_file_and_replayed_with_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from rerun.chunk import RrdReader
+
+    from capsviz.cli import main
+
+    out = tmp_path / "algorithm1"
+    assert main(["record", "--task", TASK, "--method", "caps_always", "--n-mcmc", "3", "--episodes", "1", "--proposal-temp", "alpha",
+                 "--out", str(out), "--quiet"]) == 0  # fmt: skip
+    results = json.loads((out / "results.json").read_text())
+    assert results["info"]["config"]["proposal_temperature"] == "alpha"
+    file = out / results["per_episode"][0]["file"]
+    props = table(RrdReader(str(file)).store().stream().collect(), None, ["/__properties/**"])
+    assert json.loads(props["property:capsviz:config"][0][0])["proposal_temperature"] == "alpha"
+    capsys.readouterr()
+    assert main(["replay", str(file), "--verify"]) == 0  # decided again at the recorded temperature
+    assert "reproduced bit for bit" in capsys.readouterr().out
+
+
 def test_files_verify(run_dir: Path) -> None:
     files = sorted(run_dir.glob("episode_*.rrd"))
     assert len(files) == 2

@@ -68,6 +68,23 @@ def test_a_small_study_writes_its_report_and_says_what_reproduces(tmp_path: Path
     assert "## What reproduces" in (out / "report.md").read_text()
 
 
+def test_the_proposal_study_runs_both_readings_of_the_paper_against_alpha_and_behind_the_gate(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "report"
+    assert main(["study", "--task", "fork", "--out", str(out), "--episodes", "2", "--n-mcmc", "2", "--studies", "proposal"]) == 0
+    assert {p.name for p in out.iterdir()} == {"report.md", "study.json", "proposal.png"}
+    (study,) = json.loads((out / "study.json").read_text())["studies"]
+    temperatures = {r["method"]: r["config"].get("proposal_temperature") for r in study["results"]}
+    for t in ("1/alpha", "alpha"):
+        assert all(temperatures[f"T={t} alpha={a}"] == t for a in (2, 3, 5, 10))
+        assert temperatures[f"caps T={t}"] == t
+    claims = {v["claim"]: v for v in study["verdicts"]}
+    assert {"MH acceptance falls as alpha grows (T = 1/alpha)", "MH acceptance falls as alpha grows (T = alpha)"} <= set(claims)
+    source = claims["the paper's acceptance figures come from its Algorithm 1 (T = alpha), not its text (T = 1/alpha)"]
+    assert "T = 1/alpha" in source["evidence"] and "T = alpha" in source["evidence"]
+    assert "gated CAPS: Algorithm 1's proposal beats the text's" in claims
+    assert "## What reproduces" in (out / "report.md").read_text()
+
+
 def test_an_existing_report_is_kept_unless_overwrite_is_given(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     (tmp_path / "report.md").write_text("earlier results\n")
     assert main(["study", "--task", "fork", "--out", str(tmp_path), "--episodes", "3"]) == 2

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from capsviz.caps import PRESETS, CapsConfig, calibrate_gamma, preset
-from capsviz.caps.config import PAPER_METHODS, GateMetric
+from capsviz.caps.config import PAPER_METHODS, GateMetric, ProposalTemperature
 from capsviz.caps.gate_metrics import THRESHOLDED_GATES
 from capsviz.runtime import EpisodeEnded, run_episodes
 from capsviz.runtime.events import ChunkDecided
@@ -59,13 +59,17 @@ class MethodResult:
         return self.successes / self.episodes if self.episodes else math.nan
 
 
-def method_config(name: str, n_mcmc: int, alpha: float, gamma: float, gate: GateMetric | None = None) -> CapsConfig:
+def method_config(name: str, n_mcmc: int, alpha: float, gamma: float, gate: GateMetric | None = None,
+                  proposal_temperature: ProposalTemperature | None = None) -> CapsConfig:  # fmt: skip
     """The preset ``name`` with the run's N and gamma; its alpha where it samples p^alpha and does not fix
-    alpha (mh_alpha1 keeps 1), and ``gate`` where it gates on one (the others fix theirs)."""
+    alpha (mh_alpha1 keeps 1), ``gate`` where it gates on one (the others fix theirs), and the proposal
+    temperature where it resamples suffixes (MH and SMC; None: the preset's)."""
     fixed = PRESETS[name]
     overrides: dict[str, object] = {"n_mcmc": n_mcmc, "gamma": gamma}
     if fixed.get("method") in ("caps", "smc") and "alpha" not in fixed:
         overrides["alpha"] = alpha
+    if fixed.get("method") in ("caps", "smc") and proposal_temperature is not None:
+        overrides["proposal_temperature"] = proposal_temperature
     if gate is not None and "gate" not in fixed and fixed.get("method") != "greedy":
         overrides["gate"] = gate
     return preset(name, **overrides)
@@ -125,6 +129,7 @@ def evaluate(
     alpha: float = 2.0,
     gamma: float | None = None,
     gate: GateMetric | None = None,
+    proposal_temperature: ProposalTemperature | None = None,
     target_rate: float = TARGET_RATE,
     calibration_episodes: int = CALIBRATION_EPISODES,
     seed: int = 0,
@@ -149,7 +154,7 @@ def evaluate(
         raise ValueError(f"evaluate needs at least one episode (got {episodes})")
     if gamma is None:
         gamma, _ = calibrate(task, policy, calibration_episodes, target_rate, gate or "mean_entropy", scene=scene)
-    configs = {name: method_config(name, n_mcmc, alpha, gamma, gate) for name in methods}
+    configs = {name: method_config(name, n_mcmc, alpha, gamma, gate, proposal_temperature) for name in methods}
     results, per_method = (run_configs or evaluate_configs)(task, policy, configs, episodes, seed=seed, batch_size=batch_size,
                                                             progress=progress, scene=scene)  # fmt: skip
     return results, gamma, per_method

@@ -136,10 +136,10 @@ class LiveSession:
             return self.config
 
     def set_method(self, method: str) -> CapsConfig:
-        """Switch to a method preset, keeping N; a preset gated on a threshold gets the gamma calibrated for
+        """Switch to a method preset, keeping N and the proposal temperature; a preset gated on a threshold gets the gamma calibrated for
         its gate metric (as ``record`` and ``live`` calibrate it when no ``--gamma`` is given), others keep gamma."""
         with self.lock:
-            config = preset(method, gamma=self.config.gamma, n_mcmc=self.config.n_mcmc)
+            config = preset(method, gamma=self.config.gamma, n_mcmc=self.config.n_mcmc, proposal_temperature=self.config.proposal_temperature)
             self.calibration_note = ""
             config = self._with_gamma_for_gate(config)
             self._use(config, method)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,7 @@ from capsviz.apps.evaluate import (
     wilson_interval,
 )
 from capsviz.caps import CapsConfig, calibrate_gamma, preset
-from capsviz.caps.config import GateMetric
+from capsviz.caps.config import GateMetric, ProposalTemperature
 from capsviz.caps.gate_metrics import THRESHOLDED_GATES
 from capsviz.runtime import EpisodeEnded
 
@@ -221,9 +221,51 @@ def threshold_sweep(ctx: StudyContext) -> Study:
     return study
 
 
+PROPOSALS: tuple[ProposalTemperature, ...] = ("1/alpha", "alpha")
+"""The paper's two proposals: its Method section's temperature 1/alpha and its Algorithm 1's high temperature."""
+
+
+def proposal_sweep(ctx: StudyContext) -> Study:
+    """Both readings of the paper's proposal against alpha (always-on CAPS) and behind the gate: which one gives
+    the paper's acceptance figures, and which one works better here."""
+    gamma = ctx.gamma("mean_entropy", TARGET_RATE)
+    configs: dict[str, CapsConfig] = {}
+    for t in PROPOSALS:
+        configs |= {f"T={t} alpha={a:g}": preset("caps_always", n_mcmc=ctx.n_mcmc, alpha=a, proposal_temperature=t) for a in ALPHAS[1:]}
+        configs[f"caps T={t}"] = preset("caps", n_mcmc=ctx.n_mcmc, alpha=ctx.alpha, gamma=gamma, proposal_temperature=t)
+    study = ctx.run("proposal", f"The paper's two proposals (T = 1/alpha: its text; T = alpha: its Algorithm 1), N = {ctx.n_mcmc}",
+                    configs, {f"T={t} alpha={a:g}": a for t in PROPOSALS for a in ALPHAS[1:]})  # fmt: skip
+    alphas = ALPHAS[1:]
+    paper = [PAPER_ACCEPTANCE[a] for a in alphas]
+    gaps = {}
+    for t in PROPOSALS:
+        rates = [study.result(f"T={t} alpha={a:g}").acceptance for a in alphas]
+        changed = [study.result(f"T={t} alpha={a:g}").changed_chunk_rate for a in alphas]
+        gaps[t] = sum(abs(r - q) for r, q in zip(rates, paper)) / len(alphas)
+        falling = all(x >= y for x, y in zip(rates, rates[1:]))
+        study.verdicts.append(Verdict(
+            f"MH acceptance falls as alpha grows (T = {t})", "reproduces" if falling else "does not reproduce",
+            f"acceptance at alpha {', '.join(f'{a:g}' for a in alphas)}: {', '.join(f'{r:.0%}' for r in rates)} (paper: "
+            f"{', '.join(f'{q:.0%}' for q in paper)}); chunks changed {', '.join(f'{c:.0%}' for c in changed)}"))  # fmt: skip
+    closer = min(PROPOSALS, key=lambda t: gaps[t])
+    study.verdicts.append(Verdict(
+        "the paper's acceptance figures come from its Algorithm 1 (T = alpha), not its text (T = 1/alpha)",
+        "reproduces" if closer == "alpha" else "does not reproduce",
+        f"mean distance to the paper's acceptance over alpha {', '.join(f'{a:g}' for a in alphas)}: "
+        + ", ".join(f"T = {t} {gaps[t]:.0%}" for t in PROPOSALS)))  # fmt: skip
+    study.verdicts.append(compare(study, f"T=alpha alpha={ctx.alpha:g}", f"T=1/alpha alpha={ctx.alpha:g}",
+                                  f"always-on CAPS at alpha = {ctx.alpha:g}: Algorithm 1's proposal beats the text's"))  # fmt: skip
+    gated = compare(study, "caps T=alpha", "caps T=1/alpha", "gated CAPS: Algorithm 1's proposal beats the text's")
+    study.verdicts.append(replace(gated, evidence=f"{gated.evidence}; cost {study.cost('caps T=alpha'):.2f}x and "
+                                  f"{study.cost('caps T=1/alpha'):.2f}x greedy at {study.result('caps T=alpha').trigger_rate:.0%} "
+                                  f"and {study.result('caps T=1/alpha').trigger_rate:.0%} trigger rate"))  # fmt: skip
+    return study
+
+
 STUDIES: dict[str, Callable[[StudyContext], Study]] = {
     "ablation": ablation,
     "alpha": alpha_sweep,
+    "proposal": proposal_sweep,
     "n": n_sweep,
     "metric": metric_sweep,
     "threshold": threshold_sweep,

@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 
 from capsviz import palette
-from capsviz.apps.study import Study, StudyContext, study_document
+from capsviz.apps.study import PROPOSALS, Study, StudyContext, study_document
 
 
 def write_report(out: Path, ctx: StudyContext, studies: list[Study], seconds: float, pending: tuple[str, ...] = ()) -> list[Path]:
@@ -62,7 +62,22 @@ def _plot(path: Path, ctx: StudyContext, study: Study) -> Path:
     fig, ax = plt.subplots(figsize=(7, 3.6), dpi=110)
     arms = [r for r in study.results if r.method != "greedy"] if study.parameter else study.results
     greedy = study.result("greedy")
-    if study.parameter:  # a sweep: success against the swept value, greedy as a band
+    if study.name == "proposal":  # both proposals against alpha: success, and acceptance on the second axis
+        twin = ax.twinx()
+        for t, marker in zip(PROPOSALS, "os"):
+            swept = [r for r in study.results if r.method in study.parameter and r.method.startswith(f"T={t} ")]
+            xs = [study.parameter[r.method] for r in swept]
+            ys = [r.success_rate for r in swept]
+            err = [[y - r.ci_low for y, r in zip(ys, swept)], [r.ci_high - y for y, r in zip(ys, swept)]]
+            ax.errorbar(xs, ys, yerr=err, marker=marker, capsize=3, label=f"success, T = {t}")
+            twin.plot(xs, [r.acceptance for r in swept], marker=marker, linestyle="--", color=palette.css(palette.STUDY_SECOND_AXIS),
+                      label=f"acceptance, T = {t}")  # fmt: skip
+        ax.axhspan(greedy.ci_low, greedy.ci_high, color=palette.css(palette.STUDY_GREEDY_BAND), label=f"greedy {greedy.success_rate:.0%}")
+        ax.set_xlabel("alpha (always-on CAPS)")
+        twin.set_ylabel("acceptance")
+        twin.set_ylim(0, 1.05)
+        twin.legend(loc="lower right", fontsize=8)
+    elif study.parameter:  # a sweep: success against the swept value, greedy as a band
         xs = [study.parameter[r.method] for r in arms]
         ys = [r.success_rate for r in arms]
         err = [[y - r.ci_low for y, r in zip(ys, arms)], [r.ci_high - y for y, r in zip(ys, arms)]]
@@ -86,7 +101,7 @@ def _plot(path: Path, ctx: StudyContext, study: Study) -> Path:
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success")
     ax.set_title(f"{ctx.task}: {study.title}", fontsize=9)
-    ax.legend(loc="upper left", fontsize=8) if study.parameter else None
+    ax.legend(loc="upper left", fontsize=8) if study.parameter else None  # the proposal study has one too
     fig.tight_layout()
     tmp = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(tmp)

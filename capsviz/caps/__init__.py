@@ -13,7 +13,7 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from capsviz.caps.config import GATE_METRICS, METHODS, PRESETS, CapsConfig, GateMetric, Method, preset
+    from capsviz.caps.config import GATE_METRICS, METHODS, PRESETS, PROPOSAL_TEMPERATURES, CapsConfig, GateMetric, Method, ProposalTemperature, preset
     from capsviz.caps.decision import ChunkDecision, Diagnostics, System2Trace
     from capsviz.caps.decoder import decode_chunk
     from capsviz.caps.errors import CapsInputError
@@ -26,7 +26,7 @@ if TYPE_CHECKING:
 
 # public name -> the module under capsviz.caps that defines it
 _MODULE_OF: dict[str, str] = {
-    **dict.fromkeys(("GATE_METRICS", "METHODS", "PRESETS", "CapsConfig", "GateMetric", "Method", "preset"), "config"),
+    **dict.fromkeys(("GATE_METRICS", "METHODS", "PRESETS", "PROPOSAL_TEMPERATURES", "CapsConfig", "GateMetric", "Method", "ProposalTemperature", "preset"), "config"),
     **dict.fromkeys(("ChunkDecision", "Diagnostics", "System2Trace"), "decision"),
     "decode_chunk": "decoder",
     "CapsInputError": "errors",

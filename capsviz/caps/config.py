@@ -21,6 +21,15 @@ holds each one's value and rule; the names here are the same, for type checkers)
 - ``always`` / ``never``: fire on every / no chunk (the gate value reported is then ``mean_entropy``).
 """
 
+ProposalTemperature = Literal["1/alpha", "alpha"] | float
+"""System 2's resampling temperature: a name that follows ``alpha``, or a number (``CapsConfig.proposal_temperature``)."""
+
+PROPOSAL_TEMPERATURES: dict[str, str] = {
+    "1/alpha": "the paper's Method section: the suffix resampled at temperature 1/alpha, q ∝ p^alpha (sharp)",
+    "alpha": "the paper's Algorithm 1: resampled 'with high temperature', q ∝ p^(1/alpha) (exploring)",
+}
+"""The two readings of the paper's proposal by name (the paper states both; ``docs/system2-samplers.md``)."""
+
 Method = Literal["caps", "smc", "greedy", "sample", "best_of_n"]
 """What runs when the gate fires (System 2):
 
@@ -65,8 +74,10 @@ class CapsConfig:
     """Gate threshold, in the gate metric's units (nats for entropies, a probability for ``min_prob``)."""
     gate_rate: float = 0.2
     """Trigger probability of the ``random`` gate, in [0, 1]."""
-    proposal_temperature: float | None = None
-    """Temperature of the MH suffix resampling; ``None`` means ``1 / alpha`` (the paper's proposal)."""
+    proposal_temperature: ProposalTemperature = "1/alpha"
+    """Temperature T at which System 2 resamples a suffix (MH proposals, SMC particles): ``"1/alpha"`` (the
+    paper's Method section; q ∝ p^alpha), ``"alpha"`` (its Algorithm 1, "resample with high temperature";
+    q ∝ p^(1/alpha)) or a number > 0. Every value keeps MH exact: the Hastings ratio uses q at the same T."""
     cut_probs: tuple[float, ...] | None = None
     """Distribution of the MH cut index over [0, L); ``None`` is uniform. Must have L entries summing to 1.
     Any state-independent choice keeps MH exact, because it cancels in the Hastings ratio."""
@@ -96,8 +107,9 @@ class CapsConfig:
         if not (_is_number(self.gate_rate) and 0.0 <= self.gate_rate <= 1.0):
             raise CapsInputError(f"CapsConfig.gate_rate must be a number in [0, 1] (got {self.gate_rate!r})")
         t = self.proposal_temperature
-        if t is not None and not (_is_number(t) and t > 0):
-            raise CapsInputError(f"CapsConfig.proposal_temperature must be a finite number > 0 or None (got {t!r})")
+        if not (t in PROPOSAL_TEMPERATURES if isinstance(t, str) else _is_number(t) and t > 0):
+            raise CapsInputError(f"CapsConfig.proposal_temperature must be {' or '.join(map(repr, PROPOSAL_TEMPERATURES))} "
+                                 f"or a finite number > 0 (got {t!r})")  # fmt: skip
         if self.cut_probs is not None:
             probs = self.cut_probs
             if (isinstance(probs, (str, bytes)) or not hasattr(probs, "__iter__") or not (probs := tuple(probs))
@@ -115,8 +127,9 @@ class CapsConfig:
 
     @property
     def temperature(self) -> float:
-        """The MH proposal temperature actually used (``proposal_temperature`` or ``1 / alpha``)."""
-        return self.proposal_temperature if self.proposal_temperature is not None else 1.0 / self.alpha
+        """The proposal temperature T as a number (``proposal_temperature`` with its name resolved at ``alpha``)."""
+        t = self.proposal_temperature
+        return 1.0 / self.alpha if t == "1/alpha" else self.alpha if t == "alpha" else float(t)
 
     def with_(self, **changes: Any) -> CapsConfig:
         """A copy with some fields changed (validated again)."""
@@ -151,4 +164,4 @@ def preset(name: str, **overrides: Any) -> CapsConfig:
     return CapsConfig(**fields)
 
 
-__all__ = ["CapsConfig", "GateMetric", "Method", "GATE_METRICS", "MAX_ALPHA", "METHODS", "PAPER_METHODS", "PRESETS", "preset"]
+__all__ = ["CapsConfig", "GateMetric", "Method", "PROPOSAL_TEMPERATURES", "ProposalTemperature", "GATE_METRICS", "MAX_ALPHA", "METHODS", "PAPER_METHODS", "PRESETS", "preset"]

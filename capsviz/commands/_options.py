@@ -85,6 +85,10 @@ def add_run_options(
     a_default = f"default {alpha_default:g}" if alpha_default is not None else "default: the preset's"
     parser.add_argument("--alpha", type=float, default=alpha_default,
                         help=f"sharpening exponent of p^alpha, 1 to {MAX_ALPHA:g} ({a_default}; mh_alpha1 keeps 1)")  # fmt: skip
+    parser.add_argument("--proposal-temp", type=proposal_temperature, default=None, metavar="T",
+                        help="temperature System 2 resamples a suffix at: 1/alpha (the paper's text; q ∝ p^alpha, sharp), alpha "
+                             "(its Algorithm 1; q ∝ p^(1/alpha), exploring) or a number > 0; exact for every T "
+                             "(default: the preset's, 1/alpha)")  # fmt: skip
     parser.add_argument("--gamma", type=float, default=None, help=f"gate threshold (default: {CALIBRATION_HELP})")
     parser.add_argument("--gate", default=None, metavar="GATE",
                         help=f"gate metric of gated caps: {', '.join(GATE_METRICS)} (default: the preset's, mean_entropy)")  # fmt: skip
@@ -332,12 +336,26 @@ def check_viewer_url(url: str, flag: str = "--connect") -> None:
         raise OptionError(f"no Rerun viewer answers at {url}; start one ('rerun') or pass its URL to {flag}")
 
 
+def proposal_temperature(text: str) -> str | float:
+    """``--proposal-temp``: ``1/alpha``, ``alpha`` or a finite number > 0 (argparse names the flag in its error)."""
+    if text in ("1/alpha", "alpha"):
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not 1/alpha, alpha or a number > 0")
+    return value
+
+
 def build_config(args: argparse.Namespace, method: str):  # -> CapsConfig
     """The method preset with the run options the user gave (N, alpha, gamma, gate); raises ``OptionError``."""
     from capsviz.caps import CapsInputError, preset
 
-    overrides = {k: v for k, v in {"n_mcmc": args.n_mcmc, "alpha": args.alpha, "gamma": args.gamma, "gate": args.gate}.items()
-                 if v is not None}  # fmt: skip
+    given = {"n_mcmc": args.n_mcmc, "alpha": args.alpha, "gamma": args.gamma, "gate": args.gate,
+             "proposal_temperature": getattr(args, "proposal_temp", None)}  # fmt: skip
+    overrides = {k: v for k, v in given.items() if v is not None}
     try:
         return preset(method, **overrides)
     except CapsInputError as exc:

@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
         failed, refused, interrupted = (), (), ()
     try:
         results, gamma, episodes = evaluate(args.task, policy, methods, args.episodes, n_mcmc=args.n_mcmc, alpha=args.alpha,
-                                            gamma=args.gamma, gate=args.gate, target_rate=args.trigger_rate, seed=args.seed,
+                                            gamma=args.gamma, gate=args.gate, proposal_temperature=args.proposal_temp, target_rate=args.trigger_rate, seed=args.seed,
                                             scene=scene, run_configs=run_configs)  # fmt: skip
     except failed as exc:  # a Ray worker failed: one line
         print(f"capsviz eval: error: {exc}", file=sys.stderr)

@@ -49,7 +49,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--episodes", type=int, default=None, metavar="N",
                         help=f"paired seeds per arm (default {FULL_EPISODES}, {QUICK_EPISODES} with --quick)")  # fmt: skip
     parser.add_argument("--studies", nargs="+", default=None, metavar="NAME",
-                        help="which studies (default all): ablation, alpha, n, metric, threshold")  # fmt: skip
+                        help="which studies (default all): ablation, alpha, proposal, n, metric, threshold")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
     parser.add_argument("--n-mcmc", type=int, default=10, metavar="N", help="System-2 budget N where not swept (default 10)")
     parser.add_argument("--alpha", type=float, default=2.0, help="sharpening exponent where not swept (default 2)")
@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     from capsviz.commands._options import MAX_N_MCMC, OptionError, check_episodes, check_output_dir, check_threads, load_run
     from capsviz.envs.registry import TASKS
 
-    names = ("ablation", "alpha", "n", "metric", "threshold")
+    names = ("ablation", "alpha", "proposal", "n", "metric", "threshold")
     if args.task not in TASKS:
         raise OptionError(f"unknown task {args.task!r}; valid tasks: {', '.join(TASKS)}")
     studies = tuple(dict.fromkeys(args.studies)) if args.studies else names

@@ -58,6 +58,8 @@ class Recorded:
 def config_from_dict(fields: dict) -> CapsConfig:
     """The ``CapsConfig`` a recording stored as a plain dict (JSON turned its tuples into lists)."""
     known = {k: v for k, v in fields.items() if k in CapsConfig.__dataclass_fields__}
+    if "proposal_temperature" in known and known["proposal_temperature"] is None:  # recordings before the names: 1/alpha
+        known["proposal_temperature"] = "1/alpha"
     if known.get("cut_probs") is not None:
         known["cut_probs"] = tuple(known["cut_probs"])
     return CapsConfig(**known)

@@ -9,7 +9,7 @@ from typing import Any, Protocol
 
 import viser
 
-from capsviz.caps import GATE_METRICS, PRESETS, CapsConfig, CapsInputError, preset
+from capsviz.caps import GATE_METRICS, PRESETS, PROPOSAL_TEMPERATURES, CapsConfig, CapsInputError, preset
 
 SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x", "max")
 """Playback speeds, as multiples of real time (max: no pacing)."""
@@ -71,6 +71,10 @@ class LiveControls:
             self.alpha = g.add_slider("alpha", min=1.0, max=8.0, step=0.25, initial_value=min(max(cfg.alpha, 1.0), 8.0))
             self.gamma = g.add_slider("gamma", min=0.0, max=5.0, step=0.01, initial_value=min(max(cfg.gamma, 0.0), 5.0))
             self.n_mcmc = g.add_slider("N (MH steps)", min=0, max=32, step=1, initial_value=min(cfg.n_mcmc, 32))
+            temps = tuple(PROPOSAL_TEMPERATURES)
+            current = str(cfg.proposal_temperature)
+            self.proposal = g.add_dropdown("Proposal T", options=temps if current in temps else (*temps, current), initial_value=current,
+                                           hint="; ".join(f"{k}: {v}" for k, v in PROPOSAL_TEMPERATURES.items()))  # fmt: skip
             self.force = g.add_button("Force System 2 on the next chunk", icon=viser.Icon.BOLT)
             self.force_note = g.add_markdown("")
             self.note = g.add_markdown("")
@@ -123,6 +127,13 @@ class LiveControls:
         def _(_: viser.GuiEvent) -> None:
             self._apply(lambda: session.set_config(n_mcmc=int(self.n_mcmc.value)))
 
+        @self.proposal.on_update
+        def _(_: viser.GuiEvent) -> None:
+            value = self.proposal.value
+            if self._syncing or value == str(session.config.proposal_temperature):
+                return
+            self._apply(lambda: session.set_config(proposal_temperature=value if value in PROPOSAL_TEMPERATURES else float(value)))
+
     def _calibrating(self, running: bool, gate: str) -> None:
         if running:
             self.note.content = f"*calibrating gamma for gate {gate} (greedy episodes; the loop waits) ...*"
@@ -169,7 +180,8 @@ class LiveControls:
         wins = sum(bool(r.success) for r in results)  # None (an env without a success signal) is no win
         cfg = self.session.config
         return (f"episodes finished **{len(results)}**, success so far **{wins}/{len(results)}**  \n"
-                f"in force: {self.session.method}, gate {cfg.gate}, alpha {cfg.alpha:g}, gamma {cfg.gamma:g}, N {cfg.n_mcmc}")  # fmt: skip
+                f"in force: {self.session.method}, gate {cfg.gate}, alpha {cfg.alpha:g}, gamma {cfg.gamma:g}, N {cfg.n_mcmc}, "
+                f"proposal T {cfg.proposal_temperature} = {cfg.temperature:.3g}")  # fmt: skip
 
     def evaluated_markdown(self) -> str:
         """Which configuration runs and its evaluated success rate (``describe_config``; "" without one)."""

@@ -548,7 +548,8 @@ class TraceView:
 
     def proposal_markdown(self, c: ChunkDecided) -> str:
         head = (f"**chunk {c.chunk}** (step {c.step}): gate {c.gate_value:.3f} vs gamma {c.gamma:.3f}; "
-                f"{int(c.accepted.sum())}/{len(c.cut)} accepted; {'changed' if c.changed else 'kept'} the greedy chunk")  # fmt: skip
+                f"{int(c.accepted.sum())}/{len(c.cut)} accepted; {'changed' if c.changed else 'kept'} the greedy chunk; "
+                f"{self.proposal_label(c)}")  # fmt: skip
         if not self.variable_length:
             rows = [head, "", "| iter | cut | log p new | log p old | p accept | accepted |", "|---:|---:|---:|---:|---:|:---:|"]
             for k in range(len(c.cut)):
@@ -563,6 +564,15 @@ class TraceView:
             rows.append(f"| {k} | {int(c.cut[k])} | {int(n['proposals'][k])} | {int(own['proposals'][k])} | {c.logp_new[k]:.2f} | "
                         f"{c.logp_old[k]:.2f} | {c.accept_prob[k]:.2f} | {'yes' if c.accepted[k] else 'no'} |")  # fmt: skip
         return "\n".join(rows)
+
+    def proposal_label(self, c: ChunkDecided) -> str:
+        """The temperature chunk ``c``'s suffixes were resampled at, and which of the paper's readings it is."""
+        _, config = self.method_at(c)
+        name = config.get("proposal_temperature") or "1/alpha"  # recordings before the names stored None for 1/alpha
+        alpha = float(config.get("alpha", 1.0))
+        value = 1.0 / alpha if name == "1/alpha" else alpha if name == "alpha" else float(name)
+        reading = {"1/alpha": " (1/alpha: the paper's text)", "alpha": " (alpha: the paper's Algorithm 1)"}.get(name, "")
+        return f"resampled at T {value:.3g}{reading}"
 
     def method_at(self, c: ChunkDecided | None) -> tuple[str, dict]:
         """(method, config dict) in force when ``c`` was decided (the episode's start when ``c`` is None)."""
