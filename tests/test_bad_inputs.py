@@ -229,6 +229,7 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     # train, demos, bench, the top level
     ("train-steps-0", ["train", "--dataset", "{folder}", "--out", "{new}", "--steps", "0"]),
     ("train-lr-nan", ["train", "--dataset", "{folder}", "--out", "{new}", "--lr", "nan"]),
+    ("train-threads-0", ["train", "--dataset", "{folder}", "--out", "{new}", "--threads", "0"]),
     ("train-dataset-missing", ["train", "--dataset", "{new}", "--out", "{tmp}/ckpt"]),
     ("train-out-not-empty", ["train", "--dataset", "{folder}", "--out", "{run}"]),
     ("demos-episodes-0", ["demos", "--task", "fork", "--episodes", "0", "--out", "{new}"]),

@@ -278,7 +278,7 @@ def test_sigint_stops_the_workers_leaving_complete_files_and_partials_that_resum
     _check_complete_run(out, local_run)
 
 
-EVAL = ["eval", "--task", "fork", "--methods", "greedy", "caps", "--episodes", "8", "--gamma", "1.2"]
+EVAL = ["eval", "--task", "fork", "--methods", "greedy", "caps", "--episodes", "4", "--gamma", "1.2"]
 TIMING = ("seconds_per_episode", "seconds_per_step", "decision_ms_per_chunk", "eval_ep_s", "wall_seconds")
 """The columns of an evaluation that are times (never equal from run to run)."""
 

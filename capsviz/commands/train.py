@@ -29,6 +29,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--object-words", action="store_true", help="object tokens also tell where the word naming the object (red for red_x) first occurs in the instruction")
     parser.add_argument("--compact-instructions", action="store_true", help="drop the words every instruction of the task shares (a shorter sequence trains faster)")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it already holds a checkpoint")
+    parser.add_argument("--threads", type=int, default=None, metavar="N",
+                        help="torch threads for training on the CPU (default: torch's, one per core: a batch of 256 is worth them)")  # fmt: skip
     parser.set_defaults(run=run)
     return parser
 
@@ -51,6 +53,13 @@ def run(args: argparse.Namespace) -> int:
     if args.out.is_dir() and any(args.out.iterdir()) and not args.overwrite:
         raise OptionError(f"{args.out} exists and is not empty; pass --overwrite to replace it")
     check_output_dir(args.out, "--out")
+    if args.threads is not None:
+        from capsviz.commands._options import check_threads
+
+        check_threads(args.threads)
+        import torch
+
+        torch.set_num_threads(args.threads)
     from capsviz.commands.demos import _quiet_lerobot
     from capsviz.policy.training import train
 
