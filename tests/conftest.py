@@ -15,11 +15,16 @@ def demo_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The modules with a slow or browser test first, each module's tests kept together and in order: the tiers run
-    on two workers that take whole modules (``-n 2 --dist loadfile``), and a long module left for the end would
-    leave one of them idle while it runs."""
+    """The modules with a slow or browser test first, those with the largest time budget (``pytest.mark.timeout``)
+    first among them, each module's tests kept together and in order: the tiers run on two workers that take
+    whole modules (``-n 2 --dist loadfile``), and a long module left for the end would leave one of them idle
+    while it runs."""
     heavy = {item.path for item in items if item.get_closest_marker("slow") or item.get_closest_marker("browser")}
-    items.sort(key=lambda item: item.path not in heavy)
+    budget: dict[object, float] = {}
+    for item in items:
+        marker = item.get_closest_marker("timeout")
+        budget[item.path] = max(budget.get(item.path, 0.0), float(marker.args[0]) if marker and marker.args else 0.0)
+    items.sort(key=lambda item: (item.path not in heavy, -budget[item.path]))
 
 
 @pytest.hookimpl(tryfirst=True)
