@@ -18,6 +18,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.timeout(1200)  # each command may take minutes on a loaded machine (the 300 s default ran out at load 8)
+
 CAPSVIZ = Path(sys.executable).parent / "capsviz"
 USER_ENV = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "PYTHONPATH")}
 """The environment a user's shell has: none of the thread settings a harness might add."""
