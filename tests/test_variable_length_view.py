@@ -195,3 +195,9 @@ def test_record_and_inspect_summary_report_the_chunk_lengths_of_a_policy_with_a_
     assert summary.returncode == 0, summary.stderr
     assert "variable-length chunks (tokens per executed chunk, stop token included):" in summary.stdout
     assert f"episode 0: {lengths.mean():.1f} on average, {lengths.min()} to {lengths.max()}" in summary.stdout
+
+
+def test_the_proposal_table_names_the_temperature_its_suffixes_were_resampled_at(view: TraceView, trace: EpisodeTrace) -> None:
+    chunk = next(c for c in trace.chunks if len(c.cut))
+    assert trace.started.config["alpha"] == 2.0  # caps_always's default: the text's proposal at T = 1/2
+    assert "resampled at T 0.5 (1/alpha: the paper's text)" in view.proposal_markdown(chunk).splitlines()[0]

@@ -229,13 +229,13 @@ def proposal_sweep(ctx: StudyContext) -> Study:
     """Both readings of the paper's proposal against alpha (always-on CAPS) and behind the gate: which one gives
     the paper's acceptance figures, and which one works better here."""
     gamma = ctx.gamma("mean_entropy", TARGET_RATE)
+    alphas = ALPHAS[1:]  # at alpha = 1 both proposals are temperature 1
     configs: dict[str, CapsConfig] = {}
     for t in PROPOSALS:
-        configs |= {f"T={t} alpha={a:g}": preset("caps_always", n_mcmc=ctx.n_mcmc, alpha=a, proposal_temperature=t) for a in ALPHAS[1:]}
+        configs |= {f"T={t} alpha={a:g}": preset("caps_always", n_mcmc=ctx.n_mcmc, alpha=a, proposal_temperature=t) for a in alphas}
         configs[f"caps T={t}"] = preset("caps", n_mcmc=ctx.n_mcmc, alpha=ctx.alpha, gamma=gamma, proposal_temperature=t)
     study = ctx.run("proposal", f"The paper's two proposals (T = 1/alpha: its text; T = alpha: its Algorithm 1), N = {ctx.n_mcmc}",
-                    configs, {f"T={t} alpha={a:g}": a for t in PROPOSALS for a in ALPHAS[1:]})  # fmt: skip
-    alphas = ALPHAS[1:]
+                    configs, {f"T={t} alpha={a:g}": a for t in PROPOSALS for a in alphas})  # fmt: skip
     paper = [PAPER_ACCEPTANCE[a] for a in alphas]
     gaps = {}
     for t in PROPOSALS:

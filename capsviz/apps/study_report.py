@@ -101,7 +101,7 @@ def _plot(path: Path, ctx: StudyContext, study: Study) -> Path:
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success")
     ax.set_title(f"{ctx.task}: {study.title}", fontsize=9)
-    ax.legend(loc="upper left", fontsize=8) if study.parameter else None  # the proposal study has one too
+    ax.legend(loc="upper left", fontsize=8) if study.parameter else None
     fig.tight_layout()
     tmp = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(tmp)

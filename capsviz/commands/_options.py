@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from capsviz.caps.config import GATE_METRICS, MAX_ALPHA, PAPER_METHODS, PRESETS
+from capsviz.caps.config import GATE_METRICS, MAX_ALPHA, PAPER_METHODS, PRESETS, PROPOSAL_TEMPERATURES
 
 MAX_EPISODES = 1_000_000
 """Most episodes one command runs: the seeds are held in memory, and a run this long takes days."""
@@ -338,7 +338,7 @@ def check_viewer_url(url: str, flag: str = "--connect") -> None:
 
 def proposal_temperature(text: str) -> str | float:
     """``--proposal-temp``: ``1/alpha``, ``alpha`` or a finite number > 0 (argparse names the flag in its error)."""
-    if text in ("1/alpha", "alpha"):
+    if text in PROPOSAL_TEMPERATURES:
         return text
     try:
         value = float(text)

@@ -567,12 +567,12 @@ class TraceView:
 
     def proposal_label(self, c: ChunkDecided) -> str:
         """The temperature chunk ``c``'s suffixes were resampled at, and which of the paper's readings it is."""
-        _, config = self.method_at(c)
-        name = config.get("proposal_temperature") or "1/alpha"  # recordings before the names stored None for 1/alpha
-        alpha = float(config.get("alpha", 1.0))
-        value = 1.0 / alpha if name == "1/alpha" else alpha if name == "alpha" else float(name)
-        reading = {"1/alpha": " (1/alpha: the paper's text)", "alpha": " (alpha: the paper's Algorithm 1)"}.get(name, "")
-        return f"resampled at T {value:.3g}{reading}"
+        from capsviz.replay.recorded import config_from_dict  # reads the recordings made before the names, too
+
+        _, recorded = self.method_at(c)
+        config = config_from_dict(recorded)
+        reading = {"1/alpha": " (1/alpha: the paper's text)", "alpha": " (alpha: the paper's Algorithm 1)"}.get(str(config.proposal_temperature), "")
+        return f"resampled at T {config.temperature:.3g}{reading}"
 
     def method_at(self, c: ChunkDecided | None) -> tuple[str, dict]:
         """(method, config dict) in force when ``c`` was decided (the episode's start when ``c`` is None)."""
