@@ -14,7 +14,7 @@ from pathlib import Path
 
 from capsviz.caps import CapsConfig
 from capsviz.runtime.events import ChunkDecided
-from capsviz.trace.episode import EpisodeTrace
+from capsviz.trace.episode import EpisodeTrace, config_from_dict
 
 
 class ReplayError(ValueError):
@@ -53,16 +53,6 @@ class Recorded:
     def script(self, upto: int) -> dict[int, ChunkDecided]:
         """The recorded decisions of chunks ``0 .. upto - 1``, as ``ControlLoop(scripts=...)`` takes them."""
         return {c.chunk: c for c in self.chunks[:upto]}
-
-
-def config_from_dict(fields: dict) -> CapsConfig:
-    """The ``CapsConfig`` a recording stored as a plain dict (JSON turned its tuples into lists)."""
-    known = {k: v for k, v in fields.items() if k in CapsConfig.__dataclass_fields__}
-    if "proposal_temperature" in known and known["proposal_temperature"] is None:  # recordings before the names: 1/alpha
-        known["proposal_temperature"] = "1/alpha"
-    if known.get("cut_probs") is not None:
-        known["cut_probs"] = tuple(known["cut_probs"])
-    return CapsConfig(**known)
 
 
 def load_recorded(path: str | Path) -> Recorded:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import bisect
 from dataclasses import dataclass, field
 
+from capsviz.caps import CapsConfig
 from capsviz.runtime.events import (
     ChunkDecided,
     ConfigChanged,
@@ -111,3 +112,13 @@ class TraceCollector:
             self.traces[event.episode] = EpisodeTrace(event, source=self.source)
         elif event.episode in self.traces:
             self.traces[event.episode].add(event)
+
+
+def config_from_dict(fields: dict) -> CapsConfig:
+    """The ``CapsConfig`` a recording stored as a plain dict (JSON turned its tuples into lists)."""
+    known = {k: v for k, v in fields.items() if k in CapsConfig.__dataclass_fields__}
+    if "proposal_temperature" in known and known["proposal_temperature"] is None:  # recordings before the names: 1/alpha
+        known["proposal_temperature"] = "1/alpha"
+    if known.get("cut_probs") is not None:
+        known["cut_probs"] = tuple(known["cut_probs"])
+    return CapsConfig(**known)

@@ -26,6 +26,7 @@ from capsviz import palette
 from capsviz.runtime.events import ChunkDecided
 from capsviz.sinks.scene import scene_model
 from capsviz.trace import EpisodeTrace
+from capsviz.trace.episode import config_from_dict
 from capsviz.trace.lengths import own_actions, token_lengths
 from capsviz.viewer.scene import MjcfScene
 
@@ -567,8 +568,6 @@ class TraceView:
 
     def proposal_label(self, c: ChunkDecided) -> str:
         """The temperature chunk ``c``'s suffixes were resampled at, and which of the paper's readings it is."""
-        from capsviz.replay.recorded import config_from_dict  # reads the recordings made before the names, too
-
         _, recorded = self.method_at(c)
         config = config_from_dict(recorded)
         reading = {"1/alpha": " (1/alpha: the paper's text)", "alpha": " (alpha: the paper's Algorithm 1)"}.get(str(config.proposal_temperature), "")
