@@ -1,8 +1,11 @@
-"""The built-in policy: a LeRobot PreTrainedPolicy that trains, saves, loads and decodes under CAPS."""
+"""The built-in policy: a LeRobot PreTrainedPolicy that trains and saves, and a plain module that loads its
+checkpoints without LeRobot and decodes under CAPS."""
 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -103,6 +106,27 @@ def test_save_pretrained_and_from_pretrained_round_trip(tmp_path: Path) -> None:
     loaded = load_policy(tmp_path / "p")
     for (name, a), (_, b) in zip(policy.state_dict().items(), loaded.state_dict().items()):
         assert torch.equal(a, b), name
+
+
+def test_lerobot_loads_a_checkpoint_to_the_same_weights_and_decisions_as_load_policy() -> None:
+    ours, lerobots = load_policy("fork"), CapsTokenPolicy.from_pretrained(bundled_checkpoint("fork")).eval()
+    assert ours.state_dict().keys() == lerobots.state_dict().keys()
+    assert all(torch.equal(a, lerobots.state_dict()[name]) for name, a in ours.state_dict().items())
+    env = env_class("fork")()
+    obs, _ = env.reset(seed=3)
+    batch = {"observation.state": torch.as_tensor(obs["state"]).unsqueeze(0), "task": [env.instruction]}
+    config = CapsConfig(gate="always", n_mcmc=6)
+    a, b = (p.decide(batch, config, seeds=torch.tensor([7])) for p in (ours, lerobots))
+    assert torch.equal(a.tokens, b.tokens) and torch.equal(a.system2.logp_new, b.system2.logp_new)
+
+
+def test_running_a_shipped_policy_in_a_fresh_process_imports_no_lerobot(tmp_path: Path) -> None:
+    # LeRobot's policy package costs a fresh process more than torch itself; a run needs none of it.
+    code = ("import sys; from capsviz.cli import main; "
+            f"rc = main(['record', '--task', 'fork', '--episodes', '1', '--out', {str(tmp_path / 'run')!r}, '--method', 'greedy', '--recorder', 'loop', '--quiet']); "
+            "print(rc, sorted({m.split('.')[0] for m in sys.modules} & {'lerobot', 'transformers', 'torchvision', 'datasets'}))")  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert done.stdout.strip().splitlines()[-1] == "0 []", done.stdout + done.stderr
 
 
 @pytest.mark.parametrize("task", TASKS)

@@ -12,7 +12,7 @@ from capsviz.replay.recorded import Recorded
 
 def branch(
     rec: Recorded,
-    policy: Any,  # CapsTokenPolicy
+    policy: Any,  # TokenPolicy
     *,
     chunk: int,
     out: Path,

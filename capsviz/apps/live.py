@@ -121,7 +121,7 @@ class LiveApp:
 
 def start_live(
     task: str,
-    policy: Any,  # CapsTokenPolicy
+    policy: Any,  # TokenPolicy
     config: CapsConfig,
     *,
     method: str = "caps",

@@ -63,7 +63,7 @@ def _stall_seconds() -> float | None:
 
 def record(
     task: str,
-    policy: Any,  # CapsTokenPolicy
+    policy: Any,  # TokenPolicy
     config: CapsConfig,
     seeds: list[int],
     out: Path,

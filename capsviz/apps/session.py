@@ -42,7 +42,7 @@ class LiveSession:
     def __init__(
         self,
         task: str,
-        policy: Any,  # CapsTokenPolicy
+        policy: Any,  # TokenPolicy
         config: CapsConfig,
         *,
         method: str = "caps",

@@ -55,14 +55,13 @@ def _policy(task: str) -> tuple[Any, str]:
         return load_policy(task), f"checkpoint {task}"
     except CheckpointError:
         from capsviz.envs import env_class
-        from capsviz.policy.configuration_caps_token import CapsTokenConfig
-        from capsviz.policy.modeling_caps_token import CapsTokenPolicy
+        from capsviz.policy.token_policy import TokenPolicy, TokenPolicyConfig
         from capsviz.policy.tokenizer import InstructionTokenizer
 
         env = env_class(task)
         vocabulary = InstructionTokenizer.from_instructions(env.INSTRUCTIONS).vocabulary
-        config = CapsTokenConfig(task=task, state_dim=env.state_dim, action_dim=env.action_dim, vocabulary=vocabulary, device="cpu")
-        return CapsTokenPolicy(config).eval(), "untrained policy (no checkpoint shipped yet)"
+        config = TokenPolicyConfig(task=task, state_dim=env.state_dim, action_dim=env.action_dim, vocabulary=vocabulary)
+        return TokenPolicy(config).eval(), "untrained policy (no checkpoint shipped yet)"
 
 
 class _Discard:

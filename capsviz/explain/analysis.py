@@ -149,7 +149,7 @@ class Explanation:
 
 def explain_episode(
     rec: Recorded,
-    policy,  # CapsTokenPolicy (or any policy with its decide / action_tokenizer / context_from_batch)
+    policy,  # TokenPolicy (or any policy with its decide / action_tokenizer / context_from_batch)
     *,
     samples: int = 32,
     batch_size: int = 512,

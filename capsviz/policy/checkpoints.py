@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 from pathlib import Path
 
 CHECKPOINTS_DIR = Path(__file__).resolve().parent / "checkpoints"
@@ -23,8 +21,8 @@ def bundled_checkpoint(task: str) -> Path:
     return CHECKPOINTS_DIR / task
 
 
-def load_policy(path_or_task: str | Path, device: str = "cpu", task: str | None = None):  # -> CapsTokenPolicy
-    """Load a ``CapsTokenPolicy`` from a checkpoint folder, or the shipped one for a task name.
+def load_policy(path_or_task: str | Path, device: str = "cpu", task: str | None = None):  # -> TokenPolicy
+    """Load a ``TokenPolicy`` from a checkpoint folder, or the shipped one for a task name (without LeRobot).
 
     Args:
         task: when given, the task the policy is to run; a policy trained for another one is refused
@@ -45,16 +43,15 @@ def load_policy(path_or_task: str | Path, device: str = "cpu", task: str | None 
     for name in ("config.json", "model.safetensors"):
         if not (path / name).is_file():
             raise CheckpointError(f"checkpoint {path} has no {name}; re-run `capsviz train` to write a complete checkpoint")
-    from capsviz.policy.modeling_caps_token import CapsTokenPolicy
+    from safetensors.torch import load_model
+
+    from capsviz.policy.token_policy import TokenPolicy, TokenPolicyConfig
 
     try:
-        from capsviz.policy.configuration_caps_token import CapsTokenConfig
-
-        config = CapsTokenConfig.from_pretrained(path)
-        config.device = device
-        with contextlib.redirect_stdout(io.StringIO()):  # lerobot prints "Loading weights..." where results go
-            policy = CapsTokenPolicy.from_pretrained(path, config=config, strict=True)
-    except Exception as exc:  # lerobot/draccus/safetensors raise many types; name the file instead
+        policy = TokenPolicy(TokenPolicyConfig.from_json(path / "config.json"))
+        load_model(policy, path / "model.safetensors", strict=True, device=device)
+        policy.to(device)
+    except Exception as exc:  # json, safetensors and torch raise many types; name the file instead
         raise CheckpointError(f"could not load the checkpoint in {path}: {exc}") from exc
     check_finite_weights(policy, path)
     if task is not None:
@@ -77,7 +74,7 @@ def check_finite_weights(policy, folder: str | Path) -> None:  # policy: torch.n
                                   "retrain it with `capsviz train` or pass another --policy")  # fmt: skip
 
 
-def check_policy_task(policy, task: str, folder: str | Path) -> None:  # policy: CapsTokenPolicy
+def check_policy_task(policy, task: str, folder: str | Path) -> None:  # policy: TokenPolicy
     """Refuse a policy that cannot run ``task``: one that does not name its task (``config.task`` empty) or
     was trained for another, or one whose state or action size differs from the task's or whose
     instruction length is shorter than the task's longest instruction.

@@ -1,141 +1,25 @@
-"""``CapsTokenPolicy``: capsviz's built-in action-token policy, a LeRobot ``PreTrainedPolicy`` that is
-also a ``capsviz.caps.TokenModel`` with a prefix cache, so CAPS decodes it directly.
-
-Batches follow LeRobot's keys: ``observation.state`` ``[B, state_dim]``, ``task`` (B instruction strings),
-and for training ``action`` ``[B, actions_per_chunk, action_dim]`` with ``action_is_pad``
-``[B, actions_per_chunk]``.
-"""
+"""``CapsTokenPolicy``: ``TokenPolicy`` as a LeRobot ``PreTrainedPolicy``, which ``capsviz train`` trains and
+saves (``save_pretrained``); running a saved one needs only ``TokenPolicy`` (``load_policy``)."""
 
 from __future__ import annotations
 
-from collections import deque
-from collections.abc import Sequence
 from typing import Any
 
-import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
-from torch import Tensor
-from torch.nn import functional as F
 
-from capsviz.caps import CapsConfig, ChunkDecision, decode_chunk
 from capsviz.policy.configuration_caps_token import CapsTokenConfig
-from capsviz.policy.tokenizer import ActionTokenizer, InstructionTokenizer
-from capsviz.policy.transformer import ActionTokenTransformer, KVCache, TransformerConfig
+from capsviz.policy.token_policy import POLICY_TYPE, TokenPolicy
 
 
-class CapsTokenPolicy(PreTrainedPolicy):
-    """Autoregressive transformer over action tokens, conditioned on state and instruction."""
+class CapsTokenPolicy(TokenPolicy, PreTrainedPolicy):
+    """The action-token policy with LeRobot's training and hub interface."""
 
     config_class = CapsTokenConfig
-    name = "capsviz_token"
+    name = POLICY_TYPE
 
     def __init__(self, config: CapsTokenConfig, **kwargs: Any) -> None:
-        super().__init__(config)
-        self.config: CapsTokenConfig = config
-        self.action_tokenizer = ActionTokenizer(config.n_bins, config.action_dim, config.actions_per_chunk)
-        self.instruction_tokenizer = InstructionTokenizer(config.vocabulary, config.max_instruction_len, config.instruction_skip)
-        self.net = ActionTokenTransformer(
-            TransformerConfig(
-                state_dim=config.state_dim,
-                vocab_size=config.n_bins,
-                chunk_len=config.chunk_len,
-                instruction_vocab=self.instruction_tokenizer.size,
-                max_instruction_len=config.max_instruction_len,
-                n_objects=len(config.object_indices),
-                object_dim=6 if config.object_absolute else 3,
-                object_mentions=bool(config.object_words),
-                d_model=config.d_model,
-                n_heads=config.n_heads,
-                n_layers=config.n_layers,
-                dropout=config.dropout,
-            )
-        )
-        mean = torch.tensor(config.state_mean or [0.0] * config.state_dim, dtype=torch.float32)
-        std = torch.tensor(config.state_std or [1.0] * config.state_dim, dtype=torch.float32)
-        self.register_buffer("state_mean", mean)
-        self.register_buffer("state_std", std)
-        self.vocab_size = config.n_bins
-        self.chunk_len = config.chunk_len
-        self.decoding = CapsConfig(method="greedy")
-        """How ``predict_action_chunk``/``select_action`` decode (greedy unless set to a CAPS config)."""
-        self._queue: deque[Tensor] = deque()
+        PreTrainedPolicy.__init__(self, config)
+        self._build(config)
 
-    # -- context ---------------------------------------------------------------------------------------
-    def make_context(self, state: Tensor, instructions: Sequence[str]) -> dict[str, Tensor]:
-        """The ``TokenModel`` context for ``[B, state_dim]`` states and B instructions."""
-        device = self.state_mean.device
-        raw = state.to(device=device, dtype=torch.float32)
-        words = self.instruction_tokenizer.encode(list(instructions)).to(device)
-        context = {"state": (raw - self.state_mean) / self.state_std, "instruction": words}
-        if self.config.object_indices:
-            ee = raw[:, self.config.ee_index : self.config.ee_index + 3]
-            objects = torch.stack([raw[:, i : i + 3] - ee for i in self.config.object_indices], dim=1)
-            if self.config.object_absolute:
-                own = torch.stack([raw[:, i : i + 3] for i in self.config.object_indices], dim=1)
-                objects = torch.cat([objects, own], dim=2)
-            context["objects"] = objects / 0.1  # [B, n_objects, 3 or 6], units of 10 cm
-        if self.config.object_words:
-            ids = torch.tensor([self.instruction_tokenizer.word_id(w) for w in self.config.object_words], device=device)
-            match = words.unsqueeze(1) == ids.view(1, -1, 1)  # [B, n_objects, I]
-            context["object_mentions"] = torch.where(match.any(2), match.to(torch.int64).argmax(2) + 1, 0)
-        return context
-
-    def context_from_batch(self, batch: dict[str, Any]) -> dict[str, Tensor]:
-        tasks = batch["task"]
-        return self.make_context(batch["observation.state"], [tasks] if isinstance(tasks, str) else tasks)
-
-    # -- capsviz.caps.TokenModel (and prefix cache) ------------------------------------------------------
-    def next_logits(self, context: dict[str, Tensor], prefix: Tensor) -> Tensor:
-        return self.net.next_logits(context, prefix.to(self.state_mean.device))
-
-    def start(self, context: dict[str, Tensor]) -> tuple[KVCache, Tensor]:
-        return self.net.start(context)
-
-    def extend(self, state: KVCache, tokens: Tensor) -> tuple[KVCache, Tensor]:
-        return self.net.extend(state, tokens.to(self.state_mean.device))
-
-    def fork(self, state: KVCache, rows: Tensor, length: int) -> KVCache:
-        return self.net.fork(state, rows, length)
-
-    def graft(self, state: KVCache | None, rows: Tensor, donor: KVCache, donor_rows: Tensor, length: int) -> KVCache:
-        return self.net.graft(state, rows, donor, donor_rows, length)
-
-    # -- LeRobot PreTrainedPolicy --------------------------------------------------------------------------
     def get_optim_params(self) -> dict:
         return self.parameters()
-
-    def reset(self) -> None:
-        self._queue.clear()
-
-    def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict | None]:
-        """Teacher-forced cross-entropy over the chunk's tokens (padded actions masked out)."""
-        context = self.context_from_batch(batch)
-        actions = batch["action"].to(self.state_mean.device)
-        tokens = self.action_tokenizer.encode(actions)  # [B, L]
-        logits = self.net(context, tokens)  # [B, L, V]
-        loss = F.cross_entropy(logits.flatten(0, 1), tokens.flatten(), reduction="none").view_as(tokens)
-        pad = batch.get("action_is_pad")
-        if pad is None:
-            weight = torch.ones_like(loss)
-        else:
-            weight = (~pad.to(loss.device)).repeat_interleave(self.config.action_dim, dim=1).to(loss.dtype)
-        loss = (loss * weight).sum() / weight.sum().clamp(min=1.0)
-        accuracy = ((logits.argmax(-1) == tokens).to(loss.dtype) * weight).sum() / weight.sum().clamp(min=1.0)
-        return loss, {"token_accuracy": float(accuracy)}
-
-    @torch.no_grad()
-    def decide(self, batch: dict[str, Any], config: CapsConfig | None = None, **kwargs: Any) -> ChunkDecision:
-        """Decode one chunk per batch item with CAPS (``config``, default ``self.decoding``)."""
-        return decode_chunk(self, self.context_from_batch(batch), config or self.decoding, **kwargs)
-
-    @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Any], **kwargs: Any) -> Tensor:
-        """``[B, actions_per_chunk, action_dim]`` actions in [-1, 1]."""
-        return self.action_tokenizer.decode(self.decide(batch).tokens)
-
-    @torch.no_grad()
-    def select_action(self, batch: dict[str, Any], **kwargs: Any) -> Tensor:
-        """``[B, action_dim]``: the next action of the current chunk, decoding a new chunk when it runs out."""
-        if not self._queue:
-            self._queue.extend(self.predict_action_chunk(batch).transpose(0, 1))
-        return self._queue.popleft()

@@ -61,7 +61,7 @@ def proposal_chunk(c: ChunkDecided, index: int) -> ChunkDecided:
 
 def run_branches(
     rec: Recorded,
-    policy,  # CapsTokenPolicy
+    policy,  # TokenPolicy
     config: CapsConfig,
     branches: Sequence[Branch],
     *,

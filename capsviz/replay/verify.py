@@ -44,7 +44,7 @@ FLOAT_TOLERANCE = 1e-5
 other settings than the recording's (thread count, batch size, device), absolute and relative."""
 
 
-def verify(rec: Recorded, *, policy=None, exact: bool = True) -> VerifyReport:  # policy: CapsTokenPolicy | None
+def verify(rec: Recorded, *, policy=None, exact: bool = True) -> VerifyReport:  # policy: TokenPolicy | None
     """Re-run ``rec`` with its recorded decisions (and decide them again when ``policy`` is given: their
     floats bit for bit when ``exact``, within ``FLOAT_TOLERANCE`` otherwise)."""
     report = VerifyReport()

@@ -38,7 +38,7 @@ class DecisionSettings:
 
     @classmethod
     def current(cls, policy: Any, batch: int) -> DecisionSettings:
-        """This process's settings for ``policy`` (a ``CapsTokenPolicy`` or anything with ``parameters()``)."""
+        """This process's settings for ``policy`` (a ``TokenPolicy`` or anything with ``parameters()``)."""
         import mujoco
         import numpy as np
         import torch

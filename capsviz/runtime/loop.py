@@ -58,7 +58,7 @@ def chunk_seed(episode_seed: int, chunk: int) -> int:
 
 def run_episodes(
     task: str,
-    policy,  # CapsTokenPolicy
+    policy,  # TokenPolicy
     config: CapsConfig,
     seeds: Sequence[int],
     *,
@@ -116,7 +116,7 @@ class ControlLoop:
     def __init__(
         self,
         task: str,
-        policy,  # CapsTokenPolicy
+        policy,  # TokenPolicy
         config: CapsConfig,
         seeds: Sequence[int],
         *,
@@ -294,7 +294,7 @@ class ControlLoop:
         return end
 
 
-def decision_events(policy, decision: ChunkDecision, config: CapsConfig, *, episode: int, step: int, chunk: int, seeds: Sequence[int]) -> list[ChunkDecided]:  # policy: CapsTokenPolicy
+def decision_events(policy, decision: ChunkDecision, config: CapsConfig, *, episode: int, step: int, chunk: int, seeds: Sequence[int]) -> list[ChunkDecided]:  # policy: TokenPolicy
     """One ``ChunkDecided`` per item of a batched ``decision`` (made with ``seeds``), as the loop emits them
     but without a MuJoCo state: the decisions to execute later through ``ControlLoop(scripts=...)``."""
     tokenizer = policy.action_tokenizer
@@ -435,7 +435,7 @@ class ChunkLayout(TypedDict):
     tokens_per_action: int | None
 
 
-def chunk_layout(policy: Any) -> ChunkLayout:  # CapsTokenPolicy, ExternalPolicy, or None (a scripted run)
+def chunk_layout(policy: Any) -> ChunkLayout:  # TokenPolicy, ExternalPolicy, or None (a scripted run)
     """``EpisodeStarted``'s ``stop_token`` and ``tokens_per_action`` for ``policy`` (both None: fixed-length chunks)."""
     stop = getattr(policy, "stop_token", None)
     per_action = getattr(getattr(policy, "action_tokenizer", None), "tokens_per_action", None) if stop is not None else None
