@@ -79,6 +79,7 @@ def work(tmp_path: Path, assets: dict[str, Path]) -> Iterator[dict[str, Path]]:
     shutil.copytree(assets["recorded"], run)
     assert (run / "episode_0000.rrd").is_file() and (run / "results.json").is_file()
     (tmp_path / "file.txt").write_text("not a directory\n")
+    shutil.copy(run / "episode_0000.rrd", tmp_path / "copy.json")  # a recording under another name
     (tmp_path / "folder").mkdir()
     odd_run = tmp_path / "odd-run"  # an earlier run whose results.json is a directory
     shutil.copytree(assets["recorded"], odd_run, ignore=shutil.ignore_patterns("results.json"))
@@ -122,6 +123,12 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("eval-json-directory", ["eval", "--task", "fork", "--episodes", "1", "--json", "{folder}"]),
     ("eval-json-unwritable", ["eval", "--task", "fork", "--episodes", "1", "--json", "/proc/capsviz.json"]),
     ("eval-json-in-immutable", ["eval", "--task", "fork", "--episodes", "1", "--json", "{immutable}/eval.json"]),
+    ("eval-json-device", ["eval", "--task", "fork", "--episodes", "1", "--json", "/dev/full"]),
+    ("eval-json-onto-a-runs-results", ["eval", "--task", "fork", "--episodes", "1", "--json", "{run}/results.json"]),
+    ("inspect-json-onto-a-recording", ["inspect", "{run}", "--json", "{run}/episode_0000.rrd"]),
+    ("inspect-json-onto-a-renamed-recording", ["inspect", "{run}", "--json", "{tmp}/copy.json"]),
+    ("record-out-empty", ["record", "--task", "fork", "--episodes", "1", "--out", "", "--overwrite"]),
+    ("explain-out-empty", ["explain", "{run}/episode_0000.rrd", "--out", ""]),
     ("eval-output-dir-is-file", ["eval", "--task", "fork", "--episodes", "1", "--output-dir", "{file}"]),
     ("eval-unknown-task", ["eval", "--task", "nosuch"]),
     ("eval-unknown-method", ["eval", "--task", "fork", "--methods", "beam"]),
@@ -237,7 +244,7 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("demos-unknown-task", ["demos", "--task", "nosuch", "--episodes", "1", "--out", "{new}"]),
     ("demos-out-is-file", ["demos", "--task", "fork", "--episodes", "1", "--out", "{file}"]),
     ("bench-unknown", ["bench", "nosuch"]),
-    ("bench-explain-samples-0", ["bench", "explain", "--samples", "0"]),
+    ("bench-explain-samples-0", ["bench", "explain", "--fork-samples", "0"]),
     ("unknown-command", ["nosuch"]),
     ("unknown-option", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--bogus"]),
     # --env / --policy: a user's factories (tests/byo_factories.py) that fail, return the wrong type, or lack MuJoCo

@@ -116,6 +116,69 @@ def test_the_pivotal_window_is_the_chunk_where_the_planted_losing_branch_was_tak
             assert c.regret == 0.0 and c.expected_regret == 0.0, f"chunk {c.chunk}: regret {c.regret} (the policy is deterministic there)"
 
 
+def _record_sort(policy, seed: int, out: Path) -> Path:
+    from capsviz.sinks.run_dir import RunRecorder, episode_file
+    from capsviz.runtime import ControlLoop
+
+    out.mkdir(parents=True, exist_ok=True)
+    sink = RunRecorder(out, f"planted-sort-{seed}")()
+    loop = ControlLoop("sort", policy, preset("greedy"), [seed], sinks=[sink], method="greedy", policy_name="planted")
+    while not loop.done:
+        loop.step()
+    sink.close("done")
+    return out / episode_file(0)
+
+
+def _planted_sort_recording(out: Path):
+    """(recording, policy, k): the first seed whose deterministic run sorts all three blocks and starts a chunk
+    after step 80 carrying the last block on its way to the bin; the planted band is that chunk start's y ± 5 mm."""
+    from capsviz.replay import load_recorded
+    from planted_sort import PlantedSortPolicy
+
+    search = PlantedSortPolicy((0.01, 0.08))
+    for seed in range(30):
+        calm = load_recorded(_record_sort(PlantedSortPolicy(None), seed, out / f"calm-{seed}"))
+        if calm.trace.ended is None or not calm.trace.ended.success:
+            continue
+        instruction = calm.trace.started.instruction
+        late = [(c.chunk, calm.trace.steps[c.step].state) for c in calm.chunks if c.step >= 80 and c.step < calm.trace.n_steps
+                and search.planted(calm.trace.steps[c.step].state, instruction)]  # fmt: skip
+        if late:
+            k, state = late[0]
+            policy = PlantedSortPolicy((float(state[1]) - 0.005, float(state[1]) + 0.005))
+            return _record_sort(policy, seed, out / "planted"), policy, k
+    raise AssertionError("no seed in 0..29 gives the planted sort scenario")
+
+
+@pytest.mark.slow
+def test_the_pivotal_window_of_sort_is_the_planted_late_release_not_an_early_chunk(tmp_path: Path) -> None:
+    from capsviz.envs.endings import EndCode
+    from capsviz.explain import explain_episode
+    from capsviz.replay import load_recorded
+
+    path, policy, k = _planted_sort_recording(tmp_path)
+    rec = load_recorded(path)
+    instruction = rec.trace.started.instruction
+    starts = {c.chunk: rec.trace.steps[c.step].state for c in rec.chunks if c.step < rec.trace.n_steps}
+    assert [chunk for chunk, s in starts.items() if policy.planted(s, instruction)] == [k], "the scenario is not as planted"
+    ended = rec.trace.ended
+    assert ended is not None and not ended.success and ended.reason.code == EndCode.BLOCK_DROPPED
+    step_k = rec.chunks[k].step
+    assert ended.reason.step == step_k  # let go by the planted chunk's first action
+    assert len(rec.chunks) > k + 3, "the failure must come chunks after the losing decision"
+
+    x = explain_episode(rec, policy, samples=16)
+    assert x.deterministic and x.pivotal_chunk is not None
+    assert x.pivotal_chunk.chunk == k and x.pivotal_chunk.step == step_k
+    assert x.chunks[x.located].chunk == k  # the largest drop of own success probability is across it
+    pivot = x.pivotal_chunk
+    assert pivot.executed.value.p == 0.0 and pivot.best.value.p == 1.0
+    assert 0.0 < pivot.expected_regret < 1.0  # about 30 % of the chunks sampled there carry the block on
+    for c in x.chunks:
+        if c.chunk != k:
+            assert c.regret == 0.0, f"chunk {c.chunk}: regret {c.regret} (the policy is deterministic there)"
+
+
 @pytest.mark.slow
 def test_explain_writes_the_table_json_plot_and_a_sidecar_on_the_episodes_timelines(tmp_path: Path, capsys) -> None:
     from capsviz.explain import explain_episode

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -13,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from capsviz.policy.checkpoints import bundled_checkpoint
 from helpers import CHROMIUM, CHROMIUM_ARGS, free_port, read_line_with
 from rerun_web import hook, wait_for_state
-from test_record import TASK, make_policy
+from test_record import TASK
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]  # the whole demo: `make test` only
 
@@ -26,7 +28,7 @@ def test_live_serves_the_viewer_and_records(tmp_path: Path) -> None:
     from PIL import Image
 
     policy_dir = tmp_path / "policy"
-    make_policy().save_pretrained(policy_dir)
+    shutil.copytree(bundled_checkpoint(TASK), policy_dir)  # a checkpoint folder of the user's
     web, grpc, viser = free_port(), free_port(), free_port()
     stderr = (tmp_path / "stderr.txt").open("w")  # a file, not a pipe nobody reads: a full pipe would block the app
     proc = subprocess.Popen(

@@ -362,7 +362,7 @@ def test_a_second_driver_on_the_same_run_directory_is_refused(ray_address: str, 
     for extra in ((), ("--resume",), ("--overwrite",)):
         assert main([*RUN, "--out", str(out), "--backend", "ray", "--address", ray_address, "--quiet", *extra]) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and "in use by another capsviz driver" in err[0], err
+        assert len(err) == 1 and "in use by another capsviz process" in err[0], err
     assert first.wait(timeout=DEADLINE) == 0, log.read_text()
     _check_complete_run(out, local_run)
 

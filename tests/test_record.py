@@ -23,21 +23,10 @@ CAPSVIZ = [sys.executable, "-m", "capsviz"]
 
 
 def make_policy(task: str = TASK):
-    """The shipped checkpoint when it exists, else an untrained policy of the right shape."""
-    from capsviz.policy.checkpoints import CheckpointError, load_policy
+    """The shipped checkpoint of ``task``."""
+    from capsviz.policy.checkpoints import load_policy
 
-    try:
-        return load_policy(task)
-    except CheckpointError:
-        from capsviz.envs import env_class
-        from capsviz.policy.configuration_caps_token import CapsTokenConfig
-        from capsviz.policy.modeling_caps_token import CapsTokenPolicy
-        from capsviz.policy.tokenizer import InstructionTokenizer
-
-        env = env_class(task)
-        vocabulary = InstructionTokenizer.from_instructions(env.INSTRUCTIONS).vocabulary
-        config = CapsTokenConfig(task=task, state_dim=env.state_dim, action_dim=env.action_dim, vocabulary=vocabulary, device="cpu")
-        return CapsTokenPolicy(config).eval()
+    return load_policy(task)
 
 
 def record_run(out: Path, seeds: list[int], n_mcmc: int = N_MCMC) -> dict:
@@ -69,15 +58,11 @@ def run_dir(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def policy_dir(tmp_path_factory) -> Path:
-    """A checkpoint folder for the CLI (the shipped one may not exist yet)."""
+def policy_dir() -> Path:
+    """A checkpoint folder for the CLI: the shipped one."""
     from capsviz.policy.checkpoints import bundled_checkpoint
 
-    if bundled_checkpoint(TASK).is_dir():
-        return bundled_checkpoint(TASK)
-    folder = tmp_path_factory.mktemp("policy") / TASK
-    make_policy().save_pretrained(folder)
-    return folder
+    return bundled_checkpoint(TASK)
 
 
 def test_every_step_has_entropy_gate_and_transforms(run_dir: Path) -> None:
@@ -308,6 +293,34 @@ def test_sigint_finalises_the_current_file_and_exits_non_zero(tmp_path: Path, po
     results = json.loads((out / "results.json").read_text())
     assert results["info"]["interrupted"] == "SIGINT"
     assert len(results["per_episode"]) == len(files) - 1
+
+
+@pytest.mark.slow
+def test_a_second_overwriting_run_into_a_directory_being_written_is_refused_and_the_first_completes(tmp_path: Path) -> None:
+    from capsviz.sinks.run_dir import RunBusyError, RunLock
+
+    out = tmp_path / "run"
+    first = _start_record(out, None, episodes=3, n_mcmc=4)
+    deadline = time.monotonic() + 300
+    while True:  # until the first run holds the directory
+        try:
+            RunLock.check_free(out)
+        except RunBusyError:
+            break
+        assert first.poll() is None and time.monotonic() < deadline, first.communicate()
+        time.sleep(0.05)
+    second = subprocess.run([*CAPSVIZ, "record", "--task", TASK, "--episodes", "3", "--out", str(out), "--overwrite", "--quiet"],
+                            capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert second.returncode == 2 and second.stderr.count("\n") == 1, second.stderr
+    assert f"in use by another capsviz process (pid {first.pid} on " in second.stderr and "record --task" in second.stderr
+    _, err = first.communicate(timeout=600)
+    assert first.returncode == 0, err
+    files = sorted(out.glob("episode_*.rrd"))
+    assert [f.name for f in files] == [f"episode_{i:04d}.rrd" for i in range(3)]
+    done = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", *map(str, files)],
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert len(json.loads((out / "results.json").read_text())["per_episode"]) == 3
 
 
 @pytest.mark.slow

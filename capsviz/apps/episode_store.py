@@ -19,29 +19,21 @@ when it is killed. The directory must be on storage every worker can reach (the 
 
 from __future__ import annotations
 
-import errno
-import fcntl
 import json
 import os
-import socket
 import uuid
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from capsviz.sinks.run_dir import RESULTS_JSON, ResultsFile, RunDirError, RunExistsError, episode_file, make_writable, run_files
+from capsviz.sinks.run_dir import LOCK, RESULTS_JSON, ResultsFile, RunDirError, RunExistsError, RunLock, episode_file, make_writable, run_files
 
 MANIFEST = "run.json"
-LOCK = ".capsviz-driver.lock"
 ROW_GLOB = "episode_*.row.json"
 PARTIAL_GLOB = "*.partial"
 KEY_FIELDS = ("task", "method", "config", "policy", "scene", "first_seed", "lookahead", "cameras")
 """What decides a run's episodes: the run id is made of these, and a resume must match them."""
-
-
-class RunBusyError(RunDirError):
-    """Another driver holds the run directory's lock."""
 
 
 def run_id_of(manifest: dict[str, Any]) -> str:
@@ -128,54 +120,6 @@ def assemble_results(out: Path, info: dict[str, Any], rows: dict[int, dict[str, 
     return table
 
 
-class DriverLock:
-    """The run directory's driver lock (``lockf`` on ``LOCK``); released when the process ends, however."""
-
-    def __init__(self, out: Path) -> None:
-        self.path, self._fd = out / LOCK, -1
-
-    @staticmethod
-    def check_free(out: Path) -> None:
-        """Raise ``RunBusyError`` if a driver holds ``out``'s lock (creates nothing)."""
-        try:
-            fd = os.open(out / LOCK, os.O_RDWR)
-        except OSError:
-            return
-        try:
-            _lock_or_raise(fd, out)
-            fcntl.lockf(fd, fcntl.LOCK_UN)
-        finally:
-            os.close(fd)
-
-    def acquire(self) -> None:
-        """Take the lock (creating ``LOCK``) and write this driver's host and pid in it; raises ``RunBusyError``."""
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            _lock_or_raise(fd, self.path.parent)
-        except BaseException:
-            os.close(fd)
-            raise
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{socket.gethostname()} {os.getpid()}\n".encode())
-        self._fd = fd
-
-    def release(self) -> None:
-        if self._fd >= 0:
-            os.close(self._fd)  # closing releases the lock
-            self._fd = -1
-
-
-def _lock_or_raise(fd: int, out: Path) -> None:
-    try:
-        fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError as exc:
-        if exc.errno not in (errno.EACCES, errno.EAGAIN):
-            raise RunDirError(f"cannot lock run directory {out}: {exc.strerror or exc}") from None
-        holder = os.pread(fd, 200, 0).decode(errors="replace").split()
-        who = f" (pid {holder[1]} on {holder[0]})" if len(holder) == 2 else ""
-        raise RunBusyError(f"run directory {out} is in use by another capsviz driver{who}; wait for it to end or use another --out") from None
-
-
 def store_files(out: Path) -> list[Path]:
     """What a distributed run writes in ``out`` beyond what a local run does (``--overwrite`` removes it)."""
     extra = [*sorted(out.glob(ROW_GLOB)), *sorted(out.glob(PARTIAL_GLOB)), *sorted(out.glob(".*.partial"))]
@@ -194,7 +138,7 @@ def read_manifest(out: Path) -> dict[str, Any] | None:
         raise RunDirError(f"cannot read {path} ({exc}); move the run directory away or pass --overwrite") from None
 
 
-def open_run_dir(out: Path, manifest: dict[str, Any], *, overwrite: bool, resume: bool) -> tuple[DriverLock, bool]:
+def open_run_dir(out: Path, manifest: dict[str, Any], *, overwrite: bool, resume: bool) -> tuple[RunLock, bool]:
     """Take ``out`` for the run ``manifest`` describes: a new run, a resumed one, or (``overwrite``) a
     replaced one. Everything is checked before anything is written or removed. Returns the held lock and
     whether the run resumes.
@@ -207,7 +151,7 @@ def open_run_dir(out: Path, manifest: dict[str, Any], *, overwrite: bool, resume
     if out.exists() and not out.is_dir():
         raise RunExistsError(f"{out} exists and is not a directory")
     if out.is_dir():
-        DriverLock.check_free(out)
+        RunLock.check_free(out)
     existing = read_manifest(out) if out.is_dir() and not overwrite else None
     resuming = False
     if existing is not None:
@@ -221,7 +165,7 @@ def open_run_dir(out: Path, manifest: dict[str, Any], *, overwrite: bool, resume
     elif out.is_dir() and [p for p in out.iterdir() if p.name != LOCK] and not overwrite:
         raise RunExistsError(f"run directory {out} is not empty; pass --overwrite to replace its recordings")
     make_writable(out)
-    lock = DriverLock(out)
+    lock = RunLock(out)
     lock.acquire()
     try:
         if overwrite:

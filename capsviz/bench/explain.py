@@ -1,97 +1,130 @@
-"""Cost of ``capsviz explain`` on fork episodes, against recording them.
+"""Cost of ``capsviz explain`` as a user runs it: the CLI in fresh processes with its defaults, beside the cost
+of recording the same episodes with ``capsviz record``.
 
-Run: ``capsviz bench explain [--samples 32] [--scaling 4 8 16 32] [--episodes 4] [--length-samples 8] [--seeds 30]``.
-Records greedy fork episodes (seeds 0 .. --seeds - 1, and on until one failed) one at a time into .rrd files as ``capsviz record --recorder loop`` does,
-timing each (after one untimed warm-up recording), then explains them from the files. Prints:
-explain of the first failed episode at ``--samples`` (seconds, and the ratio to recording it, target <= 30 s);
-then side by side the cost as S grows (same episode) and as the episode grows (same S, successful episodes
-too). Explain scans own success at every one of an episode's T chunks (S branches each, stepped together) and
-values the three chunks of largest drop, every branch running to the episode's end, so its cost grows linearly
-in S and as T^2 in steps simulated (in T decisions batched over every running branch); the last column divides
-the ratio to recording (linear in length) by log2 T, as it did for the bisection before, to show the growth.
+Run: ``capsviz bench explain [--fork-samples 32] [--sort-samples 8] [--sort-failures 100] [--seeds 40]``.
+
+Records greedy episodes with ``capsviz record --method greedy`` (seeds 0 .. --seeds - 1 of fork and of sort,
+timed), then times ``capsviz explain`` in a fresh process on: the first failed fork episode at S =
+--fork-samples (target <= 10 s), the first failed sort episode at S = --sort-samples (target <= 60 s), and
+with --sort-failures N, N failed sort episodes in one command (recording more sort seeds until there are N;
+target <= 1 h for 100). Each time is the command's wall clock, process start and policy loading included, as a
+user waits for it; beside it the explanation's own seconds (its JSON) and the time recording those episodes
+took. Run it with nothing else on the machine: the targets are for a quiet one.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
+import json
+import os
+import subprocess
+import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
+
+TARGETS = {"fork": 10.0, "sort": 60.0, "sort-many": 3600.0}
+"""Seconds: one fork failure at S = 32, one sort failure at S = 8, 100 sort failures at S = 8."""
+
+
+@dataclass(frozen=True)
+class Run:
+    """A timed ``capsviz record`` of greedy episodes."""
+
+    out: Path
+    seconds: float
+    failures: list[Path]
+    """The failed episodes' files, in seed order."""
+    episodes: int
+
+
+def capsviz_command() -> list[str]:
+    """The installed console script beside this interpreter, else ``python -m capsviz``."""
+    script = Path(sys.executable).with_name("capsviz")
+    return [str(script)] if script.is_file() else [sys.executable, "-m", "capsviz"]
+
+
+def run_cli(args: list[str]) -> tuple[float, str]:
+    """(wall seconds, stdout) of ``capsviz ARGS`` in a fresh process with this environment.
+
+    Raises:
+        RuntimeError: the command failed (its last stderr line).
+    """
+    start = time.perf_counter()
+    done = subprocess.run([*capsviz_command(), *args], capture_output=True, text=True, env=dict(os.environ))
+    seconds = time.perf_counter() - start
+    if done.returncode != 0:
+        raise RuntimeError(f"capsviz {' '.join(args)} exited {done.returncode}: {(done.stderr.strip().splitlines() or [''])[-1]}")
+    return seconds, done.stdout
+
+
+def record_greedy(task: str, seed: int, episodes: int, out: Path) -> Run:
+    """``capsviz record --task TASK --method greedy`` of ``episodes`` seeds from ``seed``, timed."""
+    seconds, _ = run_cli(["record", "--task", task, "--method", "greedy", "--seed", str(seed), "--episodes", str(episodes),
+                          "--out", str(out), "--quiet"])  # fmt: skip
+    rows = json.loads((out / "results.json").read_text())["per_episode"]
+    failures = [out / f"episode_{i:04d}.rrd" for i, row in enumerate(rows) if not row["success"]]
+    return Run(out, seconds, failures, len(rows))
+
+
+def explain_cli(target: Path, samples: int) -> tuple[float, float, int]:
+    """(wall seconds, the explanations' own seconds, episodes explained) of ``capsviz explain TARGET --json``."""
+    wall, stdout = run_cli(["explain", str(target), "--samples", str(samples), "--json", "--quiet"])
+    doc = json.loads(stdout)
+    docs = doc if isinstance(doc, list) else [doc]
+    return wall, sum(float(d["seconds"]) for d in docs), len(docs)
+
+
+def verdict(seconds: float, target: float) -> str:
+    return f"<= {target:g} s: {'met' if seconds <= target else 'NOT met'}"
 
 
 def main(argv: list[str] | None = None) -> int:
     from capsviz.cli import CommandParser  # bad input: one line, exit 2
 
     parser = CommandParser(prog="capsviz bench explain", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--samples", type=int, default=32, help="S of the headline run (default 32; target <= 30 s)")
-    parser.add_argument("--scaling", type=int, nargs="*", default=[4, 8, 16, 32], help="S values of the S rows")
-    parser.add_argument("--episodes", type=int, default=4, help="episodes of different lengths for the length rows")
-    parser.add_argument("--length-samples", type=int, default=8, help="S of the length rows (default 8)")
-    parser.add_argument("--seeds", type=int, default=30, help="seeds recorded to find episodes of many lengths (default 30)")
+    parser.add_argument("--fork-samples", type=int, default=32, metavar="S", help="S of the fork failure (default 32; target <= 10 s)")
+    parser.add_argument("--sort-samples", type=int, default=8, metavar="S", help="S of the sort failures (default 8; target <= 60 s each)")
+    parser.add_argument("--sort-failures", type=int, default=0, metavar="N",
+                        help="also explain N failed sort episodes in one command (default 0: skipped; target <= 1 h for 100)")  # fmt: skip
+    parser.add_argument("--seeds", type=int, default=40, help="greedy episodes recorded per task to find failures (default 40)")
     args = parser.parse_args(argv)
-    if not (1 <= args.samples <= 10_000 and all(1 <= s <= 10_000 for s in args.scaling) and 1 <= args.length_samples <= 10_000
-            and 1 <= args.episodes <= 20 and 1 <= args.seeds <= 200):  # fmt: skip
-        parser.error("S values must be in 1..10000, --episodes in 1..20 and --seeds in 1..200")
+    if not (1 <= args.fork_samples <= 10_000 and 1 <= args.sort_samples <= 10_000 and 0 <= args.sort_failures <= 1000
+            and 1 <= args.seeds <= 2000):  # fmt: skip
+        parser.error("--fork-samples and --sort-samples must be in 1..10000, --sort-failures in 0..1000, --seeds in 1..2000")
 
-    import torch
-
-    from capsviz.apps.record import record
-    from capsviz.sinks.run_dir import prepare_run_dir
-    from capsviz.caps import preset
-    from capsviz.explain import explain_episode
-    from capsviz.policy.checkpoints import load_policy
-    from capsviz.replay import load_recorded
-
-    torch.set_num_threads(1)
-    policy = load_policy("fork")
     root = Path(tempfile.mkdtemp(prefix="capsviz-bench-explain-"))
-    # the first recording of a process pays one-off costs: time the later ones
-    record("fork", policy, preset("greedy"), [0], prepare_run_dir(root / "warm-up", False), method="greedy", policy_name="fork",
-           progress=False, recorder="loop")  # fmt: skip
-    failed: list[tuple[Path, float]] = []  # (recording, seconds to record it)
-    lengths: dict[int, tuple[Path, float]] = {}  # steps -> a recording of that length (failed or not) and its time
-    seed = 0
-    while (not failed or seed < args.seeds) and seed < 200:
-        out = prepare_run_dir(root / f"seed{seed}", False)
-        start = time.perf_counter()
-        results, _ = record("fork", policy, preset("greedy"), [seed], out, method="greedy", policy_name="fork", progress=False,
-                            recorder="loop")  # fmt: skip
-        seconds = time.perf_counter() - start
-        row = results["per_episode"][0]
-        if not row["success"]:
-            failed.append((out / "episode_0000.rrd", seconds))
-        lengths.setdefault(row["steps"], (out / "episode_0000.rrd", seconds))
-        seed += 1
-    rec, record_seconds = load_recorded(failed[0][0]), failed[0][1]
-    spread = sorted(lengths)
-    picks = dict.fromkeys(spread[round(i * (len(spread) - 1) / max(args.episodes - 1, 1))] for i in range(args.episodes))
-    # the shortest to the longest episode seen, evenly spread
-    x = explain_episode(rec, policy, samples=args.samples)
-    print(f"fork greedy seed {rec.seed} (failed): {rec.trace.n_steps} steps, {x.total_chunks} chunks; recorded in "
-          f"{record_seconds:.2f} s (record --recorder loop, lookahead on)")  # fmt: skip
-    print(f"explain S = {args.samples}: {x.seconds:.1f} s, {len(x.chunks)} of {x.total_chunks} chunks probed, {x.branches} "
-          f"branches; {x.seconds / record_seconds:.1f}x the recording; target <= 30 s: {'met' if x.seconds <= 30 else 'NOT met'}")  # fmt: skip
-
-    s_rows = [f"{'S':>4} {'seconds':>8} {'branches':>8} {'s per S':>8} {'x record':>8}"]
-    for s in args.scaling:
-        y = x if s == args.samples else explain_episode(rec, policy, samples=s)
-        s_rows.append(f"{s:>4} {y.seconds:>8.2f} {y.branches:>8} {y.seconds / s:>8.3f} {y.seconds / record_seconds:>8.1f}")
-    n = args.length_samples
-    t_rows = [f"{'seed':>4} {'steps':>5} {'chunks':>6} {'probed':>6} {'outcome':>7} {'record s':>8} {'seconds':>8} "
-              f"{'x record':>8} {'x rec / log2 T':>14}"]  # fmt: skip
-    for steps in picks:
-        path, rec_s = lengths[steps]
-        r = load_recorded(path)
-        y = explain_episode(r, policy, samples=n)
-        assert r.trace.ended is not None  # a recording made to its end
-        outcome = "success" if r.trace.ended.success else "failure"
-        log_t = max(math.log2(max(y.total_chunks, 2)), 1.0)
-        t_rows.append(f"{r.seed:>4} {r.trace.n_steps:>5} {y.total_chunks:>6} {len(y.chunks):>6} {outcome:>7} {rec_s:>8.2f} "
-                      f"{y.seconds:>8.2f} {y.seconds / rec_s:>8.1f} {y.seconds / rec_s / log_t:>14.2f}")  # fmt: skip
-    width = max(len(r) for r in s_rows) + 4
-    print(f"\n{'cost as S grows (same episode)':<{width}}cost as the episode grows (S = {n})")
-    for i in range(max(len(s_rows), len(t_rows))):
-        left = s_rows[i] if i < len(s_rows) else ""
-        print(f"{left:<{width}}{t_rows[i] if i < len(t_rows) else ''}")
+    print(f"capsviz explain from the CLI in fresh processes (recordings in {root}; {os.cpu_count()} CPUs, load "
+          f"{os.getloadavg()[0]:.1f} at the start)")  # fmt: skip
+    rows = [f"{'what':<34} {'S':>4} {'episodes':>8} {'explain s':>9} {'of it JSON s':>12} {'record s':>8}  target"]
+    for task, samples in (("fork", args.fork_samples), ("sort", args.sort_samples)):
+        run = record_greedy(task, 0, args.seeds, root / task)
+        if not run.failures:
+            rows.append(f"{task + ', one failure':<34} {samples:>4}  no failure in {run.episodes} greedy episodes: pass more --seeds")
+            continue
+        wall, own, _ = explain_cli(run.failures[0], samples)
+        per_episode = run.seconds / run.episodes
+        rows.append(f"{task + ', one failure (' + run.failures[0].stem + ')':<34} {samples:>4} {1:>8} {wall:>9.1f} {own:>12.1f} "
+                    f"{per_episode:>8.1f}  {verdict(wall, TARGETS[task])}")  # fmt: skip
+    if args.sort_failures:
+        many = root / "sort-many"
+        runs, seed = [], 0
+        while sum(len(r.failures) for r in runs) < args.sort_failures and seed < 20 * args.sort_failures:
+            batch = max(2 * (args.sort_failures - sum(len(r.failures) for r in runs)), 10)
+            runs.append(record_greedy("sort", seed, batch, many / f"seeds-{seed}"))
+            seed += batch
+        files = [f for r in runs for f in r.failures][: args.sort_failures]
+        chosen = many / "failures"  # one directory of N failed episodes, as a user's run directory would hold
+        chosen.mkdir()
+        for i, f in enumerate(files):
+            os.link(f, chosen / f"episode_{i:04d}.rrd")
+        wall, own, n = explain_cli(chosen, args.sort_samples)
+        record_seconds = sum(r.seconds for r in runs) * len(files) / max(sum(r.episodes for r in runs), 1)
+        target = TARGETS["sort-many"] * n / 100
+        rows.append(f"{f'sort, {n} failures':<34} {args.sort_samples:>4} {n:>8} {wall:>9.1f} {own:>12.1f} {record_seconds:>8.1f}  "
+                    f"{verdict(wall, target)}")  # fmt: skip
+    print("\n".join(rows))
+    print("explain s: the command's wall clock (process start and policy loading included); of it JSON s: the explanations' "
+          "own seconds; record s: what recording those episodes took (capsviz record, per episode for one)")  # fmt: skip
     return 0

@@ -68,7 +68,7 @@ def add_run_options(
         parser.set_defaults(task_default=task_default)
     parser.add_argument("--env", default=None, metavar="ENV", help=ENV_HELP)
     parser.add_argument("--policy", default=None, metavar="DIR|MODULE:FACTORY", help=POLICY_HELP)
-    parser.add_argument("--scene", type=Path, default=None, metavar="PATH", help=SCENE_HELP)
+    parser.add_argument("--scene", type=path_arg, default=None, metavar="PATH", help=SCENE_HELP)
     methods = ", ".join(PRESETS)
     if many_methods:
         parser.add_argument("--methods", nargs="+", default=None, metavar="METHOD", help=f"method presets: {methods} (default: {', '.join(PAPER_METHODS)})")
@@ -223,14 +223,46 @@ def check_cameras() -> None:
     raise OptionError(f"--cameras renders with MuJoCo's off-screen OpenGL: set MUJOCO_GL=egl (or osmesa); got {got}")
 
 
-def check_output_file(path: Path, flag: str) -> None:
-    """``path`` can be written as a file: not a directory, in a directory that exists or can be made and
-    that accepts a new file."""
+def check_output_file(path: Path, flag: str, *, overwrite: bool = False) -> None:
+    """``path`` can be written as a file that is not something else's: not a directory, a device, pipe or
+    socket, a recording (unless ``overwrite``: the user's ``--overwrite``), or a file of a run directory
+    (its results, manifest, recordings or journals), in a directory that exists or can be made and that
+    accepts a new file."""
     if path.is_dir():
         raise OptionError(f"{flag} {path} is a directory; give a file name such as {path / 'eval.json'}")
+    if path.exists() and not path.is_file():
+        raise OptionError(f"{flag} {path} is not a regular file (a device, pipe or socket); give a file name")
+    if path.is_file() and is_recording(path) and not overwrite:
+        raise OptionError(f"{flag} {path} is a Rerun recording; give a new file name (a recording is never replaced by an output)")
+    if (path.exists() or path.is_symlink()) and is_run_file(path):
+        raise OptionError(f"{flag} {path} is a file of the run directory {path.parent}; give a path outside it")
     if path.exists() and not os.access(path, os.W_OK):
         raise OptionError(f"{flag} {path} is not writable")
     check_writable_dir(path.parent, flag, shown=path)
+
+
+def is_recording(path: Path) -> bool:
+    """Whether ``path`` starts with Rerun's ``.rrd`` header (whatever its name)."""
+    from capsviz.trace.rrd import is_rrd
+
+    return is_rrd(path)
+
+
+def is_run_file(path: Path) -> bool:
+    """Whether ``path`` is one of the files a run writes, in a directory that holds a run (episode files or a
+    manifest beside it)."""
+    from capsviz.sinks.run_dir import run_files
+
+    folder = path.parent
+    holds_a_run = any(folder.glob("episode_*")) or (folder / "run.json").exists()
+    return holds_a_run and (path in run_files(folder) or path.name == "run.json")
+
+
+def path_arg(text: str) -> Path:
+    """An argparse ``type`` for paths: ``""`` is refused, not taken as the current directory."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty path; give a file or directory name ('.' for the current directory)")
+    return Path(text)
 
 
 def check_save_file(path: Path, *, overwrite: bool, flag: str = "--save") -> None:
@@ -241,7 +273,7 @@ def check_save_file(path: Path, *, overwrite: bool, flag: str = "--save") -> Non
         raise OptionError(f"{flag} {path}: give a file name ending in .rrd, such as {path.with_suffix('.rrd').name}")
     if path.exists() and not path.is_dir() and not overwrite:
         raise OptionError(f"{flag} {path} already exists; add --overwrite to replace it, or give a new file name")
-    check_output_file(path, flag)
+    check_output_file(path, flag, overwrite=overwrite)
 
 
 def check_output_dir(path: Path, flag: str) -> None:

@@ -11,10 +11,9 @@ decides chunk K again with fresh seeds. The source recording is only read.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
-from capsviz.commands._options import add_redecide_options
+from capsviz.commands._options import add_redecide_options, path_arg
 
 
 MAX_SAMPLES = 10_000
@@ -28,7 +27,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("recording", type=Path, metavar="REC.rrd", help="an episode recorded by 'capsviz record' (schema 3)")
+    parser.add_argument("recording", type=path_arg, metavar="REC.rrd", help="an episode recorded by 'capsviz record' (schema 3)")
     parser.add_argument("--chunk", type=int, required=True, metavar="K", help="chunk index to branch at (0-based)")
     what = parser.add_mutually_exclusive_group()
     what.add_argument("--method", default=None,
@@ -38,7 +37,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                       help="execute System 2's recorded proposal I at chunk K, then the recorded method")  # fmt: skip
     what.add_argument("--greedy", action="store_true", help="execute System 1's greedy chunk at chunk K, then the recorded method")
     parser.add_argument("--samples", type=int, default=1, metavar="S", help="branches to run (default 1); they differ in their decoder seeds")
-    parser.add_argument("--out", type=Path, required=True, help="directory for the child recordings (created; must not hold files)")
+    parser.add_argument("--out", type=path_arg, required=True, help="directory for the child recordings (created; must not hold files)")
     parser.add_argument("--policy", default=None, help="checkpoint (default: the one the recording names)")
     add_redecide_options(parser)
     parser.set_defaults(run=run)

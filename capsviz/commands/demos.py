@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import Any
+
+from capsviz.commands._options import path_arg
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -17,7 +18,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     parser.add_argument("--task", required=True, help="task name (fork, sequential, stack, sort)")
     parser.add_argument("--episodes", type=int, required=True, help="number of successful episodes to record")
-    parser.add_argument("--out", type=Path, required=True, help="dataset directory (created)")
+    parser.add_argument("--out", type=path_arg, required=True, help="dataset directory (created)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first attempt; attempt i uses seed + i")
     parser.add_argument("--noise", type=float, default=0.05, help="std of the expert's action noise (actions in [-1, 1])")
     parser.add_argument(

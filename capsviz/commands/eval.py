@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from capsviz.commands._backend import add_backend_options
-from capsviz.commands._options import add_run_options
+from capsviz.commands._options import add_run_options, path_arg
 
 if TYPE_CHECKING:
     from capsviz.apps.distributed import EvalInterrupted
@@ -28,8 +28,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     add_run_options(parser, many_methods=True, episodes_default=200, episodes_help="paired seeds per method",
                     n_mcmc_default=10, alpha_default=2.0)  # fmt: skip
-    parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the results to this JSON file")
-    parser.add_argument("--output-dir", type=Path, default=None, metavar="DIR",
+    parser.add_argument("--json", type=path_arg, default=None, metavar="FILE", help="also write the results to this JSON file")
+    parser.add_argument("--output-dir", type=path_arg, default=None, metavar="DIR",
                         help=f"also write the results to DIR/{EVAL_INFO}, as lerobot-eval does (created); with --backend ray "
                              "also every episode's row as it ends, so that the same command resumes a killed run")  # fmt: skip
     add_backend_options(parser, resume="--output-dir")

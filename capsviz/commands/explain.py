@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from capsviz.commands._options import add_redecide_options
+from capsviz.commands._options import add_redecide_options, path_arg
 
 
 MAX_SAMPLES = 10_000
@@ -30,11 +30,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("target", type=Path, metavar="REC.rrd|RUN_DIR", help="a schema 3 episode recording or a run directory")
+    parser.add_argument("target", type=path_arg, metavar="REC.rrd|RUN_DIR", help="a schema 3 episode recording or a run directory")
     parser.add_argument("--samples", type=int, default=32, metavar="S", help="branches per chunk and estimate (default 32)")
     parser.add_argument("--summary", action="store_true", help="print the per-chunk table (the default output)")
     parser.add_argument("--json", action="store_true", help="print the explanation as JSON instead of the table")
-    parser.add_argument("--out", type=Path, default=None, help="write explain_<episode>.json/.png/.rrd into this directory")
+    parser.add_argument("--out", type=path_arg, default=None, help="write explain_<episode>.json/.png/.rrd into this directory")
     parser.add_argument("--all", action="store_true", help="with a run directory: explain successful episodes too")
     parser.add_argument("--quiet", action="store_true", help="no progress bar (episodes done, the phase of the current one)")
     parser.add_argument("--policy", default=None, help="checkpoint (default: the one each recording names)")

@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from capsviz.commands._options import add_server_options
+from capsviz.commands._options import add_server_options, path_arg
 
 PROG = "capsviz inspect"
 DEFAULT_HOST = "127.0.0.1"
@@ -31,20 +31,20 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         description="Read capsviz recordings back and report on them. Two .rrd files: compare them (first step "
         "where the executed actions diverge). Without --summary/--json/--plots, serve them in the browser.",
     )
-    parser.add_argument("paths", nargs="+", type=Path, metavar="PATH", help=".rrd file or run directory (episode_*.rrd)")
+    parser.add_argument("paths", nargs="+", type=path_arg, metavar="PATH", help=".rrd file or run directory (episode_*.rrd)")
     parser.add_argument("--summary", action="store_true", help="print the report: per-episode table, drift events, worst first")
-    parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the report as JSON ('-' for stdout)")
-    parser.add_argument("--plots", type=Path, default=None, metavar="DIR", help="write PNG plots (entropy/gate/drift per episode, trigger-rate histogram)")
+    parser.add_argument("--json", type=path_arg, default=None, metavar="FILE", help="write the report as JSON ('-' for stdout)")
+    parser.add_argument("--plots", type=path_arg, default=None, metavar="DIR", help="write PNG plots (entropy/gate/drift per episode, trigger-rate histogram)")
     parser.add_argument("--worst", type=int, default=5, metavar="N", help="worst episodes detailed in --summary (default 5)")
     parser.add_argument("--explain", action="store_true",
                         help="first run capsviz explain on every failed episode that has no explanation yet, writing "
                              "explain_<episode>.json/.png/.rrd beside it; the report (--summary by default) then shows "
                              "each one's pivotal window")  # fmt: skip
-    parser.add_argument("--merge-out", type=Path, default=None, metavar="FILE",
+    parser.add_argument("--merge-out", type=path_arg, default=None, metavar="FILE",
                         help="with two .rrd files: write one recording holding both, under /a and /b, with a side-by-side "
                              "blueprint (a world view each, their entropy and gate overlaid on one timeline)")  # fmt: skip
     parser.add_argument("--samples", type=int, default=32, metavar="S", help="explain's branches per chunk with --explain (default 32)")
-    parser.add_argument("--explanations", type=Path, default=None, metavar="DIR",
+    parser.add_argument("--explanations", type=path_arg, default=None, metavar="DIR",
                         help="read the episodes' explanations from DIR (what capsviz explain REC --out DIR wrote; matched "
                              "by recording id) before looking beside each recording; with --explain, write them there")  # fmt: skip
     rerun = parser.add_mutually_exclusive_group()
@@ -79,10 +79,14 @@ def run(args: argparse.Namespace) -> int:
 
     if args.explain and not 1 <= args.samples <= MAX_SAMPLES:
         return fail(f"--samples must be in 1..{MAX_SAMPLES:,}, got {args.samples}")
-    from capsviz.commands._options import OptionError, check_host
+    from capsviz.commands._options import OptionError, check_host, check_output_dir, check_output_file
 
     try:
         args.host = check_host(args.host)
+        if args.json is not None and str(args.json) != "-" and not args.serve:
+            check_output_file(args.json, "--json")
+        if args.plots is not None:
+            check_output_dir(args.plots, "--plots")
     except OptionError as exc:
         return fail(str(exc))
     if args.merge_out is not None:

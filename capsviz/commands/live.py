@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from capsviz.commands._options import add_run_options, add_server_options
+from capsviz.commands._options import add_run_options, add_server_options, path_arg
 
 DEFAULT_CONNECT = "rerun+http://127.0.0.1:9876/proxy"
 """Where ``--connect`` without a URL streams: a Rerun viewer started with its defaults (``rerun``)."""
@@ -33,12 +33,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     rerun.add_argument("--headless", action="store_true", help="no Rerun viewer at all: the viser view and the recordings only")
     add_server_options(parser)
     parser.add_argument("--paused", action="store_true", help="start paused (press Play or Step in the viser view)")
-    parser.add_argument("--save", type=Path, default=None, metavar="FILE",
+    parser.add_argument("--save", type=path_arg, default=None, metavar="FILE",
                         help="also save the whole session, every episode's recording, to this one .rrd file (rewritten as "
                              "each episode ends; an existing file only with --overwrite), as Rerun's --save does")  # fmt: skip
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --save FILE")
     parser.add_argument("--no-record", action="store_true", help="do not write the run directory's per-episode .rrd files")
-    parser.add_argument("--record-dir", type=Path, default=Path("recordings"), metavar="DIR",
+    parser.add_argument("--record-dir", type=path_arg, default=Path("recordings"), metavar="DIR",
                         help="parent of the run directory (default recordings/)")  # fmt: skip
     parser.add_argument("--fast", action="store_true", help="do not sleep to real time between control steps")
     parser.add_argument("--exit-when-done", action="store_true", help="exit after --episodes instead of serving on")

@@ -5,11 +5,10 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from pathlib import Path
 from typing import Any
 
 from capsviz.commands._backend import add_backend_options
-from capsviz.commands._options import add_run_options
+from capsviz.commands._options import add_run_options, path_arg
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -20,7 +19,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         description="Run a policy under a decoding method and record every decision: one .rrd per episode (see docs/recording-schema.md) and a results table (results.json, results.parquet) in --out.",
     )
     add_run_options(parser, episodes_required=True)
-    parser.add_argument("--out", type=Path, required=True, help="run directory (created; must be empty unless --overwrite)")
+    parser.add_argument("--out", type=path_arg, required=True, help="run directory (created; must be empty unless --overwrite)")
     parser.add_argument("--cameras", action="store_true", help="also record the top camera (JPEG; needs MUJOCO_GL=egl)")
     parser.add_argument("--no-lookahead", action="store_true", help="skip the ghost paths (no proposal rollouts)")
     parser.add_argument("--ghost-horizon", type=int, default=None, metavar="STEPS",
@@ -62,7 +61,14 @@ def run(args: argparse.Namespace) -> int:
         from capsviz.apps.distributed import record_command
 
         return record_command(args, backend, config)
-    if args.out.is_dir() and any(args.out.iterdir()) and not args.overwrite:
+    from capsviz.sinks.run_dir import RunDirError, RunLock, is_empty_run_dir
+
+    if args.out.is_dir():
+        try:
+            RunLock.check_free(args.out)  # refused now, not after loading the policy and calibrating gamma
+        except RunDirError as exc:
+            raise OptionError(str(exc)) from None
+    if not is_empty_run_dir(args.out) and not args.overwrite:
         raise OptionError(f"run directory {args.out} is not empty; pass --overwrite to replace its recordings")
     check_output_dir(args.out, "--out")
     if args.cameras:
@@ -70,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     scene, policy = load_run(args)
     config = with_default_gamma("record", args, policy, config, scene)
     from capsviz.apps.record import RecordingFailed, record
-    from capsviz.sinks.run_dir import RunDirError, prepare_run_dir
+    from capsviz.sinks.run_dir import prepare_run_dir
 
     try:
         out = prepare_run_dir(args.out, args.overwrite)

@@ -5,10 +5,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import Any
 
-from capsviz.commands._options import add_redecide_options
+from capsviz.commands._options import add_redecide_options, path_arg
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -20,7 +19,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "listed), 2 when the recording cannot be replayed (schema 2, missing or changed scene). The recording "
         "is only read.",
     )
-    parser.add_argument("recording", type=Path, metavar="REC.rrd", help="an episode recorded by 'capsviz record' (schema 3)")
+    parser.add_argument("recording", type=path_arg, metavar="REC.rrd", help="an episode recorded by 'capsviz record' (schema 3)")
     parser.add_argument("--verify", action="store_true", help="compare the re-run with the recording (required: the only mode)")
     parser.add_argument("--policy", default=None,
                         help="checkpoint to decide every chunk again with (default: the one the recording names)")  # fmt: skip

@@ -22,6 +22,8 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from capsviz.commands._options import path_arg
+
 if TYPE_CHECKING:
     from capsviz.apps.study import Study, StudyContext
 
@@ -44,7 +46,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--task", required=True, metavar="TASK", help="bundled task: {tasks}")
-    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="report directory (created)")
+    parser.add_argument("--out", type=path_arg, required=True, metavar="DIR", help="report directory (created)")
     parser.add_argument("--quick", action="store_true", help=f"{QUICK_EPISODES} seeds per arm instead of {FULL_EPISODES}")
     parser.add_argument("--episodes", type=int, default=None, metavar="N",
                         help=f"paired seeds per arm (default {FULL_EPISODES}, {QUICK_EPISODES} with --quick)")  # fmt: skip
@@ -54,7 +56,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--n-mcmc", type=int, default=10, metavar="N", help="System-2 budget N where not swept (default 10)")
     parser.add_argument("--alpha", type=float, default=2.0, help="sharpening exponent where not swept (default 2)")
     parser.add_argument("--policy", default=None, help="checkpoint folder (default: the task's shipped checkpoint)")
-    parser.add_argument("--scene", type=Path, default=None, metavar="PATH", help=SCENE_HELP)
+    parser.add_argument("--scene", type=path_arg, default=None, metavar="PATH", help=SCENE_HELP)
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="policy device (default cpu)")
     parser.add_argument("--threads", type=int, default=1, metavar="N", help=THREADS_HELP)
     parser.add_argument("--overwrite", action="store_true", help="replace an existing report in DIR")

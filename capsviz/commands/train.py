@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import Any
+
+from capsviz.commands._options import path_arg
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -15,8 +16,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         description="Train a CapsTokenPolicy (LeRobot PreTrainedPolicy) on a dataset written by 'capsviz demos', "
         "from a fixed seed, and save it with save_pretrained (config.json + model.safetensors).",
     )
-    parser.add_argument("--dataset", type=Path, required=True, help="LeRobot dataset folder (from 'capsviz demos')")
-    parser.add_argument("--out", type=Path, required=True, help="checkpoint folder to write")
+    parser.add_argument("--dataset", type=path_arg, required=True, help="LeRobot dataset folder (from 'capsviz demos')")
+    parser.add_argument("--out", type=path_arg, required=True, help="checkpoint folder to write")
     parser.add_argument("--steps", type=int, default=2000, help="optimisation steps (default 2000)")
     parser.add_argument("--batch-size", type=int, default=256, help="batch size (default 256)")
     parser.add_argument("--seed", type=int, default=0, help="seed of initialisation, batches and validation split (default 0)")

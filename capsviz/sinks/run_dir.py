@@ -8,9 +8,13 @@ The recording process unpickles ``RunRecorder`` from here, so this module must n
 from __future__ import annotations
 
 import errno
+import fcntl
 import json
 import math
 import os
+import shlex
+import socket
+import sys
 import time
 import uuid
 from collections.abc import Callable
@@ -26,6 +30,8 @@ from capsviz.trace.schema import EPISODE_GLOB, JOURNAL_GLOB, episode_file
 RESULTS_JSON = "results.json"
 RESULTS_PARQUET = "results.parquet"
 PROGRESS_LOG = "progress.log"
+LOCK = ".capsviz-driver.lock"
+"""Held (``lockf``) by the one process writing a run directory, with its host, pid and command in it."""
 
 
 def recording_id(run_id: str, episode: int) -> str:
@@ -79,6 +85,71 @@ class RunExistsError(RunDirError, FileExistsError):
     """The run directory exists and is not empty (pass ``overwrite=True`` to replace its recordings)."""
 
 
+class RunBusyError(RunDirError):
+    """Another process holds the run directory's lock."""
+
+
+class RunLock:
+    """A run directory's lock (``lockf`` on ``LOCK``), taken before anything there is written or removed;
+    released when the process ends, however it ends (a second writer is refused, naming the holder)."""
+
+    def __init__(self, out: Path) -> None:
+        self.path, self._fd = out / LOCK, -1
+
+    @staticmethod
+    def check_free(out: Path) -> None:
+        """Raise ``RunBusyError`` if a process holds ``out``'s lock (creates nothing)."""
+        try:
+            fd = os.open(out / LOCK, os.O_RDWR)
+        except OSError:
+            return
+        try:
+            _lock_or_raise(fd, out)
+            fcntl.lockf(fd, fcntl.LOCK_UN)
+        finally:
+            os.close(fd)
+
+    def acquire(self) -> None:
+        """Take the lock (creating ``LOCK``) and write this process's host, pid and command in it; raises
+        ``RunBusyError``."""
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        try:
+            _lock_or_raise(fd, self.path.parent)
+        except BaseException:
+            os.close(fd)
+            raise
+        os.ftruncate(fd, 0)
+        ours = sys.argv and Path(sys.argv[0]).name in ("capsviz", "__main__.py")  # the console script or python -m capsviz
+        command = shlex.join(["capsviz", *sys.argv[1:]] if ours else sys.argv)
+        os.write(fd, f"{socket.gethostname()} {os.getpid()} {command}\n".encode())
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)  # closing releases the lock
+            self._fd = -1
+
+
+def _lock_or_raise(fd: int, out: Path) -> None:
+    try:
+        fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        if exc.errno not in (errno.EACCES, errno.EAGAIN):
+            raise RunDirError(f"cannot lock run directory {out}: {exc.strerror or exc}") from None
+        holder = os.pread(fd, 1000, 0).decode(errors="replace").strip().split(" ", 2)
+        who = f" (pid {holder[1]} on {holder[0]}{': ' + holder[2] if len(holder) == 3 else ''})" if len(holder) >= 2 else ""
+        raise RunBusyError(f"run directory {out} is in use by another capsviz process{who}; wait for it to end or use another --out") from None
+
+
+_HELD: dict[Path, RunLock] = {}
+"""The run directories this process prepared, locked until it ends (``prepare_run_dir``)."""
+
+
+def is_empty_run_dir(out: Path) -> bool:
+    """Whether ``out`` holds nothing but a run lock (a missing directory is empty)."""
+    return not out.is_dir() or not any(p.name != LOCK for p in out.iterdir())
+
+
 def run_files(out: Path) -> list[Path]:
     """What a run writes in ``out`` (and ``overwrite`` removes)."""
     named = [out / RESULTS_JSON, out / RESULTS_PARQUET, out / PROGRESS_LOG, out / f".{RESULTS_JSON}.tmp"]
@@ -102,29 +173,46 @@ def make_writable(out: Path) -> None:
 
 
 def prepare_run_dir(out: Path, overwrite: bool) -> Path:
-    """Create ``out``; refuse a non-empty one unless ``overwrite``, which removes only what a run writes.
+    """Create and lock ``out`` (for the rest of this process); refuse a non-empty one unless ``overwrite``,
+    which removes only what a run writes.
 
-    Everything is checked before anything is removed: that ``out`` is a directory this process can write
-    in (a file is made and removed there) and that every file to replace is a file.
+    Everything is checked before anything is removed: that no other process holds the directory
+    (``RunLock``), that it is one this process can write in (a file is made and removed there) and that
+    every file to replace is a file.
 
     Raises:
+        RunBusyError: another process is writing in ``out``.
         RunExistsError: ``out`` is not empty and not ``overwrite``, or is not a directory.
         RunDirError: ``out`` cannot be created or written, or holds a directory where a run writes a file.
     """
     if out.exists() and not out.is_dir():
         raise RunExistsError(f"{out} exists and is not a directory")
+    if out.is_dir():
+        RunLock.check_free(out)
+        _replaceable(out, overwrite)  # refused before anything is written, the lock file included
     make_writable(out)
-    existing = run_files(out)
-    if any(out.iterdir()) and not overwrite:
-        raise RunExistsError(f"run directory {out} is not empty; pass --overwrite to replace its recordings")
-    if bad := [p for p in existing if p.is_dir() and not p.is_symlink()]:
-        raise RunDirError(f"{bad[0]} is a directory; --overwrite replaces only files: move it away")
+    key = out.resolve()
+    if key not in _HELD:
+        lock = RunLock(out)
+        lock.acquire()
+        _HELD[key] = lock
+    existing = _replaceable(out, overwrite)  # again under the lock: another writer may have come in between
     try:
         for path in existing:
             path.unlink()
     except OSError as exc:
         raise RunDirError(f"cannot remove {exc.filename} from run directory {out}: {exc.strerror or exc}") from None
     return out
+
+
+def _replaceable(out: Path, overwrite: bool) -> list[Path]:
+    """What ``prepare_run_dir`` removes from the directory ``out``; raises where it must refuse."""
+    if not is_empty_run_dir(out) and not overwrite:
+        raise RunExistsError(f"run directory {out} is not empty; pass --overwrite to replace its recordings")
+    existing = run_files(out)
+    if bad := [p for p in existing if p.is_dir() and not p.is_symlink()]:
+        raise RunDirError(f"{bad[0]} is a directory; --overwrite replaces only files: move it away")
+    return existing
 
 
 def _nan_to_none(x: float) -> float | None:

@@ -111,6 +111,15 @@ def _sources(paths: str | Path | Iterable[str | Path], *, journals: bool) -> lis
     return out
 
 
+def is_rrd(path: str | Path) -> bool:
+    """Whether the file at ``path`` starts with Rerun's ``.rrd`` header (False when it cannot be read)."""
+    try:
+        with Path(path).open("rb") as f:
+            return f.read(len(_MAGIC)) == _MAGIC
+    except OSError:
+        return False
+
+
 def has_footer(path: str | Path) -> bool:
     """Whether the ``.rrd`` at ``path`` ends with Rerun's stream footer (it was finalised completely)."""
     path = Path(path)
