@@ -607,10 +607,10 @@ def record_command(args: argparse.Namespace, backend: Backend, config: Any) -> i
     if args.cameras:
         check_cameras()
     try:
-        from capsviz.apps.episode_store import DriverLock
+        from capsviz.sinks.run_dir import RunLock
 
         if args.out.is_dir():
-            DriverLock.check_free(args.out)
+            RunLock.check_free(args.out)
         existing = None if args.overwrite or not args.out.is_dir() else read_manifest(args.out)
     except RunDirError as exc:
         raise OptionError(str(exc)) from None

@@ -18,7 +18,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from capsviz.apps.episode_store import MANIFEST, DriverLock, write_atomic
+from capsviz.apps.episode_store import MANIFEST, write_atomic
+from capsviz.sinks.run_dir import RunLock
 from capsviz.envs.endings import EndReason
 from capsviz.runtime.events import EpisodeEnded
 from capsviz.sinks.run_dir import RunDirError
@@ -48,7 +49,7 @@ class EvalStore:
     out: Path
     manifest: dict[str, Any]
     run_id: str = ""
-    lock: DriverLock | None = field(default=None, repr=False)
+    lock: RunLock | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         self.run_id = self.run_id or eval_run_id(self.manifest)
@@ -65,7 +66,7 @@ class EvalStore:
         while another driver holds it, ``RunDirError`` where it cannot be written."""
         try:
             self.root.mkdir(parents=True, exist_ok=True)
-            lock = DriverLock(self.root)
+            lock = RunLock(self.root)
             lock.acquire()
         except OSError as exc:
             raise RunDirError(f"cannot write the evaluation's rows in {self.root}: {exc.strerror or exc}") from None

@@ -109,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
                     f"{per_episode:>8.1f}  {verdict(wall, TARGETS[task])}")  # fmt: skip
     if args.sort_failures:
         many = root / "sort-many"
-        runs, seed = [], 0
+        runs: list[Run] = []
+        seed = 0
         while sum(len(r.failures) for r in runs) < args.sort_failures and seed < 20 * args.sort_failures:
             batch = max(2 * (args.sort_failures - sum(len(r.failures) for r in runs)), 10)
             runs.append(record_greedy("sort", seed, batch, many / f"seeds-{seed}"))

@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from capsviz.apps.distributed import Job
-    from capsviz.apps.episode_store import DriverLock
+    from capsviz.sinks.run_dir import RunLock
 
 
 def _local(task: str, method: str, seeds: list[int], out: Path) -> float:
@@ -50,7 +50,7 @@ def _local(task: str, method: str, seeds: list[int], out: Path) -> float:
     return time.perf_counter() - began
 
 
-def _jobs(task: str, method: str, seeds: list[int], out: Path, workers: int) -> tuple[list[Job], list[Job], dict[str, Any], DriverLock]:
+def _jobs(task: str, method: str, seeds: list[int], out: Path, workers: int) -> tuple[list[Job], list[Job], dict[str, Any], RunLock]:
     """The jobs ``record --backend ray`` makes for ``seeds`` (and one untimed warm-up job per worker), the
     run's manifest, and the held lock of the prepared run directory ``out``."""
     from capsviz.apps.distributed import JOB_EPISODES, Job, record_manifest
