@@ -49,6 +49,8 @@ class GripperPhysics:
     """``[n_blocks]`` qpos address of each block's free joint."""
     block_dof: np.ndarray = field(init=False)
     """``[n_blocks]`` qvel address of each block's free joint."""
+    block_xyz: np.ndarray = field(init=False)
+    """``[n_blocks, 3]`` qpos index of each block's centre (x, y, z): one gather reads every block."""
 
     def __post_init__(self) -> None:
         m = self.model
@@ -62,6 +64,7 @@ class GripperPhysics:
             "block_qpos": np.array([m.jnt_qposadr[mujoco.mj_name2id(m, obj.mjOBJ_JOINT, b)] for b in BLOCKS]),
             "block_dof": np.array([m.jnt_dofadr[mujoco.mj_name2id(m, obj.mjOBJ_JOINT, b)] for b in BLOCKS]),
         }
+        sets["block_xyz"] = sets["block_qpos"][:, None] + np.arange(3)
         for name, value in sets.items():
             object.__setattr__(self, name, value)
         if gripper < 0 or sets["mocap"] < 0 or (sets["welds"] < 0).any() or (sets["block_qpos"] < 0).any():
@@ -82,21 +85,23 @@ class GripperPhysics:
             if distances[nearest] < CAPTURE_RADIUS:
                 data.eq_active[self.welds[nearest]] = 1
         data.ctrl[self.fingers] = FINGER_TRAVEL if close else 0.0
-        for i in range(1, self.n_substeps + 1):
-            data.mocap_pos[self.mocap] = start + (target - start) * (i / self.n_substeps)
+        fractions = np.arange(1, self.n_substeps + 1) / self.n_substeps
+        mocap = data.mocap_pos[self.mocap]  # a view: assigning into it moves the body
+        for position in start + (target - start) * fractions[:, None]:  # [n_substeps, 3], the same floats substep by substep
+            mocap[:] = position
             mujoco.mj_step(self.model, data)
         mujoco.mj_kinematics(self.model, data)
 
 
 def block_positions(physics: GripperPhysics, data: mujoco.MjData) -> np.ndarray:
     """``[n_blocks, 3]`` block centres (m), in ``BLOCKS`` order, from the free joints' qpos."""
-    return np.stack([data.qpos[a : a + 3] for a in physics.block_qpos])
+    return data.qpos[physics.block_xyz]
 
 
 def held_block(physics: GripperPhysics, data: mujoco.MjData) -> int | None:
     """Index in ``BLOCKS`` of the block whose weld is on, if any."""
-    active = np.flatnonzero(data.eq_active[physics.welds])
-    return int(active[0]) if active.size else None
+    active = data.eq_active
+    return next((i for i, weld in enumerate(physics.welds) if active[weld]), None)
 
 
 def sample_block_xy(rng: np.random.Generator, low: tuple[float, float], high: tuple[float, float], count: int, spacing: float) -> np.ndarray:
