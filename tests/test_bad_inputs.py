@@ -125,6 +125,8 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("eval-json-in-immutable", ["eval", "--task", "fork", "--episodes", "1", "--json", "{immutable}/eval.json"]),
     ("eval-json-device", ["eval", "--task", "fork", "--episodes", "1", "--json", "/dev/full"]),
     ("eval-json-onto-a-runs-results", ["eval", "--task", "fork", "--episodes", "1", "--json", "{run}/results.json"]),
+    ("record-ghost-horizon-huge", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--ghost-horizon", "1000000000"]),
+    ("inspect-viser-port-65536", ["inspect", "{run}", "--viser-port", "65536"]),
     ("inspect-json-onto-a-recording", ["inspect", "{run}", "--json", "{run}/episode_0000.rrd"]),
     ("inspect-json-onto-a-renamed-recording", ["inspect", "{run}", "--json", "{tmp}/copy.json"]),
     ("record-out-empty", ["record", "--task", "fork", "--episodes", "1", "--out", "", "--overwrite"]),
@@ -277,6 +279,8 @@ SUBPROCESS_CASES: list[tuple[str, list[str], dict[str, str]]] = [
     ("record-cameras-gl-off", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--cameras"], {"MUJOCO_GL": "off"}),
     ("record-scene-timestep-nan", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--scene", "{scene_nan}"], {}),
     ("live-grpc-port-busy", ["live", "--grpc-port", "{busy_port}", "--web-port", "{free_port}"], {}),
+    ("record-stall-seconds-word-overwrite", ["record", "--task", "fork", "--episodes", "1", "--out", "{run}", "--overwrite", "--method", "greedy"], {"CAPSVIZ_RECORDER_STALL_SECONDS": "abc"}),
+    ("record-stall-seconds-negative", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--method", "greedy"], {"CAPSVIZ_RECORDER_STALL_SECONDS": "-1"}),
 ]
 
 

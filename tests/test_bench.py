@@ -63,3 +63,13 @@ def test_the_scale_bench_prints_the_resume_check_against_a_full_read(capsys: pyt
     out = capsys.readouterr().out
     assert re.search(r"local backend \(record: 1 episode at a time\)\s+[\d.]+\s+[\d.]+", out), out
     assert re.search(r"resume of 20 episodes, 18 complete .*\(18 found complete; .*read every file in full", out), out
+
+
+def test_the_explain_bench_times_the_cli_in_fresh_processes_and_says_each_verdict(capsys: pytest.CaptureFixture[str]) -> None:
+    from capsviz.bench import explain
+
+    assert explain.main(["--seeds", "3", "--fork-samples", "2", "--sort-samples", "1"]) == 0
+    out = capsys.readouterr().out
+    # fork's seed 0 fails greedily: a timed row with its verdict; sort's first three seeds may all succeed
+    assert re.search(r"^fork, one failure \(episode_\d{4}\)\s+2\s+1\s+[\d.]+\s+[\d.]+\s+[\d.]+  <= 10 s: (met|NOT met)$", out, re.M), out
+    assert re.search(r"^sort, one failure.*(<= 60 s: (met|NOT met)|no failure in 3 greedy episodes: pass more --seeds)$", out, re.M), out

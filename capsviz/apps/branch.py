@@ -29,7 +29,7 @@ def branch(
     recorded method decides the chunk again with fresh seeds.
     """
     import capsviz
-    from capsviz.sinks.run_dir import RunRecorder, prepare_run_dir
+    from capsviz.sinks.run_dir import RunRecorder, prepare_run_dir, release_run_dir
     from capsviz.caps import preset
     from capsviz.sinks import SCHEMA_VERSION
     from capsviz.sinks.provenance import git_commit, new_run_id
@@ -54,10 +54,13 @@ def branch(
             "parent_success": None if rec.trace.ended is None else rec.trace.ended.success}  # fmt: skip
     sink = RunRecorder(prepare_run_dir(out, False), run_id, results=info, properties=parent)()
     try:
-        ended = run_branches(rec, policy, config, branches, method=then, sinks=[sink], policy_name=policy_name)
+        try:
+            ended = run_branches(rec, policy, config, branches, method=then, sinks=[sink], policy_name=policy_name)
+        finally:
+            sink.close("branch run ended")
+        sink.results.write(parquet=True)
     finally:
-        sink.close("branch run ended")
-    sink.results.write(parquet=True)
+        release_run_dir(out)
     wins = sum(bool(e.success) for e in ended)  # an env without a success signal (None) has none
     recorded = "unknown" if rec.trace.ended is None else ("success" if rec.trace.ended.success else "failure")
     return f"{out}: {samples} branch(es) of {rec.path.name} at chunk {chunk} (step {c.step}) executing {label}, then {then}: {wins}/{samples} succeeded (the recorded episode: {recorded})"

@@ -24,6 +24,7 @@ by a ``kill -9`` of both are read by ``capsviz inspect``.
 from __future__ import annotations
 
 import errno
+import math
 import os
 import signal
 import sys
@@ -54,11 +55,23 @@ class RecordingFailed(RuntimeError):
 _STORAGE_ERRNOS = (errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EDQUOT, errno.EPERM)
 
 
-def _stall_seconds() -> float | None:
+def stall_seconds_from_env() -> float | None:
     """``CAPSVIZ_RECORDER_STALL_SECONDS``: how long a silent recording process is waited for (tests of a
-    stopped one set it low)."""
+    stopped one set it low); None when unset.
+
+    Raises:
+        ValueError: it is set to anything but a finite number of seconds > 0.
+    """
     value = os.environ.get("CAPSVIZ_RECORDER_STALL_SECONDS")
-    return float(value) if value else None
+    if not value:
+        return None
+    try:
+        seconds = float(value)
+    except ValueError:
+        seconds = math.nan
+    if not math.isfinite(seconds) or seconds <= 0:
+        raise ValueError(f"CAPSVIZ_RECORDER_STALL_SECONDS={value!r} is not a number of seconds > 0; unset it or give one such as 60")
+    return seconds
 
 
 def record(
@@ -78,7 +91,8 @@ def record(
     recorder: str = "process",
     scene: str | Path | None = None,
 ) -> tuple[dict[str, Any], int | None]:
-    """Record one episode per seed into the prepared run directory ``out``.
+    """Record one episode per seed into the prepared run directory ``out``; its lock (``prepare_run_dir``)
+    is released when the run ends.
 
     ``recorder``: "process" builds and writes the recordings in a child process (``ProcessSink``), "loop"
     in this process, inside the control loop. The child is spawned, so a script that calls ``record``
@@ -95,6 +109,32 @@ def record(
         RecordingFailed: the recordings could not be made (a full or read-only disk, a recording process
             that died or stopped answering); what was complete is on disk and listed.
     """
+    from capsviz.sinks.run_dir import release_run_dir
+
+    try:
+        return _record(task, policy, config, seeds, out, method=method, policy_name=policy_name, cameras=cameras, lookahead=lookahead,
+                       ghost_horizon=ghost_horizon, progress=progress, on_event=on_event, recorder=recorder, scene=scene)  # fmt: skip
+    finally:
+        release_run_dir(out)
+
+
+def _record(
+    task: str,
+    policy: Any,
+    config: CapsConfig,
+    seeds: list[int],
+    out: Path,
+    *,
+    method: str,
+    policy_name: str,
+    cameras: bool,
+    lookahead: bool,
+    ghost_horizon: int | None,
+    progress: bool,
+    on_event: Callable[[Event], None] | None,
+    recorder: str,
+    scene: str | Path | None,
+) -> tuple[dict[str, Any], int | None]:
     from tqdm import tqdm
 
     import capsviz
@@ -121,7 +161,7 @@ def record(
 
     try:
         run = RecordingRun(RunRecorder(out, run_id, cameras, ghosts=lookahead, ghost_horizon=ghost_horizon, results=info), recorder,
-                           on_finalised=on_finalised, on_event=on_event, stall_seconds=_stall_seconds())  # fmt: skip
+                           on_finalised=on_finalised, on_event=on_event, stall_seconds=stall_seconds_from_env())  # fmt: skip
     except SinkProcessError as exc:
         raise RecordingFailed(str(exc), storage=exc.storage, signum=None) from None
     bar = tqdm(total=len(seeds), desc=f"record {task} {method}", unit="ep", file=sys.stderr, disable=not progress)

@@ -106,6 +106,13 @@ def run(args: argparse.Namespace) -> int:
                 return fail(str(exc))
     if args.port is not None:  # the old name of the one port each view serves its page on
         args.web_port, args.viser_port = (args.port, args.viser_port) if args.rerun else (args.web_port, args.port)
+    from capsviz.commands._options import check_port_number
+
+    try:
+        for flag, port in (("--viser-port", args.viser_port), ("--web-port", args.web_port), ("--grpc-port", args.grpc_port)):
+            check_port_number(port, "--port" if args.port is not None and port == args.port else flag)
+    except OptionError as exc:
+        return fail(str(exc))
     try:
         # A run directory's unreadable file is left out with a warning; journals left by a kill are read.
         traces, problems = recover_run(args.paths)

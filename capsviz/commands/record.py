@@ -11,6 +11,10 @@ from capsviz.commands._backend import add_backend_options
 from capsviz.commands._options import add_run_options, path_arg
 
 
+MAX_GHOST_HORIZON = 100_000
+"""Control steps a ghost path may look ahead (the bundled tasks' episodes are at most 180 steps)."""
+
+
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``record``; cheap (no rerun, torch or mujoco import)."""
     parser = subparsers.add_parser(
@@ -50,8 +54,8 @@ def run(args: argparse.Namespace) -> int:
 
     backend = check_backend_options(args)
     check_run_options(args)
-    if args.ghost_horizon is not None and args.ghost_horizon < 1:
-        raise OptionError(f"--ghost-horizon must be at least 1 control step, got {args.ghost_horizon}")
+    if args.ghost_horizon is not None and not 1 <= args.ghost_horizon <= MAX_GHOST_HORIZON:  # each step costs memory per proposal
+        raise OptionError(f"--ghost-horizon must be in 1..{MAX_GHOST_HORIZON:,} control steps, got {args.ghost_horizon}")
     if args.ghost_horizon is not None and args.no_lookahead:
         raise OptionError("--ghost-horizon with --no-lookahead: there are no ghost paths to extend; drop one of them")
     if args.ghost_horizon is not None and backend is not None:
@@ -73,6 +77,12 @@ def run(args: argparse.Namespace) -> int:
     check_output_dir(args.out, "--out")
     if args.cameras:
         check_cameras()
+    from capsviz.apps.record import stall_seconds_from_env
+
+    try:
+        stall_seconds_from_env()
+    except ValueError as exc:
+        raise OptionError(str(exc)) from None
     scene, policy = load_run(args)
     config = with_default_gamma("record", args, policy, config, scene)
     from capsviz.apps.record import RecordingFailed, record

@@ -456,6 +456,25 @@ class _Journals:
             self.remove(journal_episode(path))
 
 
+def _hold(directory: Path) -> bool:
+    """Take the run directory's lock, which went with the parent: no other run may start in it while this
+    process finishes the parent's recordings. False when another run holds it already."""
+    from capsviz.sinks.run_dir import RunBusyError, RunDirError, RunLock
+
+    try:
+        _HELD_BY_ORPHAN.append(RunLock(directory))
+        _HELD_BY_ORPHAN[-1].acquire()
+    except RunBusyError:
+        return False
+    except (RunDirError, OSError):  # no lock to take (the directory is gone or cannot be written): write what can be
+        pass
+    return True
+
+
+_HELD_BY_ORPHAN: list[Any] = []
+"""The lock an orphaned child holds until it exits."""
+
+
 def _serve(factory: SinkFactory, conn: Any, directory: Path) -> None:
     """The child: make the sink, feed it every batch, finalise on close or when the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -485,6 +504,8 @@ def _serve(factory: SinkFactory, conn: Any, directory: Path) -> None:
                 kind, payload = conn.recv()
             except (EOFError, OSError):  # the parent died without closing
                 reports.parent_alive = False
+                if not _hold(directory):  # a new run took the directory since: its files are not this run's to write
+                    return
                 handle(journal.rest())
                 _close(sink, "interrupted: the control loop's process ended without closing the recording")
                 journal.remove_all()

@@ -142,7 +142,14 @@ def _lock_or_raise(fd: int, out: Path) -> None:
 
 
 _HELD: dict[Path, RunLock] = {}
-"""The run directories this process prepared, locked until it ends (``prepare_run_dir``)."""
+"""The run directories this process prepared and is writing (``prepare_run_dir`` to ``release_run_dir``)."""
+
+
+def release_run_dir(out: Path) -> None:
+    """Release the lock ``prepare_run_dir`` took on ``out`` (the run in it ended); nothing when not held."""
+    lock = _HELD.pop(out.resolve(), None)
+    if lock is not None:
+        lock.release()
 
 
 def is_empty_run_dir(out: Path) -> bool:
@@ -173,8 +180,8 @@ def make_writable(out: Path) -> None:
 
 
 def prepare_run_dir(out: Path, overwrite: bool) -> Path:
-    """Create and lock ``out`` (for the rest of this process); refuse a non-empty one unless ``overwrite``,
-    which removes only what a run writes.
+    """Create and lock ``out`` (until ``release_run_dir``, or the end of this process); refuse a non-empty
+    one unless ``overwrite``, which removes only what a run writes.
 
     Everything is checked before anything is removed: that no other process holds the directory
     (``RunLock``), that it is one this process can write in (a file is made and removed there) and that
