@@ -65,6 +65,7 @@ def test_the_scale_bench_prints_the_resume_check_against_a_full_read(capsys: pyt
     assert re.search(r"resume of 20 episodes, 18 complete .*\(18 found complete; .*read every file in full", out), out
 
 
+@pytest.mark.timeout(900)  # four fresh capsviz processes; beside two busy loops they took more than 300 s
 def test_the_explain_bench_times_the_cli_in_fresh_processes_and_says_each_verdict(capsys: pytest.CaptureFixture[str]) -> None:
     from capsviz.bench import explain
 
