@@ -251,11 +251,13 @@ def is_recording(path: Path) -> bool:
 def is_run_file(path: Path) -> bool:
     """Whether ``path`` is one of the files a run writes, in a directory that holds a run (episode files or a
     manifest beside it)."""
+    from capsviz.apps.episode_store import MANIFEST
     from capsviz.sinks.run_dir import run_files
+    from capsviz.trace.schema import EPISODE_GLOB
 
     folder = path.parent
-    holds_a_run = any(folder.glob("episode_*")) or (folder / "run.json").exists()
-    return holds_a_run and (path in run_files(folder) or path.name == "run.json")
+    holds_a_run = any(folder.glob(EPISODE_GLOB)) or (folder / MANIFEST).exists()
+    return holds_a_run and (path in run_files(folder) or path.name == MANIFEST)
 
 
 def path_arg(text: str) -> Path:
