@@ -97,24 +97,49 @@ def wait_for_pixels(page, condition: Callable[[np.ndarray], bool], timeout: floa
             raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
+def drawn_after(server, page) -> None:
+    """Return once ``page`` has applied every message ``server`` sent before this call: a marker text sent after
+    them over the same websocket is on the page (viser delivers one client's messages in order)."""
+    token = f"drawn-after-{time.monotonic_ns()}"
+    marker = server.gui.add_markdown(token)
+    try:
+        page.get_by_text(token).wait_for(timeout=120_000)
+    finally:
+        marker.remove()
+
+
+def settled_pixels(page, colours: np.ndarray, what: str) -> np.ndarray:
+    """The canvas once two screenshots in a row have the same number of pixels of ``colours`` (drawn, not
+    mid-frame)."""
+    counts: list[int] = []
+
+    def settled(px: np.ndarray) -> bool:
+        counts.append(int(colour_mask(px, colours).sum()))
+        return len(counts) >= 2 and counts[-1] == counts[-2]
+
+    return wait_for_pixels(page, settled, what=what)
+
+
 def path_pixels(server, view, page, what: str = "the paths") -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
     """``(with_paths, without_paths, shades)``: the canvas with the view's paths drawn, and again once the
     server hid them (shown again after), so the pixels of the path colours that go away are the paths' own, not
-    the scene's. ``shades``: the ghost colours as drawn, each proposal's base colour (accepted 6, then rejected
-    6) darkened by its log-prob weight (0.55 .. 1); the executed path is ``EXECUTED_RGB``."""
+    the scene's (whose red and green blocks share the ghosts' hues). ``shades``: the ghost colours as drawn,
+    each proposal's base colour (accepted 6, then rejected 6) darkened by its log-prob weight (0.55 .. 1); the
+    executed path is ``EXECUTED_RGB``."""
     from capsviz.viewer.view import ACCEPTED_RGB, EXECUTED_RGB, REJECTED_RGB
 
     shades = [np.asarray(base) * w for base in (ACCEPTED_RGB, REJECTED_RGB) for w in np.linspace(0.55, 1.0, 6)]
     colours = np.array([*shades, EXECUTED_RGB])
-    shown = wait_for_pixels(page, lambda px: colour_mask(px, colours).sum() > 0, what=f"the colours of {what} on the canvas")
+    drawn_after(server, page)
+    shown = settled_pixels(page, colours, f"the canvas with {what}")
     handles = (view._ghosts, view._ends, view._executed, view._horizon)
     visible = [h.visible for h in handles]
     with server.atomic():
         for handle in handles:
             handle.visible = False
     try:
-        hidden = wait_for_pixels(page, lambda px: colour_mask(px, colours).sum() < colour_mask(shown, colours).sum(),
-                                 what=f"the canvas without {what}")  # fmt: skip
+        drawn_after(server, page)
+        hidden = settled_pixels(page, colours, f"the canvas without {what}")
     finally:
         with server.atomic():
             for handle, was in zip(handles, visible, strict=True):
