@@ -209,7 +209,9 @@ def test_kill_9_loses_no_finished_episode_and_at_most_a_second(target: str, tria
         assert proc.returncode == 1, _stderr(out)
         line = _one_line(_stderr(out))
         assert line.startswith("capsviz record: error: the recording process") and "died (killed by SIGKILL)" in line, line
-    _check_run(out, f"kill -9 {target}", being_written_may_fail=target == "group")
+    figures = _check_run(out, f"kill -9 {target}", being_written_may_fail=target == "group")
+    if target == "group":  # the loop hands an episode's end over only once the one before is listed
+        assert figures["ended"] - figures["listed"] <= 1, figures
 
 
 @pytest.mark.parametrize("trial", range(TRIALS))

@@ -371,7 +371,7 @@ def test_a_second_driver_on_the_same_run_directory_is_refused(ray_address: str, 
     (("--workers", "0"), "--workers must be in"),
     (("--gpus-per-worker", "nan"), "--gpus-per-worker must be"),
     (("--address", "auto", "--backend", "local"), "--address needs --backend ray"),
-    (("--resume", "--backend", "local"), "--resume needs --backend ray"),
+    (("--resume", "--backend", "local"), "holds no run to resume"),  # a local run resumes too; there is none in --out
     (("--resume",), "holds no run to resume"),
     (("--device", "cuda", "--gpus-per-worker", "0"), "--gpus-per-worker 0"),
     (("--address", "127.0.0.1:1"), "no Ray head node answers there"),

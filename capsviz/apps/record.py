@@ -90,9 +90,15 @@ def record(
     on_event: Callable[[Event], None] | None = None,
     recorder: str = "process",
     scene: str | Path | None = None,
+    resume: bool = False,
 ) -> tuple[dict[str, Any], int | None]:
     """Record one episode per seed into the prepared run directory ``out``; its lock (``prepare_run_dir``)
     is released when the run ends.
+
+    ``resume``: ``out`` holds this run, stopped (``prepare_run_dir(out, resume=True)``; the caller checked
+    that it is the same run, ``capsviz.apps.resume.different``): its complete episodes are kept, its whole
+    journals made into files, and the other episodes run (``capsviz.apps.resume.recover``); the table's
+    ``info["resumed"]`` counts each kind.
 
     ``recorder``: "process" builds and writes the recordings in a child process (``ProcessSink``), "loop"
     in this process, inside the control loop. The child is spawned, so a script that calls ``record``
@@ -113,7 +119,8 @@ def record(
 
     try:
         return _record(task, policy, config, seeds, out, method=method, policy_name=policy_name, cameras=cameras, lookahead=lookahead,
-                       ghost_horizon=ghost_horizon, progress=progress, on_event=on_event, recorder=recorder, scene=scene)  # fmt: skip
+                       ghost_horizon=ghost_horizon, progress=progress, on_event=on_event, recorder=recorder, scene=scene,
+                       resume=resume)  # fmt: skip
     finally:
         release_run_dir(out)
 
@@ -134,6 +141,7 @@ def _record(
     on_event: Callable[[Event], None] | None,
     recorder: str,
     scene: str | Path | None,
+    resume: bool,
 ) -> tuple[dict[str, Any], int | None]:
     from tqdm import tqdm
 
@@ -143,14 +151,32 @@ def _record(
     from capsviz.sinks import SCHEMA_VERSION
     from capsviz.sinks.provenance import git_commit, new_run_id
 
-    run_id = new_run_id()
+    if resume:
+        from capsviz.apps.resume import read_run_info
+
+        run_id = read_run_info(out)["run_id"]  # the run goes on: its recordings name one run
+    else:
+        run_id = new_run_id()
     info = {
         "task": task, "scene": str(scene_file(task, scene)),
         "method": method, "config": asdict(config), "policy": policy_name, "seeds": list(seeds),
         "run_id": run_id, "schema_version": SCHEMA_VERSION, "package_version": capsviz.__version__,
         "git_commit": git_commit(), "cameras": cameras, "lookahead": lookahead, "ghost_horizon": ghost_horizon, "recorder": recorder, "interrupted": None,
     }  # fmt: skip
+    todo = list(enumerate(seeds))
     successes = [0]
+    if resume:
+        from capsviz.apps.resume import recover
+
+        try:
+            recovered = recover(RunRecorder(out, run_id, cameras, ghosts=lookahead, ghost_horizon=ghost_horizon, results=info))
+        except OSError as exc:
+            raise RecordingFailed(f"cannot resume the run in {out}: {exc.strerror or exc}", storage=True, signum=None) from None
+        info["resumed"] = {"kept": len(recovered.kept), "from_journals": len(recovered.rebuilt), "run_again": len(seeds) - len(recovered.complete)}
+        todo = [(i, seed) for i, seed in todo if i not in recovered.complete]
+        table = ResultsFile.read(out)
+        ResultsFile.from_rows(out, info, table.rows).write()  # the table says what the resume found
+        successes[0] = sum(bool(r["success"]) for r in table.rows)
 
     def on_finalised(episode: int, success: bool) -> None:
         successes[0] += success
@@ -164,7 +190,7 @@ def _record(
                            on_finalised=on_finalised, on_event=on_event, stall_seconds=stall_seconds_from_env())  # fmt: skip
     except SinkProcessError as exc:
         raise RecordingFailed(str(exc), storage=exc.storage, signum=None) from None
-    bar = tqdm(total=len(seeds), desc=f"record {task} {method}", unit="ep", file=sys.stderr, disable=not progress)
+    bar = tqdm(total=len(seeds), initial=len(seeds) - len(todo), desc=f"record {task} {method}", unit="ep", file=sys.stderr, disable=not progress)
 
     stopped: list[int] = []
 
@@ -176,8 +202,8 @@ def _record(
     failure: BaseException | None = None
     try:
         try:
-            run_episodes(task, policy, config, seeds, sinks=run.sinks, method=method, policy_name=policy_name,
-                         batch_size=1, cameras=cameras, scene=scene)  # fmt: skip
+            run_episodes(task, policy, config, [seed for _, seed in todo], sinks=run.sinks, method=method, policy_name=policy_name,
+                         batch_size=1, cameras=cameras, scene=scene, indices=[i for i, _ in todo])  # fmt: skip
             reason = "run ended"
         except KeyboardInterrupt:
             reason = f"interrupted by {signal.Signals(stopped[0] if stopped else signal.SIGINT).name}"
@@ -196,6 +222,7 @@ def _record(
             signal.signal(sig, handler)
     signum = (stopped[0] if stopped else int(signal.SIGINT)) if reason.startswith("interrupted") else None
     results = ResultsFile.read(out)
+    results = ResultsFile.from_rows(out, results.info, sorted(results.rows, key=lambda r: r["episode_ix"]))  # a resumed run's too
     if signum is not None:
         results.info["interrupted"] = signal.Signals(signum).name
     elif failure is not None:

@@ -27,8 +27,9 @@ def add_backend_options(parser: argparse.ArgumentParser, *, resume: str = "") ->
                         help="with --backend ray: GPUs each worker reserves, fractions allowed (default 1 with --device cuda, else 0)")  # fmt: skip
     if resume:
         parser.add_argument("--resume", action="store_true",
-                            help=f"with --backend ray: go on with the run in {resume}, skipping its complete episodes "
-                                 "(running the same command again does the same)")  # fmt: skip
+                            help=f"go on with the stopped run in {resume} (the same command, plus --resume): its complete "
+                                 "episodes are kept, those its hand-over journals hold whole are written, the rest run "
+                                 "(with --backend ray running the same command again does the same)")  # fmt: skip
 
 
 def check_backend_options(args: argparse.Namespace) -> Any:  # Backend | None
@@ -37,7 +38,7 @@ def check_backend_options(args: argparse.Namespace) -> Any:  # Backend | None
     With Ray, ``args.device`` becomes the workers' device and the driver's copy of the policy (checks,
     calibration) stays on the CPU, which a driver without a GPU has."""
     ray_only = [flag for flag, given in (("--address", args.address is not None), ("--gpus-per-worker", args.gpus_per_worker is not None),
-                                         ("--resume", getattr(args, "resume", False)), ("--workers", args.workers is not None)) if given]  # fmt: skip
+                                         ("--workers", args.workers is not None)) if given]  # fmt: skip
     if args.backend == "local":
         if ray_only:
             raise OptionError(f"{ray_only[0]} needs --backend ray")

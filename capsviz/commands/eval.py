@@ -43,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
     from capsviz.commands._backend import check_backend_options
 
     backend = check_backend_options(args)
+    if args.resume and backend is None and args.output_dir is not None:  # a local evaluation keeps no rows to go on from
+        raise OptionError("--resume needs --backend ray (a local evaluation writes its rows at the end only)")
     if args.resume and args.output_dir is None:
         raise OptionError("--resume needs --output-dir (the directory of the evaluation to go on with)")
     check_run_options(args)

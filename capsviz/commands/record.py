@@ -65,15 +65,22 @@ def run(args: argparse.Namespace) -> int:
         from capsviz.apps.distributed import record_command
 
         return record_command(args, backend, config)
-    from capsviz.sinks.run_dir import RunDirError, RunLock, is_empty_run_dir
+    from capsviz.sinks.run_dir import RunDirError, RunLock, is_empty_run_dir, not_empty_text
 
-    if args.out.is_dir():
-        try:
+    if args.resume and args.overwrite:
+        raise OptionError("--resume and --overwrite: one goes on with the run in --out, the other replaces it; drop one of them")
+    existing = None
+    try:
+        if args.out.is_dir():
             RunLock.check_free(args.out)  # refused now, not after loading the policy and calibrating gamma
-        except RunDirError as exc:
-            raise OptionError(str(exc)) from None
-    if not is_empty_run_dir(args.out) and not args.overwrite:
-        raise OptionError(f"run directory {args.out} is not empty; pass --overwrite to replace its recordings")
+        if args.resume:
+            from capsviz.apps.resume import read_run_info
+
+            existing = read_run_info(args.out)
+    except RunDirError as exc:
+        raise OptionError(str(exc)) from None
+    if not is_empty_run_dir(args.out) and not args.overwrite and not args.resume:
+        raise OptionError(not_empty_text(args.out))
     check_output_dir(args.out, "--out")
     if args.cameras:
         check_cameras()
@@ -84,20 +91,23 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise OptionError(str(exc)) from None
     scene, policy = load_run(args)
-    config = with_default_gamma("record", args, policy, config, scene)
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    if existing is not None:
+        config = resumed_config(args, existing, config, scene, seeds)
+    else:
+        config = with_default_gamma("record", args, policy, config, scene)
     from capsviz.apps.record import RecordingFailed, record
     from capsviz.sinks.run_dir import prepare_run_dir
 
     try:
-        out = prepare_run_dir(args.out, args.overwrite)
+        out = prepare_run_dir(args.out, args.overwrite, resume=args.resume)
     except RunDirError as exc:
         raise OptionError(str(exc)) from None
-    seeds = range(args.seed, args.seed + args.episodes)
     try:
-        results, signum = record(args.task, policy, config, list(seeds), out, method=args.method,
+        results, signum = record(args.task, policy, config, seeds, out, method=args.method,
                                  policy_name=str(args.policy or args.task), cameras=args.cameras,
                                  lookahead=not args.no_lookahead, ghost_horizon=args.ghost_horizon, progress=not args.quiet,
-                                 recorder=args.recorder, scene=scene)  # fmt: skip
+                                 recorder=args.recorder, scene=scene, resume=args.resume)  # fmt: skip
     except RecordingFailed as exc:  # a full or read-only disk (2), a recording process that died or stalled (1)
         print(f"capsviz record: error: {exc}", file=sys.stderr)
         if exc.storage and args.recorder == "loop":  # rerun's exit hook would wait forever for a file writer stopped by a full disk
@@ -108,8 +118,31 @@ def run(args: argparse.Namespace) -> int:
     agg = results["aggregated"]
     rate = "the env reports no success" if agg["pc_success"] is None else f"success {agg['pc_success']:.1f}%"
     done = f"{agg['n_episodes']} episode(s), {rate}" if agg["n_episodes"] else "no episode finished"
+    if resumed := results["info"].get("resumed"):
+        done += f" ({resumed['kept']} kept, {resumed['from_journals']} written from hand-over journals, {resumed['run_again']} run again)"
     if signum is not None:
         print(f"capsviz record: interrupted ({results['info']['interrupted']}); {done}; recordings in {out}", file=sys.stderr)
         return 128 + signum
     print(f"{out}: {done}")
     return 0
+
+
+def resumed_config(args: argparse.Namespace, existing: dict[str, Any], config: Any, scene: Any, seeds: list[int]) -> Any:
+    """The config of a ``--resume``: the run's calibrated gamma unless ``--gamma`` is given; raises
+    ``OptionError`` naming what differs where the command is not the run in ``--out``."""
+    from dataclasses import asdict, replace
+
+    from capsviz.apps.resume import different
+    from capsviz.commands._options import OptionError
+    from capsviz.envs import scene_file
+
+    gamma = (existing.get("config") or {}).get("gamma")
+    if args.gamma is None and gamma is not None:
+        config = replace(config, gamma=float(gamma))
+    info = {"task": args.task, "scene": str(scene_file(args.task, scene)), "method": args.method, "policy": str(args.policy or args.task),
+            "seeds": seeds, "cameras": args.cameras, "lookahead": not args.no_lookahead, "ghost_horizon": args.ghost_horizon,
+            "config": asdict(config)}  # fmt: skip
+    if names := different(existing, info):
+        raise OptionError(f"--resume: {args.out} holds another run (its {', '.join(names)} differ); run the command that "
+                          "made it with --resume, or use another --out")  # fmt: skip
+    return config

@@ -70,10 +70,13 @@ def run_episodes(
     cameras: bool = False,
     progress: Callable[[int], None] | None = None,
     scene: str | Path | None = None,
+    indices: Sequence[int] | None = None,
 ) -> list[EpisodeEnded]:
     """Run one episode per seed, ``batch_size`` environments at a time; returns their summaries.
 
     Args:
+        indices: each seed's episode index (default 0, 1, ...: a resumed run passes those it has left);
+            a batch holds consecutive indices only.
         lookahead: roll every proposal out in scratch MuJoCo data for ghost paths, ``GHOST_HORIZON`` control
             steps each (``capsviz.sim.lookahead``; needs sinks to matter);
             without it a sink stage may compute them from each ``ChunkDecided.sim_state``
@@ -82,9 +85,19 @@ def run_episodes(
         progress: called with the number of episodes just finished.
         scene: MJCF file to run the task in instead of its bundled scene (``CapsEnv``'s ``scene``).
     """
+    index = list(range(len(seeds)) if indices is None else indices)
+    if len(index) != len(seeds):
+        raise ValueError(f"indices needs one episode index per seed ({len(seeds)}), got {len(index)}")
+    batches, start = [], 0
+    while start < len(seeds):  # runs of consecutive indices, at most batch_size long
+        end = start + 1
+        while end < len(seeds) and end - start < batch_size and index[end] == index[end - 1] + 1:
+            end += 1
+        batches.append((start, end))
+        start = end
     results: list[EpisodeEnded] = []
-    for start in range(0, len(seeds), batch_size):
-        loop = ControlLoop(task, policy, config, seeds[start : start + batch_size], first_index=start, sinks=sinks,
+    for start, end in batches:
+        loop = ControlLoop(task, policy, config, seeds[start:end], first_index=index[start], sinks=sinks,
                            method=method, policy_name=policy_name, lookahead=lookahead, cameras=cameras,
                            scene=scene)  # fmt: skip
         while not loop.done:

@@ -21,8 +21,10 @@ Crash safety, as ``capsviz record`` promises it:
   merely slow child is not taken for a stopped one), the parent kills it, replays the journals of the
   episodes it had not finished into the sink made in this process, finalises the open one as
   interrupted, and raises ``SinkProcessError`` saying so in one line.
-- Back-pressure: the loop waits while the child is more than ``max_behind`` batches behind, so that the
-  journals, and the time ``close`` waits for the child to catch up, stay bounded.
+- Back-pressure: the loop waits while the child is more than ``max_behind`` batches behind, and hands over
+  an episode's end only once fewer than ``max_episodes_behind`` ended episodes wait to be finalised (one
+  by default: a kill of both processes leaves at most one ended episode, and the running one, as journals),
+  so that the journals, and the time ``close`` waits for the child to catch up, stay bounded.
 - The child ignores SIGINT and SIGTERM: Ctrl-C at a terminal reaches the whole process group, and the
   parent is the one that decides how the run ends.
 - An exception in the child (a full disk, say) is sent back and raised in the parent, naming the child's
@@ -59,11 +61,14 @@ _HEARTBEAT_SECONDS = 1.0
 _ACK_EVERY = 32
 """The child says how many batches it read at least this often (and whenever it has read every one)."""
 STALL_SECONDS = 60.0
-"""Default ``stall_seconds``. Generous: at the lowest priority on a busy machine even the heartbeat can
+"""Default ``stall_seconds``. Generous: at a low priority on a busy machine even the heartbeat can
 wait seconds for the CPU (and for the interpreter lock, held by the starved main thread)."""
 _STARTUP_FACTOR = 5
 """Before it says it is ready the child is still importing (no heartbeat yet): it gets this many times
 ``stall_seconds``."""
+MAX_EPISODES_BEHIND = 1
+"""Default ``max_episodes_behind``: ended episodes the child may have left to finalise (the loop waits for
+them before it hands over the end of another)."""
 MAX_BEHIND = 200
 """Default ``max_behind``: batches the child may have unread (one batch per ``_BATCH_SECONDS`` at most). The
 journal keeps them safe whatever the backlog; the bound keeps ``close``'s wait for it, and the pipe, small."""
@@ -108,6 +113,8 @@ class ProcessSink:
             episode's ``EpisodeEnded`` (for ``RerunSink``: its file is complete). It runs during a later
             event or during ``close``, so it lags the loop a little.
         max_behind: the loop waits while the child has more than this many batches unread.
+        max_episodes_behind: the loop hands over an episode's end only while fewer than this many ended
+            episodes wait to be finalised by the child (it waits for them otherwise).
         stall_seconds: a child that sends nothing (not even its heartbeat) for this long is taken for
             stopped or hung.
     """
@@ -120,8 +127,11 @@ class ProcessSink:
         batch_events: int = 64,
         on_finalised: Callable[[int, bool], None] | None = None,
         max_behind: int = MAX_BEHIND,
+        max_episodes_behind: int = MAX_EPISODES_BEHIND,
         stall_seconds: float = STALL_SECONDS,
     ) -> None:
+        if max_episodes_behind < 1 or max_behind < 1:
+            raise ValueError(f"max_behind and max_episodes_behind must be >= 1 (got {max_behind}, {max_episodes_behind})")
         self._own_journal = journal is None
         self.journal = Path(tempfile.mkdtemp(prefix="capsviz-journal-")) if journal is None else Path(journal)
         self._factory = factory
@@ -141,6 +151,8 @@ class ProcessSink:
         self._pending: list[Any] = []
         self._batch_events = batch_events
         self._max_behind = max_behind
+        self._max_episodes_behind = max_episodes_behind
+        self._ended: set[int] = set()  # episodes whose end was handed over and that the child has not finalised
         self._stall_seconds = stall_seconds
         self._last_send = time.monotonic()
         self._last_heard = time.monotonic()
@@ -238,6 +250,7 @@ class ProcessSink:
         elif kind == "finalised":
             episode, success = payload
             self._finalised.add(episode)
+            self._ended.discard(episode)
             if self._on_finalised is not None:
                 self._on_finalised(episode, success)
         elif kind == "closed":
@@ -264,6 +277,12 @@ class ProcessSink:
         message ``then`` if given; wait while the child is more than ``max_behind`` batches behind."""
         if self._closed:
             raise SinkProcessError("the recording process was closed; no more events can be recorded")
+        if any(isinstance(event, EpisodeEnded) for event in self._pending):  # back-pressure, in episodes
+            try:
+                while not self._child_closed and len(self._ended) >= self._max_episodes_behind:
+                    self._receive(timeout=self._silence_limit())
+            except _ChildGone as exc:
+                self._take_over(str(exc), then[1] if then else None)
         # A signal handler that raises (SIGINT) must not drop the batch, or cut a frame or a message in half.
         blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
         gone: _ChildGone | None = None
@@ -274,6 +293,8 @@ class ProcessSink:
                 try:
                     self._conn.send(("events", (episode, size)))
                     self._sent += 1
+                    if isinstance(events[-1], EpisodeEnded):
+                        self._ended.add(episode)
                 except OSError:  # BrokenPipeError, ConnectionResetError: the child is gone; the journal has it
                     gone = _ChildGone(self._gone_text())
             if then is not None and gone is None:
@@ -385,13 +406,14 @@ def _by_episode(events: list[Event]) -> Iterator[tuple[int, list[Event]]]:
         yield run[0].episode, run
 
 
-_NICENESS = 19
-"""The recording process's scheduling priority (``setpriority``; 19 is the lowest: it still runs, and
-flushes, on a machine whose every core is busy, only slowly; back-pressure keeps it from falling far behind)."""
+_NICENESS = 10
+"""The recording process's scheduling priority (``setpriority``): below the loop's, so that it yields the
+loop's core on a busy machine, but not the lowest (19), at which busy neighbours starve it and the loop,
+held back at each episode's end (``max_episodes_behind``), would wait on it."""
 
 
 def _step_aside() -> None:
-    """Every thread of this process (rerun's runtime starts some at import) at the lowest priority; threads
+    """Every thread of this process (rerun's runtime starts some at import) at ``_NICENESS``; threads
     started later inherit it from the thread that starts them.
 
     No CPU affinity: pinning the recording to the last allowed CPU measured no better on 2 cores (see the

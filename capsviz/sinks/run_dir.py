@@ -179,9 +179,10 @@ def make_writable(out: Path) -> None:
         raise RunDirError(f"cannot write in run directory {out}: {exc.strerror or exc}") from None
 
 
-def prepare_run_dir(out: Path, overwrite: bool) -> Path:
+def prepare_run_dir(out: Path, overwrite: bool, *, resume: bool = False) -> Path:
     """Create and lock ``out`` (until ``release_run_dir``, or the end of this process); refuse a non-empty
-    one unless ``overwrite``, which removes only what a run writes.
+    one unless ``overwrite``, which removes only what a run writes, or ``resume`` (the run in it goes on:
+    nothing is removed here; ``capsviz.apps.resume.recover`` sorts out what it left).
 
     Everything is checked before anything is removed: that no other process holds the directory
     (``RunLock``), that it is one this process can write in (a file is made and removed there) and that
@@ -194,16 +195,20 @@ def prepare_run_dir(out: Path, overwrite: bool) -> Path:
     """
     if out.exists() and not out.is_dir():
         raise RunExistsError(f"{out} exists and is not a directory")
+    if resume and overwrite:
+        raise ValueError("prepare_run_dir: resume and overwrite exclude each other")
     if out.is_dir():
         RunLock.check_free(out)
-        _replaceable(out, overwrite)  # refused before anything is written, the lock file included
+        _replaceable(out, overwrite or resume)  # refused before anything is written, the lock file included
     make_writable(out)
     key = out.resolve()
     if key not in _HELD:
         lock = RunLock(out)
         lock.acquire()
         _HELD[key] = lock
-    existing = _replaceable(out, overwrite)  # again under the lock: another writer may have come in between
+    existing = _replaceable(out, overwrite or resume)  # again under the lock: another writer may have come in between
+    if resume:
+        return out
     try:
         for path in existing:
             path.unlink()
@@ -212,10 +217,17 @@ def prepare_run_dir(out: Path, overwrite: bool) -> Path:
     return out
 
 
+def not_empty_text(out: Path) -> str:
+    """The refusal of a non-empty ``out``, naming the way on: ``--resume`` where it holds a stopped run."""
+    stopped = (out / RESULTS_JSON).is_file()
+    on = "pass --resume to go on with its run, or --overwrite to replace its recordings" if stopped else "pass --overwrite to replace its recordings"
+    return f"run directory {out} is not empty; {on}"
+
+
 def _replaceable(out: Path, overwrite: bool) -> list[Path]:
     """What ``prepare_run_dir`` removes from the directory ``out``; raises where it must refuse."""
     if not is_empty_run_dir(out) and not overwrite:
-        raise RunExistsError(f"run directory {out} is not empty; pass --overwrite to replace its recordings")
+        raise RunExistsError(not_empty_text(out))
     existing = run_files(out)
     if bad := [p for p in existing if p.is_dir() and not p.is_symlink()]:
         raise RunDirError(f"{bad[0]} is a directory; --overwrite replaces only files: move it away")
@@ -478,7 +490,8 @@ class RecordingRun:
         self.out, self.recorder, self._on_finalised, self._on_event = make_sink.out, recorder, on_finalised, on_event
         self.progress = ProgressLog(make_sink.out / PROGRESS_LOG)
         try:
-            ResultsFile(make_sink.out, dict(make_sink.results)).write()  # the empty table, before the recorder starts
+            if not (make_sink.out / RESULTS_JSON).exists():  # the empty table, before the recorder starts (a resumed run has its own)
+                ResultsFile(make_sink.out, dict(make_sink.results)).write()
         except OSError as exc:
             from capsviz.sinks import SinkProcessError
 
