@@ -296,6 +296,28 @@ def test_sigint_finalises_the_current_file_and_exits_non_zero(tmp_path: Path, po
 
 
 @pytest.mark.slow
+def test_a_sigterm_after_the_last_episode_ended_still_exits_128_plus_the_signal(tmp_path: Path) -> None:
+    from capsviz.sinks.run_dir import read_progress
+
+    out = tmp_path / "ending"
+    proc = _start_record(out, None, episodes=2, n_mcmc=3)
+    _wait_for_episodes(out, 1, proc)
+    recorder = next(int(c) for c in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+                    if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes())  # fmt: skip
+    os.kill(recorder, signal.SIGSTOP)  # the run's end waits for it: the signal lands in the clean-up
+    deadline = time.monotonic() + 600
+    while not any(e["event"] == "ended" and e["episode"] == 1 for e in read_progress(out)):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    os.kill(recorder, signal.SIGCONT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    results = json.loads((out / "results.json").read_text())
+    assert results["info"]["interrupted"] == "SIGTERM" and [r["episode_ix"] for r in results["per_episode"]] == [0, 1]
+
+
+@pytest.mark.slow
 def test_a_second_overwriting_run_into_a_directory_being_written_is_refused_and_the_first_completes(tmp_path: Path) -> None:
     from capsviz.sinks.run_dir import RunBusyError, RunLock
 

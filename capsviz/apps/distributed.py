@@ -468,8 +468,8 @@ def record_distributed(
     except BaseException as exc:
         failure = exc
     finally:
-        for sig in previous:
-            signal.signal(sig, signal.SIG_IGN)
+        for sig in previous:  # a signal while the workers stop is the run's exit too, not a second interrupt
+            signal.signal(sig, lambda signum, frame: stopped.append(signum))
         pool.stop()
         bar.close()
         for sig, handler in previous.items():

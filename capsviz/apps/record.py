@@ -198,29 +198,44 @@ def _record(
         stopped.append(signum)
         raise KeyboardInterrupt
 
+    def noted(signum: int, frame: object) -> None:  # during clean-up: it runs to its end, and the run reports the signal
+        stopped.append(signum)
+
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return _run_and_close(run, bar, out, stopped, noted, lambda: run_episodes(
+            task, policy, config, [seed for _, seed in todo], sinks=run.sinks, method=method, policy_name=policy_name,
+            batch_size=1, cameras=cameras, scene=scene, indices=[i for i, _ in todo]))  # fmt: skip
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _run_and_close(run: RecordingRun, bar: Any, out: Path, stopped: list[int], noted: Callable[[int, object], None],
+                   episodes: Callable[[], object]) -> tuple[dict[str, Any], int | None]:  # fmt: skip
+    """Run ``episodes``, finalise the open file and the table whatever stopped them; returns (the table, the
+    signal that arrived, if one did: at any point of the run, its clean-up included, it is the run's exit)."""
     failure: BaseException | None = None
     try:
         try:
-            run_episodes(task, policy, config, [seed for _, seed in todo], sinks=run.sinks, method=method, policy_name=policy_name,
-                         batch_size=1, cameras=cameras, scene=scene, indices=[i for i, _ in todo])  # fmt: skip
+            episodes()
             reason = "run ended"
         except KeyboardInterrupt:
-            reason = f"interrupted by {signal.Signals(stopped[0] if stopped else signal.SIGINT).name}"
+            if not stopped:  # a KeyboardInterrupt of its own (a debugger, a test)
+                stopped.append(int(signal.SIGINT))
+            reason = f"interrupted by {signal.Signals(stopped[0]).name}"
         except BaseException as exc:  # the open file is finalised with the reason
             failure, reason = exc, f"run failed: {type(exc).__name__}: {exc}"
-        # Finalise the open file, then the table; further signals during clean-up are ignored.
-        for sig in previous:
-            signal.signal(sig, signal.SIG_IGN)
+        # Finalise the open file, then the table; a signal during clean-up is noted, not raised.
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, noted)
         try:
             run.close(reason)  # before the bar closes: the last episodes are counted as they complete
         except BaseException as exc:
             failure = failure or exc
     finally:
         bar.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    signum = (stopped[0] if stopped else int(signal.SIGINT)) if reason.startswith("interrupted") else None
+    signum = stopped[0] if stopped else None
     results = ResultsFile.read(out)
     results = ResultsFile.from_rows(out, results.info, sorted(results.rows, key=lambda r: r["episode_ix"]))  # a resumed run's too
     if signum is not None:

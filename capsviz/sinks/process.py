@@ -24,7 +24,9 @@ Crash safety, as ``capsviz record`` promises it:
 - Back-pressure: the loop waits while the child is more than ``max_behind`` batches behind, and hands over
   an episode's end only once fewer than ``max_episodes_behind`` ended episodes wait to be finalised (one
   by default: a kill of both processes leaves at most one ended episode, and the running one, as journals),
-  so that the journals, and the time ``close`` waits for the child to catch up, stay bounded.
+  so that the journals, and the time ``close`` waits for the child to catch up, stay bounded. The child
+  runs at the loop's priority: the loop waits for it at each episode's end, so a lower one would only
+  starve it, and the run, beside busy neighbours.
 - The child ignores SIGINT and SIGTERM: Ctrl-C at a terminal reaches the whole process group, and the
   parent is the one that decides how the run ends.
 - An exception in the child (a full disk, say) is sent back and raised in the parent, naming the child's
@@ -61,7 +63,7 @@ _HEARTBEAT_SECONDS = 1.0
 _ACK_EVERY = 32
 """The child says how many batches it read at least this often (and whenever it has read every one)."""
 STALL_SECONDS = 60.0
-"""Default ``stall_seconds``. Generous: at a low priority on a busy machine even the heartbeat can
+"""Default ``stall_seconds``. Generous: on a busy machine even the heartbeat can
 wait seconds for the CPU (and for the interpreter lock, held by the starved main thread)."""
 _STARTUP_FACTOR = 5
 """Before it says it is ready the child is still importing (no heartbeat yet): it gets this many times
@@ -157,6 +159,7 @@ class ProcessSink:
         self._last_send = time.monotonic()
         self._last_heard = time.monotonic()
         self._closed = False
+        self._unraised: SinkProcessError | None = None
         self._child_closed = False  # the child answered "close": every recording is complete, it is exiting
         self._ready = False
         self._on_finalised = on_finalised
@@ -199,6 +202,9 @@ class ProcessSink:
         wait until it reports them complete. Safe to call more than once. Raises ``SinkProcessError`` if
         the child failed, died or stopped answering (then what it was handed is finished here)."""
         if self._closed:
+            if self._unraised is not None:  # the take-over's error, which a signal overtook
+                error, self._unraised = self._unraised, None
+                raise error
             return
         closed = False
         try:
@@ -368,14 +374,20 @@ class ProcessSink:
                 sink.close(f"{reason or 'interrupted'}; {why}")
             for path in journals(self.journal):
                 path.unlink()
+            done = ", ".join([*(f"episode {e} finished" for e in finished), *(f"episode {e} interrupted" for e in interrupted)])
+            error = SinkProcessError(f"{why}; the loop's process wrote what it had handed over ({done or 'nothing was left'})")
         except Exception as exc:  # noqa: BLE001 - the journals stay for `capsviz inspect`
-            raise SinkProcessError(f"{why}; finishing its recordings in the loop's process failed too "
-                                   f"({type(exc).__name__}: {exc}); the journals in {self.journal} keep the events",
-                                   storage=isinstance(exc, OSError)) from None  # fmt: skip
-        finally:
+            error = SinkProcessError(f"{why}; finishing its recordings in the loop's process failed too "
+                                     f"({type(exc).__name__}: {exc}); the journals in {self.journal} keep the events",
+                                     storage=isinstance(exc, OSError))  # fmt: skip
+        except BaseException:
             signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
-        done = ", ".join([*(f"episode {e} finished" for e in finished), *(f"episode {e} interrupted" for e in interrupted)])
-        raise SinkProcessError(f"{why}; the loop's process wrote what it had handed over ({done or 'nothing was left'})")
+            raise
+        # A signal that came meanwhile raises as the mask is restored, before this error could: close() raises it then.
+        self._unraised = error
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+        self._unraised = None
+        raise error
 
     def _report_finalised(self, event: EpisodeEnded) -> None:
         if event.episode not in self._finalised:
@@ -404,26 +416,6 @@ def _by_episode(events: list[Event]) -> Iterator[tuple[int, list[Event]]]:
         run.append(event)
     if run:
         yield run[0].episode, run
-
-
-_NICENESS = 10
-"""The recording process's scheduling priority (``setpriority``): below the loop's, so that it yields the
-loop's core on a busy machine, but not the lowest (19), at which busy neighbours starve it and the loop,
-held back at each episode's end (``max_episodes_behind``), would wait on it."""
-
-
-def _step_aside() -> None:
-    """Every thread of this process (rerun's runtime starts some at import) at ``_NICENESS``; threads
-    started later inherit it from the thread that starts them.
-
-    No CPU affinity: pinning the recording to the last allowed CPU measured no better on 2 cores (see the
-    history of ``capsviz bench recording``), and several runs sharing a node (an eval sweep) would all
-    have pinned their recording processes to that one CPU."""
-    for tid in (int(t) for t in os.listdir("/proc/self/task")) if os.path.isdir("/proc/self/task") else (0,):
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, _NICENESS)
-        except (ProcessLookupError, PermissionError):  # a thread that just ended; or a locked-down system
-            pass
 
 
 class _Reports:
@@ -501,9 +493,6 @@ def _serve(factory: SinkFactory, conn: Any, directory: Path) -> None:
     """The child: make the sink, feed it every batch, finalise on close or when the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    # Below the loop's priority: on a busy machine the recording (and rerun's threads) waits for the
-    # loop rather than taking its core; the journal holds the events meanwhile, and close() waits for them.
-    _step_aside()
     reports = _Reports(conn)
     threading.Thread(target=reports.heartbeat, name="capsviz-heartbeat", daemon=True).start()
     journal = _Journals(directory)
@@ -519,7 +508,6 @@ def _serve(factory: SinkFactory, conn: Any, directory: Path) -> None:
 
     try:
         sink = factory()
-        _step_aside()  # and the threads the sink started
         reports.say(("ready", None))
         while True:
             try:
