@@ -64,15 +64,16 @@ def read_line_with(proc: subprocess.Popen, needle: str, timeout: float, seen: li
 
 
 @contextlib.contextmanager
-def cpu_load(nice: int = 0) -> Iterator[None]:
-    """A busy-loop process on every core for as long as the block runs, at niceness ``nice``: the niceness of the
-    processes under test, so that they compete on equal terms. Only with ``FAULT_LOAD`` set (``make soak`` sets
-    it, with repeated trials); ``make test`` runs each fault trial once on the machine as it is."""
+def cpu_load(nice: int = 0, count: int | None = None) -> Iterator[None]:
+    """A busy-loop process on every core (or ``count`` of them) for as long as the block runs, at niceness
+    ``nice``: the niceness of the processes under test, so that they compete on equal terms. Only with
+    ``FAULT_LOAD`` set (``make soak`` sets it, with repeated trials); ``make test`` runs each fault trial once on
+    the machine as it is."""
     if not FAULT_LOAD:
         yield
         return
     spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=lambda: os.nice(nice))
-                for _ in range(os.cpu_count() or 2)]  # fmt: skip
+                for _ in range(count if count is not None else os.cpu_count() or 2)]  # fmt: skip
     try:
         yield
     finally:

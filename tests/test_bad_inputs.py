@@ -238,6 +238,8 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("explain-samples-0", ["explain", "{run}", "--samples", "0"]),
     ("explain-samples-huge", ["explain", "{run}", "--samples", BIG]),
     ("explain-out-is-file", ["explain", "{run}", "--out", "{file}"]),
+    ("explain-out-read-only", ["explain", "{run}", "--out", "{readonly}"]),
+    ("explain-out-immutable", ["explain", "{run}", "--out", "{immutable}/explained"]),
     ("explain-missing-recording", ["explain", "{new}"]),
     ("explain-not-a-recording", ["explain", "{file}"]),
     # train, demos, bench, the top level

@@ -6,6 +6,8 @@ fails only chunks later."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +17,7 @@ import torch
 from capsviz.caps import decode_chunk, preset
 from capsviz.cli import main
 from capsviz.policy.tokenizer import ActionTokenizer
+from capsviz.sinks.run_dir import LOCK
 
 N_BINS, D, A = 33, 2, 4
 CHUNK_TRAVEL = 0.08
@@ -232,10 +235,23 @@ def test_explain_of_a_recorded_fork_episode_prints_json_and_writes_its_outputs_w
     doc = json.loads(capsys.readouterr().out)
     assert doc["samples"] == 2 and doc["task"] == "fork" and len(doc["chunks"]) > 0
     assert all(c["own"]["trials"] == 2 for c in doc["chunks"])
-    assert sorted(p.name for p in out.iterdir()) == ["explain_0000.json", "explain_0000.png", "explain_0000.rrd"]
+    assert sorted(p.name for p in out.iterdir() if p.name != LOCK) == ["explain_0000.json", "explain_0000.png", "explain_0000.rrd"]
     assert path.read_bytes() == before
     assert main(["explain", str(path), "--samples", "2", "--out", str(out)]) == 2  # never overwrites
     assert "exists" in capsys.readouterr().err
+    busy = tmp_path / "busy"  # another process writing there: refused, naming it, before any work
+    holder = subprocess.Popen([sys.executable, "-c", "import sys; from pathlib import Path; from capsviz.sinks.run_dir import RunLock; "
+                               f"Path({str(busy)!r}).mkdir(); RunLock(Path({str(busy)!r})).acquire(); print('held', flush=True); sys.stdin.read()"],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+        assert main(["explain", str(path), "--samples", "2", "--out", str(busy)]) == 2
+        err = capsys.readouterr().err
+        assert "in use by another capsviz process" in err and f"pid {holder.pid}" in err, err
+        assert [p.name for p in busy.iterdir()] == [LOCK]
+    finally:
+        holder.kill()
+        holder.wait()
 
 
 @pytest.mark.parametrize("chunks", [1, 2, 5, 7, 20, 30, 64, 100])

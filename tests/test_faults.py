@@ -29,6 +29,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from helpers import FAULT_LOAD
 from helpers import cpu_load as busy_cores
 
 from capsviz.sinks.run_dir import read_progress
@@ -328,6 +329,33 @@ def _wait_or_kill(proc: subprocess.Popen, timeout: float) -> None:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
         pytest.fail(f"capsviz record did not exit within {timeout:.0f} s")
+
+
+SHUTDOWN_SECONDS = 30.0
+"""SIGTERM to exit, at most (docs/reliability.md), beside ``HEAVY_LOAD`` busy processes under ``make soak``."""
+HEAVY_LOAD = 16
+
+
+@pytest.mark.parametrize("trial", range(TRIALS))
+def test_sigterm_ends_a_run_within_30_s_beside_16_busy_processes(tmp_path: Path, trial: int) -> None:
+    out = tmp_path / "run"
+    with busy_cores(count=HEAVY_LOAD - (os.cpu_count() or 2)):  # on top of the module's one per core
+        proc = _start(out)
+        try:
+            _wait_for(lambda: any(e["event"] == "finalised" for e in _progress(out)), proc, out, "the first episode listed", timeout=600)
+            sent = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            _wait_or_kill(proc, 300)
+            seconds = time.monotonic() - sent
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+    print("fault-trial", json.dumps({"fault": f"SIGTERM beside {HEAVY_LOAD if FAULT_LOAD else 0} busy processes", "trial": trial,
+                                     "exit_s": round(seconds, 1)}))  # fmt: skip
+    assert proc.returncode == 128 + signal.SIGTERM, _stderr(out)
+    assert seconds <= SHUTDOWN_SECONDS, f"exit {seconds:.1f} s after SIGTERM"
+    _check_run(out, "SIGTERM under heavy load", being_written_may_fail=False)
 
 
 def test_a_read_only_run_directory_is_refused_with_one_line_and_nothing_is_lost(tmp_path: Path) -> None:

@@ -63,9 +63,10 @@ def run(args: argparse.Namespace) -> int:
         if not recs:
             raise OptionError(f"{args.target}: no failed episode to explain; pass --all to explain the successful ones")
     if args.out is not None:
-        taken = [p for r in recs for p in _outputs(args.out, r.path) if p.exists()]
-        if taken:
-            raise OptionError(f"{taken[0]} exists; pass a new --out directory (explain never overwrites)")
+        from capsviz.commands._options import check_output_dir
+
+        check_output_dir(args.out, "--out")  # a read-only or missing-parent --out fails now, not after the work
+        _refuse_taken(args.out, recs)
     from capsviz.policy.checkpoints import CheckpointError, load_policy
 
     device, _ = restore_decided_with("explain", args, recs[0].trace.started.decided_with, compared=False)  # a run's episodes share them
@@ -79,6 +80,17 @@ def run(args: argparse.Namespace) -> int:
             raise OptionError(str(exc))
     from capsviz.explain import explain_episode
     from capsviz.explain.report import as_json, plot, summary_table, write_sidecar
+    from capsviz.sinks.run_dir import RunDirError, RunLock, make_writable
+
+    lock = None
+    if args.out is not None:  # one explain writing into --out at a time (a second is refused, naming the first)
+        try:
+            make_writable(args.out)
+            lock = RunLock(args.out)
+            lock.acquire()
+        except RunDirError as exc:
+            raise OptionError(str(exc)) from None
+        _refuse_taken(args.out, recs)  # again, under the lock
 
     from tqdm import tqdm
 
@@ -94,12 +106,13 @@ def run(args: argparse.Namespace) -> int:
         if not args.json:
             tqdm.write(summary_table(x), file=sys.stdout)
         if args.out is not None:
-            args.out.mkdir(parents=True, exist_ok=True)
             data, png, sidecar = _outputs(args.out, r.path)
             data.write_text(json.dumps(doc, indent=2))
             plot(x, png)
             write_sidecar(x, sidecar)
     bar.close()
+    if lock is not None:
+        lock.release()
     if args.json:
         print(json.dumps(docs[0] if len(docs) == 1 and not args.target.is_dir() else docs, indent=2))
     return 0
@@ -108,3 +121,10 @@ def run(args: argparse.Namespace) -> int:
 def _outputs(out: Path, recording: Path) -> tuple[Path, Path, Path]:
     stem = recording.stem.removeprefix("episode_")
     return out / f"explain_{stem}.json", out / f"explain_{stem}.png", out / f"explain_{stem}.rrd"
+
+
+def _refuse_taken(out: Path, recs: list[Any]) -> None:
+    from capsviz.commands._options import OptionError
+
+    if taken := [p for r in recs for p in _outputs(out, r.path) if p.exists()]:
+        raise OptionError(f"{taken[0]} exists; pass a new --out directory (explain never overwrites)")

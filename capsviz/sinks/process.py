@@ -346,19 +346,19 @@ class ProcessSink:
 
     def _take_over(self, why: str, reason: str | None) -> NoReturn:
         """The child died or stalled: kill it, finish the journaled episodes in this process, raise."""
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})  # all of it, or a signal leaves it half done
         self._closed = True
-        if self._process.is_alive():
-            self._process.kill()  # SIGKILL: a stopped process dies of it too
-            self._process.join(timeout=10)
-            why += "; killed it"
-        for fd in self._open.values():
-            os.close(fd)
-        self._open.clear()
         pending, self._pending = self._pending, []
         finished: list[int] = []
         interrupted: list[int] = []
-        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
         try:
+            if self._process.is_alive():
+                self._process.kill()  # SIGKILL: a stopped process dies of it too
+                self._process.join(timeout=10)
+                why += "; killed it"
+            for fd in self._open.values():
+                os.close(fd)
+            self._open.clear()
             sink = self._factory()
             open_episodes: set[int] = set()
             journaled = (event for path in journals(self.journal) for event in read_journal(path)[0])  # one journal at a time
