@@ -72,7 +72,9 @@ def cpu_load(nice: int = 0, count: int | None = None) -> Iterator[None]:
     if not FAULT_LOAD:
         yield
         return
-    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=lambda: os.nice(nice))
+    # Each in a session of its own, as other users' jobs are: with the kernel's autogroup scheduling, spinners
+    # sharing this process's session would share one group's CPU share, however many there are.
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=lambda: os.nice(nice), start_new_session=True)
                 for _ in range(count if count is not None else os.cpu_count() or 2)]  # fmt: skip
     try:
         yield

@@ -84,11 +84,12 @@ def work(tmp_path: Path, assets: dict[str, Path]) -> Iterator[dict[str, Path]]:
     odd_run = tmp_path / "odd-run"  # an earlier run whose results.json is a directory
     shutil.copytree(assets["recorded"], odd_run, ignore=shutil.ignore_patterns("results.json"))
     (odd_run / "results.json").mkdir()
+    (tmp_path / "loop.xml").symlink_to("loop.xml")  # a scene path that is a symlink loop
     immutable = tmp_path / "immutable"
     immutable.mkdir()
     locked = shutil.which("chattr") is not None and subprocess.run(["chattr", "+i", str(immutable)], capture_output=True).returncode == 0
     yield {**assets, "tmp": tmp_path, "run": run, "odd_run": odd_run, "file": tmp_path / "file.txt", "folder": tmp_path / "folder",
-           "new": tmp_path / "new", "readonly": Path("/proc/capsviz-out"),
+           "new": tmp_path / "new", "loop": tmp_path / "loop.xml", "readonly": Path("/proc/capsviz-out"),
            "immutable": immutable if locked else Path("/proc/capsviz-immutable")}  # fmt: skip
     if locked:
         subprocess.run(["chattr", "-i", str(immutable)], check=True)
@@ -239,6 +240,9 @@ CLI_CASES: list[tuple[str, list[str]]] = [
     ("explain-samples-huge", ["explain", "{run}", "--samples", BIG]),
     ("explain-out-is-file", ["explain", "{run}", "--out", "{file}"]),
     ("explain-out-read-only", ["explain", "{run}", "--out", "{readonly}"]),
+    ("branch-out-read-only", ["branch", "{run}/episode_0000.rrd", "--chunk", "0", "--out", "{readonly}"]),
+    ("record-scene-symlink-loop", ["record", "--task", "fork", "--episodes", "1", "--out", "{new}", "--scene", "{loop}"]),
+    ("live-scene-symlink-loop", ["live", "--headless", "--scene", "{loop}", "--viser-port", "{free_port}"]),
     ("explain-out-immutable", ["explain", "{run}", "--out", "{immutable}/explained"]),
     ("explain-missing-recording", ["explain", "{new}"]),
     ("explain-not-a-recording", ["explain", "{file}"]),

@@ -99,9 +99,12 @@ class SessionFile:
         if self.executable is None:
             self.warn(f"--save {self.path}: the rerun executable was not found; the episodes stay in {self.episode_dir}")
             return False
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
-        os.close(fd)
+        tmp = ""
         try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)  # checked creatable at start (check_save_file)
+            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+            os.fchmod(fd, 0o644)  # a user's file, not mkstemp's private 0600
+            os.close(fd)
             done = subprocess.run([self.executable, "rrd", "merge", *map(str, files), "-o", tmp], stdin=subprocess.DEVNULL,
                                   capture_output=True, text=True, timeout=MERGE_TIMEOUT,
                                   env=os.environ | {"RUST_LOG": "warn"})  # fmt: skip
@@ -114,7 +117,7 @@ class SessionFile:
                       f"{self.saved} episode(s), every episode is in {self.episode_dir}")  # fmt: skip
             return False
         finally:
-            if os.path.exists(tmp):
+            if tmp and os.path.exists(tmp):
                 os.unlink(tmp)
         self.saved = len(files)
         return True

@@ -51,6 +51,9 @@ def run(args: argparse.Namespace) -> int:
         raise OptionError(f"--samples must be in 1..{MAX_SAMPLES:,}, got {args.samples}")
     if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
         raise OptionError(f"--out {args.out} exists and is not an empty directory; pass a new directory")
+    from capsviz.commands._options import check_output_dir
+
+    check_output_dir(args.out, "--out")  # before the policy loads and the branches run
     if args.method is not None:
         from capsviz.caps import PRESETS
 

@@ -166,7 +166,12 @@ class CapsEnv(gymnasium.Env[Obs, np.ndarray], abc.ABC):
     @classmethod
     def scene_file_for(cls, scene: str | Path | None) -> Path:
         """The absolute MJCF file an env made with ``scene`` runs in: ``scene`` itself, or the bundled scene."""
-        return Path(scene).expanduser().resolve() if scene is not None else scene_path(cls.scene_name)
+        if scene is None:
+            return scene_path(cls.scene_name)
+        try:
+            return Path(scene).expanduser().resolve()
+        except (RuntimeError, OSError) as exc:  # a symlink loop (RuntimeError before Python 3.13, OSError after)
+            raise SceneError(f"cannot load MJCF scene {scene}: {exc}") from None
 
     # ---- what a task provides -------------------------------------------------------------------
 
