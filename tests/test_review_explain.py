@@ -15,6 +15,7 @@ from test_live import free_port
 from test_viewer import browser_page, colour_mask, wait_for, wait_for_pixels
 
 from capsviz.cli import main
+from capsviz.sinks.run_dir import LOCK
 
 
 def hue_mask(pixels: np.ndarray, rgb: tuple[int, int, int], degrees: float = 15.0) -> np.ndarray:
@@ -194,7 +195,7 @@ def test_inspect_explain_with_explanations_dir_writes_there_and_not_beside_the_r
     capsys.readouterr()
     assert main(["inspect", str(made["rec"]), "--explain", "--samples", "2", "--explanations", str(out), "--json", "-"]) == 0
     [episode] = json.loads(capsys.readouterr().out)["episodes"]
-    assert sorted(p.name for p in out.iterdir()) == ["explain_0000.json", "explain_0000.png", "explain_0000.rrd"]
+    assert sorted(p.name for p in out.iterdir() if p.name != LOCK) == ["explain_0000.json", "explain_0000.png", "explain_0000.rrd"]
     assert sorted(p.name for p in made["rec"].parent.iterdir()) == beside  # nothing written beside the recording
     doc = json.loads((out / "explain_0000.json").read_text())
     assert ("pivotal" in {e["kind"] for e in episode["drift_events"]}) == (doc["pivotal"] is not None)
