@@ -71,3 +71,10 @@ def test_live_serves_the_viewer_and_records(tmp_path: Path) -> None:
             proc.kill()
         stderr.close()
     assert proc.returncode == 0, (tmp_path / "stderr.txt").read_text()[-3000:]  # Ctrl-C is how a live session ends: recordings finalised, clean exit
+
+
+def test_two_live_sessions_started_in_the_same_second_record_into_folders_of_their_own(tmp_path: Path) -> None:
+    from capsviz.apps.live import new_session_dir
+
+    first, second = new_session_dir(tmp_path), new_session_dir(tmp_path)
+    assert first != second and first.is_dir() and second.is_dir() and first.parent == second.parent == tmp_path

@@ -10,6 +10,7 @@ import pytest
 from capsviz.apps.study import Study, compare, paired_difference
 from capsviz.apps.evaluate import MethodResult
 from capsviz.cli import main
+from capsviz.sinks.run_dir import LOCK
 
 pytestmark = pytest.mark.slow  # studies: `make test` only
 
@@ -56,7 +57,7 @@ def test_a_small_study_writes_its_report_and_says_what_reproduces(tmp_path: Path
     out = tmp_path / "report"
     code = main(["study", "--task", "fork", "--out", str(out), "--episodes", "3", "--n-mcmc", "2", "--studies", "alpha", "threshold"])
     assert code == 0
-    assert {p.name for p in out.iterdir()} == {"report.md", "study.json", "alpha.png", "threshold.png"}
+    assert {p.name for p in out.iterdir() if p.name != LOCK} == {"report.md", "study.json", "alpha.png", "threshold.png"}
     doc = json.loads((out / "study.json").read_text())
     alpha = next(s for s in doc["studies"] if s["name"] == "alpha")
     assert [r["method"] for r in alpha["results"]] == ["greedy", "alpha=1", "alpha=2", "alpha=3", "alpha=5", "alpha=10"]
@@ -71,7 +72,7 @@ def test_a_small_study_writes_its_report_and_says_what_reproduces(tmp_path: Path
 def test_the_proposal_study_runs_both_readings_of_the_paper_against_alpha_and_behind_the_gate(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "report"
     assert main(["study", "--task", "fork", "--out", str(out), "--episodes", "2", "--n-mcmc", "2", "--studies", "proposal"]) == 0
-    assert {p.name for p in out.iterdir()} == {"report.md", "study.json", "proposal.png"}
+    assert {p.name for p in out.iterdir() if p.name != LOCK} == {"report.md", "study.json", "proposal.png"}
     (study,) = json.loads((out / "study.json").read_text())["studies"]
     temperatures = {r["method"]: r["config"].get("proposal_temperature") for r in study["results"]}
     for t in ("1/alpha", "alpha"):
@@ -91,6 +92,25 @@ def test_an_existing_report_is_kept_unless_overwrite_is_given(tmp_path: Path, ca
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--overwrite" in err[0]
     assert (tmp_path / "report.md").read_text() == "earlier results\n"
+
+
+def test_a_report_directory_another_study_is_writing_is_refused_naming_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import subprocess
+    import sys
+
+    out = tmp_path / "report"
+    holder = subprocess.Popen([sys.executable, "-c", "import sys; from pathlib import Path; from capsviz.sinks.run_dir import RunLock; "
+                               f"Path({str(out)!r}).mkdir(); RunLock(Path({str(out)!r})).acquire(); print('held', flush=True); sys.stdin.read()"],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+        assert main(["study", "--task", "fork", "--out", str(out), "--episodes", "3", "--resume"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "in use by another capsviz process" in err[0] and f"pid {holder.pid}" in err[0], err
+        assert [p.name for p in out.iterdir()] == [LOCK]
+    finally:
+        holder.kill()
+        holder.wait()
 
 
 @pytest.mark.parametrize("argv", [
@@ -134,18 +154,18 @@ def test_a_run_cut_short_keeps_its_finished_studies_and_resume_runs_only_the_res
     assert doc["studies"][0] == kept["studies"][0], "the finished study is kept as it was"
     assert doc["seconds"] > kept["seconds"]
     assert "Not finished" not in (out / "report.md").read_text()
-    assert {p.name for p in out.iterdir()} == {"report.md", "study.json", "alpha.png", "threshold.png"}
+    assert {p.name for p in out.iterdir() if p.name != LOCK} == {"report.md", "study.json", "alpha.png", "threshold.png"}
 
 
 def test_resume_refuses_a_report_run_with_other_options(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "report"
     assert main(["study", "--task", "fork", "--out", str(out), "--episodes", "3", "--n-mcmc", "2", "--studies", "alpha"]) == 0
-    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.name != LOCK}
     capsys.readouterr()
     assert main(["study", "--task", "fork", "--out", str(out), "--episodes", "4", "--n-mcmc", "2", "--resume"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "episodes 3 (now 4)" in err[0]
-    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.name != LOCK} == before
     doc = json.loads((out / "study.json").read_text())
     for s in doc["studies"]:
         del s["per_episode"]

@@ -119,6 +119,21 @@ class LiveApp:
             self.rerun.stop()
 
 
+def new_session_dir(record_dir: Path) -> Path:
+    """A new folder ``live-<time>`` (``-2``, ``-3``, ... when another session took that name) in ``record_dir``:
+    made atomically, so two sessions started in the same second never share one."""
+    stem = f"live-{datetime.now():%Y%m%d-%H%M%S}"
+    record_dir.mkdir(parents=True, exist_ok=True)
+    for n in range(1, 1000):
+        run_dir = record_dir / (stem if n == 1 else f"{stem}-{n}")
+        try:
+            run_dir.mkdir()
+            return run_dir
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{record_dir}: 999 sessions named {stem}; remove some")
+
+
 def start_live(
     task: str,
     policy: Any,  # TokenPolicy
@@ -183,8 +198,7 @@ def start_live(
         print_fn(f"Rerun stream to:  {connect}")
     run_dir = None
     if record_dir is not None:
-        run_dir = record_dir / f"live-{datetime.now():%Y%m%d-%H%M%S}"
-        run_dir.mkdir(parents=True, exist_ok=False)
+        run_dir = new_session_dir(record_dir)
         print_fn(f"recording to:     {run_dir}/")
     else:
         print_fn("recording to:     (off)")

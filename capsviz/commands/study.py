@@ -93,7 +93,17 @@ def run(args: argparse.Namespace) -> int:
     if (args.out / "report.md").exists() and not (args.overwrite or args.resume):
         raise OptionError(f"--out {args.out} already holds a report; pass --resume to continue it, --overwrite to replace it, "
                           f"or choose another DIR")  # fmt: skip
-    scene, policy = load_run(args)
+    from capsviz.sinks.run_dir import RunDirError, RunLock, make_writable
+
+    try:
+        if args.out.is_dir():
+            RunLock.check_free(args.out)  # refused now, not after loading the policy
+        scene, policy = load_run(args)
+        make_writable(args.out)
+        lock = RunLock(args.out)  # one study writing the report at a time; held until this process ends
+        lock.acquire()
+    except RunDirError as exc:
+        raise OptionError(str(exc)) from None
 
     from capsviz.apps.study import StudyContext, run_studies
     from capsviz.apps.study_report import verdict_lines, write_report
@@ -114,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
         print(line)
     written = write_report(args.out, ctx, results, seconds)
     print(f"capsviz study: {len(written)} files in {args.out} ({seconds / 60:.1f} min)", file=sys.stderr)
+    lock.release()
     return 0
 
 
