@@ -14,9 +14,10 @@ from capsviz.commands._options import OptionError
 MAX_WORKERS = 4096
 
 
-def add_backend_options(parser: argparse.ArgumentParser, *, resume: str = "") -> None:
+def add_backend_options(parser: argparse.ArgumentParser, *, resume: str = "", resume_help: str = "") -> None:
     """Register ``--backend``, ``--address``, ``--workers``, ``--gpus-per-worker`` (and ``--resume``, where
-    ``resume`` names the option of the directory it goes on with)."""
+    ``resume`` names the option of the directory it goes on with; ``resume_help``: its help, when not the
+    Ray backend's alone)."""
     parser.add_argument("--backend", default="local", choices=("local", "ray"),
                         help="where the episodes run: this process (default) or Ray workers (one actor per worker, "
                              "each holding the policy; the run directory must be on storage every node reaches)")  # fmt: skip
@@ -27,9 +28,8 @@ def add_backend_options(parser: argparse.ArgumentParser, *, resume: str = "") ->
                         help="with --backend ray: GPUs each worker reserves, fractions allowed (default 1 with --device cuda, else 0)")  # fmt: skip
     if resume:
         parser.add_argument("--resume", action="store_true",
-                            help=f"go on with the stopped run in {resume} (the same command, plus --resume): its complete "
-                                 "episodes are kept, those its hand-over journals hold whole are written, the rest run "
-                                 "(with --backend ray running the same command again does the same)")  # fmt: skip
+                            help=resume_help or f"with --backend ray: go on with the run in {resume}, skipping its complete "
+                                                "episodes (running the same command again does the same)")  # fmt: skip
 
 
 def check_backend_options(args: argparse.Namespace) -> Any:  # Backend | None

@@ -34,7 +34,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                              "(default; needs a spare core) or the control loop's own process")  # fmt: skip
     parser.add_argument("--overwrite", action="store_true", help="replace the recordings of a non-empty --out")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_backend_options(parser, resume="--out")
+    add_backend_options(parser, resume="--out",
+                        resume_help="go on with the stopped run in --out (the same command, plus --resume): its complete "
+                                    "episodes are kept, those its hand-over journals hold whole are written, the rest run "
+                                    "(with --backend ray running the same command again does the same)")  # fmt: skip
     parser.set_defaults(run=run)
     return parser
 
