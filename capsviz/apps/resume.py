@@ -96,7 +96,10 @@ def recover(make_sink: RunRecorder) -> Recovered:
     whole: list[tuple[Path, list[Any]]] = []
     for path in journals(out):
         episode = journal_episode(path)
-        events, _ = read_journal(path)
+        try:
+            events, _ = read_journal(path)
+        except Exception:  # noqa: BLE001 - a damaged journal (unpickling fails in many ways): its episode runs again
+            events = []
         if episode not in kept and events and isinstance(events[0], EpisodeStarted) and isinstance(events[-1], EpisodeEnded):
             whole.append((path, events))
         elif episode not in kept:
