@@ -74,8 +74,6 @@ class Recovered:
     """Episodes listed, with complete files: not run again."""
     rebuilt: tuple[int, ...]
     """Episodes whose files were made from their hand-over journals (and are now listed)."""
-    dropped: tuple[int, ...]
-    """Episodes whose partial journal or unlisted file was removed: they run again."""
 
     @property
     def complete(self) -> set[int]:
@@ -92,21 +90,19 @@ def recover(make_sink: RunRecorder) -> Recovered:
     ResultsFile.from_rows(out, dict(make_sink.results or table.info), rows).write()
     kept = {int(r["episode_ix"]) for r in rows}
     rebuilt: list[int] = []
-    dropped: set[int] = set()
-    whole: list[tuple[Path, list[Any]]] = []
+    whole: list[list[Any]] = []
     for path in journals(out):
-        episode = journal_episode(path)
+        if journal_episode(path) in kept:
+            continue
         try:
             events, _ = read_journal(path)
         except Exception:  # noqa: BLE001 - a damaged journal (unpickling fails in many ways): its episode runs again
             events = []
-        if episode not in kept and events and isinstance(events[0], EpisodeStarted) and isinstance(events[-1], EpisodeEnded):
-            whole.append((path, events))
-        elif episode not in kept:
-            dropped.add(episode)
+        if events and isinstance(events[0], EpisodeStarted) and isinstance(events[-1], EpisodeEnded):
+            whole.append(events)
     if whole:
         sink = make_sink()
-        for _, events in whole:
+        for events in whole:
             for event in events:
                 sink(event)
             rebuilt.append(events[0].episode)
@@ -114,10 +110,8 @@ def recover(make_sink: RunRecorder) -> Recovered:
             sink.close("run ended")
     for path in journals(out):
         path.unlink()
-    listed = kept | set(rebuilt)
-    for path in out.glob(EPISODE_GLOB):
-        episode = int(path.stem.removeprefix("episode_"))
-        if episode not in listed and path.name == episode_file(episode):
+    listed = {episode_file(e) for e in kept | set(rebuilt)}
+    for path in out.glob(EPISODE_GLOB):  # the episode a signal or a kill cut: it runs again
+        if path.name not in listed:
             path.unlink()
-            dropped.add(episode)
-    return Recovered(tuple(sorted(kept)), tuple(sorted(rebuilt)), tuple(sorted(dropped - listed)))
+    return Recovered(tuple(sorted(kept)), tuple(sorted(rebuilt)))
